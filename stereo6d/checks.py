@@ -1,0 +1,59 @@
+"""Input validation at the public boundary: array shapes and finiteness, with messages that name the
+argument, the expected shape and the one found."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from stereo6d.errors import ShapeError
+
+
+def as_array(x, name: str, shape: Sequence[int | None]) -> np.ndarray:
+    """Return ``x`` as a finite float array of the given shape.
+
+    Parameters
+    ----------
+    x : array_like
+    name : str
+        Argument name, used in the error message.
+    shape : sequence of int or None
+        Expected shape; ``None`` matches any length along that axis.
+
+    Raises
+    ------
+    ShapeError
+        Wrong number of dimensions, wrong length along an axis, or a NaN/inf entry.
+    """
+    try:
+        a = np.asarray(x, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ShapeError(f"{name}: expected a numeric array of shape {_fmt(shape)}, got {type(x).__name__}") from exc
+    if a.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, a.shape)):
+        raise ShapeError(f"{name}: expected shape {_fmt(shape)}, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ShapeError(f"{name}: expected finite values, got {int(np.sum(~np.isfinite(a)))} NaN/inf entries")
+    return a
+
+
+def as_transform(T, name: str, atol: float = 1e-6) -> np.ndarray:
+    """Return ``T`` as a (4, 4) float homogeneous transform, checking its rotation block.
+
+    Raises
+    ------
+    ShapeError
+        Wrong shape, non-finite entries, a last row other than ``[0, 0, 0, 1]``, or a rotation block
+        that is not orthonormal with determinant +1 (within ``atol``).
+    """
+    a = as_array(T, name, (4, 4))
+    R = a[:3, :3]
+    if not np.allclose(a[3], [0.0, 0.0, 0.0, 1.0], atol=atol):
+        raise ShapeError(f"{name}: expected last row [0, 0, 0, 1], got {a[3].tolist()}")
+    if not np.allclose(R.T @ R, np.eye(3), atol=atol) or np.linalg.det(R) < 0:
+        raise ShapeError(f"{name}: expected a rotation block (orthonormal, det +1), got det {np.linalg.det(R):.6g}")
+    return a
+
+
+def _fmt(shape: Sequence[int | None]) -> str:
+    return "(" + ", ".join("N" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"

@@ -1,0 +1,350 @@
+"""Target-motion estimation: a Kalman filter on the target's 6D visual pose (method.md §4).
+
+The target's visual pose ``W_target = [x_s, y_s, z_s, alpha, beta, gamma]`` (6,) [px, px, px, rad,
+rad, rad] is measured at the vision rate (30 ms) and needed at the control rate (4 ms). One adapter,
+:class:`TargetFilter`, wraps ``filterpy.kalman.KalmanFilter`` with a kinematic motion model per axis
+(:class:`MotionModel`), predicts over any ``dt``, unwraps measured angles against the prediction,
+skips updates on missed detections and gates outliers by their Mahalanobis distance.
+
+State vector, ordered by derivative (``n`` = 12 for constant velocity, 18 for constant
+acceleration)::
+
+    x = [ W (6,) | W_dot (6,) | W_ddot (6,), CA only ]
+    x[0:6]   = x_s, y_s, z_s [px],  alpha, beta, gamma [rad]      (angles continuous, not wrapped)
+    x[6:12]  = their rates [px/s, rad/s]
+    x[12:18] = their second derivatives [px/s^2, rad/s^2]
+
+Each axis is an independent chain of integrators driven by continuous white noise of spectral
+density ``q`` (white acceleration for constant velocity, white jerk for constant acceleration;
+Bar-Shalom, Li & Kirubarajan, *Estimation with Applications to Tracking and Navigation*, 2001,
+§6.2-6.3). Position and angle axes get separate densities because their units differ.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+from scipy.stats import chi2
+
+from stereo6d.checks import as_array
+from stereo6d.conventions import wrap_angle
+from stereo6d.errors import ConfigError
+
+_LOG = logging.getLogger(__name__)
+
+#: Dimension of the measured visual pose W (6,).
+DIM_W = 6
+#: Slice of the angle components (alpha, beta, gamma) in W.
+ANGLES = slice(3, 6)
+
+
+class MotionModel(enum.Enum):
+    """Kinematic model of every axis of ``W_target``."""
+
+    #: W_ddot is white noise; state [W, W_dot] (12,).
+    CONSTANT_VELOCITY = 2
+    #: The third derivative of W is white noise; state [W, W_dot, W_ddot] (18,).
+    CONSTANT_ACCELERATION = 3
+
+    @property
+    def order(self) -> int:
+        """Number of derivative blocks in the state (2 or 3)."""
+        return self.value
+
+
+class FilterEvent(enum.Enum):
+    """What happened to a measurement handed to :meth:`TargetFilter.update`."""
+
+    UPDATED = "updated"
+    #: Mahalanobis distance above the gate: the measurement was ignored.
+    GATED = "gated"
+    #: No detection: prediction only.
+    MISSED = "missed"
+    #: Too many consecutive gated measurements: the filter restarted at this measurement.
+    RESET = "reset"
+
+
+def transition_matrix(model: MotionModel, dt: float) -> np.ndarray:
+    """State transition ``F(dt)`` of the integrator chains, in the derivative-ordered layout.
+
+    ``F = F_1(dt) ⊗ I_6`` with ``F_1[i, j] = dt^(j-i) / (j-i)!`` for ``j >= i`` (0 below the diagonal),
+    i.e. ``[[1, dt], [0, 1]]`` (CV) or ``[[1, dt, dt²/2], [0, 1, dt], [0, 0, 1]]`` (CA).
+
+    Parameters
+    ----------
+    model : MotionModel
+    dt : float, s, >= 0
+
+    Returns
+    -------
+    numpy.ndarray, (n, n), n = 6 * model.order.
+    """
+    m = model.order
+    F_1 = np.zeros((m, m))
+    for i in range(m):
+        for j in range(i, m):
+            F_1[i, j] = dt ** (j - i) / math.factorial(j - i)
+    return np.kron(F_1, np.eye(DIM_W))
+
+
+def process_noise(model: MotionModel, dt: float, spectral_density: np.ndarray) -> np.ndarray:
+    """Discretised continuous white-noise process covariance ``Q(dt)`` (derivative-ordered layout).
+
+    ``Q = Q_1(dt) ⊗ diag(q)`` with, for ``m`` derivative blocks and ``k = 2m - 1 - i - j``,
+    ``Q_1[i, j] = dt^k / ((m-1-i)! (m-1-j)! k)``: for CV ``[[dt³/3, dt²/2], [dt²/2, dt]]``, for CA
+    ``[[dt⁵/20, dt⁴/8, dt³/6], [dt⁴/8, dt³/3, dt²/2], [dt³/6, dt²/2, dt]]`` (Bar-Shalom et al. 2001,
+    eqs. 6.2.2-12 and 6.2.3-8; filterpy's ``Q_continuous_white_noise``). It satisfies
+    ``Q(a + b) = F(b) Q(a) F(b)ᵀ + Q(b)``, so many short predictions equal one long one.
+
+    Parameters
+    ----------
+    model : MotionModel
+    dt : float, s, >= 0
+    spectral_density : (6,)
+        ``q`` per axis of W: px²/s³ and rad²/s³ (CV), px²/s⁵ and rad²/s⁵ (CA).
+
+    Returns
+    -------
+    numpy.ndarray, (n, n), n = 6 * model.order.
+    """
+    q = as_array(spectral_density, "spectral_density", (DIM_W,))
+    m = model.order
+    Q_1 = np.zeros((m, m))
+    for i in range(m):
+        for j in range(m):
+            k = 2 * m - 1 - i - j
+            Q_1[i, j] = dt**k / (math.factorial(m - 1 - i) * math.factorial(m - 1 - j) * k)
+    return np.kron(Q_1, np.diag(q))
+
+
+@dataclass(frozen=True)
+class TargetFilterConfig:
+    """Parameters of :class:`TargetFilter`. Position axes are x_s, y_s, z_s [px], angle axes
+    alpha, beta, gamma [rad].
+
+    Attributes
+    ----------
+    model : MotionModel
+    q_px, q_rad : float, > 0
+        Process-noise spectral density of the position / angle axes: px²/s³, rad²/s³ (white
+        acceleration, CV) or px²/s⁵, rad²/s⁵ (white jerk, CA).
+    sigma_px, sigma_rad : float, > 0
+        Measurement noise standard deviation of W's position [px] / angle [rad] components.
+    gate_probability : float in (0, 1) or None
+        A measurement whose normalised innovation squared exceeds the chi-square(6) quantile of
+        this probability is rejected; ``None`` accepts everything.
+    reset_after_gated : int >= 1 or None
+        After this many consecutive gated measurements the filter restarts at the last one (the
+        target really moved, e.g. it reappeared elsewhere after an occlusion); ``None`` never resets.
+    initial_rate_sigma_px, initial_rate_sigma_rad : float, > 0
+        Initial standard deviation of the rates [px/s, rad/s].
+    initial_accel_sigma_px, initial_accel_sigma_rad : float, > 0
+        Initial standard deviation of the second derivatives [px/s², rad/s²] (CA only).
+    """
+
+    model: MotionModel = MotionModel.CONSTANT_VELOCITY
+    q_px: float = 1.0e5
+    q_rad: float = 1.0
+    sigma_px: float = 0.5
+    sigma_rad: float = 5.0e-3
+    gate_probability: float | None = 0.9999
+    reset_after_gated: int | None = 5
+    initial_rate_sigma_px: float = 500.0
+    initial_rate_sigma_rad: float = 2.0
+    initial_accel_sigma_px: float = 2000.0
+    initial_accel_sigma_rad: float = 10.0
+
+    def __post_init__(self):
+        if not isinstance(self.model, MotionModel):
+            raise ConfigError(f"model: expected a MotionModel, got {self.model!r}")
+        for key in ("q_px", "q_rad", "sigma_px", "sigma_rad", "initial_rate_sigma_px",
+                    "initial_rate_sigma_rad", "initial_accel_sigma_px", "initial_accel_sigma_rad"):
+            value = getattr(self, key)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ConfigError(f"{key}: expected a finite number > 0, got {value!r}")
+        p = self.gate_probability
+        if p is not None and not (isinstance(p, float) and 0.0 < p < 1.0):
+            raise ConfigError(f"gate_probability: expected a float in (0, 1) or None, got {p!r}")
+        n = self.reset_after_gated
+        if n is not None and not (isinstance(n, int) and n >= 1):
+            raise ConfigError(f"reset_after_gated: expected an int >= 1 or None, got {n!r}")
+
+    @property
+    def gate_threshold(self) -> float:
+        """NIS threshold: the chi-square quantile with 6 degrees of freedom (inf without a gate)."""
+        return math.inf if self.gate_probability is None else float(chi2.ppf(self.gate_probability, DIM_W))
+
+    def _per_axis(self, px: float, rad: float) -> np.ndarray:
+        return np.array([px, px, px, rad, rad, rad], dtype=float)
+
+
+@dataclass(frozen=True)
+class TargetFilterLog:
+    """Frozen record of one :meth:`TargetFilter.update` call.
+
+    Attributes
+    ----------
+    event : FilterEvent
+    innovation : (6,) px, rad
+        Measurement minus prediction, angle part wrapped to (-pi, pi]; NaN for a missed detection.
+    nis : float
+        Normalised innovation squared ``yᵀ S⁻¹ y``; NaN for a missed detection.
+    gated : bool
+        True if the measurement was rejected by the gate (events GATED and RESET).
+    n_gated : int
+        Measurements rejected so far (cumulative, resets included).
+    """
+
+    event: FilterEvent
+    innovation: np.ndarray = field(repr=False)
+    nis: float
+    gated: bool
+    n_gated: int
+
+
+class TargetFilter:
+    """Kalman filter on the target's 6D visual pose; the one adapter around filterpy.
+
+    Predict at the control rate with :meth:`predict` (any ``dt``), correct at the vision rate with
+    :meth:`update` (``None`` for a missed detection). See the module docstring for the state layout.
+
+    Angles: before an update the measured angles are unwrapped against the predicted ones,
+    ``θ_z ← θ_pred + wrap(θ_z − θ_pred)``, so the state stays continuous across ±pi and
+    :attr:`W` returns **continuous** angles (its derivative is :attr:`W_dot`). Wrap them with
+    :func:`stereo6d.conventions.wrap_angle` where an angle in (-pi, pi] is needed.
+
+    Gate: with innovation ``y`` and its covariance ``S = H P Hᵀ + R``, an update is rejected when
+    ``yᵀ S⁻¹ y > chi2.ppf(gate_probability, 6)`` (Bar-Shalom et al. 2001, §5.4).
+
+    Parameters
+    ----------
+    W0 : (6,) px, rad
+        Initial visual pose of the target (e.g. its first measurement).
+    config : TargetFilterConfig
+    W_dot0 : (6,) px/s, rad/s, optional
+        Initial rates, zero by default.
+    """
+
+    def __init__(self, W0: np.ndarray, config: TargetFilterConfig = TargetFilterConfig(),
+                 W_dot0: np.ndarray | None = None):
+        if not isinstance(config, TargetFilterConfig):
+            raise ConfigError(f"config: expected a TargetFilterConfig, got {type(config).__name__}")
+        self.config = config
+        c = config
+        self._m = c.model.order
+        self._n = DIM_W * self._m
+        self._q = c._per_axis(c.q_px, c.q_rad)
+        self._gate = c.gate_threshold
+        sigma0 = [c._per_axis(c.sigma_px, c.sigma_rad),
+                  c._per_axis(c.initial_rate_sigma_px, c.initial_rate_sigma_rad),
+                  c._per_axis(c.initial_accel_sigma_px, c.initial_accel_sigma_rad)][: self._m]
+        self._P0 = np.diag(np.concatenate(sigma0) ** 2)
+        self._kf = KalmanFilter(dim_x=self._n, dim_z=DIM_W)
+        self._kf.H = np.hstack([np.eye(DIM_W), np.zeros((DIM_W, self._n - DIM_W))])
+        self._kf.R = np.diag(c._per_axis(c.sigma_px, c.sigma_rad) ** 2)
+        self._dt_cached: float | None = None
+        self.n_gated = 0
+        self.n_updates = 0
+        self._consecutive_gated = 0
+        self.reset(W0, W_dot0)
+
+    def reset(self, W0: np.ndarray, W_dot0: np.ndarray | None = None) -> None:
+        """Restart the filter at ``W0`` (6,) [px, rad] with rates ``W_dot0`` (6,) (default zero),
+        zero second derivatives and the initial covariance. Counters are kept."""
+        x = np.zeros(self._n)
+        x[:DIM_W] = as_array(W0, "W0", (DIM_W,))
+        if W_dot0 is not None:
+            x[DIM_W : 2 * DIM_W] = as_array(W_dot0, "W_dot0", (DIM_W,))
+        self._kf.x = x
+        self._kf.P = self._P0.copy()
+        self._consecutive_gated = 0
+
+    def predict(self, dt: float) -> None:
+        """Propagate the state by ``dt`` [s] >= 0: ``x ← F x``, ``P ← F P Fᵀ + Q`` (see
+        :func:`transition_matrix`, :func:`process_noise`)."""
+        if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt >= 0.0):
+            raise ConfigError(f"dt: expected a finite number >= 0 [s], got {dt!r}")
+        if dt != self._dt_cached:
+            # the control loop repeats the same dt; rebuilding F and Q each tick would dominate
+            self._kf.F = transition_matrix(self.config.model, dt)
+            self._kf.Q = process_noise(self.config.model, dt, self._q)
+            self._dt_cached = dt
+        self._kf.predict()
+
+    def update(self, W_measured: np.ndarray | None) -> TargetFilterLog:
+        """Correct the state with a measured visual pose, or do nothing on a missed detection.
+
+        Parameters
+        ----------
+        W_measured : (6,) px, rad, or None
+            Measured ``W_target``; angles in any range (they are unwrapped against the prediction).
+            ``None`` means the target was not detected in this frame.
+
+        Returns
+        -------
+        TargetFilterLog
+        """
+        if W_measured is None:
+            return TargetFilterLog(FilterEvent.MISSED, _frozen(np.full(DIM_W, np.nan)), math.nan, False,
+                                   self.n_gated)
+        z = as_array(W_measured, "W_measured", (DIM_W,)).copy()
+        x_W = self._kf.x[:DIM_W]
+        z[ANGLES] = x_W[ANGLES] + wrap_angle(z[ANGLES] - x_W[ANGLES])
+        y = z - x_W
+        S = self._kf.P[:DIM_W, :DIM_W] + self._kf.R
+        nis = float(y @ np.linalg.solve(S, y))
+        if nis > self._gate:
+            self.n_gated += 1
+            self._consecutive_gated += 1
+            limit = self.config.reset_after_gated
+            if limit is not None and self._consecutive_gated >= limit:
+                _LOG.info("target filter reset after %d consecutive gated measurements (NIS %.3g)",
+                          self._consecutive_gated, nis)
+                self.reset(z)
+                event = FilterEvent.RESET
+            else:
+                _LOG.debug("target measurement gated: NIS %.3g > %.3g", nis, self._gate)
+                event = FilterEvent.GATED
+            return TargetFilterLog(event, _frozen(y), nis, True, self.n_gated)
+        self._kf.update(z)
+        self.n_updates += 1
+        self._consecutive_gated = 0
+        return TargetFilterLog(FilterEvent.UPDATED, _frozen(y), nis, False, self.n_gated)
+
+    @property
+    def state(self) -> np.ndarray:
+        """Copy of the state vector x (n,), layout in the module docstring."""
+        return self._kf.x.copy()
+
+    @property
+    def P(self) -> np.ndarray:
+        """Copy of the state covariance (n, n), same layout as :attr:`state`."""
+        return self._kf.P.copy()
+
+    @property
+    def W(self) -> np.ndarray:
+        """Estimated visual pose (6,) [px, rad]; angles continuous (not wrapped)."""
+        return self._kf.x[:DIM_W].copy()
+
+    @property
+    def W_dot(self) -> np.ndarray:
+        """Estimated rate of W (6,) [px/s, rad/s]."""
+        return self._kf.x[DIM_W : 2 * DIM_W].copy()
+
+    @property
+    def W_ddot(self) -> np.ndarray:
+        """Estimated second derivative of W (6,) [px/s², rad/s²]; zeros for constant velocity."""
+        if self._m < 3:
+            return np.zeros(DIM_W)
+        return self._kf.x[2 * DIM_W : 3 * DIM_W].copy()
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, dtype=float)
+    a.flags.writeable = False
+    return a

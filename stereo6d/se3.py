@@ -1,0 +1,144 @@
+"""Rigid-body transforms: construction, inverse, exponential/logarithm, pose errors, interpolation.
+
+Rotations conversions (Euler angles, quaternions, random rotations) go through
+``scipy.spatial.transform.Rotation``. The exponential and logarithm maps on the closed-loop hot path
+use pinocchio's ``exp3/log3/exp6/log6``: the same maps as scipy's ``from_rotvec/as_rotvec`` (the
+tests check it) at about 1 us a call instead of 30 us.
+
+Conventions (see :mod:`stereo6d.conventions`): ``T_a_b`` is the pose of frame b in frame a, twists
+are ``(v, omega)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+from scipy.spatial.transform import Rotation
+
+from stereo6d.checks import as_array
+
+
+def make_T(R_a_b: np.ndarray, p_a_b: np.ndarray) -> np.ndarray:
+    """Homogeneous transform ``T_a_b`` (4, 4) from a rotation (3, 3) and a translation (3,) [m]."""
+    T = np.eye(4)
+    T[:3, :3] = R_a_b
+    T[:3, 3] = p_a_b
+    return T
+
+
+def inv(T_a_b: np.ndarray) -> np.ndarray:
+    """Inverse transform ``T_b_a`` (4, 4) of a rigid transform ``T_a_b`` (4, 4)."""
+    R = T_a_b[:3, :3]
+    T = np.eye(4)
+    T[:3, :3] = R.T
+    T[:3, 3] = -R.T @ T_a_b[:3, 3]
+    return T
+
+
+def transform_points(T_a_b: np.ndarray, P_b: np.ndarray) -> np.ndarray:
+    """Points ``P_a`` (N, 3) [m] from points ``P_b`` (N, 3) [m] expressed in frame b."""
+    return P_b @ T_a_b[:3, :3].T + T_a_b[:3, 3]
+
+
+def skew(w: np.ndarray) -> np.ndarray:
+    """Skew-symmetric matrix (3, 3) of a vector (3,), so that ``skew(w) @ x == cross(w, x)``."""
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def exp_so3(rotvec: np.ndarray) -> np.ndarray:
+    """Rotation matrix (3, 3) of a rotation vector (3,) [rad] (axis times angle)."""
+    return pin.exp3(np.asarray(rotvec, dtype=float))
+
+
+def log_so3(R: np.ndarray) -> np.ndarray:
+    """Rotation vector (3,) [rad] of a rotation matrix (3, 3); its norm lies in [0, pi]."""
+    return pin.log3(np.asarray(R, dtype=float))
+
+
+def exp_twist(xi: np.ndarray) -> np.ndarray:
+    """SE(3) exponential: the transform (4, 4) reached by moving along the constant twist
+    ``xi = (v, omega)`` (6,) [m, rad] for unit time."""
+    return pin.exp6(np.asarray(xi, dtype=float)).homogeneous
+
+
+def log_twist(T: np.ndarray) -> np.ndarray:
+    """SE(3) logarithm: the twist ``(v, omega)`` (6,) whose exponential is ``T`` (4, 4)."""
+    return pin.log6(pin.SE3(np.asarray(T, dtype=float))).vector
+
+
+def pose_error(T_a_b: np.ndarray, T_a_c: np.ndarray) -> tuple[float, float]:
+    """Distance between two poses of the same reference frame.
+
+    Returns
+    -------
+    position_error : float, m
+        ``|p_a_b - p_a_c|``.
+    rotation_error : float, rad
+        Angle of ``R_a_b.T @ R_a_c``, in [0, pi].
+    """
+    dp = float(np.linalg.norm(T_a_b[:3, 3] - T_a_c[:3, 3]))
+    dR = T_a_b[:3, :3].T @ T_a_c[:3, :3]
+    angle = float(np.arccos(np.clip((np.trace(dR) - 1.0) / 2.0, -1.0, 1.0)))
+    return dp, angle
+
+
+def interpolate(T_a_b: np.ndarray, fraction: float) -> np.ndarray:
+    """A fraction of a motion, translation and rotation each scaled separately (Corke's
+    ``SE3.interp1``): translation ``fraction * p``, rotation ``exp(fraction * log(R))``.
+
+    Parameters
+    ----------
+    T_a_b : (4, 4) the whole motion.
+    fraction : float in [0, 1].
+
+    Returns
+    -------
+    (4, 4) transform.
+    """
+    return make_T(exp_so3(fraction * log_so3(T_a_b[:3, :3])), fraction * T_a_b[:3, 3])
+
+
+def euler_zyx(R: np.ndarray) -> np.ndarray:
+    """Roll-pitch-yaw ``(alpha, beta, gamma)`` (3,) [rad] of ``R = Rz(gamma) Ry(beta) Rx(alpha)``.
+
+    At ``beta = +-pi/2`` the split between alpha and gamma is not unique (scipy warns about gimbal
+    lock and sets one of them to zero).
+    """
+    gamma, beta, alpha = Rotation.from_matrix(R).as_euler("ZYX")
+    return np.array([alpha, beta, gamma])
+
+
+def from_euler_zyx(alpha_beta_gamma: np.ndarray) -> np.ndarray:
+    """Rotation matrix (3, 3) ``Rz(gamma) Ry(beta) Rx(alpha)`` from ``(alpha, beta, gamma)`` [rad]."""
+    a, b, g = alpha_beta_gamma
+    return Rotation.from_euler("ZYX", [g, b, a]).as_matrix()
+
+
+def from_quaternion_xyzw(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix (3, 3) from a quaternion ``(x, y, z, w)``."""
+    return Rotation.from_quat(as_array(q, "q", (4,))).as_matrix()
+
+
+def to_quaternion_xyzw(R: np.ndarray) -> np.ndarray:
+    """Quaternion ``(x, y, z, w)`` (4,) of a rotation matrix (3, 3)."""
+    return Rotation.from_matrix(R).as_quat()
+
+
+def random_rotation(rng: np.random.Generator, max_angle: float = np.pi) -> np.ndarray:
+    """Random rotation (3, 3): uniform axis, angle uniform in [0, max_angle] [rad]."""
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    return exp_so3(axis * rng.uniform(0.0, max_angle))
+
+
+def look_at(p_eye: np.ndarray, p_target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0)) -> np.ndarray:
+    """Pose ``T_w_c`` (4, 4) of an OpenCV camera at ``p_eye`` (3,) [m] whose optical axis (+z) points
+    at ``p_target`` (3,) [m], with image "up" (-y) as close to ``up`` (3,) as possible."""
+    z = np.asarray(p_target, float) - np.asarray(p_eye, float)
+    z /= np.linalg.norm(z)
+    x = np.cross(z, np.asarray(up, float))
+    if np.linalg.norm(x) < 1e-9:
+        x = np.cross(z, [1.0, 0.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return make_T(np.column_stack([x, y, z]), p_eye)

@@ -122,6 +122,17 @@ def process_noise(model: MotionModel, dt: float, spectral_density: np.ndarray) -
     return np.kron(Q_1, np.diag(q))
 
 
+#: Process-noise spectral densities used when the configuration leaves them unset: px²/s³ and
+#: rad²/s³ (CV), px²/s⁵ and rad²/s⁵ (CA). Chosen with 0.5 px / 5 mrad measurement noise at 30 ms so
+#: that the hand-moved rig of method.md §4 (a smooth 2000 px, 0.6 rad visual motion over 2 s) is
+#: followed without a gated frame; half the CV / a third of the CA value gates frames of that motion.
+#: Slower targets are tracked with less noise at smaller values.
+DEFAULT_SPECTRAL_DENSITY = {
+    MotionModel.CONSTANT_VELOCITY: {"q_px": 1.0e5, "q_rad": 0.3},
+    MotionModel.CONSTANT_ACCELERATION: {"q_px": 1.0e6, "q_rad": 10.0},
+}
+
+
 @dataclass(frozen=True)
 class TargetFilterConfig:
     """Parameters of :class:`TargetFilter`. Position axes are x_s, y_s, z_s [px], angle axes
@@ -130,9 +141,11 @@ class TargetFilterConfig:
     Attributes
     ----------
     model : MotionModel
-    q_px, q_rad : float, > 0
+    q_px, q_rad : float > 0, or None
         Process-noise spectral density of the position / angle axes: px²/s³, rad²/s³ (white
-        acceleration, CV) or px²/s⁵, rad²/s⁵ (white jerk, CA).
+        acceleration, CV) or px²/s⁵, rad²/s⁵ (white jerk, CA). ``None`` picks the model's entry of
+        :data:`DEFAULT_SPECTRAL_DENSITY`. Rule of thumb (CV): ``q ≈ a² τ`` for accelerations of size
+        ``a`` lasting ``τ`` seconds; larger ``q`` follows manoeuvres with less lag and more noise.
     sigma_px, sigma_rad : float, > 0
         Measurement noise standard deviation of W's position [px] / angle [rad] components.
     gate_probability : float in (0, 1) or None
@@ -148,8 +161,8 @@ class TargetFilterConfig:
     """
 
     model: MotionModel = MotionModel.CONSTANT_VELOCITY
-    q_px: float = 1.0e5
-    q_rad: float = 1.0
+    q_px: float | None = None
+    q_rad: float | None = None
     sigma_px: float = 0.5
     sigma_rad: float = 5.0e-3
     gate_probability: float | None = 0.9999
@@ -162,6 +175,10 @@ class TargetFilterConfig:
     def __post_init__(self):
         if not isinstance(self.model, MotionModel):
             raise ConfigError(f"model: expected a MotionModel, got {self.model!r}")
+        defaults = DEFAULT_SPECTRAL_DENSITY[self.model]
+        for key in ("q_px", "q_rad"):
+            if getattr(self, key) is None:
+                object.__setattr__(self, key, defaults[key])
         for key in ("q_px", "q_rad", "sigma_px", "sigma_rad", "initial_rate_sigma_px",
                     "initial_rate_sigma_rad", "initial_accel_sigma_px", "initial_accel_sigma_rad"):
             value = getattr(self, key)
@@ -178,9 +195,6 @@ class TargetFilterConfig:
     def gate_threshold(self) -> float:
         """NIS threshold: the chi-square quantile with 6 degrees of freedom (inf without a gate)."""
         return math.inf if self.gate_probability is None else float(chi2.ppf(self.gate_probability, DIM_W))
-
-    def _per_axis(self, px: float, rad: float) -> np.ndarray:
-        return np.array([px, px, px, rad, rad, rad], dtype=float)
 
 
 @dataclass(frozen=True)
@@ -238,15 +252,15 @@ class TargetFilter:
         c = config
         self._m = c.model.order
         self._n = DIM_W * self._m
-        self._q = c._per_axis(c.q_px, c.q_rad)
+        self._q = _per_axis(c.q_px, c.q_rad)
         self._gate = c.gate_threshold
-        sigma0 = [c._per_axis(c.sigma_px, c.sigma_rad),
-                  c._per_axis(c.initial_rate_sigma_px, c.initial_rate_sigma_rad),
-                  c._per_axis(c.initial_accel_sigma_px, c.initial_accel_sigma_rad)][: self._m]
+        sigma0 = [_per_axis(c.sigma_px, c.sigma_rad),
+                  _per_axis(c.initial_rate_sigma_px, c.initial_rate_sigma_rad),
+                  _per_axis(c.initial_accel_sigma_px, c.initial_accel_sigma_rad)][: self._m]
         self._P0 = np.diag(np.concatenate(sigma0) ** 2)
         self._kf = KalmanFilter(dim_x=self._n, dim_z=DIM_W)
         self._kf.H = np.hstack([np.eye(DIM_W), np.zeros((DIM_W, self._n - DIM_W))])
-        self._kf.R = np.diag(c._per_axis(c.sigma_px, c.sigma_rad) ** 2)
+        self._kf.R = np.diag(_per_axis(c.sigma_px, c.sigma_rad) ** 2)
         self._dt_cached: float | None = None
         self.n_gated = 0
         self.n_updates = 0
@@ -342,6 +356,11 @@ class TargetFilter:
         if self._m < 3:
             return np.zeros(DIM_W)
         return self._kf.x[2 * DIM_W : 3 * DIM_W].copy()
+
+
+def _per_axis(px: float, rad: float) -> np.ndarray:
+    """(6,) vector with ``px`` on the position axes of W and ``rad`` on its angle axes."""
+    return np.array([px, px, px, rad, rad, rad], dtype=float)
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:

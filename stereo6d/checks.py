@@ -32,7 +32,7 @@ def as_array(x, name: str, shape: Sequence[int | None]) -> np.ndarray:
         raise ShapeError(f"{name}: expected a numeric array of shape {_fmt(shape)}, got {type(x).__name__}") from exc
     if a.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, a.shape)):
         raise ShapeError(f"{name}: expected shape {_fmt(shape)}, got {a.shape}")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise ShapeError(f"{name}: expected finite values, got {int(np.sum(~np.isfinite(a)))} NaN/inf entries")
     return a
 

@@ -43,9 +43,8 @@ def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
     numpy.ndarray, same shape, rad, in (-pi, pi].
     """
     a = np.asarray(angle, dtype=float)
-    wrapped = np.remainder(a + np.pi, 2.0 * np.pi) - np.pi
-    # remainder maps +pi to -pi; the interval is closed at +pi by convention
-    return np.where(wrapped == -np.pi, np.pi, wrapped)
+    # pi - (pi - a mod 2 pi) lands in (-pi, pi] directly, closed at +pi
+    return np.pi - np.remainder(np.pi - a, 2.0 * np.pi)
 
 
 def deg(x: np.ndarray | float) -> np.ndarray:

@@ -1,0 +1,270 @@
+"""Tests of stereo6d.control.sliding_mode: surface terms, damped inverse, analytic q_ddot_r, and closed
+loops on a pure-pinocchio arm (aba at 1 kHz, control at 4 ms) with an exact 6D visual map."""
+
+from dataclasses import replace
+
+import numpy as np
+import pybullet_data
+import pytest
+
+from stereo6d import numdiff, se3
+from stereo6d.control.sliding_mode import (
+    SlidingModeGains,
+    SlidingModeVariant,
+    SmcInputs,
+    SurfaceState,
+    damped_inverse,
+    init_smc_state,
+    joint_reference,
+    make_smc_params,
+    sliding_surface_step,
+    smc_torque_step,
+    velocity_step,
+    visual_error,
+)
+from stereo6d.dynamics import Payload, load_arm
+from stereo6d.errors import ConfigError, DegenerateGeometryError, ShapeError
+
+URDF = pybullet_data.getDataPath() + "/xarm/xarm6_robot.urdf"
+RHO = 6.7e3  # px/m, f/B of the default rig
+DT_CONTROL, DT_PHYSICS = 0.004, 0.001
+Q0 = np.array([0.2, -0.5, -1.3, 0.3, 1.2, 0.2])
+Q_GOAL = Q0 + np.array([0.4, 0.25, -0.3, -0.7, 0.5, 0.6])
+R_V_B = se3.look_at([1.2, -0.3, 0.6], [0.35, 0.0, 0.5])[:3, :3].T  # virtual frame = left camera
+R_V_B_HAT = se3.exp_so3(np.radians(30.0) * np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0)) @ R_V_B  # 30 deg wrong
+
+
+# ------------------------------------------------------------------ exact visual map (test oracle)
+def euler_rate_matrix(theta):
+    """``omega = T(theta) theta_dot`` for ZYX angles (method.md §2)."""
+    _, b, g = theta
+    return np.array([[np.cos(g) * np.cos(b), -np.sin(g), 0.0], [np.sin(g) * np.cos(b), np.cos(g), 0.0], [-np.sin(b), 0.0, 1.0]])
+
+
+def visual_pose(T_b_marker, R_V_b=R_V_B):
+    return np.concatenate([RHO * R_V_b @ T_b_marker[:3, 3], se3.euler_zyx(R_V_b @ T_b_marker[:3, :3])])
+
+
+def j_img(W_s, R_V_b, rho):
+    J = np.zeros((6, 6))
+    J[:3, :3] = rho * R_V_b
+    J[3:, 3:] = np.linalg.solve(euler_rate_matrix(W_s[3:]), R_V_b)
+    return J
+
+
+def make_arm():
+    flange = load_arm(URDF)
+    R_b_flange = flange.marker_pose(Q0)[:3, :3]
+    # mount the marker so that its visual orientation at Q0 is (10, -15, 20) deg, far from beta = 90 deg
+    R_flange_marker = R_b_flange.T @ R_V_B.T @ se3.from_euler_zyx(np.radians([10.0, -15.0, 20.0]))
+    return load_arm(URDF, se3.make_T(R_flange_marker, [0.0, 0.0, 0.05]))
+
+
+ARM = make_arm()
+
+
+def test_visual_oracle_jacobian_against_finite_differences():
+    T = ARM.marker_pose(Q0)
+    J_num = numdiff.numjac_pose(visual_pose, T, 1e-6, side="mixed")
+    np.testing.assert_allclose(j_img(visual_pose(T), R_V_B, RHO), J_num, rtol=1e-6, atol=1e-4)
+
+
+def simulate(variant, *, T_end, payload=0.0, theta_scale=0.5, vision_period=DT_CONTROL, track=None, gains=None):
+    """Closed loop: true arm (optionally with payload) integrated with aba at 1 kHz, the law at 4 ms on
+    the nominal model, W_s from the exact visual map held between vision frames, J_img_hat with the
+    rig rotation 30 deg wrong. ``track(t) -> (W_sd, Wd_dot, Wd_ddot)``; default: reach Q_GOAL's pose."""
+    true_arm = ARM if payload == 0.0 else ARM.with_payload(Payload(payload, np.array([0.0, 0.0, 0.05])))
+    gains = replace(gains or SlidingModeGains(), variant=variant)
+    theta_hat0 = theta_scale * ARM.theta
+    params = make_smc_params(ARM, Q0, theta_hat0, gains)
+    state = init_smc_state(theta_hat0)
+    W_goal = visual_pose(ARM.marker_pose(Q_GOAL))
+    if track is None:
+        track = lambda t: (W_goal, np.zeros(6), np.zeros(6))  # noqa: E731
+    q, q_dot = Q0.copy(), np.zeros(6)
+    n_vision = round(vision_period / DT_CONTROL)
+    out = {k: [] for k in ("t", "e_px", "e_deg", "tau", "saturated", "theta_hat_norm", "S_s")}
+    for k in range(round(T_end / DT_CONTROL)):
+        t = k * DT_CONTROL
+        W_true = visual_pose(ARM.marker_pose(q))
+        if k % n_vision == 0:
+            W_s = W_true
+        W_sd, Wd_dot, Wd_ddot = track(t)
+        inputs = SmcInputs(q, q_dot, W_s, j_img(W_s, R_V_B_HAT, RHO), W_sd, Wd_dot, Wd_ddot)
+        tau, state, log = smc_torque_step(state, inputs, ARM, params, DT_CONTROL)
+        e = visual_error(W_true, W_sd)
+        for key, value in (("t", t), ("e_px", np.linalg.norm(e[:3])), ("e_deg", np.degrees(np.abs(e[3:]).max())),
+                           ("tau", tau), ("saturated", log.saturated.any()), ("theta_hat_norm", log.theta_hat_norm),
+                           ("S_s", np.abs(log.S_s).max())):
+            out[key].append(value)
+        for _ in range(round(DT_CONTROL / DT_PHYSICS)):
+            q_dot = q_dot + DT_PHYSICS * true_arm.forward_dynamics(q, q_dot, tau)
+            q = q + DT_PHYSICS * q_dot
+    return {k: np.array(v) for k, v in out.items()}
+
+
+def convergence_rate(run, lo=50.0, hi=1.0):
+    """Slope [1/s] of log(position error) between the times it crosses ``lo`` and ``hi`` px."""
+    i0, i1 = np.argmax(run["e_px"] < lo), np.argmax(run["e_px"] < hi)
+    return -np.polyfit(run["t"][i0:i1], np.log(run["e_px"][i0:i1]), 1)[0]
+
+
+def high_frequency_energy(tau, t_from, f_min=20.0):
+    """Sum over joints of the torque power above ``f_min`` [Hz] after ``t_from`` [s]."""
+    x = tau[round(t_from / DT_CONTROL):]
+    spectrum = np.fft.rfft(x - x.mean(axis=0), axis=0)
+    f = np.fft.rfftfreq(len(x), DT_CONTROL)
+    return float((np.abs(spectrum[f > f_min]) ** 2).sum())
+
+
+def sinusoid_track(W0, amplitude, freq_hz=0.5):
+    w = 2.0 * np.pi * freq_hz
+
+    def track(t):
+        return W0 + amplitude * np.sin(w * t), amplitude * w * np.cos(w * t), -amplitude * w**2 * np.sin(w * t)
+
+    return track
+
+
+# --------------------------------------------------------------------------------- unit tests
+def test_visual_error_wraps_angles():
+    dW = visual_error(np.array([10.0, 0, 0, np.pi - 0.1, 0, 0]), np.array([0.0, 0, 0, -np.pi + 0.1, 0, 0]))
+    np.testing.assert_allclose(dW, [10.0, 0, 0, -0.2, 0, 0], atol=1e-12)
+
+
+def test_surface_has_no_reaching_phase_and_decays():
+    gains = SlidingModeGains()
+    rng = np.random.default_rng(0)
+    dW, dW_dot = rng.normal(size=6) * 100, rng.normal(size=6) * 10
+    state = SurfaceState()
+    _, _, state, log = sliding_surface_step(state, dW, dW_dot, np.zeros(6), np.zeros(6), 0.004, gains)
+    np.testing.assert_allclose(log.S_s, 0.0, atol=1e-12)
+    np.testing.assert_allclose(log.S_d, dW_dot + gains.alpha * dW)
+    S0 = log.S_d
+    sigma = np.zeros(6)
+    for k in range(1, 50):
+        dW = rng.normal(size=6)
+        Wr_dot, Wr_ddot, state, log = sliding_surface_step(state, dW, dW_dot, np.ones(6), np.zeros(6), 0.004, gains)
+        np.testing.assert_allclose(log.S_d, S0 * np.exp(-gains.kappa * 0.004 * k))
+        sigma = sigma + 0.004 * np.tanh(gains.lam * log.S_s)
+        np.testing.assert_allclose(log.sigma, sigma)
+        np.testing.assert_allclose(Wr_dot, 1.0 - gains.alpha * dW + log.S_d - gains.gamma * sigma)
+
+
+def test_first_order_surface_is_plain():
+    gains = SlidingModeGains(variant=SlidingModeVariant.FIRST_ORDER_SIGN)
+    dW, dW_dot = np.arange(6.0), np.ones(6)
+    Wr_dot, Wr_ddot, state, log = sliding_surface_step(SurfaceState(), dW, dW_dot, np.zeros(6), np.zeros(6), 0.004, gains)
+    np.testing.assert_allclose(Wr_dot, -gains.alpha * dW)
+    np.testing.assert_allclose(Wr_ddot, -gains.alpha * dW_dot)
+    np.testing.assert_allclose(log.S_s, dW_dot + gains.alpha * dW)
+
+
+def test_damped_inverse():
+    rng = np.random.default_rng(1)
+    J = rng.normal(size=(6, 6))
+    inv = damped_inverse(J, 1e-3, 0.05)
+    np.testing.assert_allclose(inv.J_inv, np.linalg.inv(J), atol=1e-10)
+    assert inv.mu == 0.0
+    s = np.linalg.svd(J, compute_uv=False)
+    assert s[0] / s[-1] <= inv.cond <= 6 * s[0] / s[-1]
+    U, s, Vt = np.linalg.svd(J)
+    s[-1] = 1e-4
+    J_near = U @ np.diag(s) @ Vt
+    near = damped_inverse(J_near, 0.02, 0.05)
+    mu2 = 0.05**2 * (1 - (1e-4 / 0.02) ** 2)
+    np.testing.assert_allclose(near.J_inv, Vt.T @ np.diag(s / (s**2 + mu2)) @ U.T, atol=1e-9)
+    assert near.mu == pytest.approx(np.sqrt(mu2))
+    s[-1] = 0.0
+    assert np.isfinite(damped_inverse(U @ np.diag(s) @ Vt, 0.02, 0.05).J_inv).all()
+    with pytest.raises(DegenerateGeometryError):
+        damped_inverse(U @ np.diag(s) @ Vt, 0.02, 0.0)
+
+
+def test_analytic_q_ddot_r_matches_finite_difference():
+    # along q(t) = Q0 + t v with Wr_dot(t) = a + t b and a fixed J_img_hat, q_ddot_r = d/dt q_dot_r
+    rng = np.random.default_rng(2)
+    v, a, b = rng.normal(size=6), rng.normal(size=6) * 100, rng.normal(size=6) * 100
+    J_img_hat = j_img(visual_pose(ARM.marker_pose(Q0)), R_V_B_HAT, RHO)
+
+    def q_dot_r(t):
+        q = Q0 + t * v
+        return joint_reference(np.linalg.inv(ARM.marker_jacobian(q)), J_img_hat, a + t * b, b)[0]
+
+    J_R, J_R_dot = ARM.marker_jacobian_and_rate(Q0, v)
+    _, q_ddot_r = joint_reference(np.linalg.inv(J_R), J_img_hat, a, b, J_R_dot)
+    np.testing.assert_allclose(q_ddot_r, numdiff.numjac(lambda t: q_dot_r(t[0]), np.zeros(1), 1e-6)[:, 0], rtol=1e-6, atol=1e-7)
+
+
+def test_torque_step_log_saturation_and_adaptation():
+    theta_hat0 = 0.5 * ARM.theta
+    W_s = visual_pose(ARM.marker_pose(Q0))
+    inputs = SmcInputs(Q0, np.full(6, 0.3), W_s, j_img(W_s, R_V_B_HAT, RHO), W_s + np.r_[300.0, 300.0, 300.0, 0.0, 0.0, 0.0], np.zeros(6), np.zeros(6))
+    for variant in SlidingModeVariant:
+        params = make_smc_params(ARM, Q0, theta_hat0, SlidingModeGains(variant=variant))
+        tau, state, log = smc_torque_step(init_smc_state(theta_hat0), inputs, ARM, params, DT_CONTROL)
+        assert tau.shape == (6,) and log.S_q.shape == (6,) and log.saturated.dtype == bool
+        assert np.all(np.abs(tau) <= params.tau_max)
+        changed = not np.array_equal(state.theta_hat, theta_hat0)
+        assert changed == (variant is SlidingModeVariant.ADAPTIVE_SECOND_ORDER)
+        tight = replace(params, tau_max=np.full(6, 1e-9))
+        tau, _, log = smc_torque_step(init_smc_state(theta_hat0), inputs, ARM, tight, DT_CONTROL)
+        assert log.saturated.all() and np.allclose(np.abs(tau), 1e-9, rtol=0, atol=1e-15)
+
+
+def test_boundary_errors():
+    with pytest.raises(ConfigError):
+        SlidingModeGains(alpha=0.0)
+    with pytest.raises(ConfigError):
+        SlidingModeGains(variant="adaptive")
+    with pytest.raises(ShapeError):
+        SmcInputs(Q0, Q0, np.zeros(5), np.eye(6), np.zeros(6), np.zeros(6), np.zeros(6))
+    with pytest.raises(ShapeError):
+        SmcInputs(Q0, Q0[:5], np.zeros(6), np.eye(6), np.zeros(6), np.zeros(6), np.zeros(6))
+    with pytest.raises(ConfigError):
+        make_smc_params(ARM, Q0, -ARM.theta)
+
+
+# ------------------------------------------------------------------------------- closed loops
+def test_velocity_level_free_flying_marker_converges():
+    # kinematic plant: the marker moves with the commanded twist exactly (J_R = I)
+    T_b_marker = ARM.marker_pose(Q0)
+    W_sd = visual_pose(ARM.marker_pose(Q_GOAL))
+    state, twist = SurfaceState(), np.zeros(6)
+    for _ in range(round(3.0 / DT_CONTROL)):
+        W_s = visual_pose(T_b_marker)
+        twist, state, log = velocity_step(state, W_s, j_img(W_s, R_V_B_HAT, RHO), np.eye(6), twist, W_sd, np.zeros(6), DT_CONTROL)
+        T_b_marker = se3.make_T(se3.exp_so3(DT_CONTROL * twist[3:]) @ T_b_marker[:3, :3], T_b_marker[:3, 3] + DT_CONTROL * twist[:3])
+    e = visual_error(visual_pose(T_b_marker), W_sd)
+    assert np.linalg.norm(e[:3]) < 1.0 and np.degrees(np.abs(e[3:]).max()) < 0.1
+
+
+def test_adaptive_law_converges_exponentially_with_30ms_vision():
+    run = simulate(SlidingModeVariant.ADAPTIVE_SECOND_ORDER, T_end=3.5, vision_period=0.032)
+    assert run["e_px"][0] > 400 and run["e_deg"][0] > 30
+    assert run["e_px"][-1] < 1.0 and run["e_deg"][-1] < 0.1
+    assert convergence_rate(run) > 1.0
+    assert not run["saturated"].any()
+    # no reaching phase: S_s starts at zero
+    assert run["S_s"][0] == 0.0
+
+
+@pytest.mark.slow
+def test_first_order_sign_law_chatters():
+    # same exact model for both, so both converge and only the switching differs
+    smooth = simulate(SlidingModeVariant.ADAPTIVE_SECOND_ORDER, T_end=4.0, theta_scale=1.0)
+    sign = simulate(SlidingModeVariant.FIRST_ORDER_SIGN, T_end=4.0, theta_scale=1.0)
+    assert sign["e_px"][-1] < 5.0
+    ratio = high_frequency_energy(sign["tau"], 1.0) / high_frequency_energy(smooth["tau"], 1.0)
+    assert ratio >= 10.0
+
+
+@pytest.mark.slow
+def test_adaptation_beats_fixed_parameters_with_unknown_payload():
+    W0 = visual_pose(ARM.marker_pose(Q0))
+    track = sinusoid_track(W0, np.r_[80.0, 60.0, 40.0, np.radians([5.0, 5.0, 5.0])])
+    rms = {}
+    for variant in (SlidingModeVariant.ADAPTIVE_SECOND_ORDER, SlidingModeVariant.NON_ADAPTIVE):
+        run = simulate(variant, T_end=10.0, payload=2.0, theta_scale=1.0, track=track)
+        rms[variant] = np.sqrt(np.mean(run["e_px"][run["t"] >= 4.0] ** 2))
+    assert rms[SlidingModeVariant.ADAPTIVE_SECOND_ORDER] < 0.5 * rms[SlidingModeVariant.NON_ADAPTIVE]

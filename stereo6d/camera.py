@@ -78,18 +78,13 @@ class PinholeCamera:
         return self._project(P)
 
     def _project(self, P: np.ndarray) -> np.ndarray:
-        uv = np.empty((P.shape[0], 2))
-        uv[:, 0] = self.fx * P[:, 0] / P[:, 2] + self.cx
-        uv[:, 1] = self.fy * P[:, 1] / P[:, 2] + self.cy
-        return uv
+        return P[:, :2] / P[:, 2:3] * (self.fx, self.fy) + (self.cx, self.cy)
 
     def inside(self, uv: np.ndarray) -> np.ndarray:
         """Whether pixels ``uv`` (N, 2) lie inside the image: (N,) bool (False for NaN)."""
         uv = np.asarray(uv, dtype=float)
         with np.errstate(invalid="ignore"):
-            return (
-                (uv[:, 0] >= -0.5) & (uv[:, 0] < self.width - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < self.height - 0.5)
-            )
+            return ((uv >= -0.5) & (uv < (self.width - 0.5, self.height - 0.5))).all(axis=1)
 
     def project_visible(self, P_c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Project points and say which are visible (in front of the camera and inside the image).
@@ -101,10 +96,19 @@ class PinholeCamera:
         visible : (N,) bool
         """
         P = as_array(P_c, "P_c", (None, 3))
-        front = P[:, 2] > MIN_DEPTH
-        uv = np.full((P.shape[0], 2), np.nan)
-        uv[front] = self._project(P[front])
-        return uv, front & self.inside(uv)
+        fx, fy, cx, cy = self.fx, self.fy, self.cx, self.cy
+        u_max, v_max = self.width - 0.5, self.height - 0.5
+        uv, visible = [], []
+        # plain floats: for a marker's few points this beats small-array arithmetic several times over
+        for x, y, z in P.tolist():
+            if z > MIN_DEPTH:
+                u, v = fx * x / z + cx, fy * y / z + cy
+                uv.append((u, v))
+                visible.append(-0.5 <= u < u_max and -0.5 <= v < v_max)
+            else:
+                uv.append((np.nan, np.nan))
+                visible.append(False)
+        return np.array(uv).reshape(-1, 2), np.array(visible, dtype=bool)
 
     def normalized(self, uv: np.ndarray) -> np.ndarray:
         """Normalized image coordinates ``(x, y) = ((u - cx)/fx, (v - cy)/fy)`` (N, 2) of pixels (N, 2)."""

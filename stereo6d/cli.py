@@ -19,12 +19,151 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _study_exit_code(summary: dict) -> int:
+    return {"completed": 0, "interrupted": 130}.get(summary["status"], 1)
+
+
+def _print_summary(out) -> None:
+    from pathlib import Path
+
+    # the file, not the in-memory dict: its non-finite floats are already JSON nulls
+    summary = json.loads((Path(out) / "summary.json").read_text())
+    print(json.dumps({k: summary.get(k) for k in ("name", "status", "wall_time_s", "metrics")} | {"out": str(out)}, indent=2))
+
+
+def _load_study(args: argparse.Namespace) -> dict:
+    from stereo6d.experiment import load_config, parse_assignment
+
+    return load_config(args.config, quick=args.quick, overrides=[parse_assignment(s) for s in args.set])
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from stereo6d.errors import ConfigError
+    from stereo6d.experiment import results_root, run_experiment
+
+    try:
+        config = _load_study(args)
+        if args.command == "sweep":
+            if not isinstance(config.get("sweep"), dict):
+                raise ConfigError(f"sweep: {args.config} has no [sweep] table")
+            config["sweep"].update(workers=args.workers, backend=args.backend, address=args.address or "")
+        out = results_root(config, args.out)
+        summary = run_experiment(config, out, progress=not args.no_progress)
+    except ConfigError as exc:
+        print(f"config error: {exc}", file=sys.stderr)
+        return 2
+    _print_summary(out)
+    return _study_exit_code(summary)
+
+
+def _cmd_figures(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from paper_figures import make_figures
+
+    roots = [Path(r) for r in args.results]
+    dirs = [d for r in roots for d in ([r] if (r / "summary.json").exists() else sorted(p.parent for p in r.glob("*/summary.json")))]
+    if not dirs:
+        print(f"no summary.json in {args.results} or their subfolders", file=sys.stderr)
+        return 2
+    for d in dirs:
+        files = make_figures(d, None if args.out is None else Path(args.out) / d.name)
+        print(f"{d}: {len(files)} figure files")
+    return 0
+
+
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    import time
+    from pathlib import Path
+
+    from experiments import STUDIES, config_path
+    from paper_figures import make_figures
+    from paper_figures.readme import results_section, update_readme
+    from stereo6d.errors import ConfigError
+    from stereo6d.experiment import load_config, run_experiment
+
+    t0, code = time.perf_counter(), 0
+    names = args.only or list(STUDIES)
+    try:
+        configs = [load_config(config_path(n), quick=args.quick) for n in names]
+        for name, config in zip(names, configs):
+            summary = run_experiment(config, Path(args.results) / name, progress=not args.no_progress)
+            print(f"{name}: {summary['status']} in {summary['wall_time_s']:.1f} s", file=sys.stderr)
+            code = code or _study_exit_code(summary)
+            if summary["status"] == "interrupted":
+                return 130
+        for name in names:
+            files = make_figures(Path(args.results) / name)
+            print(f"{name}: {len(files)} figure files", file=sys.stderr)
+        if args.readme:
+            readme = Path(args.readme)
+            update_readme(readme, results_section(args.results, names, readme.parent))
+    except ConfigError as exc:
+        print(f"config error: {exc}", file=sys.stderr)
+        return 2
+    print(f"reproduce{' --quick' if args.quick else ''}: {len(names)} studies in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    return code
+
+
+def _add_study_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("config", help="study config (TOML)")
+    p.add_argument("--quick", action="store_true", help="apply the config's [quick] overrides")
+    p.add_argument("--out", help="results folder (default: results/<experiment.name>)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value, e.g. --set sweep.n_trials=10 (repeatable)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _cmd_trials_run(args: argparse.Namespace) -> int:
+    from stereo6d.errors import ConfigError
+    from stereo6d.trials import load_trial_set, run_trials
+
+    options = {k: v for k, v in (("interaction", args.interaction), ("depth", args.depth)) if v is not None}
+    try:
+        summary = run_trials(load_trial_set(args.trials), args.method, args.out, options, save_traces=not args.no_traces)
+    except ConfigError as exc:
+        print(f"stereo6d trials run: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps({k: summary[k] for k in ("method", "n", "converged", "success_rate")}))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stereo6d", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("bench", help="print performance figures as one JSON object")
     p.add_argument("keys", nargs="*", help="benchmark keys (default: all)")
     p.set_defaults(func=_cmd_bench)
+    p = sub.add_parser("trials", help="replay trial sets")
+    trials_sub = p.add_subparsers(dest="trials_command", required=True)
+    p = trials_sub.add_parser("run", help="run a trial file; write DIR/trials.csv, DIR/summary.json, DIR/traces/")
+    p.add_argument("--method", required=True, help="ibvs, pbvs, 6d, 6d-smc (stereo6d.trials.METHODS)")
+    p.add_argument("--trials", required=True, help="trial file (JSON)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--interaction", choices=["current", "desired", "mean"], help="IBVS interaction matrix (default: current)")
+    p.add_argument("--depth", choices=["true", "constant", "desired", "estimated"], help="IBVS depths (default: true)")
+    p.add_argument("--no-traces", action="store_true", help="do not write DIR/traces/<id>.npz")
+    p.set_defaults(func=_cmd_trials_run)
+    p = sub.add_parser("run", help="run one study from its config into its results folder")
+    _add_study_arguments(p)
+    p.set_defaults(func=_cmd_run)
+    p = sub.add_parser("sweep", help="run a study's trials over worker processes or a Ray cluster (resumes)")
+    _add_study_arguments(p)
+    p.add_argument("--workers", type=int, default=1, help="worker processes / Ray tasks in flight (default 1)")
+    p.add_argument("--backend", choices=("process", "ray"), default="process", help="default: process")
+    p.add_argument("--address", help="Ray cluster address (default: start a local Ray instance)")
+    p.set_defaults(func=_cmd_run)
+    p = sub.add_parser("reproduce", help="run every study, then draw every figure")
+    p.add_argument("--quick", action="store_true", help="short versions of every study (< 5 min on 2 cores)")
+    p.add_argument("--results", default="results", help="results root (default: results)")
+    p.add_argument("--readme", help="regenerate the results section of this README from the summaries")
+    p.add_argument("--only", nargs="+", metavar="STUDY", help="only these studies")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_reproduce)
+    p = sub.add_parser("figures", help="draw the figures of saved results (PNG + PDF)")
+    p.add_argument("results", nargs="+", help="results folders, or roots holding them")
+    p.add_argument("--out", help="figure root (default: <results>/figures)")
+    p.set_defaults(func=_cmd_figures)
     return parser
 
 

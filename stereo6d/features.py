@@ -48,24 +48,17 @@ def point_interaction_matrix(uv: np.ndarray, Z: np.ndarray, camera: PinholeCamer
     """
     uv = as_array(uv, "uv", (None, 2))
     n = uv.shape[0]
-    Z = as_array(np.broadcast_to(np.asarray(Z, dtype=float), (n,)), "Z", (n,))
+    Z = np.asarray(Z, dtype=float)
+    Z = as_array(Z if Z.shape == (n,) else np.broadcast_to(Z, (n,)), "Z", (n,))
     if np.any(Z <= 0):
         raise DegenerateGeometryError(f"point_interaction_matrix: expected positive depths, got {Z[Z <= 0]} m")
-    fx, fy = camera.fx, camera.fy
-    ub = uv[:, 0] - camera.cx
-    vb = uv[:, 1] - camera.cy
-    L = np.empty((n, 2, 6))
-    L[:, 0, 0] = -fx / Z
-    L[:, 0, 1] = 0.0
-    L[:, 0, 2] = ub / Z
-    L[:, 0, 3] = ub * vb / fy
-    L[:, 0, 4] = -(fx * fx + ub * ub) / fx
-    L[:, 0, 5] = fx * vb / fy
-    L[:, 1, 0] = 0.0
-    L[:, 1, 1] = -fy / Z
-    L[:, 1, 2] = vb / Z
-    L[:, 1, 3] = (fy * fy + vb * vb) / fy
-    L[:, 1, 4] = -ub * vb / fx
-    L[:, 1, 5] = -fy * ub / fx
-    L = L.reshape(2 * n, 6)
+    fx, fy, cx, cy = camera.fx, camera.fy, camera.cx, camera.cy
+    # per point in plain floats: for the few points of a marker this is ~4x faster than array
+    # arithmetic on (N,) vectors, whose per-call overhead dominates at this size
+    rows = []
+    for (u, v), z in zip(uv.tolist(), Z.tolist()):
+        ub, vb = u - cx, v - cy
+        rows.append((-fx / z, 0.0, ub / z, ub * vb / fy, -(fx * fx + ub * ub) / fx, fx * vb / fy))
+        rows.append((0.0, -fy / z, vb / z, (fy * fy + vb * vb) / fy, -ub * vb / fx, -fy * ub / fx))
+    L = np.array(rows)
     return -L if eye_to_hand else L

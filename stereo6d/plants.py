@@ -242,6 +242,6 @@ class FreeFlyingEndEffector:
 def require_visible_pixels(view: View, name: str = "view") -> np.ndarray:
     """The view's pixels (N, 2), raising :class:`DegenerateGeometryError` when any is not measured
     (NaN): the controllers' policy for points behind a camera or lost."""
-    if np.any(~np.isfinite(view.uv)):
+    if not np.isfinite(view.uv).all():
         raise DegenerateGeometryError(f"{name}: points {np.flatnonzero(~np.isfinite(view.uv[:, 0])).tolist()} are not measured")
     return view.uv

@@ -1,0 +1,245 @@
+"""Position-based visual servoing (PBVS): estimate the target's pose from image points, then move a
+fraction ``lambda`` of the remaining SE(3) error each step (Corke, *Robotics, Vision and Control*,
+§15.1; the lecture's "PBVS" section).
+
+Eye-in-hand (one camera, Corke §15.1)::
+
+    T_c_t_hat  = PnP(P_t, s, K_nominal)                 pose of the target in the camera
+    T_delta    = T_c_t_hat @ inv(T_c*_t)                camera motion to the goal (Corke's xi_Delta)
+    T_step     = interp(T_delta, lambda)                translation lambda p, rotation exp(lambda log R)
+    command    = log(T_step) / dt                       camera twist; the ideal plant moves exactly T_step
+
+The PnP solver is OpenCV's ``SOLVEPNP_SQPNP`` (globally optimal, no initial guess, valid for the
+4 coplanar points of the baselines). ``SOLVEPNP_IPPE``, the planar method, was rejected: in OpenCV
+5.1 it returned a wrong translation for Corke's square (a plane not through the model origin) and
+NaN for a fronto-parallel view of a centred one; ``SOLVEPNP_ITERATIVE`` needs an initial guess.
+
+Eye-to-hand (stereo rig)::
+
+    P_cl_hat    = triangulate(s_l, s_r; nominal rig)
+    T_cl_ee_hat = rigid alignment of the marker model P_ee to P_cl_hat (Kabsch, via scipy's
+                  Rotation.align_vectors; Umeyama without scale)
+    T_step      = interp(inv(T_cl_ee_hat) @ T_cl_ee*_hat, lambda)   body-frame motion of the EE
+    command     = (R_b_cl_nom dc_cl, R_b_cl_nom R_cl_ee_hat log(R_step)) / dt
+
+with ``dc_cl = R_cl_ee_hat (R_step c_ee + p_step - c_ee)`` the centroid's displacement (the plant's
+control point). The goal ``T_cl_ee*_hat`` is estimated from the desired features with the same
+nominal rig (teach by showing): an eye-to-hand controller that does not know the rig's extrinsics
+cannot use a goal given in the base frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from stereo6d import se3
+from stereo6d.camera import PinholeCamera
+from stereo6d.checks import as_array, as_transform
+from stereo6d.errors import ConfigError, DegenerateGeometryError
+from stereo6d.plants import CommandKind, JointState, Observation, require_visible_pixels
+from stereo6d.runner import ControlOutput
+from stereo6d.stereo import StereoRig
+
+def estimate_pose_pnp(P_t: np.ndarray, uv: np.ndarray, camera: PinholeCamera) -> np.ndarray:
+    """Pose ``T_c_t`` (4, 4) of a target in the camera frame from N >= 4 point correspondences, by
+    OpenCV's ``SOLVEPNP_SQPNP`` (Terzakis & Lourakis, ECCV 2020: globally optimal, no initial guess,
+    planar or not).
+
+    Parameters
+    ----------
+    P_t : (N, 3) m
+        Model points in the target frame.
+    uv : (N, 2) px
+        Their pixels.
+    camera : PinholeCamera
+        Nominal intrinsics (no distortion).
+
+    Raises
+    ------
+    DegenerateGeometryError
+        Fewer than 4 points, or OpenCV finds no finite solution.
+    """
+    P_t = as_array(P_t, "P_t", (None, 3))
+    uv = as_array(uv, "uv", (P_t.shape[0], 2))
+    if P_t.shape[0] < 4:
+        raise DegenerateGeometryError(f"estimate_pose_pnp: expected >= 4 points, got {P_t.shape[0]}")
+    ok, rvec, tvec = cv2.solvePnP(P_t, uv, camera.K, None, flags=cv2.SOLVEPNP_SQPNP)
+    if not ok or not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):
+        raise DegenerateGeometryError("estimate_pose_pnp: cv2.solvePnP found no pose")
+    return se3.make_T(se3.exp_so3(rvec.ravel()), tvec.ravel())
+
+
+def rigid_align(P_b: np.ndarray, P_a: np.ndarray) -> np.ndarray:
+    """Rigid transform ``T_a_b`` (4, 4) minimising ``sum |P_a - T_a_b P_b|^2`` (Kabsch 1976; Umeyama
+    1991 without scale), through ``scipy.spatial.transform.Rotation.align_vectors`` on the centred
+    points.
+
+    Parameters
+    ----------
+    P_b : (N, 3) m
+        Points in frame b (the model).
+    P_a : (N, 3) m
+        The same points measured in frame a.
+
+    Raises
+    ------
+    DegenerateGeometryError
+        Fewer than 3 points or collinear points (rotation not unique).
+    """
+    P_b = as_array(P_b, "P_b", (None, 3))
+    P_a = as_array(P_a, "P_a", (P_b.shape[0], 3))
+    mu_b, mu_a = P_b.mean(axis=0), P_a.mean(axis=0)
+    Q_b = P_b - mu_b
+    S = np.linalg.svd(Q_b, compute_uv=False)
+    if P_b.shape[0] < 3 or S[1] <= 1e-9 * S[0]:
+        raise DegenerateGeometryError("rigid_align: expected >= 3 non-collinear model points")
+    R_a_b = Rotation.align_vectors(P_a - mu_a, Q_b)[0].as_matrix()
+    return se3.make_T(R_a_b, mu_a - R_a_b @ mu_b)
+
+
+def _check_fraction(gain: float) -> None:
+    if not (np.isfinite(gain) and 0 < gain <= 1):
+        raise ConfigError(f"gain: expected the PBVS fraction lambda in (0, 1], got {gain}")
+
+
+@dataclass(frozen=True)
+class PBVSEyeInHand:
+    """Monocular eye-in-hand PBVS (Corke §15.1); command ``CommandKind.CAMERA_TWIST``.
+
+    Attributes
+    ----------
+    camera : PinholeCamera
+        Nominal intrinsics for PnP.
+    P_target : (N, 3) m
+        Target model points in the target frame (N >= 4).
+    T_camera_target_desired : (4, 4)
+        Desired pose of the target in the camera frame (Corke's ``pose_d``).
+    gain : float
+        Fraction ``lambda`` in (0, 1] of the remaining motion per control step.
+    """
+
+    camera: PinholeCamera
+    P_target: np.ndarray
+    T_camera_target_desired: np.ndarray
+    gain: float = 0.1
+    command_kind: CommandKind = field(default=CommandKind.CAMERA_TWIST, init=False)
+    _T_target_cdesired: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        P = as_array(self.P_target, "P_target", (None, 3))
+        if P.shape[0] < 4:
+            raise ConfigError(f"P_target: expected >= 4 points for PnP, got {P.shape[0]}")
+        _check_fraction(self.gain)
+        object.__setattr__(self, "P_target", P)
+        object.__setattr__(self, "_T_target_cdesired", se3.inv(as_transform(self.T_camera_target_desired, "T_camera_target_desired")))
+
+    def initial_state(self, obs: Observation, joints: JointState | None) -> None:
+        """PBVS keeps no state."""
+        return None
+
+    def step(self, state: None, obs: Observation, joints: JointState | None, t: float, dt: float) -> ControlOutput:
+        """One step: estimate ``T_c_t``, move ``lambda`` of the way to ``T_c*_t``.
+
+        Returns
+        -------
+        ControlOutput
+            ``command`` (6,) camera twist [m/s, rad/s] (``log(T_step)/dt``); log ``cond`` (NaN: no
+            interaction matrix is inverted), ``est_position_error_m`` and ``est_rotation_error_deg``
+            (the estimated remaining motion).
+        """
+        uv = require_visible_pixels(obs.views[0], "views[0]")
+        T_c_t = estimate_pose_pnp(self.P_target, uv, self.camera)
+        T_delta = T_c_t @ self._T_target_cdesired
+        command = se3.log_twist(se3.interpolate(T_delta, self.gain)) / dt
+        return ControlOutput(command, None, _log(T_delta))
+
+
+@dataclass(frozen=True)
+class PBVSStereo:
+    """Stereo eye-to-hand PBVS: triangulation with the nominal rig, rigid alignment to the marker
+    model, a ``lambda`` fraction of the remaining motion as an EE twist (``CommandKind.EE_TWIST``).
+
+    Attributes
+    ----------
+    nominal_rig : StereoRig
+        The rig the controller believes.
+    T_b_cl_nominal : (4, 4)
+        Assumed left-camera pose in the base frame (only its rotation is used).
+    P_ee : (N, 3) m
+        Marker model in the end-effector frame (N >= 3, not collinear).
+    uv_desired_l, uv_desired_r : (N, 2) px
+        Desired features; the goal pose ``T_cl_ee*`` is estimated from them with the nominal rig.
+    gain : float
+        Fraction ``lambda`` in (0, 1] per control step.
+    """
+
+    nominal_rig: StereoRig
+    T_b_cl_nominal: np.ndarray
+    P_ee: np.ndarray
+    uv_desired_l: np.ndarray
+    uv_desired_r: np.ndarray
+    gain: float = 0.1
+    command_kind: CommandKind = field(default=CommandKind.EE_TWIST, init=False)
+    _T_cl_ee_desired: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        _check_fraction(self.gain)
+        object.__setattr__(self, "T_b_cl_nominal", as_transform(self.T_b_cl_nominal, "T_b_cl_nominal"))
+        object.__setattr__(self, "P_ee", as_array(self.P_ee, "P_ee", (None, 3)))
+        object.__setattr__(self, "_T_cl_ee_desired", self.estimate_T_cl_ee(self.uv_desired_l, self.uv_desired_r))
+
+    def estimate_T_cl_ee(self, uv_l: np.ndarray, uv_r: np.ndarray) -> np.ndarray:
+        """Marker pose ``T_cl_ee`` (4, 4) in the (nominal) left camera from stereo pixels (N, 2) each."""
+        return rigid_align(self.P_ee, self.nominal_rig.triangulate(uv_l, uv_r))
+
+    def initial_state(self, obs: Observation, joints: JointState | None) -> None:
+        """PBVS keeps no state."""
+        return None
+
+    def step(self, state: None, obs: Observation, joints: JointState | None, t: float, dt: float) -> ControlOutput:
+        """One step; see the module docstring.
+
+        Returns
+        -------
+        ControlOutput
+            ``command`` (6,): centroid velocity and angular velocity in the base frame [m/s, rad/s];
+            log as :meth:`PBVSEyeInHand.step`.
+        """
+        uv_l = require_visible_pixels(obs.views[0], "views[0]")
+        uv_r = require_visible_pixels(obs.views[1], "views[1]")
+        T_cl_ee = self.estimate_T_cl_ee(uv_l, uv_r)
+        T_delta = se3.inv(T_cl_ee) @ self._T_cl_ee_desired
+        T_step = se3.interpolate(T_delta, self.gain)
+        c_ee = self.P_ee.mean(axis=0)
+        R_cl_ee = T_cl_ee[:3, :3]
+        dc_cl = R_cl_ee @ (T_step[:3, :3] @ c_ee + T_step[:3, 3] - c_ee)
+        w_cl = R_cl_ee @ se3.log_so3(T_step[:3, :3])
+        R_b_cl = self.T_b_cl_nominal[:3, :3]
+        return ControlOutput(np.concatenate([R_b_cl @ dc_cl, R_b_cl @ w_cl]) / dt, None, _log(T_delta))
+
+
+def _log(T_delta: np.ndarray) -> dict:
+    dp, dr = se3.pose_error(np.eye(4), T_delta)
+    return {"cond": float("nan"), "est_position_error_m": dp, "est_rotation_error_deg": float(np.degrees(dr))}
+
+
+def bench_step_us() -> float:
+    """Median time [us] of one closed-loop iteration of monocular PBVS (SQPnP) on the ideal plant,
+    Corke's 4-point example: observe, estimate the pose, interpolate, integrate the pose."""
+    from stereo6d.bench import median_us
+    from stereo6d.trials import build_controller, corke_ibvs_example, make_plant
+
+    trial_set = corke_ibvs_example()
+    trial = trial_set.trials[0]
+    plant = make_plant(trial_set, trial)
+    controller = build_controller("pbvs", trial_set, trial, plant, {})
+
+    def iteration() -> None:
+        out = controller.step(None, plant.observe(), None, plant.time, 1.0)
+        plant.apply(out.command, 1.0)
+
+    return median_us(iteration, n=2000)

@@ -1,0 +1,571 @@
+"""Trial sets: JSON files that pin down exact trials so anyone can replay them, the method registry,
+and the runner of a whole set (CSV + summary + per-trial traces, written atomically).
+
+File formats (metres; ``T_a_b`` is the pose of b in a, 4x4 row lists)::
+
+    {"setup": "eye_in_hand_mono",
+     "camera": {"fx": 800, "fy": 800, "cx": 500, "cy": 500, "width": 1000, "height": 1000},
+     "nominal_camera": {...},                      # optional, default: camera
+     "target_points": [[x, y, z], ...],            # target frame
+     "controller": {"gain": 0.08, "dt": 1.0, "max_steps": 500, "feature_tolerance_px": 0.5,
+                    "on_features_lost": "continue"},
+     "pixel_noise_px": 0.0, "seed": 0,             # optional
+     "trials": [{"id": "t000", "T_target_camera_initial": [[4x4]], "T_target_camera_desired": [[4x4]]}]}
+
+    {"setup": "eye_to_hand_stereo",
+     "rig": {"left": {camera}, "right": {camera}, "T_b_cl": [[4x4]], "T_cl_cr": [[4x4]]},
+     "nominal_rig": {...},                         # optional, same keys, default: rig
+     "marker_points": [[x, y, z], ...],            # end-effector frame
+     "controller": {...}, "pixel_noise_px": 0.0, "seed": 0,
+     "trials": [{"id": "t000", "T_b_ee_initial": [[4x4]], "T_b_ee_desired": [[4x4]]}]}
+
+``controller`` requires ``gain``, ``dt`` [s], ``max_steps``; ``feature_tolerance_px`` defaults to 0.5
+and ``on_features_lost`` to ``"stop"``. Any other key in it is a method option (below), which the
+command line overrides.
+
+Success: the final true pose is within 1 cm and 0.5 deg of the desired one (eye-in-hand) or 1 mm
+and 0.1 deg (eye-to-hand), whatever the status.
+
+Method registry
+---------------
+:data:`METHODS` maps a method name to ``"module:function"``, a factory with the signature::
+
+    make_controller(trial_set: TrialSet, trial: Trial, plant: Plant, options: Mapping[str, Any]) -> Controller
+
+``plant`` is the plant the trial runs on (its ``features_at(trial.T_desired)`` gives the desired
+features; a controller may read ground truth from it only where the method's definition allows,
+e.g. TRUE depths). ``options`` are the method options as strings or numbers (from the file's
+``controller`` section, overridden on the command line); a factory raises
+:class:`~stereo6d.errors.ConfigError` for an option it does not know the value of. The controller's
+``command_kind`` must match the plant's. Options of the baselines:
+
+* ``ibvs``: ``interaction`` (current|desired|mean, default current), ``depth``
+  (true|constant|desired|estimated, default true), ``solver`` (pseudo_inverse|damped_least_squares),
+  ``damping`` (mu, default 0), ``depth_constant_m`` (default: the mean true depth at the goal).
+* ``pbvs``: none (the fraction ``lambda`` is ``controller.gain``).
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import math
+import sys
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+from enum import Enum
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stereo6d import se3
+from stereo6d.camera import PinholeCamera
+from stereo6d.checks import as_array, as_transform
+from stereo6d.errors import ConfigError, Stereo6dError
+from stereo6d.plants import FreeFlyingCamera, FreeFlyingEndEffector, Plant
+from stereo6d.results import provenance, write_csv, write_json, write_npz
+from stereo6d.runner import Controller, LoopSettings, RunResult, Status, feature_error_px, run
+from stereo6d.stereo import StereoRig
+
+METHODS: dict[str, str] = {
+    "ibvs": "stereo6d.trials:make_ibvs",
+    "pbvs": "stereo6d.trials:make_pbvs",
+    "6d": "stereo6d.control.sixd:make_controller",
+    "6d-smc": "stereo6d.control.sixd:make_smc_controller",
+}
+
+#: The per-trial CSV columns (a contract: these names, in this order; extra columns follow).
+CSV_COLUMNS = [
+    "id",
+    "status",
+    "steps",
+    "final_feature_error_px",
+    "final_position_error_m",
+    "final_rotation_error_deg",
+    "features_left_image",
+]
+EXTRA_COLUMNS = ["success", "initial_distance_m", "max_distance_m", "final_distance_m", "time_to_converge_s", "message"]
+
+
+class Setup(Enum):
+    EYE_IN_HAND_MONO = "eye_in_hand_mono"
+    EYE_TO_HAND_STEREO = "eye_to_hand_stereo"
+
+
+#: Success thresholds per setup: (position [m], rotation [deg]).
+SUCCESS_TOLERANCE = {Setup.EYE_IN_HAND_MONO: (0.01, 0.5), Setup.EYE_TO_HAND_STEREO: (0.001, 0.1)}
+_POSE_KEYS = {
+    Setup.EYE_IN_HAND_MONO: ("T_target_camera_initial", "T_target_camera_desired"),
+    Setup.EYE_TO_HAND_STEREO: ("T_b_ee_initial", "T_b_ee_desired"),
+}
+_SETTINGS_KEYS = ("gain", "dt", "max_steps", "feature_tolerance_px", "on_features_lost")
+
+
+@dataclass(frozen=True)
+class ControllerSettings:
+    """The ``controller`` section: loop settings, the gain, and method options (other keys)."""
+
+    gain: float
+    dt: float
+    max_steps: int
+    feature_tolerance_px: float = 0.5
+    on_features_lost: str = "stop"
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+    def loop_settings(self) -> LoopSettings:
+        return LoopSettings(
+            control_period=self.dt,
+            max_steps=self.max_steps,
+            feature_tolerance_px=self.feature_tolerance_px,
+            on_features_lost=self.on_features_lost,
+        )
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One trial: ``T_initial``/``T_desired`` (4, 4) are ``T_target_camera`` (eye-in-hand) or
+    ``T_b_ee`` (eye-to-hand)."""
+
+    id: str
+    T_initial: np.ndarray
+    T_desired: np.ndarray
+
+
+@dataclass(frozen=True)
+class TrialSet:
+    """A parsed trial file (see the module docstring). Fields of the other setup are None."""
+
+    setup: Setup
+    controller: ControllerSettings
+    trials: tuple[Trial, ...]
+    points: np.ndarray  # (N, 3) m: target points (target frame) or marker points (EE frame)
+    camera: PinholeCamera | None = None
+    nominal_camera: PinholeCamera | None = None
+    rig: StereoRig | None = None
+    T_b_cl: np.ndarray | None = None
+    nominal_rig: StereoRig | None = None
+    T_b_cl_nominal: np.ndarray | None = None
+    pixel_noise_px: float = 0.0
+    seed: int = 0
+
+
+# ----------------------------------------------------------------------------------------------- parsing
+def _require(d: Mapping, key: str, path: str) -> Any:
+    if not isinstance(d, Mapping):
+        raise ConfigError(f"{path or 'trial file'}: expected an object, found {type(d).__name__}")
+    if key not in d:
+        raise ConfigError(f"{_join(path, key)}: expected a value, found the key missing (keys: {sorted(d)})")
+    return d[key]
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def _number(x: Any, path: str, *, positive: bool = False, nonnegative: bool = False, integer: bool = False) -> float:
+    kind = "a positive " if positive else "a non-negative " if nonnegative else "a "
+    kind += "integer" if integer else "finite number"
+    ok = isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+    ok = ok and (not integer or float(x).is_integer()) and (not positive or x > 0) and (not nonnegative or x >= 0)
+    if not ok:
+        raise ConfigError(f"{path}: expected {kind}, found {x!r}")
+    return int(x) if integer else float(x)
+
+
+def _array(x: Any, path: str, shape: tuple) -> np.ndarray:
+    try:
+        return as_array(x, path, shape)
+    except Stereo6dError as exc:
+        raise ConfigError(str(exc)) from exc
+
+
+def _transform(x: Any, path: str) -> np.ndarray:
+    try:
+        return as_transform(x, path)
+    except Stereo6dError as exc:
+        raise ConfigError(str(exc)) from exc
+
+
+def _camera(d: Any, path: str) -> PinholeCamera:
+    values = {k: _number(_require(d, k, path), _join(path, k)) for k in ("fx", "fy", "cx", "cy")}
+    for k in ("fx", "fy"):
+        if values[k] <= 0:
+            raise ConfigError(f"{_join(path, k)}: expected a focal length > 0 [px], found {values[k]}")
+    size = {k: _number(_require(d, k, path), _join(path, k), positive=True, integer=True) for k in ("width", "height")}
+    return PinholeCamera(values["fx"], values["fy"], values["cx"], values["cy"], size["width"], size["height"])
+
+
+def _rig(d: Any, path: str) -> tuple[StereoRig, np.ndarray]:
+    left = _camera(_require(d, "left", path), _join(path, "left"))
+    right = _camera(_require(d, "right", path), _join(path, "right"))
+    T_b_cl = _transform(_require(d, "T_b_cl", path), _join(path, "T_b_cl"))
+    T_cl_cr = _transform(_require(d, "T_cl_cr", path), _join(path, "T_cl_cr"))
+    try:
+        return StereoRig(left, right, T_cl_cr), T_b_cl
+    except Stereo6dError as exc:
+        raise ConfigError(f"{_join(path, 'T_cl_cr')}: {exc}") from exc
+
+
+def _points(x: Any, path: str) -> np.ndarray:
+    P = _array(x, path, (None, 3))
+    if P.shape[0] < 4:
+        raise ConfigError(f"{path}: expected >= 4 points, found {P.shape[0]}")
+    return P
+
+
+def _controller(d: Any) -> ControllerSettings:
+    path = "controller"
+    gain = _number(_require(d, "gain", path), "controller.gain", positive=True)
+    dt = _number(_require(d, "dt", path), "controller.dt", positive=True)
+    max_steps = _number(_require(d, "max_steps", path), "controller.max_steps", positive=True, integer=True)
+    tol = _number(d.get("feature_tolerance_px", 0.5), "controller.feature_tolerance_px", positive=True)
+    lost = d.get("on_features_lost", "stop")
+    if lost not in ("stop", "continue"):
+        raise ConfigError(f"controller.on_features_lost: expected 'stop' or 'continue', found {lost!r}")
+    options = {k: v for k, v in d.items() if k not in _SETTINGS_KEYS}
+    return ControllerSettings(gain, dt, max_steps, tol, lost, options)
+
+
+def parse_trial_set(d: Mapping[str, Any]) -> TrialSet:
+    """Validate a trial-set mapping (the parsed JSON) and build a :class:`TrialSet`.
+
+    Raises
+    ------
+    ConfigError
+        Naming the key, what was expected and what was found: missing keys, wrong shapes, non-finite
+        values, ``f <= 0``, an unknown setup, a non-rigid transform, duplicate trial ids, desired
+        features not all visible.
+    """
+    setup_name = _require(d, "setup", "")
+    try:
+        setup = Setup(setup_name)
+    except ValueError:
+        raise ConfigError(f"setup: expected one of {[s.value for s in Setup]}, found {setup_name!r}") from None
+    controller = _controller(_require(d, "controller", ""))
+    noise = _number(d.get("pixel_noise_px", 0.0), "pixel_noise_px", nonnegative=True)
+    seed = _number(d.get("seed", 0), "seed", nonnegative=True, integer=True)
+    raw_trials = _require(d, "trials", "")
+    if not isinstance(raw_trials, list) or not raw_trials:
+        raise ConfigError(f"trials: expected a non-empty list, found {raw_trials!r:.60}")
+    key_initial, key_desired = _POSE_KEYS[setup]
+    trials, ids = [], set()
+    for i, t in enumerate(raw_trials):
+        path = f"trials[{i}]"
+        trial_id = _require(t, "id", path)
+        if not isinstance(trial_id, str) or not trial_id or trial_id in ids or "/" in trial_id:
+            raise ConfigError(f"{path}.id: expected a unique non-empty string without '/', found {trial_id!r}")
+        ids.add(trial_id)
+        trials.append(
+            Trial(
+                trial_id,
+                _transform(_require(t, key_initial, path), f"{path}.{key_initial}"),
+                _transform(_require(t, key_desired, path), f"{path}.{key_desired}"),
+            )
+        )
+    if setup is Setup.EYE_IN_HAND_MONO:
+        camera = _camera(_require(d, "camera", ""), "camera")
+        nominal = _camera(d["nominal_camera"], "nominal_camera") if "nominal_camera" in d else camera
+        trial_set = TrialSet(
+            setup, controller, tuple(trials), _points(_require(d, "target_points", ""), "target_points"),
+            camera=camera, nominal_camera=nominal, pixel_noise_px=noise, seed=seed,
+        )
+    else:
+        rig, T_b_cl = _rig(_require(d, "rig", ""), "rig")
+        nominal_rig, T_b_cl_nominal = _rig(d["nominal_rig"], "nominal_rig") if "nominal_rig" in d else (rig, T_b_cl)
+        trial_set = TrialSet(
+            setup, controller, tuple(trials), _points(_require(d, "marker_points", ""), "marker_points"),
+            rig=rig, T_b_cl=T_b_cl, nominal_rig=nominal_rig, T_b_cl_nominal=T_b_cl_nominal,
+            pixel_noise_px=noise, seed=seed,
+        )
+    for i, trial in enumerate(trial_set.trials):
+        if not make_plant(trial_set, trial).features_at(trial.T_desired).all_visible:
+            raise ConfigError(f"trials[{i}].{key_desired}: expected every desired feature inside every image, found some outside")
+    return trial_set
+
+
+def load_trial_set(path: str | Path) -> TrialSet:
+    """Read and validate a trial file (JSON). Raises :class:`ConfigError` for an unreadable or
+    malformed file."""
+    try:
+        d = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"{path}: expected a readable JSON trial file, found {exc}") from exc
+    return parse_trial_set(d)
+
+
+def trial_set_to_dict(trial_set: TrialSet) -> dict:
+    """The JSON mapping of a trial set (inverse of :func:`parse_trial_set`)."""
+    c = trial_set.controller
+    controller = {"gain": c.gain, "dt": c.dt, "max_steps": c.max_steps, "feature_tolerance_px": c.feature_tolerance_px,
+                  "on_features_lost": c.on_features_lost, **c.options}
+    key_initial, key_desired = _POSE_KEYS[trial_set.setup]
+    d: dict[str, Any] = {"setup": trial_set.setup.value}
+    if trial_set.setup is Setup.EYE_IN_HAND_MONO:
+        d["camera"] = trial_set.camera.to_dict()
+        if trial_set.nominal_camera != trial_set.camera:
+            d["nominal_camera"] = trial_set.nominal_camera.to_dict()
+        d["target_points"] = trial_set.points.tolist()
+    else:
+        def rig(r: StereoRig, T_b_cl: np.ndarray) -> dict:
+            return {"left": r.left.to_dict(), "right": r.right.to_dict(), "T_b_cl": T_b_cl.tolist(), "T_cl_cr": r.T_cl_cr.tolist()}
+
+        d["rig"] = rig(trial_set.rig, trial_set.T_b_cl)
+        d["nominal_rig"] = rig(trial_set.nominal_rig, trial_set.T_b_cl_nominal)
+        d["marker_points"] = trial_set.points.tolist()
+    d.update(controller=controller, pixel_noise_px=trial_set.pixel_noise_px, seed=trial_set.seed)
+    d["trials"] = [{"id": t.id, key_initial: t.T_initial.tolist(), key_desired: t.T_desired.tolist()} for t in trial_set.trials]
+    return d
+
+
+def save_trial_set(path: str | Path, trial_set: TrialSet) -> None:
+    """Write a trial set as JSON, atomically."""
+    write_json(Path(path), trial_set_to_dict(trial_set))
+
+
+# ------------------------------------------------------------------------------------- plants, factories
+def make_plant(trial_set: TrialSet, trial: Trial, rng: np.random.Generator | None = None) -> Plant:
+    """The ideal plant of a trial at its initial pose (pixel noise drawn from ``rng``)."""
+    noise = trial_set.pixel_noise_px
+    if trial_set.setup is Setup.EYE_IN_HAND_MONO:
+        return FreeFlyingCamera(trial_set.camera, trial_set.points, trial.T_initial, pixel_noise_px=noise, rng=rng)
+    return FreeFlyingEndEffector(trial_set.rig, trial_set.T_b_cl, trial_set.points, trial.T_initial, pixel_noise_px=noise, rng=rng)
+
+
+def true_depths(trial_set: TrialSet, T: np.ndarray, T_b_cl: np.ndarray | None = None) -> np.ndarray:
+    """Ground-truth depths (n_views, N) [m] of the points at pose ``T`` (``T_target_camera`` or
+    ``T_b_ee``), in each true camera (``T_b_cl`` overrides the trial set's left-camera pose)."""
+    if trial_set.setup is Setup.EYE_IN_HAND_MONO:
+        return se3.transform_points(se3.inv(T), trial_set.points)[None, :, 2]
+    T_b_cl = trial_set.T_b_cl if T_b_cl is None else T_b_cl
+    P_cl = se3.transform_points(se3.inv(T_b_cl) @ T, trial_set.points)
+    return np.stack([P_cl[:, 2], se3.transform_points(trial_set.rig.T_cr_cl, P_cl)[:, 2]])
+
+
+def _enum_option(options: Mapping[str, Any], key: str, enum: type[Enum], default: Enum) -> Enum:
+    value = options.get(key, default.value)
+    try:
+        return enum(value)
+    except ValueError:
+        raise ConfigError(f"{key}: expected one of {[e.value for e in enum]}, found {value!r}") from None
+
+
+def make_ibvs(trial_set: TrialSet, trial: Trial, plant: Plant, options: Mapping[str, Any]) -> Controller:
+    """Classical IBVS for a trial (factory of the ``"ibvs"`` method; options in the module docstring)."""
+    from stereo6d.control.ibvs import IBVS, DepthMode, InteractionMatrix, Solver
+
+    Z_desired = true_depths(trial_set, trial.T_desired)
+    depth = _enum_option(options, "depth", DepthMode, DepthMode.TRUE)
+    params = dict(
+        gain=trial_set.controller.gain,
+        interaction=_enum_option(options, "interaction", InteractionMatrix, InteractionMatrix.CURRENT),
+        depth=depth,
+        solver=_enum_option(options, "solver", Solver, Solver.PSEUDO_INVERSE),
+        damping=_number(options.get("damping", 0.0), "damping", nonnegative=True),
+        Z_constant=_number(options.get("depth_constant_m", float(np.mean(Z_desired))), "depth_constant_m", positive=True),
+        Z_desired=Z_desired,
+    )
+    desired = plant.features_at(trial.T_desired)
+    if trial_set.setup is Setup.EYE_IN_HAND_MONO:
+        if depth is DepthMode.TRUE:
+            params["depth_provider"] = lambda: true_depths(trial_set, plant.true_pose())
+        return IBVS.eye_in_hand(trial_set.nominal_camera, desired.views[0].uv, **params)
+    if depth is DepthMode.TRUE:
+        params["depth_provider"] = lambda: true_depths(trial_set, plant.true_pose(), plant.T_b_cl)
+    return IBVS.eye_to_hand_stereo(
+        trial_set.nominal_rig, trial_set.T_b_cl_nominal, desired.views[0].uv, desired.views[1].uv, **params
+    )
+
+
+def make_pbvs(trial_set: TrialSet, trial: Trial, plant: Plant, options: Mapping[str, Any]) -> Controller:
+    """PBVS for a trial (factory of the ``"pbvs"`` method). Eye-in-hand: the goal is the trial's
+    desired relative pose (Corke's ``pose_d``); eye-to-hand: estimated from the desired features."""
+    from stereo6d.control.pbvs import PBVSEyeInHand, PBVSStereo
+
+    if trial_set.setup is Setup.EYE_IN_HAND_MONO:
+        return PBVSEyeInHand(trial_set.nominal_camera, trial_set.points, se3.inv(trial.T_desired), gain=trial_set.controller.gain)
+    desired = plant.features_at(trial.T_desired)
+    return PBVSStereo(
+        trial_set.nominal_rig, trial_set.T_b_cl_nominal, trial_set.points, desired.views[0].uv, desired.views[1].uv,
+        gain=trial_set.controller.gain,
+    )
+
+
+def build_controller(method: str, trial_set: TrialSet, trial: Trial, plant: Plant, options: Mapping[str, Any]) -> Controller:
+    """The controller of ``method`` (a :data:`METHODS` key) for a trial, through its factory."""
+    if method not in METHODS:
+        raise ConfigError(f"method: expected one of {sorted(METHODS)}, found {method!r}")
+    module, func = METHODS[method].split(":")
+    return getattr(importlib.import_module(module), func)(trial_set, trial, plant, options)
+
+
+# -------------------------------------------------------------------------------------------- running
+@dataclass
+class TrialOutcome:
+    """One finished trial: the CSV row, the run, and the true poses (steps + 1, 4, 4) it went through."""
+
+    row: dict
+    result: RunResult
+    T_true: np.ndarray
+
+
+def _trial_rng(trial_set: TrialSet, index: int) -> np.random.Generator | None:
+    # one stream per (seed, trial index): a trial replays alone exactly as within its set
+    return np.random.default_rng([trial_set.seed, index]) if trial_set.pixel_noise_px > 0 else None
+
+
+def _distance(trial_set: TrialSet, T: np.ndarray) -> float:
+    """Camera-to-target-centroid distance (eye-in-hand) or left-camera-to-marker-centroid distance."""
+    c = trial_set.points.mean(axis=0)
+    if trial_set.setup is Setup.EYE_IN_HAND_MONO:
+        return float(np.linalg.norm(T[:3, 3] - c))
+    return float(np.linalg.norm(se3.transform_points(T, c[None])[0] - trial_set.T_b_cl[:3, 3]))
+
+
+def run_trial(trial_set: TrialSet, index: int, method: str, options: Mapping[str, Any] | None = None) -> TrialOutcome:
+    """Run trial ``index`` of a set with ``method``; options override the file's controller options."""
+    trial = trial_set.trials[index]
+    options = {**trial_set.controller.options, **(options or {})}
+    plant = make_plant(trial_set, trial, _trial_rng(trial_set, index))
+    controller = build_controller(method, trial_set, trial, plant, options)
+    desired = plant.features_at(trial.T_desired)
+    poses = [plant.true_pose().copy()]
+    result = run(
+        plant, controller, trial_set.controller.loop_settings(), desired=desired, T_desired=trial.T_desired,
+        on_step=lambda k, record: poses.append(plant.true_pose().copy()),
+    )
+    T_final = plant.true_pose()
+    dp, dr = se3.pose_error(T_final, trial.T_desired)
+    tol_p, tol_r = SUCCESS_TOLERANCE[trial_set.setup]
+    distances = [_distance(trial_set, T) for T in poses]
+    visible = result.trace.get("all_visible", np.ones(0, bool))
+    row = {
+        "id": trial.id,
+        "status": result.status.value,
+        "steps": result.steps,
+        "final_feature_error_px": feature_error_px(plant.features_at(T_final), desired),
+        "final_position_error_m": dp,
+        "final_rotation_error_deg": math.degrees(dr),
+        "features_left_image": bool(np.any(~visible)),
+        "success": bool(dp < tol_p and math.degrees(dr) < tol_r),
+        "initial_distance_m": distances[0],
+        "max_distance_m": max(distances),
+        "final_distance_m": distances[-1],
+        "time_to_converge_s": result.final("t") if result.status is Status.CONVERGED else float("nan"),
+        "message": result.message,
+    }
+    return TrialOutcome(row, result, np.array(poses))
+
+
+def run_trials(
+    trial_set: TrialSet,
+    method: str,
+    out_dir: str | Path,
+    options: Mapping[str, Any] | None = None,
+    *,
+    save_traces: bool = True,
+    progress: bool = True,
+) -> dict:
+    """Run every trial of a set and write ``out_dir/trials.csv`` (:data:`CSV_COLUMNS` then
+    :data:`EXTRA_COLUMNS`), ``out_dir/summary.json`` (``method, n, converged, success_rate`` and
+    more), ``out_dir/trial_set.json`` (the resolved set) and, with ``save_traces``,
+    ``out_dir/traces/<id>.npz`` (the runner's trace columns and ``T_true``), all atomically.
+
+    Returns
+    -------
+    dict
+        The summary.
+    """
+    from tqdm import tqdm
+
+    out_dir = Path(out_dir)
+    rows = []
+    for i in tqdm(range(len(trial_set.trials)), desc=f"{method} trials", file=sys.stderr, disable=not progress):
+        outcome = run_trial(trial_set, i, method, options)
+        rows.append(outcome.row)
+        if save_traces:
+            write_npz(out_dir / "traces" / f"{outcome.row['id']}.npz", {**outcome.result.trace, "T_true": outcome.T_true})
+    n = len(rows)
+    summary = {
+        "method": method,
+        "n": n,
+        "converged": sum(r["status"] == Status.CONVERGED.value for r in rows),
+        "success_rate": sum(r["success"] for r in rows) / n,
+        "setup": trial_set.setup.value,
+        "options": {**trial_set.controller.options, **(options or {})},
+        "statuses": {s.value: sum(r["status"] == s.value for r in rows) for s in Status if any(r["status"] == s.value for r in rows)},
+        "provenance": provenance(trial_set.seed),
+    }
+    write_csv(out_dir / "trials.csv", rows, CSV_COLUMNS + EXTRA_COLUMNS)
+    save_trial_set(out_dir / "trial_set.json", trial_set)
+    write_json(out_dir / "summary.json", summary)
+    return summary
+
+
+# ------------------------------------------------------------------------------------------ generation
+def generate_trials(
+    template: TrialSet,
+    n: int,
+    rng: np.random.Generator,
+    *,
+    max_translation_m: float = 0.3,
+    max_rotation_deg: float = 30.0,
+    T_desired: np.ndarray | None = None,
+    id_prefix: str = "r",
+    max_attempts: int = 1000,
+) -> TrialSet:
+    """A trial set like ``template`` with ``n`` seeded random trials around one goal.
+
+    Each initial pose is ``T_desired @ T_offset`` with ``T_offset`` a rotation of uniform axis and an
+    angle uniform in [0, ``max_rotation_deg``] and a translation uniform in the ball of radius
+    ``max_translation_m`` (offset in the camera frame for eye-in-hand, in the EE frame for
+    eye-to-hand); draws whose initial features are not all visible are rejected.
+
+    Parameters
+    ----------
+    template : TrialSet
+    n : int
+    rng : numpy.random.Generator
+    T_desired : (4, 4), optional
+        The goal; default: the template's first trial's.
+
+    Raises
+    ------
+    ConfigError
+        Fewer than ``n`` visible draws in ``max_attempts``.
+    """
+    T_goal = template.trials[0].T_desired if T_desired is None else _transform(T_desired, "T_desired")
+    probe = Trial("probe", T_goal, T_goal)
+    trials = []
+    for _ in range(max_attempts):
+        if len(trials) == n:
+            break
+        direction = rng.normal(size=3)
+        p = direction / np.linalg.norm(direction) * max_translation_m * rng.uniform() ** (1.0 / 3.0)
+        R = se3.random_rotation(rng, math.radians(max_rotation_deg))
+        T_initial = T_goal @ se3.make_T(R, p)
+        if make_plant(template, probe).features_at(T_initial).all_visible:
+            trials.append(Trial(f"{id_prefix}{len(trials):03d}", T_initial, T_goal))
+    if len(trials) < n:
+        raise ConfigError(f"generate_trials: expected {n} visible initial poses, found {len(trials)} in {max_attempts} draws")
+    return replace(template, trials=tuple(trials))
+
+
+def corke_ibvs_example() -> TrialSet:
+    """Corke's standard 4-point IBVS example (RVC §15.2.2; MVTB ``IBVS``): the default camera
+    (f = 8 mm, 10 um pixels: 800 px, 1000 x 1000, principal point (500, 500)), a 0.5 m square at
+    z = 3 m (``mkgrid(2, 0.5, pose=SE3.Tz(3))``), the camera starting at ``SE3(1, 1, -3) * SE3.Rz(0.6)``,
+    the goal the 400 px square ``200 [[-1, -1, 1, 1], [-1, 1, 1, -1]] + pp`` about the principal point,
+    i.e. the camera at (0, 0, 2) facing the target; ``lambda = 0.08`` (MVTB's default), ``dt = 1``.
+    The target frame is Corke's world frame."""
+    P = [[-0.25, -0.25, 3.0], [-0.25, 0.25, 3.0], [0.25, 0.25, 3.0], [0.25, -0.25, 3.0]]
+    T0 = se3.make_T(se3.exp_so3([0.0, 0.0, 0.6]), [1.0, 1.0, -3.0])
+    return parse_trial_set(
+        {
+            "setup": "eye_in_hand_mono",
+            "camera": {"fx": 800, "fy": 800, "cx": 500, "cy": 500, "width": 1000, "height": 1000},
+            "target_points": P,
+            "controller": {"gain": 0.08, "dt": 1.0, "max_steps": 500, "feature_tolerance_px": 0.5, "on_features_lost": "continue"},
+            "trials": [{"id": "corke", "T_target_camera_initial": T0.tolist(), "T_target_camera_desired": se3.make_T(np.eye(3), [0, 0, 2.0]).tolist()}],
+        }
+    )

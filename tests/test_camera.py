@@ -1,0 +1,29 @@
+"""Tests of stereo6d.camera against cv2.projectPoints, and its bad-input policy."""
+
+import cv2
+import numpy as np
+import pytest
+
+from stereo6d.camera import PinholeCamera
+from stereo6d.errors import DegenerateGeometryError, ShapeError
+
+CAM = PinholeCamera(800.0, 760.0, 510.0, 490.0, 1000, 1000)
+
+
+def test_projection_matches_opencv():
+    rng = np.random.default_rng(0)
+    P = rng.uniform([-1, -1, 0.5], [1, 1, 5], (50, 3))
+    uv_cv = cv2.projectPoints(P, np.zeros(3), np.zeros(3), CAM.K, None)[0].reshape(-1, 2)
+    np.testing.assert_allclose(CAM.project(P), uv_cv, atol=1e-9)
+    np.testing.assert_allclose(CAM.back_project(CAM.project(P), P[:, 2]), P, atol=1e-12)
+
+
+def test_visibility_and_errors():
+    uv, vis = CAM.project_visible(np.array([[0, 0, 1.0], [0, 0, -1.0], [10, 0, 1.0]]))
+    assert vis.tolist() == [True, False, False] and np.all(np.isnan(uv[1]))
+    with pytest.raises(DegenerateGeometryError):
+        CAM.project(np.array([[0, 0, -1.0]]))
+    with pytest.raises(ShapeError):
+        CAM.project(np.array([[0, np.nan, 1.0]]))
+    with pytest.raises(ShapeError):
+        PinholeCamera(0.0, 800, 500, 500, 1000, 1000)

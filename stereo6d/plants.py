@@ -165,6 +165,10 @@ class FreeFlyingCamera:
     def true_pose(self) -> np.ndarray:
         return self.T_target_camera
 
+    def bump_rig(self, T_c_cnew: np.ndarray) -> None:
+        """Move the camera by ``T_c_cnew`` (4, 4), its new pose in the old camera frame (a bump)."""
+        self.T_target_camera = self.T_target_camera @ as_transform(T_c_cnew, "T_c_cnew")
+
     def depths(self) -> np.ndarray:
         """True depths (N,) [m] of the target points in the camera frame."""
         return se3.transform_points(se3.inv(self.T_target_camera), self.P_target)[:, 2]
@@ -233,6 +237,15 @@ class FreeFlyingEndEffector:
 
     def true_pose(self) -> np.ndarray:
         return self.T_b_ee
+
+    def bump_rig(self, T_cl_clnew: np.ndarray) -> None:
+        """Move the rig by ``T_cl_clnew`` (4, 4), the new left-camera pose in the old one, unknown to
+        the controller; a ``rig_motion`` schedule keeps the bump from then on."""
+        T_delta = as_transform(T_cl_clnew, "T_cl_clnew")
+        self.T_b_cl = self.T_b_cl @ T_delta
+        if self.rig_motion is not None:
+            schedule = self.rig_motion
+            self.rig_motion = lambda t: schedule(t) @ T_delta
 
     def depths(self) -> np.ndarray:
         """True depths (N,) [m] of the marker points in the left camera frame."""

@@ -220,7 +220,8 @@ def run(
                 status = Status.CONVERGED
                 trace.record(record)
                 break
-            if math.isfinite(initial_error) and err > settings.divergence_factor * max(initial_error, 1.0):
+            # only measured features count: extrapolated pixels of points out of view are not an error
+            if visible and math.isfinite(initial_error) and err > settings.divergence_factor * max(initial_error, 1.0):
                 status, message = Status.DIVERGED, f"feature error {err:.3g} px > {settings.divergence_factor} x initial"
                 trace.record(record)
                 break

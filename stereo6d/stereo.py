@@ -37,6 +37,7 @@ class StereoRig:
     T_cr_cl: np.ndarray = field(init=False, repr=False)
     P_left: np.ndarray = field(init=False, repr=False)
     P_right: np.ndarray = field(init=False, repr=False)
+    is_rectified: bool = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         T = as_transform(self.T_cl_cr, "T_cl_cr")
@@ -47,6 +48,15 @@ class StereoRig:
         object.__setattr__(self, "T_cr_cl", T_cr_cl)
         object.__setattr__(self, "P_left", self.left.K @ np.eye(3, 4))
         object.__setattr__(self, "P_right", self.right.K @ T_cr_cl[:3, :])
+        # rectified: R_cl_cr = I, right camera at (B, 0, 0), identical intrinsics; triangulate_rectified applies
+        rectified = bool(
+            np.allclose(T[:3, :3], np.eye(3), atol=1e-12)
+            and abs(T[1, 3]) < 1e-12
+            and abs(T[2, 3]) < 1e-12
+            and T[0, 3] > 0
+            and self.left == self.right
+        )
+        object.__setattr__(self, "is_rectified", rectified)
 
     @classmethod
     def rectified(cls, camera: PinholeCamera, baseline: float) -> "StereoRig":
@@ -59,18 +69,6 @@ class StereoRig:
     def baseline(self) -> float:
         """Distance between the optical centres [m]."""
         return float(np.linalg.norm(self.T_cl_cr[:3, 3]))
-
-    @property
-    def is_rectified(self) -> bool:
-        """True when the pair is rectified (see module docstring), so :meth:`triangulate_rectified` applies."""
-        T = self.T_cl_cr
-        return bool(
-            np.allclose(T[:3, :3], np.eye(3), atol=1e-12)
-            and abs(T[1, 3]) < 1e-12
-            and abs(T[2, 3]) < 1e-12
-            and T[0, 3] > 0
-            and self.left == self.right
-        )
 
     def project(self, P_cl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pixels ``(uv_l, uv_r)``, each (N, 2) [px], of points ``P_cl`` (N, 3) [m] in the left frame.

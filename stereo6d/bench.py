@@ -15,6 +15,11 @@ import numpy as np
 BENCHMARKS: dict[str, str] = {
     "ibvs_step_us": "stereo6d.control.ibvs:bench_step_us",
     "pbvs_step_us": "stereo6d.control.pbvs:bench_step_us",
+    "smc_step_us": "stereo6d.control.sliding_mode:smc_step_benchmark",
+    "render_stereo_ms": "sim.plant:bench_render_stereo_ms",
+    "render_stereo_full_ms": "sim.plant:bench_render_stereo_full_ms",
+    "detect_ms": "sim.plant:bench_detect_ms",
+    "rendered_loop_realtime_factor": "sim.plant:bench_rendered_loop_realtime_factor",
 }
 
 

@@ -1,0 +1,348 @@
+"""The PyBullet plant: the simulated arm, markers, target and moving stereo rig behind the library's
+plant protocol (:class:`stereo6d.plants.Plant`).
+
+* ``apply(command, dt)`` holds a joint torque (re-applied before every physics step: PyBullet clears
+  torques after each step), a joint-velocity servo target, or an end-effector twist (a
+  position-controlled robot: resolved rate ``q_dot = J_R^+ u`` through damped least squares on the
+  marker Jacobian, recomputed at every call, fed to the joint-velocity servo), and steps physics
+  ``dt / physics_dt`` times; the rig schedule and target trajectory are then evaluated at the new
+  time.
+* ``observe()`` renders both cameras (TinyRenderer) and detects both markers with
+  :mod:`stereo6d.detection`. By default each camera renders only regions of interest around the
+  markers' current projections (grown by the sphere's image radius and a margin), through
+  off-centre projections whose pixels are exactly those of the full camera (tested), and the
+  detected centroids are offset back to full-image pixels. This changes cost, not pixels: the
+  scene holds no other marker colour, and a region grows to hold each whole sphere.
+* ``true_pose()`` is ``T_b_ee`` of the marker frame; ``log()`` adds the rig pose ``T_b_cl`` and the
+  target pose ``T_b_target`` to each trace row.
+"""
+
+from __future__ import annotations
+
+import time as _time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from stereo6d import se3
+from stereo6d.camera import PinholeCamera
+from stereo6d.checks import as_array
+from stereo6d.detection import DetectorSettings, MarkerDetector
+from stereo6d.dynamics import load_arm
+from stereo6d.errors import ConfigError
+from stereo6d.plants import CommandKind, JointState, Observation, View
+from stereo6d.stereo import StereoRig
+
+from sim.render import Lighting, Roi, render_rgb, roi_around
+from sim.rig_motion import RigSchedule
+from sim.target_motion import StaticTarget
+from sim.world import World, WorldSettings
+
+#: Fixed cost of one rendering call expressed in pixels of region (TinyRenderer with the low-poly arm:
+#: about 1 ms a call whatever its size, and ~60 ns a pixel in an empty region, several times more
+#: where the arm's triangles cover it). Two regions are merged when the union costs less.
+ROI_CALL_COST_PX = 16000
+
+#: Damping [m] of the resolved-rate inverse (EE_TWIST): negligible away from singularities.
+RESOLVED_RATE_DAMPING = 1e-3
+
+#: Joint configuration [rad] with the marker 0.45 m in front of the base at 0.35 m height, facing +x.
+Q_HOME = np.array([0.0, -0.2137, -0.7542, -np.pi, 0.6029, 0.0])
+
+
+@dataclass(frozen=True)
+class VisionSettings:
+    """Rendering and detection.
+
+    Attributes
+    ----------
+    use_roi : bool
+        Render regions of interest (pixel-exact) instead of full frames.
+    roi_margin_px : float, px
+        Added around each sphere's projected disc.
+    detector : DetectorSettings
+    lighting : Lighting
+    """
+
+    use_roi: bool = True
+    roi_margin_px: float = 4.0
+    detector: DetectorSettings = field(default_factory=DetectorSettings)
+    lighting: Lighting = field(default_factory=Lighting)
+
+
+def default_rig(f_px: float = 800.0, baseline_m: float = 0.12, width: int = 640, height: int = 480) -> StereoRig:
+    """A rectified pair of ``width x height`` cameras, focal length ``f_px`` [px], principal point at
+    the image centre, baseline ``baseline_m`` [m] (``rho = f/B = 6.7e3`` px/m by default)."""
+    cam = PinholeCamera(f_px, f_px, (width - 1) / 2.0, (height - 1) / 2.0, width, height)
+    return StereoRig.rectified(cam, baseline_m)
+
+
+def default_T_b_cl() -> np.ndarray:
+    """Left camera 1 m in front of the home marker pose, looking back at the workspace."""
+    return se3.look_at([1.45, 0.05, 0.6], [0.45, 0.08, 0.32])
+
+
+def default_T_b_target() -> np.ndarray:
+    """The target board beside the home marker pose, facing the rig (+x)."""
+    return se3.make_T(np.column_stack([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]]), [0.42, 0.22, 0.25])
+
+
+def dls_solve(J: np.ndarray, u: np.ndarray, damping: float) -> np.ndarray:
+    """Damped least squares ``x = J^T (J J^T + damping^2 I)^-1 u`` for ``J`` (m, n), ``u`` (m,)."""
+    return J.T @ np.linalg.solve(J @ J.T + damping**2 * np.eye(J.shape[0]), u)
+
+
+class PyBulletPlant:
+    """The simulated eye-to-hand setup as a :class:`stereo6d.plants.Plant`.
+
+    Parameters
+    ----------
+    command_kind : CommandKind
+        ``JOINT_TORQUE`` [N m], ``JOINT_VELOCITY`` [rad/s] or ``EE_TWIST`` (velocity of the marker
+        centre and angular velocity, base frame [m/s, rad/s]), (6,).
+    rig : StereoRig
+        True intrinsics, image sizes and ``T_cl_cr``.
+    rig_motion : callable or (4, 4), optional
+        ``t -> T_b_cl(t)`` (e.g. :class:`sim.rig_motion.RigSchedule`), or a fixed pose; default
+        :func:`default_T_b_cl`. Never shown to the controller.
+    target_motion : callable, optional
+        ``t -> T_b_target(t)`` (see :mod:`sim.target_motion`); default a static target at
+        :func:`default_T_b_target`.
+    q0 : (6,) rad
+        Initial joint positions (at rest).
+    world : WorldSettings
+    vision : VisionSettings
+        ``vision.use_roi`` may be switched later; the detector is built from ``vision.detector`` once.
+
+    Notes
+    -----
+    ``true_pose()`` is cached per physics step: move the arm through :meth:`apply` only (not
+    ``plant.arm.reset``) once the run has started.
+    """
+
+    def __init__(self, command_kind: CommandKind = CommandKind.JOINT_TORQUE, rig: StereoRig | None = None, *,
+                 rig_motion: Callable[[float], np.ndarray] | np.ndarray | None = None,
+                 target_motion: Callable[[float], np.ndarray] | None = None,
+                 q0: np.ndarray = Q_HOME, world: WorldSettings = WorldSettings(), vision: VisionSettings = VisionSettings()):
+        if command_kind not in (CommandKind.JOINT_TORQUE, CommandKind.JOINT_VELOCITY, CommandKind.EE_TWIST):
+            raise ConfigError(f"PyBulletPlant: expected a joint_torque, joint_velocity or ee_twist command, got {command_kind.value}")
+        self.command_kind = command_kind
+        self.rig = rig or default_rig()
+        if rig_motion is None or not callable(rig_motion):
+            rig_motion = RigSchedule(default_T_b_cl() if rig_motion is None else rig_motion)
+        self.rig_motion = rig_motion
+        self.target_motion = target_motion or StaticTarget(default_T_b_target())
+        self.vision = vision
+        self.world = World(world)
+        self.arm = self.world.arm
+        self.arm.reset(as_array(q0, "q0", (self.arm.n_joints,)))
+        #: The arm's rigid-body model (same file as the simulated arm), marker frame at ``T_flange_ee``.
+        self.dynamics = load_arm(self.arm.urdf_path, world.T_flange_ee)
+        if command_kind is not CommandKind.JOINT_TORQUE:
+            self.arm.set_velocity(np.zeros(self.arm.n_joints))
+        self.P_ee = world.ee_marker.P_marker
+        self.P_target = world.target_marker.P_marker
+        self._markers = {"ee": world.ee_marker.colours_rgb, "target": world.target_marker.colours_rgb}
+        self.detector = MarkerDetector(self._markers, vision.detector)
+        self._radius = {"ee": world.ee_marker.sphere_radius_m, "target": world.target_marker.sphere_radius_m}
+        self._steps = 0
+        self._pose_cache: tuple[int, np.ndarray] = (-1, np.eye(4))
+        self.T_b_cl = self.rig_motion(0.0)
+        self.render_seconds = 0.0  # wall time spent rendering in observe(), for the benchmarks
+
+    # ------------------------------------------------------------------ protocol
+    @property
+    def time(self) -> float:
+        """Simulated time [s]."""
+        return self._steps * self.world.settings.physics_dt
+
+    def joint_state(self) -> JointState:
+        q, dq = self.arm.joint_state()
+        return JointState(q, dq)
+
+    def apply(self, command: np.ndarray, dt: float) -> None:
+        """Hold ``command`` (6,) for ``dt`` [s], a whole number of physics steps."""
+        command = as_array(command, "command", (self.arm.n_joints,))
+        n = round(dt / self.world.settings.physics_dt)
+        if n < 1 or abs(n * self.world.settings.physics_dt - dt) > 1e-9:
+            raise ConfigError(f"apply: expected dt a multiple of physics_dt = {self.world.settings.physics_dt} s, got {dt}")
+        step = self.world.client.stepSimulation
+        if self.command_kind is CommandKind.JOINT_TORQUE:
+            for _ in range(n):
+                self.arm.set_torque(command)
+                step()
+        else:
+            if self.command_kind is CommandKind.EE_TWIST:
+                command = dls_solve(self.dynamics.marker_jacobian(self.arm.joint_state()[0]), command, RESOLVED_RATE_DAMPING)
+            self.arm.set_velocity(command)
+            for _ in range(n):
+                step()
+        self._steps += n
+        self.T_b_cl = self.rig_motion(self.time)
+
+    def true_pose(self) -> np.ndarray:
+        """Ground-truth ``T_b_ee`` (4, 4) of the end-effector marker frame."""
+        if self._pose_cache[0] != self._steps:  # the runner asks every control step, observe() too
+            self._pose_cache = (self._steps, self.world.T_b_ee())
+        return self._pose_cache[1]
+
+    def true_target_pose(self) -> np.ndarray:
+        """Ground-truth ``T_b_target`` (4, 4) now."""
+        return self.target_motion(self.time)
+
+    def log(self) -> dict[str, np.ndarray]:
+        """Per-step trace columns: the rig pose ``T_b_cl`` and target pose ``T_b_target`` (4, 4)."""
+        return {"T_b_cl": self.T_b_cl, "T_b_target": self.true_target_pose()}
+
+    def features_at(self, T_b_ee: np.ndarray) -> Observation:
+        """Exact projections of the markers with the end-effector at ``T_b_ee`` (4, 4) and the target
+        and rig where they are now (no rendering)."""
+        cams = self._projections(T_b_ee, self.true_target_pose())
+        return Observation(self.time, tuple(View(*p["ee"][:2]) for p in cams), tuple(View(*p["target"][:2]) for p in cams))
+
+    def observe(self) -> Observation:
+        """Render both cameras and detect both markers now."""
+        found = [self._detect(i, rois) for i, rois in enumerate(self._prepare(full=False))]
+        return Observation(self.time, tuple(f["ee"] for f in found), tuple(f["target"] for f in found))
+
+    # ------------------------------------------------------------------ images
+    def render_stereo(self, full: bool = False) -> list[list[tuple[Roi, np.ndarray]]]:
+        """The images ``observe()`` detects on: per camera a list of ``(roi, rgb)`` (one full image
+        when ``full`` or when regions of interest are off)."""
+        return [[(roi, render_rgb(self.world.client, cam, T_b_c, roi, self.vision.lighting)) for roi, _ in rois]
+                for cam, T_b_c, rois in zip(self._cameras(), self._camera_poses(), self._prepare(full))]
+
+    def close(self) -> None:
+        self.world.close()
+
+    # ------------------------------------------------------------------ internals
+    def _cameras(self) -> tuple[PinholeCamera, PinholeCamera]:
+        return self.rig.left, self.rig.right
+
+    def _camera_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.T_b_cl, self.T_b_cl @ self.rig.T_cl_cr
+
+    def _projections(self, T_b_ee: np.ndarray, T_b_target: np.ndarray) -> list[dict[str, tuple]]:
+        """Per camera, per marker: exact ``(uv (N, 2), visible (N,), Z (N,))`` [px, -, m]."""
+        out = [{}, {}]
+        for name, T_b_m, P_m in (("ee", T_b_ee, self.P_ee), ("target", T_b_target, self.P_target)):
+            P_cl = se3.transform_points(se3.inv(self.T_b_cl) @ T_b_m, P_m)
+            for i, (cam, P_c) in enumerate(zip(self._cameras(), (P_cl, se3.transform_points(self.rig.T_cr_cl, P_cl)))):
+                out[i][name] = (*cam.project_visible(P_c), P_c[:, 2])
+        return out
+
+    def _prepare(self, full: bool) -> list[list[tuple[Roi, list[str]]]]:
+        """Place the markers for rendering; per camera the regions to render and the markers to look
+        for in each."""
+        T_b_ee, T_b_target = self.true_pose(), self.true_target_pose()
+        self.world.place_markers(T_b_ee, T_b_target)
+        cams = self._projections(T_b_ee, T_b_target)
+        return [self._rois(cam, proj, full) for cam, proj in zip(self._cameras(), cams)]
+
+    def _rois(self, camera: PinholeCamera, projections: dict[str, tuple], full: bool) -> list[tuple[Roi, list[str]]]:
+        if full or not self.vision.use_roi:
+            return [(Roi(0, 0, camera.width, camera.height), list(projections))]
+        rois = []
+        for name, (uv, _, Z) in projections.items():
+            if np.any(Z <= 0):
+                continue  # a point behind the camera: the marker cannot be measured whole
+            radius_px = max(camera.fx, camera.fy) * self._radius[name] / Z.min()
+            roi = roi_around(camera, uv, radius_px + self.vision.roi_margin_px)
+            if roi is not None:
+                rois.append((roi, [name]))
+        if len(rois) == 2:
+            (a, na), (b, nb) = rois
+            u = a.union(b)
+            if u.area - a.area - b.area < ROI_CALL_COST_PX:
+                rois = [(u, na + nb)]
+        return rois
+
+    def _detect(self, i: int, rois: list[tuple[Roi, list[str]]]) -> dict[str, View]:
+        camera, T_b_c = self._cameras()[i], self._camera_poses()[i]
+        found = {name: View(np.full((len(c), 2), np.nan), np.zeros(len(c), bool)) for name, c in self._markers.items()}
+        for roi, names in rois:
+            t0 = _time.perf_counter()
+            image = render_rgb(self.world.client, camera, T_b_c, roi, self.vision.lighting)
+            self.render_seconds += _time.perf_counter() - t0
+            detected = self.detector.detect(image, (roi.u0, roi.v0))
+            found.update({n: detected[n] for n in names})
+        return found
+
+
+# ------------------------------------------------------------------------------- benchmarks
+def _bench_frames(full: bool, n: int) -> float:
+    from stereo6d.bench import median_us
+
+    plant = PyBulletPlant()
+    try:
+        return median_us(lambda: plant.render_stereo(full=full), n=n, warmup=3) / 1e3
+    finally:
+        plant.close()
+
+
+def bench_render_stereo_ms() -> float:
+    """Median wall time [ms] to render both 640x480 cameras as the plant does: pixel-exact regions of
+    interest around the two markers, home scene. Key ``render_stereo_ms``."""
+    return _bench_frames(False, 50)
+
+
+def bench_render_stereo_full_ms() -> float:
+    """Median wall time [ms] to render two whole 640x480 frames of the home scene (low-poly arm).
+    Key ``render_stereo_full_ms``."""
+    return _bench_frames(True, 10)
+
+
+def bench_detect_ms() -> float:
+    """Median wall time [ms] to detect both markers in both whole 640x480 images of the home scene.
+    Key ``detect_ms``."""
+    from stereo6d.bench import median_us
+
+    plant = PyBulletPlant()
+    try:
+        images = [cam[0][1] for cam in plant.render_stereo(full=True)]
+        return median_us(lambda: [plant.detector.detect(image) for image in images], n=100, warmup=5) / 1e3
+    finally:
+        plant.close()
+
+
+def rendered_loop_timing(duration_s: float = 3.0) -> dict[str, float]:
+    """Time a closed loop on rendered images: the proportional 6D law (rig orientation guessed 20 deg
+    wrong) on the resolved-rate arm, physics 1 kHz, control 4 ms, vision 30 ms (640x480 cameras,
+    regions of interest), through :func:`stereo6d.runner.run` for ``duration_s`` simulated seconds.
+
+    Returns
+    -------
+    dict
+        ``sim_s``, ``wall_s``, ``render_s`` (wall time inside the renderer), ``realtime_factor``
+        (``sim_s / wall_s``), ``overhead`` (``(wall_s - render_s) / render_s``: what the loop adds
+        on top of rendering), and ``cpu_s``, this process's CPU time (other processes sharing the
+        machine disturb it less than the wall time).
+    """
+    from stereo6d.control.sixd import SixDController
+    from stereo6d.runner import LoopSettings, run
+    from stereo6d.visual_space import VisualSpace
+
+    plant = PyBulletPlant(CommandKind.EE_TWIST)
+    try:
+        T0 = plant.true_pose()
+        T_des = se3.make_T(se3.exp_so3([0.2, -0.15, 0.25]) @ T0[:3, :3], T0[:3, 3] + [-0.05, -0.08, 0.06])
+        R_assumed = se3.exp_so3([0.0, 0.0, np.radians(20.0)]) @ plant.T_b_cl[:3, :3]
+        desired = plant.features_at(T_des)
+        controller = SixDController.teach_by_showing(VisualSpace(plant.rig), R_assumed, desired, gain=2.0)
+        settings = LoopSettings(control_period=0.004, vision_period=0.030, max_steps=int(round(duration_s / 0.004)),
+                                feature_tolerance_px=None)
+        t0, c0 = _time.perf_counter(), _time.process_time()
+        result = run(plant, controller, settings, desired=desired, T_desired=T_des)
+        wall, cpu = _time.perf_counter() - t0, _time.process_time() - c0
+        sim_s = result.steps * settings.control_period
+        return {"sim_s": sim_s, "wall_s": wall, "cpu_s": cpu, "render_s": plant.render_seconds,
+                "realtime_factor": sim_s / wall, "overhead": (wall - plant.render_seconds) / plant.render_seconds}
+    finally:
+        plant.close()
+
+
+def bench_rendered_loop_realtime_factor() -> float:
+    """Simulated seconds per wall second of :func:`rendered_loop_timing`. Key
+    ``rendered_loop_realtime_factor`` (target >= 1)."""
+    return rendered_loop_timing()["realtime_factor"]

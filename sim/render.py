@@ -1,0 +1,191 @@
+"""Rendered cameras: the one place where OpenCV cameras become PyBullet matrices, and CPU rendering
+(TinyRenderer) of full frames or of pixel-exact regions of interest.
+
+Conventions. PyBullet takes a *view matrix* (world -> OpenGL camera, x right, y up, looking along -z)
+and an OpenGL *projection matrix*, both as 16 floats in column-major order. The library's cameras
+are OpenCV ones (x right, y down, z forward) with a pixel ``(u, v)`` whose origin is the centre of
+the top-left pixel. So
+
+    view = T_gl_w = T_GL_CV @ inv(T_w_c)            (T_GL_CV = diag(1, -1, -1, 1))
+
+and, with TinyRenderer sampling image column ``u`` at window coordinate ``x_win = u + OFFSET_U`` and
+image row ``v`` at ``y_win = H - v - OFFSET_V`` (it rasterises bottom-up at integer coordinates and
+PyBullet flips the rows), ``x_win = (x_ndc + 1) W / 2``, the projection that reproduces
+``u = fx X/Z + cx`` is
+
+    [[2 fx/W, 0,      1 - 2 (cx + OFFSET_U)/W, 0],
+     [0,      2 fy/H, 2 (cy + OFFSET_V)/H - 1, 0],
+     [0,      0,      -(f + n)/(f - n),            -2 f n/(f - n)],
+     [0,      0,      -1,                          0]]
+
+(near ``n`` and far ``f`` clipping planes). A region of interest ``(u0, v0, w, h)`` of the full camera
+is the camera with principal point ``(cx - u0, cy - v0)`` and size ``w x h``: the same formula, so its
+pixels are exactly those of the full frame (tested).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import pybullet
+
+from stereo6d import se3
+from stereo6d.camera import PinholeCamera
+from stereo6d.checks import as_transform
+from stereo6d.conventions import T_GL_CV
+from stereo6d.errors import ConfigError
+
+#: Pixel-grid offsets of TinyRenderer (see the module docstring). Measured: with these values small
+#: spheres render centred on the analytic projection of their centres to < 0.05 px (tests/test_sim_render.py).
+OFFSET_U = 0.0
+OFFSET_V = 1.0
+
+#: Default clipping planes [m].
+NEAR_M = 0.05
+FAR_M = 10.0
+
+
+def projection_from_K(camera: PinholeCamera, near: float = NEAR_M, far: float = FAR_M) -> list[float]:
+    """PyBullet projection matrix (16 floats, column-major) of a pinhole camera (see module docstring).
+
+    Parameters
+    ----------
+    camera : PinholeCamera
+        Intrinsics [px] and image size [px].
+    near, far : float, m
+        Clipping planes, ``0 < near < far``.
+    """
+    if not (0.0 < near < far):
+        raise ConfigError(f"projection_from_K: expected 0 < near < far [m], got near={near}, far={far}")
+    W, H = camera.width, camera.height
+    P = np.zeros((4, 4))
+    P[0, 0] = 2.0 * camera.fx / W
+    P[0, 2] = 1.0 - 2.0 * (camera.cx + OFFSET_U) / W
+    P[1, 1] = 2.0 * camera.fy / H
+    P[1, 2] = 2.0 * (camera.cy + OFFSET_V) / H - 1.0
+    P[2, 2] = -(far + near) / (far - near)
+    P[2, 3] = -2.0 * far * near / (far - near)
+    P[3, 2] = -1.0
+    return P.ravel(order="F").tolist()
+
+
+def K_from_projection(projection: list[float], width: int, height: int) -> PinholeCamera:
+    """Inverse of :func:`projection_from_K`: the pinhole camera (no skew) of a PyBullet projection
+    matrix (16 floats, column-major) for an image of ``width x height`` [px]."""
+    P = np.asarray(projection, float).reshape(4, 4, order="F")
+    if abs(P[3, 2] + 1.0) > 1e-9 or abs(P[0, 1]) > 1e-9:
+        raise ConfigError(f"K_from_projection: expected a perspective matrix without skew, got rows {P[[0, 3]].tolist()}")
+    fx = P[0, 0] * width / 2.0
+    fy = P[1, 1] * height / 2.0
+    cx = (1.0 - P[0, 2]) * width / 2.0 - OFFSET_U
+    cy = (P[1, 2] + 1.0) * height / 2.0 - OFFSET_V
+    return PinholeCamera(fx, fy, cx, cy, width, height)
+
+
+def view_from_T_w_c(T_w_c: np.ndarray) -> list[float]:
+    """PyBullet view matrix (16 floats, column-major) of an OpenCV camera at pose ``T_w_c`` (4, 4):
+    ``T_gl_w = T_GL_CV @ inv(T_w_c)``."""
+    T_gl_w = T_GL_CV @ se3.inv(as_transform(T_w_c, "T_w_c"))
+    return T_gl_w.ravel(order="F").tolist()
+
+
+def T_w_c_from_view(view: list[float]) -> np.ndarray:
+    """Inverse of :func:`view_from_T_w_c`: the OpenCV camera pose ``T_w_c`` (4, 4) of a view matrix."""
+    T_gl_w = np.asarray(view, float).reshape(4, 4, order="F")
+    return se3.inv(T_GL_CV @ T_gl_w)
+
+
+@dataclass(frozen=True)
+class Roi:
+    """A region of interest of a camera image: columns ``u0 .. u0 + width - 1``, rows
+    ``v0 .. v0 + height - 1`` [px, integers]."""
+
+    u0: int
+    v0: int
+    width: int
+    height: int
+
+    @property
+    def area(self) -> int:
+        return self.width * self.height
+
+    def union(self, other: "Roi") -> "Roi":
+        u0, v0 = min(self.u0, other.u0), min(self.v0, other.v0)
+        u1 = max(self.u0 + self.width, other.u0 + other.width)
+        v1 = max(self.v0 + self.height, other.v0 + other.height)
+        return Roi(u0, v0, u1 - u0, v1 - v0)
+
+
+def roi_around(camera: PinholeCamera, uv: np.ndarray, margin_px: float) -> Roi | None:
+    """The smallest integer region of ``camera``'s image holding every finite pixel of ``uv`` (N, 2)
+    grown by ``margin_px`` [px] and clipped to the image; None when nothing of it is in the image."""
+    uv = np.asarray(uv, float)
+    uv = uv[np.all(np.isfinite(uv), axis=1)]
+    if uv.shape[0] == 0:
+        return None
+    u0 = max(int(np.floor(uv[:, 0].min() - margin_px)), 0)
+    v0 = max(int(np.floor(uv[:, 1].min() - margin_px)), 0)
+    u1 = min(int(np.ceil(uv[:, 0].max() + margin_px)) + 1, camera.width)
+    v1 = min(int(np.ceil(uv[:, 1].max() + margin_px)) + 1, camera.height)
+    if u1 <= u0 or v1 <= v0:
+        return None
+    return Roi(u0, v0, u1 - u0, v1 - v0)
+
+
+def roi_camera(camera: PinholeCamera, roi: Roi) -> PinholeCamera:
+    """The camera whose image is the region ``roi`` of ``camera``'s: principal point shifted by
+    ``(-u0, -v0)``, size ``roi.width x roi.height``."""
+    return PinholeCamera(camera.fx, camera.fy, camera.cx - roi.u0, camera.cy - roi.v0, roi.width, roi.height)
+
+
+@dataclass(frozen=True)
+class Lighting:
+    """TinyRenderer lighting. No specular term and no shadows, so a lit colour keeps its hue and
+    saturation (the marker detector segments by hue).
+
+    Attributes
+    ----------
+    direction_w : (3,) direction towards the light, world frame.
+    ambient, diffuse : float, coefficients in [0, 1].
+    """
+
+    direction_w: tuple[float, float, float] = (1.0, 0.3, 1.0)
+    ambient: float = 0.6
+    diffuse: float = 0.5
+
+
+def render_rgb(client, camera: PinholeCamera, T_w_c: np.ndarray, roi: Roi | None = None, lighting: Lighting = Lighting()) -> np.ndarray:
+    """Render an RGB image with TinyRenderer (CPU).
+
+    Parameters
+    ----------
+    client : pybullet_utils.bullet_client.BulletClient
+    camera : PinholeCamera
+        The full camera (intrinsics and image size) [px].
+    T_w_c : (4, 4)
+        Pose of the OpenCV camera frame in the world.
+    roi : Roi, optional
+        Render only this region of the full image; its pixels equal those of the full frame.
+    lighting : Lighting
+
+    Returns
+    -------
+    (h, w, 3) uint8 RGB (C-contiguous), the full image or the region (row 0 at the top).
+    """
+    cam = camera if roi is None else roi_camera(camera, roi)
+    _, _, rgba, _, _ = client.getCameraImage(
+        cam.width,
+        cam.height,
+        viewMatrix=view_from_T_w_c(T_w_c),
+        projectionMatrix=projection_from_K(cam),
+        renderer=pybullet.ER_TINY_RENDERER,
+        flags=pybullet.ER_NO_SEGMENTATION_MASK,
+        shadow=0,
+        lightDirection=list(lighting.direction_w),
+        lightAmbientCoeff=lighting.ambient,
+        lightDiffuseCoeff=lighting.diffuse,
+        lightSpecularCoeff=0.0,
+    )
+    return cv2.cvtColor(np.asarray(rgba, dtype=np.uint8).reshape(cam.height, cam.width, 4), cv2.COLOR_RGBA2RGB)

@@ -1,0 +1,193 @@
+"""The PyBullet scene: its own DIRECT client, gravity and time step, the arm, the
+end-effector marker, the target with its marker, and occluders.
+
+Marker design: 4 coplanar spheres of radius ``sphere_radius_m`` on the corners of a square of half
+side ``half_side_m``, one saturated colour each, in cyclic order, in front of a thin grey board. A
+sphere looks the same from every direction; its image is an ellipse whose centre lies off the
+projection of the sphere centre by about ``f tan(theta) sec^2(theta) (r/d)^2`` (off-axis angle
+``theta``, distance ``d``): 0.03 px for r = 1 cm at 1 m, f = 800 px, 20 deg off axis, below the
+0.1 px budget for the whole working volume (d > 0.7 m). :func:`sphere_centroid_bias_px` computes it.
+
+No floor: the arm is bolted down and nothing else is dynamic, and a floor in the picture would add
+about 0.15 ms per 1000 pixels to every rendered region (TinyRenderer scans each triangle's whole
+clipped bounding box and culls no back faces; a body without a visual shape is drawn from its
+collision shape). The background is white, hence unsaturated.
+
+Both markers are kinematic, visual-only bodies (no mass, no collision): the end-effector marker is
+moved onto the flange before each rendering, the target along its trajectory.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+import pybullet
+from pybullet_utils.bullet_client import BulletClient
+
+from stereo6d import se3
+from stereo6d.checks import as_array, as_transform
+from stereo6d.detection import EE_COLOURS_RGB, TARGET_COLOURS_RGB, check_palette
+from stereo6d.errors import ConfigError
+
+from sim.robot import Arm
+
+BOARD_RGBA = (0.35, 0.35, 0.35, 1.0)
+OCCLUDER_RGBA = (0.3, 0.3, 0.32, 1.0)
+
+
+@dataclass(frozen=True)
+class MarkerDesign:
+    """A 4-sphere coplanar marker.
+
+    Attributes
+    ----------
+    colours_rgb : (4, 3) in [0, 1], point order
+    half_side_m : float, m
+        Points at ``(+h, +h), (-h, +h), (-h, -h), (+h, -h)`` in the marker plane ``z = 0`` (cyclic;
+        with method.md §2 the visual frame built from them is the marker frame itself).
+    sphere_radius_m : float, m
+    board_gap_m : float, m
+        Board surface this far behind the sphere surfaces (0: no board).
+    """
+
+    colours_rgb: np.ndarray
+    half_side_m: float = 0.04
+    sphere_radius_m: float = 0.01
+    board_gap_m: float = 0.003
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "colours_rgb", as_array(self.colours_rgb, "colours_rgb", (4, 3)))
+        check_palette(self.colours_rgb)
+        if not (0 < self.sphere_radius_m < self.half_side_m):
+            raise ConfigError(f"MarkerDesign: expected 0 < sphere_radius_m < half_side_m, got "
+                              f"{self.sphere_radius_m}, {self.half_side_m}")
+
+    @property
+    def P_marker(self) -> np.ndarray:
+        """Sphere centres (4, 3) [m] in the marker frame."""
+        h = self.half_side_m
+        return np.array([[h, h, 0.0], [-h, h, 0.0], [-h, -h, 0.0], [h, -h, 0.0]])
+
+
+def sphere_centroid_bias_px(f_px: float, radius_m: float, distance_m: float, off_axis_rad: float) -> float:
+    """Distance [px] between the centre of a sphere's image (an ellipse) and the projection of the
+    sphere's centre, for a camera of focal length ``f_px``: the ellipse spans
+    ``f tan(theta -+ alpha)`` with ``sin(alpha) = r / d``, so the bias is
+    ``f (tan(theta + alpha) + tan(theta - alpha)) / 2 - f tan(theta)``."""
+    alpha = np.arcsin(radius_m / distance_m)
+    th = off_axis_rad
+    return float(f_px * (0.5 * (np.tan(th + alpha) + np.tan(th - alpha)) - np.tan(th)))
+
+
+def create_quad(client, half_x: float, half_y: float, z: float, rgba) -> int:
+    """A visual rectangle of two triangles in the plane ``z`` of its frame, ``|x| <= half_x``,
+    ``|y| <= half_y`` [m]. TinyRenderer scans every triangle's clipped bounding box and culls no
+    back faces, so a quad costs a sixth of a box's pixels."""
+    vertices = [[-half_x, -half_y, z], [half_x, -half_y, z], [half_x, half_y, z], [-half_x, half_y, z]]
+    return client.createVisualShape(pybullet.GEOM_MESH, vertices=vertices, indices=[0, 1, 2, 0, 2, 3],
+                                    normals=[[0.0, 0.0, 1.0]] * 4, rgbaColor=list(rgba))
+
+
+def create_marker_body(client, design: MarkerDesign) -> int:
+    """A static visual-only multibody: the board as its base, one sphere link per point."""
+    r, h = design.sphere_radius_m, design.half_side_m
+    board = -1
+    if design.board_gap_m > 0:
+        board = create_quad(client, h + 1.5 * r, h + 1.5 * r, -r - design.board_gap_m, BOARD_RGBA)
+    spheres = [client.createVisualShape(pybullet.GEOM_SPHERE, radius=r, rgbaColor=[*c, 1.0]) for c in design.colours_rgb]
+    n = len(spheres)
+    return client.createMultiBody(
+        baseMass=0.0, baseCollisionShapeIndex=-1, baseVisualShapeIndex=board,
+        linkMasses=[0.0] * n, linkCollisionShapeIndices=[-1] * n, linkVisualShapeIndices=spheres,
+        linkPositions=design.P_marker.tolist(), linkOrientations=[[0.0, 0.0, 0.0, 1.0]] * n,
+        linkInertialFramePositions=[[0.0, 0.0, 0.0]] * n, linkInertialFrameOrientations=[[0.0, 0.0, 0.0, 1.0]] * n,
+        linkParentIndices=[0] * n, linkJointTypes=[pybullet.JOINT_FIXED] * n, linkJointAxis=[[0.0, 0.0, 1.0]] * n,
+    )
+
+
+def set_body_pose(client, body: int, T_w_body: np.ndarray) -> None:
+    """Teleport a body's base frame to ``T_w_body`` (4, 4)."""
+    # pinocchio's quaternion (x, y, z, w coefficients) costs ~1 us against scipy's ~30 us
+    client.resetBasePositionAndOrientation(body, T_w_body[:3, 3].tolist(), pin.Quaternion(T_w_body[:3, :3]).coeffs().tolist())
+
+
+@dataclass(frozen=True)
+class WorldSettings:
+    """Scene and physics settings.
+
+    Attributes
+    ----------
+    physics_dt : float, s
+        Physics time step (1 ms or finer).
+    gravity : (3,) m/s^2, world frame
+    ee_marker, target_marker : MarkerDesign
+    T_flange_ee : (4, 4)
+        Pose of the end-effector marker frame in the flange frame.
+    low_poly_visuals : bool
+        Draw the arm with its collision meshes (see :mod:`sim.robot`).
+    joint_damping : float, N m s/rad
+    """
+
+    physics_dt: float = 1e-3
+    gravity: tuple[float, float, float] = (0.0, 0.0, -9.81)
+    ee_marker: MarkerDesign = field(default_factory=lambda: MarkerDesign(EE_COLOURS_RGB))
+    target_marker: MarkerDesign = field(default_factory=lambda: MarkerDesign(TARGET_COLOURS_RGB))
+    T_flange_ee: np.ndarray = field(default_factory=lambda: se3.make_T(np.eye(3), [0.0, 0.0, 0.035]))
+    low_poly_visuals: bool = True
+    joint_damping: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (0.0 < self.physics_dt <= 1e-3):
+            raise ConfigError(f"physics_dt: expected a step in (0, 1e-3] s (1 kHz or finer), got {self.physics_dt}")
+        object.__setattr__(self, "T_flange_ee", as_transform(self.T_flange_ee, "T_flange_ee"))
+
+
+class World:
+    """The scene in its own PyBullet DIRECT client (never the global one).
+
+    Parameters
+    ----------
+    settings : WorldSettings
+
+    Attributes
+    ----------
+    client : BulletClient
+    arm : sim.robot.Arm
+    ee_body, target_body : int
+        The markers' bodies.
+    """
+
+    def __init__(self, settings: WorldSettings = WorldSettings()):
+        self.settings = settings
+        self.client = BulletClient(connection_mode=pybullet.DIRECT)
+        c = self.client
+        c.setGravity(*settings.gravity)
+        c.setTimeStep(settings.physics_dt)
+        self.arm = Arm(c, low_poly_visuals=settings.low_poly_visuals, joint_damping=settings.joint_damping)
+        self.ee_body = create_marker_body(c, settings.ee_marker)
+        self.target_body = create_marker_body(c, settings.target_marker)
+        self.occluders: list[int] = []
+
+    def T_b_ee(self) -> np.ndarray:
+        """Pose (4, 4) of the end-effector marker frame (origin at the marker centre)."""
+        return self.arm.T_b_flange() @ self.settings.T_flange_ee
+
+    def place_markers(self, T_b_ee: np.ndarray, T_b_target: np.ndarray) -> None:
+        """Move the end-effector marker to ``T_b_ee`` (4, 4) (where :meth:`T_b_ee` says the flange
+        carries it) and the target to ``T_b_target`` (4, 4), before rendering."""
+        set_body_pose(self.client, self.ee_body, T_b_ee)
+        set_body_pose(self.client, self.target_body, T_b_target)
+
+    def add_box(self, T_b_box: np.ndarray, half_extents_m, rgba=OCCLUDER_RGBA) -> int:
+        """A static visual-only box (an occluder) at ``T_b_box`` (4, 4), half extents (3,) [m]."""
+        vs = self.client.createVisualShape(pybullet.GEOM_BOX, halfExtents=list(half_extents_m), rgbaColor=list(rgba))
+        body = self.client.createMultiBody(0.0, -1, vs)
+        set_body_pose(self.client, body, as_transform(T_b_box, "T_b_box"))
+        self.occluders.append(body)
+        return body
+
+    def close(self) -> None:
+        """Disconnect the client."""
+        self.client.disconnect()

@@ -1,0 +1,152 @@
+"""Tests of sim.plant: the PyBullet plant behind the plant protocol, rendered observations against
+exact projections, regions of interest, occlusion, gravity-compensated hold, rig and target motion,
+and a closed loop of the 6D velocity-level controller on rendered images."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from sim.plant import PyBulletPlant
+from sim.rig_motion import RigMove, RigSchedule
+from sim.target_motion import LineTarget
+from sim.plant import default_T_b_cl, default_T_b_target
+from stereo6d import se3
+from stereo6d.control.sixd import SixDController, SixDLaw
+from stereo6d.errors import ConfigError
+from stereo6d.plants import CommandKind, JointState, Observation
+from stereo6d.runner import LoopSettings, Status, run
+from stereo6d.visual_space import VisualSpace
+
+pytestmark = pytest.mark.sim
+
+#: Rendered centroids against exact projections of the sphere centres [px].
+RENDER_TOL_PX = 0.3
+
+
+@pytest.fixture(scope="module")
+def plant():
+    p = PyBulletPlant(CommandKind.JOINT_TORQUE)
+    yield p
+    p.close()
+
+
+def assert_views_match(obs: Observation, exact: Observation, tol=RENDER_TOL_PX, require_all=True):
+    for got, want in zip(obs.views + obs.target_views, exact.views + exact.target_views):
+        assert got.uv.shape == (4, 2) and got.visible.shape == (4,)
+        if require_all:
+            assert got.visible.all()
+        err = np.linalg.norm(got.uv[got.visible] - want.uv[got.visible], axis=1)
+        assert np.all(err < tol), err
+
+
+def test_observation_matches_exact_projection(plant):
+    obs = plant.observe()
+    assert len(obs.views) == 2 and len(obs.target_views) == 2
+    assert obs.t == plant.time
+    assert_views_match(obs, plant.features_at(plant.true_pose()))
+
+
+def test_regions_of_interest_give_the_full_frame_detections(plant):
+    with_roi = plant.observe()
+    plant.vision = replace(plant.vision, use_roi=False)
+    try:
+        full = plant.observe()
+    finally:
+        plant.vision = replace(plant.vision, use_roi=True)
+    for a, b in zip(with_roi.views + with_roi.target_views, full.views + full.target_views):
+        np.testing.assert_array_equal(a.visible, b.visible)
+        np.testing.assert_allclose(a.uv, b.uv, atol=1e-9)
+    rois = [roi for cam in plant.render_stereo() for roi, _ in cam]
+    assert sum(r.area for r in rois) < 0.25 * 2 * 640 * 480
+
+
+def test_occluders_cost_points_never_correspondences():
+    p = PyBulletPlant(CommandKind.JOINT_TORQUE)
+    try:
+        T_b_cl = p.T_b_cl
+        c_b = T_b_cl[:3, 3]
+        P_b = se3.transform_points(p.true_pose(), p.P_ee)
+        x_b = T_b_cl[:3, 0]
+        # a box hiding sphere 0 completely from the left camera
+        p.world.add_box(se3.make_T(T_b_cl[:3, :3], P_b[0] + 0.3 * (c_b - P_b[0])), [0.012, 0.012, 0.004])
+        # a box whose edge runs through the left camera's ray to sphere 2: half of it hidden
+        h = 0.02
+        p.world.add_box(se3.make_T(T_b_cl[:3, :3], P_b[2] + 0.3 * (c_b - P_b[2]) + h * x_b), [h, h, 0.004])
+        obs = p.observe()
+        left = obs.views[0]
+        np.testing.assert_array_equal(left.visible, [False, True, False, True])
+        assert np.all(np.isnan(left.uv[~left.visible]))
+        assert_views_match(obs, p.features_at(p.true_pose()), require_all=False)
+    finally:
+        p.close()
+
+
+def test_gravity_compensated_torque_hold_does_not_drift():
+    p = PyBulletPlant(CommandKind.JOINT_TORQUE)
+    try:
+        q0 = p.joint_state().q
+        T0 = p.true_pose()
+        for _ in range(500):  # 2 s, gravity from pinocchio at the 4 ms control rate
+            p.apply(p.dynamics.gravity(p.joint_state().q), 0.004)
+        assert p.time == pytest.approx(2.0)
+        js = p.joint_state()
+        assert isinstance(js, JointState)
+        assert np.max(np.abs(js.q - q0)) < 1e-5
+        assert np.max(np.abs(js.dq)) < 1e-5
+        assert se3.pose_error(p.true_pose(), T0)[0] < 1e-5
+        for _ in range(50):  # and without it, it falls
+            p.apply(np.zeros(6), 0.004)
+        assert np.max(np.abs(p.joint_state().q - q0)) > 0.01
+    finally:
+        p.close()
+
+
+def test_apply_checks_its_inputs(plant):
+    with pytest.raises(ConfigError):
+        plant.apply(np.zeros(6), 0.0045)
+    with pytest.raises(ConfigError):
+        PyBulletPlant(CommandKind.CAMERA_TWIST)
+
+
+def test_rig_schedule_moves_the_cameras_and_the_images():
+    T0 = default_T_b_cl()
+    schedule = RigSchedule(T0, [RigMove(0.02, 0.1, rotvec_b=[0.0, 0.0, np.radians(5.0)], translation_b=[0.0, 0.05, 0.0])],
+                           p_cl_pivot=[0.06, 0.0, 0.0])
+    target = LineTarget(default_T_b_target(), default_T_b_target()[:3, 3] + [0.0, -0.03, 0.02], t_start=0.0, duration=0.1)
+    p = PyBulletPlant(CommandKind.JOINT_VELOCITY, rig_motion=schedule, target_motion=target)
+    try:
+        before = p.observe()
+        for _ in range(40):
+            p.apply(np.zeros(6), 0.004)
+        np.testing.assert_allclose(p.T_b_cl, schedule(0.16), atol=1e-12)
+        np.testing.assert_allclose(p.log()["T_b_cl"], schedule(0.16))
+        np.testing.assert_allclose(p.log()["T_b_target"], target(0.16))
+        assert se3.pose_error(p.T_b_cl, T0)[0] > 0.04
+        after = p.observe()
+        assert np.min(np.abs(after.views[0].uv - before.views[0].uv)) > 1.0
+        assert_views_match(after, p.features_at(p.true_pose()))
+    finally:
+        p.close()
+
+
+@pytest.mark.parametrize("law", [SixDLaw.PROPORTIONAL, SixDLaw.SLIDING_MODE])
+def test_closed_loop_6d_velocity_controller_on_rendered_images(law):
+    """Resolved-rate arm, 4 ms control, 30 ms vision with one frame of latency, the rig orientation
+    guessed 20 deg wrong: the 6D law converges on rendered, detected images."""
+    p = PyBulletPlant(CommandKind.EE_TWIST)
+    try:
+        T0 = p.true_pose()
+        T_des = se3.make_T(se3.exp_so3([0.2, -0.15, 0.25]) @ T0[:3, :3], T0[:3, 3] + [-0.05, -0.08, 0.06])
+        R_assumed = se3.exp_so3([0.0, 0.0, np.radians(20.0)]) @ p.T_b_cl[:3, :3]
+        desired = p.features_at(T_des)
+        ctrl = SixDController.teach_by_showing(VisualSpace(p.rig), R_assumed, desired, gain=3.0, law=law)
+        settings = LoopSettings(control_period=0.004, vision_period=0.03, latency_frames=1, max_steps=1000,
+                                feature_tolerance_px=0.5)
+        result = run(p, ctrl, settings, desired=desired, T_desired=T_des)
+        assert result.status is Status.CONVERGED, result.message
+        assert result.final("position_error_m") < 2e-3
+        assert result.final("rotation_error_deg") < 0.5
+        assert result.trace["T_b_cl"].shape == (result.steps, 4, 4)
+    finally:
+        p.close()

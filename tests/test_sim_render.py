@@ -1,0 +1,139 @@
+"""Tests of sim.render: the OpenCV <-> PyBullet camera conversions, pixel-exact regions of interest,
+and rendered marker centroids against the analytic projection of the marker centres."""
+
+import numpy as np
+import pybullet
+import pytest
+from pybullet_utils.bullet_client import BulletClient
+
+from sim.render import (
+    OFFSET_U,
+    OFFSET_V,
+    K_from_projection,
+    Roi,
+    T_w_c_from_view,
+    projection_from_K,
+    render_rgb,
+    roi_around,
+    view_from_T_w_c,
+)
+from sim.world import World, WorldSettings, set_body_pose, sphere_centroid_bias_px
+from stereo6d import se3
+from stereo6d.camera import PinholeCamera
+from stereo6d.detection import EE_COLOURS_RGB, MarkerDetector
+from stereo6d.errors import ConfigError
+
+pytestmark = pytest.mark.sim
+
+CAM = PinholeCamera(800.0, 800.0, 319.5, 239.5, 640, 480)
+
+
+@pytest.fixture(scope="module")
+def world():
+    w = World(WorldSettings())
+    # the arm out of the way: these tests look at the markers alone
+    w.client.resetBasePositionAndOrientation(w.arm.body, [0.0, 0.0, -50.0], [0.0, 0.0, 0.0, 1.0])
+    yield w
+    w.close()
+
+
+def test_projection_matches_pybullet_fov_matrix():
+    # oracle: pybullet.computeProjectionMatrixFOV for a centred camera, whose principal point in our
+    # convention is (W/2 - OFFSET_U, H/2 - OFFSET_V)
+    W, H, f = 640, 480, 700.0
+    fov_deg = np.degrees(2 * np.arctan(H / 2 / f))
+    ours = projection_from_K(PinholeCamera(f, f, W / 2 - OFFSET_U, H / 2 - OFFSET_V, W, H), 0.1, 5.0)
+    theirs = pybullet.computeProjectionMatrixFOV(fov_deg, W / H, 0.1, 5.0)
+    np.testing.assert_allclose(ours, theirs, atol=1e-6)
+
+
+def test_projection_round_trip_random_K():
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        W, H = int(rng.integers(100, 1200)), int(rng.integers(100, 900))
+        cam = PinholeCamera(rng.uniform(300, 1500), rng.uniform(300, 1500), rng.uniform(0, W), rng.uniform(0, H), W, H)
+        back = K_from_projection(projection_from_K(cam), W, H)
+        np.testing.assert_allclose(back.K, cam.K, atol=1e-9)
+
+
+def test_projection_rejects_bad_clipping_planes():
+    with pytest.raises(ConfigError):
+        projection_from_K(CAM, near=1.0, far=0.5)
+
+
+def test_view_matches_pybullet_look_at_and_round_trips():
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        eye, target = rng.uniform(-2, 2, 3), rng.uniform(-2, 2, 3)
+        T_w_c = se3.look_at(eye, target, (0.0, 0.0, 1.0))
+        # oracle: OpenGL's look-at through pybullet, the same camera with y up
+        np.testing.assert_allclose(view_from_T_w_c(T_w_c), pybullet.computeViewMatrix(eye, target, [0, 0, 1]), atol=1e-6)
+        np.testing.assert_allclose(T_w_c_from_view(view_from_T_w_c(T_w_c)), T_w_c, atol=1e-12)
+
+
+def test_roi_pixels_equal_full_frame_pixels(world):
+    T_w_c = se3.look_at([1.0, 0.1, 0.4], [0.0, 0.0, 0.3])
+    set_body_pose(world.client, world.ee_body, se3.make_T(se3.exp_so3([0.0, np.pi / 2, 0.0]), [0.0, 0.0, 0.3]))
+    full = render_rgb(world.client, CAM, T_w_c)
+    assert np.any(full.min(axis=2) < 200), "the marker should be in view"
+    for roi in (Roi(250, 150, 140, 170), Roi(0, 0, 37, 29), Roi(601, 443, 39, 37), Roi(300, 200, 1, 1)):
+        sub = render_rgb(world.client, CAM, T_w_c, roi)
+        np.testing.assert_array_equal(sub, full[roi.v0:roi.v0 + roi.height, roi.u0:roi.u0 + roi.width])
+
+
+def test_roi_around_clips_to_the_image():
+    roi = roi_around(CAM, np.array([[-5.0, 10.0], [20.0, 30.2], [np.nan, np.nan]]), 3.0)
+    assert roi == Roi(0, 7, 24, 28)
+    assert roi_around(CAM, np.array([[-50.0, -50.0]]), 3.0) is None
+    assert roi_around(CAM, np.full((4, 2), np.nan), 3.0) is None
+
+
+def test_rendered_centroids_match_projection_of_centres(world):
+    """>= 20 random marker poses at 640x480: RMS of detected - projected centres < 0.5 px."""
+    rng = np.random.default_rng(3)
+    detector = MarkerDetector({"ee": EE_COLOURS_RGB})
+    P_m = world.settings.ee_marker.P_marker
+    T_w_c = se3.look_at([1.0, 0.0, 0.5], [0.0, 0.0, 0.5])
+    errors = []
+    for _ in range(24):
+        # marker 0.7-1.3 m away anywhere in the field of view, facing the camera within 50 deg
+        p_c = np.array([rng.uniform(-0.25, 0.25), rng.uniform(-0.18, 0.18), 0.0])
+        p_c[2] = rng.uniform(0.7, 1.3)
+        p_c[:2] *= p_c[2]
+        R_c_m = se3.random_rotation(rng, np.radians(50)) @ se3.exp_so3([np.pi, 0.0, 0.0])
+        T_c_m = se3.make_T(R_c_m, p_c)
+        set_body_pose(world.client, world.ee_body, T_w_c @ T_c_m)
+        view = detector.detect(render_rgb(world.client, CAM, T_w_c))["ee"]
+        uv = CAM.project(se3.transform_points(T_c_m, P_m))
+        if CAM.inside(uv).all():
+            assert view.visible.all()
+            errors.append(view.uv - uv)
+    errors = np.concatenate(errors)
+    assert len(errors) >= 80
+    rms = float(np.sqrt(np.mean(np.sum(errors**2, axis=1))))
+    assert rms < 0.5
+    # no systematic offset of the pixel grid (a half-pixel convention error would show here)
+    assert np.all(np.abs(errors.mean(axis=0)) < 0.1)
+
+
+def test_sphere_centroid_bias_formula_against_rendering():
+    """A big sphere far off axis in a wide camera, where the perspective bias is over 2 px, renders
+    where sim.world.sphere_centroid_bias_px says (up to the sphere's tessellation); at the working
+    distance the bias of the marker spheres is < 0.1 px."""
+    wide = PinholeCamera(400.0, 400.0, 319.5, 239.5, 640, 480)
+    client = BulletClient(connection_mode=pybullet.DIRECT)
+    try:
+        vs = client.createVisualShape(pybullet.GEOM_SPHERE, radius=0.05, rgbaColor=[1.0, 0.0, 0.0, 1.0])
+        body = client.createMultiBody(0.0, -1, vs)
+        theta, d = np.radians(25.0), 0.5
+        P_c = d * np.array([np.sin(theta), 0.0, np.cos(theta)])
+        set_body_pose(client, body, se3.make_T(np.eye(3), P_c))
+        view = MarkerDetector({"s": [[1.0, 0.0, 0.0]]}).detect(render_rgb(client, wide, np.eye(4)))["s"]
+    finally:
+        client.disconnect()
+    bias = sphere_centroid_bias_px(wide.fx, 0.05, d, theta)
+    assert bias > 2.0
+    u_centre = wide.project(P_c[None])[0, 0]
+    assert abs(view.uv[0, 0] - (u_centre + bias)) < 0.3
+    assert abs(view.uv[0, 1] - wide.cy) < 0.3
+    assert sphere_centroid_bias_px(800.0, 0.01, 0.7, np.radians(25.0)) < 0.1

@@ -260,7 +260,8 @@ class TargetFilter:
         self._P0 = np.diag(np.concatenate(sigma0) ** 2)
         self._kf = KalmanFilter(dim_x=self._n, dim_z=DIM_W)
         self._kf.H = np.hstack([np.eye(DIM_W), np.zeros((DIM_W, self._n - DIM_W))])
-        self._kf.R = np.diag(_per_axis(c.sigma_px, c.sigma_rad) ** 2)
+        self._R_default = np.diag(_per_axis(c.sigma_px, c.sigma_rad) ** 2)
+        self._kf.R = self._R_default.copy()
         self._dt_cached: float | None = None
         self.n_gated = 0
         self.n_updates = 0
@@ -290,7 +291,7 @@ class TargetFilter:
             self._dt_cached = dt
         self._kf.predict()
 
-    def update(self, W_measured: np.ndarray | None) -> TargetFilterLog:
+    def update(self, W_measured: np.ndarray | None, R: np.ndarray | None = None) -> TargetFilterLog:
         """Correct the state with a measured visual pose, or do nothing on a missed detection.
 
         Parameters
@@ -298,6 +299,11 @@ class TargetFilter:
         W_measured : (6,) px, rad, or None
             Measured ``W_target``; angles in any range (they are unwrapped against the prediction).
             ``None`` means the target was not detected in this frame.
+        R : (6, 6) px², px rad, rad², optional
+            Covariance of this measurement (e.g. ``σ_uv² J Jᵀ`` with ``J = dW/duv`` of
+            :meth:`stereo6d.visual_space.VisualSpace.measurement_jacobian`: stereo depth makes
+            ``z_s`` and the out-of-plane angles far noisier than ``x_s, y_s``). Default: the
+            configured ``diag(sigma_px², sigma_rad²)``. Used for the gate too.
 
         Returns
         -------
@@ -310,7 +316,8 @@ class TargetFilter:
         x_W = self._kf.x[:DIM_W]
         z[ANGLES] = x_W[ANGLES] + wrap_angle(z[ANGLES] - x_W[ANGLES])
         y = z - x_W
-        S = self._kf.P[:DIM_W, :DIM_W] + self._kf.R
+        R_z = self._R_default if R is None else as_array(R, "R", (DIM_W, DIM_W))
+        S = self._kf.P[:DIM_W, :DIM_W] + R_z
         nis = float(y @ np.linalg.solve(S, y))
         if nis > self._gate:
             self.n_gated += 1
@@ -325,10 +332,33 @@ class TargetFilter:
                 _LOG.debug("target measurement gated: NIS %.3g > %.3g", nis, self._gate)
                 event = FilterEvent.GATED
             return TargetFilterLog(event, _frozen(y), nis, True, self.n_gated)
-        self._kf.update(z)
+        self._kf.update(z, R=R_z)
         self.n_updates += 1
         self._consecutive_gated = 0
         return TargetFilterLog(FilterEvent.UPDATED, _frozen(y), nis, False, self.n_gated)
+
+    def extrapolate(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Mean of the state predicted ``dt`` [s] >= 0 ahead, ``F(dt) x``, without changing the filter.
+
+        ``W(dt) = W + dt W_dot + dt²/2 W_ddot``, ``W_dot(dt) = W_dot + dt W_ddot``, ``W_ddot(dt) =
+        W_ddot`` (``W_ddot = 0`` for constant velocity): the same mean as :meth:`predict`, so reading
+        it at every control step between frames equals predicting at the control rate (only the
+        covariance, which no one reads between frames, is not propagated).
+
+        Returns
+        -------
+        W : (6,) px, rad (continuous angles)
+        W_dot : (6,) px/s, rad/s
+        W_ddot : (6,) px/s², rad/s²
+        """
+        if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt >= 0.0):
+            raise ConfigError(f"dt: expected a finite number >= 0 [s], got {dt!r}")
+        x = self._kf.x
+        W, W_dot = x[:DIM_W], x[DIM_W : 2 * DIM_W]
+        if self._m < 3:
+            return W + dt * W_dot, W_dot.copy(), np.zeros(DIM_W)
+        W_ddot = x[2 * DIM_W : 3 * DIM_W]
+        return W + dt * W_dot + 0.5 * dt * dt * W_ddot, W_dot + dt * W_ddot, W_ddot.copy()
 
     @property
     def state(self) -> np.ndarray:

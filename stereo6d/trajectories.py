@@ -78,6 +78,21 @@ class TargetOffset:
         """Offset from a position (3,) [px] and ZYX angles ``(alpha, beta, gamma)`` (3,) [rad]."""
         return cls(p_target_sd, se3.from_euler_zyx(as_array(alpha_beta_gamma, "alpha_beta_gamma", (3,))))
 
+    @classmethod
+    def between(cls, W_target: np.ndarray, W_sd: np.ndarray) -> TargetOffset:
+        """The offset that puts the desired pose at ``W_sd`` when the target is at ``W_target`` (both
+        (6,) [px, rad]): the inverse of the pose part of :func:`relative_to_target`,
+
+            p_target_sd = R_tᵀ (X_sd − X_t),   R_target_sd = R_tᵀ R_sd,
+
+        with ``R = Rz(γ) Ry(β) Rx(α)`` of each pose. Measuring both from one image pair taken at the
+        desired relative pose (teach by showing) gives the task in the target's visual frame.
+        """
+        W_t = as_array(W_target, "W_target", (6,))
+        W_d = as_array(W_sd, "W_sd", (6,))
+        R_t = pin.rpy.rpyToMatrix(W_t[3:])
+        return cls(R_t.T @ (W_d[:3] - W_t[:3]), R_t.T @ pin.rpy.rpyToMatrix(W_d[3:]))
+
 
 def relative_to_target(
     W_target: np.ndarray, W_target_dot: np.ndarray, W_target_ddot: np.ndarray, offset: TargetOffset

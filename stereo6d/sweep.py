@@ -1,0 +1,344 @@
+"""Sweeps: independent trials fanned out over local processes or a Ray cluster, resumable.
+
+A trial is a JSON-able dict with a unique ``"id"``; a *task* ``task(config, trial, rng) -> dict`` runs
+one trial and returns a JSON-able result. The task must be a pure function of ``(config, trial,
+seed)``: its generator is ``default_rng(trial_seed_sequence(seed, index))``, so any backend and any
+number of workers give identical results. Each finished trial is written atomically as
+``<out>/trials/<id>.json`` with a key (hash of the config and the trial); a rerun skips trials whose
+file carries the current key, so an interrupted sweep resumes where it stopped.
+
+Config (a ``[sweep]`` table next to ``[experiment]``)::
+
+    [experiment]
+    name = "my_sweep"
+    entry = "stereo6d.sweep:run"          # the generic sweep study (or a study calling run_sweep)
+    seed = 0
+
+    [sweep]
+    trials = "module:function"            # (config, rng) -> list of trial dicts; or instead:
+    # trial_file = "trials.json"          # a JSON list of trials (or {"trials": [...]}), relative
+    #                                     # to the config file
+    task = "module:function"              # (config, trial, rng) -> dict
+    aggregate = "module:function"         # optional: (config, results) -> metrics dict
+    workers = 1                           # processes (or Ray tasks in flight)
+    backend = "process"                   # "process" | "ray"
+    address = ""                          # Ray cluster address; "" starts a local instance
+
+``stereo6d sweep CONFIG --workers N [--backend ray [--address ADDR]]`` overrides the last three.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import sys
+import time
+from collections.abc import Callable, Iterator, Mapping
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from contextlib import contextmanager
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stereo6d.errors import ConfigError
+from stereo6d.experiment import Progress, ResultsDir, config_hash, interrupts_as_keyboard_interrupt, require, resolve
+
+#: Keys of ``[sweep]`` that say how to run, not what: they do not invalidate finished trials.
+EXECUTION_KEYS = ("sweep.workers", "sweep.backend", "sweep.address")
+
+#: Environment of every worker: one BLAS/OpenMP thread each, or N workers oversubscribe N cores.
+WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+_ID = re.compile(r"^[A-Za-z0-9_.+-]+$")
+
+
+@dataclass(frozen=True)
+class SweepSettings:
+    """How to run a sweep.
+
+    Attributes
+    ----------
+    workers : int
+        Worker processes (local) or tasks in flight (Ray); >= 1.
+    backend : {"process", "ray"}
+    address : str or None
+        Ray cluster address; None starts a local Ray instance with ``num_cpus=workers``.
+    """
+
+    workers: int = 1
+    backend: str = "process"
+    address: str | None = None
+
+    def __post_init__(self) -> None:
+        if isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1:
+            raise ConfigError(f"sweep.workers: expected a positive integer, got {self.workers!r}")
+        if self.backend not in ("process", "ray"):
+            raise ConfigError(f"sweep.backend: expected 'process' or 'ray', got {self.backend!r}")
+
+    @classmethod
+    def from_config(cls, config: Mapping) -> SweepSettings:
+        s = config.get("sweep", {})
+        return cls(int(s.get("workers", 1)), str(s.get("backend", "process")), s.get("address") or None)
+
+
+def trial_seed_sequence(seed: int, index: int) -> np.random.SeedSequence:
+    """Seed of trial ``index`` of a sweep seeded ``seed``: ``SeedSequence(seed).spawn(n)[index]``,
+    computed directly so it needs neither n nor the other trials."""
+    return np.random.SeedSequence(entropy=int(seed), spawn_key=(int(index),))
+
+
+def trial_key(config_key: str, trial: Mapping) -> str:
+    """Key stored with a finished trial: the config hash and the trial's canonical JSON."""
+    return f"{config_key}:{json.dumps(trial, sort_keys=True)}"
+
+
+def check_trials(trials: Any, where: str) -> list[dict]:
+    """Trials as a list of dicts with unique ids that are safe file names.
+
+    Raises
+    ------
+    ConfigError
+        Not a list of dicts, a missing, malformed or duplicate ``id``.
+    """
+    if isinstance(trials, Mapping) and "trials" in trials:
+        trials = trials["trials"]
+    if not isinstance(trials, list) or not all(isinstance(t, Mapping) for t in trials):
+        raise ConfigError(f"{where}: expected a list of trial tables, got {type(trials).__name__}")
+    seen: set[str] = set()
+    for i, t in enumerate(trials):
+        tid = t.get("id")
+        if not isinstance(tid, str) or not _ID.match(tid):
+            raise ConfigError(f"{where}[{i}].id: expected a string of letters, digits, '_.+-', got {tid!r}")
+        if tid in seen:
+            raise ConfigError(f"{where}[{i}].id: duplicate id {tid!r}")
+        seen.add(tid)
+    return [dict(t) for t in trials]
+
+
+def load_trials(config: Mapping, rng: np.random.Generator) -> list[dict]:
+    """The trials of a ``[sweep]`` table: from its ``trials`` generator or its ``trial_file``."""
+    s = require(config, "sweep", Mapping)
+    if ("trials" in s) == ("trial_file" in s):
+        raise ConfigError("sweep: expected exactly one of 'trials' (module:function) and 'trial_file'")
+    if "trials" in s:
+        return check_trials(resolve(s["trials"], "sweep.trials")(config, rng), "sweep.trials")
+    path = Path(s["trial_file"])
+    if not path.is_absolute():
+        path = Path(config["experiment"]["config_path"]).parent / path
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError as exc:
+        raise ConfigError(f"sweep.trial_file: {path} not found") from exc
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"sweep.trial_file: {path} is not valid JSON ({exc})") from exc
+    return check_trials(data, "sweep.trial_file")
+
+
+def execute_trial(task: str, config: Mapping, trial: Mapping, seed: int, index: int) -> dict:
+    """Run one trial in whatever process this is: ``task(config, trial, rng)`` with the trial's own
+    generator. Returns ``{"result": ..., "wall_time_s": ...}``."""
+    fn = resolve(task, "sweep.task")
+    t0 = time.perf_counter()
+    result = fn(config, trial, np.random.default_rng(trial_seed_sequence(seed, index)))
+    if not isinstance(result, Mapping):
+        raise ConfigError(f"sweep.task {task}: expected a dict result, got {type(result).__name__}")
+    return {"result": dict(result), "wall_time_s": time.perf_counter() - t0}
+
+
+def _ignore_sigint() -> None:
+    # Ctrl-C reaches the whole process group: the parent handles it and stops the workers
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+@contextmanager
+def _worker_environment() -> Iterator[None]:
+    # spawned children inherit the parent's environment at start, before they import numpy
+    saved = {k: os.environ.get(k) for k in WORKER_ENV}
+    os.environ.update(WORKER_ENV)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _run_local(jobs: list[tuple], workers: int, on_done: Callable[[int, dict], None]) -> None:
+    if workers == 1:
+        for job in jobs:
+            on_done(job[-1], execute_trial(*job))
+        return
+    # the pool spawns its children lazily, so the environment must hold for the pool's whole life
+    with _worker_environment():
+        pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_ignore_sigint)
+        try:
+            pending = {pool.submit(execute_trial, *job): job[-1] for job in jobs}
+            while pending:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    on_done(pending.pop(fut), fut.result())
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)
+            # the running trials are lost anyway; do not wait for them (these are our own children)
+            for proc in list((getattr(pool, "_processes", None) or {}).values()):
+                proc.terminate()
+            raise
+        pool.shutdown(wait=True)
+
+
+def _run_ray(jobs: list[tuple], settings: SweepSettings, on_done: Callable[[int, dict], None]) -> None:
+    try:
+        import ray
+    except ImportError as exc:
+        raise ConfigError("sweep.backend = 'ray' needs the optional extra: pip install 'stereo6d[ray]'") from exc
+    started = not ray.is_initialized()
+    if started:
+        env = dict(WORKER_ENV)
+        if settings.address is None:
+            # a local instance: workers resolve "module:function" on the driver's path
+            env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)
+            ray.init(num_cpus=settings.workers, include_dashboard=False, log_to_driver=False,
+                     runtime_env={"env_vars": env})
+        else:
+            ray.init(address=settings.address, runtime_env={"env_vars": env}, log_to_driver=False)
+    remote = ray.remote(num_cpus=1)(execute_trial)
+    try:
+        queue = list(jobs)
+        pending: dict[Any, int] = {}
+        while queue or pending:
+            while queue and len(pending) < settings.workers:
+                job = queue.pop(0)
+                pending[remote.remote(*job)] = job[-1]
+            done, _ = ray.wait(list(pending), num_returns=1)
+            for ref in done:
+                on_done(pending.pop(ref), ray.get(ref))
+    except BaseException:
+        for ref in pending:
+            ray.cancel(ref, force=True)
+        raise
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def run_sweep(
+    config: Mapping,
+    out: ResultsDir,
+    *,
+    trials: list[dict] | None = None,
+    task: str | None = None,
+    settings: SweepSettings | None = None,
+    progress: Progress | None = None,
+    subdir: str = "trials",
+) -> list[dict]:
+    """Run every trial not yet finished, then return all results sorted by trial id.
+
+    Parameters
+    ----------
+    config : mapping
+        Resolved config; its ``[sweep]`` table supplies the defaults of ``trials``, ``task`` and
+        ``settings``; ``experiment.seed`` seeds the trials.
+    out : ResultsDir
+        Finished trials go to ``<out>/<subdir>/<id>.json``.
+    trials : list of dict, optional
+        Trials (each with an ``id``); default :func:`load_trials`.
+    task : str, optional
+        ``"module:function"`` of the task; default ``sweep.task``.
+    settings : SweepSettings, optional
+        Default :meth:`SweepSettings.from_config`.
+    progress : Progress, optional
+    subdir : str
+        Folder of the trial files (a study running several sweeps gives each its own).
+
+    Returns
+    -------
+    list of dict
+        ``{"id", "index", "trial", "result", "wall_time_s", "key"}`` per trial, sorted by id.
+
+    Raises
+    ------
+    KeyboardInterrupt
+        Interrupted; the trials finished so far are on disk and a rerun skips them.
+    """
+    seed = int(config["experiment"]["seed"])
+    settings = settings or SweepSettings.from_config(config)
+    progress = progress or Progress(False)
+    if trials is None:
+        trials = load_trials(config, np.random.default_rng(seed))
+    trials = check_trials(trials, "trials")
+    task = task or require(config, "sweep.task", str)
+    resolve(task, "sweep.task")  # fail before any work when the task is not importable
+    ckey = config_hash(config, EXECUTION_KEYS)
+    done: dict[str, dict] = {}
+    jobs = []
+    for index, trial in enumerate(trials):
+        rel = f"{subdir}/{trial['id']}.json"
+        path = out.path(rel)
+        key = trial_key(ckey, trial)
+        if path.exists():
+            try:
+                record = json.loads(path.read_text())
+            except json.JSONDecodeError:
+                record = {}
+            if record.get("key") == key:
+                done[trial["id"]] = record
+                continue
+        jobs.append((task, config, trial, seed, index))
+
+    bar = progress.bar(len(trials), f"{config['experiment']['name']} trials")
+    bar.update(len(done))
+
+    def on_done(index: int, outcome: dict) -> None:
+        if received:
+            # a signal during an in-process trial: the runner may have swallowed it and returned an
+            # INTERRUPTED run, which must not be stored as finished
+            raise KeyboardInterrupt("sweep interrupted")
+        trial = trials[index]
+        record = {"id": trial["id"], "index": index, "trial": trial, **outcome, "key": trial_key(ckey, trial)}
+        out.write_json(f"{subdir}/{trial['id']}.json", record)
+        done[trial["id"]] = record
+        bar.update(1)
+
+    with interrupts_as_keyboard_interrupt() as received:
+        try:
+            if settings.backend == "ray":
+                _run_ray(jobs, settings, on_done)
+            else:
+                _run_local(jobs, settings.workers, on_done)
+        finally:
+            bar.close()
+    return [done[k] for k in sorted(done)]
+
+
+def success_rates(records: list[dict], success: tuple[str, ...] = ("converged",)) -> dict[str, float]:
+    """Fraction of trials whose result ``methods[m]["status"]`` is in ``success``, per method ``m``
+    (the default aggregate of a sweep whose task reports ``{"methods": {m: {"status": ...}}}``)."""
+    counts: dict[str, list[int]] = {}
+    for r in records:
+        for method, outcome in r["result"].get("methods", {}).items():
+            c = counts.setdefault(method, [0, 0])
+            c[0] += outcome.get("status") in success
+            c[1] += 1
+    return {m: ok / n for m, (ok, n) in sorted(counts.items())}
+
+
+def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progress) -> dict:
+    """The generic sweep study (``entry = "stereo6d.sweep:run"``): run the ``[sweep]`` trials, write
+    ``results.json`` (every trial's result, sorted by id) and return the metrics of
+    ``sweep.aggregate`` (default: ``n_trials`` and :func:`success_rates`)."""
+    records = run_sweep(config, out, trials=load_trials(config, rng), progress=progress)
+    out.write_json("results.json", [{"id": r["id"], "trial": r["trial"], "result": r["result"]} for r in records])
+    agg = config["sweep"].get("aggregate")
+    if agg:
+        metrics = dict(resolve(agg, "sweep.aggregate")(config, records))
+    else:
+        metrics = {"n_trials": len(records), "success_rate": success_rates(records)}
+    return {"metrics": metrics, "trial_wall_time_s": float(sum(r["wall_time_s"] for r in records))}

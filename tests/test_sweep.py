@@ -1,0 +1,182 @@
+"""Tests of stereo6d.sweep: determinism across workers and backends, resume, interruption."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stereo6d.errors import ConfigError
+from stereo6d.experiment import ResultsDir, load_config, run_experiment
+from stereo6d.sweep import SweepSettings, check_trials, load_trials, run_sweep, success_rates, trial_seed_sequence
+
+TESTS = Path(__file__).parent
+
+
+# ------------------------------------------------------------- trial generator and task of the configs
+def make_trials(config, rng):
+    n = config["sweep"]["n_trials"]
+    return [{"id": f"t{i:02d}", "x": float(v)} for i, v in enumerate(rng.uniform(-1, 1, n))]
+
+
+def square_task(config, trial, rng):
+    """A CPU-light trial; logs each execution to ``sweep.log`` (when set) and sleeps ``sweep.sleep_s``."""
+    log = config["sweep"].get("log")
+    if log:
+        with open(log, "a") as f:
+            f.write(trial["id"] + "\n")
+    if trial["id"] == config["sweep"].get("fail_on"):
+        raise RuntimeError(f"trial {trial['id']} failed")
+    try:
+        time.sleep(config["sweep"].get("sleep_s", 0.0))
+    except KeyboardInterrupt:
+        # like the closed-loop runner: an interrupted trial returns (a partial result) instead of raising
+        return {"swallowed_interrupt": True}
+    draws = rng.normal(size=3)
+    status = "converged" if trial["x"] + draws[0] > 0 else "diverged"
+    return {"y": trial["x"] ** 2, "draws": draws.tolist(), "methods": {"a": {"status": status}, "b": {"status": "converged"}}}
+
+
+def _write_config(tmp_path: Path, n: int = 6, **sweep) -> Path:
+    lines = [
+        '[experiment]\nname = "sq"\nentry = "stereo6d.sweep:run"\nseed = 3\n',
+        '[sweep]\ntrials = "test_sweep:make_trials"\ntask = "test_sweep:square_task"',
+        f"n_trials = {n}",
+    ]
+    lines += [f"{k} = {json.dumps(v)}" for k, v in sweep.items()]
+    path = tmp_path / "sq.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _results(records):
+    return [(r["id"], r["result"]) for r in records]
+
+
+def test_trial_seed_sequence_matches_spawn():
+    children = np.random.SeedSequence(11).spawn(5)
+    for i, child in enumerate(children):
+        assert np.array_equal(trial_seed_sequence(11, i).generate_state(4), child.generate_state(4))
+
+
+@pytest.mark.parametrize(
+    ("trials", "match"),
+    [
+        ([{"id": "a"}, {"id": "a"}], r"\[1\]\.id: duplicate"),
+        ([{"id": "a/b"}], r"\[0\]\.id: expected"),
+        ([{"x": 1}], r"\[0\]\.id: expected"),
+        ({"not": "a list"}, "expected a list"),
+    ],
+)
+def test_check_trials_names_the_bad_entry(trials, match):
+    with pytest.raises(ConfigError, match=match):
+        check_trials(trials, "trials")
+
+
+def test_settings_are_validated():
+    with pytest.raises(ConfigError, match="sweep.workers"):
+        SweepSettings(workers=0)
+    with pytest.raises(ConfigError, match="sweep.backend"):
+        SweepSettings(backend="slurm")
+
+
+def test_trial_file_is_read_relative_to_the_config(tmp_path):
+    (tmp_path / "trials.json").write_text(json.dumps({"trials": [{"id": "b", "x": 0.5}, {"id": "a", "x": -0.5}]}))
+    path = tmp_path / "f.toml"
+    path.write_text('[experiment]\nname = "f"\nentry = "stereo6d.sweep:run"\n[sweep]\ntrial_file = "trials.json"\ntask = "test_sweep:square_task"\n')
+    config = load_config(path)
+    assert [t["id"] for t in load_trials(config, np.random.default_rng(0))] == ["b", "a"]
+    records = run_sweep(config, ResultsDir(tmp_path / "out"))
+    assert [r["id"] for r in records] == ["a", "b"]  # merged sorted by id
+    assert records[0]["result"]["y"] == 0.25
+
+
+def test_two_processes_give_the_results_of_one(tmp_path):
+    config = load_config(_write_config(tmp_path, n=6))
+    serial = run_sweep(config, ResultsDir(tmp_path / "w1"), settings=SweepSettings(workers=1))
+    parallel = run_sweep(config, ResultsDir(tmp_path / "w2"), settings=SweepSettings(workers=2))
+    assert _results(serial) == _results(parallel)
+    assert len({tuple(r["result"]["draws"]) for r in serial}) == 6  # every trial has its own stream
+
+
+def test_a_rerun_skips_finished_trials_and_redoes_changed_ones(tmp_path):
+    log = tmp_path / "log.txt"
+    config = load_config(_write_config(tmp_path, n=5, log=str(log), fail_on="t03"))
+    out = ResultsDir(tmp_path / "out")
+    with pytest.raises(RuntimeError, match="t03"):
+        run_sweep(config, out)
+    assert sorted(p.stem for p in (tmp_path / "out" / "trials").glob("*.json")) == ["t00", "t01", "t02"]
+    config["sweep"]["fail_on"] = ""  # what the task does changed: every key changes...
+    log.write_text("")
+    run_sweep(config, out)
+    assert len(log.read_text().split()) == 5  # ...so nothing is reused
+    log.write_text("")
+    config["sweep"]["workers"] = 2  # how it runs does not invalidate finished trials
+    records = run_sweep(config, out, settings=SweepSettings(workers=2))
+    assert log.read_text() == "" and len(records) == 5
+
+
+def test_generic_sweep_study_writes_results_and_success_rates(tmp_path):
+    config = load_config(_write_config(tmp_path, n=4))
+    summary = run_experiment(config, tmp_path / "out", progress=False)
+    merged = json.loads((tmp_path / "out" / "results.json").read_text())
+    assert [r["id"] for r in merged] == ["t00", "t01", "t02", "t03"]
+    assert summary["metrics"]["n_trials"] == 4
+    assert summary["metrics"]["success_rate"]["b"] == 1.0
+    n_ok = sum(r["result"]["methods"]["a"]["status"] == "converged" for r in merged)
+    assert summary["metrics"]["success_rate"]["a"] == pytest.approx(n_ok / 4)
+
+
+def test_success_rates_counts_per_method():
+    recs = [{"result": {"methods": {"a": {"status": s}}}} for s in ("converged", "diverged", "converged", "max_steps")]
+    assert success_rates(recs) == {"a": 0.5}
+    assert success_rates(recs, ("converged", "max_steps")) == {"a": 0.75}
+
+
+@pytest.mark.parametrize(("sig", "workers"), [(signal.SIGTERM, 2), (signal.SIGINT, 2), (signal.SIGTERM, 1)])
+def test_a_signalled_sweep_resumes_where_it_stopped(tmp_path, sig, workers):
+    log = tmp_path / "log.txt"
+    path = _write_config(tmp_path, n=8, log=str(log), sleep_s=0.2)
+    out = tmp_path / "out"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")])}
+    cmd = [sys.executable, "-m", "stereo6d.cli", "sweep", str(path), "--workers", str(workers), "--out", str(out), "--no-progress"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 60
+        while len(list((out / "trials").glob("*.json"))) < 2:
+            assert proc.poll() is None, proc.stderr.read().decode()
+            assert time.monotonic() < deadline, "the sweep did not start"
+            time.sleep(0.02)
+        proc.send_signal(sig)
+        code = proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert code == 130
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "interrupted"
+    finished = {p.stem for p in (out / "trials").glob("*.json")}
+    assert 2 <= len(finished) < 8
+    log.write_text("")
+    done = subprocess.run(cmd, env=env, capture_output=True, timeout=120)
+    assert done.returncode == 0, done.stderr.decode()
+    rerun = set(log.read_text().split())
+    assert rerun.isdisjoint(finished) and rerun | finished == {f"t{i:02d}" for i in range(8)}
+    assert json.loads((out / "summary.json").read_text())["metrics"]["n_trials"] == 8
+    results = [json.loads(p.read_text())["result"] for p in (out / "trials").glob("*.json")]
+    assert not any(r.get("swallowed_interrupt") for r in results)  # no interrupted trial kept as finished
+
+
+def test_ray_gives_the_results_of_local_processes(tmp_path):
+    pytest.importorskip("ray")
+    config = load_config(_write_config(tmp_path, n=4))
+    local = run_sweep(config, ResultsDir(tmp_path / "local"), settings=SweepSettings(workers=2))
+    on_ray = run_sweep(config, ResultsDir(tmp_path / "ray"), settings=SweepSettings(workers=2, backend="ray"))
+    assert _results(on_ray) == _results(local)

@@ -100,13 +100,14 @@ class PinholeCamera:
         u_max, v_max = self.width - 0.5, self.height - 0.5
         uv, visible = [], []
         # plain floats: for a marker's few points this beats small-array arithmetic several times over
+        # (and a flat list converts to an array faster than a list of pairs)
         for x, y, z in P.tolist():
             if z > MIN_DEPTH:
                 u, v = fx * x / z + cx, fy * y / z + cy
-                uv.append((u, v))
+                uv += (u, v)
                 visible.append(-0.5 <= u < u_max and -0.5 <= v < v_max)
             else:
-                uv.append((np.nan, np.nan))
+                uv += (np.nan, np.nan)
                 visible.append(False)
         return np.array(uv).reshape(-1, 2), np.array(visible, dtype=bool)
 

@@ -3,6 +3,7 @@ argument, the expected shape and the one found."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -32,9 +33,24 @@ def as_array(x, name: str, shape: Sequence[int | None]) -> np.ndarray:
         raise ShapeError(f"{name}: expected a numeric array of shape {_fmt(shape)}, got {type(x).__name__}") from exc
     if a.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, a.shape)):
         raise ShapeError(f"{name}: expected shape {_fmt(shape)}, got {a.shape}")
-    if not np.isfinite(a).all():
+    if not all_finite(a):
         raise ShapeError(f"{name}: expected finite values, got {int(np.sum(~np.isfinite(a)))} NaN/inf entries")
     return a
+
+
+#: Up to this many entries :func:`all_finite` checks plain floats instead of calling numpy.
+_SMALL_ARRAY = 64
+
+
+def all_finite(a: np.ndarray) -> bool:
+    """Whether every entry of the float array ``a`` (any shape) is finite (no NaN, no inf).
+
+    For the few-point arrays of the control loop the check runs on plain floats: numpy's per-call
+    overhead on such arrays (``np.isfinite(a).all()``) costs several times more than the check.
+    """
+    if a.size <= _SMALL_ARRAY:
+        return all(map(math.isfinite, a.ravel().tolist()))
+    return bool(np.isfinite(a).all())
 
 
 def as_transform(T, name: str, atol: float = 1e-6) -> np.ndarray:

@@ -50,15 +50,15 @@ def point_interaction_matrix(uv: np.ndarray, Z: np.ndarray, camera: PinholeCamer
     n = uv.shape[0]
     Z = np.asarray(Z, dtype=float)
     Z = as_array(Z if Z.shape == (n,) else np.broadcast_to(Z, (n,)), "Z", (n,))
-    if np.any(Z <= 0):
-        raise DegenerateGeometryError(f"point_interaction_matrix: expected positive depths, got {Z[Z <= 0]} m")
     fx, fy, cx, cy = camera.fx, camera.fy, camera.cx, camera.cy
     # per point in plain floats: for the few points of a marker this is ~4x faster than array
     # arithmetic on (N,) vectors, whose per-call overhead dominates at this size
-    rows = []
+    rows: list[float] = []
     for (u, v), z in zip(uv.tolist(), Z.tolist()):
+        if z <= 0:
+            raise DegenerateGeometryError(f"point_interaction_matrix: expected positive depths, got {Z[Z <= 0]} m")
         ub, vb = u - cx, v - cy
-        rows.append((-fx / z, 0.0, ub / z, ub * vb / fy, -(fx * fx + ub * ub) / fx, fx * vb / fy))
-        rows.append((0.0, -fy / z, vb / z, (fy * fy + vb * vb) / fy, -ub * vb / fx, -fy * ub / fx))
-    L = np.array(rows)
+        rows += (-fx / z, 0.0, ub / z, ub * vb / fy, -(fx * fx + ub * ub) / fx, fx * vb / fy)
+        rows += (0.0, -fy / z, vb / z, (fy * fy + vb * vb) / fy, -ub * vb / fx, -fy * ub / fx)
+    L = np.array(rows).reshape(2 * n, 6)
     return -L if eye_to_hand else L

@@ -15,7 +15,7 @@ import numpy as np
 
 from stereo6d import se3
 from stereo6d.camera import PinholeCamera
-from stereo6d.checks import as_array, as_transform
+from stereo6d.checks import all_finite, as_array, as_transform
 from stereo6d.errors import DegenerateGeometryError
 from stereo6d.stereo import StereoRig
 
@@ -146,13 +146,24 @@ class FreeFlyingCamera:
         self.pixel_noise_px = float(pixel_noise_px)
         self.rng = rng
         self.time = 0.0
+        self._P_c_cache: tuple[bytes, np.ndarray] | None = None
+
+    def _points_in_camera(self, T_target_camera: np.ndarray) -> np.ndarray:
+        """The target points in the camera frame (N, 3) [m] at a pose, computed once per pose: a
+        control step's ``observe()`` and ``depths()`` share them (keyed on the pose's bytes, so an
+        in-place change of the pose is seen too)."""
+        key = T_target_camera.tobytes()
+        if self._P_c_cache is None or self._P_c_cache[0] != key:
+            self._P_c_cache = (key, se3.inv_transform_points(T_target_camera, self.P_target))
+        return self._P_c_cache[1]
 
     def features_at(self, T_target_camera: np.ndarray) -> Observation:
-        P_c = se3.transform_points(se3.inv(T_target_camera), self.P_target)
-        return Observation(self.time, (_view(self.camera, P_c),))
+        return Observation(self.time, (_view(self.camera, self._points_in_camera(T_target_camera)),))
 
     def observe(self) -> Observation:
         obs = self.features_at(self.T_target_camera)
+        if self.pixel_noise_px <= 0:
+            return obs
         return Observation(obs.t, (_noisy(obs.views[0], self.pixel_noise_px, self.rng),))
 
     def joint_state(self) -> None:
@@ -171,7 +182,7 @@ class FreeFlyingCamera:
 
     def depths(self) -> np.ndarray:
         """True depths (N,) [m] of the target points in the camera frame."""
-        return se3.transform_points(se3.inv(self.T_target_camera), self.P_target)[:, 2]
+        return self._points_in_camera(self.T_target_camera)[:, 2].copy()
 
 
 class FreeFlyingEndEffector:
@@ -213,13 +224,14 @@ class FreeFlyingEndEffector:
         self.time = 0.0
 
     def features_at(self, T_b_ee: np.ndarray) -> Observation:
-        T_cl_ee = se3.inv(self.T_b_cl) @ T_b_ee
-        P_cl = se3.transform_points(T_cl_ee, self.P_ee)
+        P_cl = se3.inv_transform_points(self.T_b_cl, se3.transform_points(T_b_ee, self.P_ee))
         P_cr = se3.transform_points(self.rig.T_cr_cl, P_cl)
         return Observation(self.time, (_view(self.rig.left, P_cl), _view(self.rig.right, P_cr)))
 
     def observe(self) -> Observation:
         obs = self.features_at(self.T_b_ee)
+        if self.pixel_noise_px <= 0:
+            return obs
         return Observation(obs.t, tuple(_noisy(v, self.pixel_noise_px, self.rng) for v in obs.views))
 
     def joint_state(self) -> None:
@@ -249,12 +261,12 @@ class FreeFlyingEndEffector:
 
     def depths(self) -> np.ndarray:
         """True depths (N,) [m] of the marker points in the left camera frame."""
-        return se3.transform_points(se3.inv(self.T_b_cl) @ self.T_b_ee, self.P_ee)[:, 2]
+        return se3.inv_transform_points(self.T_b_cl, se3.transform_points(self.T_b_ee, self.P_ee))[:, 2]
 
 
 def require_visible_pixels(view: View, name: str = "view") -> np.ndarray:
     """The view's pixels (N, 2), raising :class:`DegenerateGeometryError` when any is not measured
     (NaN): the controllers' policy for points behind a camera or lost."""
-    if not np.isfinite(view.uv).all():
+    if not all_finite(view.uv):
         raise DegenerateGeometryError(f"{name}: points {np.flatnonzero(~np.isfinite(view.uv[:, 0])).tolist()} are not measured")
     return view.uv

@@ -436,6 +436,7 @@ def _trial_id(trial: Mapping, name: str) -> None:
         raise ConfigError(f"{name}.id: expected a non-empty string without '/', got {trial['id']!r}")
 
 
+# Checked before the setup's own sections, so a bare file first hears about its controller.
 _COMMON = {
     "controller": TRIAL_CONTROLLER,
     "pixel_noise_px": number(ge=0, default=0.0),
@@ -447,10 +448,10 @@ _COMMON = {
 MONO_TRIALS = obj(
     {
         "setup": string(choices=("eye_in_hand_mono",)),
+        **_COMMON,
         "camera": CAMERA,
         "nominal_camera": obj(CAMERA["keys"], default=None),
         "target_points": array((None, 3), checks=(marker_points(coplanar=False),)),
-        **_COMMON,
         "trials": _trials("T_target_camera_initial", "T_target_camera_desired"),
     }
 )
@@ -459,10 +460,10 @@ MONO_TRIALS = obj(
 STEREO_TRIALS = obj(
     {
         "setup": string(choices=("eye_to_hand_stereo",)),
+        **_COMMON,
         "rig": RIG,
         "nominal_rig": obj(RIG["keys"], checks=RIG["checks"], default=None),
         "marker_points": array((None, 3), checks=(marker_points(coplanar=True),)),
-        **_COMMON,
         "trials": _trials("T_b_ee_initial", "T_b_ee_desired"),
     }
 )

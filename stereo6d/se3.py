@@ -11,6 +11,8 @@ are ``(v, omega)``.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pinocchio as pin
 from scipy.spatial.transform import Rotation
@@ -20,24 +22,32 @@ from stereo6d.checks import as_array
 
 def make_T(R_a_b: np.ndarray, p_a_b: np.ndarray) -> np.ndarray:
     """Homogeneous transform ``T_a_b`` (4, 4) from a rotation (3, 3) and a translation (3,) [m]."""
-    T = np.eye(4)
+    T = np.zeros((4, 4))  # np.eye costs several times more for a 4x4
     T[:3, :3] = R_a_b
     T[:3, 3] = p_a_b
+    T[3, 3] = 1.0
     return T
 
 
 def inv(T_a_b: np.ndarray) -> np.ndarray:
     """Inverse transform ``T_b_a`` (4, 4) of a rigid transform ``T_a_b`` (4, 4)."""
-    R = T_a_b[:3, :3]
-    T = np.eye(4)
-    T[:3, :3] = R.T
-    T[:3, 3] = -R.T @ T_a_b[:3, 3]
-    return T
+    # the transpose already holds R.T in its rotation block; fix the last column and row
+    T_b_a = np.array(T_a_b.T, dtype=float)
+    T_b_a[:3, 3] = -(T_b_a[:3, :3] @ T_a_b[:3, 3])
+    T_b_a[3, :3] = 0.0
+    return T_b_a
 
 
 def transform_points(T_a_b: np.ndarray, P_b: np.ndarray) -> np.ndarray:
     """Points ``P_a`` (N, 3) [m] from points ``P_b`` (N, 3) [m] expressed in frame b."""
     return P_b @ T_a_b[:3, :3].T + T_a_b[:3, 3]
+
+
+def inv_transform_points(T_a_b: np.ndarray, P_a: np.ndarray) -> np.ndarray:
+    """Points ``P_b`` (N, 3) [m] from points ``P_a`` (N, 3) [m] expressed in frame a:
+    ``transform_points(inv(T_a_b), P_a) = (P_a - p_a_b) R_a_b`` (row vectors), without forming the
+    inverse."""
+    return (P_a - T_a_b[:3, 3]) @ T_a_b[:3, :3]
 
 
 def skew(w: np.ndarray) -> np.ndarray:
@@ -76,10 +86,11 @@ def pose_error(T_a_b: np.ndarray, T_a_c: np.ndarray) -> tuple[float, float]:
     rotation_error : float, rad
         Angle of ``R_a_b.T @ R_a_c``, in [0, pi].
     """
-    dp = float(np.linalg.norm(T_a_b[:3, 3] - T_a_c[:3, 3]))
-    dR = T_a_b[:3, :3].T @ T_a_c[:3, :3]
-    angle = float(np.arccos(np.clip((np.trace(dR) - 1.0) / 2.0, -1.0, 1.0)))
-    return dp, angle
+    # plain floats after two array operations: this runs every control step
+    dp = math.dist(T_a_b[:3, 3].tolist(), T_a_c[:3, 3].tolist())
+    cos_angle = (float(np.sum(T_a_b[:3, :3] * T_a_c[:3, :3])) - 1.0) / 2.0  # trace(R_a_b.T R_a_c) = sum of products
+    cos_angle = 1.0 if cos_angle > 1.0 else -1.0 if cos_angle < -1.0 else cos_angle  # clip, NaN stays NaN
+    return dp, math.acos(cos_angle)
 
 
 def interpolate(T_a_b: np.ndarray, fraction: float) -> np.ndarray:

@@ -21,7 +21,9 @@ File formats (metres; ``T_a_b`` is the pose of b in a, 4x4 row lists)::
 
 ``controller`` requires ``gain``, ``dt`` [s], ``max_steps``; ``feature_tolerance_px`` defaults to 0.5
 and ``on_features_lost`` to ``"stop"``. Any other key in it is a method option (below), which the
-command line overrides.
+command line overrides. The formats are the schemas :data:`stereo6d.schema.MONO_TRIALS` and
+:data:`stereo6d.schema.STEREO_TRIALS` (an optional top-level ``description`` string is allowed, any
+other unknown key is an error).
 
 Success: the final true pose is within 1 cm and 0.5 deg of the desired one (eye-in-hand) or 1 mm
 and 0.1 deg (eye-to-hand), whatever the status.
@@ -34,7 +36,7 @@ Method registry
 
 ``plant`` is the plant the trial runs on (its ``features_at(trial.T_desired)`` gives the desired
 features; a controller may read ground truth from it only where the method's definition allows,
-e.g. TRUE depths). ``options`` are the method options as strings or numbers (from the file's
+e.g. TRUE depths: ``plant.depths()`` of the eye-in-hand plant). ``options`` are the method options as strings or numbers (from the file's
 ``controller`` section, overridden on the command line); a factory raises
 :class:`~stereo6d.errors.ConfigError` for an option it does not know the value of. The controller's
 ``command_kind`` must match the plant's. Options of the baselines:
@@ -59,10 +61,9 @@ from typing import Any
 
 import numpy as np
 
-from stereo6d import se3
+from stereo6d import schema, se3
 from stereo6d.camera import PinholeCamera
-from stereo6d.checks import as_array, as_transform
-from stereo6d.errors import ConfigError, Stereo6dError
+from stereo6d.errors import ConfigError
 from stereo6d.plants import FreeFlyingCamera, FreeFlyingEndEffector, Plant
 from stereo6d.results import provenance, write_csv, write_json, write_npz
 from stereo6d.runner import Controller, LoopSettings, RunResult, Status, feature_error_px, run
@@ -99,7 +100,6 @@ _POSE_KEYS = {
     Setup.EYE_IN_HAND_MONO: ("T_target_camera_initial", "T_target_camera_desired"),
     Setup.EYE_TO_HAND_STEREO: ("T_b_ee_initial", "T_b_ee_desired"),
 }
-_SETTINGS_KEYS = ("gain", "dt", "max_steps", "feature_tolerance_px", "on_features_lost")
 
 
 @dataclass(frozen=True)
@@ -151,133 +151,49 @@ class TrialSet:
 
 
 # ----------------------------------------------------------------------------------------------- parsing
-def _require(d: Mapping, key: str, path: str) -> Any:
-    if not isinstance(d, Mapping):
-        raise ConfigError(f"{path or 'trial file'}: expected an object, found {type(d).__name__}")
-    if key not in d:
-        raise ConfigError(f"{_join(path, key)}: expected a value, found the key missing (keys: {sorted(d)})")
-    return d[key]
+def _camera(d: Mapping[str, Any]) -> PinholeCamera:
+    return PinholeCamera(d["fx"], d["fy"], d["cx"], d["cy"], d["width"], d["height"])
 
 
-def _join(path: str, key: str) -> str:
-    return f"{path}.{key}" if path else key
-
-
-def _number(x: Any, path: str, *, positive: bool = False, nonnegative: bool = False, integer: bool = False) -> float:
-    kind = "a positive " if positive else "a non-negative " if nonnegative else "a "
-    kind += "integer" if integer else "finite number"
-    ok = isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-    ok = ok and (not integer or float(x).is_integer()) and (not positive or x > 0) and (not nonnegative or x >= 0)
-    if not ok:
-        raise ConfigError(f"{path}: expected {kind}, found {x!r}")
-    return int(x) if integer else float(x)
-
-
-def _array(x: Any, path: str, shape: tuple) -> np.ndarray:
-    try:
-        return as_array(x, path, shape)
-    except Stereo6dError as exc:
-        raise ConfigError(str(exc)) from exc
-
-
-def _transform(x: Any, path: str) -> np.ndarray:
-    try:
-        return as_transform(x, path)
-    except Stereo6dError as exc:
-        raise ConfigError(str(exc)) from exc
-
-
-def _camera(d: Any, path: str) -> PinholeCamera:
-    values = {k: _number(_require(d, k, path), _join(path, k)) for k in ("fx", "fy", "cx", "cy")}
-    for k in ("fx", "fy"):
-        if values[k] <= 0:
-            raise ConfigError(f"{_join(path, k)}: expected a focal length > 0 [px], found {values[k]}")
-    size = {k: _number(_require(d, k, path), _join(path, k), positive=True, integer=True) for k in ("width", "height")}
-    return PinholeCamera(values["fx"], values["fy"], values["cx"], values["cy"], size["width"], size["height"])
-
-
-def _rig(d: Any, path: str) -> tuple[StereoRig, np.ndarray]:
-    left = _camera(_require(d, "left", path), _join(path, "left"))
-    right = _camera(_require(d, "right", path), _join(path, "right"))
-    T_b_cl = _transform(_require(d, "T_b_cl", path), _join(path, "T_b_cl"))
-    T_cl_cr = _transform(_require(d, "T_cl_cr", path), _join(path, "T_cl_cr"))
-    try:
-        return StereoRig(left, right, T_cl_cr), T_b_cl
-    except Stereo6dError as exc:
-        raise ConfigError(f"{_join(path, 'T_cl_cr')}: {exc}") from exc
-
-
-def _points(x: Any, path: str) -> np.ndarray:
-    P = _array(x, path, (None, 3))
-    if P.shape[0] < 4:
-        raise ConfigError(f"{path}: expected >= 4 points, found {P.shape[0]}")
-    return P
-
-
-def _controller(d: Any) -> ControllerSettings:
-    path = "controller"
-    gain = _number(_require(d, "gain", path), "controller.gain", positive=True)
-    dt = _number(_require(d, "dt", path), "controller.dt", positive=True)
-    max_steps = _number(_require(d, "max_steps", path), "controller.max_steps", positive=True, integer=True)
-    tol = _number(d.get("feature_tolerance_px", 0.5), "controller.feature_tolerance_px", positive=True)
-    lost = d.get("on_features_lost", "stop")
-    if lost not in ("stop", "continue"):
-        raise ConfigError(f"controller.on_features_lost: expected 'stop' or 'continue', found {lost!r}")
-    options = {k: v for k, v in d.items() if k not in _SETTINGS_KEYS}
-    return ControllerSettings(gain, dt, max_steps, tol, lost, options)
+def _rig(d: Mapping[str, Any]) -> tuple[StereoRig, np.ndarray]:
+    return StereoRig(_camera(d["left"]), _camera(d["right"]), d["T_cl_cr"]), d["T_b_cl"]
 
 
 def parse_trial_set(d: Mapping[str, Any]) -> TrialSet:
     """Validate a trial-set mapping (the parsed JSON) and build a :class:`TrialSet`.
 
+    The file is checked against :data:`stereo6d.schema.MONO_TRIALS` or
+    :data:`~stereo6d.schema.STEREO_TRIALS` (chosen by ``setup``); on top of the schema, every
+    trial's desired features must be visible in every (true) camera.
+
     Raises
     ------
     ConfigError
-        Naming the key, what was expected and what was found: missing keys, wrong shapes, non-finite
-        values, ``f <= 0``, an unknown setup, a non-rigid transform, duplicate trial ids, desired
-        features not all visible.
+        Naming the key, what was expected and what was found: missing or unknown keys, wrong shapes,
+        non-finite values, ``f <= 0``, an unknown setup, a non-rigid transform, degenerate points,
+        duplicate trial ids, desired features not all visible.
     """
-    setup_name = _require(d, "setup", "")
-    try:
-        setup = Setup(setup_name)
-    except ValueError:
-        raise ConfigError(f"setup: expected one of {[s.value for s in Setup]}, found {setup_name!r}") from None
-    controller = _controller(_require(d, "controller", ""))
-    noise = _number(d.get("pixel_noise_px", 0.0), "pixel_noise_px", nonnegative=True)
-    seed = _number(d.get("seed", 0), "seed", nonnegative=True, integer=True)
-    raw_trials = _require(d, "trials", "")
-    if not isinstance(raw_trials, list) or not raw_trials:
-        raise ConfigError(f"trials: expected a non-empty list, found {raw_trials!r:.60}")
+    r = schema.validate_trial_set(d)
+    setup = Setup(r["setup"])
+    c = r["controller"]
+    controller = ControllerSettings(
+        c["gain"], c["dt"], c["max_steps"], c["feature_tolerance_px"], c["on_features_lost"],
+        {k: v for k, v in c.items() if k not in schema.TRIAL_CONTROLLER["keys"]},
+    )
     key_initial, key_desired = _POSE_KEYS[setup]
-    trials, ids = [], set()
-    for i, t in enumerate(raw_trials):
-        path = f"trials[{i}]"
-        trial_id = _require(t, "id", path)
-        if not isinstance(trial_id, str) or not trial_id or trial_id in ids or "/" in trial_id:
-            raise ConfigError(f"{path}.id: expected a unique non-empty string without '/', found {trial_id!r}")
-        ids.add(trial_id)
-        trials.append(
-            Trial(
-                trial_id,
-                _transform(_require(t, key_initial, path), f"{path}.{key_initial}"),
-                _transform(_require(t, key_desired, path), f"{path}.{key_desired}"),
-            )
-        )
+    trials = tuple(Trial(t["id"], t[key_initial], t[key_desired]) for t in r["trials"])
+    common = dict(setup=setup, controller=controller, trials=trials, pixel_noise_px=r["pixel_noise_px"], seed=r["seed"])
     if setup is Setup.EYE_IN_HAND_MONO:
-        camera = _camera(_require(d, "camera", ""), "camera")
-        nominal = _camera(d["nominal_camera"], "nominal_camera") if "nominal_camera" in d else camera
-        trial_set = TrialSet(
-            setup, controller, tuple(trials), _points(_require(d, "target_points", ""), "target_points"),
-            camera=camera, nominal_camera=nominal, pixel_noise_px=noise, seed=seed,
-        )
+        camera = _camera(r["camera"])
+        nominal = camera if r["nominal_camera"] is None else _camera(r["nominal_camera"])
+        trial_set = TrialSet(points=r["target_points"], camera=camera, nominal_camera=nominal, **common)
     else:
-        rig, T_b_cl = _rig(_require(d, "rig", ""), "rig")
-        nominal_rig, T_b_cl_nominal = _rig(d["nominal_rig"], "nominal_rig") if "nominal_rig" in d else (rig, T_b_cl)
+        rig, T_b_cl = _rig(r["rig"])
+        nominal_rig, T_b_cl_nominal = (rig, T_b_cl) if r["nominal_rig"] is None else _rig(r["nominal_rig"])
         trial_set = TrialSet(
-            setup, controller, tuple(trials), _points(_require(d, "marker_points", ""), "marker_points"),
-            rig=rig, T_b_cl=T_b_cl, nominal_rig=nominal_rig, T_b_cl_nominal=T_b_cl_nominal,
-            pixel_noise_px=noise, seed=seed,
+            points=r["marker_points"], rig=rig, T_b_cl=T_b_cl, nominal_rig=nominal_rig, T_b_cl_nominal=T_b_cl_nominal, **common
         )
+    # a rule across sections the schema cannot state: the goal must be observable
     for i, trial in enumerate(trial_set.trials):
         if not make_plant(trial_set, trial).features_at(trial.T_desired).all_visible:
             raise ConfigError(f"trials[{i}].{key_desired}: expected every desired feature inside every image, found some outside")
@@ -336,9 +252,9 @@ def true_depths(trial_set: TrialSet, T: np.ndarray, T_b_cl: np.ndarray | None = 
     """Ground-truth depths (n_views, N) [m] of the points at pose ``T`` (``T_target_camera`` or
     ``T_b_ee``), in each true camera (``T_b_cl`` overrides the trial set's left-camera pose)."""
     if trial_set.setup is Setup.EYE_IN_HAND_MONO:
-        return se3.transform_points(se3.inv(T), trial_set.points)[None, :, 2]
+        return se3.inv_transform_points(T, trial_set.points)[None, :, 2]
     T_b_cl = trial_set.T_b_cl if T_b_cl is None else T_b_cl
-    P_cl = se3.transform_points(se3.inv(T_b_cl) @ T, trial_set.points)
+    P_cl = se3.inv_transform_points(T_b_cl, se3.transform_points(T, trial_set.points))
     return np.stack([P_cl[:, 2], se3.transform_points(trial_set.rig.T_cr_cl, P_cl)[:, 2]])
 
 
@@ -361,14 +277,14 @@ def make_ibvs(trial_set: TrialSet, trial: Trial, plant: Plant, options: Mapping[
         interaction=_enum_option(options, "interaction", InteractionMatrix, InteractionMatrix.CURRENT),
         depth=depth,
         solver=_enum_option(options, "solver", Solver, Solver.PSEUDO_INVERSE),
-        damping=_number(options.get("damping", 0.0), "damping", nonnegative=True),
-        Z_constant=_number(options.get("depth_constant_m", float(np.mean(Z_desired))), "depth_constant_m", positive=True),
+        damping=schema.validate(options.get("damping", 0.0), schema.number(ge=0), "damping"),
+        Z_constant=schema.validate(options.get("depth_constant_m", float(np.mean(Z_desired))), schema.number(gt=0), "depth_constant_m"),
         Z_desired=Z_desired,
     )
     desired = plant.features_at(trial.T_desired)
     if trial_set.setup is Setup.EYE_IN_HAND_MONO:
         if depth is DepthMode.TRUE:
-            params["depth_provider"] = lambda: true_depths(trial_set, plant.true_pose())
+            params["depth_provider"] = plant.depths
         return IBVS.eye_in_hand(trial_set.nominal_camera, desired.views[0].uv, **params)
     if depth is DepthMode.TRUE:
         params["depth_provider"] = lambda: true_depths(trial_set, plant.true_pose(), plant.T_b_cl)
@@ -534,7 +450,7 @@ def generate_trials(
     ConfigError
         Fewer than ``n`` visible draws in ``max_attempts``.
     """
-    T_goal = template.trials[0].T_desired if T_desired is None else _transform(T_desired, "T_desired")
+    T_goal = template.trials[0].T_desired if T_desired is None else schema.validate(T_desired, schema.transform(), "T_desired")
     probe = Trial("probe", T_goal, T_goal)
     trials = []
     for _ in range(max_attempts):

@@ -36,10 +36,12 @@ the points triangulated with the nominal rig).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from enum import Enum
+from statistics import fmean
 
+import cv2
 import numpy as np
 
 from stereo6d import se3
@@ -105,7 +107,10 @@ def ibvs_velocity(J: np.ndarray, e: np.ndarray, gain: float, solver: Solver, dam
     cond : float
         ``sigma_max / sigma_min`` of ``J`` (inf when rank-deficient).
     """
-    U, S, Vt = np.linalg.svd(J, full_matrices=False)
+    # OpenCV's SVD (singular values descending, thin U): same factors as numpy.linalg.svd, at a third
+    # of the call overhead, which dominates for a 2N x 6 matrix
+    S, U, Vt = cv2.SVDecomp(np.ascontiguousarray(J, dtype=float))
+    S = S.ravel()
     s_max, s_min = float(S[0]), float(S[-1])
     cond = s_max / s_min if s_min > 0 else float("inf")
     if solver is Solver.DAMPED_LEAST_SQUARES:
@@ -114,7 +119,8 @@ def ibvs_velocity(J: np.ndarray, e: np.ndarray, gain: float, solver: Solver, dam
         S_inv = 1.0 / S
     else:
         S_inv = np.where(S > PINV_RCOND * s_max, 1.0 / np.maximum(S, np.finfo(float).tiny), 0.0)
-    return (-gain) * (Vt.T @ (S_inv * (U.T @ e))), cond
+    # u = -gain V diag(S_inv) U^T e, as row-vector products (e U) and (.) Vt
+    return ((e @ U) * (-gain * S_inv)) @ Vt, cond
 
 
 def stereo_twist_map(R_c_b: np.ndarray, c_c: np.ndarray) -> np.ndarray:
@@ -202,7 +208,7 @@ class IBVS:
             params["Z_desired"] = np.reshape(np.asarray(params["Z_desired"], float), (1, -1))
         provider = params.get("depth_provider")
         if provider is not None:
-            params["depth_provider"] = lambda: np.reshape(provider(), (1, -1))
+            params["depth_provider"] = lambda: np.asarray(provider(), dtype=float).reshape(1, -1)
         return cls((camera,), (uv_desired,), **params)
 
     @classmethod
@@ -276,7 +282,7 @@ class IBVS:
     def command_kind(self) -> CommandKind:
         return CommandKind.EE_TWIST if self.nominal_rig is not None else CommandKind.CAMERA_TWIST
 
-    def _depths(self, uvs: tuple[np.ndarray, ...], desired: bool) -> tuple[np.ndarray, list[np.ndarray] | None]:
+    def _depths(self, uvs: Sequence[np.ndarray], desired: bool) -> tuple[np.ndarray, list[np.ndarray] | None]:
         """Depths (n_views, N) for the features ``uvs`` and, eye-to-hand, the points (N, 3) per camera."""
         n = uvs[0].shape[0]
         P_ks = None
@@ -292,7 +298,7 @@ class IBVS:
             Z = as_array(self.depth_provider(), "depth_provider()", (len(uvs), n))
         return Z, P_ks
 
-    def _jacobian(self, uvs: tuple[np.ndarray, ...], depths: tuple[np.ndarray, list | None]) -> np.ndarray:
+    def _jacobian(self, uvs: Sequence[np.ndarray], depths: tuple[np.ndarray, list | None]) -> np.ndarray:
         """Stacked ``L_hat`` (eye-in-hand, 2N x 6) or ``J_x = [L_l M_l; L_r M_r]`` (eye-to-hand, 4N x 6)."""
         Z, P_ks = depths
         if self.nominal_rig is None:
@@ -327,13 +333,14 @@ class IBVS:
             ``command`` (6,) (camera twist or EE twist, see the module docstring); log ``cond``
             (condition number of ``L_hat``), ``depth_mean_m`` (mean depth used, current features).
         """
-        uvs = tuple(require_visible_pixels(v, f"views[{k}]") for k, v in enumerate(obs.views[: len(self.cameras)]))
-        e = np.concatenate([uv.ravel() for uv in uvs]) - self._s_desired
+        uvs = [require_visible_pixels(v, f"views[{k}]") for k, v in enumerate(obs.views[: len(self.cameras)])]
+        e = np.concatenate(uvs, axis=None) - self._s_desired
         if self.interaction is InteractionMatrix.DESIRED:
             J, depth_mean = self._L_desired, float(np.mean(self.Z_desired)) if self.Z_desired is not None else float("nan")
         else:
             depths = self._depths(uvs, desired=False)
-            J, depth_mean = self._jacobian(uvs, depths), float(np.mean(depths[0]))
+            # fmean on plain floats: np.mean's overhead on a handful of depths is ~10x the sum
+            J, depth_mean = self._jacobian(uvs, depths), fmean(depths[0].ravel().tolist())
             if self.interaction is InteractionMatrix.MEAN:
                 J = 0.5 * (J + self._L_desired)
         u, cond = ibvs_velocity(J, e, self.gain, self.solver, self.damping)

@@ -38,7 +38,7 @@ from scipy.spatial.transform import Rotation
 
 from stereo6d import se3
 from stereo6d.camera import PinholeCamera
-from stereo6d.checks import as_array, as_transform
+from stereo6d.checks import all_finite, as_array, as_transform
 from stereo6d.errors import ConfigError, DegenerateGeometryError
 from stereo6d.plants import CommandKind, JointState, Observation, require_visible_pixels
 from stereo6d.runner import ControlOutput
@@ -68,7 +68,7 @@ def estimate_pose_pnp(P_t: np.ndarray, uv: np.ndarray, camera: PinholeCamera) ->
     if P_t.shape[0] < 4:
         raise DegenerateGeometryError(f"estimate_pose_pnp: expected >= 4 points, got {P_t.shape[0]}")
     ok, rvec, tvec = cv2.solvePnP(P_t, uv, camera.K, None, flags=cv2.SOLVEPNP_SQPNP)
-    if not ok or not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):
+    if not ok or not (all_finite(rvec) and all_finite(tvec)):
         raise DegenerateGeometryError("estimate_pose_pnp: cv2.solvePnP found no pose")
     return se3.make_T(se3.exp_so3(rvec.ravel()), tvec.ravel())
 

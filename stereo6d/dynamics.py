@@ -284,8 +284,9 @@ class ArmDynamics:
     def _slotine_li_regressor(self, q, v, w, a):
         # gravity enters rnea as a base acceleration, so the regressor is linear in it: the
         # doubled-gravity copy supplies Y(q, 0, 0) inside the first call (two calls instead of three)
-        y_first = pin.computeJointTorqueRegressor(self._model_2g, self._data_2g, q, 0.5 * (v + w), a)
-        return y_first - pin.computeJointTorqueRegressor(self.model, self._data, q, 0.5 * (v - w), self._zeros)
+        mean = 0.5 * (v + w)
+        y_first = pin.computeJointTorqueRegressor(self._model_2g, self._data_2g, q, mean, a)
+        return y_first - pin.computeJointTorqueRegressor(self.model, self._data, q, v - mean, self._zeros)
 
     # --------------------------------------------------------------------------- kinematics
     def marker_pose(self, q: np.ndarray) -> np.ndarray:

@@ -87,10 +87,12 @@ def simulate(variant, *, T_end, payload=0.0, theta_scale=0.5, vision_period=DT_C
     for k in range(round(T_end / DT_CONTROL)):
         t = k * DT_CONTROL
         W_true = visual_pose(ARM.marker_pose(q))
-        if k % n_vision == 0:
+        if k % n_vision == 0:  # a vision frame: W_s and J_img_hat held until the next one
             W_s = W_true
+            J_img_hat = j_img(W_s, R_V_B_HAT, RHO)
+            J_img_hat_inv = np.linalg.inv(J_img_hat)
         W_sd, Wd_dot, Wd_ddot = track(t)
-        inputs = SmcInputs(q, q_dot, W_s, j_img(W_s, R_V_B_HAT, RHO), W_sd, Wd_dot, Wd_ddot)
+        inputs = SmcInputs(q, q_dot, W_s, J_img_hat, J_img_hat_inv, W_sd, Wd_dot, Wd_ddot)
         tau, state, log = smc_torque_step(state, inputs, ARM, params, DT_CONTROL)
         e = visual_error(W_true, W_sd)
         for key, value in (("t", t), ("e_px", np.linalg.norm(e[:3])), ("e_deg", np.degrees(np.abs(e[3:]).max())),
@@ -148,7 +150,10 @@ def test_surface_has_no_reaching_phase_and_decays():
         np.testing.assert_allclose(log.S_d, S0 * np.exp(-gains.kappa * 0.004 * k))
         sigma = sigma + 0.004 * np.tanh(gains.lam * log.S_s)
         np.testing.assert_allclose(log.sigma, sigma)
-        np.testing.assert_allclose(Wr_dot, 1.0 - gains.alpha * dW + log.S_d - gains.gamma * sigma)
+        gamma = np.r_[[gains.gamma] * 3, [gains.gamma_rot] * 3]
+        np.testing.assert_allclose(Wr_dot, 1.0 - gains.alpha * dW + log.S_d - gamma * sigma)
+        switch = np.tanh(gains.lam * log.S_s)
+        np.testing.assert_allclose(Wr_ddot, -gains.alpha * dW_dot - gains.kappa * log.S_d - gamma * switch)
 
 
 def test_first_order_surface_is_plain():
@@ -189,17 +194,18 @@ def test_analytic_q_ddot_r_matches_finite_difference():
 
     def q_dot_r(t):
         q = Q0 + t * v
-        return joint_reference(np.linalg.inv(ARM.marker_jacobian(q)), J_img_hat, a + t * b, b)[0]
+        return joint_reference(np.linalg.inv(ARM.marker_jacobian(q)), np.linalg.inv(J_img_hat), a + t * b, b)[0]
 
     J_R, J_R_dot = ARM.marker_jacobian_and_rate(Q0, v)
-    _, q_ddot_r = joint_reference(np.linalg.inv(J_R), J_img_hat, a, b, J_R_dot)
+    _, q_ddot_r = joint_reference(np.linalg.inv(J_R), np.linalg.inv(J_img_hat), a, b, J_R_dot)
     np.testing.assert_allclose(q_ddot_r, numdiff.numjac(lambda t: q_dot_r(t[0]), np.zeros(1), 1e-6)[:, 0], rtol=1e-6, atol=1e-7)
 
 
 def test_torque_step_log_saturation_and_adaptation():
     theta_hat0 = 0.5 * ARM.theta
     W_s = visual_pose(ARM.marker_pose(Q0))
-    inputs = SmcInputs(Q0, np.full(6, 0.3), W_s, j_img(W_s, R_V_B_HAT, RHO), W_s + np.r_[300.0, 300.0, 300.0, 0.0, 0.0, 0.0], np.zeros(6), np.zeros(6))
+    inputs = SmcInputs.checked(Q0, np.full(6, 0.3), W_s, j_img(W_s, R_V_B_HAT, RHO), W_s + np.r_[300.0, 300.0, 300.0, 0.0, 0.0, 0.0], np.zeros(6), np.zeros(6))
+    np.testing.assert_allclose(inputs.J_img_hat_inv @ inputs.J_img_hat, np.eye(6), atol=1e-9)
     for variant in SlidingModeVariant:
         params = make_smc_params(ARM, Q0, theta_hat0, SlidingModeGains(variant=variant))
         tau, state, log = smc_torque_step(init_smc_state(theta_hat0), inputs, ARM, params, DT_CONTROL)
@@ -218,9 +224,15 @@ def test_boundary_errors():
     with pytest.raises(ConfigError):
         SlidingModeGains(variant="adaptive")
     with pytest.raises(ShapeError):
-        SmcInputs(Q0, Q0, np.zeros(5), np.eye(6), np.zeros(6), np.zeros(6), np.zeros(6))
+        SmcInputs.checked(Q0, Q0, np.zeros(5), np.eye(6), np.zeros(6), np.zeros(6), np.zeros(6))
     with pytest.raises(ShapeError):
-        SmcInputs(Q0, Q0[:5], np.zeros(6), np.eye(6), np.zeros(6), np.zeros(6), np.zeros(6))
+        SmcInputs.checked(Q0, Q0[:5], np.zeros(6), np.eye(6), np.zeros(6), np.zeros(6), np.zeros(6))
+    with pytest.raises(ShapeError):
+        SmcInputs.checked(Q0, Q0, np.zeros(6), np.eye(6), np.full(6, np.nan), np.zeros(6), np.zeros(6))
+    with pytest.raises(DegenerateGeometryError):
+        SmcInputs.checked(Q0, Q0, np.zeros(6), np.zeros((6, 6)), np.zeros(6), np.zeros(6), np.zeros(6))
+    with pytest.raises(ConfigError):
+        SlidingModeGains(gamma_theta_floor=(1.0, 1.0))
     with pytest.raises(ConfigError):
         make_smc_params(ARM, Q0, -ARM.theta)
 
@@ -268,3 +280,150 @@ def test_adaptation_beats_fixed_parameters_with_unknown_payload():
         run = simulate(variant, T_end=10.0, payload=2.0, theta_scale=1.0, track=track)
         rms[variant] = np.sqrt(np.mean(run["e_px"][run["t"] >= 4.0] ** 2))
     assert rms[SlidingModeVariant.ADAPTIVE_SECOND_ORDER] < 0.5 * rms[SlidingModeVariant.NON_ADAPTIVE]
+    assert rms[SlidingModeVariant.ADAPTIVE_SECOND_ORDER] < 20.0  # px; 5.4 px measured with the default gains
+
+
+# ------------------------------------------------------------------- the controller, closed loop
+class PinocchioStereoArm:
+    """Torque- or velocity-controlled pinocchio arm (aba at 1 kHz) watched by an exact stereo rig;
+    features blanked (NaN, not visible) between ``lost_from`` and ``lost_to`` [s]."""
+
+    def __init__(self, command_kind, lost=(np.inf, np.inf)):
+        from stereo6d.camera import PinholeCamera
+        from stereo6d.plants import FreeFlyingEndEffector
+        from stereo6d.stereo import StereoRig
+
+        self.command_kind = command_kind
+        self.rig = StereoRig.rectified(PinholeCamera(800.0, 800.0, 319.5, 239.5, 640, 480), 0.12)
+        self.T_b_cl = se3.look_at([1.2, -0.3, 0.6], [0.35, 0.0, 0.5])
+        P_ee = 0.04 * np.array([[1.0, 1.0, 0.0], [-1.0, 1.0, 0.0], [-1.0, -1.0, 0.0], [1.0, -1.0, 0.0]])
+        self.camera = FreeFlyingEndEffector(self.rig, self.T_b_cl, P_ee, ARM.marker_pose(Q0))
+        self.q, self.dq, self.time, self.lost = Q0.copy(), np.zeros(6), 0.0, lost
+
+    def features_at(self, T):
+        return self.camera.features_at(T)
+
+    def observe(self):
+        from stereo6d.plants import Observation, View
+
+        obs = self.features_at(ARM.marker_pose(self.q))
+        if self.lost[0] <= self.time < self.lost[1]:
+            return Observation(self.time, tuple(View(np.full((4, 2), np.nan), np.zeros(4, bool)) for _ in obs.views))
+        return obs
+
+    def joint_state(self):
+        from stereo6d.plants import JointState
+
+        return JointState(self.q.copy(), self.dq.copy())
+
+    def apply(self, command, dt):
+        from stereo6d.plants import CommandKind
+
+        for _ in range(round(dt / DT_PHYSICS)):
+            if self.command_kind is CommandKind.JOINT_TORQUE:
+                self.dq = self.dq + DT_PHYSICS * ARM.forward_dynamics(self.q, self.dq, command)
+            else:
+                self.dq = np.asarray(command, float)
+            self.q = self.q + DT_PHYSICS * self.dq
+        self.time += dt
+
+    def true_pose(self):
+        return ARM.marker_pose(self.q)
+
+
+def run_controller(command_kind, T_end, lost=(np.inf, np.inf), variant=SlidingModeVariant.ADAPTIVE_SECOND_ORDER):
+    from stereo6d import runner
+    from stereo6d.control.sliding_mode import SlidingModeController
+    from stereo6d.visual_space import VisualSpace
+
+    plant = PinocchioStereoArm(command_kind, lost)
+    space = VisualSpace(plant.rig)
+    goal = plant.features_at(ARM.marker_pose(Q_GOAL))
+    W_sd = space.pose(goal.views[0].uv, goal.views[1].uv)
+    R_assumed = se3.exp_so3(np.radians(30.0) * np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0)) @ plant.T_b_cl[:3, :3]
+    controller = SlidingModeController(ARM, space, R_assumed, W_sd, gains=SlidingModeGains(variant=variant),
+                                       theta_hat0=0.5 * ARM.theta, command_kind=command_kind)
+    settings = runner.LoopSettings(control_period=DT_CONTROL, vision_period=0.03, max_steps=round(T_end / DT_CONTROL),
+                                   feature_tolerance_px=None, on_features_lost="continue")
+    return plant, runner.run(plant, controller, settings, desired=goal, T_desired=ARM.marker_pose(Q_GOAL))
+
+
+def test_controller_regulates_on_exact_stereo_features():
+    from stereo6d.plants import CommandKind
+
+    _, result = run_controller(CommandKind.JOINT_TORQUE, 3.0)
+    tr = result.trace
+    assert result.status.value == "completed"
+    e_px, e_deg = np.linalg.norm(tr["dW"][:, :3], axis=1), np.degrees(np.abs(tr["dW"][:, 3:]).max(axis=1))
+    assert e_px[0] > 300 and e_px[-1] < 1.0 and e_deg[-1] < 0.1
+    assert tr["feature_error_px"][-1] < 0.5 and tr["position_error_m"][-1] < 1e-3
+    # documented log keys and shapes
+    for key, shape in (("W_s", (6,)), ("W_sd", (6,)), ("dW", (6,)), ("S_s", (6,)), ("sigma", (6,)), ("tau", (6,)),
+                       ("S_q", (6,)), ("theta_hat_norm", ()), ("cos_beta_s", ()), ("cond_J_R", ()), ("cond", ()),
+                       ("saturated", ()), ("holding", ())):
+        assert tr[key].shape[1:] == shape, key
+    np.testing.assert_allclose(tr["tau"], tr["command"])
+    assert np.all(tr["cos_beta_s"] > 0.5) and not tr["holding"].any()
+    assert abs(tr["theta_hat_norm"][-1] - tr["theta_hat_norm"][0]) > 1e-6  # adapted
+    np.testing.assert_allclose(tr["S_s"][0], 0.0, atol=1e-9)
+
+
+def test_controller_holds_while_features_are_lost_and_resumes():
+    from stereo6d.plants import CommandKind
+
+    plant, result = run_controller(CommandKind.JOINT_TORQUE, 3.5, lost=(0.3, 0.8))
+    tr = result.trace
+    t = tr["t"]
+    holding = tr["holding"]
+    # lost frames are seen from the first frame after 0.3 s until the first frame after 0.8 s
+    assert holding[(t > 0.35) & (t < 0.8)].all() and not holding[t < 0.3].any() and not holding[t > 0.9].any()
+    # no integration while holding: sigma and Theta_hat frozen
+    held = np.flatnonzero(holding)
+    np.testing.assert_array_equal(tr["sigma"][held[0]], tr["sigma"][held[-1]])
+    np.testing.assert_array_equal(tr["theta_hat_norm"][held[0]], tr["theta_hat_norm"][held[-1]])
+    # the joint-space hold stops the arm (moving at ~0.3 m/s when the features go) within a few cm
+    # although its gravity estimate is about half the true one (Theta_hat(0) = Theta / 2)
+    assert abs(tr["position_error_m"][held[-1]] - tr["position_error_m"][held[0]]) < 0.08
+    e_px = np.linalg.norm(tr["dW"][:, :3], axis=1)
+    assert e_px[-1] < 1.0
+    assert [e["event"] for e in result.events] == ["features_lost", "features_recovered"]
+
+
+def test_velocity_level_controller_on_joints():
+    from stereo6d.plants import CommandKind
+
+    _, result = run_controller(CommandKind.JOINT_VELOCITY, 3.0)
+    tr = result.trace
+    assert np.linalg.norm(tr["dW"][-1, :3]) < 1.0 and np.degrees(np.abs(tr["dW"][-1, 3:]).max()) < 0.1
+    assert np.isnan(tr["tau"]).all()
+
+
+def test_controller_boundary_errors():
+    from stereo6d.control.sliding_mode import SlidingModeController, from_trajectory
+    from stereo6d.plants import CommandKind, JointState
+    from stereo6d.visual_space import VisualSpace
+
+    plant = PinocchioStereoArm(CommandKind.JOINT_TORQUE)
+    space = VisualSpace(plant.rig)
+    with pytest.raises(ConfigError):
+        SlidingModeController(ARM, space, np.eye(3), np.zeros(6), command_kind=CommandKind.EE_TWIST)
+    with pytest.raises(ShapeError):
+        SlidingModeController(ARM, space, 2 * np.eye(3), np.zeros(6))
+    bad = SlidingModeController(ARM, space, plant.T_b_cl[:3, :3], from_trajectory(lambda t: (np.zeros(5), np.zeros(6), np.zeros(6))))
+    obs = plant.observe()
+    with pytest.raises(ConfigError):
+        bad.initial_state(obs, None)
+    state = bad.initial_state(obs, plant.joint_state())
+    with pytest.raises(ShapeError):
+        bad.step(state, obs, plant.joint_state(), 0.0, DT_CONTROL)
+    with pytest.raises(ShapeError):
+        bad.step(state, obs, JointState(np.zeros(5), np.zeros(5)), 0.0, DT_CONTROL)
+
+
+def test_adaptation_gain_groups():
+    from stereo6d.control.sliding_mode import adaptation_gain
+
+    gains = SlidingModeGains(gamma_theta=2.0, gamma_theta_floor=(1.0, 0.1, 0.01))
+    Gamma = adaptation_gain(np.arange(20.0), gains)
+    floor = np.array([1.0, 0.1, 0.1, 0.1] + [0.01] * 6)
+    np.testing.assert_allclose(Gamma, 2.0 * (np.arange(20.0) ** 2 + np.tile(floor, 2)))

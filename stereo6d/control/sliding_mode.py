@@ -1,5 +1,6 @@
 """Adaptive second-order sliding-mode control in the 6D visual space (method.md §3), its velocity-level
-form, and the two comparison laws (non-adaptive, first-order sign).
+form, the two comparison laws (non-adaptive, first-order sign) and the closed-loop controller that
+runs them on a plant (:class:`SlidingModeController`).
 
 Equations (method.md §3; Parra-Vega, Arimoto et al., "Dynamic sliding PID control for tracking of
 robot manipulators", IEEE T-RA 2003; the stereo 6D form of Cai et al., IROS 2014)::
@@ -20,8 +21,21 @@ Decisions [D] (method.md leaves them open):
   constant over a control step (it changes only at the vision rate, through ``T(theta_s)``), so its
   rate is neglected; no difference of the 30 ms-sampled ``W_s`` enters, which would be a train of
   impulses.
+* ``gamma`` is per row: ``gamma`` [px/s^2] on the three position rows, ``gamma_rot`` [rad/s^2] on
+  the angle rows. One number for both cannot fit: ``rho ~ 6.7e3`` px/m makes a joint-velocity
+  error of a few 0.01 rad/s (what a gravity error of a few N m leaves against ``K_d``) worth
+  hundreds of px/s, which ``gamma = 2`` px/s^2 of integral action needs minutes to cancel.
 * ``K_d = kd_scale * H(q0)`` uses the inertia the *initial estimate* ``Theta_hat(0)`` implies, since
-  the controller does not know ``Theta``. ``Gamma = gamma_theta * diag(Theta_hat(0)^2 + floor)``.
+  the controller does not know ``Theta``. Scaling by ``H`` keeps ``K_d dt / H`` (the discrete-time
+  margin at 4 ms) alike on the heavy shoulder and the light wrist joints.
+* ``Gamma = gamma_theta * diag(Theta_hat(0)^2 + floor)`` with ``floor`` per parameter group
+  (mass, first moments, rotational inertia, :attr:`SlidingModeGains.gamma_theta_floor`): scaling
+  by ``Theta_hat(0)^2`` alone leaves almost no adaptation gain on the light last link, whose mass
+  and first moments a payload changes most, while a uniform floor on the inertia parameters of the
+  light links makes the adaptation loop oscillate at 4 ms.
+* The adaptation is integrated semi-implicitly (symplectic Euler): ``Theta_hat`` is updated first
+  and the torque uses the updated estimate, which keeps the ``(S_q, Theta_hat)`` oscillation of the
+  adaptive loop from gaining energy at the control period.
 * Damped inverse of ``J_R``: singular-value damping ``s / (s^2 + mu^2)`` with
   ``mu^2 = mu_max^2 (1 - (s_min / s_threshold)^2)`` once ``s_min < s_threshold`` (Nakamura &
   Hanafusa 1986; Chiaverini 1997). ``J_R``'s singular values mix m/rad and rad/rad.
@@ -34,22 +48,32 @@ Decisions [D] (method.md leaves them open):
   ``K_s = k_sign diag(H(q0))`` (an acceleration gain: torque-proportional gains make the light wrist
   joints chatter by tens of rad/s at 4 ms and the loop diverges).
   Sampled at 4 ms the sign term chatters; it is the comparison case for "chattering-free".
+
+Validation happens once, at the public boundaries (:meth:`SmcInputs.checked`,
+:class:`SlidingModeController`); :func:`smc_torque_step` is the hot path and trusts its inputs.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum
+from typing import Any, NamedTuple
 
 import numpy as np
-from scipy.linalg import lapack
+from scipy.linalg import blas, lapack
 
-from stereo6d.checks import as_array
-from stereo6d.conventions import wrap_angle
-from stereo6d.dynamics import ArmDynamics
+from stereo6d import se3
+from stereo6d.checks import as_array, as_transform
+from stereo6d.dynamics import PARAMS_PER_LINK, ArmDynamics
 from stereo6d.errors import ConfigError, DegenerateGeometryError, ShapeError
+from stereo6d.plants import CommandKind, JointState, Observation
+from stereo6d.runner import ControlOutput
+from stereo6d.visual_space import VisualMeasurement, VisualSpace, image_jacobian, image_jacobian_cond, image_jacobian_inv
+
+_TWO_PI = 2.0 * math.pi
 
 
 class SlidingModeVariant(Enum):
@@ -62,7 +86,22 @@ class SlidingModeVariant(Enum):
 
 @dataclass(frozen=True)
 class SlidingModeGains:
-    """Gains of the sliding-mode laws (defaults: method.md §3, checked on the xArm6).
+    """Gains of the sliding-mode laws.
+
+    Defaults retuned on the xArm6 from method.md's ``alpha = 4``, ``gamma = 2`` (all rows),
+    ``Gamma`` floor ``1e-6`` (all parameters) to ``alpha = 10``, ``gamma = 200`` px/s^2,
+    ``gamma_rot = 2`` rad/s^2 and group floors ``(0.1, 1e-3, 1e-6)`` (mass, first moment,
+    inertia). Measured on a pinocchio plant (aba at 1 kHz, law at 4 ms, 32 ms vision, rig rotation
+    assumed 30 deg wrong, tests/test_sliding_mode.py), tracking a 0.5 Hz sinusoid (80/60/40 px,
+    5 deg) with an unknown 2 kg point payload: RMS error 178 px with method.md's gains, 15 px with
+    the floors alone, 7.8 px with all changes at ``alpha = 6`` and 5.4 px at ``alpha = 10``
+    (non-adaptive: 1495 px); on E3's PyBullet circle ``alpha = 10`` cut the RMS error (from the
+    30 deg rig error in the feed-forward) from 35 px to 21 px. On the PyBullet arm (E6, 2 kg
+    payload with inertia) an inertia floor of 1e-8 let the wrist oscillate (15 deg RMS), 1e-6 gave
+    1 deg; mass/first-moment floors of (1, 1e-2) made the unloaded arm diverge there, and
+    ``gamma = 500`` with ``gamma_rot = 5`` diverged on the pinocchio plant with the payload.
+    ``kd_scale = 100`` cut the non-adaptive E6 error (1104 to 186 px) but not the adaptive one
+    (35 px either way, at ``alpha = 6``), so ``kd_scale`` stays 25.
 
     Attributes
     ----------
@@ -70,16 +109,19 @@ class SlidingModeGains:
         Convergence rate on the sliding manifold.
     kappa : float, 1/s
         Decay rate of the tracked surface ``S_d``.
-    gamma : float, 1/s
-        Gain of the integral of ``tanh(lambda S_s)``.
+    gamma : float, px/s^2
+        Gain of the integral of ``tanh(lambda S_s)`` on the three position rows.
+    gamma_rot : float, rad/s^2
+        The same on the three angle rows.
     lam : float, s/px (position rows) or s/rad (angle rows)
         Slope of the ``tanh`` that smooths ``sign``.
     kd_scale : float, 1/s
         ``K_d = kd_scale * H(q0)``.
     gamma_theta : float
-        ``Gamma = gamma_theta * diag(Theta_hat(0)^2 + gamma_theta_floor)``.
-    gamma_theta_floor : float
-        Keeps the adaptation alive for parameters whose initial guess is zero.
+        ``Gamma = gamma_theta * diag(Theta_hat(0)^2 + floor)``.
+    gamma_theta_floor : (3,) tuple
+        ``floor`` per parameter group: mass [kg^2], first moments [(kg m)^2], rotational inertia
+        [(kg m^2)^2]; keeps the adaptation alive for parameters whose initial guess is (near) zero.
     k_sign : float, rad/s^2
         Switching gain of :attr:`SlidingModeVariant.FIRST_ORDER_SIGN` as an acceleration:
         ``K_s = k_sign * diag(H(q0))``, so that the sampled chattering in joint velocity,
@@ -93,35 +135,49 @@ class SlidingModeGains:
         Clip torques to the arm's limits.
     """
 
-    alpha: float = 4.0
+    alpha: float = 10.0
     kappa: float = 10.0
-    gamma: float = 2.0
+    gamma: float = 200.0
+    gamma_rot: float = 2.0
     lam: float = 20.0
     kd_scale: float = 25.0
     gamma_theta: float = 20.0
-    gamma_theta_floor: float = 1e-6
+    gamma_theta_floor: tuple[float, float, float] = (0.1, 1e-3, 1e-6)
     k_sign: float = 10.0
     s_threshold: float = 0.02
     mu_max: float = 0.02
     variant: SlidingModeVariant = SlidingModeVariant.ADAPTIVE_SECOND_ORDER
     saturate: bool = True
+    gamma_rows: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         for name in ("alpha", "kappa", "lam", "kd_scale", "s_threshold"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ConfigError(f"SlidingModeGains.{name}: expected a finite value > 0, got {value}")
-        for name in ("gamma", "gamma_theta", "gamma_theta_floor", "k_sign", "mu_max"):
+        for name in ("gamma", "gamma_rot", "gamma_theta", "k_sign", "mu_max"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ConfigError(f"SlidingModeGains.{name}: expected a finite value >= 0, got {value}")
+        floor = tuple(float(f) for f in np.ravel(self.gamma_theta_floor))
+        if len(floor) != 3 or not all(math.isfinite(f) and f >= 0.0 for f in floor):
+            raise ConfigError(
+                f"SlidingModeGains.gamma_theta_floor: expected 3 finite values >= 0, got {self.gamma_theta_floor}"
+            )
+        object.__setattr__(self, "gamma_theta_floor", floor)
         if not isinstance(self.variant, SlidingModeVariant):
             raise ConfigError(f"SlidingModeGains.variant: expected a SlidingModeVariant, got {self.variant!r}")
+        rows = np.array([self.gamma] * 3 + [self.gamma_rot] * 3)
+        rows.flags.writeable = False
+        object.__setattr__(self, "gamma_rows", rows)
 
 
 # ------------------------------------------------------------------------------ sliding surface
-@dataclass(frozen=True)
-class SurfaceState:
+_ZERO6 = np.zeros(6)
+_ZERO6.flags.writeable = False
+
+
+class SurfaceState(NamedTuple):
     """State of the visual sliding surface.
 
     Attributes
@@ -136,11 +192,10 @@ class SurfaceState:
 
     S0: np.ndarray | None = None
     elapsed: float = 0.0
-    sigma: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    sigma: np.ndarray = _ZERO6
 
 
-@dataclass(frozen=True)
-class SurfaceLog:
+class SurfaceLog(NamedTuple):
     """One step of the sliding surface (all (6,); px-based rows then rad-based rows)."""
 
     S: np.ndarray
@@ -157,7 +212,9 @@ def visual_error(W_s: np.ndarray, W_sd: np.ndarray) -> np.ndarray:
     W_s, W_sd : (6,) ``[x_s, y_s, z_s]`` px, ``[alpha_s, beta_s, gamma_s]`` rad.
     """
     dW = W_s - W_sd
-    dW[3:] = wrap_angle(dW[3:])
+    # stereo6d.conventions.wrap_angle on three Python floats (a numpy call costs more than all three)
+    for i in (3, 4, 5):
+        dW[i] = math.pi - (math.pi - dW[i]) % _TWO_PI
     return dW
 
 
@@ -179,6 +236,7 @@ def sliding_surface_step(
         Wr_dot  = W_sd_dot - alpha dW + S_d - gamma sigma
         Wr_ddot = W_sd_ddot - alpha dW_dot - kappa S_d - gamma tanh(lambda S_s)
 
+    with ``gamma`` per row (:attr:`SlidingModeGains.gamma_rows`).
     :attr:`SlidingModeVariant.FIRST_ORDER_SIGN`: ``S_d = sigma = 0``, ``Wr_dot = W_sd_dot - alpha dW``.
     Shared by the torque law and the velocity-level law. No input validation (hot path; the public
     steps validate).
@@ -203,23 +261,35 @@ def sliding_surface_step(
     new_state : SurfaceState
     log : SurfaceLog
     """
-    S = dW_dot + gains.alpha * dW
+    alpha = gains.alpha
     if gains.variant is SlidingModeVariant.FIRST_ORDER_SIGN:
-        zero = np.zeros(6)
-        return Wd_dot - gains.alpha * dW, Wd_ddot - gains.alpha * dW_dot, state, SurfaceLog(S, zero, S, zero)
-    S0 = S if state.S0 is None else state.S0
-    S_d = S0 * math.exp(-gains.kappa * state.elapsed)
-    S_s = S - S_d
-    switch = np.tanh(gains.lam * S_s)
-    sigma = state.sigma + dt * switch
-    Wr_dot = Wd_dot - gains.alpha * dW + S_d - gains.gamma * sigma
-    Wr_ddot = Wd_ddot - gains.alpha * dW_dot - gains.kappa * S_d - gains.gamma * switch
-    return Wr_dot, Wr_ddot, SurfaceState(S0, state.elapsed + dt, sigma), SurfaceLog(S, S_d, S_s, sigma)
+        alpha_dW = alpha * dW
+        S = dW_dot + alpha_dW
+        return Wd_dot - alpha_dW, Wd_ddot - alpha * dW_dot, state, SurfaceLog(S, _ZERO6, S, _ZERO6)
+    # element by element on Python floats: a numpy call on a 6-vector costs ~1 us, twenty times the
+    # arithmetic, and this runs every 4 ms
+    kappa, lam, tanh = gains.kappa, gains.lam, math.tanh
+    e, e_dot, wd, wdd = dW.tolist(), dW_dot.tolist(), Wd_dot.tolist(), Wd_ddot.tolist()
+    S = [a + alpha * b for a, b in zip(e_dot, e)]
+    S0 = S if state.S0 is None else state.S0.tolist()
+    decay = math.exp(-kappa * state.elapsed)
+    rows = [S, [0.0] * 6, [0.0] * 6, state.sigma.tolist(), [0.0] * 6, [0.0] * 6]
+    _, S_d, S_s, sigma, Wr_dot, Wr_ddot = rows
+    for i, g in enumerate(gains.gamma_rows.tolist()):
+        s_d = S0[i] * decay
+        s_s = S[i] - s_d
+        switch = tanh(lam * s_s)
+        sigma[i] += dt * switch
+        S_d[i], S_s[i] = s_d, s_s
+        Wr_dot[i] = wd[i] - alpha * e[i] + s_d - g * sigma[i]
+        Wr_ddot[i] = wdd[i] - alpha * e_dot[i] - kappa * s_d - g * switch
+    S, S_d, S_s, sigma, Wr_dot, Wr_ddot = np.array(rows)  # one allocation, row views
+    S0_arr = S if state.S0 is None else state.S0
+    return Wr_dot, Wr_ddot, SurfaceState(S0_arr, state.elapsed + dt, sigma), SurfaceLog(S, S_d, S_s, sigma)
 
 
 # -------------------------------------------------------------------------- joint reference
-@dataclass(frozen=True)
-class DampedInverse:
+class DampedInverse(NamedTuple):
     """Damped inverse of a square Jacobian and its conditioning.
 
     Attributes
@@ -270,9 +340,8 @@ def damped_inverse(J: np.ndarray, s_threshold: float, mu_max: float) -> DampedIn
     if info == 0:
         J_inv, info = lapack.dgetri(lu, piv)
     if info == 0:
-        inv_flat, J_flat = J_inv.ravel(), J.ravel()
-        norm_inv = math.sqrt(inv_flat @ inv_flat)
-        cond = math.sqrt(J_flat @ J_flat) * norm_inv
+        norm_inv = blas.dnrm2(J_inv.ravel())
+        cond = blas.dnrm2(J.ravel()) * norm_inv
         if norm_inv * s_threshold <= 1.0:
             return DampedInverse(J_inv, cond, 0.0)
     else:
@@ -292,7 +361,7 @@ def damped_inverse(J: np.ndarray, s_threshold: float, mu_max: float) -> DampedIn
 
 def joint_reference(
     J_R_inv: np.ndarray,
-    J_img_hat: np.ndarray,
+    J_img_hat_inv: np.ndarray,
     Wr_dot: np.ndarray,
     Wr_ddot: np.ndarray,
     J_R_dot: np.ndarray | None = None,
@@ -306,8 +375,9 @@ def joint_reference(
     ----------
     J_R_inv : (n, 6)
         Damped inverse of ``J_R`` (:func:`damped_inverse`).
-    J_img_hat : (6, 6)
-        Estimated image Jacobian, EE twist (v, omega in the base frame) to ``W_s_dot``.
+    J_img_hat_inv : (6, 6)
+        Inverse of the estimated image Jacobian (``W_s_dot`` to the EE twist, v and omega in the
+        base frame; closed form :func:`stereo6d.visual_space.image_jacobian_inv`).
     Wr_dot, Wr_ddot : (6,)
         Nominal visual velocity and acceleration (:func:`sliding_surface_step`).
     J_R_dot : (6, n), optional
@@ -317,18 +387,23 @@ def joint_reference(
     -------
     q_dot_r : (n,) rad/s (or the twist, m/s and rad/s)
     q_ddot_r : (n,) rad/s^2
-
-    Raises
-    ------
-    DegenerateGeometryError
-        ``J_img_hat`` is singular.
     """
-    _, _, x, info = lapack.dgesv(J_img_hat, np.array((Wr_dot, Wr_ddot)).T)
-    if info != 0:
-        raise DegenerateGeometryError(f"joint_reference: expected an invertible J_img_hat, got a singular one (LAPACK info {info})")
-    q_dot_r = J_R_inv @ x[:, 0]
-    twist_rate = x[:, 1] if J_R_dot is None else x[:, 1] - J_R_dot @ q_dot_r
+    q_dot_r = J_R_inv @ (J_img_hat_inv @ Wr_dot)
+    twist_rate = J_img_hat_inv @ Wr_ddot
+    if J_R_dot is not None:
+        twist_rate -= J_R_dot @ q_dot_r
     return q_dot_r, J_R_inv @ twist_rate
+
+
+def _inverse_image_jacobian(J_img_hat: np.ndarray) -> np.ndarray:
+    lu, piv, info = lapack.dgetrf(J_img_hat)
+    if info == 0:
+        J_inv, info = lapack.dgetri(lu, piv)
+    if info != 0:
+        raise DegenerateGeometryError(
+            f"J_img_hat: expected an invertible (6, 6) matrix, got a singular one (LAPACK info {info})"
+        )
+    return J_inv
 
 
 # -------------------------------------------------------------------------- the torque law
@@ -352,6 +427,25 @@ class SmcParams:
     Gamma: np.ndarray
     tau_max: np.ndarray
     K_s: np.ndarray
+    tau_max_list: list[float] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "tau_max_list", np.asarray(self.tau_max, float).tolist())
+
+
+def adaptation_gain(theta_hat0: np.ndarray, gains: SlidingModeGains) -> np.ndarray:
+    """Diagonal of ``Gamma`` (p,): ``gamma_theta * (Theta_hat(0)^2 + floor)`` with ``floor`` per
+    parameter group of each link's ``(m, m c_x, m c_y, m c_z, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz)``
+    (:attr:`SlidingModeGains.gamma_theta_floor`: mass, first moments, inertia).
+
+    Parameters
+    ----------
+    theta_hat0 : (10 n,)
+    gains : SlidingModeGains
+    """
+    f_m, f_c, f_i = gains.gamma_theta_floor
+    floor = np.tile([f_m, f_c, f_c, f_c, f_i, f_i, f_i, f_i, f_i, f_i], theta_hat0.size // PARAMS_PER_LINK)
+    return gains.gamma_theta * (theta_hat0**2 + floor)
 
 
 def make_smc_params(
@@ -359,7 +453,7 @@ def make_smc_params(
 ) -> SmcParams:
     """Gains of the torque law for one arm and start configuration (method.md §3).
 
-    ``K_d = kd_scale * H(q0; Theta_hat(0))``, ``Gamma = gamma_theta * (Theta_hat(0)^2 + floor)``,
+    ``K_d = kd_scale * H(q0; Theta_hat(0))``, ``Gamma`` from :func:`adaptation_gain`,
     ``K_s = k_sign * diag(H(q0; Theta_hat(0)))``.
 
     Parameters
@@ -370,18 +464,22 @@ def make_smc_params(
     theta_hat0 : (p,)
         Initial parameter estimate.
     gains : SlidingModeGains
+
+    Raises
+    ------
+    ConfigError
+        ``theta_hat0`` implies an inertia matrix at ``q0`` that is not positive definite.
     """
     q0 = as_array(q0, "q0", (dyn.n_joints,))
     theta_hat0 = as_array(theta_hat0, "theta_hat0", (dyn.n_params,))
     H0 = dyn.mass_matrix_of(q0, theta_hat0)
     if np.linalg.eigvalsh(H0).min() <= 0.0:
         raise ConfigError("make_smc_params: expected theta_hat0 to give a positive definite H(q0), it does not")
-    Gamma = gains.gamma_theta * (theta_hat0**2 + gains.gamma_theta_floor)
-    return SmcParams(gains, gains.kd_scale * H0, Gamma, dyn.tau_max.copy(), gains.k_sign * np.diag(H0).copy())
+    return SmcParams(gains, gains.kd_scale * H0, adaptation_gain(theta_hat0, gains), dyn.tau_max.copy(),
+                     gains.k_sign * np.diag(H0).copy())
 
 
-@dataclass(frozen=True)
-class SmcState:
+class SmcState(NamedTuple):
     """State of the torque law: the sliding surface and the parameter estimate ``Theta_hat`` (p,)."""
 
     surface: SurfaceState
@@ -393,9 +491,9 @@ def init_smc_state(theta_hat0: np.ndarray) -> SmcState:
     return SmcState(SurfaceState(), as_array(theta_hat0, "theta_hat0", (None,)).copy())
 
 
-@dataclass(frozen=True)
-class SmcInputs:
-    """What the torque law reads at one control step.
+class SmcInputs(NamedTuple):
+    """What the torque law reads at one control step. Not validated when built directly (the hot
+    path); :meth:`checked` validates and is the public way to build one from outside data.
 
     Attributes
     ----------
@@ -405,6 +503,8 @@ class SmcInputs:
         Measured 6D visual pose (zero-order hold of the last vision frame).
     J_img_hat : (6, 6)
         Estimated image Jacobian (EE twist in the base frame -> ``W_s_dot``).
+    J_img_hat_inv : (6, 6)
+        Its inverse.
     W_sd, Wd_dot, Wd_ddot : (6,)
         Desired visual pose, velocity, acceleration.
     """
@@ -413,26 +513,31 @@ class SmcInputs:
     q_dot: np.ndarray
     W_s: np.ndarray
     J_img_hat: np.ndarray
+    J_img_hat_inv: np.ndarray
     W_sd: np.ndarray
     Wd_dot: np.ndarray
     Wd_ddot: np.ndarray
 
-    def __post_init__(self) -> None:
-        # the public boundary of the torque law: validated once here, trusted by smc_torque_step
-        for name, shape in _SMC_INPUT_SHAPES:
-            object.__setattr__(self, name, as_array(getattr(self, name), name, shape))
-        if self.q_dot.shape != self.q.shape:
-            raise ShapeError(f"q_dot: expected shape {self.q.shape} like q, got {self.q_dot.shape}")
+    @classmethod
+    def checked(cls, q, q_dot, W_s, J_img_hat, W_sd, Wd_dot, Wd_ddot) -> SmcInputs:
+        """Validated inputs (shapes, finiteness) with ``J_img_hat_inv`` computed by LU.
+
+        Raises
+        ------
+        ShapeError
+            A wrong shape or a non-finite entry (the message names it).
+        DegenerateGeometryError
+            ``J_img_hat`` is singular.
+        """
+        q = as_array(q, "q", (None,))
+        q_dot = as_array(q_dot, "q_dot", q.shape)
+        J_img_hat = as_array(J_img_hat, "J_img_hat", (6, 6))
+        named = ((W_s, "W_s"), (W_sd, "W_sd"), (Wd_dot, "Wd_dot"), (Wd_ddot, "Wd_ddot"))
+        six = [as_array(x, name, (6,)) for x, name in named]
+        return cls(q, q_dot, six[0], J_img_hat, _inverse_image_jacobian(J_img_hat), *six[1:])
 
 
-_SMC_INPUT_SHAPES = (
-    ("q", (None,)), ("q_dot", (None,)), ("W_s", (6,)), ("J_img_hat", (6, 6)),
-    ("W_sd", (6,)), ("Wd_dot", (6,)), ("Wd_ddot", (6,)),
-)
-
-
-@dataclass(frozen=True)
-class SmcLog:
+class SmcLog(NamedTuple):
     """One torque-law step.
 
     Attributes
@@ -469,16 +574,18 @@ def smc_torque_step(
 
         dW_dot = J_img_hat J_R q_dot - W_sd_dot
         (Wr_dot, Wr_ddot) = sliding_surface_step(...)
-        q_dot_r, q_ddot_r = joint_reference(J_R^#, J_img_hat, Wr_dot, Wr_ddot, J_R_dot)
+        q_dot_r, q_ddot_r = joint_reference(J_R^#, J_img_hat^-1, Wr_dot, Wr_ddot, J_R_dot)
         S_q = q_dot - q_dot_r
-        tau = sat(-K_d S_q + Y_r(q, q_dot, q_dot_r, q_ddot_r) Theta_hat [- K_s sign(S_q)])
         Theta_hat <- Theta_hat - dt Gamma Y_r^T S_q          (ADAPTIVE_SECOND_ORDER only)
+        tau = sat(-K_d S_q + Y_r(q, q_dot, q_dot_r, q_ddot_r) Theta_hat [- K_s sign(S_q)])
+
+    (the torque uses the updated estimate: semi-implicit Euler). The hot path: no validation; build
+    ``inputs`` with :meth:`SmcInputs.checked` from outside data, or use :class:`SlidingModeController`.
 
     Parameters
     ----------
     state : SmcState
     inputs : SmcInputs
-        Validated when constructed.
     dyn : ArmDynamics
         The controller's model (kinematics and regressor).
     params : SmcParams
@@ -490,51 +597,68 @@ def smc_torque_step(
     tau : (n,) N m
     new_state : SmcState
     log : SmcLog
-
-    Raises
-    ------
-    ShapeError
-        An input of the wrong shape or non-finite.
-    DegenerateGeometryError
-        Singular ``J_img_hat``.
     """
-    if inputs.q.shape != (dyn.n_joints,):
-        raise ShapeError(f"inputs.q: expected shape ({dyn.n_joints},) for this arm, got {inputs.q.shape}")
-    if not dt > 0.0:
-        raise ShapeError(f"dt: expected a control period > 0 s, got {dt}")
-    q, q_dot, W_s, J_img_hat = inputs.q, inputs.q_dot, inputs.W_s, inputs.J_img_hat
-    W_sd, Wd_dot, Wd_ddot = inputs.W_sd, inputs.Wd_dot, inputs.Wd_ddot
+    q, q_dot = inputs.q, inputs.q_dot
     gains = params.gains
-
     J_R, J_R_dot = dyn._marker_jacobian_and_rate(q, q_dot)
     inverse = damped_inverse(J_R, gains.s_threshold, gains.mu_max)
-    dW = visual_error(W_s, W_sd)
-    dW_dot = J_img_hat @ (J_R @ q_dot) - Wd_dot
+    dW = visual_error(inputs.W_s, inputs.W_sd)
+    dW_dot = inputs.J_img_hat @ (J_R @ q_dot) - inputs.Wd_dot
     Wr_dot, Wr_ddot, surface, surface_log = sliding_surface_step(
-        state.surface, dW, dW_dot, Wd_dot, Wd_ddot, dt, gains
+        state.surface, dW, dW_dot, inputs.Wd_dot, inputs.Wd_ddot, dt, gains
     )
-    q_dot_r, q_ddot_r = joint_reference(inverse.J_inv, J_img_hat, Wr_dot, Wr_ddot, J_R_dot)
+    q_dot_r, q_ddot_r = joint_reference(inverse.J_inv, inputs.J_img_hat_inv, Wr_dot, Wr_ddot, J_R_dot)
     S_q = q_dot - q_dot_r
     Y_r = dyn._slotine_li_regressor(q, q_dot, q_dot_r, q_ddot_r)
-    tau = -params.K_d @ S_q + Y_r @ state.theta_hat
     theta_hat = state.theta_hat
+    if gains.variant is SlidingModeVariant.ADAPTIVE_SECOND_ORDER:
+        theta_hat = theta_hat - (dt * params.Gamma) * (S_q @ Y_r)
+    tau = Y_r @ theta_hat - params.K_d @ S_q
     if gains.variant is SlidingModeVariant.FIRST_ORDER_SIGN:
         tau -= params.K_s * np.sign(S_q)
-    elif gains.variant is SlidingModeVariant.ADAPTIVE_SECOND_ORDER:
-        theta_hat = theta_hat - dt * params.Gamma * (Y_r.T @ S_q)
-    saturated = np.abs(tau) > params.tau_max
-    if gains.saturate:
+    # the limit test on Python floats (three numpy calls otherwise)
+    saturated = [abs(x) > m for x, m in zip(tau.tolist(), params.tau_max_list)]
+    if gains.saturate and any(saturated):
         tau = np.minimum(np.maximum(tau, -params.tau_max), params.tau_max)
+    saturated = np.array(saturated)
     log = SmcLog(
         dW, surface_log.S, surface_log.S_d, surface_log.S_s, surface_log.sigma, S_q, tau, saturated,
-        float(np.sqrt(theta_hat @ theta_hat)), inverse.cond, inverse.mu,
+        _norm(theta_hat), inverse.cond, inverse.mu,
     )
     return tau, SmcState(surface, theta_hat), log
 
 
+def hold_torque(
+    dyn: ArmDynamics, params: SmcParams, theta_hat: np.ndarray, q: np.ndarray, q_dot: np.ndarray, q_hold: np.ndarray
+) -> np.ndarray:
+    """Torque (n,) [N m] that holds the arm at ``q_hold`` while the features are lost: the same
+    Slotine-Li law in joint space, with no visual feedback and no integration of ``sigma`` or
+    ``Theta_hat``::
+
+        q_dot_r = -alpha (q - q_hold),   q_ddot_r = -alpha q_dot
+        tau = sat(Y_r(q, q_dot, q_dot_r, q_ddot_r) Theta_hat - K_d (q_dot - q_dot_r))
+
+    (gravity compensation with the current estimate, damping, and a stiffness ``K_d alpha`` against
+    the sag a wrong estimate would cause).
+
+    Parameters
+    ----------
+    dyn : ArmDynamics
+    params : SmcParams
+    theta_hat : (p,)
+    q : (n,) rad
+    q_dot : (n,) rad/s
+    q_hold : (n,) rad
+        Joint positions when the features were lost.
+    """
+    alpha = params.gains.alpha
+    q_dot_r = alpha * (q_hold - q)
+    tau = dyn._slotine_li_regressor(q, q_dot, q_dot_r, -alpha * q_dot) @ theta_hat - params.K_d @ (q_dot - q_dot_r)
+    return np.clip(tau, -params.tau_max, params.tau_max) if params.gains.saturate else tau
+
+
 # ---------------------------------------------------------------------- velocity-level law
-@dataclass(frozen=True)
-class VelocityLog:
+class VelocityLog(NamedTuple):
     """One velocity-level step: the surface terms (6,), the command (n,), ``cond(J_R)``, damping."""
 
     dW: np.ndarray
@@ -585,29 +709,304 @@ def velocity_step(
     q_dot_cmd : (n,) rad/s (or the twist)
     new_state : SurfaceState
     log : VelocityLog
+
+    Raises
+    ------
+    ShapeError
+        A wrong shape or non-finite input, or ``dt <= 0``.
+    DegenerateGeometryError
+        ``J_img_hat`` is singular.
     """
     J_R = as_array(J_R, "J_R", (6, 6))
-    q_dot = as_array(q_dot, "q_dot", (6,))
-    W_s = as_array(W_s, "W_s", (6,))
     J_img_hat = as_array(J_img_hat, "J_img_hat", (6, 6))
-    W_sd = as_array(W_sd, "W_sd", (6,))
-    Wd_dot = as_array(Wd_dot, "Wd_dot", (6,))
     if not dt > 0.0:
         raise ShapeError(f"dt: expected a control period > 0 s, got {dt}")
+    return _velocity_law(
+        state, as_array(W_s, "W_s", (6,)), J_img_hat, _inverse_image_jacobian(J_img_hat), J_R,
+        as_array(q_dot, "q_dot", (6,)), as_array(W_sd, "W_sd", (6,)), as_array(Wd_dot, "Wd_dot", (6,)), dt, gains,
+    )
+
+
+def _velocity_law(state, W_s, J_img_hat, J_img_hat_inv, J_R, q_dot, W_sd, Wd_dot, dt, gains):
+    # velocity_step without validation (the controller validated at its boundary)
     inverse = damped_inverse(J_R, gains.s_threshold, gains.mu_max)
     dW = visual_error(W_s, W_sd)
     dW_dot = J_img_hat @ (J_R @ q_dot) - Wd_dot
-    Wr_dot, Wr_ddot, surface, s_log = sliding_surface_step(state, dW, dW_dot, Wd_dot, np.zeros(6), dt, gains)
-    q_dot_cmd, _ = joint_reference(inverse.J_inv, J_img_hat, Wr_dot, Wr_ddot)
-    return q_dot_cmd, surface, VelocityLog(dW, s_log.S, s_log.S_d, s_log.S_s, s_log.sigma, q_dot_cmd, inverse.cond, inverse.mu)
+    Wr_dot, Wr_ddot, surface, s_log = sliding_surface_step(state, dW, dW_dot, Wd_dot, _ZERO6, dt, gains)
+    q_dot_cmd = inverse.J_inv @ (J_img_hat_inv @ Wr_dot)
+    log = VelocityLog(dW, s_log.S, s_log.S_d, s_log.S_s, s_log.sigma, q_dot_cmd, inverse.cond, inverse.mu)
+    return q_dot_cmd, surface, log
+
+
+# ------------------------------------------------------------------------- the controller
+#: ``(t, obs) -> (W_sd, W_sd_dot, W_sd_ddot)``, each (6,) [px, rad; px/s, rad/s; px/s^2, rad/s^2]:
+#: the desired visual pose at control time ``t`` [s] given the latest vision frame ``obs`` (a
+#: target-relative provider reads ``obs.target_views``; a plain trajectory ignores it).
+DesiredProvider = Callable[[float, Observation], tuple[np.ndarray, np.ndarray, np.ndarray]]
+
+
+def from_trajectory(trajectory: Callable[[float], tuple[np.ndarray, np.ndarray, np.ndarray]]) -> DesiredProvider:
+    """A :data:`DesiredProvider` from a trajectory ``t -> (W, W_dot, W_ddot)`` (e.g.
+    :class:`stereo6d.trajectories.CircleTrajectory`) that ignores the observation."""
+    if not callable(trajectory):
+        raise ConfigError(
+            f"from_trajectory: expected a callable t -> (W, W_dot, W_ddot), got {type(trajectory).__name__}"
+        )
+    return lambda t, obs: trajectory(t)
+
+
+class VisionFrame(NamedTuple):
+    """What one vision frame gives the controller.
+
+    Attributes
+    ----------
+    obs : Observation
+    measurement : VisualMeasurement or None
+        None when a marker point is not measured (features lost).
+    J_img_hat, J_img_hat_inv : (6, 6) or None
+        Estimated image Jacobian at the measured ``theta_s`` and its closed-form inverse.
+    cond : float
+        Unit-free condition number of ``J_img_hat`` (:func:`stereo6d.visual_space.image_jacobian_cond`).
+    """
+
+    obs: Observation
+    measurement: VisualMeasurement | None
+    J_img_hat: np.ndarray | None
+    J_img_hat_inv: np.ndarray | None
+    cond: float
+
+
+class SmcControllerState(NamedTuple):
+    """State of :class:`SlidingModeController`: the last frame, the law's state, its resolved
+    parameters (torque level; None at velocity level) and, while the features are lost, the joint
+    positions ``q_hold`` (n,) [rad] it holds (None otherwise)."""
+
+    frame: VisionFrame
+    law: SmcState
+    params: SmcParams | None
+    q_hold: np.ndarray | None = None
+
+
+_NAN6 = np.full(6, np.nan)
+_NAN6.flags.writeable = False
+
+
+class SlidingModeController:
+    """The 6D visual sliding-mode law on a plant with joints (runner protocol, state in, state out).
+
+    Per step: the 6D visual pose ``W_s`` measured from the latest frame's two views with the
+    **nominal** rig (``space``, once per frame), ``J_img_hat`` from the **assumed** rig orientation
+    (once per frame), ``J_R`` from the controller's arm model, the desired pose from ``desired``,
+    then :func:`smc_torque_step` (``command_kind`` JOINT_TORQUE) or the velocity-level law
+    (JOINT_VELOCITY, ``q_dot_cmd = q_dot_r`` with the measured ``q_dot``).
+
+    Lost features (a point not measured or not visible, with the runner's
+    ``on_features_lost="continue"``): the command holds the arm at the joint positions of the first
+    lost step (:func:`hold_torque`, or ``q_dot_cmd = alpha (q_hold - q)``) and neither ``sigma`` nor
+    ``Theta_hat`` is integrated; when the features come back
+    the surface restarts at the current ``S`` (``S_d`` re-anchored, no reaching phase, ``sigma``
+    kept).
+
+    Parameters
+    ----------
+    dynamics : ArmDynamics
+        The controller's model of the arm: kinematics (marker frame) and regressor.
+    space : VisualSpace
+        The controller's visual space: nominal rig, virtual frame, ``rho``.
+    R_b_cl_assumed : (3, 3)
+        Assumed orientation of the left camera in the base frame; ``J_img_hat`` uses
+        ``R_hat_V_b = R_V_cl R_b_cl_assumed^T``.
+    desired : DesiredProvider or (6,)
+        ``(t, obs) -> (W_sd, W_sd_dot, W_sd_ddot)`` (see :func:`from_trajectory`), or a fixed
+        ``W_sd`` [px, rad] for regulation.
+    gains : SlidingModeGains
+        Variant and gains.
+    theta_hat0 : (10 n,), optional
+        Initial parameter estimate (default: ``dynamics.theta``, the nominal model).
+    command_kind : CommandKind
+        ``JOINT_TORQUE`` [N m] or ``JOINT_VELOCITY`` [rad/s].
+
+    Notes
+    -----
+    Log keys per step: ``W_s``, ``W_sd``, ``dW`` (6,) [px, rad], ``S_s``, ``sigma`` (6,), ``S_q``
+    (n,) [rad/s] (NaN at velocity level), ``tau`` (n,) [N m] (NaN at velocity level),
+    ``saturated`` (bool, any joint at its torque limit), ``theta_hat_norm``, ``cos_beta_s``,
+    ``cond_J_R`` (Frobenius condition number of ``J_R``), ``mu_J_R`` (its damping), ``cond``
+    (unit-free condition number of ``J_img_hat``, the runner's SINGULAR test) and ``holding``.
+    """
+
+    def __init__(self, dynamics: ArmDynamics, space: VisualSpace, R_b_cl_assumed: np.ndarray,
+                 desired: DesiredProvider | np.ndarray, *, gains: SlidingModeGains = SlidingModeGains(),
+                 theta_hat0: np.ndarray | None = None, command_kind: CommandKind = CommandKind.JOINT_TORQUE):
+        if not isinstance(dynamics, ArmDynamics):
+            raise ConfigError(f"dynamics: expected an ArmDynamics, got {type(dynamics).__name__}")
+        if not isinstance(space, VisualSpace):
+            raise ConfigError(f"space: expected a VisualSpace, got {type(space).__name__}")
+        if not isinstance(gains, SlidingModeGains):
+            raise ConfigError(f"gains: expected SlidingModeGains, got {type(gains).__name__}")
+        if command_kind not in (CommandKind.JOINT_TORQUE, CommandKind.JOINT_VELOCITY):
+            raise ConfigError(f"command_kind: expected joint_torque or joint_velocity, got {command_kind!r}")
+        if dynamics.n_joints != 6:
+            raise ConfigError(f"dynamics: expected a 6-joint arm (square J_R), got {dynamics.n_joints} joints")
+        R = as_array(R_b_cl_assumed, "R_b_cl_assumed", (3, 3))
+        as_transform(se3.make_T(R, np.zeros(3)), "R_b_cl_assumed")
+        self.dynamics = dynamics
+        self.space = space
+        self.R_hat_V_b = space.frame.R_V_cl @ R.T
+        self.gains = gains
+        self.command_kind = command_kind
+        if theta_hat0 is None:
+            self.theta_hat0 = dynamics.theta
+        else:
+            self.theta_hat0 = as_array(theta_hat0, "theta_hat0", (dynamics.n_params,)).copy()
+        if callable(desired):
+            self.desired = desired
+        else:
+            W = as_array(desired, "desired", (6,)).copy()
+            self.desired = lambda t, obs: (W, _ZERO6, _ZERO6)
+        n = dynamics.n_joints
+        self._nan_n = np.full(n, np.nan)
+
+    # -- per frame
+    def frame(self, obs: Observation) -> VisionFrame:
+        """Measure ``W_s`` and build ``J_img_hat`` and its inverse for a vision frame (method.md §2);
+        a frame whose marker is not measured whole gives ``measurement = None``.
+
+        Raises
+        ------
+        DegenerateGeometryError
+            ``J_img_hat`` at the Euler singularity (``cos beta_s = 0``).
+        """
+        if len(obs.views) != 2:
+            raise ShapeError(f"obs.views: expected (left, right), got {len(obs.views)} views")
+        if not obs.all_visible:
+            return VisionFrame(obs, None, None, None, math.nan)
+        try:
+            m = self.space.measure(obs.views[0].uv, obs.views[1].uv)
+        except DegenerateGeometryError:
+            return VisionFrame(obs, None, None, None, math.nan)
+        theta = m.W_s[3:]
+        rho = self.space.rho
+        return VisionFrame(obs, m, image_jacobian(theta, self.R_hat_V_b, rho),
+                           image_jacobian_inv(theta, self.R_hat_V_b, rho), image_jacobian_cond(m.W_s[4]))
+
+    # -- protocol
+    def initial_state(self, obs: Observation, joints: JointState | None) -> SmcControllerState:
+        """Gains resolved at the initial joint positions (``K_d = kd_scale H(q0)``), the surface at
+        ``t0`` (first step), ``Theta_hat = theta_hat0``.
+
+        Raises
+        ------
+        ConfigError
+            No joint state (a free-flying plant).
+        """
+        q0 = self._joints(joints)[0]
+        params = None
+        if self.command_kind is CommandKind.JOINT_TORQUE:
+            params = make_smc_params(self.dynamics, q0, self.theta_hat0, self.gains)
+        return SmcControllerState(self.frame(obs), init_smc_state(self.theta_hat0), params)
+
+    def _joints(self, joints: JointState | None) -> tuple[np.ndarray, np.ndarray]:
+        if joints is None:
+            raise ConfigError("SlidingModeController: expected a plant with joints (joint_state() is None)")
+        q, dq = joints.q, joints.dq
+        n = self.dynamics.n_joints
+        if getattr(q, "shape", None) != (n,) or getattr(dq, "shape", None) != (n,):
+            raise ShapeError(f"joints: expected q and dq of shape ({n},), got {np.shape(q)} and {np.shape(dq)}")
+        if not math.isfinite(q.sum() + dq.sum()):
+            raise ShapeError("joints: expected finite q and dq, got non-finite values")
+        return q, dq
+
+    def step(
+        self, state: SmcControllerState, obs: Observation, joints: JointState | None, t: float, dt: float
+    ) -> ControlOutput:
+        """One control step.
+
+        Parameters
+        ----------
+        state : SmcControllerState
+        obs : Observation
+            Latest frame (zero-order hold): ``views = (left, right)`` of the end-effector marker.
+        joints : JointState
+            ``q`` (n,) [rad], ``dq`` (n,) [rad/s].
+        t, dt : float, s
+            Control time and period.
+
+        Returns
+        -------
+        ControlOutput
+            ``command`` (n,) [N m] or [rad/s]; ``state``; ``log`` (keys in the class notes).
+
+        Raises
+        ------
+        ShapeError
+            Joint state or desired pose of the wrong shape or non-finite, ``dt <= 0``.
+        """
+        q, dq = self._joints(joints)
+        if not dt > 0.0:
+            raise ShapeError(f"dt: expected a control period > 0 s, got {dt}")
+        frame = state.frame if state.frame.obs is obs else self.frame(obs)
+        m = frame.measurement
+        law = state.law
+        if m is None:
+            q_hold = q.copy() if state.q_hold is None else state.q_hold
+            if self.command_kind is CommandKind.JOINT_TORQUE:
+                command = hold_torque(self.dynamics, state.params, law.theta_hat, q, dq, q_hold)
+            else:
+                command = self.gains.alpha * (q_hold - q)
+            log = self._log(_NAN6, _NAN6, _NAN6, _NAN6, law.surface.sigma, self._nan_n, command, _norm(law.theta_hat),
+                            math.nan, math.nan, math.nan, math.nan, True, state.params)
+            return ControlOutput(command, SmcControllerState(frame, law, state.params, q_hold), log)
+        W_sd, Wd_dot, Wd_ddot = self.desired(t, obs)
+        _check_desired(W_sd, Wd_dot, Wd_ddot)
+        if state.q_hold is not None:
+            law = SmcState(SurfaceState(None, 0.0, law.surface.sigma), law.theta_hat)
+        W_s = m.W_s
+        if self.command_kind is CommandKind.JOINT_TORQUE:
+            inputs = SmcInputs(q, dq, W_s, frame.J_img_hat, frame.J_img_hat_inv, W_sd, Wd_dot, Wd_ddot)
+            command, law, slog = smc_torque_step(law, inputs, self.dynamics, state.params, dt)
+            log = self._log(W_s, W_sd, slog.dW, slog.S_s, slog.sigma, slog.S_q, command, slog.theta_hat_norm, m.cos_beta,
+                            slog.cond_J_R, slog.mu, frame.cond, False, state.params)
+        else:
+            J_R = self.dynamics.marker_jacobian(q)
+            command, surface, vlog = _velocity_law(law.surface, W_s, frame.J_img_hat, frame.J_img_hat_inv, J_R, dq,
+                                                   W_sd, Wd_dot, dt, self.gains)
+            law = SmcState(surface, law.theta_hat)
+            log = self._log(W_s, W_sd, vlog.dW, vlog.S_s, vlog.sigma, self._nan_n, None, _norm(law.theta_hat), m.cos_beta,
+                            vlog.cond_J_R, vlog.mu, frame.cond, False, None)
+        return ControlOutput(command, SmcControllerState(frame, law, state.params), log)
+
+    def _log(self, W_s, W_sd, dW, S_s, sigma, S_q, tau, theta_hat_norm, cos_beta, cond_J_R, mu, cond, holding,
+             params) -> dict[str, Any]:
+        torque = tau is not None and params is not None
+        return {
+            "W_s": W_s, "W_sd": W_sd, "dW": dW, "S_s": S_s, "sigma": sigma, "S_q": S_q,
+            "tau": tau if torque else self._nan_n,
+            "saturated": bool(torque and (np.abs(tau) >= params.tau_max).any()),
+            "theta_hat_norm": theta_hat_norm, "cos_beta_s": cos_beta,
+            "cond_J_R": cond_J_R, "mu_J_R": mu, "cond": cond, "holding": holding,
+        }
+
+
+def _norm(x: np.ndarray) -> float:
+    return math.sqrt(x @ x)
+
+
+def _check_desired(W_sd, Wd_dot, Wd_ddot) -> None:
+    # the provider is user code: shapes and finiteness checked each step, cheaply
+    for name, x in (("W_sd", W_sd), ("W_sd_dot", Wd_dot), ("W_sd_ddot", Wd_ddot)):
+        if getattr(x, "shape", None) != (6,):
+            raise ShapeError(f"desired: expected {name} of shape (6,), got {np.shape(x)}")
+    if not math.isfinite(W_sd.sum() + Wd_dot.sum() + Wd_ddot.sum()):
+        raise ShapeError("desired: expected finite W_sd and rates, got non-finite values")
 
 
 # ------------------------------------------------------------------------------- benchmark
 def smc_step_benchmark(n_steps: int = 2000) -> float:
-    """Median wall time [us] of one :func:`smc_torque_step` (adaptive variant, regressor included) on
-    the xArm6 model of ``pybullet_data``, over ``n_steps`` >= 1000 steps of a fixed random-ish state.
-
-    Registered in ``stereo6d bench`` as ``smc_step_us``.
+    """Median wall time [us] of one :func:`smc_torque_step` (adaptive variant, Slotine-Li regressor
+    included) on the xArm6 model of ``pybullet_data``, over ``n_steps`` >= 1000 steps of a fixed
+    state (the surface and ``Theta_hat`` advance). Inputs are validated once, outside the loop, as
+    :class:`SlidingModeController` does. Key ``smc_step_us`` (target <= 100).
     """
     from stereo6d.dynamics import default_xarm6_urdf, load_arm
 
@@ -618,8 +1017,8 @@ def smc_step_benchmark(n_steps: int = 2000) -> float:
     theta_hat0 = 0.5 * dyn.theta
     params = make_smc_params(dyn, q0, theta_hat0)
     state = init_smc_state(theta_hat0)
-    J_img_hat = np.diag([6.7e3, 6.7e3, 6.7e3, 1.0, 1.0, 1.0])
-    inputs = SmcInputs(q0, np.full(6, 0.1), np.ones(6), J_img_hat, np.zeros(6), np.zeros(6), np.zeros(6))
+    J_img_hat = image_jacobian(np.array([0.1, -0.2, 0.3]), se3.exp_so3([0.3, -0.2, 0.1]), 6.7e3)
+    inputs = SmcInputs.checked(q0, np.full(6, 0.1), np.ones(6), J_img_hat, np.zeros(6), np.zeros(6), np.zeros(6))
     times = np.empty(n_steps)
     for k in range(n_steps):
         t0 = time.perf_counter()
@@ -630,8 +1029,11 @@ def smc_step_benchmark(n_steps: int = 2000) -> float:
 
 __all__ = [
     "DampedInverse",
+    "DesiredProvider",
+    "SlidingModeController",
     "SlidingModeGains",
     "SlidingModeVariant",
+    "SmcControllerState",
     "SmcInputs",
     "SmcLog",
     "SmcParams",
@@ -639,13 +1041,17 @@ __all__ = [
     "SurfaceLog",
     "SurfaceState",
     "VelocityLog",
+    "VisionFrame",
+    "adaptation_gain",
     "damped_inverse",
+    "from_trajectory",
+    "hold_torque",
     "init_smc_state",
     "joint_reference",
     "make_smc_params",
     "sliding_surface_step",
-    "smc_torque_step",
     "smc_step_benchmark",
+    "smc_torque_step",
     "velocity_step",
     "visual_error",
 ]

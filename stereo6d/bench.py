@@ -15,6 +15,9 @@ import numpy as np
 BENCHMARKS: dict[str, str] = {
     "ibvs_step_us": "stereo6d.control.ibvs:bench_step_us",
     "pbvs_step_us": "stereo6d.control.pbvs:bench_step_us",
+    "visual_pose_us": "stereo6d.control.sixd:bench_visual_pose_us",
+    "sixd_step_us": "stereo6d.control.sixd:bench_sixd_step_us",
+    "ideal_loop_realtime_factor": "stereo6d.control.sixd:bench_ideal_loop_realtime_factor",
     "smc_step_us": "stereo6d.control.sliding_mode:smc_step_benchmark",
     "render_stereo_ms": "sim.plant:bench_render_stereo_ms",
     "render_stereo_full_ms": "sim.plant:bench_render_stereo_full_ms",

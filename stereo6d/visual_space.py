@@ -1,0 +1,751 @@
+"""The 6D visual space: virtual orthogonal cameras, the 6D visual pose ``W_s`` and its Jacobians.
+
+method.md §1–§2 (Cai, Dean-León, Somani, Knoll, IROS 2014, §III). Four coplanar marker points seen
+by a stereo pair are triangulated **with the parameters the controller believes in** (nominal
+intrinsics, nominal ``T_cl_cr``) and viewed by two orthographic virtual cameras of magnification
+``rho`` [px/m] in a user-chosen virtual frame ``V``::
+
+    X_s = rho R_V_cl (P_cl - t_cl_V)                          (3,) px, one per point   (§1)
+    x_s = mean of the 4 X_s,   R_s = frame of the 4 X_s (a/b vectors),   theta_s = ZYX(R_s)   (§2)
+    W_s = [x_s, y_s, z_s, alpha_s, beta_s, gamma_s]            px, rad
+
+Two Jacobians map the end-effector twist ``(v, omega)`` (velocity of the marker centroid and angular
+velocity, both in the base frame ``b``, the command of
+:class:`stereo6d.plants.FreeFlyingEndEffector`) to ``W_s_dot``:
+
+* :func:`image_jacobian` is method.md's ``J_img = blockdiag(rho R_V_b, T(theta_s)^-1 R_V_b)``. It is
+  **exact only when the believed rig equals the true one** (metric triangulation, ``X_s =
+  rho R_V_b (p_b - t)``). With ``R_V_b`` replaced by the assumed rig rotation and ``rho`` by the
+  nominal one it is the controller's estimate ``J_img_hat``.
+* :func:`exact_image_jacobian` is the true sensitivity of the ``W_s`` the controller computes, for any
+  believed-vs-true rig pair: ``dW_s/duv`` (:func:`measurement_jacobian`, through the nominal
+  triangulation, the a/b frame and the Euler extraction) times the stacked 16x6 stereo point Jacobian
+  of the true rig (:func:`stereo_point_jacobian`). It reduces to :func:`image_jacobian` for a
+  calibrated rig (tested), and it is the ``J_img`` in ``Q = J_img J_img_hat^-1`` of the convergence
+  condition ``Q + Q^T > 0`` (method.md §2) under miscalibration.
+
+With wrong nominal intrinsics the triangulated points are an affine (rectified rigs) or projective
+(general rigs) distortion of the true ones, so ``R_s`` is no longer ``R_V_cl R_cl_marker``; the
+distortion is a measured quantity, not assumed away.
+
+Degeneracy policy (all raise :class:`~stereo6d.errors.DegenerateGeometryError`): zero or negative
+disparity (rectified closed form), a point triangulating behind a camera or at infinity (DLT), an
+unmeasured (NaN) pixel, coincident, collinear, non-coplanar or non-cyclic marker points, measured
+visual points whose a/b vectors are (near) parallel. The Euler singularity ``cos beta_s -> 0`` does
+**not** raise: ``W_s`` stays defined (alpha/gamma split fixed with ``gamma = 0`` exactly at it),
+``cos beta_s`` is returned with every measurement and :func:`image_jacobian_cond` grows as
+``sqrt((1 + |sin beta|) / (1 - |sin beta|))`` (inf at the singularity), which the runner turns into
+``SINGULAR``. The inverse ``J_img_hat^-1 = blockdiag(R^T / rho, R^T T(theta_s))`` stays bounded there,
+so the command never becomes non-finite.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from stereo6d import se3
+from stereo6d.camera import MIN_DEPTH
+from stereo6d.checks import as_array, as_transform
+from stereo6d.errors import DegenerateGeometryError, ShapeError
+from stereo6d.features import point_interaction_matrix
+from stereo6d.stereo import MIN_DISPARITY_PX, StereoRig
+
+#: Relative tolerances of the marker-geometry checks (fractions of the marker's diameter).
+MARKER_COPLANAR_TOL = 1e-3
+MARKER_DEGENERATE_TOL = 1e-6
+
+#: Below this ``cos beta`` the ZYX split between alpha and gamma is fixed by ``gamma = 0``.
+GIMBAL_COS_EPS = 1e-12
+
+
+# --------------------------------------------------------------------------------- the frame
+@dataclass(frozen=True)
+class VirtualFrame:
+    """The virtual visual frame ``V`` in which the orthogonal virtual cameras look (method.md §1).
+
+    Attributes
+    ----------
+    R_V_cl : (3, 3)
+        Rotation from the left camera frame to ``V`` (default identity: ``V`` = left camera axes).
+    t_cl_V : (3,) m
+        Origin of ``V`` in the left camera frame (default 0).
+    """
+
+    R_V_cl: np.ndarray = field(default_factory=lambda: np.eye(3))
+    t_cl_V: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self) -> None:
+        R = as_array(self.R_V_cl, "R_V_cl", (3, 3))
+        as_transform(se3.make_T(R, np.zeros(3)), "R_V_cl")
+        object.__setattr__(self, "R_V_cl", R)
+        object.__setattr__(self, "t_cl_V", as_array(self.t_cl_V, "t_cl_V", (3,)))
+
+    @property
+    def is_identity(self) -> bool:
+        return bool(np.array_equal(self.R_V_cl, np.eye(3)) and not np.any(self.t_cl_V))
+
+
+def default_rho(rig: StereoRig) -> float:
+    """Default magnification ``rho = f / B`` [px/m] (method.md §1 [D]): the left camera's ``fx`` over
+    the baseline of ``rig`` (use the nominal rig), so that for a rectified pair ``z_s = f^2 / d``."""
+    return float(rig.left.fx / rig.baseline)
+
+
+# ----------------------------------------------------------------------------- orientation
+def euler_zyx(R: np.ndarray) -> np.ndarray:
+    """Roll-pitch-yaw ``(alpha, beta, gamma)`` [rad] of ``R = Rz(gamma) Ry(beta) Rx(alpha)`` (method.md §2).
+
+    ``beta = atan2(-R20, hypot(R00, R10))`` in [-pi/2, pi/2], ``alpha = atan2(R21, R22)``,
+    ``gamma = atan2(R10, R00)``. At the singularity (``cos beta < GIMBAL_COS_EPS``) only ``alpha -+ gamma``
+    is defined: ``gamma = 0`` and ``alpha = atan2(sin(beta) R01, R11)``, so the angles still reproduce
+    ``R``. A fast replacement of :func:`stereo6d.se3.euler_zyx` (same convention, tested against scipy);
+    a single matrix takes a scalar path (about 2 us), a stack a vectorised one.
+
+    Parameters
+    ----------
+    R : (..., 3, 3) rotation matrices.
+
+    Returns
+    -------
+    (..., 3) rad.
+    """
+    R = np.asarray(R, dtype=float)
+    if R.shape == (3, 3):
+        (r00, r01, _), (r10, r11, _), (r20, r21, r22) = R.tolist()
+        return np.array(_euler_zyx_scalar(r00, r01, r10, r11, r20, r21, r22))
+    cb = np.hypot(R[..., 0, 0], R[..., 1, 0])
+    beta = np.arctan2(-R[..., 2, 0], cb)
+    alpha = np.arctan2(R[..., 2, 1], R[..., 2, 2])
+    gamma = np.arctan2(R[..., 1, 0], R[..., 0, 0])
+    lock = cb < GIMBAL_COS_EPS
+    if np.any(lock):
+        # R = Rz(g) Ry(+-pi/2) Rx(a) depends only on a -+ g; with g = 0: R01 = sin(b) sin(a), R11 = cos(a)
+        s = np.sign(-R[..., 2, 0])
+        alpha = np.where(lock, np.arctan2(s * R[..., 0, 1], R[..., 1, 1]), alpha)
+        gamma = np.where(lock, 0.0, gamma)
+    return np.stack([alpha, beta, gamma], axis=-1)
+
+
+def _euler_zyx_scalar(r00, r01, r10, r11, r20, r21, r22) -> tuple[float, float, float]:
+    # the (3, 3) branch of euler_zyx on Python floats: the per-frame hot path
+    cb = math.hypot(r00, r10)
+    beta = math.atan2(-r20, cb)
+    if cb < GIMBAL_COS_EPS:
+        return math.atan2(math.copysign(1.0, -r20) * r01, r11), beta, 0.0
+    return math.atan2(r21, r22), beta, math.atan2(r10, r00)
+
+
+def euler_rate_matrix(theta: np.ndarray) -> np.ndarray:
+    """``T(theta)`` (..., 3, 3) with ``omega = T(theta) theta_dot`` for ZYX angles ``theta = (alpha, beta, gamma)``
+    [rad], ``omega`` the angular velocity in the frame in which ``R`` is expressed (method.md §2)::
+
+        T = [[c_g c_b, -s_g, 0], [s_g c_b, c_g, 0], [-s_b, 0, 1]]
+    """
+    theta = np.asarray(theta, dtype=float)
+    cb, sb = np.cos(theta[..., 1]), np.sin(theta[..., 1])
+    cg, sg = np.cos(theta[..., 2]), np.sin(theta[..., 2])
+    T = np.zeros(theta.shape[:-1] + (3, 3))
+    T[..., 0, 0], T[..., 0, 1] = cg * cb, -sg
+    T[..., 1, 0], T[..., 1, 1] = sg * cb, cg
+    T[..., 2, 0], T[..., 2, 2] = -sb, 1.0
+    return T
+
+
+def euler_rate_matrix_inv(theta: np.ndarray) -> np.ndarray:
+    """``T(theta)^-1`` (..., 3, 3), closed form (``det T = cos beta``)::
+
+        T^-1 = [[c_g / c_b, s_g / c_b, 0], [-s_g, c_g, 0], [c_g t_b, s_g t_b, 1]]
+
+    Raises
+    ------
+    DegenerateGeometryError
+        ``cos beta == 0`` (the Euler singularity).
+    """
+    theta = np.asarray(theta, dtype=float)
+    cb, sb = np.cos(theta[..., 1]), np.sin(theta[..., 1])
+    if np.any(np.abs(cb) < GIMBAL_COS_EPS):
+        raise DegenerateGeometryError("euler_rate_matrix_inv: cos beta = 0, the ZYX Euler singularity (beta = +-90 deg)")
+    cg, sg = np.cos(theta[..., 2]), np.sin(theta[..., 2])
+    Ti = np.zeros(theta.shape[:-1] + (3, 3))
+    Ti[..., 0, 0], Ti[..., 0, 1] = cg / cb, sg / cb
+    Ti[..., 1, 0], Ti[..., 1, 1] = -sg, cg
+    Ti[..., 2, 0], Ti[..., 2, 1], Ti[..., 2, 2] = cg * sb / cb, sg * sb / cb, 1.0
+    return Ti
+
+
+def _ab_vectors(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    # method.md §2: a = (X1 + X4)/2 - (X2 + X3)/2,  b = (X1 + X2)/2 - (X3 + X4)/2
+    a = 0.5 * (X[..., 0, :] + X[..., 3, :] - X[..., 1, :] - X[..., 2, :])
+    b = 0.5 * (X[..., 0, :] + X[..., 1, :] - X[..., 2, :] - X[..., 3, :])
+    return a, b
+
+
+def visual_orientation(X: np.ndarray) -> np.ndarray:
+    """Frame ``R_s = [e1 e2 e3]`` (3, 3) of 4 points in cyclic order (method.md §2)::
+
+        a = (X1 + X4)/2 - (X2 + X3)/2,   b = (X1 + X2)/2 - (X3 + X4)/2
+        e1 = a/|a|,  e3 = (e1 x b)/|e1 x b|,  e2 = e3 x e1
+
+    Scale-invariant, so it is the same function for the visual points ``X_s`` [px] and for the marker
+    points ``P_ee`` [m] (giving ``R_ee_marker``).
+
+    Parameters
+    ----------
+    X : (4, 3) points, any unit, expressed in some frame F.
+
+    Returns
+    -------
+    R_F_s : (3, 3) rotation.
+
+    Raises
+    ------
+    DegenerateGeometryError
+        ``a`` vanishes or ``b`` is parallel to it (collinear/coincident points, non-cyclic order).
+    """
+    X = as_array(X, "X", (4, 3))
+    return _orientation(X)
+
+
+def _orientation(X: np.ndarray) -> np.ndarray:
+    e1, e2, e3 = _frame_scalar(X.tolist())
+    return np.array([e1, e2, e3]).T
+
+
+def _frame_scalar(X: list) -> tuple[tuple, tuple, tuple]:
+    # visual_orientation on Python floats (numpy calls on 3-vectors cost ~1 us each; this is the hot path)
+    (x1, y1, z1), (x2, y2, z2), (x3, y3, z3), (x4, y4, z4) = X
+    ax, ay, az = 0.5 * (x1 + x4 - x2 - x3), 0.5 * (y1 + y4 - y2 - y3), 0.5 * (z1 + z4 - z2 - z3)
+    bx, by, bz = 0.5 * (x1 + x2 - x3 - x4), 0.5 * (y1 + y2 - y3 - y4), 0.5 * (z1 + z2 - z3 - z4)
+    na = math.sqrt(ax * ax + ay * ay + az * az)
+    size = math.sqrt(na * na + bx * bx + by * by + bz * bz)
+    if not na > MARKER_DEGENERATE_TOL * size:
+        raise DegenerateGeometryError(f"visual_orientation: expected |a| > 0, got |a| = {na:.3g} (points coincident or not cyclic)")
+    ax, ay, az = ax / na, ay / na, az / na
+    nx, ny, nz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+    nn = math.sqrt(nx * nx + ny * ny + nz * nz)
+    if not nn > MARKER_DEGENERATE_TOL * size:
+        raise DegenerateGeometryError(f"visual_orientation: expected b not parallel to a, got |e1 x b| = {nn:.3g} (collinear points)")
+    nx, ny, nz = nx / nn, ny / nn, nz / nn
+    e2 = (ny * az - nz * ay, nz * ax - nx * az, nx * ay - ny * ax)
+    return (ax, ay, az), e2, (nx, ny, nz)
+
+
+# ---------------------------------------------------------------------------------- marker
+def validate_marker(P: np.ndarray, coplanar_tol: float = MARKER_COPLANAR_TOL) -> np.ndarray:
+    """Check a 4-point marker: coplanar, in cyclic order around a convex quadrilateral, no coincident or
+    collinear points. Any size.
+
+    Parameters
+    ----------
+    P : (4, 3) m, marker points in the end-effector frame, in cyclic order.
+    coplanar_tol : float
+        Largest distance from the best-fit plane, as a fraction of the marker's diameter.
+
+    Returns
+    -------
+    (4, 3) float array (validated copy).
+
+    Raises
+    ------
+    ShapeError
+        Not a finite (4, 3) array.
+    DegenerateGeometryError
+        Coincident points, three collinear points, points off a common plane, or an order that is not
+        cyclic (a self-intersecting quadrilateral).
+    """
+    P = as_array(P, "P_marker", (4, 3)).copy()
+    diam = max(float(np.linalg.norm(P[i] - P[j])) for i in range(4) for j in range(i + 1, 4))
+    if diam == 0.0:
+        raise DegenerateGeometryError("validate_marker: expected 4 distinct points, got all coincident")
+    for i in range(4):
+        for j in range(i + 1, 4):
+            if np.linalg.norm(P[i] - P[j]) <= MARKER_DEGENERATE_TOL * diam:
+                raise DegenerateGeometryError(f"validate_marker: points {i} and {j} coincide")
+    centred = P - P.mean(axis=0)
+    normal = np.linalg.svd(centred)[2][-1]
+    off = float(np.max(np.abs(centred @ normal)))
+    if off > coplanar_tol * diam:
+        raise DegenerateGeometryError(
+            f"validate_marker: expected coplanar points (off-plane <= {coplanar_tol * diam:.3g} m), got {off:.3g} m"
+        )
+    # turning direction at every corner: same sign everywhere <=> convex and cyclic; zero <=> collinear
+    turns = np.array([np.cross(P[(i + 1) % 4] - P[i], P[(i + 2) % 4] - P[(i + 1) % 4]) @ normal for i in range(4)])
+    if np.any(np.abs(turns) <= MARKER_DEGENERATE_TOL * diam * diam):
+        raise DegenerateGeometryError(f"validate_marker: three consecutive points are collinear (turns {turns})")
+    if not (np.all(turns > 0) or np.all(turns < 0)):
+        raise DegenerateGeometryError(
+            "validate_marker: expected the points in cyclic order around a convex quadrilateral, got a "
+            f"self-intersecting or concave order (corner turns {np.sign(turns).astype(int).tolist()})"
+        )
+    _orientation(P)
+    return P
+
+
+# ---------------------------------------------------------------------------- measurement
+@dataclass(frozen=True)
+class VisualMeasurement:
+    """One 6D visual pose measurement.
+
+    Attributes
+    ----------
+    W_s : (6,) ``[x_s, y_s, z_s]`` px, ``[alpha_s, beta_s, gamma_s]`` rad.
+    X_s : (4, 3) px, the visual points.
+    R_s : (3, 3), the visual orientation ``R_V_s``.
+    cos_beta : float, ``cos beta_s`` (0 at the Euler singularity).
+    """
+
+    W_s: np.ndarray
+    X_s: np.ndarray
+    R_s: np.ndarray
+    cos_beta: float
+
+
+class VisualSpace:
+    """The controller's visual space: the stereo rig it believes in, the virtual frame and ``rho``.
+
+    Parameters
+    ----------
+    rig : StereoRig
+        The **nominal** rig (nominal intrinsics of both cameras, nominal ``T_cl_cr``).
+    frame : VirtualFrame, optional
+        Default: the left camera frame.
+    rho : float, optional, px/m
+        Default :func:`default_rho` of ``rig``.
+
+    Notes
+    -----
+    A rectified nominal rig uses the closed form of method.md §1 (with ``rho = f/B``:
+    ``x_s = f (u_l - c_u)/d``, ``y_s = f (v_l - c_v) fx/(fy d)``, ``z_s = f^2/d``; only ``f`` and the
+    principal point matter). Any other rig triangulates by linear DLT with the nominal parameters
+    (:meth:`stereo6d.stereo.StereoRig.triangulate_dlt`).
+    """
+
+    def __init__(self, rig: StereoRig, frame: VirtualFrame | None = None, rho: float | None = None):
+        if not isinstance(rig, StereoRig):
+            raise ShapeError(f"VisualSpace: expected a StereoRig, got {type(rig).__name__}")
+        self.rig = rig
+        self.frame = VirtualFrame() if frame is None else frame
+        self.rho = default_rho(rig) if rho is None else float(rho)
+        if not (math.isfinite(self.rho) and self.rho > 0):
+            raise ShapeError(f"VisualSpace: expected rho > 0 [px/m], got {self.rho}")
+        self.rectified = rig.is_rectified
+        cam = rig.left
+        # closed form: X_s_cl = k/d (u_l - cx, (v_l - cy) fx/fy, fx), k = rho B
+        self._k = self.rho * rig.baseline
+        self._cx, self._cy, self._fx, self._fyx = cam.cx, cam.cy, cam.fx, cam.fx / cam.fy
+        self._rhoR = self.rho * self.frame.R_V_cl
+        self._offset = self.frame.R_V_cl @ (self.rho * self.frame.t_cl_V)
+        self._identity = self.frame.is_identity
+
+    # -- points
+    def points(self, uv_l: np.ndarray, uv_r: np.ndarray) -> np.ndarray:
+        """Visual points ``X_s = rho R_V_cl (P_cl - t_cl_V)`` (N, 3) px of pixels ``uv_l, uv_r`` (N, 2) px
+        (method.md §1), ``P_cl`` triangulated with the nominal rig.
+
+        Raises
+        ------
+        DegenerateGeometryError
+            A pixel is not measured (NaN), a disparity is zero or negative (rectified), or a point
+            triangulates behind a camera / at infinity (DLT).
+        """
+        uv_l = np.asarray(uv_l, dtype=float)
+        uv_r = np.asarray(uv_r, dtype=float)
+        if uv_l.ndim != 2 or uv_l.shape[1] != 2 or uv_r.shape != uv_l.shape:
+            raise ShapeError(f"uv_l, uv_r: expected two (N, 2) arrays, got {uv_l.shape} and {uv_r.shape}")
+        ul, ur = uv_l.tolist(), uv_r.tolist()
+        if not math.isfinite(sum(map(sum, ul)) + sum(map(sum, ur))):
+            raise DegenerateGeometryError("visual_points: a marker point is not measured (NaN pixels)")
+        if self.rectified:
+            # closed form on Python floats (4 points: cheaper than a dozen numpy calls)
+            k, cx, cy, fx, fyx = self._k, self._cx, self._cy, self._fx, self._fyx
+            rows = []
+            for (u, v), (u_r, _) in zip(ul, ur):
+                d = u - u_r
+                if not d > MIN_DISPARITY_PX:
+                    raise DegenerateGeometryError(f"visual_points: expected positive disparities, got d = {d} px")
+                s = k / d
+                rows.append((s * (u - cx), s * (v - cy) * fyx, s * fx))
+            X = np.array(rows)
+            if self._identity:
+                return X
+            return X @ self.frame.R_V_cl.T - self._offset
+        P_cl = self.rig.triangulate_dlt(uv_l, uv_r)
+        return P_cl @ self._rhoR.T - self._offset
+
+    # -- pose
+    def measure(self, uv_l: np.ndarray, uv_r: np.ndarray) -> VisualMeasurement:
+        """The 6D visual pose of 4 marker points (method.md §2).
+
+        Parameters
+        ----------
+        uv_l, uv_r : (4, 2) px, the marker points in cyclic order in the left and right images.
+
+        Returns
+        -------
+        VisualMeasurement
+
+        Raises
+        ------
+        ShapeError
+            Not two (4, 2) arrays.
+        DegenerateGeometryError
+            See :meth:`points` and :func:`visual_orientation`.
+        """
+        X_s = self.points(uv_l, uv_r)
+        if X_s.shape[0] != 4:
+            raise ShapeError(f"uv_l, uv_r: expected (4, 2) marker pixels, got {X_s.shape[0]} points")
+        X = X_s.tolist()
+        e1, e2, e3 = _frame_scalar(X)
+        alpha, beta, gamma = _euler_zyx_scalar(e1[0], e2[0], e1[1], e2[1], e1[2], e2[2], e3[2])
+        W_s = np.array([
+            0.25 * (X[0][0] + X[1][0] + X[2][0] + X[3][0]),
+            0.25 * (X[0][1] + X[1][1] + X[2][1] + X[3][1]),
+            0.25 * (X[0][2] + X[1][2] + X[2][2] + X[3][2]),
+            alpha, beta, gamma,
+        ])
+        return VisualMeasurement(W_s, X_s, np.array([e1, e2, e3]).T, math.cos(beta))
+
+    def pose(self, uv_l: np.ndarray, uv_r: np.ndarray) -> np.ndarray:
+        """``W_s`` (6,) [px, rad] of (4, 2) pixel arrays; see :meth:`measure`."""
+        return self.measure(uv_l, uv_r).W_s
+
+    # -- its sensitivity
+    def measurement_jacobian(self, uv_l: np.ndarray, uv_r: np.ndarray) -> np.ndarray:
+        """``dW_s / duv`` (6, 16) of the measurement with respect to the 16 pixel coordinates.
+
+        Columns ordered ``u1l, v1l, ..., u4l, v4l, u1r, v1r, ..., u4r, v4r`` (the rows of the stacked
+        stereo point Jacobian, :func:`stereo_point_jacobian`). Chain rule through the nominal
+        triangulation (closed form, or first-order perturbation of the DLT's smallest singular
+        vector), ``X_s``, the a/b frame (``omega_s = 1/2 sum_i e_i x de_i``) and
+        ``theta_dot = T(theta_s)^-1 omega_s``.
+
+        Raises
+        ------
+        DegenerateGeometryError
+            As :meth:`measure`, or at the Euler singularity.
+        """
+        m = self.measure(uv_l, uv_r)
+        uv_l = np.asarray(uv_l, float)
+        uv_r = np.asarray(uv_r, float)
+        dP = self._triangulation_jacobian(uv_l, uv_r)  # (4, 3, 4): d P_cl_i / d(u_l, v_l, u_r, v_r)_i
+        dX = np.zeros((4, 3, 16))
+        for i in range(4):
+            dXi = self._rhoR @ dP[i]
+            dX[i][:, 2 * i : 2 * i + 2] = dXi[:, :2]
+            dX[i][:, 8 + 2 * i : 8 + 2 * i + 2] = dXi[:, 2:]
+        J = np.empty((6, 16))
+        J[:3] = dX.mean(axis=0)
+        J[3:] = euler_rate_matrix_inv(m.W_s[3:]) @ _frame_angular_jacobian(m.X_s, dX)
+        return J
+
+    def _triangulation_jacobian(self, uv_l: np.ndarray, uv_r: np.ndarray) -> np.ndarray:
+        n = uv_l.shape[0]
+        if self.rectified:
+            B, fx, fyx = self.rig.baseline, self._fx, self._fyx
+            d = uv_l[:, 0] - uv_r[:, 0]
+            P = np.column_stack([uv_l[:, 0] - self._cx, (uv_l[:, 1] - self._cy) * fyx, np.full(n, fx)]) * (B / d)[:, None]
+            J = np.zeros((n, 3, 4))
+            J[:, :, 0] = -P / d[:, None]
+            J[:, 0, 0] += B / d
+            J[:, :, 2] = P / d[:, None]
+            J[:, 1, 1] = B * fyx / d
+            return J
+        # DLT: x = smallest eigenvector of M = A^T A;  dx = -(M - l0 I)^+ dM x,  dM = dA^T A + A^T dA
+        rows = (self.rig.P_left[2], self.rig.P_left[2], self.rig.P_right[2], self.rig.P_right[2])
+        base = (self.rig.P_left[0], self.rig.P_left[1], self.rig.P_right[0], self.rig.P_right[1])
+        w = np.column_stack([uv_l, uv_r])  # (n, 4)
+        J = np.empty((n, 3, 4))
+        for i in range(n):
+            A = np.array([w[i, j] * rows[j] - base[j] for j in range(4)])
+            lam, V = np.linalg.eigh(A.T @ A)
+            x = V[:, 0]
+            Ax = A @ x
+            pinv = (V[:, 1:] / (lam[1:] - lam[0])) @ V[:, 1:].T
+            for j in range(4):
+                dMx = rows[j] * Ax[j] + A[j] * (rows[j] @ x)
+                dx = -pinv @ dMx
+                J[i, :, j] = (dx[:3] - x[:3] / x[3] * dx[3]) / x[3]
+        return J
+
+
+def _frame_angular_jacobian(X: np.ndarray, dX: np.ndarray) -> np.ndarray:
+    """``omega_s`` (3, K) of the a/b frame of points ``X`` (4, 3) for point rates ``dX`` (4, 3, K)."""
+    a, b = _ab_vectors(X)
+    da, db = _ab_vectors(np.moveaxis(dX, 2, 0))  # (K, 3)
+    da, db = da.T, db.T
+    na = np.linalg.norm(a)
+    e1 = a / na
+    de1 = (np.eye(3) - np.outer(e1, e1)) @ da / na
+    n = np.cross(e1, b)
+    nn = np.linalg.norm(n)
+    e3 = n / nn
+    dn = -se3.skew(b) @ de1 + se3.skew(e1) @ db
+    de3 = (np.eye(3) - np.outer(e3, e3)) @ dn / nn
+    e2 = np.cross(e3, e1)
+    de2 = -se3.skew(e1) @ de3 + se3.skew(e3) @ de1
+    return 0.5 * (se3.skew(e1) @ de1 + se3.skew(e2) @ de2 + se3.skew(e3) @ de3)
+
+
+def visual_points(uv_l, uv_r, rig: StereoRig, frame: VirtualFrame | None = None, rho: float | None = None) -> np.ndarray:
+    """``X_s = rho R_V_cl (P_cl - t_cl_V)`` (N, 3) px for pixels ``uv_l, uv_r`` (N, 2) px and the nominal
+    ``rig`` (method.md §1). See :meth:`VisualSpace.points`."""
+    return VisualSpace(rig, frame, rho).points(uv_l, uv_r)
+
+
+def visual_pose(uv_left, uv_right, rig: StereoRig, frame: VirtualFrame | None = None, rho: float | None = None) -> np.ndarray:
+    """The 6D visual pose ``W_s`` (6,) [px, rad] of the marker's (4, 2) pixels in both images, computed
+    with the rig the controller believes in (method.md §2). See :meth:`VisualSpace.measure`; build a
+    :class:`VisualSpace` once when calling it in a loop."""
+    return VisualSpace(rig, frame, rho).pose(uv_left, uv_right)
+
+
+# ------------------------------------------------------------------------------- Jacobians
+def image_jacobian(theta_s: np.ndarray, R_V_b: np.ndarray, rho: float) -> np.ndarray:
+    """method.md §2's ``J_img = blockdiag(rho R_V_b, T(theta_s)^-1 R_V_b)`` (..., 6, 6).
+
+    Maps the end-effector twist (centroid velocity [m/s], angular velocity [rad/s], base frame) to
+    ``W_s_dot`` [px/s, rad/s]. Exact for a calibrated rig; with the assumed rig rotation and the
+    nominal ``rho`` it is the controller's ``J_img_hat``. ``det = rho^3 / cos beta_s``.
+
+    Parameters
+    ----------
+    theta_s : (..., 3) rad, ``(alpha_s, beta_s, gamma_s)``.
+    R_V_b : (..., 3, 3), ``R_V_cl R_cl_b`` (true or assumed).
+    rho : float, px/m.
+
+    Raises
+    ------
+    DegenerateGeometryError
+        ``cos beta_s = 0``.
+    """
+    R_V_b = np.asarray(R_V_b, float)
+    Ti = euler_rate_matrix_inv(theta_s)
+    J = np.zeros(np.broadcast_shapes(Ti.shape[:-2], R_V_b.shape[:-2]) + (6, 6))
+    J[..., :3, :3] = rho * R_V_b
+    J[..., 3:, 3:] = Ti @ R_V_b
+    return J
+
+
+def image_jacobian_inv(theta_s: np.ndarray, R_V_b: np.ndarray, rho: float) -> np.ndarray:
+    """Closed-form inverse of :func:`image_jacobian`, ``blockdiag(R_V_b^T / rho, R_V_b^T T(theta_s))``
+    (6, 6) for one ``theta_s`` (3,) [rad]; finite even at the Euler singularity (no ``1 / cos beta``)."""
+    _, beta, gamma = (float(x) for x in theta_s)
+    cb, sb, cg, sg = math.cos(beta), math.sin(beta), math.cos(gamma), math.sin(gamma)
+    # Python floats: a handful of 3x3 numpy products costs more than the whole measurement
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = np.asarray(R_V_b, float).tolist()
+    k = 1.0 / rho
+    t0, t1, t2 = cg * cb, sg * cb, -sb  # first column of T; the others are (-sg, cg, 0) and (0, 0, 1)
+    return np.array([
+        [k * r00, k * r10, k * r20, 0.0, 0.0, 0.0],
+        [k * r01, k * r11, k * r21, 0.0, 0.0, 0.0],
+        [k * r02, k * r12, k * r22, 0.0, 0.0, 0.0],
+        [0.0, 0.0, 0.0, r00 * t0 + r10 * t1 + r20 * t2, -r00 * sg + r10 * cg, r20],
+        [0.0, 0.0, 0.0, r01 * t0 + r11 * t1 + r21 * t2, -r01 * sg + r11 * cg, r21],
+        [0.0, 0.0, 0.0, r02 * t0 + r12 * t1 + r22 * t2, -r02 * sg + r12 * cg, r22],
+    ])
+
+
+def image_jacobian_cond(beta_s: np.ndarray | float) -> np.ndarray | float:
+    """Condition number of ``J_img`` with its position rows divided by ``rho`` (unit-free; the raw
+    matrix mixes px/m and 1/rad): singular values ``{1, 1, 1, 1, 1/sqrt(1 + |s_b|), 1/sqrt(1 - |s_b|)}``,
+    so ``cond = sqrt((1 + |sin beta|) / (1 - |sin beta|))``, 1 at ``beta = 0``, inf at +-90 deg.
+
+    Parameters
+    ----------
+    beta_s : float or array, rad.
+
+    Returns
+    -------
+    float (for a scalar) or array of the same shape.
+    """
+    if np.ndim(beta_s) == 0:
+        s = abs(math.sin(float(beta_s)))
+        return math.sqrt((1.0 + s) / (1.0 - s)) if s < 1.0 else math.inf
+    s = np.abs(np.sin(np.asarray(beta_s, dtype=float)))
+    with np.errstate(divide="ignore"):
+        return np.sqrt((1.0 + s) / np.maximum(1.0 - s, 0.0))
+
+
+def stereo_point_jacobian(rig: StereoRig, T_cl_b: np.ndarray, P_b: np.ndarray) -> np.ndarray:
+    """Stacked stereo point Jacobian ``J_x`` (..., 16, 6) of 4 points (method.md §0, eye-to-hand).
+
+    ``s_dot = J_x (v, omega)`` with ``s = (u1l, v1l, ..., u4l, v4l, u1r, ..., v4r)`` [px] and the twist
+    of the end-effector: velocity of the points' centroid and angular velocity, base frame. Per camera
+    ``c``: ``J = L_c M_c`` with ``L_c`` the eye-to-hand pixel interaction matrix
+    (:func:`stereo6d.features.point_interaction_matrix`, true intrinsics and depths) and
+    ``M_c = [[R_c_b, [C_c]x R_c_b], [0, R_c_b]]`` moving the twist to the camera frame (``C_c`` the
+    centroid in camera c).
+
+    Parameters
+    ----------
+    rig : StereoRig (the true one for the true Jacobian).
+    T_cl_b : (4, 4) pose of the base in the left camera frame.
+    P_b : (..., 4, 3) m, marker points in the base frame (a batch of poses allowed).
+
+    Raises
+    ------
+    DegenerateGeometryError
+        A point behind a camera.
+    """
+    P_b = np.asarray(P_b, float)
+    batch = P_b.shape[:-2]
+    P_b = P_b.reshape(-1, 4, 3)
+    m = P_b.shape[0]
+    blocks = []
+    for cam, T_c_b in ((rig.left, T_cl_b), (rig.right, rig.T_cr_cl @ T_cl_b)):
+        R = T_c_b[:3, :3]
+        P_c = P_b @ R.T + T_c_b[:3, 3]
+        if np.any(P_c[..., 2] <= MIN_DEPTH):
+            raise DegenerateGeometryError("stereo_point_jacobian: a point is behind a camera")
+        uv = cam.project(P_c.reshape(-1, 3))
+        L = point_interaction_matrix(uv, P_c.reshape(-1)[2::3], cam, eye_to_hand=True).reshape(m, 8, 6)
+        C = P_c.mean(axis=1)  # (m, 3)
+        M = np.zeros((m, 6, 6))
+        M[:, :3, :3] = R
+        M[:, 3:, 3:] = R
+        M[:, :3, 3:] = np.cross(C[:, :, None], R[None, :, :], axis=1)  # [C]x R, column by column
+        blocks.append(L @ M)
+    return np.concatenate(blocks, axis=1).reshape(*batch, 16, 6)
+
+
+def exact_image_jacobian(space: VisualSpace, rig_true: StereoRig, T_cl_b: np.ndarray, P_b: np.ndarray) -> np.ndarray:
+    """The true ``dW_s/dt`` per end-effector twist (6, 6) of the ``W_s`` computed by ``space`` (the
+    believed rig) from images of the true rig: ``space.measurement_jacobian(uv) @ J_x`` with ``J_x``
+    the true :func:`stereo_point_jacobian`. Equals :func:`image_jacobian` when the believed rig is the
+    true one; under miscalibration it is the ``J_img`` of ``Q = J_img J_img_hat^-1`` (method.md §2).
+
+    Parameters
+    ----------
+    space : VisualSpace (nominal rig, frame, rho).
+    rig_true : StereoRig, the true rig.
+    T_cl_b : (4, 4), true pose of the base in the left camera frame.
+    P_b : (4, 3) m, marker points in the base frame (cyclic order).
+
+    Returns
+    -------
+    (6, 6) [px/m, px/rad; rad/m, rad/rad], twist = (centroid velocity, angular velocity), base frame.
+    """
+    T_cl_b = as_transform(T_cl_b, "T_cl_b")
+    P_b = as_array(P_b, "P_b", (4, 3))
+    P_cl = se3.transform_points(T_cl_b, P_b)
+    uv_l, uv_r = rig_true.project(P_cl)
+    return space.measurement_jacobian(uv_l, uv_r) @ stereo_point_jacobian(rig_true, T_cl_b, P_b)
+
+
+def convergence_margin(J_img: np.ndarray, J_img_hat_inv: np.ndarray) -> float:
+    """Smallest eigenvalue of ``(Q + Q^T)/2`` with ``Q = J_img J_img_hat^-1`` (method.md §2): the
+    proportional law ``-lambda J_img_hat^-1 dW`` converges locally when it is positive."""
+    Q = np.asarray(J_img, float) @ np.asarray(J_img_hat_inv, float)
+    return float(np.linalg.eigvalsh(0.5 * (Q + Q.T))[0])
+
+
+# ------------------------------------------------------------------------- conditioning study
+def sample_marker_poses_in_view(
+    rig: StereoRig,
+    P_ee: np.ndarray,
+    rng: np.random.Generator,
+    n: int,
+    *,
+    depth_range_m: tuple[float, float] = (0.5, 2.0),
+    max_tilt_deg: float = 60.0,
+) -> np.ndarray:
+    """Seeded random marker poses ``T_cl_ee`` (n, 4, 4) with every point inside both images.
+
+    The centroid is uniform in depth over ``depth_range_m`` and in the image-plane box
+    ``|x| <= 0.35 z, |y| <= 0.25 z`` of the left camera (draws outside either image rejected); the
+    marker faces the camera (its normal against the optical axis) tilted by an angle uniform in
+    [0, ``max_tilt_deg``] about a random in-plane axis, and spun uniformly about its normal.
+
+    Parameters
+    ----------
+    rig : StereoRig (true).
+    P_ee : (4, 3) m, marker points (the EE frame's z is the marker normal).
+    rng : numpy.random.Generator
+    n : int
+    """
+    P_ee = validate_marker(P_ee)
+    c_ee = P_ee.mean(axis=0)
+    R_flip = se3.exp_so3([np.pi, 0.0, 0.0])
+    out: list[np.ndarray] = []
+    count = 0
+    while count < n:
+        m = 2 * n
+        z = rng.uniform(*depth_range_m, m)
+        p_cl = np.column_stack([rng.uniform(-0.35, 0.35, m) * z, rng.uniform(-0.25, 0.25, m) * z, z])
+        axis = rng.normal(size=(m, 3))
+        axis[:, 2] = 0.0
+        axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+        tilt = axis * rng.uniform(0.0, math.radians(max_tilt_deg), m)[:, None]
+        spin = np.zeros((m, 3))
+        spin[:, 2] = rng.uniform(-np.pi, np.pi, m)
+        R = np.stack([R_flip @ se3.exp_so3(a) @ se3.exp_so3(b) for a, b in zip(tilt, spin)])
+        T = np.tile(np.eye(4), (m, 1, 1))
+        T[:, :3, :3] = R
+        T[:, :3, 3] = p_cl - R @ c_ee
+        P_cl = np.einsum("mij,kj->mki", R, P_ee) + T[:, None, :3, 3]
+        ok = np.ones(m, bool)
+        for cam, P in ((rig.left, P_cl), (rig.right, P_cl @ rig.T_cr_cl[:3, :3].T + rig.T_cr_cl[:3, 3])):
+            ok &= cam.project_visible(P.reshape(-1, 3))[1].reshape(m, 4).all(axis=1)
+        out.append(T[ok])
+        count += int(ok.sum())
+    return np.concatenate(out)[:n]
+
+
+def conditioning_numbers(rig: StereoRig, T_cl_ee: np.ndarray, P_ee: np.ndarray, frame: VirtualFrame | None = None) -> dict:
+    """Unit-free singular values of ``J_img`` and of the stacked 16x6 stereo point Jacobian on the same
+    poses (calibrated rig; the base frame is taken as the left camera frame, which changes neither).
+
+    ``J_img`` with ``rho = 1`` (position rows in m); ``J_x`` with its rows divided by ``fx`` (normalized
+    image coordinates) and its linear columns multiplied by the centroid depth, so that both map a
+    twist ``(v / z, omega)`` to unit-free rates.
+
+    Parameters
+    ----------
+    rig : StereoRig (true = nominal).
+    T_cl_ee : (M, 4, 4) marker poses in the left camera.
+    P_ee : (4, 3) m.
+    frame : VirtualFrame, optional.
+
+    Returns
+    -------
+    dict with ``theta_s`` (M, 3) rad, ``sv_img`` (M, 6), ``sv_stacked`` (M, 6) (descending),
+    ``cond_img`` (M,), ``cond_stacked`` (M,), ``depth_m`` (M,).
+    """
+    frame = VirtualFrame() if frame is None else frame
+    T_cl_ee = np.asarray(T_cl_ee, float)
+    R_ee_m = visual_orientation(P_ee)
+    theta = euler_zyx(frame.R_V_cl @ T_cl_ee[:, :3, :3] @ R_ee_m)
+    sv_img = np.linalg.svd(image_jacobian(theta, frame.R_V_cl, 1.0), compute_uv=False)
+    P_cl = np.einsum("mij,kj->mki", T_cl_ee[:, :3, :3], P_ee) + T_cl_ee[:, None, :3, 3]
+    J_x = stereo_point_jacobian(rig, np.eye(4), P_cl) / rig.left.fx
+    depth = P_cl.mean(axis=1)[:, 2]
+    J_x[:, :, :3] *= depth[:, None, None]
+    sv_x = np.linalg.svd(J_x, compute_uv=False)
+    return {"theta_s": theta, "sv_img": sv_img, "sv_stacked": sv_x, "cond_img": sv_img[:, 0] / sv_img[:, -1],
+            "cond_stacked": sv_x[:, 0] / sv_x[:, -1], "depth_m": depth}
+
+
+__all__ = [
+    "VirtualFrame",
+    "VisualMeasurement",
+    "VisualSpace",
+    "conditioning_numbers",
+    "convergence_margin",
+    "default_rho",
+    "euler_rate_matrix",
+    "euler_rate_matrix_inv",
+    "euler_zyx",
+    "exact_image_jacobian",
+    "image_jacobian",
+    "image_jacobian_cond",
+    "image_jacobian_inv",
+    "sample_marker_poses_in_view",
+    "stereo_point_jacobian",
+    "validate_marker",
+    "visual_orientation",
+    "visual_points",
+    "visual_pose",
+]

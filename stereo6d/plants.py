@@ -240,9 +240,9 @@ class FreeFlyingEndEffector:
     def apply(self, command: np.ndarray, dt: float) -> None:
         command = np.asarray(command, float)
         R = self.T_b_ee[:3, :3]
-        p_control = self.T_b_ee[:3, 3] + R @ self.p_ee_control + command[:3] * dt
         R_new = se3.exp_so3(command[3:] * dt) @ R
-        self.T_b_ee = se3.make_T(R_new, p_control - R_new @ self.p_ee_control)
+        # the control point moves by v dt, the frame turns about it
+        self.T_b_ee = se3.make_T(R_new, self.T_b_ee[:3, 3] + (R - R_new) @ self.p_ee_control + command[:3] * dt)
         self.time += dt
         if self.rig_motion is not None:
             self.T_b_cl = as_transform(self.rig_motion(self.time), "rig_motion(t)")

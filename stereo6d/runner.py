@@ -116,32 +116,39 @@ class RunResult:
 
 
 class TraceRecorder:
-    """Column store for per-step records; columns are allocated on first use."""
+    """Per-step records (mappings of floats, bools or small arrays), turned into columns at the end:
+    one array per key, with a row per step (NaN, or False for boolean columns, where a step lacks
+    the key). Appending a row costs far less per step than writing every column in place."""
 
     def __init__(self, n_max: int):
         self.n_max = n_max
-        self.n = 0
-        self.columns: dict[str, np.ndarray] = {}
+        self.rows: list[Mapping[str, Any]] = []
+
+    @property
+    def n(self) -> int:
+        return len(self.rows)
 
     def record(self, values: Mapping[str, Any]) -> None:
-        i = self.n
-        for key, value in values.items():
-            col = self.columns.get(key)
-            if col is None:
-                arr = np.asarray(value)
-                dtype = bool if arr.dtype == bool else float
-                col = self.columns[key] = np.full((self.n_max, *arr.shape), np.nan if dtype is float else False, dtype=dtype)
-            col[i] = value
-        self.n += 1
+        self.rows.append(values)
 
     def arrays(self) -> dict[str, np.ndarray]:
-        return {k: v[: self.n].copy() for k, v in self.columns.items()}
+        keys: dict[str, np.ndarray] = {}
+        for row in self.rows:
+            for key, value in row.items():
+                if key not in keys:
+                    keys[key] = np.asarray(value)
+        columns = {}
+        for key, example in keys.items():
+            boolean = example.dtype == bool
+            fill = False if boolean else np.full(example.shape, np.nan)
+            columns[key] = np.array([row.get(key, fill) for row in self.rows], dtype=bool if boolean else float)
+        return columns
 
 
 def feature_error_px(obs: Observation, desired: Observation) -> float:
     """Largest pixel distance between a point and its desired position, over every point of every
     view [px] (NaN when a point is not measured)."""
-    return max(float(np.max(np.linalg.norm(v.uv - d.uv, axis=1))) for v, d in zip(obs.views, desired.views))
+    return max(float(np.sqrt(((v.uv - d.uv) ** 2).sum(axis=1).max())) for v, d in zip(obs.views, desired.views))
 
 
 def run(
@@ -201,11 +208,12 @@ def run(
                 del frames[: -(settings.latency_frames + 1)]
                 obs = frames[0]
             joints = plant.joint_state()
-            visible = obs.all_visible
+            if fresh or k == 0:  # a held frame keeps its visibility and feature error
+                visible = obs.all_visible
+                err = feature_error_px(obs, desired) if desired is not None else float("nan")
             if visible != was_visible:
                 events.append({"t": t, "event": "features_recovered" if visible else "features_lost"})
                 was_visible = visible
-            err = feature_error_px(obs, desired) if desired is not None else float("nan")
             record: dict[str, Any] = {"t": t, "feature_error_px": err, "all_visible": visible, "fresh_frame": fresh}
             if T_desired is not None:
                 dp, dr = se3.pose_error(plant.true_pose(), T_desired)

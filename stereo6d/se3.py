@@ -86,9 +86,12 @@ def pose_error(T_a_b: np.ndarray, T_a_c: np.ndarray) -> tuple[float, float]:
     rotation_error : float, rad
         Angle of ``R_a_b.T @ R_a_c``, in [0, pi].
     """
-    # plain floats after two array operations: this runs every control step
-    dp = math.dist(T_a_b[:3, 3].tolist(), T_a_c[:3, 3].tolist())
-    cos_angle = (float(np.sum(T_a_b[:3, :3] * T_a_c[:3, :3])) - 1.0) / 2.0  # trace(R_a_b.T R_a_c) = sum of products
+    # plain floats: this runs every control step, and numpy's per-call cost dominates at 4x4
+    a, c = T_a_b.tolist(), T_a_c.tolist()
+    dp = math.dist((a[0][3], a[1][3], a[2][3]), (c[0][3], c[1][3], c[2][3]))
+    # trace(R_a_b.T R_a_c) is the sum of the products of the rotation blocks' entries
+    trace = sum(a[i][j] * c[i][j] for i in range(3) for j in range(3))
+    cos_angle = (trace - 1.0) / 2.0
     cos_angle = 1.0 if cos_angle > 1.0 else -1.0 if cos_angle < -1.0 else cos_angle  # clip, NaN stays NaN
     return dp, math.acos(cos_angle)
 

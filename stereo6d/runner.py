@@ -69,7 +69,10 @@ class LoopSettings:
         CONVERGED when the feature error drops below it; None: run to ``max_steps`` (COMPLETED).
     on_features_lost : {"stop", "continue"}
     divergence_factor : float
-        DIVERGED when the feature error exceeds this many times its initial value (and 1 px).
+        DIVERGED when the feature error exceeds this many times its initial value (and 1 px), or
+        when the mean depth of the observed points (plants with ``depths()``) exceeds this many
+        times its initial value: a retreat shrinks the image, so the feature error alone stays
+        bounded while the camera escapes.
     cond_limit : float
         SINGULAR when the controller logs ``cond`` above it.
     """
@@ -195,6 +198,9 @@ def run(
     state = controller.initial_state(obs, joints)
     initial_error = feature_error_px(obs, desired) if desired is not None else float("nan")
     plant_log = getattr(plant, "log", None)
+    depths_of = getattr(plant, "depths", None)
+    initial_depth = float(np.mean(depths_of())) if depths_of is not None else float("nan")
+    depth_ratio = 1.0
     status, message, was_visible = Status.MAX_STEPS, "", True
     k = 0
     try:
@@ -211,6 +217,8 @@ def run(
             if fresh or k == 0:  # a held frame keeps its visibility and feature error
                 visible = obs.all_visible
                 err = feature_error_px(obs, desired) if desired is not None else float("nan")
+                if depths_of is not None:
+                    depth_ratio = float(np.mean(depths_of())) / initial_depth
             if visible != was_visible:
                 events.append({"t": t, "event": "features_recovered" if visible else "features_lost"})
                 was_visible = visible
@@ -231,6 +239,10 @@ def run(
             # only measured features count: extrapolated pixels of points out of view are not an error
             if visible and math.isfinite(initial_error) and err > settings.divergence_factor * max(initial_error, 1.0):
                 status, message = Status.DIVERGED, f"feature error {err:.3g} px > {settings.divergence_factor} x initial"
+                trace.record(record)
+                break
+            if depth_ratio > settings.divergence_factor:
+                status, message = Status.DIVERGED, f"mean depth {depth_ratio:.3g} x initial > {settings.divergence_factor}"
                 trace.record(record)
                 break
             try:

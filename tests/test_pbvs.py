@@ -10,7 +10,7 @@ from stereo6d import se3
 from stereo6d.control.pbvs import PBVSEyeInHand, estimate_pose_pnp, rigid_align
 from stereo6d.errors import ConfigError, DegenerateGeometryError
 from stereo6d.runner import Status
-from stereo6d.trials import corke_ibvs_example, parse_trial_set, run_trial
+from stereo6d.trials import build_controller, corke_ibvs_example, make_plant, parse_trial_set, run_trial
 from test_ibvs import rotation_set, stereo_set
 
 
@@ -61,3 +61,20 @@ def test_gain_must_be_a_fraction():
     ts = corke_ibvs_example()
     with pytest.raises(ConfigError, match="gain"):
         PBVSEyeInHand(ts.camera, ts.points, np.eye(4), gain=1.5)
+
+
+def test_pbvs_moves_lambda_per_vision_frame_under_zero_order_hold():
+    """With vision at 30 ms and control at 4 ms the fraction is taken once per image, not per
+    control step: after one frame period the remaining motion shrinks by (1 - lambda)."""
+    from stereo6d.runner import LoopSettings, run
+
+    ts = parse_trial_set(rotation_set(np.pi / 2))
+    trial = ts.trials[0]
+    plant = make_plant(ts, trial)
+    controller = build_controller("pbvs", ts, trial, plant, {})
+    settings = LoopSettings(control_period=0.004, vision_period=0.03, max_steps=200, feature_tolerance_px=None)
+    result = run(plant, controller, settings, T_desired=trial.T_desired)
+    rot = result.trace["rotation_error_deg"]
+    fresh = np.flatnonzero(result.trace["fresh_frame"])
+    ratios = rot[fresh[1:6]] / rot[fresh[0:5]]
+    assert np.allclose(ratios, 1.0 - ts.controller.gain, atol=0.02), ratios

@@ -146,3 +146,12 @@ def test_command_kind_mismatch_and_bad_settings_are_config_errors():
         LoopSettings(control_period=1.0, max_steps=1, on_features_lost="pause")
     with pytest.raises(ConfigError, match="max_steps"):
         LoopSettings(control_period=1.0, max_steps=0)
+
+
+def test_a_retreat_is_diverged_even_though_the_feature_error_stays_bounded():
+    # moving straight back along the optical axis shrinks the image towards the principal point
+    plant = _plant()
+    _, desired = _ibvs(plant)
+    result = run(plant, ConstantTwist((0, 0, -1.0, 0, 0, 0)), LoopSettings(control_period=1.0, max_steps=200), desired=desired)
+    assert result.status is Status.DIVERGED and "depth" in result.message
+    assert np.nanmax(result.trace["feature_error_px"]) < 20.0 * result.trace["feature_error_px"][0]

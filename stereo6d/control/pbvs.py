@@ -101,6 +101,34 @@ def rigid_align(P_b: np.ndarray, P_a: np.ndarray) -> np.ndarray:
     return se3.make_T(R_a_b, mu_a - R_a_b @ mu_b)
 
 
+@dataclass(frozen=True)
+class _HeldStep:
+    """The last vision frame a PBVS controller acted on, the command it gave and its log."""
+
+    obs: Observation
+    command: np.ndarray
+    log: dict
+
+
+def _held(state: _HeldStep | None, obs: Observation) -> ControlOutput | None:
+    """The previous command while the runner holds the same frame (zero-order hold): the fraction
+    ``lambda`` is taken once per image, as in Corke §15.1, not once per control step."""
+    return ControlOutput(state.command, state, state.log) if state is not None and state.obs is obs else None
+
+
+def _frame_period(state: _HeldStep | None, obs: Observation, dt: float) -> float:
+    """Time the command will be held [s]: the interval since the previous frame (``dt`` at the first
+    frame and when vision runs at every control step)."""
+    if state is None:
+        return dt
+    period = obs.t - state.obs.t
+    return period if period > dt else dt
+
+
+def _new_step(obs: Observation, command: np.ndarray, log: dict) -> ControlOutput:
+    return ControlOutput(command, _HeldStep(obs, command, log), log)
+
+
 def _check_fraction(gain: float) -> None:
     if not (np.isfinite(gain) and 0 < gain <= 1):
         raise ConfigError(f"gain: expected the PBVS fraction lambda in (0, 1], got {gain}")
@@ -137,25 +165,29 @@ class PBVSEyeInHand:
         object.__setattr__(self, "P_target", P)
         object.__setattr__(self, "_T_target_cdesired", se3.inv(as_transform(self.T_camera_target_desired, "T_camera_target_desired")))
 
-    def initial_state(self, obs: Observation, joints: JointState | None) -> None:
-        """PBVS keeps no state."""
+    def initial_state(self, obs: Observation, joints: JointState | None) -> _HeldStep | None:
+        """No frame seen yet."""
         return None
 
-    def step(self, state: None, obs: Observation, joints: JointState | None, t: float, dt: float) -> ControlOutput:
-        """One step: estimate ``T_c_t``, move ``lambda`` of the way to ``T_c*_t``.
+    def step(self, state: _HeldStep | None, obs: Observation, joints: JointState | None, t: float, dt: float) -> ControlOutput:
+        """One step per vision frame: estimate ``T_c_t``, move ``lambda`` of the way to ``T_c*_t``
+        over the frame period (the command is held while the frame is).
 
         Returns
         -------
         ControlOutput
-            ``command`` (6,) camera twist [m/s, rad/s] (``log(T_step)/dt``); log ``cond`` (NaN: no
+            ``command`` (6,) camera twist [m/s, rad/s] (``log(T_step)/period``); log ``cond`` (NaN: no
             interaction matrix is inverted), ``est_position_error_m`` and ``est_rotation_error_deg``
             (the estimated remaining motion).
         """
+        held = _held(state, obs)
+        if held is not None:
+            return held
         uv = require_visible_pixels(obs.views[0], "views[0]")
         T_c_t = estimate_pose_pnp(self.P_target, uv, self.camera)
         T_delta = T_c_t @ self._T_target_cdesired
-        command = se3.log_twist(se3.interpolate(T_delta, self.gain)) / dt
-        return ControlOutput(command, None, _log(T_delta))
+        command = se3.log_twist(se3.interpolate(T_delta, self.gain)) / _frame_period(state, obs, dt)
+        return _new_step(obs, command, _log(T_delta))
 
 
 @dataclass(frozen=True)
@@ -196,12 +228,12 @@ class PBVSStereo:
         """Marker pose ``T_cl_ee`` (4, 4) in the (nominal) left camera from stereo pixels (N, 2) each."""
         return rigid_align(self.P_ee, self.nominal_rig.triangulate(uv_l, uv_r))
 
-    def initial_state(self, obs: Observation, joints: JointState | None) -> None:
-        """PBVS keeps no state."""
+    def initial_state(self, obs: Observation, joints: JointState | None) -> _HeldStep | None:
+        """No frame seen yet."""
         return None
 
-    def step(self, state: None, obs: Observation, joints: JointState | None, t: float, dt: float) -> ControlOutput:
-        """One step; see the module docstring.
+    def step(self, state: _HeldStep | None, obs: Observation, joints: JointState | None, t: float, dt: float) -> ControlOutput:
+        """One step per vision frame (held while the frame is); see the module docstring.
 
         Returns
         -------
@@ -209,6 +241,9 @@ class PBVSStereo:
             ``command`` (6,): centroid velocity and angular velocity in the base frame [m/s, rad/s];
             log as :meth:`PBVSEyeInHand.step`.
         """
+        held = _held(state, obs)
+        if held is not None:
+            return held
         uv_l = require_visible_pixels(obs.views[0], "views[0]")
         uv_r = require_visible_pixels(obs.views[1], "views[1]")
         T_cl_ee = self.estimate_T_cl_ee(uv_l, uv_r)
@@ -219,7 +254,8 @@ class PBVSStereo:
         dc_cl = R_cl_ee @ (T_step[:3, :3] @ c_ee + T_step[:3, 3] - c_ee)
         w_cl = R_cl_ee @ se3.log_so3(T_step[:3, :3])
         R_b_cl = self.T_b_cl_nominal[:3, :3]
-        return ControlOutput(np.concatenate([R_b_cl @ dc_cl, R_b_cl @ w_cl]) / dt, None, _log(T_delta))
+        command = np.concatenate([R_b_cl @ dc_cl, R_b_cl @ w_cl]) / _frame_period(state, obs, dt)
+        return _new_step(obs, command, _log(T_delta))
 
 
 def _log(T_delta: np.ndarray) -> dict:

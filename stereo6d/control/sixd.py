@@ -56,7 +56,9 @@ Trajectory = Callable[[float], tuple[np.ndarray, np.ndarray, np.ndarray]]
 #: Sliding-mode gains of the kinematic form: method.md §3's kappa = 10 1/s, gamma = 2, lambda = 20
 #: on every row (``alpha`` is the controller's gain). The torque law's retuned defaults
 #: (``gamma = 200`` px/s^2 against gravity errors) make ``sigma`` chatter at 4 ms in the kinematic
-#: loop, where ``S_s`` stays near zero and no disturbance needs integral action.
+#: loop, where no disturbance needs integral action. ``S_s`` is not identically zero there: ``dW``
+#: jumps at each new frame while ``dW_dot`` comes from the previous command (measured |S_s| up to
+#: ~50 px/s), so this form has small reaching phases at the frame rate.
 KINEMATIC_SMC_GAINS = SlidingModeGains(kappa=10.0, gamma=2.0, gamma_rot=2.0, lam=20.0)
 
 _ZERO6 = np.zeros(6)

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from stereo6d import se3
-from stereo6d.control.sliding_mode import SlidingModeController
+from stereo6d.control.sliding_mode import SlidingModeController, SlidingModeGains
 from stereo6d.estimation import MotionModel, TargetFilterConfig
 from stereo6d.experiment import LoggedPlant, Progress, ResultsDir, require
 from stereo6d.errors import ConfigError
@@ -77,7 +77,20 @@ def target_motion(kind: str, cfg: dict, T_b_target0: np.ndarray, t_start: float,
 
 def filter_config(cfg: dict) -> TargetFilterConfig:
     model = MotionModel.CONSTANT_ACCELERATION if cfg["model"] == "ca" else MotionModel.CONSTANT_VELOCITY
-    return TargetFilterConfig(model=model, q_px=float(cfg["q_px"]), q_rad=float(cfg["q_rad"]))
+    reset = cfg.get("reset_after_gated", TargetFilterConfig.reset_after_gated)
+    return TargetFilterConfig(model=model, q_px=float(cfg["q_px"]), q_rad=float(cfg["q_rad"]), reset_after_gated=reset)
+
+
+_SCALAR_GAINS = {"alpha", "kappa", "gamma", "gamma_rot", "lam", "kd_scale", "gamma_theta"}
+
+
+def controller_gains(config: dict) -> SlidingModeGains:
+    """The library's gains with the study's scalar ``[gains]`` overrides (optional table) on top."""
+    overrides = config.get("gains", {})
+    unknown = sorted(set(overrides) - _SCALAR_GAINS)
+    if unknown:
+        raise ConfigError(f"gains: unknown keys {unknown}; expected some of {sorted(_SCALAR_GAINS)}")
+    return SlidingModeGains(**{k: float(v) for k, v in overrides.items()})
 
 
 def run_case(name: str, case: dict, config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progress,
@@ -102,7 +115,7 @@ def run_case(name: str, case: dict, config: dict, out: ResultsDir, rng: np.rando
                                              feedforward=bool(case["feedforward"]),
                                              start_duration=float(task["start_duration_s"]),
                                              pixel_sigma_px=float(flt["pixel_sigma_px"]))
-    law = SlidingModeController(raw.dynamics, space, raw.T_b_cl[:3, :3], tracker)
+    law = SlidingModeController(raw.dynamics, space, raw.T_b_cl[:3, :3], tracker, gains=controller_gains(config))
     settings = LoopSettings(dt, int(round(duration / dt)), vision_period=float(scene["vision_period_s"]),
                             feature_tolerance_px=None, on_features_lost="continue")
     with progress.bar(settings.max_steps, name) as bar:
@@ -116,6 +129,8 @@ def run_case(name: str, case: dict, config: dict, out: ResultsDir, rng: np.rando
         "uv_desired": np.stack([v.uv for v in desired_obs.views]),
         "image_size": np.array([[c.width, c.height] for c in (raw.rig.left, raw.rig.right)]),
         "T_target_ee_desired": T_target_ee_desired,
+        "R_b_cl_assumed": raw.T_b_cl[:3, :3] if rig_motion is None else rig_motion(0.0)[:3, :3],
+        "R_V_cl": space.frame.R_V_cl,
     })
     raw.close()
     tr = result.trace

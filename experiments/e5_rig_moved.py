@@ -14,19 +14,24 @@ import numpy as np
 
 from stereo6d import se3
 from stereo6d.experiment import Progress, ResultsDir
-from stereo6d.target_tracking import frame_samples, recovery_time, relative_pose_errors
+from stereo6d.target_tracking import frame_samples, miscalibration_residual, recovery_time, relative_pose_errors
 
-from experiments.e4_moving_target import run_case, selected_cases
+from experiments.e4_moving_target import controller_gains, run_case, selected_cases
 
 
 def _rig_schedule(rig_cfg: dict):
+    """The hand move: rotation axis and translation are given in the left-camera frame of the start
+    pose (e.g. a twist about the optical axis while pulling the rig back), turned into base axes."""
     from sim.plant import default_T_b_cl
     from sim.rig_motion import RigMove, RigSchedule
 
+    T_b_cl0 = default_T_b_cl()
+    axis_cl = np.asarray(rig_cfg["rotation_axis_cl"], float)
+    axis_cl = axis_cl / np.linalg.norm(axis_cl)
     move = RigMove(float(rig_cfg["t_start_s"]), float(rig_cfg["duration_s"]),
-                   rotvec_b=np.radians(float(rig_cfg["rotation_deg"])) * np.asarray(rig_cfg["rotation_axis_b"], float),
-                   translation_b=np.asarray(rig_cfg["translation_b_m"], float))
-    return RigSchedule(default_T_b_cl(), [move], p_cl_pivot=rig_cfg["pivot_cl_m"])
+                   rotvec_b=np.radians(float(rig_cfg["rotation_deg"])) * (T_b_cl0[:3, :3] @ axis_cl),
+                   translation_b=T_b_cl0[:3, :3] @ np.asarray(rig_cfg["translation_cl_m"], float))
+    return RigSchedule(T_b_cl0, [move], p_cl_pivot=rig_cfg["pivot_cl_m"])
 
 
 class FrameGrabber:
@@ -43,31 +48,41 @@ class FrameGrabber:
         import cv2
 
         if self.k % self.every == 0:
-            (roi_l, im_l), = plant.render_stereo(full=True)[0]
-            (roi_r, im_r), = plant.render_stereo(full=True)[1]
+            ((_, im_l),), ((_, im_r),) = plant.render_stereo(full=True)
             self.left.append(cv2.resize(np.asarray(im_l, np.uint8), self.size, interpolation=cv2.INTER_AREA))
             self.right.append(cv2.resize(np.asarray(im_r, np.uint8), self.size, interpolation=cv2.INTER_AREA))
         self.k += 1
 
 
 def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progress) -> dict:
+    from stereo6d.experiment import load_trace
+
     rig_cfg = config["rig"]
     t_move0 = float(rig_cfg["t_start_s"])
     t_move1 = t_move0 + float(rig_cfg["duration_s"])
     threshold = float(rig_cfg["recovered_px"])
+    t_late = t_move1 + float(rig_cfg["recovery_window_s"])
+    alpha = controller_gains(config).alpha
     anim = config["animation"]
     for name, case in selected_cases(config).items():
         grab = FrameGrabber(anim["every"], anim["width"], anim["height"]) if case.get("animate", False) else None
-        metrics, tr = run_case(name, case, config, out, rng, progress, rig_motion=_rig_schedule(rig_cfg), on_frame=grab)
+        metrics, _ = run_case(name, case, config, out, rng, progress, rig_motion=_rig_schedule(rig_cfg), on_frame=grab)
+        tr = load_trace(out.path(f"traces/{name}.npz"))
         t_f, e_px = frame_samples(tr, "tracking_error_px")
-        after = t_f >= t_move0
-        dp, dr = relative_pose_errors(tr["T_b_target"], tr["T_b_ee"], out_T_desired(out, name))
+        after, late = t_f >= t_move0, t_f >= t_late
+        rows = np.asarray(tr["target_new_frame"], bool)
+        residual = miscalibration_residual(tr["T_b_cl"][rows, :3, :3], tr["R_b_cl_assumed"], tr["R_V_cl"],
+                                           tr["W_task_dot"][rows], alpha, bool(case["feedforward"]))
+        dp, dr = relative_pose_errors(tr["T_b_target"], tr["T_b_ee"], tr["T_target_ee_desired"])
         t = tr["t"]
         T0, T1 = tr["T_b_cl"][0], tr["T_b_cl"][-1]
         metrics.update(
             peak_transient_px=float(np.nanmax(e_px[after])),
             recovery_time_s=recovery_time(t_f[after], e_px[after], t_move1, threshold),
             final_tracking_error_px=float(e_px[-1]),
+            # after the recovery window: what is left, and what the rig-rotation residual predicts
+            rms_late_tracking_error_px=_rms(e_px[late]),
+            rms_predicted_residual_px=_rms(residual[late]),
             peak_gt_position_error_mm=float(1e3 * np.max(dp[t >= t_move0])),
             peak_gt_rotation_error_deg=float(np.degrees(np.max(dr[t >= t_move0]))),
             final_gt_position_error_mm=float(1e3 * dp[-1]),
@@ -79,11 +94,9 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
         if grab is not None and grab.left:
             out.write_npz(f"frames_{name}.npz", {"left": np.stack(grab.left), "right": np.stack(grab.right),
                                                  "every": np.array(grab.every), "vision_period_s": np.array(config["scene"]["vision_period_s"])})
-    return {"metrics": out.metrics, "headline": [f"{n}.recovery_time_s" for n in config["cases"]],
+    return {"metrics": out.metrics, "headline": [f"{n}.recovery_time_s" for n in out.metrics],
             "rig_transient_s": [t_move0, t_move1]}
 
 
-def out_T_desired(out: ResultsDir, name: str) -> np.ndarray:
-    from stereo6d.experiment import load_trace
-
-    return load_trace(out.path(f"traces/{name}.npz"))["T_target_ee_desired"]
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.nanmean(np.square(x)))) if x.size else float("nan")

@@ -153,7 +153,9 @@ class TargetFilterConfig:
         this probability is rejected; ``None`` accepts everything.
     reset_after_gated : int >= 1 or None
         After this many consecutive gated measurements the filter restarts at the last one (the
-        target really moved, e.g. it reappeared elsewhere after an occlusion); ``None`` never resets.
+        target really moved: it reappeared elsewhere after an occlusion, or started or changed its
+        motion abruptly), with the rates of the last two gated measurements (their difference over
+        the time between them; zero after a single one); ``None`` never resets.
     initial_rate_sigma_px, initial_rate_sigma_rad : float, > 0
         Initial standard deviation of the rates [px/s, rad/s].
     initial_accel_sigma_px, initial_accel_sigma_rad : float, > 0
@@ -266,6 +268,8 @@ class TargetFilter:
         self.n_gated = 0
         self.n_updates = 0
         self._consecutive_gated = 0
+        self._elapsed = 0.0  # time predicted so far [s], the clock of the gated measurements
+        self._last_gated: tuple[np.ndarray, float] | None = None
         self.reset(W0, W_dot0)
 
     def reset(self, W0: np.ndarray, W_dot0: np.ndarray | None = None) -> None:
@@ -278,6 +282,7 @@ class TargetFilter:
         self._kf.x = x
         self._kf.P = self._P0.copy()
         self._consecutive_gated = 0
+        self._last_gated = None
 
     def predict(self, dt: float) -> None:
         """Propagate the state by ``dt`` [s] >= 0: ``x ← F x``, ``P ← F P Fᵀ + Q`` (see
@@ -290,6 +295,7 @@ class TargetFilter:
             self._kf.Q = process_noise(self.config.model, dt, self._q)
             self._dt_cached = dt
         self._kf.predict()
+        self._elapsed += dt
 
     def update(self, W_measured: np.ndarray | None, R: np.ndarray | None = None) -> TargetFilterLog:
         """Correct the state with a measured visual pose, or do nothing on a missed detection.
@@ -326,16 +332,31 @@ class TargetFilter:
             if limit is not None and self._consecutive_gated >= limit:
                 _LOG.info("target filter reset after %d consecutive gated measurements (NIS %.3g)",
                           self._consecutive_gated, nis)
-                self.reset(z)
+                self.reset(z, self._gated_rate(z))
                 event = FilterEvent.RESET
             else:
                 _LOG.debug("target measurement gated: NIS %.3g > %.3g", nis, self._gate)
+                self._last_gated = (z, self._elapsed)
                 event = FilterEvent.GATED
             return TargetFilterLog(event, _frozen(y), nis, True, self.n_gated)
         self._kf.update(z, R=R_z)
         self.n_updates += 1
         self._consecutive_gated = 0
+        self._last_gated = None
         return TargetFilterLog(FilterEvent.UPDATED, _frozen(y), nis, False, self.n_gated)
+
+    def _gated_rate(self, z: np.ndarray) -> np.ndarray | None:
+        """Rates (6,) [px/s, rad/s] from the previous gated measurement to ``z`` (angle part
+        wrapped), or None without one or without time between them."""
+        if self._last_gated is None:
+            return None
+        z_prev, t_prev = self._last_gated
+        dt = self._elapsed - t_prev
+        if not dt > 0.0:
+            return None
+        d = z - z_prev
+        d[ANGLES] = wrap_angle(d[ANGLES])
+        return d / dt
 
     def extrapolate(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Mean of the state predicted ``dt`` [s] >= 0 ahead, ``F(dt) x``, without changing the filter.

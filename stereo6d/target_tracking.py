@@ -22,7 +22,7 @@ defined in the target's visual frame, does not change (method.md §4).
 
 :class:`TrackingController` runs any controller against a tracker and adds the tracker's log to every
 trace row. The metric helpers (:func:`frame_samples`, :func:`estimate_lag`, :func:`recovery_time`,
-:func:`relative_pose_errors`) turn traces into the reported numbers.
+:func:`relative_pose_errors`, :func:`miscalibration_residual`) turn traces into the reported numbers.
 """
 
 from __future__ import annotations
@@ -102,7 +102,9 @@ class TargetTracker:
     -----
     Log (:attr:`log`, one trace row per call, all (6,) in px, rad unless said):
     ``W_target_hat`` (filter, continuous angles), ``W_target_meas`` (this frame; NaN when missed),
-    ``W_ee_meas`` (the end-effector's ``W_s`` of this frame), ``W_sd``, ``W_sd_dot``,
+    ``W_ee_meas`` (the end-effector's ``W_s`` of this frame), ``W_sd``, ``W_sd_dot`` (the
+    feedforward handed to the law), ``W_task_dot`` (the filter's rate of the task, also without
+    feedforward),
     ``target_frame_t`` [s] (capture time of the frame), ``target_new_frame``, ``target_updated``,
     ``target_missed``, ``target_gated`` (bool, true on the step that processed the frame),
     ``target_nis``, and the 6D visual error between the end-effector's held ``W_s`` and ``W_sd``:
@@ -200,13 +202,14 @@ class TargetTracker:
             # the pose part at the held frame's capture time (the filter's posterior there)
             self._target_now = self.filter.extrapolate(0.0)
             W_sd = self._smooth(min(self._t_frame, t))[0]
+        W_task_dot = W_sd_dot
         if not self.feedforward:
             W_sd_dot, W_sd_ddot = _ZERO6, _ZERO6
         self._out = (W_sd, W_sd_dot, W_sd_ddot)
         self._cache_key = key
         new = self._frame_log.pop("target_new_frame", False)
         self.log = {**self._frame_log, "target_new_frame": new, "W_target_hat": W_t, "W_sd": W_sd,
-                    "W_sd_dot": W_sd_dot, **self._errors(W_sd)}
+                    "W_sd_dot": W_sd_dot, "W_task_dot": W_task_dot, **self._errors(W_sd)}
         if not new:
             self.log.update(target_updated=False, target_missed=False, target_gated=False)
         return self._out
@@ -387,6 +390,53 @@ def estimate_lag(t: np.ndarray, x: np.ndarray, x_ref: np.ndarray, max_lag: float
     return float(lags[int(np.argmin(cost))])
 
 
+def miscalibration_residual(R_b_cl: np.ndarray, R_b_cl_assumed: np.ndarray, R_V_cl: np.ndarray,
+                            W_task_dot: np.ndarray, alpha: float, feedforward: bool) -> np.ndarray:
+    """Visual position error [px] that a wrong assumed rig orientation leaves while the task moves,
+    for a law whose velocity loop runs through ``J_img_hat`` (method.md §3).
+
+    With ``Q = J_img J_img_hat⁻¹`` (position rows: ``Q = R_V_cl R_b_clᵀ R_b_cl_assumed R_V_clᵀ``, the
+    rig rotation since it was assumed) and the end-effector following its nominal visual velocity,
+    the error ``e = W_s − W_sd`` obeys ``ė = Q (Ẇ_ff − α e) − Ẇ_task``, so for a task rate that
+    changes slowly against ``α`` it settles at
+
+        e ≈ (I − Q⁻¹) Ẇ_task / α   with feedforward (``Ẇ_ff = Ẇ_task``),
+        e ≈ −Q⁻¹ Ẇ_task / α        without (``Ẇ_ff = 0``).
+
+    The integral of ``tanh(λ S_s)`` of the sliding-mode law does not remove it: its surface uses
+    ``Ẇ_s = J_img_hat J_R q̇``, so on the manifold ``S_s = −γ σ`` whatever ``e`` is, and ``σ``
+    only rejects errors of the joint-velocity loop.
+
+    Parameters
+    ----------
+    R_b_cl : (T, 3, 3)
+        True left-camera orientation in the base frame over time.
+    R_b_cl_assumed : (3, 3)
+        The orientation the controller assumes (``J_img_hat``).
+    R_V_cl : (3, 3)
+        Virtual frame of the visual space.
+    W_task_dot : (T, 6) px/s, rad/s
+        Rate of the task (:attr:`TargetTracker.log` ``W_task_dot``); position rows used.
+    alpha : float, 1/s, > 0
+    feedforward : bool
+
+    Returns
+    -------
+    (T,) px
+        ``|e|`` of the quasi-static residual above.
+    """
+    R_b_cl = as_array(R_b_cl, "R_b_cl", (None, 3, 3))
+    R_hat = as_array(R_b_cl_assumed, "R_b_cl_assumed", (3, 3))
+    R_V_cl = as_array(R_V_cl, "R_V_cl", (3, 3))
+    v = as_array(W_task_dot, "W_task_dot", (R_b_cl.shape[0], 6))[:, :3]
+    if not (isinstance(alpha, (int, float)) and math.isfinite(alpha) and alpha > 0):
+        raise ConfigError(f"alpha: expected a number > 0 [1/s], got {alpha!r}")
+    Q = np.einsum("ij,tkj,kl,ml->tim", R_V_cl, R_b_cl, R_hat, R_V_cl)
+    Q_inv_v = np.einsum("tji,tj->ti", Q, v)
+    e = v - Q_inv_v if feedforward else Q_inv_v
+    return np.linalg.norm(e, axis=1) / alpha
+
+
 def recovery_time(t: np.ndarray, error: np.ndarray, t_from: float, threshold: float) -> float:
     """Time after ``t_from`` [s] from which ``error`` stays below ``threshold`` to the end of the
     record: ``t_r − t_from`` with ``t_r`` the first sample after the last one at or above the
@@ -419,6 +469,7 @@ __all__ = [
     "TrackingController",
     "estimate_lag",
     "frame_samples",
+    "miscalibration_residual",
     "recovery_time",
     "relative_pose_errors",
     "visual_task_error",

@@ -296,3 +296,23 @@ def test_invalid_inputs_raise_typed_errors():
     with pytest.raises(ConfigError, match="model"):
         TargetFilterConfig(model="cv")
     assert math.isinf(TargetFilterConfig(gate_probability=None).gate_threshold)
+
+
+def test_an_abrupt_start_resets_the_filter_with_the_new_rate():
+    """A target at rest that starts at 600 px/s: two gated frames, then a restart whose rates are
+    those of the two gated measurements, after which the frames are accepted."""
+    cfg = TargetFilterConfig(sigma_px=SIGMA_PX, sigma_rad=SIGMA_RAD, reset_after_gated=2)
+    W0 = np.array([0.0, 0.0, 4000.0, 0.0, 0.0, 0.0])
+    rate = np.array([600.0, -300.0, 0.0, 0.0, 0.0, 0.5])
+    filt = TargetFilter(W0, cfg)
+    for _ in range(30):  # at rest: a small rate covariance
+        filt.predict(DT_VISION)
+        filt.update(W0)
+    events = []
+    for k in range(1, 8):
+        filt.predict(DT_VISION)
+        events.append(filt.update(W0 + k * DT_VISION * rate).event)
+    assert events[:2] == [FilterEvent.GATED, FilterEvent.RESET]
+    assert all(e is FilterEvent.UPDATED for e in events[2:])
+    np.testing.assert_allclose(filt.W_dot, rate, rtol=1e-6, atol=1e-6)
+    assert filt.n_gated == 2

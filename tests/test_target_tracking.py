@@ -21,6 +21,7 @@ from stereo6d.target_tracking import (
     TrackingController,
     estimate_lag,
     frame_samples,
+    miscalibration_residual,
     recovery_time,
     relative_pose_errors,
     visual_task_error,
@@ -232,6 +233,8 @@ def test_without_feedforward_the_rates_are_zero_and_the_pose_is_the_same():
     assert np.linalg.norm(out_a[1]) > 0
     np.testing.assert_array_equal(out_b[1], 0.0)
     np.testing.assert_array_equal(out_b[2], 0.0)
+    # the task's rate is still logged, for the residual the feedforward would have removed
+    np.testing.assert_allclose(b.log["W_task_dot"], out_a[1])
 
 
 def test_boundary_errors():
@@ -279,3 +282,27 @@ def test_estimate_lag_and_recovery_time():
     assert recovery_time(t, np.full_like(t, 3.0), 1.0, 2.0) == math.inf
     with pytest.raises(ShapeError):
         recovery_time(t, err[:-1], 1.0, 2.0)
+
+
+def test_miscalibration_residual_matches_a_kinematic_loop():
+    """The quasi-static residual against an Euler simulation of ``ė = Q (Ẇ_ff − α e) − Ẇ_task`` with
+    the rig turned 35 deg about an axis normal to the task's velocity (closed form:
+    ``|I − Q⁻¹| = 2 sin(35°/2)``)."""
+    alpha, v = 10.0, np.array([300.0, 0.0, 0.0])
+    R_hat = se3.look_at([1.2, 0.0, 0.8], [0.0, 0.0, 0.5])[:3, :3]
+    R_true = R_hat @ se3.exp_so3(np.radians(35.0) * np.array([0.0, 1.0, 0.0]))
+    Q = R_true.T @ R_hat  # R_V_cl = I
+    rates = np.tile(np.r_[v, 0.0, 0.0, 0.0], (2, 1))
+    for feedforward in (True, False):
+        e = np.zeros(3)
+        for _ in range(5000):  # 5 s at 1 ms, 50 time constants
+            e += 1e-3 * (Q @ ((v if feedforward else 0.0) - alpha * e) - v)
+        got = miscalibration_residual(np.stack([R_true, R_true]), R_hat, np.eye(3), rates, alpha, feedforward)
+        assert got == pytest.approx([np.linalg.norm(e)] * 2, rel=1e-6)
+    ff = miscalibration_residual(R_true[None], R_hat, np.eye(3), rates[:1], alpha, True)[0]
+    assert ff == pytest.approx(2.0 * np.sin(np.radians(17.5)) * 300.0 / alpha, rel=1e-9)
+    assert miscalibration_residual(R_hat[None], R_hat, np.eye(3), rates[:1], alpha, True)[0] == pytest.approx(0.0, abs=1e-12)
+    with pytest.raises(ConfigError, match="alpha"):
+        miscalibration_residual(R_hat[None], R_hat, np.eye(3), rates[:1], 0.0, True)
+    with pytest.raises(ShapeError):
+        miscalibration_residual(R_hat[None], R_hat, np.eye(3), rates, alpha, True)

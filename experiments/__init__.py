@@ -14,7 +14,7 @@ To add a study:
 from pathlib import Path
 
 #: Studies run by ``stereo6d reproduce``, in order.
-STUDIES = ("e1_pi_rotation", "e2_monte_carlo", "e3_smc", "e4_moving_target", "e5_rig_moved", "e6_payload_chattering")
+STUDIES = ("e1_pi_rotation", "e2_monte_carlo", "e3_smc", "e4_moving_target", "e5_rig_moved", "e6_payload_chattering", "e7_faults")
 
 
 def config_path(name: str) -> Path:

@@ -28,36 +28,40 @@ from typing import Any
 
 import numpy as np
 
-from stereo6d import se3
+from stereo6d import schema, se3
 from stereo6d.errors import ConfigError
-from stereo6d.experiment import Progress, ResultsDir, require
+from stereo6d.experiment import SWEEP, Progress, ResultsDir, named_tables
 from stereo6d.sweep import run_sweep
-from stereo6d.trials import METHODS, TrialSet, make_plant, parse_trial_set, run_trial
+from stereo6d.trials import TrialSet, make_plant, parse_trial_set, run_trial
 
 SETUPS = ("mono", "stereo")
 
-
-def validate_config(config: Mapping) -> None:
-    """Check the study tables (keys named in the errors)."""
-    require(config, "scene.depth_m", float)
-    require(config, "scene.marker_side_m", float)
-    require(config, "scene.baseline_m", float)
-    require(config, "scene.camera", Mapping)
-    require(config, "scene.T_b_cl", list)
-    methods = require(config, "methods", Mapping)
-    if not methods:
-        raise ConfigError("methods: expected at least one [methods.<name>] table")
-    for name, m in methods.items():
-        if require(config, f"methods.{name}.setup", str) not in SETUPS:
-            raise ConfigError(f"methods.{name}.setup: expected one of {SETUPS}, got {m['setup']!r}")
-        if require(config, f"methods.{name}.method", str) not in METHODS:
-            raise ConfigError(f"methods.{name}.method: expected one of {sorted(METHODS)}, got {m['method']!r}")
-        require(config, f"methods.{name}.controller", Mapping)
-    require(config, "pi_rotation.angles_deg", list)
-    for key in ("n_trials", "max_attempts"):
-        require(config, f"large_displacement.{key}", int)
-    for key in ("max_rotation_deg", "max_translation_m"):
-        require(config, f"large_displacement.{key}", float)
+#: The study's sections (checked by :func:`stereo6d.experiment.validate` before anything runs).
+CONFIG_SCHEMA = {
+    "scene": schema.obj(
+        {
+            "depth_m": schema.number(gt=0),
+            "marker_side_m": schema.number(gt=0),
+            "baseline_m": schema.number(gt=0),
+            "pixel_noise_px": schema.number(ge=0, default=0.0),
+            "camera": schema.CAMERA,
+            "T_b_cl": schema.transform(),
+        }
+    ),
+    "methods": named_tables(
+        schema.obj({"setup": schema.string(choices=SETUPS), "method": schema.METHOD, "controller": schema.TRIAL_CONTROLLER})
+    ),
+    "pi_rotation": schema.obj({"angles_deg": schema.list_of(schema.number(), min_items=1)}),
+    "large_displacement": schema.obj(
+        {
+            "n_trials": schema.integer(gt=0),
+            "max_rotation_deg": schema.number(ge=0, le=180),
+            "max_translation_m": schema.number(ge=0),
+            "max_attempts": schema.integer(gt=0),
+        }
+    ),
+    "sweep": SWEEP,
+}
 
 
 # --------------------------------------------------------------------------------------- scene

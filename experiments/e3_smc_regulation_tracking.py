@@ -40,12 +40,12 @@ Metrics (``summary.json`` → ``metrics``)
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import fields, replace
 from typing import Any
 
 import numpy as np
 
-from stereo6d import runner, se3
+from stereo6d import runner, schema, se3
 from stereo6d.control.sliding_mode import SlidingModeController, SlidingModeGains, SlidingModeVariant, from_trajectory
 from stereo6d.errors import ConfigError
 from stereo6d.experiment import Progress, ResultsDir, require
@@ -54,6 +54,76 @@ from stereo6d.trajectories import CircleTrajectory, SmoothStart
 from stereo6d.visual_space import VisualSpace
 
 FEATURES = ("rendered", "exact")
+
+
+def _nonzero(a: np.ndarray, name: str) -> None:
+    if not np.linalg.norm(a) > 0:
+        raise ConfigError(f"{name}: expected a non-zero axis, got {a.tolist()}")
+
+
+def _gain_names(gains: dict, name: str) -> None:
+    known = [f.name for f in fields(SlidingModeGains) if f.name != "variant"]
+    for key in gains:
+        if key not in known:
+            raise ConfigError(f"{name}.{key}: unknown gain (expected one of {known})")
+
+
+#: ``[loop]`` of E3 and E6: the rates [s] and where the features come from.
+LOOP_SCHEMA = schema.obj(
+    {
+        "control_period_s": schema.number(gt=0),
+        "vision_period_s": schema.number(gt=0),
+        "latency_frames": schema.integer(ge=0),
+        "features": schema.string(choices=FEATURES),
+    },
+    checks=(schema.ordered("control_period_s", "vision_period_s"),),
+)
+
+#: ``[controller]`` of E3 and E6 (:func:`make_controller`, :func:`gains_from`).
+CONTROLLER_SCHEMA = schema.obj(
+    {
+        "theta_scale": schema.number(gt=0),
+        "rig_error_deg": schema.number(ge=0, le=180),
+        "rig_error_axis": schema.array((3,), checks=(_nonzero,)),
+        "gains": schema.obj({}, extra=True, default={}, checks=(_gain_names,)),
+    }
+)
+
+
+def circle_schema(**keys: dict) -> dict:
+    """Spec of a circle-tracking table (:func:`circle_desired`, :func:`tracking_metrics`) with the
+    extra ``keys``."""
+    return schema.obj(
+        {
+            "duration_s": schema.number(gt=0),
+            "radius_m": schema.number(gt=0),
+            "frequency_hz": schema.number(gt=0),
+            "angle_amplitude_deg": schema.array((3,)),
+            "blend_s": schema.number(ge=0),
+            "rms_from_s": schema.number(ge=0),
+            **keys,
+        },
+        checks=(schema.ordered("rms_from_s", "duration_s", strict=True),),
+    )
+
+
+#: The study's sections (checked by :func:`stereo6d.experiment.validate` before anything runs).
+CONFIG_SCHEMA = {
+    "loop": LOOP_SCHEMA,
+    "controller": CONTROLLER_SCHEMA,
+    "regulation": schema.obj(
+        {
+            "duration_s": schema.number(gt=0),
+            "offset_m": schema.array((3,)),
+            "rotation_deg": schema.number(),
+            "steady_window_s": schema.number(gt=0),
+            "rate_floor_px": schema.number(gt=0),
+            "rate_floor_deg": schema.number(gt=0),
+        },
+        checks=(schema.ordered("steady_window_s", "duration_s"),),
+    ),
+    "tracking": circle_schema(),
+}
 
 
 # ------------------------------------------------------------------------------- building blocks

@@ -29,7 +29,10 @@ from __future__ import annotations
 import numpy as np
 
 from experiments.e3_smc_regulation_tracking import (
+    CONTROLLER_SCHEMA,
+    LOOP_SCHEMA,
     circle_desired,
+    circle_schema,
     errors,
     loop_settings,
     make_controller,
@@ -39,12 +42,28 @@ from experiments.e3_smc_regulation_tracking import (
     trace_extra,
     tracking_metrics,
 )
-from stereo6d import se3
+from stereo6d import schema, se3
 from stereo6d.control.sliding_mode import SlidingModeVariant
 from stereo6d.experiment import Progress, ResultsDir, require
 from stereo6d.visual_space import VisualSpace
 
 ADAPTIVE = SlidingModeVariant.ADAPTIVE_SECOND_ORDER
+
+#: The study's sections (checked by :func:`stereo6d.experiment.validate` before anything runs).
+CONFIG_SCHEMA = {
+    "loop": LOOP_SCHEMA,
+    "controller": CONTROLLER_SCHEMA,
+    "payload": circle_schema(mass_kg=schema.number(ge=0)),
+    "chattering": schema.obj(
+        {
+            "duration_s": schema.number(gt=0),
+            "offset_m": schema.array((3,)),
+            "t_from_s": schema.number(ge=0),
+            "f_min_hz": schema.number(gt=0),
+        },
+        checks=(schema.ordered("t_from_s", "duration_s", strict=True),),
+    ),
+}
 
 
 def torque_spectrum(t: np.ndarray, tau: np.ndarray, t_from: float) -> tuple[np.ndarray, np.ndarray]:

@@ -16,10 +16,12 @@ from pathlib import Path
 #: Study name -> "module:function" of its figures.
 FIGURES: dict[str, str] = {
     "e1_pi_rotation": "paper_figures.e1_pi_rotation:make_figures",
+    "e2_monte_carlo": "paper_figures.e2:make_figures",
     "e3_smc": "paper_figures.e3:make_figures",
     "e4_moving_target": "paper_figures.e4:make_figures",
     "e5_rig_moved": "paper_figures.e5:make_figures",
     "e6_payload_chattering": "paper_figures.e6:make_figures",
+    "e7_faults": "paper_figures.e7:make_figures",
 }
 
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 
 from experiments.e3_smc_regulation_tracking import errors
 from experiments.e6_payload_chattering import torque_spectrum

@@ -48,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-from stereo6d import results
+from stereo6d import results, schema
 from stereo6d.errors import ConfigError
 from stereo6d.runner import RunResult, Status
 
@@ -183,25 +183,56 @@ def resolve(entry: str, what: str = "experiment.entry") -> Callable:
 
 
 def validate(config: Mapping) -> None:
-    """Run the study's own config checks, declared in its entry module:
+    """Check a resolved config before anything runs, with the study's own checks declared in its
+    entry module:
 
     - ``CONFIG_SCHEMA``: a mapping ``section -> spec`` (specs built with :mod:`stereo6d.schema`);
       each section of the config is validated against its spec (a missing section counts as
-      empty, so the spec's defaults apply);
+      empty, so the spec's defaults apply). A study that declares it also has the shared sections
+      ``loop``, ``faults`` and ``safety`` checked by :func:`stereo6d.schema.validate_sections`
+      (formats :data:`~stereo6d.schema.LOOP`, :data:`~stereo6d.schema.FAULTS`,
+      :data:`~stereo6d.schema.SAFETY` and the rule across them), except those it declares itself
+      (a study whose ``[loop]`` has keys of its own);
     - ``validate_config(config)``: any further check.
 
-    Both raise :class:`ConfigError` naming the dotted key.
+    Both raise :class:`ConfigError` naming the dotted key, what was expected and what was found.
     """
     module = importlib.import_module(config["experiment"]["entry"].partition(":")[0])
     sections = getattr(module, "CONFIG_SCHEMA", None)
     if sections is not None:
-        from stereo6d import schema
-
+        schema.validate_sections({k: v for k, v in config.items() if k not in sections})
         for section, spec in sections.items():
             schema.validate(config.get(section, {}), spec, section)
     check = getattr(module, "validate_config", None)
     if check is not None:
         check(config)
+
+
+def named_tables(entry: dict, *, min_items: int = 1) -> dict:
+    """Schema spec of a table of named sub-tables (``[methods.<name>]``, ``[cases.<name>]``), each
+    matching the object spec ``entry``; at least ``min_items`` of them."""
+
+    def check(tables: Mapping, name: str) -> None:
+        if len(tables) < min_items:
+            raise ConfigError(f"{name}: expected at least {min_items} [{name}.<name>] tables, got {len(tables)}")
+        for key, value in tables.items():
+            schema.validate(value, entry, f"{name}.{key}")
+
+    return schema.obj({}, extra=True, checks=(check,))
+
+
+#: The ``[sweep]`` section (:func:`stereo6d.sweep.run_sweep`, :func:`stereo6d.sweep.load_trials`).
+SWEEP = schema.obj(
+    {
+        "task": schema.string(),
+        "workers": schema.integer(ge=1, default=1),
+        "backend": schema.string(choices=("process", "ray"), default="process"),
+        "address": schema.string(default=""),
+        "trials": schema.string(default=None, nullable=True),
+        "trial_file": schema.string(default=None, nullable=True),
+        "aggregate": schema.string(default=None, nullable=True),
+    }
+)
 
 
 def require(config: Mapping, dotted: str, kind: type | tuple[type, ...]) -> Any:

@@ -129,12 +129,14 @@ class SafetyLimits:
 @dataclass(frozen=True)
 class SafetyState:
     """The envelope's state: the wrapped controller's (``None`` until initialised from a trusted
-    frame), the pixels of the last frame seen and its capture time."""
+    frame), the pixels of the last frame seen and its capture time, and the capture time of the
+    frame the outlier gate rejected (held for as long as the runner holds that frame)."""
 
     inner: Any
     ready: bool
     last_uv: tuple[np.ndarray, ...] | None
     last_t: float | None
+    outlier_t: float | None = None
 
 
 def cond_number(J: np.ndarray) -> float:
@@ -236,6 +238,9 @@ class SafetyEnvelope:
             jump = max(float(np.nanmax(np.linalg.norm(a - b, axis=1), initial=0.0)) for a, b in zip(_pixels(obs), state.last_uv))
             if jump > lim.max_feature_jump_px:
                 status = SafetyStatus.HOLD_OUTLIER
+        elif status is SafetyStatus.OK and not fresh and obs.t == state.outlier_t:
+            status = SafetyStatus.HOLD_OUTLIER  # the rejected frame is still the one held
+        outlier_t = obs.t if status is SafetyStatus.HOLD_OUTLIER else state.outlier_t
         last_uv, last_t = (_pixels(obs), obs.t) if fresh else (state.last_uv, state.last_t)
 
         inner_log: Mapping[str, Any] = {}
@@ -268,7 +273,7 @@ class SafetyEnvelope:
             scale = 0.0
         worst = SafetyStatus(max((s for s in SafetyStatus if flags & (1 << s)), default=SafetyStatus.OK))
         log = {**inner_log, "safety_status": int(worst), "safety_flags": flags, "safety_scale": scale, "cond_J_R": cond}
-        return ControlOutput(command, SafetyState(inner, ready, last_uv, last_t), log)
+        return ControlOutput(command, SafetyState(inner, ready, last_uv, last_t, outlier_t), log)
 
     # ---------------------------------------------------------------- internals
     def _hold(self, joints: JointState | None) -> np.ndarray:

@@ -32,7 +32,7 @@ def test_a_malformed_config_is_reported_with_its_key(tmp_path, capsys):
     bad = tmp_path / "bad.toml"
     bad.write_text('[experiment]\nname = "x"\nentry = "experiments.e1_pi_rotation:run"\nseed = 0\n[scene]\ndepth_m = "far"\n')
     assert main(["run", str(bad), "--out", str(tmp_path / "out"), "--no-progress"]) == 2
-    assert "scene.depth_m: expected float" in capsys.readouterr().err
+    assert "scene.depth_m: expected a number > 0, got 'far'" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()  # rejected before anything was written
 
 
@@ -80,7 +80,7 @@ def test_a_rerun_sweep_reuses_the_finished_trials(e1_results, capsys):
 def test_reproduce_runs_studies_draws_figures_and_updates_the_readme(tmp_path, monkeypatch):
     text = E1.read_text()
     tiny = text.replace("[quick.pi_rotation]\nangles_deg = [170.0, 180.0]", "[quick.pi_rotation]\nangles_deg = [180.0]")
-    tiny = tiny.replace("[quick.large_displacement]\nn_trials = 10", "[quick.large_displacement]\nn_trials = 1")
+    tiny = tiny.replace("[quick.large_displacement]\nn_trials = 3", "[quick.large_displacement]\nn_trials = 1")
     assert tiny.count("n_trials = 1\n") == 1 and "angles_deg = [180.0]" in tiny  # the quick tables changed shape
     (tmp_path / "e1_pi_rotation.toml").write_text(tiny)
     monkeypatch.setattr(experiments, "config_path", lambda name: tmp_path / f"{name}.toml")

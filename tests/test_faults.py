@@ -159,9 +159,9 @@ def test_pixel_outliers_are_held_by_the_jump_gate():
     status = result.trace["safety_status"]
     assert plant.counters.outlier_points > 10
     assert np.any(status == SafetyStatus.HOLD_OUTLIER)
-    # every frame that carried an outlier was held
+    # every frame that carried an outlier was held, for every control step it was the frame in use
     with_outliers = result.trace["outlier_points"] > 0
-    assert np.all(status[with_outliers & result.trace["fresh_frame"]] == SafetyStatus.HOLD_OUTLIER)
+    assert np.all(status[with_outliers] == SafetyStatus.HOLD_OUTLIER)
     assert result.final("feature_error_px") < 0.5
 
 

@@ -3,7 +3,6 @@ stacked stereo eye-to-hand IBVS, the variants and the configuration errors."""
 
 from __future__ import annotations
 
-import dataclasses
 
 import numpy as np
 import pytest
@@ -11,11 +10,9 @@ import pytest
 from stereo6d import se3
 from stereo6d.control.ibvs import IBVS, DepthMode, InteractionMatrix, Solver, ibvs_velocity, stereo_twist_map
 from stereo6d.errors import ConfigError
-from stereo6d.numdiff import numjac_pose
 from stereo6d.plants import FreeFlyingEndEffector
 from stereo6d.runner import Status
-from stereo6d.stereo import StereoRig
-from stereo6d.trials import corke_ibvs_example, parse_trial_set, run_trial, trial_set_to_dict
+from stereo6d.trials import corke_ibvs_example, parse_trial_set, run_trial
 
 CAMERA = {"fx": 800, "fy": 800, "cx": 500, "cy": 500, "width": 1000, "height": 1000}
 SQUARE = [[-0.25, -0.25, 0.0], [-0.25, 0.25, 0.0], [0.25, 0.25, 0.0], [0.25, -0.25, 0.0]]

@@ -13,13 +13,20 @@ plant protocol (:class:`stereo6d.plants.Plant`).
   off-centre projections whose pixels are exactly those of the full camera (tested), and the
   detected centroids are offset back to full-image pixels. This changes cost, not pixels: the
   scene holds no other marker colour, and a region grows to hold each whole sphere.
+* ``vision.camera_processes``: each camera is rendered and detected in a process of its own
+  (:class:`sim.camera_process.CameraProcess`) with its own copy of the scene, sending back only
+  the detections; the two cameras then render at once on two cores. Same detections as full frames
+  rendered in process (tested). Costs about 1 s to start (two interpreters importing the stack).
 * ``true_pose()`` is ``T_b_ee`` of the marker frame; ``log()`` adds the rig pose ``T_b_cl`` and the
   target pose ``T_b_target`` to each trace row.
+* ``timing`` (:class:`PlantTiming`) accumulates where the plant's wall time goes, for the benchmarks.
 """
 
 from __future__ import annotations
 
+import os
 import time as _time
+import weakref
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -34,7 +41,8 @@ from stereo6d.errors import ConfigError
 from stereo6d.plants import CommandKind, JointState, Observation, View
 from stereo6d.stereo import StereoRig
 
-from sim.render import Lighting, Roi, render_rgb, roi_around
+from sim.camera_process import CameraProcess, detect_in_regions, marker_colours
+from sim.render import Lighting, Roi, render_view, roi_around, view_from_T_w_c
 from sim.rig_motion import RigSchedule
 from sim.target_motion import StaticTarget
 from sim.world import World, WorldSettings
@@ -61,12 +69,18 @@ class VisionSettings:
         Render regions of interest (pixel-exact) instead of full frames.
     roi_margin_px : float, px
         Added around each sphere's projected disc.
+    camera_processes : bool
+        Render and detect each camera in a process of its own (see the module docstring); read once,
+        when the plant is made. Measured on 2 cores shared with other jobs, the rendered loop of
+        :func:`rendered_loop_timing` ran 0.8-2.3x real time this way (2.1x with the cores otherwise
+        idle) against 1.2-1.55x in process, and the processes take ~1 s to start: off by default.
     detector : DetectorSettings
     lighting : Lighting
     """
 
     use_roi: bool = True
     roi_margin_px: float = 4.0
+    camera_processes: bool = False
     detector: DetectorSettings = field(default_factory=DetectorSettings)
     lighting: Lighting = field(default_factory=Lighting)
 
@@ -90,7 +104,60 @@ def default_T_b_target() -> np.ndarray:
 
 def dls_solve(J: np.ndarray, u: np.ndarray, damping: float) -> np.ndarray:
     """Damped least squares ``x = J^T (J J^T + damping^2 I)^-1 u`` for ``J`` (m, n), ``u`` (m,)."""
-    return J.T @ np.linalg.solve(J @ J.T + damping**2 * np.eye(J.shape[0]), u)
+    A = J @ J.T
+    A.flat[:: A.shape[0] + 1] += damping**2
+    return J.T @ np.linalg.solve(A, u)
+
+
+@dataclass
+class PlantTiming:
+    """Where a plant's wall time went since it was made [s] (``time.perf_counter``).
+
+    Attributes
+    ----------
+    frames : int
+        ``observe()`` calls.
+    observe_s : float
+        Wall time inside ``observe()``.
+    render_s : float
+        Wall time during which at least one camera was rendering (TinyRenderer and the conversion of
+        its buffer): the union of the rendering intervals of both cameras.
+    render_calls_s : float
+        Sum of the rendering calls' durations over both cameras (equals ``render_s`` in process).
+    detect_s : float
+        Sum of the detections' durations over both cameras.
+    camera_processes_cpu_s : float
+        CPU time of the camera processes (0 without them).
+    apply_s, physics_s : float
+        Wall time inside ``apply()``, and inside its physics steps (with the torques, re-applied
+        before each step in torque mode).
+    physics_steps : int
+    """
+
+    frames: int = 0
+    observe_s: float = 0.0
+    render_s: float = 0.0
+    render_calls_s: float = 0.0
+    detect_s: float = 0.0
+    camera_processes_cpu_s: float = 0.0
+    apply_s: float = 0.0
+    physics_s: float = 0.0
+    physics_steps: int = 0
+
+
+def union_length(intervals: list[tuple[float, float]]) -> float:
+    """Total length [s] of the union of time intervals ``(start, end)`` [s]."""
+    total, end = 0.0, -np.inf
+    for a, b in sorted(intervals):
+        if b > end:
+            total += b - max(a, end)
+            end = b
+    return total
+
+
+def _close_all(closeables: list) -> None:
+    for c in closeables:
+        c.close()
 
 
 class PyBulletPlant:
@@ -113,12 +180,17 @@ class PyBulletPlant:
         Initial joint positions (at rest).
     world : WorldSettings
     vision : VisionSettings
-        ``vision.use_roi`` may be switched later; the detector is built from ``vision.detector`` once.
+        ``vision.use_roi`` may be switched later; the detector is built from ``vision.detector`` and
+        the camera processes (``vision.camera_processes``) are started once.
 
     Notes
     -----
-    ``true_pose()`` is cached per physics step: move the arm through :meth:`apply` only (not
-    ``plant.arm.reset``) once the run has started.
+    ``true_pose()`` and ``joint_state()`` are cached per physics step: move the arm through
+    :meth:`apply` only (not ``plant.arm.reset``) once the run has started. With camera processes,
+    change the scene's looks through ``plant.world.add_box`` only (the processes copy new boxes);
+    physics changes (``changeDynamics``) do not concern them. Close the plant (:meth:`close`, or use
+    it as a context manager); camera processes left open are stopped when it is garbage collected
+    or at exit.
     """
 
     def __init__(self, command_kind: CommandKind = CommandKind.JOINT_TORQUE, rig: StereoRig | None = None, *,
@@ -143,13 +215,21 @@ class PyBulletPlant:
             self.arm.set_velocity(np.zeros(self.arm.n_joints))
         self.P_ee = world.ee_marker.P_marker
         self.P_target = world.target_marker.P_marker
-        self._markers = {"ee": world.ee_marker.colours_rgb, "target": world.target_marker.colours_rgb}
-        self.detector = MarkerDetector(self._markers, vision.detector)
+        self.detector = MarkerDetector(marker_colours(world), vision.detector)
         self._radius = {"ee": world.ee_marker.sphere_radius_m, "target": world.target_marker.sphere_radius_m}
         self._steps = 0
         self._pose_cache: tuple[int, np.ndarray] = (-1, np.eye(4))
+        self._joint_cache: tuple[int, JointState | None] = (-1, None)
         self.T_b_cl = self.rig_motion(0.0)
-        self.render_seconds = 0.0  # wall time spent rendering in observe(), for the benchmarks
+        self.timing = PlantTiming()
+        self._camera_processes: list[CameraProcess] = []
+        if vision.camera_processes:
+            self._camera_processes = [CameraProcess(world, cam, vision.detector, vision.lighting)
+                                      for cam in self._cameras()]
+        # stops the processes of a plant dropped without close(), or still open at exit
+        self._stop_camera_processes = weakref.finalize(self, _close_all, list(self._camera_processes))
+        for p in self._camera_processes:
+            p.wait_ready()
 
     # ------------------------------------------------------------------ protocol
     @property
@@ -158,8 +238,10 @@ class PyBulletPlant:
         return self._steps * self.world.settings.physics_dt
 
     def joint_state(self) -> JointState:
-        q, dq = self.arm.joint_state()
-        return JointState(q, dq)
+        """Joint positions and velocities now (cached per physics step)."""
+        if self._joint_cache[0] != self._steps:  # the runner asks every control step, apply() too
+            self._joint_cache = (self._steps, JointState(*self.arm.joint_state()))
+        return self._joint_cache[1]
 
     def apply(self, command: np.ndarray, dt: float) -> None:
         """Hold ``command`` (6,) for ``dt`` [s], a whole number of physics steps."""
@@ -167,19 +249,26 @@ class PyBulletPlant:
         n = round(dt / self.world.settings.physics_dt)
         if n < 1 or abs(n * self.world.settings.physics_dt - dt) > 1e-9:
             raise ConfigError(f"apply: expected dt a multiple of physics_dt = {self.world.settings.physics_dt} s, got {dt}")
+        t0 = _time.perf_counter()
         step = self.world.client.stepSimulation
         if self.command_kind is CommandKind.JOINT_TORQUE:
+            t1 = t0
             for _ in range(n):
                 self.arm.set_torque(command)
                 step()
         else:
             if self.command_kind is CommandKind.EE_TWIST:
-                command = dls_solve(self.dynamics.marker_jacobian(self.arm.joint_state()[0]), command, RESOLVED_RATE_DAMPING)
+                command = dls_solve(self.dynamics.marker_jacobian(self.joint_state().q), command, RESOLVED_RATE_DAMPING)
             self.arm.set_velocity(command)
+            t1 = _time.perf_counter()
             for _ in range(n):
                 step()
+        t2 = _time.perf_counter()
         self._steps += n
         self.T_b_cl = self.rig_motion(self.time)
+        self.timing.physics_s += t2 - t1
+        self.timing.physics_steps += n
+        self.timing.apply_s += _time.perf_counter() - t0
 
     def true_pose(self) -> np.ndarray:
         """Ground-truth ``T_b_ee`` (4, 4) of the end-effector marker frame."""
@@ -203,18 +292,55 @@ class PyBulletPlant:
 
     def observe(self) -> Observation:
         """Render both cameras and detect both markers now."""
-        found = [self._detect(i, rois) for i, rois in enumerate(self._prepare(full=False))]
+        t0 = _time.perf_counter()
+        prepared = self._prepare(full=False)
+        if self._camera_processes:
+            T_b_ee, T_b_target, q = self.true_pose(), self.true_target_pose(), self.joint_state().q
+            for p, T_b_c, rois in zip(self._camera_processes, self._camera_poses(), prepared):
+                p.request((q, T_b_ee, T_b_target, T_b_c, rois, self.world.occluder_boxes[p.occluders_sent:]))
+                p.occluders_sent = len(self.world.occluder_boxes)
+            replies = [p.reply() for p in self._camera_processes]
+            for p, r in zip(self._camera_processes, replies):
+                self.timing.camera_processes_cpu_s += r[3] - p.cpu_s
+                p.cpu_s = r[3]
+        else:
+            replies = [detect_in_regions(self.world.client, self.detector, cam, T_b_c, rois, self.vision.lighting)
+                       for cam, T_b_c, rois in zip(self._cameras(), self._camera_poses(), prepared)]
+        intervals = [span for r in replies for span in r[1]]
+        self.timing.frames += 1
+        self.timing.render_s += union_length(intervals)
+        self.timing.render_calls_s += sum(b - a for a, b in intervals)
+        self.timing.detect_s += sum(r[2] for r in replies)
+        found = [r[0] for r in replies]
+        self.timing.observe_s += _time.perf_counter() - t0
         return Observation(self.time, tuple(f["ee"] for f in found), tuple(f["target"] for f in found))
 
     # ------------------------------------------------------------------ images
     def render_stereo(self, full: bool = False) -> list[list[tuple[Roi, np.ndarray]]]:
         """The images ``observe()`` detects on: per camera a list of ``(roi, rgb)`` (one full image
         when ``full`` or when regions of interest are off)."""
-        return [[(roi, render_rgb(self.world.client, cam, T_b_c, roi, self.vision.lighting)) for roi, _ in rois]
-                for cam, T_b_c, rois in zip(self._cameras(), self._camera_poses(), self._prepare(full))]
+        out = []
+        for cam, T_b_c, rois in zip(self._cameras(), self._camera_poses(), self._prepare(full)):
+            view = view_from_T_w_c(T_b_c, check=False)
+            out.append([(roi, render_view(self.world.client, cam, view, roi, self.vision.lighting)) for roi, _ in rois])
+        return out
 
     def close(self) -> None:
+        """Stop the camera processes and disconnect the simulator (idempotent)."""
+        self._stop_camera_processes()
+        self._camera_processes = []
         self.world.close()
+
+    @property
+    def camera_processes(self) -> tuple[CameraProcess, ...]:
+        """The running camera processes (left, right), empty without them or once closed."""
+        return tuple(self._camera_processes)
+
+    def __enter__(self) -> "PyBulletPlant":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     # ------------------------------------------------------------------ internals
     def _cameras(self) -> tuple[PinholeCamera, PinholeCamera]:
@@ -258,27 +384,13 @@ class PyBulletPlant:
                 rois = [(u, na + nb)]
         return rois
 
-    def _detect(self, i: int, rois: list[tuple[Roi, list[str]]]) -> dict[str, View]:
-        camera, T_b_c = self._cameras()[i], self._camera_poses()[i]
-        found = {name: View(np.full((len(c), 2), np.nan), np.zeros(len(c), bool)) for name, c in self._markers.items()}
-        for roi, names in rois:
-            t0 = _time.perf_counter()
-            image = render_rgb(self.world.client, camera, T_b_c, roi, self.vision.lighting)
-            self.render_seconds += _time.perf_counter() - t0
-            detected = self.detector.detect(image, (roi.u0, roi.v0))
-            found.update({n: detected[n] for n in names})
-        return found
-
 
 # ------------------------------------------------------------------------------- benchmarks
 def _bench_frames(full: bool, n: int) -> float:
     from stereo6d.bench import median_us
 
-    plant = PyBulletPlant()
-    try:
+    with PyBulletPlant() as plant:
         return median_us(lambda: plant.render_stereo(full=full), n=n, warmup=3) / 1e3
-    finally:
-        plant.close()
 
 
 def bench_render_stereo_ms() -> float:
@@ -306,43 +418,83 @@ def bench_detect_ms() -> float:
         plant.close()
 
 
-def rendered_loop_timing(duration_s: float = 3.0) -> dict[str, float]:
+class _TimedController:
+    """A controller whose ``step`` calls are timed (wall, ``seconds``)."""
+
+    def __init__(self, controller):
+        self.controller, self.command_kind, self.seconds = controller, controller.command_kind, 0.0
+
+    def initial_state(self, obs, joints):
+        return self.controller.initial_state(obs, joints)
+
+    def step(self, *args):
+        t0 = _time.perf_counter()
+        out = self.controller.step(*args)
+        self.seconds += _time.perf_counter() - t0
+        return out
+
+
+def rendered_loop_timing(duration_s: float = 3.0, camera_processes: bool | None = None) -> dict[str, float]:
     """Time a closed loop on rendered images: the proportional 6D law (rig orientation guessed 20 deg
     wrong) on the resolved-rate arm, physics 1 kHz, control 4 ms, vision 30 ms (640x480 cameras,
     regions of interest), through :func:`stereo6d.runner.run` for ``duration_s`` simulated seconds.
 
+    Parameters
+    ----------
+    duration_s : float, s
+    camera_processes : bool, optional
+        Render each camera in its own process; default ``VisionSettings().camera_processes``.
+
     Returns
     -------
     dict
-        ``sim_s``, ``wall_s``, ``render_s`` (wall time inside the renderer), ``realtime_factor``
-        (``sim_s / wall_s``), ``overhead`` (``(wall_s - render_s) / render_s``: what the loop adds
-        on top of rendering), and ``cpu_s``, this process's CPU time (other processes sharing the
-        machine disturb it less than the wall time).
+        ``sim_s`` [s]; ``wall_s`` the loop's wall time [s]; ``realtime_factor`` ``sim_s / wall_s``;
+        ``render_s`` the wall time during which a camera was rendering (:class:`PlantTiming`) and
+        ``overhead`` ``(wall_s - render_s) / render_s``, what the loop adds on top of rendering,
+        split into ``observe_other_s`` (in ``observe()``, not rendering: regions, detection,
+        messages), ``physics_s``, ``apply_other_s`` (resolved rate, motor targets), ``controller_s``
+        and ``runner_s`` (the rest: the runner, ``joint_state``, ``true_pose``, ``log``);
+        ``render_calls_s`` and ``detect_s`` summed over both cameras; ``cpu_s`` this process's CPU
+        time and ``camera_processes_cpu_s`` theirs (other jobs on the machine disturb CPU times
+        less than wall times); ``frames`` and ``load_1min`` (the load average at the start).
     """
     from stereo6d.control.sixd import SixDController
     from stereo6d.runner import LoopSettings, run
     from stereo6d.visual_space import VisualSpace
 
-    plant = PyBulletPlant(CommandKind.EE_TWIST)
-    try:
+    if camera_processes is None:
+        camera_processes = VisionSettings().camera_processes
+    with PyBulletPlant(CommandKind.EE_TWIST, vision=VisionSettings(camera_processes=camera_processes)) as plant:
         T0 = plant.true_pose()
         T_des = se3.make_T(se3.exp_so3([0.2, -0.15, 0.25]) @ T0[:3, :3], T0[:3, 3] + [-0.05, -0.08, 0.06])
         R_assumed = se3.exp_so3([0.0, 0.0, np.radians(20.0)]) @ plant.T_b_cl[:3, :3]
         desired = plant.features_at(T_des)
-        controller = SixDController.teach_by_showing(VisualSpace(plant.rig), R_assumed, desired, gain=2.0)
+        controller = _TimedController(SixDController.teach_by_showing(VisualSpace(plant.rig), R_assumed, desired, gain=2.0))
         settings = LoopSettings(control_period=0.004, vision_period=0.030, max_steps=int(round(duration_s / 0.004)),
                                 feature_tolerance_px=None)
+        load = os.getloadavg()[0]
+        plant.timing = PlantTiming()
         t0, c0 = _time.perf_counter(), _time.process_time()
         result = run(plant, controller, settings, desired=desired, T_desired=T_des)
         wall, cpu = _time.perf_counter() - t0, _time.process_time() - c0
-        sim_s = result.steps * settings.control_period
-        return {"sim_s": sim_s, "wall_s": wall, "cpu_s": cpu, "render_s": plant.render_seconds,
-                "realtime_factor": sim_s / wall, "overhead": (wall - plant.render_seconds) / plant.render_seconds}
-    finally:
-        plant.close()
+        tm = plant.timing
+    sim_s = result.steps * settings.control_period
+    return {"sim_s": sim_s, "wall_s": wall, "realtime_factor": sim_s / wall, "render_s": tm.render_s,
+            "overhead": (wall - tm.render_s) / tm.render_s,
+            "observe_other_s": tm.observe_s - tm.render_s, "physics_s": tm.physics_s,
+            "apply_other_s": tm.apply_s - tm.physics_s, "controller_s": controller.seconds,
+            "runner_s": wall - tm.observe_s - tm.apply_s - controller.seconds,
+            "render_calls_s": tm.render_calls_s, "detect_s": tm.detect_s, "cpu_s": cpu,
+            "camera_processes_cpu_s": tm.camera_processes_cpu_s, "frames": tm.frames, "load_1min": load}
 
 
 def bench_rendered_loop_realtime_factor() -> float:
     """Simulated seconds per wall second of :func:`rendered_loop_timing`. Key
     ``rendered_loop_realtime_factor`` (target >= 1)."""
     return rendered_loop_timing()["realtime_factor"]
+
+
+def bench_rendered_loop_realtime_factor_camera_processes() -> float:
+    """:func:`bench_rendered_loop_realtime_factor` with each camera in a process of its own.
+    Key ``rendered_loop_realtime_factor_camera_processes``."""
+    return rendered_loop_timing(camera_processes=True)["realtime_factor"]

@@ -25,6 +25,7 @@ pixels are exactly those of the full frame (tested).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -84,11 +85,12 @@ def K_from_projection(projection: list[float], width: int, height: int) -> Pinho
     return PinholeCamera(fx, fy, cx, cy, width, height)
 
 
-def view_from_T_w_c(T_w_c: np.ndarray) -> list[float]:
+def view_from_T_w_c(T_w_c: np.ndarray, check: bool = True) -> list[float]:
     """PyBullet view matrix (16 floats, column-major) of an OpenCV camera at pose ``T_w_c`` (4, 4):
-    ``T_gl_w = T_GL_CV @ inv(T_w_c)``."""
-    T_gl_w = T_GL_CV @ se3.inv(as_transform(T_w_c, "T_w_c"))
-    return T_gl_w.ravel(order="F").tolist()
+    ``T_gl_w = T_GL_CV @ inv(T_w_c)``. ``check=False`` skips validating the pose (~0.25 ms), for
+    poses the simulator made."""
+    T_w_c = as_transform(T_w_c, "T_w_c") if check else T_w_c
+    return (T_GL_CV @ se3.inv(T_w_c)).ravel(order="F").tolist()
 
 
 def T_w_c_from_view(view: list[float]) -> np.ndarray:
@@ -122,13 +124,14 @@ def roi_around(camera: PinholeCamera, uv: np.ndarray, margin_px: float) -> Roi |
     """The smallest integer region of ``camera``'s image holding every finite pixel of ``uv`` (N, 2)
     grown by ``margin_px`` [px] and clipped to the image; None when nothing of it is in the image."""
     uv = np.asarray(uv, float)
-    uv = uv[np.all(np.isfinite(uv), axis=1)]
+    uv = uv[np.isfinite(uv).all(axis=1)]
     if uv.shape[0] == 0:
         return None
-    u0 = max(int(np.floor(uv[:, 0].min() - margin_px)), 0)
-    v0 = max(int(np.floor(uv[:, 1].min() - margin_px)), 0)
-    u1 = min(int(np.ceil(uv[:, 0].max() + margin_px)) + 1, camera.width)
-    v1 = min(int(np.ceil(uv[:, 1].max() + margin_px)) + 1, camera.height)
+    (u_min, v_min), (u_max, v_max) = uv.min(axis=0).tolist(), uv.max(axis=0).tolist()
+    u0 = max(math.floor(u_min - margin_px), 0)
+    v0 = max(math.floor(v_min - margin_px), 0)
+    u1 = min(math.ceil(u_max + margin_px) + 1, camera.width)
+    v1 = min(math.ceil(v_max + margin_px) + 1, camera.height)
     if u1 <= u0 or v1 <= v0:
         return None
     return Roi(u0, v0, u1 - u0, v1 - v0)
@@ -174,11 +177,17 @@ def render_rgb(client, camera: PinholeCamera, T_w_c: np.ndarray, roi: Roi | None
     -------
     (h, w, 3) uint8 RGB (C-contiguous), the full image or the region (row 0 at the top).
     """
+    return render_view(client, camera, view_from_T_w_c(T_w_c), roi, lighting)
+
+
+def render_view(client, camera: PinholeCamera, view: list[float], roi: Roi | None, lighting: Lighting) -> np.ndarray:
+    """:func:`render_rgb` with the view matrix already made (:func:`view_from_T_w_c`): one matrix
+    serves every region of a camera's frame."""
     cam = camera if roi is None else roi_camera(camera, roi)
     _, _, rgba, _, _ = client.getCameraImage(
         cam.width,
         cam.height,
-        viewMatrix=view_from_T_w_c(T_w_c),
+        viewMatrix=view,
         projectionMatrix=projection_from_K(cam),
         renderer=pybullet.ER_TINY_RENDERER,
         flags=pybullet.ER_NO_SEGMENTATION_MASK,

@@ -124,6 +124,7 @@ class Arm:
         self.q_lower = np.array([infos[j][8] for j in self.joints])
         self.q_upper = np.array([infos[j][9] for j in self.joints])
         self.tau_max = np.array([infos[j][10] for j in self.joints])
+        self._tau_max_list = self.tau_max.tolist()
         self.v_max = np.array([infos[j][11] for j in self.joints])
         for k, link in enumerate([-1, *range(len(infos))]):
             client.changeDynamics(self.body, link, linearDamping=0.0, angularDamping=0.0, jointDamping=joint_damping)
@@ -152,7 +153,7 @@ class Arm:
         by ``tau_max``. Holds until changed."""
         dq = np.clip(dq, -self.v_max, self.v_max)
         self.client.setJointMotorControlArray(self.body, self.joints, pybullet.VELOCITY_CONTROL,
-                                              targetVelocities=dq.tolist(), forces=self.tau_max.tolist())
+                                              targetVelocities=dq.tolist(), forces=self._tau_max_list)
 
     def joint_state(self) -> tuple[np.ndarray, np.ndarray]:
         """Joint positions ``q`` (n,) [rad] and velocities ``dq`` (n,) [rad/s]."""

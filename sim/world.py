@@ -15,6 +15,10 @@ collision shape). The background is white, hence unsaturated.
 
 Both markers are kinematic, visual-only bodies (no mass, no collision): the end-effector marker is
 moved onto the flange before each rendering, the target along its trajectory.
+
+Collision detection is off for every body: nothing can touch the bolted-down arm (no floor, no
+self-collision), so contacts never occur; leaving the bodies out of the broad phase took a physics
+step from 35 to 30 us with bitwise the same trajectories (joint limits are constraints, not contacts).
 """
 
 from __future__ import annotations
@@ -157,6 +161,10 @@ class World:
     arm : sim.robot.Arm
     ee_body, target_body : int
         The markers' bodies.
+    occluders : list of int
+        Bodies added by :meth:`add_box`.
+    occluder_boxes : list of (T_b_box (4, 4), half extents (3,) [m], rgba (4,))
+        What :meth:`add_box` was given, in order (to build the same scene elsewhere).
     """
 
     def __init__(self, settings: WorldSettings = WorldSettings()):
@@ -168,7 +176,12 @@ class World:
         self.arm = Arm(c, low_poly_visuals=settings.low_poly_visuals, joint_damping=settings.joint_damping)
         self.ee_body = create_marker_body(c, settings.ee_marker)
         self.target_body = create_marker_body(c, settings.target_marker)
+        for body in (self.arm.body, self.ee_body, self.target_body):
+            for link in range(-1, c.getNumJoints(body)):
+                c.setCollisionFilterGroupMask(body, link, 0, 0)
         self.occluders: list[int] = []
+        self.occluder_boxes: list[tuple] = []
+        self._closed = False
 
     def T_b_ee(self) -> np.ndarray:
         """Pose (4, 4) of the end-effector marker frame (origin at the marker centre)."""
@@ -182,12 +195,17 @@ class World:
 
     def add_box(self, T_b_box: np.ndarray, half_extents_m, rgba=OCCLUDER_RGBA) -> int:
         """A static visual-only box (an occluder) at ``T_b_box`` (4, 4), half extents (3,) [m]."""
+        T_b_box = as_transform(T_b_box, "T_b_box")
+        half_extents_m, rgba = tuple(as_array(half_extents_m, "half_extents_m", (3,))), tuple(rgba)
         vs = self.client.createVisualShape(pybullet.GEOM_BOX, halfExtents=list(half_extents_m), rgbaColor=list(rgba))
         body = self.client.createMultiBody(0.0, -1, vs)
-        set_body_pose(self.client, body, as_transform(T_b_box, "T_b_box"))
+        set_body_pose(self.client, body, T_b_box)
         self.occluders.append(body)
+        self.occluder_boxes.append((T_b_box, half_extents_m, rgba))
         return body
 
     def close(self) -> None:
-        """Disconnect the client."""
-        self.client.disconnect()
+        """Disconnect the client (idempotent)."""
+        if not self._closed:
+            self._closed = True
+            self.client.disconnect()

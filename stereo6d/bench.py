@@ -23,6 +23,7 @@ BENCHMARKS: dict[str, str] = {
     "render_stereo_full_ms": "sim.plant:bench_render_stereo_full_ms",
     "detect_ms": "sim.plant:bench_detect_ms",
     "rendered_loop_realtime_factor": "sim.plant:bench_rendered_loop_realtime_factor",
+    "rendered_loop_realtime_factor_camera_processes": "sim.plant:bench_rendered_loop_realtime_factor_camera_processes",
     "sweep_speedup_2_workers": "experiments.e1_pi_rotation:bench_sweep_speedup",
 }
 

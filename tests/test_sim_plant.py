@@ -1,13 +1,14 @@
 """Tests of sim.plant: the PyBullet plant behind the plant protocol, rendered observations against
-exact projections, regions of interest, occlusion, gravity-compensated hold, rig and target motion,
-and a closed loop of the 6D velocity-level controller on rendered images."""
+exact projections, regions of interest, camera processes, occlusion, gravity-compensated hold, rig
+and target motion, and a closed loop of the 6D velocity-level controller on rendered images."""
 
+import gc
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from sim.plant import PyBulletPlant
+from sim.plant import PyBulletPlant, VisionSettings, rendered_loop_timing, union_length
 from sim.rig_motion import RigMove, RigSchedule
 from sim.target_motion import LineTarget
 from sim.plant import default_T_b_cl, default_T_b_target
@@ -59,6 +60,59 @@ def test_regions_of_interest_give_the_full_frame_detections(plant):
         np.testing.assert_allclose(a.uv, b.uv, atol=1e-9)
     rois = [roi for cam in plant.render_stereo() for roi, _ in cam]
     assert sum(r.area for r in rois) < 0.25 * 2 * 640 * 480
+
+
+def test_camera_processes_detect_the_full_frame_pixels():
+    """Regions rendered and detected in the camera processes (their own copies of the scene, an
+    occluder added after the start, the arm moved) give exactly the full frames' detections; the
+    processes end with the plant."""
+    commands = [np.array([0.3, -0.2, 0.1, 0.4, -0.3, 0.2])] * 10
+    with PyBulletPlant(CommandKind.JOINT_VELOCITY, vision=VisionSettings(camera_processes=True)) as split, \
+            PyBulletPlant(CommandKind.JOINT_VELOCITY, vision=VisionSettings(use_roi=False)) as full:
+        processes = split.camera_processes
+        assert len(processes) == 2 and all(p.alive for p in processes)
+        for p in (split, full):
+            for u in commands:
+                p.apply(u, 0.004)
+            P_b = se3.transform_points(p.true_pose(), p.P_ee)
+            c_b = p.T_b_cl[:3, 3]
+            p.world.add_box(se3.make_T(p.T_b_cl[:3, :3], P_b[1] + 0.3 * (c_b - P_b[1])), [0.012, 0.012, 0.004])
+        a, b = split.observe(), full.observe()
+        assert not a.views[0].visible[1] and a.views[1].visible.all()
+        for got, want in zip(a.views + a.target_views, b.views + b.target_views):
+            np.testing.assert_array_equal(got.visible, want.visible)
+            np.testing.assert_allclose(got.uv, want.uv, atol=1e-9)
+        assert split.timing.frames == 1 and split.timing.camera_processes_cpu_s > 0
+        assert 0 < split.timing.render_s <= split.timing.render_calls_s
+    assert not any(p.alive for p in processes) and split.camera_processes == ()
+    split.close()  # idempotent
+
+
+def test_camera_processes_report_errors_and_stop_when_the_plant_is_dropped():
+    plant = PyBulletPlant(vision=VisionSettings(camera_processes=True))
+    left = plant.camera_processes[0]
+    left.request(("not a frame",))
+    with pytest.raises(RuntimeError, match="failed"):
+        left.reply()
+    assert plant.observe().all_visible  # still serving
+    processes = [c.process for c in plant.camera_processes]
+    del plant, left
+    gc.collect()
+    assert all(p.wait(5.0) == 0 for p in processes)
+
+
+def test_rendered_loop_timing_accounts_for_the_wall_time():
+    r = rendered_loop_timing(0.3)
+    assert r["sim_s"] == pytest.approx(0.3) and r["frames"] == 10
+    parts = ("render_s", "observe_other_s", "physics_s", "apply_other_s", "controller_s", "runner_s")
+    assert all(r[k] > 0 for k in parts)
+    assert sum(r[k] for k in parts) == pytest.approx(r["wall_s"])
+    assert r["overhead"] == pytest.approx((r["wall_s"] - r["render_s"]) / r["render_s"])
+
+
+def test_union_length():
+    assert union_length([]) == 0.0
+    assert union_length([(0.0, 1.0), (0.5, 2.0), (3.0, 4.0), (3.2, 3.5)]) == pytest.approx(3.0)
 
 
 def test_occluders_cost_points_never_correspondences():

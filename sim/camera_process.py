@@ -1,0 +1,199 @@
+"""One camera's vision: render its regions of interest and detect the markers in them, in this
+process (:func:`detect_in_regions`) or in a process of its own holding its own copy of the scene
+(:class:`CameraProcess`), so that the two cameras of a rig render at once on two cores.
+
+A camera process is a fresh interpreter (``python -m sim.camera_process FD``) talking over a socket
+pair with :mod:`multiprocessing.connection`: started that way it never re-imports the parent's main
+module (as multiprocessing's ``spawn`` would, which breaks scripts without a ``__main__`` guard)
+and shares no state with the parent (``fork`` would copy a PyBullet client and OpenCV's threads).
+Its scene is :class:`sim.world.World` built from the parent's :class:`~sim.world.WorldSettings`;
+per frame it is sent the arm's joint positions, the marker, target and camera poses, the regions
+and the occluder boxes added since the last frame, and it sends back the detections only. The arm's
+links are placed by ``resetJointState`` at the parent's joint positions, which reproduces the
+parent's rendering pixel for pixel (tested). It ignores SIGINT (the parent handles it) and ends when
+told to or when the parent's end of the socket closes (the parent exited).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import traceback
+from multiprocessing.connection import Connection
+
+import cv2
+import numpy as np
+
+from stereo6d.camera import PinholeCamera
+from stereo6d.detection import DetectorSettings, MarkerDetector
+from stereo6d.plants import View
+
+from sim.render import Lighting, Roi, render_view, view_from_T_w_c
+from sim.world import World, WorldSettings
+
+#: Seconds a camera process gets to stop by itself before it is killed.
+STOP_TIMEOUT_S = 5.0
+
+
+def marker_colours(settings: WorldSettings) -> dict[str, np.ndarray]:
+    """The detector's markers of a scene: name -> colours (4, 3) in point order."""
+    return {"ee": settings.ee_marker.colours_rgb, "target": settings.target_marker.colours_rgb}
+
+
+Spans = list[tuple[float, float]]
+
+
+def detect_in_regions(client, detector: MarkerDetector, camera: PinholeCamera, T_b_c: np.ndarray,
+                      rois: list[tuple[Roi, list[str]]], lighting: Lighting) -> tuple[dict[str, View], Spans, float]:
+    """Render the regions of one camera and detect the markers of each.
+
+    Parameters
+    ----------
+    client : BulletClient
+        The scene, posed for this frame.
+    detector : MarkerDetector
+    camera : PinholeCamera
+        The full camera [px].
+    T_b_c : (4, 4)
+        Camera pose in the base (world) frame.
+    rois : list of (Roi, list of marker names)
+        Regions of the full image and the markers to look for in each (a marker in no region is not
+        visible).
+    lighting : Lighting
+
+    Returns
+    -------
+    found : dict name -> View
+        In full-image pixels [px].
+    intervals : list of (start, end), s
+        ``time.perf_counter()`` spans of the rendering calls (one clock for all processes).
+    detect_s : float, s
+        Time spent detecting.
+    """
+    found = {name: View(np.full((n, 2), np.nan), np.zeros(n, bool)) for name, n in zip(detector.names, detector.sizes)}
+    view = view_from_T_w_c(T_b_c, check=False)
+    intervals, detect_s = [], 0.0
+    for roi, names in rois:
+        t0 = time.perf_counter()
+        image = render_view(client, camera, view, roi, lighting)
+        t1 = time.perf_counter()
+        detected = detector.detect(image, (roi.u0, roi.v0))
+        found.update({n: detected[n] for n in names})
+        intervals.append((t0, t1))
+        detect_s += time.perf_counter() - t1
+    return found, intervals, detect_s
+
+
+class CameraProcess:
+    """One camera's renderer and detector in a process of its own (see the module docstring).
+
+    Parameters
+    ----------
+    settings : WorldSettings
+        Of the parent's scene.
+    camera : PinholeCamera
+    detector : DetectorSettings
+    lighting : Lighting
+
+    Attributes
+    ----------
+    occluders_sent : int
+        How many of the parent's occluder boxes the process has.
+    cpu_s : float, s
+        The process's CPU time at its last reply.
+    """
+
+    def __init__(self, settings: WorldSettings, camera: PinholeCamera, detector: DetectorSettings, lighting: Lighting):
+        ours, theirs = socket.socketpair()
+        self.conn = Connection(ours.detach())
+        fd = theirs.detach()
+        package_root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")])))
+        try:
+            self.process = subprocess.Popen([sys.executable, "-m", "sim.camera_process", str(fd)],
+                                            pass_fds=(fd,), env=env)
+        finally:
+            os.close(fd)
+        self.conn.send((settings, camera, detector, lighting))
+        self.occluders_sent = 0
+        self.cpu_s = 0.0
+
+    @property
+    def alive(self) -> bool:
+        return self.process.poll() is None
+
+    def wait_ready(self) -> None:
+        """Block until the process has built its scene."""
+        self.cpu_s = self._receive()
+
+    def request(self, frame: tuple) -> None:
+        """Send ``(q, T_b_ee, T_b_target, T_b_c, rois, new_occluders)``: joint positions (n,) [rad],
+        the marker, target and camera poses (4, 4) in the base frame, the regions with their markers
+        (see :func:`detect_in_regions`), and the occluder boxes ``(T_b_box, half extents, rgba)``
+        added since the last frame (see :meth:`sim.world.World.add_box`)."""
+        self.conn.send(frame)
+
+    def reply(self) -> tuple[dict[str, View], Spans, float, float]:
+        """The :func:`detect_in_regions` result of the last request and the process's CPU time [s].
+
+        Raises
+        ------
+        RuntimeError
+            The process failed on the request (with its traceback) or has ended.
+        """
+        return self._receive()
+
+    def _receive(self):
+        try:
+            message = self.conn.recv()
+        except (EOFError, OSError):
+            raise RuntimeError(f"camera process {self.process.pid} ended (exit code {self.process.poll()})") from None
+        if isinstance(message, str):
+            raise RuntimeError(f"camera process {self.process.pid} failed:\n{message}")
+        return message
+
+    def close(self) -> None:
+        """Stop the process (idempotent)."""
+        if self.alive:
+            try:
+                self.conn.send(None)
+                self.process.wait(STOP_TIMEOUT_S)
+            except (OSError, subprocess.TimeoutExpired):
+                self.process.kill()
+                self.process.wait()
+        self.conn.close()
+
+
+def main(fd: int) -> None:
+    """The camera process: serve frames on the connection ``fd`` until told to stop."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    cv2.setNumThreads(1)  # one core per camera
+    conn = Connection(fd)
+    settings, camera, detector_settings, lighting = conn.recv()
+    world = World(settings)
+    detector = MarkerDetector(marker_colours(settings), detector_settings)
+    conn.send(time.process_time())
+    try:
+        while (frame := conn.recv()) is not None:
+            try:
+                q, T_b_ee, T_b_target, T_b_c, rois, new_occluders = frame
+                world.arm.reset(q)
+                world.place_markers(T_b_ee, T_b_target)
+                for box in new_occluders:
+                    world.add_box(*box)
+                reply = (*detect_in_regions(world.client, detector, camera, T_b_c, rois, lighting), time.process_time())
+            except Exception:
+                reply = traceback.format_exc()
+            conn.send(reply)
+    except (EOFError, OSError):
+        pass  # the parent went away
+    finally:
+        world.close()
+
+
+if __name__ == "__main__":
+    main(int(sys.argv[1]))

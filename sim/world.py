@@ -23,6 +23,11 @@ step from 35 to 30 us with bitwise the same trajectories (joint limits are const
 
 from __future__ import annotations
 
+import os
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -117,6 +122,21 @@ def set_body_pose(client, body: int, T_w_body: np.ndarray) -> None:
     client.resetBasePositionAndOrientation(body, T_w_body[:3, 3].tolist(), pin.Quaternion(T_w_body[:3, :3]).coeffs().tolist())
 
 
+@contextmanager
+def _quiet_stdout() -> Iterator[None]:
+    """Silence the process's stdout at the file-descriptor level: PyBullet's C core prints its
+    command line (``argv[0]=``) on every connection, into the output of every study."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "wb") as devnull:
+            os.dup2(devnull.fileno(), 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 @dataclass(frozen=True)
 class WorldSettings:
     """Scene and physics settings.
@@ -169,7 +189,8 @@ class World:
 
     def __init__(self, settings: WorldSettings = WorldSettings()):
         self.settings = settings
-        self.client = BulletClient(connection_mode=pybullet.DIRECT)
+        with _quiet_stdout():
+            self.client = BulletClient(connection_mode=pybullet.DIRECT)
         c = self.client
         c.setGravity(*settings.gravity)
         c.setTimeStep(settings.physics_dt)

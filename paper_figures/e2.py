@@ -1,0 +1,228 @@
+"""E2 figures: success rates (overall, by rotation axis, on the 180 deg optical-axis turns), the
+condition numbers of ``J_img`` against the stacked 16x6 ``J_x``, every method's per-trial outcomes
+against 6D's on the same trials, and the measured 6D-vs-PBVS comparison (``paths.npz``, the
+``metrics.paths`` of :func:`experiments.monte_carlo.paths_study`)."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+
+from paper_figures.common import (
+    COLORS,
+    load_results,
+    plot_condition_histograms,
+    plot_success_rates,
+    pyplot,
+    save,
+)
+
+AXES = ("x", "y", "z")
+#: The reference method of the side-by-side outcomes.
+REFERENCE = "6d"
+
+
+def make_figures(results_dir: Path, out_dir: Path) -> list[Path]:
+    """Every E2 figure from a results folder; returns the files written (a part whose saved results
+    are missing is skipped)."""
+    results_dir, out_dir = Path(results_dir), Path(out_dir)
+    summary, _ = load_results(results_dir)
+    metrics = summary.get("metrics", {})
+    written: list[Path] = []
+    if metrics.get("methods"):
+        written += _success_rates(metrics, out_dir)
+    if (results_dir / "conditioning.npz").exists():
+        written += _conditioning(results_dir / "conditioning.npz", out_dir)
+    rows = {m: _read_csv(results_dir / f"trials_{m}.csv") for m in metrics.get("methods", {})
+            if (results_dir / f"trials_{m}.csv").exists()}
+    if REFERENCE in rows and len(rows) > 1:
+        written += _outcomes(rows, out_dir)
+    if (results_dir / "paths.npz").exists() and "paths" in metrics:
+        written += _paths(results_dir / "paths.npz", metrics["paths"], out_dir)
+    return written
+
+
+def _read_csv(path: Path) -> list[dict]:
+    def value(text: str):
+        if text in ("True", "False"):
+            return text == "True"
+        if text == "":
+            return math.nan  # a time to converge of a run that did not converge
+        try:
+            return float(text)
+        except ValueError:
+            return text
+
+    with path.open(newline="") as f:
+        return [{k: value(v) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+# ------------------------------------------------------------------------------ success rates
+def _success_rates(metrics: dict, out_dir: Path) -> list[Path]:
+    plt = pyplot()
+    methods = metrics["methods"]
+    fig, (a, b, c) = plt.subplots(1, 3, figsize=(12, 3.4), gridspec_kw={"width_ratios": [1, 1.6, 1]})
+    plot_success_rates(a, {m: v["success_rate"] for m, v in methods.items()}, metrics.get("n_trials"), title="all trials")
+    width = 0.8 / len(methods)
+    for j, (m, v) in enumerate(methods.items()):
+        rates = [100.0 * v["success_rate_by_axis"].get(ax, math.nan) for ax in AXES]
+        b.bar(np.arange(3) + (j - (len(methods) - 1) / 2) * width, rates, width, color=COLORS[j % len(COLORS)], label=m)
+    b.set_xticks(range(3), [f"about {ax}" for ax in AXES])
+    b.set_ylim(0, 125)
+    b.set_ylabel("success rate [%]")
+    b.set_title("by initial rotation axis (left camera)")
+    b.legend(fontsize=7, ncol=len(methods), loc="upper center")
+    half = {m: v["success_rate_half_turn_optical_axis"] for m, v in methods.items() if v.get("success_rate_half_turn_optical_axis") is not None}
+    n_half = next(iter(methods.values())).get("n_half_turn_optical_axis")
+    if half:
+        plot_success_rates(c, half, n_half, title="exact 180 deg about the optical axis")
+    else:
+        c.axis("off")
+    fig.suptitle("E2: success (final pose within 1 mm and 0.1 deg) under random calibration errors")
+    fig.tight_layout()
+    return save(fig, out_dir / "success_rates")
+
+
+# ------------------------------------------------------------------------------- conditioning
+def _conditioning(path: Path, out_dir: Path) -> list[Path]:
+    plt = pyplot()
+    with np.load(path) as z:
+        cond_img, cond_stacked, theta_s = z["cond_img"], z["cond_stacked"], z["theta_s"]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.6))
+    labels = ("6D $J_{img}$ (6x6)", "stacked stereo $J_x$ (16x6)")
+    plot_condition_histograms(a, {labels[0]: cond_img, labels[1]: cond_stacked}, bins=60)
+    a.set_title(f"condition numbers over {len(cond_img)} marker poses in view")
+    beta = np.degrees(np.abs(theta_s[:, 1]))
+    for j, (label, cond) in enumerate(zip(labels, (cond_img, cond_stacked))):
+        b.semilogy(beta, cond, ".", ms=2, alpha=0.4, color=COLORS[j], label=label)
+    b.set_xlabel(r"$|\beta_s|$ [deg] (ZYX pitch of the visual frame)")
+    b.set_ylabel("condition number")
+    b.set_title(r"against the pitch $|\beta_s|$ of the sampled poses")
+    b.legend(fontsize=7, markerscale=4)
+    b.grid(alpha=0.3)
+    fig.tight_layout()
+    return save(fig, out_dir / "condition_numbers")
+
+
+# ---------------------------------------------------------------------------------- outcomes
+def _outcomes(rows: dict[str, list[dict]], out_dir: Path) -> list[Path]:
+    """Per trial: each method's time to converge and depth excursion against 6D's on the same trial,
+    coloured by the initial rotation angle; trials where features left an image ringed in red."""
+    plt = pyplot()
+    ref = {r["id"]: r for r in rows[REFERENCE]}
+    others = [m for m in rows if m != REFERENCE]
+    fig, axes = plt.subplots(2, len(others), figsize=(4.6 * len(others), 7.6), squeeze=False)
+    scatter = None
+    for j, m in enumerate(others):
+        pairs = [(ref[r["id"]], r) for r in rows[m] if r["id"] in ref]
+        angle = np.array([r["angle_deg"] for _, r in pairs])
+        left = np.array([bool(r["features_left_image"]) for _, r in pairs])
+        for i, (key, label, scale) in enumerate((("time_to_converge_s", "time to converge [s]", 1.0),
+                                                 ("depth_excursion_m", "depth excursion [mm]", 1e3))):
+            ax = axes[i, j]
+            x = scale * np.array([a[key] for a, _ in pairs], float)
+            y = scale * np.array([b[key] for _, b in pairs], float)
+            scatter = ax.scatter(x, y, c=angle, cmap="viridis", vmin=0, vmax=180, s=10)
+            if left.any():
+                ax.scatter(x[left], y[left], s=60, facecolors="none", edgecolors="tab:red", lw=1.2,
+                           label=f"features left an image ({int(left.sum())})")
+                ax.legend(fontsize=7, loc="upper left")
+            finite = np.concatenate([x[np.isfinite(x)], y[np.isfinite(y)]])
+            if len(finite):
+                lo, hi = finite.min(), finite.max()
+                ax.plot([lo, hi], [lo, hi], "k--", lw=0.8)
+            ax.set_xlabel(f"{REFERENCE}: {label}")
+            ax.set_ylabel(f"{m}: {label}")
+            ax.grid(alpha=0.3)
+        axes[0, j].set_title(f"{m} vs {REFERENCE} ({len(pairs)} trials)")
+    fig.colorbar(scatter, ax=axes, label="initial rotation [deg]", shrink=0.6)
+    fig.suptitle("E2: per-trial outcomes side by side (dashed: equal)")
+    written = save(fig, out_dir / "outcomes_vs_6d")
+
+    fig, axes = plt.subplots(1, len(rows), figsize=(3.4 * len(rows), 3.2), sharey=True, squeeze=False)
+    for j, (m, rs) in enumerate(rows.items()):
+        ax = axes[0, j]
+        for k, axis in enumerate(AXES):
+            sel = [r for r in rs if r["axis"] == axis]
+            ax.plot([r["angle_deg"] for r in sel], [1e3 * r["depth_excursion_m"] for r in sel], "o", ms=3,
+                    color=COLORS[k], alpha=0.6, label=f"about {axis}")
+        ax.set_title(m)
+        ax.set_xlabel("initial rotation [deg]")
+        ax.grid(alpha=0.3)
+    axes[0, 0].set_ylabel("depth excursion [mm]")
+    axes[0, 0].legend(fontsize=7)
+    fig.tight_layout()
+    return written + save(fig, out_dir / "depth_excursion_vs_rotation")
+
+
+# --------------------------------------------------------------------------------- 6D vs PBVS
+def _paths(path: Path, paths: dict, out_dir: Path) -> list[Path]:
+    plt = pyplot()
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    trials = paths["trials"]
+    fig, axes = plt.subplots(2, 3, figsize=(14, 8))
+    for i, (tid, rec) in enumerate(trials.items()):
+        color = COLORS[i % len(COLORS)]
+        label = f"{tid}: {rec['angle_deg']:.0f} deg about {rec['axis']}"
+        # (a) centroid paths: 6D line, PBVS markers, depth (distance along the camera's view) vs time
+        c6, cp = arrays[f"{tid}.calibrated.6d.c_b"], arrays[f"{tid}.calibrated.pbvs.c_b"]
+        c0, t = arrays[f"{tid}.c_b_desired"], arrays[f"{tid}.calibrated.t"]
+        axes[0, 0].plot(t, 1e3 * np.linalg.norm(c6 - c0, axis=1), "-", color=color, label=label)
+        axes[0, 0].plot(t[::25], 1e3 * np.linalg.norm(cp - c0, axis=1)[::25], "o", ms=4, mfc="none", color=color)
+        for cal, style in (("calibrated", "-"), ("miscalibrated", "--")):
+            t = arrays[f"{tid}.{cal}.t"]
+            # while both run: afterwards the one still running moves by its residual error
+            n = int(arrays[f"{tid}.{cal}.n_common"])
+            d = np.maximum(arrays[f"{tid}.{cal}.centroid_distance_m"][:n], 1e-18)
+            axes[0, 1].semilogy(t[:n], d, style, color=color, lw=1.0)
+            axes[0, 2].plot(t, arrays[f"{tid}.{cal}.angle_between_deg"], style, color=color, lw=1.0)
+        # (b) rotation paths against the geodesic
+        for j, cal in enumerate(("calibrated", "miscalibrated")):
+            t = arrays[f"{tid}.{cal}.t"]
+            for m, style in (("6d", "-"), ("pbvs", ":")):
+                axes[1, j].plot(t, arrays[f"{tid}.{cal}.{m}.geodesic_deviation_deg"], style, color=color, lw=1.3)
+    axes[0, 0].set_ylabel("centroid distance to goal [mm]")
+    axes[0, 0].set_title("(a) centroid paths: 6d (line), pbvs (circles), exact rig")
+    axes[0, 0].legend(fontsize=7)
+    axes[0, 1].set_ylabel("|c_6d - c_pbvs| [m] (floored at 1e-18)")
+    axes[0, 1].set_title("(a) 6d-pbvs centroid distance while both run\n(solid: exact rig, dashed: drawn calibration errors)")
+    axes[0, 2].set_ylabel("angle between the two orientations [deg]")
+    axes[0, 2].set_title("(b) 6d-pbvs orientation difference")
+    for j, cal in enumerate(("exact rig", "drawn calibration errors")):
+        axes[1, j].set_ylabel("angle from the geodesic [deg]")
+        axes[1, j].set_title(f"(b) rotation path off the geodesic, {cal}\n(6d solid, pbvs dotted)")
+    for ax in axes.flat:
+        ax.set_xlabel("t [s]")
+        ax.grid(alpha=0.3)
+    _model_panel(axes[1, 2], paths["summary"]["model"])
+    fig.suptitle("E2: 6D against stereo PBVS on the same trials")
+    fig.tight_layout()
+    return save(fig, out_dir / "sixd_vs_pbvs")
+
+
+def _model_panel(ax, model: dict) -> None:
+    """(c) the largest final position error per marker model and goal kind (log scale)."""
+    goals = (("taught_miscalibrated", "goal taught, drawn calibration"), ("metric_calibrated", "metric goal, exact rig"),
+             ("metric_miscalibrated", "metric goal, drawn calibration"))
+    names = list(model)
+    width = 0.8 / len(goals)
+    for j, (goal, label) in enumerate(goals):
+        x = [i for i, n in enumerate(names) if goal in model[n]]
+        y = [1e3 * model[names[i]][goal]["max_final_position_error_m"] for i in x]
+        bars = ax.bar(np.array(x) + (j - 1) * width, y, width, color=COLORS[j + 4], label=label)
+        for b, n in zip(bars, x):
+            rot = model[names[n]][goal]["max_final_rotation_error_deg"]
+            ax.text(b.get_x() + b.get_width() / 2, b.get_height() * 1.3, f"{rot:.2g}°", ha="center", fontsize=6, rotation=90)
+    ax.set_yscale("log")
+    top = max(model[n][g]["max_final_position_error_m"] for n in names for g in model[n])
+    ax.set_ylim(top=1e3 * top * 300)
+    ax.set_xticks(range(len(names)), names, rotation=25, ha="right", fontsize=7)
+    ax.set_ylabel("largest final position error [mm]\n(labels: rotation error)")
+    ax.set_title("(c) marker model given to PBVS (6D uses none)")
+    ax.axhline(1.0, color="k", lw=0.6, ls="--")
+    ax.legend(fontsize=6, loc="upper right")
+    ax.set_xlabel("")

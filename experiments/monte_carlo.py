@@ -92,7 +92,9 @@ PATHS = schema.obj(
 #: The study's sections (checked by :func:`stereo6d.experiment.validate` before anything runs).
 CONFIG_SCHEMA = {
     "scene": SCENE,
-    "methods": named_tables(schema.obj({"method": schema.METHOD, "gain": schema.number(gt=0)})),
+    "methods": named_tables(
+        schema.obj({"method": schema.METHOD, "gain": schema.number(gt=0), "options": schema.obj({}, extra=True, default={})})
+    ),
     # the trial files' controller section; the gain is per method
     "controller": schema.obj({k: v for k, v in schema.TRIAL_CONTROLLER["keys"].items() if k != "gain"}, extra=True),
     "trials": schema.obj(
@@ -153,7 +155,8 @@ def trial_set_dict(config: Mapping, trial: Mapping, method: str) -> dict:
         "nominal_rig": {"left": cam_n, "right": cam_n, "T_b_cl": n["T_b_cl"],
                         "T_cl_cr": se3.make_T(np.eye(3), [n["baseline_m"], 0.0, 0.0]).tolist()},
         "marker_points": sc["P_ee"].tolist(),
-        "controller": {**config["controller"], "gain": float(config["methods"][method]["gain"])},
+        "controller": {**config["controller"], **config["methods"][method].get("options", {}),
+                       "gain": float(config["methods"][method]["gain"])},
         "trials": [{"id": trial["id"], "T_b_ee_initial": T_initial.tolist(), "T_b_ee_desired": sc["T_b_goal"].tolist()}],
     }
 
@@ -235,6 +238,9 @@ def _method_metrics(rows: list[dict], trials: list[dict]) -> dict:
     return {
         "n": len(rows),
         "success_rate": float(np.mean([r["success"] for r in rows])),
+        # the ideal plant still projects points outside the image (as Corke's toolbox does); a real
+        # camera would have lost them, so this rate counts such trials as failures
+        "success_rate_in_view": float(np.mean([r["success"] and not r["features_left_image"] for r in rows])),
         "success_rate_half_turn_optical_axis": float(np.mean([r["success"] for r in half])) if half else None,
         "n_half_turn_optical_axis": len(half),
         "success_rate_by_axis": {a: float(np.mean([r["success"] for r, t in zip(rows, trials) if t["axis"] == a]))
@@ -278,7 +284,8 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
         methods[name] = _method_metrics(rows, ordered)
     out.metrics.update(methods=methods, n_trials=len(records))
     out.metrics["paths"] = paths_study(config, out, ordered)
-    headline = [f"methods.{m}.{k}" for m in methods for k in ("success_rate", "success_rate_half_turn_optical_axis")]
+    headline = [f"methods.{m}.{k}" for m in methods
+                for k in ("success_rate", "success_rate_in_view", "success_rate_half_turn_optical_axis", "max_depth_excursion_m")]
     headline += ["conditioning.cond_img.p100", "conditioning.cond_stacked.p50"]
     headline += ["paths.summary.calibrated.centroid_max_distance_m", "paths.summary.miscalibrated.centroid_max_distance_m"]
     return {"metrics": out.metrics, "headline": headline}

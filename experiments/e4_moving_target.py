@@ -81,16 +81,20 @@ def filter_config(cfg: dict) -> TargetFilterConfig:
     return TargetFilterConfig(model=model, q_px=float(cfg["q_px"]), q_rad=float(cfg["q_rad"]), reset_after_gated=reset)
 
 
-_SCALAR_GAINS = {"alpha", "kappa", "gamma", "gamma_rot", "lam", "kd_scale", "gamma_theta"}
+_SCALAR_GAINS = {"alpha", "kappa", "gamma", "gamma_rot", "lam", "kd_scale", "gamma_theta",
+                 "rate_q_px", "rate_q_rad", "rate_pixel_sigma_px", "rate_tau_s"}
+_OTHER_GAINS = {"rate_source", "filtered_pose"}  # validated by SlidingModeGains
 
 
-def controller_gains(config: dict) -> SlidingModeGains:
-    """The library's gains with the study's scalar ``[gains]`` overrides (optional table) on top."""
-    overrides = config.get("gains", {})
-    unknown = sorted(set(overrides) - _SCALAR_GAINS)
+def controller_gains(config: dict, case: dict | None = None) -> SlidingModeGains:
+    """The library's gains with the study's ``[gains]`` overrides (optional table) on top, then the
+    case's own ``gains`` table (e.g. ``rate_source = "measured"``)."""
+    overrides = {**config.get("gains", {}), **(case or {}).get("gains", {})}
+    known = _SCALAR_GAINS | _OTHER_GAINS
+    unknown = sorted(set(overrides) - known)
     if unknown:
-        raise ConfigError(f"gains: unknown keys {unknown}; expected some of {sorted(_SCALAR_GAINS)}")
-    return SlidingModeGains(**{k: float(v) for k, v in overrides.items()})
+        raise ConfigError(f"gains: unknown keys {unknown}; expected some of {sorted(known)}")
+    return SlidingModeGains(**{k: float(v) if k in _SCALAR_GAINS else v for k, v in overrides.items()})
 
 
 def run_case(name: str, case: dict, config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progress,
@@ -115,7 +119,7 @@ def run_case(name: str, case: dict, config: dict, out: ResultsDir, rng: np.rando
                                              feedforward=bool(case["feedforward"]),
                                              start_duration=float(task["start_duration_s"]),
                                              pixel_sigma_px=float(flt["pixel_sigma_px"]))
-    law = SlidingModeController(raw.dynamics, space, raw.T_b_cl[:3, :3], tracker, gains=controller_gains(config))
+    law = SlidingModeController(raw.dynamics, space, raw.T_b_cl[:3, :3], tracker, gains=controller_gains(config, case))
     settings = LoopSettings(dt, int(round(duration / dt)), vision_period=float(scene["vision_period_s"]),
                             feature_tolerance_px=None, on_features_lost="continue")
     with progress.bar(settings.max_steps, name) as bar:

@@ -62,12 +62,12 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
     t_move1 = t_move0 + float(rig_cfg["duration_s"])
     threshold = float(rig_cfg["recovered_px"])
     t_late = t_move1 + float(rig_cfg["recovery_window_s"])
-    alpha = controller_gains(config).alpha
     anim = config["animation"]
     for name, case in selected_cases(config).items():
         grab = FrameGrabber(anim["every"], anim["width"], anim["height"]) if case.get("animate", False) else None
         metrics, _ = run_case(name, case, config, out, rng, progress, rig_motion=_rig_schedule(rig_cfg), on_frame=grab)
         tr = load_trace(out.path(f"traces/{name}.npz"))
+        alpha = controller_gains(config, case).alpha
         t_f, e_px = frame_samples(tr, "tracking_error_px")
         after, late = t_f >= t_move0, t_f >= t_late
         rows = np.asarray(tr["target_new_frame"], bool)

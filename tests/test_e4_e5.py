@@ -27,8 +27,8 @@ def test_e4_feedforward_cuts_the_line_tracking_error(tmp_path):
     assert (tmp_path / "e4" / "traces" / "line_ff.npz").exists()
 
 
-def test_e5_static_target_recovers_and_a_moving_one_keeps_the_predicted_residual(tmp_path):
-    config = _shortened("e5_rig_moved", only=["static_no_ff", "line_ff"])
+def test_e5_static_target_recovers_and_a_moving_one_keeps_the_predicted_residual_unless_the_rate_is_measured(tmp_path):
+    config = _shortened("e5_rig_moved", only=["static_no_ff", "line_ff", "line_ff_measured_rate"])
     summary = run_experiment(config, tmp_path / "e5", progress=False)
     m = summary["metrics"]["static_no_ff"]
     assert summary["status"] == "completed"
@@ -46,3 +46,7 @@ def test_e5_static_target_recovers_and_a_moving_one_keeps_the_predicted_residual
     assert line["target_missed"] == 0
     assert 0.7 * line["rms_predicted_residual_px"] < line["rms_late_tracking_error_px"] < 1.5 * line["rms_predicted_residual_px"]
     assert line["recovery_time_s"] is None or line["recovery_time_s"] > 2.0
+    # the surface built from the measured visual rate removes the mean residual; a 1-4 Hz motion of a
+    # few px driven by the detection noise is left (full E5: 9.8 px late RMS against 21.7 px)
+    measured = summary["metrics"]["line_ff_measured_rate"]
+    assert measured["rms_late_tracking_error_px"] < 0.6 * line["rms_late_tracking_error_px"]

@@ -9,6 +9,7 @@ import pytest
 
 from stereo6d import numdiff, se3
 from stereo6d.control.sliding_mode import (
+    RateSource,
     SlidingModeGains,
     SlidingModeVariant,
     SmcInputs,
@@ -309,7 +310,7 @@ class PinocchioStereoArm:
         obs = self.features_at(ARM.marker_pose(self.q))
         if self.lost[0] <= self.time < self.lost[1]:
             return Observation(self.time, tuple(View(np.full((4, 2), np.nan), np.zeros(4, bool)) for _ in obs.views))
-        return obs
+        return Observation(self.time, obs.views)
 
     def joint_state(self):
         from stereo6d.plants import JointState
@@ -427,3 +428,82 @@ def test_adaptation_gain_groups():
     Gamma = adaptation_gain(np.arange(20.0), gains)
     floor = np.array([1.0, 0.1, 0.1, 0.1] + [0.01] * 6)
     np.testing.assert_allclose(Gamma, 2.0 * (np.arange(20.0) ** 2 + np.tile(floor, 2)))
+
+
+# ------------------------------------------------------------------------ measured visual rate
+def test_rate_observer_recovers_the_bias_and_the_pose():
+    from stereo6d.control.sliding_mode import VisualRateObserver
+
+    # true rate = model rate u + b, frames every 30 ms, control every 4 ms
+    rng = np.random.default_rng(3)
+    b, u = np.r_[40.0, -25.0, 10.0, 0.02, -0.01, 0.03], np.r_[100.0, 50.0, -30.0, 0.1, 0.0, -0.05]
+    W0 = np.r_[10.0, 20.0, 5000.0, 0.3, -0.2, np.pi - 0.05]  # gamma_s crosses +-pi
+    obs = VisualRateObserver(W0, 0.0, SlidingModeGains(rate_q_px=1e3, rate_q_rad=1e-3))
+    W_true, t = W0.copy(), 0.0
+    for k in range(1, 745):  # ends on a frame: W_s is the pose at the last capture time
+        obs.advance(u, DT_CONTROL)
+        W_true, t = W_true + DT_CONTROL * (u + b), k * DT_CONTROL
+        if k % 8 == 0:  # 32 ms frames with 0.3 px / 3 mrad noise
+            noisy = W_true + rng.normal(size=6) * np.r_[0.3, 0.3, 0.3, 3e-3, 3e-3, 3e-3]
+            obs.update(t, visual_error(noisy, np.zeros(6)), np.diag(np.r_[[0.09] * 3, [9e-6] * 3]))
+    assert np.all(np.abs(obs.bias - b) < np.r_[[3.0] * 3, [0.02] * 3]), obs.bias - b
+    assert np.all(np.abs(visual_error(obs.W_s, W_true)) < np.r_[[1.0] * 3, [0.01] * 3]), visual_error(obs.W_s, W_true)
+    assert -np.pi < obs.W_s[5] <= np.pi
+
+
+def test_bias_enters_the_surface_and_the_reference():
+    theta_hat0 = ARM.theta
+    W_s = visual_pose(ARM.marker_pose(Q0))
+    b = np.r_[30.0, -20.0, 10.0, 0.01, 0.0, -0.02]
+    J = j_img(W_s, R_V_B_HAT, RHO)
+    plain = SmcInputs.checked(Q0, np.full(6, 0.1), W_s, J, W_s + 5.0, np.zeros(6), np.zeros(6))
+    biased = plain._replace(W_s_dot_bias=b)
+    params = make_smc_params(ARM, Q0, theta_hat0)
+    _, _, log0 = smc_torque_step(init_smc_state(theta_hat0), plain, ARM, params, DT_CONTROL)
+    _, _, log1 = smc_torque_step(init_smc_state(theta_hat0), biased, ARM, params, DT_CONTROL)
+    np.testing.assert_allclose(log1.S - log0.S, b, atol=1e-9)
+    np.testing.assert_allclose(log0.W_s_dot_model, J @ ARM.marker_jacobian(Q0) @ np.full(6, 0.1), rtol=1e-12)
+    # first step: S_d = S, so Wr_dot = S - alpha dW (+0) and the reference asks the model for Wr_dot - b
+    np.testing.assert_allclose(J @ ARM.marker_jacobian(Q0) @ (np.full(6, 0.1) - log1.S_q),
+                               log1.S - SlidingModeGains().alpha * log1.dW - b, rtol=1e-9, atol=1e-6)
+    with pytest.raises(ShapeError):
+        SmcInputs.checked(Q0, Q0, W_s, J, W_s, np.zeros(6), np.zeros(6), W_s_dot_bias=np.zeros(5))
+    assert SlidingModeGains(rate_source="measured").rate_source is RateSource.MEASURED
+    with pytest.raises(ConfigError):
+        SlidingModeGains(rate_source="images")
+    with pytest.raises(ConfigError):
+        SlidingModeGains(filtered_pose=1)
+
+
+def test_measured_rate_removes_the_residual_of_a_wrong_rig_rotation():
+    # a visual target at constant velocity (W_sd at the frame's capture time, as TargetTracker does),
+    # rig rotation assumed 35 deg wrong: MODEL keeps (I - Q^-1) v / alpha, MEASURED removes it
+    from stereo6d import runner
+    from stereo6d.control.sliding_mode import SlidingModeController
+    from stereo6d.plants import CommandKind
+    from stereo6d.target_tracking import miscalibration_residual
+    from stereo6d.visual_space import VisualSpace
+
+    v = np.r_[120.0, -80.0, 60.0, 0.0, 0.0, 0.05]
+    R_error = se3.exp_so3(np.radians(35.0) * np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0))
+    steady = {}
+    for source in RateSource:
+        plant = PinocchioStereoArm(CommandKind.JOINT_TORQUE)
+        space = VisualSpace(plant.rig)
+        W0 = space.pose(*(view.uv for view in plant.observe().views))
+        controller = SlidingModeController(ARM, space, R_error @ plant.T_b_cl[:3, :3],
+                                           lambda t, obs, W0=W0: (W0 + v * obs.t, v, np.zeros(6)),
+                                           gains=SlidingModeGains(rate_source=source), theta_hat0=ARM.theta)
+        settings = runner.LoopSettings(control_period=DT_CONTROL, vision_period=0.03, max_steps=round(3.0 / DT_CONTROL),
+                                       feature_tolerance_px=None)
+        tr = runner.run(plant, controller, settings).trace
+        late = tr["t"] >= 2.0
+        steady[source] = np.sqrt(np.mean(np.sum(tr["dW"][late, :3] ** 2, axis=1)))
+        if source is RateSource.MODEL:
+            predicted = miscalibration_residual(plant.T_b_cl[None, :3, :3], R_error @ plant.T_b_cl[:3, :3], np.eye(3),
+                                                v[None], SlidingModeGains().alpha, True)[0]
+            assert steady[source] == pytest.approx(predicted, rel=0.2)  # measured 8.15 px
+            assert np.isnan(tr["W_s_dot_bias"]).all()
+        else:
+            assert np.isfinite(tr["W_s_dot_bias"]).all() and np.isfinite(tr["W_s_filtered"]).all()
+    assert steady[RateSource.MEASURED] < 0.2 * steady[RateSource.MODEL]  # measured 0.01 px vs 8.15 px

@@ -6,11 +6,11 @@ Equations (method.md §3; Parra-Vega, Arimoto et al., "Dynamic sliding PID contr
 robot manipulators", IEEE T-RA 2003; the stereo 6D form of Cai et al., IROS 2014)::
 
     dW    = W_s - W_sd(t)                       angles wrapped to (-pi, pi]
-    S     = dW_dot + alpha dW                   dW_dot = J_img_hat J_R q_dot - W_sd_dot
+    S     = dW_dot + alpha dW                   dW_dot = J_img_hat J_R q_dot [+ b_hat] - W_sd_dot
     S_d   = S(t0) exp(-kappa (t - t0)),   S_s = S - S_d
     sigma = int tanh(lambda S_s) dt             explicit Euler at the control rate
     Wr_dot = W_sd_dot - alpha dW + S_d - gamma sigma
-    q_dot_r = J_R^-1 J_img_hat^-1 Wr_dot         damped inverse of J_R near singularities
+    q_dot_r = J_R^-1 J_img_hat^-1 (Wr_dot [- b_hat])   damped inverse of J_R near singularities
     S_q   = q_dot - q_dot_r
     tau   = -K_d S_q + Y_r(q, q_dot, q_dot_r, q_ddot_r) Theta_hat,   Theta_hat_dot = -Gamma Y_r^T S_q
 
@@ -49,6 +49,38 @@ Decisions [D] (method.md leaves them open):
   joints chatter by tens of rad/s at 4 ms and the loop diverges).
   Sampled at 4 ms the sign term chatters; it is the comparison case for "chattering-free".
 
+* ``W_s_dot`` in ``S`` (:attr:`SlidingModeGains.rate_source`). ``MODEL`` (default, method.md §3):
+  ``W_s_dot = J_img_hat J_R q_dot``. With the inner loop at ``S_q = 0`` this equals ``Wr_dot``, so
+  ``S_s = -gamma sigma`` whatever the visual error is: the surface runs through the same wrong
+  ``J_img_hat`` as the command, ``sigma`` rejects only joint-loop errors, and a task moving at
+  ``W_task_dot`` under ``Q = J_img J_img_hat^-1 != I`` leaves ``dW ~ (I - Q^-1) W_task_dot / alpha``
+  (:func:`stereo6d.target_tracking.miscalibration_residual`). ``MEASURED``:
+  ``W_s_dot = J_img_hat J_R q_dot + b_hat`` with ``b_hat`` the low-frequency discrepancy between
+  the measured visual rate and the model rate (:class:`VisualRateObserver`: a Kalman filter on
+  the end-effector's own ``W_s`` with the model rate as known input, vision rate, then a low-pass
+  of time constant ``rate_tau_s``), and the joint reference asks the model for ``Wr_dot - b_hat``
+  (``q_dot_r = J_R^# J_img_hat^-1 (Wr_dot - b_hat)``; ``b_hat``'s rate is left out of
+  ``q_ddot_r``). Then on the manifold the true ``dW_dot = -alpha dW`` (up to the error of
+  ``b_hat``) and ``dW -> 0`` for any ``Q`` with a stable fixed point of
+  ``b = (Q - I)(Wr_dot - b)``, i.e. ``Q + Q^T > 0`` (method.md §2). Without the ``- b_hat`` in the
+  reference ``sigma`` has to grow to ``b_hat / gamma`` at a slew rate of at most ``gamma``
+  (200 px/s^2), which on E5 took ~2 s for the ~200 px/s of the 35 deg rig error. Measured:
+  pinocchio arm with exact features, 30 ms vision, rig rotation 35 deg wrong, task at
+  (120, -80, 60) px/s (tests/test_sliding_mode.py): steady error 8.15 px (MODEL) vs 0.01 px
+  (MEASURED). E5 (PyBullet, rendered images, 35 deg rig move, target feedforward): late RMS error
+  21.7 -> 9.8 px on the line, 19.1 -> 10.0 px on the circle, the mean error < 1 px; what is left is
+  a real 1-4 Hz motion of a few px that the detection noise of the rendered images (``z_s``
+  above all) drives, also in MODEL. MODEL stays the default because MEASURED is not better
+  everywhere: without feedforward the measured rate also sees the rig moved by hand (which the
+  model rate ignores) while ``W_sd_dot = 0`` says the task is still, so the law drags the arm
+  along with the rig (E5 static target without feedforward: RMS 6.3 -> 22.9 px, peak 32 -> 57 px);
+  and ``b_hat`` lags a fast regulation transient (``b = (Q - I) u`` follows ``u``), so the arm
+  overshoots and settles slower (E3 quick, exact features, 30 deg rig error: regulation final error
+  0.06 -> 2.4 px after 3 s, convergence rate 4.9 -> 1.5 1/s; its circle tracking 21.8 -> 5.6 px).
+  :attr:`SlidingModeGains.filtered_pose` (``dW`` from the observer's ``W_s``) did not cut the
+  error on E5 (line 9.8 -> 13.3 px late RMS with MEASURED; static without feedforward 2.4 -> 1.3 px
+  late RMS but recovery still 2.7 s): it stays off.
+
 Validation happens once, at the public boundaries (:meth:`SmcInputs.checked`,
 :class:`SlidingModeController`); :func:`smc_torque_step` is the hot path and trusts its inputs.
 """
@@ -67,13 +99,28 @@ from scipy.linalg import blas, lapack
 
 from stereo6d import se3
 from stereo6d.checks import as_array, as_transform
+from stereo6d.conventions import wrap_angle
 from stereo6d.dynamics import PARAMS_PER_LINK, ArmDynamics
 from stereo6d.errors import ConfigError, DegenerateGeometryError, ShapeError
+from stereo6d.estimation import TargetFilter, TargetFilterConfig
 from stereo6d.plants import CommandKind, JointState, Observation
 from stereo6d.runner import ControlOutput
-from stereo6d.visual_space import VisualMeasurement, VisualSpace, image_jacobian, image_jacobian_cond, image_jacobian_inv
+from stereo6d.visual_space import (
+    VisualMeasurement,
+    VisualSpace,
+    image_jacobian,
+    image_jacobian_cond,
+    image_jacobian_inv,
+)
 
 _TWO_PI = 2.0 * math.pi
+
+
+class RateSource(Enum):
+    """Where the visual rate ``W_s_dot`` in the sliding surface ``S`` comes from (module notes)."""
+
+    MODEL = "model"  # J_img_hat J_R q_dot (method.md §3 [D])
+    MEASURED = "measured"  # J_img_hat J_R q_dot + b_hat, b_hat from the measured W_s (VisualRateObserver)
 
 
 class SlidingModeVariant(Enum):
@@ -133,6 +180,21 @@ class SlidingModeGains:
     variant : SlidingModeVariant
     saturate : bool
         Clip torques to the arm's limits.
+    rate_source : RateSource or str
+        ``MODEL`` (default): ``W_s_dot = J_img_hat J_R q_dot``; ``MEASURED``: plus the bias
+        ``b_hat`` of :class:`VisualRateObserver` (a string is read as the enum's value).
+    filtered_pose : bool
+        Use the observer's filtered ``W_s`` (at the frame's capture time) in ``dW`` instead of the
+        raw frame; independent of ``rate_source`` (either one switches the observer on).
+    rate_q_px, rate_q_rad : float > 0
+        Process-noise spectral densities [px^2/s^3, rad^2/s^3] of the observer's constant-velocity
+        filter on the discrepancy ``d = W_s - W_model``.
+    rate_pixel_sigma_px : float > 0
+        Pixel noise [px] of the end-effector's detections: the observer's measurement covariance
+        is ``sigma^2 J J^T`` through the nominal triangulation (``z_s`` is far noisier than ``x_s``).
+    rate_tau_s : float >= 0, s
+        Time constant of the first-order low-pass applied, per frame, to the filter's rate of
+        ``d`` to give ``b_hat`` (0: none).
     """
 
     alpha: float = 10.0
@@ -148,14 +210,21 @@ class SlidingModeGains:
     mu_max: float = 0.02
     variant: SlidingModeVariant = SlidingModeVariant.ADAPTIVE_SECOND_ORDER
     saturate: bool = True
+    rate_source: RateSource = RateSource.MODEL
+    filtered_pose: bool = False
+    rate_q_px: float = 1.0e5
+    rate_q_rad: float = 0.3
+    rate_pixel_sigma_px: float = 0.3
+    rate_tau_s: float = 0.1
     gamma_rows: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        for name in ("alpha", "kappa", "lam", "kd_scale", "s_threshold"):
+        for name in ("alpha", "kappa", "lam", "kd_scale", "s_threshold", "rate_q_px", "rate_q_rad",
+                     "rate_pixel_sigma_px"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ConfigError(f"SlidingModeGains.{name}: expected a finite value > 0, got {value}")
-        for name in ("gamma", "gamma_rot", "gamma_theta", "k_sign", "mu_max"):
+        for name in ("gamma", "gamma_rot", "gamma_theta", "k_sign", "mu_max", "rate_tau_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ConfigError(f"SlidingModeGains.{name}: expected a finite value >= 0, got {value}")
@@ -167,6 +236,14 @@ class SlidingModeGains:
         object.__setattr__(self, "gamma_theta_floor", floor)
         if not isinstance(self.variant, SlidingModeVariant):
             raise ConfigError(f"SlidingModeGains.variant: expected a SlidingModeVariant, got {self.variant!r}")
+        if not isinstance(self.rate_source, RateSource):
+            try:  # study configs give the enum's value as a string
+                object.__setattr__(self, "rate_source", RateSource(self.rate_source))
+            except ValueError:
+                raise ConfigError(f"SlidingModeGains.rate_source: expected one of "
+                                  f"{[r.value for r in RateSource]}, got {self.rate_source!r}") from None
+        if not isinstance(self.filtered_pose, bool):
+            raise ConfigError(f"SlidingModeGains.filtered_pose: expected a bool, got {self.filtered_pose!r}")
         rows = np.array([self.gamma] * 3 + [self.gamma_rot] * 3)
         rows.flags.writeable = False
         object.__setattr__(self, "gamma_rows", rows)
@@ -507,6 +584,9 @@ class SmcInputs(NamedTuple):
         Its inverse.
     W_sd, Wd_dot, Wd_ddot : (6,)
         Desired visual pose, velocity, acceleration.
+    W_s_dot_bias : (6,) px/s, rad/s
+        ``b_hat`` added to the model rate in the surface, ``W_s_dot = J_img_hat J_R q_dot + b_hat``
+        (:attr:`RateSource.MEASURED`); zero by default (:attr:`RateSource.MODEL`).
     """
 
     q: np.ndarray
@@ -517,9 +597,10 @@ class SmcInputs(NamedTuple):
     W_sd: np.ndarray
     Wd_dot: np.ndarray
     Wd_ddot: np.ndarray
+    W_s_dot_bias: np.ndarray = _ZERO6
 
     @classmethod
-    def checked(cls, q, q_dot, W_s, J_img_hat, W_sd, Wd_dot, Wd_ddot) -> SmcInputs:
+    def checked(cls, q, q_dot, W_s, J_img_hat, W_sd, Wd_dot, Wd_ddot, W_s_dot_bias=None) -> SmcInputs:
         """Validated inputs (shapes, finiteness) with ``J_img_hat_inv`` computed by LU.
 
         Raises
@@ -534,7 +615,8 @@ class SmcInputs(NamedTuple):
         J_img_hat = as_array(J_img_hat, "J_img_hat", (6, 6))
         named = ((W_s, "W_s"), (W_sd, "W_sd"), (Wd_dot, "Wd_dot"), (Wd_ddot, "Wd_ddot"))
         six = [as_array(x, name, (6,)) for x, name in named]
-        return cls(q, q_dot, six[0], J_img_hat, _inverse_image_jacobian(J_img_hat), *six[1:])
+        bias = _ZERO6 if W_s_dot_bias is None else as_array(W_s_dot_bias, "W_s_dot_bias", (6,))
+        return cls(q, q_dot, six[0], J_img_hat, _inverse_image_jacobian(J_img_hat), *six[1:], bias)
 
 
 class SmcLog(NamedTuple):
@@ -550,6 +632,7 @@ class SmcLog(NamedTuple):
     theta_hat_norm : float   ``|Theta_hat|`` after the update
     cond_J_R : float         condition number of ``J_R``
     mu : float               damping used in the inverse of ``J_R``
+    W_s_dot_model : (6,)     ``J_img_hat J_R q_dot`` [px/s, rad/s], the observer's input
     """
 
     dW: np.ndarray
@@ -563,6 +646,7 @@ class SmcLog(NamedTuple):
     theta_hat_norm: float
     cond_J_R: float
     mu: float
+    W_s_dot_model: np.ndarray
 
 
 def smc_torque_step(
@@ -572,9 +656,9 @@ def smc_torque_step(
 
     ::
 
-        dW_dot = J_img_hat J_R q_dot - W_sd_dot
+        dW_dot = J_img_hat J_R q_dot + b_hat - W_sd_dot      (b_hat = inputs.W_s_dot_bias)
         (Wr_dot, Wr_ddot) = sliding_surface_step(...)
-        q_dot_r, q_ddot_r = joint_reference(J_R^#, J_img_hat^-1, Wr_dot, Wr_ddot, J_R_dot)
+        q_dot_r, q_ddot_r = joint_reference(J_R^#, J_img_hat^-1, Wr_dot - b_hat, Wr_ddot, J_R_dot)
         S_q = q_dot - q_dot_r
         Theta_hat <- Theta_hat - dt Gamma Y_r^T S_q          (ADAPTIVE_SECOND_ORDER only)
         tau = sat(-K_d S_q + Y_r(q, q_dot, q_dot_r, q_ddot_r) Theta_hat [- K_s sign(S_q)])
@@ -603,10 +687,16 @@ def smc_torque_step(
     J_R, J_R_dot = dyn._marker_jacobian_and_rate(q, q_dot)
     inverse = damped_inverse(J_R, gains.s_threshold, gains.mu_max)
     dW = visual_error(inputs.W_s, inputs.W_sd)
-    dW_dot = inputs.J_img_hat @ (J_R @ q_dot) - inputs.Wd_dot
+    W_s_dot_model = inputs.J_img_hat @ (J_R @ q_dot)
+    dW_dot = W_s_dot_model - inputs.Wd_dot
+    if inputs.W_s_dot_bias is not _ZERO6:
+        dW_dot += inputs.W_s_dot_bias
     Wr_dot, Wr_ddot, surface, surface_log = sliding_surface_step(
         state.surface, dW, dW_dot, inputs.Wd_dot, inputs.Wd_ddot, dt, gains
     )
+    if inputs.W_s_dot_bias is not _ZERO6:
+        # Wr_dot is the wanted true rate; J_img_hat J_R q_dot has to supply all but b_hat of it
+        Wr_dot = Wr_dot - inputs.W_s_dot_bias
     q_dot_r, q_ddot_r = joint_reference(inverse.J_inv, inputs.J_img_hat_inv, Wr_dot, Wr_ddot, J_R_dot)
     S_q = q_dot - q_dot_r
     Y_r = dyn._slotine_li_regressor(q, q_dot, q_dot_r, q_ddot_r)
@@ -623,7 +713,7 @@ def smc_torque_step(
     saturated = np.array(saturated)
     log = SmcLog(
         dW, surface_log.S, surface_log.S_d, surface_log.S_s, surface_log.sigma, S_q, tau, saturated,
-        _norm(theta_hat), inverse.cond, inverse.mu,
+        _norm(theta_hat), inverse.cond, inverse.mu, W_s_dot_model,
     )
     return tau, SmcState(surface, theta_hat), log
 
@@ -659,7 +749,8 @@ def hold_torque(
 
 # ---------------------------------------------------------------------- velocity-level law
 class VelocityLog(NamedTuple):
-    """One velocity-level step: the surface terms (6,), the command (n,), ``cond(J_R)``, damping."""
+    """One velocity-level step: the surface terms (6,), the command (n,), ``cond(J_R)``, damping
+    and the model rate ``J_img_hat J_R q_dot`` (6,)."""
 
     dW: np.ndarray
     S: np.ndarray
@@ -669,6 +760,7 @@ class VelocityLog(NamedTuple):
     q_dot_cmd: np.ndarray
     cond_J_R: float
     mu: float
+    W_s_dot_model: np.ndarray
 
 
 def velocity_step(
@@ -681,6 +773,7 @@ def velocity_step(
     Wd_dot: np.ndarray,
     dt: float,
     gains: SlidingModeGains = SlidingModeGains(),
+    W_s_dot_bias: np.ndarray | None = None,
 ) -> tuple[np.ndarray, SurfaceState, VelocityLog]:
     """Velocity-level form of the law (method.md §3): ``q_dot_cmd = q_dot_r``, i.e. ``S_q = 0``.
 
@@ -703,6 +796,8 @@ def velocity_step(
     dt : float, s
     gains : SlidingModeGains
         ``kd_scale``, ``gamma_theta`` and ``k_sign`` are unused here.
+    W_s_dot_bias : (6,) px/s, rad/s, optional
+        ``b_hat`` added to the model rate in ``S`` (:attr:`RateSource.MEASURED`); default zero.
 
     Returns
     -------
@@ -724,18 +819,98 @@ def velocity_step(
     return _velocity_law(
         state, as_array(W_s, "W_s", (6,)), J_img_hat, _inverse_image_jacobian(J_img_hat), J_R,
         as_array(q_dot, "q_dot", (6,)), as_array(W_sd, "W_sd", (6,)), as_array(Wd_dot, "Wd_dot", (6,)), dt, gains,
+        _ZERO6 if W_s_dot_bias is None else as_array(W_s_dot_bias, "W_s_dot_bias", (6,)),
     )
 
 
-def _velocity_law(state, W_s, J_img_hat, J_img_hat_inv, J_R, q_dot, W_sd, Wd_dot, dt, gains):
+def _velocity_law(state, W_s, J_img_hat, J_img_hat_inv, J_R, q_dot, W_sd, Wd_dot, dt, gains, bias=_ZERO6):
     # velocity_step without validation (the controller validated at its boundary)
     inverse = damped_inverse(J_R, gains.s_threshold, gains.mu_max)
     dW = visual_error(W_s, W_sd)
-    dW_dot = J_img_hat @ (J_R @ q_dot) - Wd_dot
+    W_s_dot_model = J_img_hat @ (J_R @ q_dot)
+    dW_dot = W_s_dot_model + bias - Wd_dot
     Wr_dot, Wr_ddot, surface, s_log = sliding_surface_step(state, dW, dW_dot, Wd_dot, _ZERO6, dt, gains)
-    q_dot_cmd = inverse.J_inv @ (J_img_hat_inv @ Wr_dot)
-    log = VelocityLog(dW, s_log.S, s_log.S_d, s_log.S_s, s_log.sigma, q_dot_cmd, inverse.cond, inverse.mu)
+    q_dot_cmd = inverse.J_inv @ (J_img_hat_inv @ (Wr_dot - bias))
+    log = VelocityLog(dW, s_log.S, s_log.S_d, s_log.S_s, s_log.sigma, q_dot_cmd, inverse.cond, inverse.mu,
+                      W_s_dot_model)
     return q_dot_cmd, surface, log
+
+
+# ----------------------------------------------------------------- measured visual rate
+class VisualRateObserver:
+    """Complementary estimate of the end-effector's visual rate and pose (:attr:`RateSource.MEASURED`).
+
+    The model rate ``u = J_img_hat J_R q_dot`` (px/s, rad/s) is exact up to the unknown
+    ``Q = J_img J_img_hat^-1``; the true rate is ``W_s_dot = u + b`` with ``b = (Q - I) u`` plus
+    whatever moves the marker in the images without ``q_dot`` (the rig moved by hand). The
+    observer is a Kalman filter on ``W_s`` with ``u`` as a known input and ``b`` a random walk::
+
+        W_model(t) = W_s(t0) + int_t0^t u dt            per control step (:meth:`advance`)
+        d_k        = W_s,meas(t_k) - W_model(t_k)        per frame (:meth:`update`)
+        d          ~ constant velocity, rate b           stereo6d.estimation.TargetFilter on d
+        tau b_hat_dot = d_dot_hat_k - b_hat              per control step, d_dot_hat_k of the last frame
+        W_s_hat_k  = W_model(t_k) + d_hat_k              filtered pose at the capture time
+
+    (a Kalman filter on ``[W_s, b]`` with ``W_s_dot = u + b`` is the same filter on ``d``). The fast
+    part of the motion comes from ``u`` at the control rate, only the slow discrepancy from the
+    30 ms images: ``b_hat`` needs no difference of images and no model of the arm's accelerations,
+    and ``W_s_hat`` follows the arm without the filter's lag while smoothing the detection noise
+    of ``W_s`` (``z_s`` above all). Measurement covariance ``R = sigma_uv^2 J J^T`` with
+    ``J = dW_s/duv`` (:meth:`stereo6d.visual_space.VisualSpace.measurement_jacobian`). A frame with
+    a latency is compared with ``W_model(t_k) = W_model(t) - (t - t_k) u``.
+
+    Mutable (one instance per run, carried in :class:`SmcControllerState`).
+
+    Parameters
+    ----------
+    W_s0 : (6,) px, rad
+        First measured visual pose, at ``t0``.
+    t0 : float, s
+        Its capture time.
+    gains : SlidingModeGains
+        ``rate_q_px``, ``rate_q_rad``, ``rate_tau_s``.
+    b0 : (6,) px/s, rad/s, optional
+        Initial bias (e.g. the previous estimate when restarting after lost features); zero by default.
+    """
+
+    def __init__(self, W_s0: np.ndarray, t0: float, gains: SlidingModeGains, b0: np.ndarray | None = None):
+        W_s0 = as_array(W_s0, "W_s0", (6,))
+        b = _ZERO6.copy() if b0 is None else as_array(b0, "b0", (6,)).copy()
+        config = TargetFilterConfig(q_px=gains.rate_q_px, q_rad=gains.rate_q_rad)
+        self.tau = gains.rate_tau_s
+        self._dt_gain = (math.nan, 1.0)  # (dt, 1 - exp(-dt / tau)) of the last control period
+        self.filter = TargetFilter(np.zeros(6), config, W_dot0=b)
+        self._W_model = W_s0.copy()
+        self._u = _ZERO6.copy()
+        self._t = self.t_frame = float(t0)
+        self.bias = b
+        self._d_dot = b
+        self.W_s = W_s0.copy()
+
+    def advance(self, W_s_dot_model: np.ndarray, dt: float) -> None:
+        """Integrate the model rate ``u`` (6,) [px/s, rad/s] over one control period ``dt`` [s] and
+        move ``b_hat`` towards the last frame's rate of ``d`` (first-order low-pass, continuous)."""
+        self._W_model += dt * W_s_dot_model
+        self._u = W_s_dot_model
+        self._t += dt
+        if dt != self._dt_gain[0]:
+            self._dt_gain = (dt, 1.0 if self.tau == 0.0 else -math.expm1(-dt / self.tau))
+        self.bias = self.bias + self._dt_gain[1] * (self._d_dot - self.bias)
+
+    def update(self, t_frame: float, W_s_meas: np.ndarray | None, R: np.ndarray | None = None) -> None:
+        """Correct with the frame captured at ``t_frame`` [s]: ``W_s_meas`` (6,) [px, rad] with
+        covariance ``R`` (6, 6), or None (not measured: prediction only)."""
+        dt = t_frame - self.t_frame
+        if not dt > 0.0:
+            return
+        self.filter.predict(dt)
+        self.t_frame = t_frame
+        W_model = self._W_model - (self._t - t_frame) * self._u
+        self.filter.update(None if W_s_meas is None else W_s_meas - W_model, R)
+        d, self._d_dot, _ = self.filter.extrapolate(0.0)
+        W_s = W_model + d
+        W_s[3:] = wrap_angle(W_s[3:])  # the filter's angles are continuous
+        self.W_s = W_s
 
 
 # ------------------------------------------------------------------------- the controller
@@ -778,13 +953,15 @@ class VisionFrame(NamedTuple):
 
 class SmcControllerState(NamedTuple):
     """State of :class:`SlidingModeController`: the last frame, the law's state, its resolved
-    parameters (torque level; None at velocity level) and, while the features are lost, the joint
-    positions ``q_hold`` (n,) [rad] it holds (None otherwise)."""
+    parameters (torque level; None at velocity level), while the features are lost the joint
+    positions ``q_hold`` (n,) [rad] it holds (None otherwise), and the :class:`VisualRateObserver`
+    (None with :attr:`RateSource.MODEL` and the raw pose, or before the first measured frame)."""
 
     frame: VisionFrame
     law: SmcState
     params: SmcParams | None
     q_hold: np.ndarray | None = None
+    observer: VisualRateObserver | None = None
 
 
 _NAN6 = np.full(6, np.nan)
@@ -832,7 +1009,11 @@ class SlidingModeController:
     (n,) [rad/s] (NaN at velocity level), ``tau`` (n,) [N m] (NaN at velocity level),
     ``saturated`` (bool, any joint at its torque limit), ``theta_hat_norm``, ``cos_beta_s``,
     ``cond_J_R`` (Frobenius condition number of ``J_R``), ``mu_J_R`` (its damping), ``cond``
-    (unit-free condition number of ``J_img_hat``, the runner's SINGULAR test) and ``holding``.
+    (unit-free condition number of ``J_img_hat``, the runner's SINGULAR test), ``holding``, and
+    the :class:`VisualRateObserver`'s ``W_s_dot_bias`` (``b_hat``, (6,) px/s, rad/s) and
+    ``W_s_filtered`` ((6,) px, rad, at the frame's capture time), NaN without an observer.
+    ``W_s`` is always the raw frame's pose; ``dW`` uses ``W_s_filtered`` with
+    :attr:`SlidingModeGains.filtered_pose`.
     """
 
     def __init__(self, dynamics: ArmDynamics, space: VisualSpace, R_b_cl_assumed: np.ndarray,
@@ -866,6 +1047,7 @@ class SlidingModeController:
             self.desired = lambda t, obs: (W, _ZERO6, _ZERO6)
         n = dynamics.n_joints
         self._nan_n = np.full(n, np.nan)
+        self._observe = gains.rate_source is RateSource.MEASURED or gains.filtered_pose
 
     # -- per frame
     def frame(self, obs: Observation) -> VisionFrame:
@@ -945,39 +1127,58 @@ class SlidingModeController:
         q, dq = self._joints(joints)
         if not dt > 0.0:
             raise ShapeError(f"dt: expected a control period > 0 s, got {dt}")
-        frame = state.frame if state.frame.obs is obs else self.frame(obs)
+        new_frame = state.frame.obs is not obs
+        frame = self.frame(obs) if new_frame else state.frame
         m = frame.measurement
         law = state.law
+        observer = state.observer
         if m is None:
+            if observer is not None and new_frame:
+                observer.update(obs.t, None)
             q_hold = q.copy() if state.q_hold is None else state.q_hold
             if self.command_kind is CommandKind.JOINT_TORQUE:
                 command = hold_torque(self.dynamics, state.params, law.theta_hat, q, dq, q_hold)
             else:
                 command = self.gains.alpha * (q_hold - q)
             log = self._log(_NAN6, _NAN6, _NAN6, _NAN6, law.surface.sigma, self._nan_n, command, _norm(law.theta_hat),
-                            math.nan, math.nan, math.nan, math.nan, True, state.params)
-            return ControlOutput(command, SmcControllerState(frame, law, state.params, q_hold), log)
+                            math.nan, math.nan, math.nan, math.nan, True, state.params, observer)
+            return ControlOutput(command, SmcControllerState(frame, law, state.params, q_hold, observer), log)
         W_sd, Wd_dot, Wd_ddot = self.desired(t, obs)
         _check_desired(W_sd, Wd_dot, Wd_ddot)
         if state.q_hold is not None:
             law = SmcState(SurfaceState(None, 0.0, law.surface.sigma), law.theta_hat)
-        W_s = m.W_s
+        if self._observe:
+            if observer is None or state.q_hold is not None:
+                # first frame, or back from lost features (the arm moved unobserved): restart at this
+                # frame, keeping the bias (the rig error did not change)
+                observer = VisualRateObserver(m.W_s, obs.t, self.gains, None if observer is None else observer.bias)
+            elif new_frame:
+                observer.update(obs.t, m.W_s, self._covariance(obs))
+        W_s = observer.W_s if self.gains.filtered_pose else m.W_s
+        bias = observer.bias if self.gains.rate_source is RateSource.MEASURED else _ZERO6
         if self.command_kind is CommandKind.JOINT_TORQUE:
-            inputs = SmcInputs(q, dq, W_s, frame.J_img_hat, frame.J_img_hat_inv, W_sd, Wd_dot, Wd_ddot)
+            inputs = SmcInputs(q, dq, W_s, frame.J_img_hat, frame.J_img_hat_inv, W_sd, Wd_dot, Wd_ddot, bias)
             command, law, slog = smc_torque_step(law, inputs, self.dynamics, state.params, dt)
-            log = self._log(W_s, W_sd, slog.dW, slog.S_s, slog.sigma, slog.S_q, command, slog.theta_hat_norm, m.cos_beta,
-                            slog.cond_J_R, slog.mu, frame.cond, False, state.params)
+            log = self._log(m.W_s, W_sd, slog.dW, slog.S_s, slog.sigma, slog.S_q, command, slog.theta_hat_norm, m.cos_beta,
+                            slog.cond_J_R, slog.mu, frame.cond, False, state.params, observer)
         else:
             J_R = self.dynamics.marker_jacobian(q)
-            command, surface, vlog = _velocity_law(law.surface, W_s, frame.J_img_hat, frame.J_img_hat_inv, J_R, dq,
-                                                   W_sd, Wd_dot, dt, self.gains)
+            command, surface, slog = _velocity_law(law.surface, W_s, frame.J_img_hat, frame.J_img_hat_inv, J_R, dq,
+                                                   W_sd, Wd_dot, dt, self.gains, bias)
             law = SmcState(surface, law.theta_hat)
-            log = self._log(W_s, W_sd, vlog.dW, vlog.S_s, vlog.sigma, self._nan_n, None, _norm(law.theta_hat), m.cos_beta,
-                            vlog.cond_J_R, vlog.mu, frame.cond, False, None)
-        return ControlOutput(command, SmcControllerState(frame, law, state.params), log)
+            log = self._log(m.W_s, W_sd, slog.dW, slog.S_s, slog.sigma, self._nan_n, None, _norm(law.theta_hat), m.cos_beta,
+                            slog.cond_J_R, slog.mu, frame.cond, False, None, observer)
+        if observer is not None:
+            observer.advance(slog.W_s_dot_model, dt)
+        return ControlOutput(command, SmcControllerState(frame, law, state.params, None, observer), log)
+
+    def _covariance(self, obs: Observation) -> np.ndarray:
+        # R = sigma_uv^2 J J^T of the frame's W_s (once per frame)
+        J = self.space.measurement_jacobian(obs.views[0].uv, obs.views[1].uv)
+        return self.gains.rate_pixel_sigma_px**2 * (J @ J.T)
 
     def _log(self, W_s, W_sd, dW, S_s, sigma, S_q, tau, theta_hat_norm, cos_beta, cond_J_R, mu, cond, holding,
-             params) -> dict[str, Any]:
+             params, observer) -> dict[str, Any]:
         torque = tau is not None and params is not None
         return {
             "W_s": W_s, "W_sd": W_sd, "dW": dW, "S_s": S_s, "sigma": sigma, "S_q": S_q,
@@ -985,6 +1186,8 @@ class SlidingModeController:
             "saturated": bool(torque and (np.abs(tau) >= params.tau_max).any()),
             "theta_hat_norm": theta_hat_norm, "cos_beta_s": cos_beta,
             "cond_J_R": cond_J_R, "mu_J_R": mu, "cond": cond, "holding": holding,
+            "W_s_dot_bias": _NAN6 if observer is None else observer.bias,
+            "W_s_filtered": _NAN6 if observer is None else observer.W_s,
         }
 
 
@@ -1030,6 +1233,7 @@ def smc_step_benchmark(n_steps: int = 2000) -> float:
 __all__ = [
     "DampedInverse",
     "DesiredProvider",
+    "RateSource",
     "SlidingModeController",
     "SlidingModeGains",
     "SlidingModeVariant",
@@ -1042,6 +1246,7 @@ __all__ = [
     "SurfaceState",
     "VelocityLog",
     "VisionFrame",
+    "VisualRateObserver",
     "adaptation_gain",
     "damped_inverse",
     "from_trajectory",

@@ -17,10 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stereo6d import se3
+from stereo6d import schema, se3
 from stereo6d.control.sliding_mode import SlidingModeController, SlidingModeGains
 from stereo6d.estimation import MotionModel, TargetFilterConfig
-from stereo6d.experiment import LoggedPlant, Progress, ResultsDir, require
+from stereo6d.experiment import LoggedPlant, Progress, ResultsDir, named_tables
 from stereo6d.errors import ConfigError
 from stereo6d.faults import DropFrames, FaultyPlant
 from stereo6d.plants import CommandKind
@@ -100,13 +100,14 @@ def controller_gains(config: dict, case: dict | None = None) -> SlidingModeGains
 def run_case(name: str, case: dict, config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progress,
              rig_motion=None, on_frame=None) -> tuple[dict, dict]:
     """One closed-loop run; returns (metrics, trace)."""
-    from sim.plant import PyBulletPlant, default_T_b_target
+    from sim.plant import PyBulletPlant, default_rig, default_T_b_target
 
     scene, task, flt = config["scene"], config["task"], config["filter"]
     dt, duration = float(scene["control_period_s"]), float(scene["duration_s"])
     t_motion = float(scene["t_motion_s"])
     motion = target_motion(case["target"], config["targets"], default_T_b_target(), t_motion, rng)
-    raw = PyBulletPlant(CommandKind.JOINT_TORQUE, rig_motion=rig_motion, target_motion=motion)
+    rig = default_rig(baseline_m=float(scene.get("baseline_m", 0.12)))
+    raw = PyBulletPlant(CommandKind.JOINT_TORQUE, rig, rig_motion=rig_motion, target_motion=motion)
     plant = raw
     if float(case.get("drop_probability", 0.0)) > 0:
         plant = FaultyPlant(raw, [DropFrames(probability=float(case["drop_probability"]))], rng)
@@ -167,7 +168,7 @@ def run_case(name: str, case: dict, config: dict, out: ResultsDir, rng: np.rando
 
 def selected_cases(config: dict) -> dict:
     """The ``[cases]`` tables named in ``scene.only`` (all when empty)."""
-    cases = require(config, "cases", dict)
+    cases = config["cases"]
     only = list(config["scene"].get("only", []))
     unknown = sorted(set(only) - set(cases))
     if unknown:
@@ -189,7 +190,66 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
     return {"metrics": m, "headline": [f"derived.{k}" for k in derived]}
 
 
+def _nonzero(a, name):
+    if not np.linalg.norm(a) > 0:
+        raise ConfigError(f"{name}: expected a non-zero direction, got {a.tolist()}")
+
+
+TARGETS = ("static", "line", "circle", "random")
+
+#: The study's config sections (checked before anything runs; E5 extends it).
+CONFIG_SCHEMA = {
+    "scene": schema.obj(
+        {
+            "control_period_s": schema.number(gt=0),
+            "vision_period_s": schema.number(gt=0),
+            "duration_s": schema.number(gt=0),
+            "t_motion_s": schema.number(ge=0),
+            "settle_s": schema.number(ge=0),
+            "baseline_m": schema.number(gt=0, default=0.12),
+            "only": schema.list_of(schema.string(), default=[]),
+        },
+        checks=(schema.ordered("control_period_s", "vision_period_s"), schema.ordered("t_motion_s", "duration_s", strict=True)),
+    ),
+    "task": schema.obj({"shift_m": schema.array((3,)), "start_duration_s": schema.number(ge=0)}),
+    "filter": schema.obj(
+        {
+            "model": schema.string(choices=("cv", "ca")),
+            "q_px": schema.number(gt=0),
+            "q_rad": schema.number(gt=0),
+            "pixel_sigma_px": schema.number(gt=0),
+            "reset_after_gated": schema.integer(ge=1, default=5, nullable=True),
+        }
+    ),
+    "targets": schema.obj(
+        {
+            "line_speed_m_s": schema.number(ge=0),
+            "line_direction_b": schema.array((3,), checks=(_nonzero,)),
+            "line_duration_s": schema.number(gt=0),
+            "circle_radius_m": schema.number(gt=0),
+            "circle_period_s": schema.number(gt=0),
+            "random_amplitude_m": schema.number(ge=0),
+            "random_amplitude_rad": schema.number(ge=0),
+            "random_max_frequency_hz": schema.number(gt=0),
+        }
+    ),
+    # SlidingModeGains overrides; validate_config names an unknown gain
+    "gains": schema.obj({}, extra=True, default={}),
+    "cases": named_tables(
+        schema.obj(
+            {
+                "target": schema.string(choices=TARGETS),
+                "feedforward": schema.boolean(),
+                "drop_probability": schema.number(ge=0, le=1, default=0.0),
+                "animate": schema.boolean(default=False),
+                "gains": schema.obj({}, extra=True, default={}),
+            }
+        )
+    ),
+}
+
+
 def validate_config(config: dict) -> None:
-    for key in ("scene.duration_s", "scene.t_motion_s", "scene.settle_s", "task.start_duration_s", "filter.q_px"):
-        if not math.isfinite(require(config, key, float)):
-            raise ConfigError(f"{key}: expected a finite number")
+    """Cross-section checks the schema cannot express: ``scene.only`` names cases, the gains exist."""
+    for case in selected_cases(config).values():
+        controller_gains(config, case)

@@ -12,11 +12,30 @@ from __future__ import annotations
 
 import numpy as np
 
-from stereo6d import se3
+from stereo6d import schema, se3
 from stereo6d.experiment import Progress, ResultsDir
 from stereo6d.target_tracking import frame_samples, miscalibration_residual, recovery_time, relative_pose_errors
 
-from experiments.e4_moving_target import controller_gains, run_case, selected_cases
+from experiments.e4_moving_target import CONFIG_SCHEMA as E4_SCHEMA
+from experiments.e4_moving_target import _nonzero, controller_gains, run_case, selected_cases, validate_config  # noqa: F401
+
+#: E4's sections plus the rig motion and the animation (``validate_config`` is E4's, re-exported).
+CONFIG_SCHEMA = {
+    **E4_SCHEMA,
+    "rig": schema.obj(
+        {
+            "t_start_s": schema.number(ge=0),
+            "duration_s": schema.number(gt=0),
+            "rotation_deg": schema.number(),
+            "rotation_axis_cl": schema.array((3,), checks=(_nonzero,)),
+            "pivot_cl_m": schema.array((3,)),
+            "translation_cl_m": schema.array((3,)),
+            "recovered_px": schema.number(gt=0),
+            "recovery_window_s": schema.number(gt=0),
+        }
+    ),
+    "animation": schema.obj({"every": schema.integer(ge=1), "width": schema.integer(gt=0), "height": schema.integer(gt=0)}),
+}
 
 
 def _rig_schedule(rig_cfg: dict):

@@ -34,7 +34,6 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from stereo6d import se3
 from stereo6d.checks import as_array, as_transform
 from stereo6d.errors import ConfigError, DegenerateGeometryError, ShapeError
 from stereo6d.estimation import FilterEvent, TargetFilter, TargetFilterConfig

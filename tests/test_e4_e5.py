@@ -3,7 +3,6 @@ scene, shortened further than their [quick] configs, asserting the tracking outc
 
 from __future__ import annotations
 
-import math
 
 import pytest
 

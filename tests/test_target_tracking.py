@@ -26,7 +26,7 @@ from stereo6d.target_tracking import (
     relative_pose_errors,
     visual_task_error,
 )
-from stereo6d.trajectories import TargetOffset, relative_to_target
+from stereo6d.trajectories import relative_to_target
 from stereo6d.visual_space import VisualSpace
 
 CAM = PinholeCamera(800.0, 800.0, 319.5, 239.5, 640, 480)

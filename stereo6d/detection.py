@@ -21,8 +21,9 @@ Reference: Corke, *Robotics, Vision and Control*, §13.1 (colour segmentation, b
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -120,9 +121,12 @@ class MarkerDetector:
         self._lut = _hue_lut(hue_deg(palette), settings.hue_tolerance_deg)
         self._n = palette.shape[0]
         self._sv_low = (0, int(np.ceil(255 * settings.min_saturation)), int(np.ceil(255 * settings.min_value)))
+        ends = np.cumsum(self.sizes)
+        self._slices = {n: slice(int(e - s), int(e)) for n, s, e in zip(self.names, self.sizes, ends)}
 
-    def detect(self, image_rgb: np.ndarray, offset_uv: tuple[int, int] = (0, 0)) -> dict[str, View]:
-        """Detect every marker in an RGB image.
+    def detect(self, image_rgb: np.ndarray, offset_uv: tuple[int, int] = (0, 0),
+               names: Sequence[str] | None = None) -> dict[str, View]:
+        """Detect markers in an RGB image.
 
         One pass labels each saturated, bright pixel with the colour whose hue band holds it; each
         colour's blobs are then examined in the bounding box of its pixels.
@@ -133,33 +137,38 @@ class MarkerDetector:
             The image, or a region of a larger image whose top-left pixel is ``offset_uv``.
         offset_uv : (2,) int, px
             Full-image pixel of the region's top-left pixel; added to the centroids.
+        names : sequence of str, optional
+            The markers to look for (default all); looking for fewer saves time and changes no
+            result.
 
         Returns
         -------
         dict name -> View
-            ``uv`` (N, 2) [px] in full-image pixels, NaN where not visible; ``visible`` (N,) bool
-            (see the module docstring for the occlusion policy).
+            For each marker looked for: ``uv`` (N, 2) [px] in full-image pixels, NaN where not
+            visible; ``visible`` (N,) bool (see the module docstring for the occlusion policy).
+
+        Raises
+        ------
+        ShapeError
+            ``image_rgb`` is not (H, W, 3) uint8.
+        ConfigError
+            An unknown marker name.
         """
         image = _check_image(image_rgb)
+        names = self.names if names is None else list(names)
+        unknown = [n for n in names if n not in self._slices]
+        if unknown:
+            raise ConfigError(f"names: expected markers among {self.names}, got {unknown}")
         hsv = cv2.cvtColor(image, cv2.COLOR_RGB2HSV_FULL)
         saturated = cv2.inRange(hsv, self._sv_low, (255, 255, 255))
         labels = cv2.bitwise_and(cv2.LUT(hsv[:, :, 0], self._lut), saturated)
-        points = cv2.findNonZero(labels)
+        wanted = [k for name in names for k in range(self._slices[name].start + 1, self._slices[name].stop + 1)]
+        du, dv = np.asarray(offset_uv, float).tolist()
         uv = np.full((self._n, 2), np.nan)
-        if points is not None:
-            points = points.reshape(-1, 2)
-            point_labels = labels[points[:, 1], points[:, 0]]
-            counts = np.bincount(point_labels, minlength=self._n + 1)
-            for k in np.flatnonzero(counts[1:] >= self.settings.min_area_px) + 1:
-                centroid = _single_blob_centroid(labels, int(k), points[point_labels == k], self.settings)
-                if centroid is not None:
-                    uv[k - 1] = centroid + np.asarray(offset_uv, float)
-        out, start = {}, 0
-        for name, n in zip(self.names, self.sizes):
-            block = uv[start:start + n]
-            out[name] = View(block, np.all(np.isfinite(block), axis=1))
-            start += n
-        return out
+        for k, (u, v) in _blob_centroids(labels, wanted, self.settings).items():
+            uv[k - 1] = u + du, v + dv
+        visible = ~np.isnan(uv[:, 0])
+        return {name: View(uv[self._slices[name]], visible[self._slices[name]]) for name in names}
 
 
 def detect_points(image_rgb: np.ndarray, colours_rgb: np.ndarray, *, offset_uv: tuple[int, int] = (0, 0),
@@ -200,20 +209,86 @@ def _hue_lut(hues_deg: np.ndarray, tol_deg: float) -> np.ndarray:
     return lut
 
 
-def _single_blob_centroid(labels: np.ndarray, label: int, points: np.ndarray, settings: DetectorSettings) -> np.ndarray | None:
-    """Centroid (2,) [px, in ``labels``' pixels] of the one acceptable blob of ``label``, or None.
-    ``points`` (M, 2) int32 are the pixels ``(u, v)`` carrying the label."""
-    u0, v0, w, h = cv2.boundingRect(points)
-    sub = cv2.compare(labels[v0:v0 + h, u0:u0 + w], label, cv2.CMP_EQ)
-    n, _, stats, centroids = cv2.connectedComponentsWithStats(sub, connectivity=8)
-    blobs = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] >= settings.min_area_px) + 1
-    if blobs.size != 1:
-        return None  # nothing, or ambiguous (a cut or a second object of the same colour)
-    k = blobs[0]
-    x, y, bw, bh, area = stats[k]
+def _blob_centroids(labels: np.ndarray, wanted: list[int], settings: DetectorSettings) -> dict[int, tuple[float, float]]:
+    """Centroids ``label -> (u, v)`` [px, in ``labels``' pixels] of the colours ``wanted`` (labels
+    ``k + 1``) that form one acceptable blob in ``labels`` (H, W) uint8 (see the module docstring).
+
+    The blobs of a colour are the 8-connected components of its pixels. They are found by labelling
+    the components of all colours' pixels at once: a component of one colour is a blob of that
+    colour. Only a colour found in a large component holding several colours (blobs of different
+    colours touching) is labelled again on its own, by :func:`_single_blob_centroid`.
+    """
+    u0, v0, w, h = cv2.boundingRect(labels)  # every colour's pixels: look no further
+    if w == 0:
+        return {}
     H, W = labels.shape
-    if u0 + x == 0 or v0 + y == 0 or u0 + x + bw == W or v0 + y + bh == H:
+    labels = labels[v0:v0 + h, u0:u0 + w]
+    _, components, stats, centroids = cv2.connectedComponentsWithStats(labels, connectivity=8, ltype=_label_type(w, h))
+    blobs: dict[int, list[int]] = {}  # colour -> its components of at least the least area
+    mixed: set[int] = set()
+    for c, (x, y, bw, bh, area) in enumerate(stats.tolist()):
+        if c == 0 or area < settings.min_area_px:
+            continue  # the background, or too small for any colour in it to count
+        sub = labels[y:y + bh, x:x + bw]
+        mask = cv2.compare(components[y:y + bh, x:x + bw], c, cv2.CMP_EQ)
+        lo, hi, _, _ = cv2.minMaxLoc(sub, mask)
+        if lo == hi:
+            blobs.setdefault(int(hi), []).append(c)
+        else:
+            mixed.update(np.unique(sub[mask > 0]).tolist())
+    box = _Box(u0, v0, W, H)
+    out = {}
+    for k in wanted:
+        if k in mixed:
+            centroid = _single_blob_centroid(labels, k, box, settings)
+        elif len(blobs.get(k, ())) == 1:
+            centroid = _accepted_centroid(stats[blobs[k][0]].tolist(), centroids[blobs[k][0]].tolist(), 0, 0, box, settings)
+        else:
+            centroid = None  # nothing, or ambiguous (a cut or a second object of the same colour)
+        if centroid is not None:
+            out[k] = centroid
+    return out
+
+
+class _Box(NamedTuple):
+    """Where a crop of an image lies: its top-left pixel ``(u0, v0)`` and the image's size [px]."""
+
+    u0: int
+    v0: int
+    width: int
+    height: int
+
+
+def _label_type(w: int, h: int) -> int:
+    """16-bit component labels for a (h, w) image unless they could overflow (OpenCV's 32-bit
+    labelling with statistics is several times slower)."""
+    return cv2.CV_16U if ((w + 1) // 2) * ((h + 1) // 2) < 65535 else cv2.CV_32S
+
+
+def _accepted_centroid(stat: list[int], centroid: list[float], x0: int, y0: int, box: _Box,
+                       settings: DetectorSettings) -> tuple[float, float] | None:
+    """The centroid [px, in the image's pixels] of a blob of statistics ``stat`` (x, y, w, h, area)
+    and centroid found in a sub-image at ``(x0, y0)`` of a crop placed by ``box``, or None if the
+    blob is clipped by the image border or bitten into."""
+    x, y, bw, bh, area = stat
+    u0, v0 = box.u0 + x0, box.v0 + y0
+    if u0 + x == 0 or v0 + y == 0 or u0 + x + bw == box.width or v0 + y + bh == box.height:
         return None  # clipped by the image border: its centroid would be biased
     if area < settings.min_fill * np.pi / 4.0 * max(bw, bh) ** 2:
         return None  # bitten into by an occluder
-    return centroids[k] + np.array([u0, v0], float)
+    return centroid[0] + u0, centroid[1] + v0
+
+
+def _single_blob_centroid(labels: np.ndarray, label: int, box: _Box, settings: DetectorSettings) -> tuple[float, float] | None:
+    """Centroid ``(u, v)`` [px, in the image's pixels] of the one acceptable blob of ``label`` in
+    ``labels`` (h, w) uint8, a crop of the image placed by ``box``, or None."""
+    mask = cv2.compare(labels, label, cv2.CMP_EQ)
+    x0, y0, w, h = cv2.boundingRect(mask)
+    if w * h < settings.min_area_px:
+        return None  # no blob of the least area fits
+    _, _, stats, centroids = cv2.connectedComponentsWithStats(mask[y0:y0 + h, x0:x0 + w], connectivity=8,
+                                                              ltype=_label_type(w, h))
+    blobs = [c for c, row in enumerate(stats.tolist()) if c > 0 and row[cv2.CC_STAT_AREA] >= settings.min_area_px]
+    if len(blobs) != 1:
+        return None  # nothing, or ambiguous (a cut or a second object of the same colour)
+    return _accepted_centroid(stats[blobs[0]].tolist(), centroids[blobs[0]].tolist(), x0, y0, box, settings)

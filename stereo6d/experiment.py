@@ -119,12 +119,9 @@ def load_config(path: str | Path, *, quick: bool = False, overrides: list[dict] 
         Unreadable TOML, a missing or mistyped ``experiment`` key, an override of an unknown key.
     """
     path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text())
-    except FileNotFoundError as exc:
-        raise ConfigError(f"{path}: config file not found") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from exc
+    if path.suffix != ".toml":
+        raise ConfigError(f"{path}: expected a .toml config, got suffix {path.suffix!r}")
+    raw = schema.load_file(path)
     quick_table = raw.pop("quick", {})
     if not isinstance(quick_table, Mapping):
         raise ConfigError(f"quick: expected a table of overrides, got {type(quick_table).__name__}")

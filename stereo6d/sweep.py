@@ -44,6 +44,7 @@ from typing import Any
 
 import numpy as np
 
+from stereo6d import schema
 from stereo6d.errors import ConfigError
 from stereo6d.experiment import Progress, ResultsDir, config_hash, interrupts_as_keyboard_interrupt, require, resolve
 
@@ -130,11 +131,9 @@ def load_trials(config: Mapping, rng: np.random.Generator) -> list[dict]:
     if not path.is_absolute():
         path = Path(config["experiment"]["config_path"]).parent / path
     try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError as exc:
-        raise ConfigError(f"sweep.trial_file: {path} not found") from exc
-    except json.JSONDecodeError as exc:
-        raise ConfigError(f"sweep.trial_file: {path} is not valid JSON ({exc})") from exc
+        data = schema.load_file(path)
+    except ConfigError as exc:
+        raise ConfigError(f"sweep.trial_file: {exc}") from None
     return check_trials(data, "sweep.trial_file")
 
 

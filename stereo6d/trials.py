@@ -50,7 +50,6 @@ e.g. TRUE depths: ``plant.depths()`` of the eye-in-hand plant). ``options`` are 
 from __future__ import annotations
 
 import importlib
-import json
 import math
 import sys
 from collections.abc import Mapping
@@ -203,11 +202,7 @@ def parse_trial_set(d: Mapping[str, Any]) -> TrialSet:
 def load_trial_set(path: str | Path) -> TrialSet:
     """Read and validate a trial file (JSON). Raises :class:`ConfigError` for an unreadable or
     malformed file."""
-    try:
-        d = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ConfigError(f"{path}: expected a readable JSON trial file, found {exc}") from exc
-    return parse_trial_set(d)
+    return parse_trial_set(schema.load_file(path))
 
 
 def trial_set_to_dict(trial_set: TrialSet) -> dict:

@@ -135,7 +135,7 @@ def test_load_config_names_the_bad_override(tmp_path, quick, body, key):
 def test_load_config_rejects_malformed_files(tmp_path, text, key):
     path = tmp_path / "bad.toml"
     path.write_text(text)
-    with pytest.raises(ConfigError, match=rf"^{key}:" if key else "not valid TOML"):
+    with pytest.raises(ConfigError, match=rf"^{key}:" if key else "expected valid TOML"):
         load_config(path)
 
 

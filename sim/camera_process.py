@@ -81,8 +81,8 @@ def detect_in_regions(client, detector: MarkerDetector, camera: PinholeCamera, T
         t0 = time.perf_counter()
         image = render_view(client, camera, view, roi, lighting)
         t1 = time.perf_counter()
-        detected = detector.detect(image, (roi.u0, roi.v0))
-        found.update({n: detected[n] for n in names})
+        detected = detector.detect(image, (roi.u0, roi.v0), names)
+        found.update(detected)
         intervals.append((t0, t1))
         detect_s += time.perf_counter() - t1
     return found, intervals, detect_s

@@ -5,6 +5,10 @@ order. Per colour: hue/saturation/value segmentation (OpenCV HSV), connected com
 centroid of the single accepted blob from its image moments, ``(u, v) = (m10/m00, m01/m00)`` in the
 library's pixel convention (origin at the centre of the top-left pixel).
 
+Cost: each pixel is classified by one look-up in a table of all 2^24 8-bit colours, precomputed with
+OpenCV's HSV conversion (so exactly as converting the pixel), and the components of all colours are
+labelled together; a region of interest of about 90 x 90 px takes about 0.1-0.15 ms.
+
 Occlusion policy: a point is reported (visible, with pixels) only when its colour forms exactly one
 blob of at least ``min_area_px`` that fills at least ``min_fill`` of the disc spanning its larger
 bounding-box side and does not touch the image border. Otherwise it is reported not visible with
@@ -21,9 +25,9 @@ Reference: Corke, *Robotics, Vision and Control*, §13.1 (colour segmentation, b
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -96,8 +100,9 @@ def check_palette(colours_rgb: np.ndarray, settings: DetectorSettings = Detector
 
 
 class MarkerDetector:
-    """Detector of several colour markers, set up once (palette check and hue table), then applied
-    to image after image.
+    """Detector of several colour markers, set up once (palette check and a colour table of 16 MB,
+    about 0.05 s; the first detector of a process also builds a shared 32 MB table, about 0.3 s),
+    then applied to image after image.
 
     Parameters
     ----------
@@ -118,18 +123,20 @@ class MarkerDetector:
         palette = np.concatenate(colours)
         check_palette(palette, settings)
         self.settings = settings
-        self._lut = _hue_lut(hue_deg(palette), settings.hue_tolerance_deg)
         self._n = palette.shape[0]
-        self._sv_low = (0, int(np.ceil(255 * settings.min_saturation)), int(np.ceil(255 * settings.min_value)))
-        ends = np.cumsum(self.sizes)
-        self._slices = {n: slice(int(e - s), int(e)) for n, s, e in zip(self.names, self.sizes, ends)}
+        sv_low = (int(np.ceil(255 * settings.min_saturation)), int(np.ceil(255 * settings.min_value)))
+        # label of every 8-bit colour (16 MB): one look-up per pixel instead of converting to HSV
+        hue_lut = _hue_lut(hue_deg(palette), settings.hue_tolerance_deg)
+        self._colour_labels = np.concatenate([hue_lut, np.zeros(256, np.uint8)]).take(_hue_codes(*sv_low))
+        ends = np.cumsum(self.sizes).tolist()
+        self._labels = {n: range(e - s + 1, e + 1) for n, s, e in zip(self.names, self.sizes, ends)}  # point i: label i + 1
 
     def detect(self, image_rgb: np.ndarray, offset_uv: tuple[int, int] = (0, 0),
                names: Sequence[str] | None = None) -> dict[str, View]:
         """Detect markers in an RGB image.
 
-        One pass labels each saturated, bright pixel with the colour whose hue band holds it; each
-        colour's blobs are then examined in the bounding box of its pixels.
+        One look-up per pixel labels each saturated, bright pixel with the colour whose hue band
+        holds it; the blobs of the colours looked for are then measured (:func:`_blob_centroids`).
 
         Parameters
         ----------
@@ -156,19 +163,25 @@ class MarkerDetector:
         """
         image = _check_image(image_rgb)
         names = self.names if names is None else list(names)
-        unknown = [n for n in names if n not in self._slices]
+        unknown = [n for n in names if n not in self._labels]
         if unknown:
             raise ConfigError(f"names: expected markers among {self.names}, got {unknown}")
-        hsv = cv2.cvtColor(image, cv2.COLOR_RGB2HSV_FULL)
-        saturated = cv2.inRange(hsv, self._sv_low, (255, 255, 255))
-        labels = cv2.bitwise_and(cv2.LUT(hsv[:, :, 0], self._lut), saturated)
-        wanted = [k for name in names for k in range(self._slices[name].start + 1, self._slices[name].stop + 1)]
+        # R + 2^8 G + 2^16 B + 2^24 A read as int32 is, with A = 255, the colour's index minus 2^24:
+        # a negative index, counted from the end of the table
+        colour = cv2.cvtColor(image, cv2.COLOR_RGB2RGBA).view("<i4")[:, :, 0]
+        labels = self._colour_labels.take(colour)
+        wanted = [k for n in names for k in self._labels[n]]
+        found = _blob_centroids(labels, wanted, self.settings)
         du, dv = np.asarray(offset_uv, float).tolist()
-        uv = np.full((self._n, 2), np.nan)
-        for k, (u, v) in _blob_centroids(labels, wanted, self.settings).items():
-            uv[k - 1] = u + du, v + dv
-        visible = ~np.isnan(uv[:, 0])
-        return {name: View(uv[self._slices[name]], visible[self._slices[name]]) for name in names}
+        points = [found.get(k) for k in wanted]
+        uv = np.array([(p[0] + du, p[1] + dv) if p else (np.nan, np.nan) for p in points], float).reshape(-1, 2)
+        visible = np.array([p is not None for p in points], bool)
+        out, start = {}, 0
+        for name in names:
+            n = len(self._labels[name])
+            out[name] = View(uv[start:start + n], visible[start:start + n])
+            start += n
+        return out
 
 
 def detect_points(image_rgb: np.ndarray, colours_rgb: np.ndarray, *, offset_uv: tuple[int, int] = (0, 0),
@@ -198,6 +211,24 @@ def _check_image(image_rgb) -> np.ndarray:
     return np.ascontiguousarray(image)
 
 
+@functools.lru_cache(maxsize=2)
+def _hue_codes(min_saturation: int, min_value: int) -> np.ndarray:
+    """(2^24,) uint16: for each 8-bit colour ``R + 2^8 G + 2^16 B`` its COLOR_RGB2HSV_FULL hue code
+    in [0, 256), plus 256 if its saturation code is below ``min_saturation`` or its value code
+    below ``min_value`` (background). Built with OpenCV's own conversion, so a look-up classifies a
+    pixel exactly as converting it would (32 MB, about 0.3 s, kept for the process)."""
+    codes = np.empty((256, 2**16), np.uint16)  # [B, R + 2^8 G]
+    rg = np.arange(2**16)
+    chunk = np.empty((16, 2**16, 3), np.uint8)
+    chunk[:, :, 0], chunk[:, :, 1] = rg & 0xFF, rg >> 8
+    for b in range(0, 256, 16):
+        chunk[:, :, 2] = np.arange(b, b + 16)[:, None]
+        hsv = cv2.cvtColor(chunk, cv2.COLOR_RGB2HSV_FULL)
+        background = cv2.inRange(hsv, (0, min_saturation, min_value), (255, 255, 255)) == 0
+        codes[b:b + 16] = hsv[:, :, 0] | background.astype(np.uint16) << 8
+    return codes.ravel()
+
+
 def _hue_lut(hues_deg: np.ndarray, tol_deg: float) -> np.ndarray:
     """(256,) uint8: label ``k + 1`` for the hue codes of colour ``k``'s band, 0 elsewhere.
     COLOR_RGB2HSV_FULL codes hue [0, 360) deg as [0, 256)."""
@@ -210,53 +241,46 @@ def _hue_lut(hues_deg: np.ndarray, tol_deg: float) -> np.ndarray:
 
 
 def _blob_centroids(labels: np.ndarray, wanted: list[int], settings: DetectorSettings) -> dict[int, tuple[float, float]]:
-    """Centroids ``label -> (u, v)`` [px, in ``labels``' pixels] of the colours ``wanted`` (labels
-    ``k + 1``) that form one acceptable blob in ``labels`` (H, W) uint8 (see the module docstring).
+    """Centroids ``label -> (u, v)`` [px, in ``labels``' pixels] of the colours ``wanted`` that
+    form one acceptable blob in ``labels`` (H, W) uint8 (colour ``k`` has label ``k + 1``, 0 is
+    background; see the module docstring).
 
-    The blobs of a colour are the 8-connected components of its pixels. They are found by labelling
-    the components of all colours' pixels at once: a component of one colour is a blob of that
-    colour. Only a colour found in a large component holding several colours (blobs of different
-    colours touching) is labelled again on its own, by :func:`_single_blob_centroid`.
+    A colour's blobs are the 8-connected components of its pixels. They are labelled for all
+    colours at once, in the bounding box of all coloured pixels: a component whose bounding box
+    holds pixels of one colour only is a blob of that colour, with OpenCV's statistics and
+    centroid. A colour found in any other box (blobs of different colours touching, or lying in
+    each other's boxes) is labelled again on its own by :func:`_single_blob_centroid`.
     """
-    u0, v0, w, h = cv2.boundingRect(labels)  # every colour's pixels: look no further
+    u0, v0, w, h = cv2.boundingRect(labels)
     if w == 0:
         return {}
-    H, W = labels.shape
+    shape = labels.shape
     labels = labels[v0:v0 + h, u0:u0 + w]
-    _, components, stats, centroids = cv2.connectedComponentsWithStats(labels, connectivity=8, ltype=_label_type(w, h))
+    _, _, stats, centroids = cv2.connectedComponentsWithStats(labels, connectivity=8, ltype=_label_type(w, h))
     blobs: dict[int, list[int]] = {}  # colour -> its components of at least the least area
     mixed: set[int] = set()
-    for c, (x, y, bw, bh, area) in enumerate(stats.tolist()):
+    stats, centroids = stats.tolist(), centroids.tolist()
+    for c, (x, y, bw, bh, area) in enumerate(stats):
         if c == 0 or area < settings.min_area_px:
             continue  # the background, or too small for any colour in it to count
-        sub = labels[y:y + bh, x:x + bw]
-        mask = cv2.compare(components[y:y + bh, x:x + bw], c, cv2.CMP_EQ)
-        lo, hi, _, _ = cv2.minMaxLoc(sub, mask)
+        box = labels[y:y + bh, x:x + bw]
+        lo, hi, _, _ = cv2.minMaxLoc(box, box)  # over the box's coloured pixels
         if lo == hi:
             blobs.setdefault(int(hi), []).append(c)
         else:
-            mixed.update(np.unique(sub[mask > 0]).tolist())
-    box = _Box(u0, v0, W, H)
+            mixed.update(np.unique(box[box > 0]).tolist())
     out = {}
     for k in wanted:
         if k in mixed:
-            centroid = _single_blob_centroid(labels, k, box, settings)
+            centroid = _single_blob_centroid(labels, k, (u0, v0), shape, settings)
         elif len(blobs.get(k, ())) == 1:
-            centroid = _accepted_centroid(stats[blobs[k][0]].tolist(), centroids[blobs[k][0]].tolist(), 0, 0, box, settings)
+            c = blobs[k][0]
+            centroid = _accepted_centroid(stats[c], centroids[c], (u0, v0), shape, settings)
         else:
             centroid = None  # nothing, or ambiguous (a cut or a second object of the same colour)
         if centroid is not None:
             out[k] = centroid
     return out
-
-
-class _Box(NamedTuple):
-    """Where a crop of an image lies: its top-left pixel ``(u0, v0)`` and the image's size [px]."""
-
-    u0: int
-    v0: int
-    width: int
-    height: int
 
 
 def _label_type(w: int, h: int) -> int:
@@ -265,23 +289,24 @@ def _label_type(w: int, h: int) -> int:
     return cv2.CV_16U if ((w + 1) // 2) * ((h + 1) // 2) < 65535 else cv2.CV_32S
 
 
-def _accepted_centroid(stat: list[int], centroid: list[float], x0: int, y0: int, box: _Box,
+def _accepted_centroid(stat: list[int], centroid: list[float], origin_uv: tuple[int, int], shape: tuple[int, int],
                        settings: DetectorSettings) -> tuple[float, float] | None:
-    """The centroid [px, in the image's pixels] of a blob of statistics ``stat`` (x, y, w, h, area)
-    and centroid found in a sub-image at ``(x0, y0)`` of a crop placed by ``box``, or None if the
-    blob is clipped by the image border or bitten into."""
+    """Centroid [px, in the image's pixels] of a blob with OpenCV statistics ``stat`` (x, y, w, h,
+    area) and ``centroid`` in a sub-image whose top-left pixel is ``origin_uv`` in an image of
+    ``shape`` (H, W); None if the blob is clipped by the image border or bitten into."""
     x, y, bw, bh, area = stat
-    u0, v0 = box.u0 + x0, box.v0 + y0
-    if u0 + x == 0 or v0 + y == 0 or u0 + x + bw == box.width or v0 + y + bh == box.height:
+    u, v = origin_uv[0] + x, origin_uv[1] + y
+    if u == 0 or v == 0 or u + bw == shape[1] or v + bh == shape[0]:
         return None  # clipped by the image border: its centroid would be biased
     if area < settings.min_fill * np.pi / 4.0 * max(bw, bh) ** 2:
         return None  # bitten into by an occluder
-    return centroid[0] + u0, centroid[1] + v0
+    return centroid[0] + origin_uv[0], centroid[1] + origin_uv[1]
 
 
-def _single_blob_centroid(labels: np.ndarray, label: int, box: _Box, settings: DetectorSettings) -> tuple[float, float] | None:
-    """Centroid ``(u, v)`` [px, in the image's pixels] of the one acceptable blob of ``label`` in
-    ``labels`` (h, w) uint8, a crop of the image placed by ``box``, or None."""
+def _single_blob_centroid(labels: np.ndarray, label: int, origin_uv: tuple[int, int], shape: tuple[int, int],
+                          settings: DetectorSettings) -> tuple[float, float] | None:
+    """Centroid [px, in the image's pixels] of the one acceptable blob of ``label`` in ``labels``
+    (h, w) uint8, the sub-image at ``origin_uv`` of an image of ``shape`` (H, W), or None."""
     mask = cv2.compare(labels, label, cv2.CMP_EQ)
     x0, y0, w, h = cv2.boundingRect(mask)
     if w * h < settings.min_area_px:
@@ -291,4 +316,5 @@ def _single_blob_centroid(labels: np.ndarray, label: int, box: _Box, settings: D
     blobs = [c for c, row in enumerate(stats.tolist()) if c > 0 and row[cv2.CC_STAT_AREA] >= settings.min_area_px]
     if len(blobs) != 1:
         return None  # nothing, or ambiguous (a cut or a second object of the same colour)
-    return _accepted_centroid(stats[blobs[0]].tolist(), centroids[blobs[0]].tolist(), x0, y0, box, settings)
+    origin_uv = (origin_uv[0] + x0, origin_uv[1] + y0)
+    return _accepted_centroid(stats[blobs[0]].tolist(), centroids[blobs[0]].tolist(), origin_uv, shape, settings)

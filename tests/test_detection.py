@@ -139,3 +139,117 @@ def test_detection_does_not_import_pybullet():
 
     code = "import sys, stereo6d.detection; sys.exit('pybullet' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+# --------------------------------------------------------------- against a per-colour reference
+def reference_detect(image, colours, offset_uv=(0, 0)):
+    """The module's occlusion policy written out plainly, as an oracle: OpenCV's HSV conversion of
+    every pixel, then per colour its mask on the whole image, OpenCV's labelling with statistics,
+    and the acceptance rules (default settings). Returns ``uv`` (N, 2) [px] (NaN where not visible)
+    and the masks."""
+    settings = DetectorSettings()
+    hsv = cv2.cvtColor(image, cv2.COLOR_RGB2HSV_FULL).astype(float)
+    bright = (hsv[..., 1] >= 255 * settings.min_saturation) & (hsv[..., 2] >= 255 * settings.min_value)
+    H, W = bright.shape
+    uv, masks = np.full((len(colours), 2), np.nan), []
+    for i, h_deg in enumerate(hue_deg(colours)):
+        d = np.abs(hsv[..., 0] * 360.0 / 256.0 - h_deg)
+        mask = (bright & (np.minimum(d, 360.0 - d) <= settings.hue_tolerance_deg)).astype(np.uint8)
+        masks.append(mask)
+        _, _, stats, centroids = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_32S)
+        big = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] >= settings.min_area_px) + 1
+        if big.size != 1:
+            continue
+        x, y, w, h, area = stats[big[0]]
+        if x == 0 or y == 0 or x + w == W or y + h == H:
+            continue
+        if area >= settings.min_fill * np.pi / 4.0 * max(w, h) ** 2:
+            uv[i] = centroids[big[0]] + np.asarray(offset_uv, float)
+    return uv, masks
+
+
+def assert_same_as_reference(found, colours, image, offset_uv=(0, 0)):
+    uv, _ = reference_detect(image, colours, offset_uv)
+    np.testing.assert_array_equal(found.visible, np.isfinite(uv[:, 0]))
+    np.testing.assert_allclose(found.uv, uv, rtol=0, atol=1e-9)
+
+
+def colours_touch(masks):
+    """Whether pixels of two different colours are 8-neighbours."""
+    grown = [cv2.dilate(m, np.ones((3, 3), np.uint8)) for m in masks]
+    return any(np.any(grown[i] & masks[j]) for i in range(len(masks)) for j in range(len(masks)) if i != j)
+
+
+def test_crowded_scenes_equal_the_per_colour_reference():
+    """Random crowded scenes: discs of all eight colours touching, overlapping, cut, bitten,
+    clipped by the border, shaded, with specks; every point equals the reference (to 1e-9 px),
+    also in regions with an offset and when looking for one marker only."""
+    rng = np.random.default_rng(1)
+    palette = np.concatenate([EE_COLOURS_RGB, TARGET_COLOURS_RGB])
+    det = MarkerDetector({"ee": EE_COLOURS_RGB, "target": TARGET_COLOURS_RGB})
+    visible = touching_and_visible = 0
+    for _ in range(150):
+        img = blank(90, 120)
+        for _ in range(rng.integers(4, 14)):
+            disc(img, rng.uniform(-6, [126, 96]), rng.uniform(2.5, 10), palette[rng.integers(8)], shade=rng.uniform(0.4, 1))
+        for _ in range(rng.integers(0, 3)):
+            p = rng.integers(0, [120, 90], size=(2, 2))
+            cv2.line(img, tuple(map(int, p[0])), tuple(map(int, p[1])), (90, 90, 90), int(rng.integers(1, 4)))
+        specks = rng.integers(0, [90, 120], size=(5, 2))
+        img[specks[:, 0], specks[:, 1]] = (255 * palette[rng.integers(8, size=5)]).astype(np.uint8)
+        u0, v0 = (int(x) for x in rng.integers(0, 30, size=2))
+        region = img[v0:, u0:]
+        found, region_found = det.detect(img), det.detect(region, (u0, v0))
+        only_target = det.detect(region, (u0, v0), names=["target"])
+        assert list(only_target) == ["target"]
+        for name, colours in (("ee", EE_COLOURS_RGB), ("target", TARGET_COLOURS_RGB)):
+            assert_same_as_reference(found[name], colours, img)
+            assert_same_as_reference(region_found[name], colours, region, (u0, v0))
+        np.testing.assert_array_equal(only_target["target"].uv, region_found["target"].uv)
+        n_visible = sum(int(v.visible.sum()) for v in found.values())
+        visible += n_visible
+        touching_and_visible += colours_touch(reference_detect(img, palette)[1]) and n_visible > 0
+    assert visible > 150 and touching_and_visible > 50  # the scenes exercise acceptance and touching colours
+
+
+def test_colour_classification_equals_the_hsv_conversion_at_the_band_edges():
+    """Discs whose colour lies at a hue band's edge or the saturation/value thresholds (a
+    round-trip through OpenCV's HSV): detected exactly when the reference's HSV conversion puts it
+    in a band, and then at the reference's centroid."""
+    rng = np.random.default_rng(2)
+    palette = np.concatenate([EE_COLOURS_RGB, TARGET_COLOURS_RGB])
+    det = MarkerDetector({"all": palette})
+    s = DetectorSettings()
+    edges = (np.concatenate([hue_deg(palette) - s.hue_tolerance_deg, hue_deg(palette) + s.hue_tolerance_deg]) * 256 / 360) % 256
+    hits = 0
+    for _ in range(300):
+        hsv = np.array([[[rng.choice(edges) + rng.uniform(-2, 2), 255 * s.min_saturation + rng.uniform(-3, 80),
+                          255 * s.min_value + rng.uniform(-3, 200)]]])
+        rgb = cv2.cvtColor(np.clip(np.round(hsv), 0, 255).astype(np.uint8), cv2.COLOR_HSV2RGB_FULL)[0, 0] / 255.0
+        img = blank(24, 24)
+        disc(img, (11.5, 11.5), 6, rgb)
+        found = det.detect(img)["all"]
+        assert_same_as_reference(found, palette, img)
+        hits += found.visible.any()
+    assert 50 < hits < 250  # both sides of the edges are sampled
+
+
+def test_unknown_marker_name_raises():
+    with pytest.raises(ConfigError):
+        MarkerDetector({"ee": EE_COLOURS_RGB}).detect(blank(), names=["target"])
+
+
+@pytest.mark.sim
+def test_rendered_regions_and_frames_equal_the_per_colour_reference():
+    from sim.camera_process import marker_colours
+    from sim.plant import PyBulletPlant
+
+    with PyBulletPlant() as plant:
+        colours = marker_colours(plant.world.settings)
+        for full in (False, True):
+            for camera in plant.render_stereo(full=full):
+                for roi, image in camera:
+                    found = plant.detector.detect(image, (roi.u0, roi.v0))
+                    assert any(v.visible.all() for v in found.values())
+                    for name, view in found.items():
+                        assert_same_as_reference(view, colours[name], image, (roi.u0, roi.v0))

@@ -222,7 +222,7 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
     return {"metrics": out.metrics, "headline": headline}
 
 
-def bench_sweep_speedup(n_trials: int = 40) -> float:
+def bench_sweep_speedup(n_trials: int = 12) -> float:
     """Wall-time speed-up of the large-displacement sweep from 1 to 2 local worker processes (the
     quick config with ``n_trials`` trials, fresh folders; every trial runs every method)."""
     import tempfile

@@ -287,7 +287,8 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
     headline = [f"methods.{m}.{k}" for m in methods
                 for k in ("success_rate", "success_rate_in_view", "success_rate_half_turn_optical_axis", "max_depth_excursion_m")]
     headline += ["conditioning.cond_img.p100", "conditioning.cond_stacked.p50"]
-    headline += ["paths.summary.calibrated.centroid_max_distance_m", "paths.summary.miscalibrated.centroid_max_distance_m"]
+    headline += ["paths.summary.calibrated.centroid_max_distance_m", "paths.summary.miscalibrated.centroid_max_distance_m",
+                 "paths.finding"]
     return {"metrics": out.metrics, "headline": headline}
 
 

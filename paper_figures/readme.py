@@ -52,8 +52,12 @@ def study_section(results_dir: Path, link_base: Path) -> str:
         "| metric | value |",
         "|---|---|",
     ]
-    lines += [f"| `{k}` | {_fmt(flat.get(k))} |" for k in keys]
+    # long texts (a study's written finding) read better as paragraphs than as table cells
+    texts = [k for k in keys if isinstance(flat.get(k), str) and len(flat[k]) > 80]
+    lines += [f"| `{k}` | {_fmt(flat.get(k))} |" for k in keys if k not in texts]
     lines.append("")
+    for k in texts:
+        lines += [f"`{k}`:", "", f"> {flat[k]}", ""]
     for png in sorted((results_dir / "figures").glob("*.png")):
         rel = Path(os.path.relpath(png, link_base)).as_posix()
         lines.append(f"![{summary['name']}: {png.stem}]({rel})")

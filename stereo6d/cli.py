@@ -97,7 +97,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
             print(f"{name}: {len(files)} figure files", file=sys.stderr)
         if args.readme:
             readme = Path(args.readme)
-            update_readme(readme, results_section(args.results, names, readme.parent))
+            # every study with saved results, so that re-running a few (--only) keeps the others
+            update_readme(readme, results_section(args.results, list(STUDIES), readme.parent))
     except ConfigError as exc:
         print(f"config error: {exc}", file=sys.stderr)
         return 2

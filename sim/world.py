@@ -23,6 +23,7 @@ step from 35 to 30 us with bitwise the same trajectories (joint limits are const
 
 from __future__ import annotations
 
+import ctypes
 import os
 import sys
 from collections.abc import Iterator
@@ -133,6 +134,9 @@ def _quiet_stdout() -> Iterator[None]:
             os.dup2(devnull.fileno(), 1)
         yield
     finally:
+        # C stdio buffers a pipe or file: flush it into /dev/null before restoring, or it reaches the
+        # real stdout at exit
+        ctypes.CDLL(None).fflush(None)
         os.dup2(saved, 1)
         os.close(saved)
 

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from stereo6d import se3
-from stereo6d.camera import PinholeCamera
 from stereo6d.control.ibvs import IBVS, DepthMode
 from stereo6d.faults import (
     DelayFrames,
@@ -26,13 +25,9 @@ from stereo6d.faults import (
 from stereo6d.plants import FreeFlyingEndEffector
 from stereo6d.runner import LoopSettings, Status, run
 from stereo6d.safety import SafetyEnvelope, SafetyLimits, safety_summary
-from stereo6d.stereo import StereoRig
 
-CAMERA = PinholeCamera(800.0, 800.0, 320.0, 240.0, 640, 480)
-RIG = StereoRig.rectified(CAMERA, 0.1)
-T_B_CL = se3.look_at([0.5, 0.0, 1.2], [0.5, 0.0, 0.2], up=[1.0, 0.0, 0.0])
-P_EE = np.array([[0.03, 0.03, 0.0], [-0.03, 0.03, 0.0], [-0.03, -0.03, 0.0], [0.03, -0.03, 0.0]])
-T_B_EE_DESIRED = se3.make_T(np.eye(3), [0.5, 0.0, 0.2])
+from test_faults import P_EE, RIG, T_B_CL, T_B_EE_DESIRED  # the fault tests' scene
+
 EPISODE_S, EPISODES, DT, VISION = 20.0, 30, 0.01, 0.03
 FAULTS_END_BY = 14.0
 

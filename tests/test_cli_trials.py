@@ -29,3 +29,22 @@ def test_trials_run_options_and_bad_file(tmp_path, capsys):
     args[5] = str(tmp_path / "bad.json")
     assert main(args) == 2
     assert "controller" in capsys.readouterr().err
+
+
+def test_trials_run_every_method_on_an_eye_to_hand_stereo_set(tmp_path, capsys):
+    from test_ibvs import stereo_set
+
+    # continuous-time laws at 10 ms steps (the sliding surface's kappa = 10 1/s needs dt << 0.1 s);
+    # PBVS's gain is its fraction per step
+    for method, gain in (("6d", 3.0), ("6d-smc", 3.0), ("ibvs", 3.0), ("pbvs", 0.03)):
+        d = stereo_set()
+        d["controller"].update(gain=gain, dt=0.01, feature_tolerance_px=0.005, max_steps=3000)
+        (tmp_path / f"{method}.json").write_text(json.dumps(d))
+        out = tmp_path / method
+        assert main(["trials", "run", "--method", method, "--trials", str(tmp_path / f"{method}.json"), "--out", str(out)]) == 0
+        row = next(csv.DictReader((out / "trials.csv").open()))
+        assert list(row)[:7] == ["id", "status", "steps", "final_feature_error_px", "final_position_error_m",
+                                 "final_rotation_error_deg", "features_left_image"]
+        # eye-to-hand success: within 1 mm and 0.1 deg
+        assert float(row["final_position_error_m"]) < 1e-3 and float(row["final_rotation_error_deg"]) < 0.1, (method, row)
+        assert json.loads((out / "summary.json").read_text())["success_rate"] == 1.0

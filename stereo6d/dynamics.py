@@ -282,11 +282,15 @@ class ArmDynamics:
         return self._slotine_li_regressor(q, v, w, a)
 
     def _slotine_li_regressor(self, q, v, w, a):
-        # gravity enters rnea as a base acceleration, so the regressor is linear in it: the
-        # doubled-gravity copy supplies Y(q, 0, 0) inside the first call (two calls instead of three)
         mean = 0.5 * (v + w)
+        return self._slotine_li_regressor_halves(q, mean, v - mean, a)
+
+    def _slotine_li_regressor_halves(self, q, mean, half_diff, a):
+        # Y_r from (v + w) / 2 and (v - w) / 2, for a caller that has v - w at hand (one numpy call
+        # less). Gravity enters rnea as a base acceleration, so the regressor is linear in it: the
+        # doubled-gravity copy supplies Y(q, 0, 0) inside the first call (two calls instead of three)
         y_first = pin.computeJointTorqueRegressor(self._model_2g, self._data_2g, q, mean, a)
-        return y_first - pin.computeJointTorqueRegressor(self.model, self._data, q, v - mean, self._zeros)
+        return y_first - pin.computeJointTorqueRegressor(self.model, self._data, q, half_diff, self._zeros)
 
     # --------------------------------------------------------------------------- kinematics
     def marker_pose(self, q: np.ndarray) -> np.ndarray:

@@ -288,8 +288,13 @@ def visual_error(W_s: np.ndarray, W_sd: np.ndarray) -> np.ndarray:
     ----------
     W_s, W_sd : (6,) ``[x_s, y_s, z_s]`` px, ``[alpha_s, beta_s, gamma_s]`` rad.
     """
-    dW = W_s - W_sd
-    # stereo6d.conventions.wrap_angle on three Python floats (a numpy call costs more than all three)
+    return np.array(_visual_error_list(W_s, W_sd))
+
+
+def _visual_error_list(W_s: np.ndarray, W_sd: np.ndarray) -> list[float]:
+    # visual_error as six Python floats, the form the hot path works in;
+    # stereo6d.conventions.wrap_angle on three floats (a numpy call costs more than all three)
+    dW = (W_s - W_sd).tolist()
     for i in (3, 4, 5):
         dW[i] = math.pi - (math.pi - dW[i]) % _TWO_PI
     return dW
@@ -338,31 +343,49 @@ def sliding_surface_step(
     new_state : SurfaceState
     log : SurfaceLog
     """
+    rows = _surface_lists(state, dW.tolist(), dW_dot.tolist(), Wd_dot.tolist(), Wd_ddot.tolist(), dt, gains)
+    S, S_d, S_s, sigma, Wr_dot, Wr_ddot = np.array(rows)  # one allocation, row views
+    return Wr_dot, Wr_ddot, _advanced(state, S, sigma, dt, gains), SurfaceLog(S, S_d, S_s, sigma)
+
+
+def _surface_lists(
+    state: SurfaceState, e: list, e_dot: list, wd: list, wdd: list, dt: float, gains: SlidingModeGains
+) -> list[tuple[float, ...]]:
+    # sliding_surface_step on lists of six Python floats, returning the rows
+    # (S, S_d, S_s, sigma, Wr_dot, Wr_ddot): a numpy call on a 6-vector costs ~1 us, more than the
+    # arithmetic, and this runs every 4 ms. One pass over the six rows of the visual space, each
+    # giving its column of the result (half the cost of one list comprehension per result row).
     alpha = gains.alpha
     if gains.variant is SlidingModeVariant.FIRST_ORDER_SIGN:
-        alpha_dW = alpha * dW
-        S = dW_dot + alpha_dW
-        return Wd_dot - alpha_dW, Wd_ddot - alpha * dW_dot, state, SurfaceLog(S, _ZERO6, S, _ZERO6)
-    # element by element on Python floats: a numpy call on a 6-vector costs ~1 us, twenty times the
-    # arithmetic, and this runs every 4 ms
+        cols = []
+        for x, x_dot, w_dot, w_ddot in zip(e, e_dot, wd, wdd):
+            alpha_x = alpha * x
+            s = x_dot + alpha_x
+            cols.append((s, 0.0, s, 0.0, w_dot - alpha_x, w_ddot - alpha * x_dot))
+        return list(zip(*cols))
     kappa, lam, tanh = gains.kappa, gains.lam, math.tanh
-    e, e_dot, wd, wdd = dW.tolist(), dW_dot.tolist(), Wd_dot.tolist(), Wd_ddot.tolist()
-    S = [a + alpha * b for a, b in zip(e_dot, e)]
-    S0 = S if state.S0 is None else state.S0.tolist()
     decay = math.exp(-kappa * state.elapsed)
-    rows = [S, [0.0] * 6, [0.0] * 6, state.sigma.tolist(), [0.0] * 6, [0.0] * 6]
-    _, S_d, S_s, sigma, Wr_dot, Wr_ddot = rows
-    for i, g in enumerate(gains.gamma_rows.tolist()):
-        s_d = S0[i] * decay
-        s_s = S[i] - s_d
+    first = state.S0 is None  # S(t0) is this step's S
+    S0 = e if first else state.S0.tolist()
+    cols = []
+    for x, x_dot, w_dot, w_ddot, s0, sigma, g in zip(
+        e, e_dot, wd, wdd, S0, state.sigma.tolist(), gains.gamma_rows.tolist()
+    ):
+        alpha_x = alpha * x
+        s = x_dot + alpha_x
+        s_d = (s if first else s0) * decay
+        s_s = s - s_d
         switch = tanh(lam * s_s)
-        sigma[i] += dt * switch
-        S_d[i], S_s[i] = s_d, s_s
-        Wr_dot[i] = wd[i] - alpha * e[i] + s_d - g * sigma[i]
-        Wr_ddot[i] = wdd[i] - alpha * e_dot[i] - kappa * s_d - g * switch
-    S, S_d, S_s, sigma, Wr_dot, Wr_ddot = np.array(rows)  # one allocation, row views
-    S0_arr = S if state.S0 is None else state.S0
-    return Wr_dot, Wr_ddot, SurfaceState(S0_arr, state.elapsed + dt, sigma), SurfaceLog(S, S_d, S_s, sigma)
+        sigma += dt * switch
+        cols.append((s, s_d, s_s, sigma, w_dot - alpha_x + s_d - g * sigma, w_ddot - alpha * x_dot - kappa * s_d - g * switch))
+    return list(zip(*cols))
+
+
+def _advanced(state: SurfaceState, S: np.ndarray, sigma: np.ndarray, dt: float, gains: SlidingModeGains) -> SurfaceState:
+    # the surface state after a step whose S and sigma rows are given; S(t0) is the first step's S
+    if gains.variant is SlidingModeVariant.FIRST_ORDER_SIGN:
+        return state  # no S_d, no sigma
+    return SurfaceState(S if state.S0 is None else state.S0, state.elapsed + dt, sigma)
 
 
 # -------------------------------------------------------------------------- joint reference
@@ -415,10 +438,11 @@ def damped_inverse(J: np.ndarray, s_threshold: float, mu_max: float) -> DampedIn
     """
     lu, piv, info = lapack.dgetrf(J)
     if info == 0:
-        J_inv, info = lapack.dgetri(lu, piv)
+        J_inv, info = lapack.dgetri(lu, piv, overwrite_lu=True)  # lu is ours: no copy
     if info == 0:
-        norm_inv = blas.dnrm2(J_inv.ravel())
-        cond = blas.dnrm2(J.ravel()) * norm_inv
+        # ravel("K"): LAPACK's inverse is column-major, and a C-order ravel would copy it
+        norm_inv = blas.dnrm2(J_inv.ravel("K"))
+        cond = blas.dnrm2(J.ravel("K")) * norm_inv
         if norm_inv * s_threshold <= 1.0:
             return DampedInverse(J_inv, cond, 0.0)
     else:
@@ -465,11 +489,12 @@ def joint_reference(
     q_dot_r : (n,) rad/s (or the twist, m/s and rad/s)
     q_ddot_r : (n,) rad/s^2
     """
-    q_dot_r = J_R_inv @ (J_img_hat_inv @ Wr_dot)
-    twist_rate = J_img_hat_inv @ Wr_ddot
+    # ndarray.dot, not @: the same BLAS call at half of numpy's per-call cost on these sizes
+    q_dot_r = J_R_inv.dot(J_img_hat_inv.dot(Wr_dot))
+    twist_rate = J_img_hat_inv.dot(Wr_ddot)
     if J_R_dot is not None:
-        twist_rate -= J_R_dot @ q_dot_r
-    return q_dot_r, J_R_inv @ twist_rate
+        twist_rate -= J_R_dot.dot(q_dot_r)
+    return q_dot_r, J_R_inv.dot(twist_rate)
 
 
 def _inverse_image_jacobian(J_img_hat: np.ndarray) -> np.ndarray:
@@ -504,10 +529,19 @@ class SmcParams:
     Gamma: np.ndarray
     tau_max: np.ndarray
     K_s: np.ndarray
-    tau_max_list: list[float] = field(init=False, repr=False, compare=False)
+    _neg_tau_max: np.ndarray = field(init=False, repr=False, compare=False)
+    _dt_Gamma: tuple[float, np.ndarray] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "tau_max_list", np.asarray(self.tau_max, float).tolist())
+        object.__setattr__(self, "_neg_tau_max", -np.asarray(self.tau_max, float))
+        object.__setattr__(self, "_dt_Gamma", (math.nan, self.Gamma))
+
+    def _scaled_Gamma(self, dt: float) -> np.ndarray:
+        # dt * Gamma, kept for the last dt (the control period of a run is fixed; a numpy call saved
+        # per step); a derived cache, not state, hence set on the frozen instance
+        if dt != self._dt_Gamma[0]:
+            object.__setattr__(self, "_dt_Gamma", (dt, dt * self.Gamma))
+        return self._dt_Gamma[1]
 
 
 def adaptation_gain(theta_hat0: np.ndarray, gains: SlidingModeGains) -> np.ndarray:
@@ -686,36 +720,40 @@ def smc_torque_step(
     gains = params.gains
     J_R, J_R_dot = dyn._marker_jacobian_and_rate(q, q_dot)
     inverse = damped_inverse(J_R, gains.s_threshold, gains.mu_max)
-    dW = visual_error(inputs.W_s, inputs.W_sd)
-    W_s_dot_model = inputs.J_img_hat @ (J_R @ q_dot)
+    # ndarray.dot, not @: the same BLAS call at half of numpy's per-call cost on these sizes
+    W_s_dot_model = inputs.J_img_hat.dot(J_R.dot(q_dot))
     dW_dot = W_s_dot_model - inputs.Wd_dot
     if inputs.W_s_dot_bias is not _ZERO6:
         dW_dot += inputs.W_s_dot_bias
-    Wr_dot, Wr_ddot, surface, surface_log = sliding_surface_step(
-        state.surface, dW, dW_dot, inputs.Wd_dot, inputs.Wd_ddot, dt, gains
-    )
+    # the surface on Python floats (numpy's per-call cost dominates at this size), then one
+    # allocation for all its 6-vectors
+    dW = _visual_error_list(inputs.W_s, inputs.W_sd)
+    rows = _surface_lists(state.surface, dW, dW_dot.tolist(), inputs.Wd_dot.tolist(), inputs.Wd_ddot.tolist(), dt, gains)
+    dW, S, S_d, S_s, sigma, Wr_dot, Wr_ddot = np.array([dW, *rows])  # row views
     if inputs.W_s_dot_bias is not _ZERO6:
         # Wr_dot is the wanted true rate; J_img_hat J_R q_dot has to supply all but b_hat of it
         Wr_dot = Wr_dot - inputs.W_s_dot_bias
     q_dot_r, q_ddot_r = joint_reference(inverse.J_inv, inputs.J_img_hat_inv, Wr_dot, Wr_ddot, J_R_dot)
     S_q = q_dot - q_dot_r
-    Y_r = dyn._slotine_li_regressor(q, q_dot, q_dot_r, q_ddot_r)
+    half_S_q = 0.5 * S_q
+    Y_r = dyn._slotine_li_regressor_halves(q, q_dot - half_S_q, half_S_q, q_ddot_r)
     theta_hat = state.theta_hat
     if gains.variant is SlidingModeVariant.ADAPTIVE_SECOND_ORDER:
-        theta_hat = theta_hat - (dt * params.Gamma) * (S_q @ Y_r)
-    tau = Y_r @ theta_hat - params.K_d @ S_q
+        update = S_q.dot(Y_r)
+        update *= params._scaled_Gamma(dt)
+        theta_hat = theta_hat - update
+    tau = Y_r.dot(theta_hat)
+    tau -= params.K_d.dot(S_q)
     if gains.variant is SlidingModeVariant.FIRST_ORDER_SIGN:
         tau -= params.K_s * np.sign(S_q)
-    # the limit test on Python floats (three numpy calls otherwise)
-    saturated = [abs(x) > m for x, m in zip(tau.tolist(), params.tau_max_list)]
-    if gains.saturate and any(saturated):
-        tau = np.minimum(np.maximum(tau, -params.tau_max), params.tau_max)
-    saturated = np.array(saturated)
+    saturated = np.abs(tau) > params.tau_max
+    if gains.saturate:
+        # clipping leaves a torque within its limit unchanged: cheaper than testing first
+        tau = np.minimum(np.maximum(tau, params._neg_tau_max), params.tau_max)
     log = SmcLog(
-        dW, surface_log.S, surface_log.S_d, surface_log.S_s, surface_log.sigma, S_q, tau, saturated,
-        _norm(theta_hat), inverse.cond, inverse.mu, W_s_dot_model,
+        dW, S, S_d, S_s, sigma, S_q, tau, saturated, _norm(theta_hat), inverse.cond, inverse.mu, W_s_dot_model,
     )
-    return tau, SmcState(surface, theta_hat), log
+    return tau, SmcState(_advanced(state.surface, S, sigma, dt, gains), theta_hat), log
 
 
 def hold_torque(
@@ -1192,7 +1230,7 @@ class SlidingModeController:
 
 
 def _norm(x: np.ndarray) -> float:
-    return math.sqrt(x @ x)
+    return math.sqrt(x.dot(x))  # ndarray.dot: half the per-call cost of @
 
 
 def _check_desired(W_sd, Wd_dot, Wd_ddot) -> None:

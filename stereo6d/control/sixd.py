@@ -228,7 +228,7 @@ class SixDController:
                 # fixed goal, held frame: the command and error are those of the frame's first step
                 return ControlOutput(state.command, state, state.log)
             dW = visual_error(W_s, W_sd)
-            u = cache.J_hat_inv @ (Wd_dot - self.gain * dW)
+            u = cache.J_hat_inv.dot(Wd_dot - self.gain * dW)  # .dot: the same product, half the call cost of @ here
         else:
             u, surface, slog = velocity_step(state.surface, W_s, cache.J_hat, _EYE6, state.command, W_sd, Wd_dot, dt, self.smc_gains)
             dW = slog.dW

@@ -220,27 +220,35 @@ def test_save_run_reraises_an_interruption_after_saving(tmp_path):
     assert load_trace(tmp_path / "traces" / "partial.npz")["t"].shape == (5,)
 
 
+def cli_env() -> dict:
+    """The environment of a ``stereo6d`` subprocess that can import the test modules' studies."""
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")])}
+
+
+def signal_cli(args: list[str], started, sig: int) -> int:
+    """Run ``stereo6d ARGS`` in a subprocess, send it ``sig`` once ``started()`` is true, and return
+    its exit code (the process is killed if anything goes wrong)."""
+    proc = subprocess.Popen([sys.executable, "-m", "stereo6d.cli", *args], env=cli_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 60
+        while not started():
+            assert proc.poll() is None, proc.stderr.read().decode()
+            assert time.monotonic() < deadline, "the command did not start"
+            time.sleep(0.02)
+        proc.send_signal(sig)
+        return proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_a_signalled_run_leaves_its_partial_trace_and_an_interrupted_summary(tmp_path, sig):
     marker = tmp_path / "marker"
     path = _config(tmp_path, "test_experiment:slow_study", f'marker = "{marker}"')
     out = tmp_path / "out"
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")])}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "stereo6d.cli", "run", str(path), "--out", str(out), "--no-progress"],
-        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-    )
-    try:
-        deadline = time.monotonic() + 60
-        while not marker.exists():
-            assert proc.poll() is None, proc.stderr.read().decode()
-            assert time.monotonic() < deadline, "the study did not start"
-            time.sleep(0.05)
-        proc.send_signal(sig)
-        code = proc.wait(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    code = signal_cli(["run", str(path), "--out", str(out), "--no-progress"], marker.exists, sig)
     assert code == 130
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "interrupted"

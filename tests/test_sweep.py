@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -16,6 +15,7 @@ import pytest
 from stereo6d.errors import ConfigError
 from stereo6d.experiment import ResultsDir, load_config, run_experiment
 from stereo6d.sweep import SweepSettings, check_trials, load_trials, run_sweep, success_rates, trial_seed_sequence
+from test_experiment import cli_env, signal_cli  # the signalled-subprocess helper
 
 TESTS = Path(__file__).parent
 
@@ -145,27 +145,15 @@ def test_a_signalled_sweep_resumes_where_it_stopped(tmp_path, sig, workers):
     log = tmp_path / "log.txt"
     path = _write_config(tmp_path, n=8, log=str(log), sleep_s=0.2)
     out = tmp_path / "out"
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")])}
-    cmd = [sys.executable, "-m", "stereo6d.cli", "sweep", str(path), "--workers", str(workers), "--out", str(out), "--no-progress"]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    try:
-        deadline = time.monotonic() + 60
-        while len(list((out / "trials").glob("*.json"))) < 2:
-            assert proc.poll() is None, proc.stderr.read().decode()
-            assert time.monotonic() < deadline, "the sweep did not start"
-            time.sleep(0.02)
-        proc.send_signal(sig)
-        code = proc.wait(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    args = ["sweep", str(path), "--workers", str(workers), "--out", str(out), "--no-progress"]
+    code = signal_cli(args, lambda: len(list((out / "trials").glob("*.json"))) >= 2, sig)
     assert code == 130
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "interrupted"
     finished = {p.stem for p in (out / "trials").glob("*.json")}
     assert 2 <= len(finished) < 8
     log.write_text("")
-    done = subprocess.run(cmd, env=env, capture_output=True, timeout=120)
+    done = subprocess.run([sys.executable, "-m", "stereo6d.cli", *args], env=cli_env(), capture_output=True, timeout=120)
     assert done.returncode == 0, done.stderr.decode()
     rerun = set(log.read_text().split())
     assert rerun.isdisjoint(finished) and rerun | finished == {f"t{i:02d}" for i in range(8)}

@@ -17,7 +17,6 @@ from stereo6d.experiment import ResultsDir, load_config, run_experiment
 from stereo6d.sweep import SweepSettings, check_trials, load_trials, run_sweep, success_rates, trial_seed_sequence
 from test_experiment import cli_env, signal_cli  # the signalled-subprocess helper
 
-TESTS = Path(__file__).parent
 
 
 # ------------------------------------------------------------- trial generator and task of the configs

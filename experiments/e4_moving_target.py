@@ -6,8 +6,10 @@ random path), the task (the end-effector's pose relative to the target, taught f
 the start pose shifted by ``task.shift_m``) is tracked by :class:`stereo6d.target_tracking.TargetTracker`,
 optionally with 30 % of the frames dropped (:class:`stereo6d.faults.DropFrames`). Metrics per case
 over ``[t_motion + settle_s, end]``: the 6D visual error between ``W_s`` and ``W_sd`` (px, deg), the
-ground-truth error of ``T_target_ee`` (mm, deg) and the lag of the end-effector behind its desired
-ground-truth position (s).
+ground-truth error of ``T_target_ee`` (mm, deg), the lag of the end-effector behind its desired
+ground-truth position (s), and the same visual error without detection noise (``true_*``: the exact
+projections of the true poses through the true rig, measured with the controller's nominal visual
+space, :func:`stereo6d.target_tracking.true_task_errors`).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import numpy as np
 
 from stereo6d import schema, se3
 from stereo6d.control.sliding_mode import SlidingModeController, SlidingModeGains
+from stereo6d.detection import DetectorSettings
 from stereo6d.estimation import MotionModel, TargetFilterConfig
 from stereo6d.experiment import LoggedPlant, Progress, ResultsDir, named_tables
 from stereo6d.errors import ConfigError
@@ -26,7 +29,8 @@ from stereo6d.faults import DropFrames, FaultyPlant
 from stereo6d.plants import CommandKind
 from stereo6d import runner
 from stereo6d.runner import LoopSettings
-from stereo6d.target_tracking import TargetTracker, TrackingController, estimate_lag, frame_samples, relative_pose_errors
+from stereo6d.target_tracking import (TargetTracker, TrackingController, estimate_lag, frame_samples, relative_pose_errors,
+                                      true_task_errors)
 from stereo6d.visual_space import VisualSpace
 
 
@@ -100,14 +104,17 @@ def controller_gains(config: dict, case: dict | None = None) -> SlidingModeGains
 def run_case(name: str, case: dict, config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progress,
              rig_motion=None, on_frame=None) -> tuple[dict, dict]:
     """One closed-loop run; returns (metrics, trace)."""
-    from sim.plant import PyBulletPlant, default_rig, default_T_b_target
+    from sim.plant import PyBulletPlant, VisionSettings, default_rig, default_T_b_target
 
     scene, task, flt = config["scene"], config["task"], config["filter"]
     dt, duration = float(scene["control_period_s"]), float(scene["duration_s"])
     t_motion = float(scene["t_motion_s"])
     motion = target_motion(case["target"], config["targets"], default_T_b_target(), t_motion, rng)
     rig = default_rig(baseline_m=float(scene.get("baseline_m", 0.12)))
-    raw = PyBulletPlant(CommandKind.JOINT_TORQUE, rig, rig_motion=rig_motion, target_motion=motion)
+    samples = int(scene.get("supersampling", 1))
+    # anti-aliased images (several samples per pixel) carry the sub-pixel position in their edges' grey levels
+    vision = VisionSettings(supersampling=samples, detector=DetectorSettings(centroid="coverage" if samples > 1 else "moments"))
+    raw = PyBulletPlant(CommandKind.JOINT_TORQUE, rig, rig_motion=rig_motion, target_motion=motion, vision=vision)
     plant = raw
     if float(case.get("drop_probability", 0.0)) > 0:
         plant = FaultyPlant(raw, [DropFrames(probability=float(case["drop_probability"]))], rng)
@@ -130,7 +137,15 @@ def run_case(name: str, case: dict, config: dict, out: ResultsDir, rng: np.rando
                 on_frame(raw)
         result = runner.run(logged, TrackingController(law, tracker), settings, on_step=on_step)
     T_target_ee_desired = se3.inv(default_T_b_target()) @ T_b_ee_desired
+    tr = result.trace
+    t_f, e_px = frame_samples(tr, "tracking_error_px")
+    rows = np.searchsorted(tr["t"], t_f - 1e-9)  # the step at each frame's capture time
+    true_px, true_rad = true_task_errors(space, tracker.offset, raw.rig, tr["T_b_cl"][rows], tr["T_b_ee"][rows],
+                                         tr["T_b_target"][rows], raw.P_ee, raw.P_target)
     outcome = out.save_run(name, result, extra={
+        "true_frame_t": t_f,
+        "true_tracking_error_px": true_px,
+        "true_tracking_error_deg": np.degrees(true_rad),
         "uv_desired": np.stack([v.uv for v in desired_obs.views]),
         "image_size": np.array([[c.width, c.height] for c in (raw.rig.left, raw.rig.right)]),
         "T_target_ee_desired": T_target_ee_desired,
@@ -138,11 +153,9 @@ def run_case(name: str, case: dict, config: dict, out: ResultsDir, rng: np.rando
         "R_V_cl": space.frame.R_V_cl,
     })
     raw.close()
-    tr = result.trace
     window_from = t_motion + float(scene["settle_s"])
     # a line target stops at its end: the stop is a new transient, not tracking
     window_to = t_motion + float(config["targets"]["line_duration_s"]) if case["target"] == "line" else math.inf
-    t_f, e_px = frame_samples(tr, "tracking_error_px")
     _, e_deg = frame_samples(tr, "tracking_error_deg")
     keep = (t_f >= window_from) & (t_f <= window_to) & np.isfinite(e_px)
     dp, dr = relative_pose_errors(tr["T_b_target"], tr["T_b_ee"], T_target_ee_desired)
@@ -155,6 +168,8 @@ def run_case(name: str, case: dict, config: dict, out: ResultsDir, rng: np.rando
         "rms_tracking_error_px": float(np.sqrt(np.mean(e_px[keep] ** 2))),
         "rms_tracking_error_deg": float(np.sqrt(np.mean(e_deg[keep] ** 2))),
         "max_tracking_error_px": float(np.max(e_px[keep])),
+        "true_rms_tracking_error_px": float(np.sqrt(np.nanmean(true_px[keep] ** 2))),
+        "true_rms_tracking_error_deg": float(np.degrees(np.sqrt(np.nanmean(true_rad[keep] ** 2)))),
         "rms_gt_position_error_mm": float(1e3 * np.sqrt(np.mean(dp[w] ** 2))),
         "rms_gt_rotation_error_deg": float(np.degrees(np.sqrt(np.mean(dr[w] ** 2)))),
         "lag_s": estimate_lag(t[w], tr["T_b_ee"][w, :3, 3], p_desired[w], max_lag=0.5) if moving else 0.0,
@@ -207,6 +222,7 @@ CONFIG_SCHEMA = {
             "t_motion_s": schema.number(ge=0),
             "settle_s": schema.number(ge=0),
             "baseline_m": schema.number(gt=0, default=0.12),
+            "supersampling": schema.integer(ge=1, default=1),
             "only": schema.list_of(schema.string(), default=[]),
         },
         checks=(schema.ordered("control_period_s", "vision_period_s"), schema.ordered("t_motion_s", "duration_s", strict=True)),

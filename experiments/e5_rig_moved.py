@@ -3,8 +3,8 @@ point in front of it and a translation over ``rig.duration_s``, never told to th
 target static or moving as in E4. The task is relative to the target, so the end-effector should keep
 its pose relative to the target (checked on ground truth). Metrics per case: the peak 6D visual error
 from the start of the move on, the recovery time after the move ends (error back below
-``rig.recovered_px`` for good), the ground-truth peak and final relative-pose errors, and the rig's
-actual rotation and displacement. Downscaled rendered frames of both cameras (every
+``rig.recovered_px`` for good), each also without detection noise (``true_*``, see E4), the
+ground-truth peak and final relative-pose errors, and the rig's actual rotation and displacement. Downscaled rendered frames of both cameras (every
 ``animation.every`` frames) go to ``frames.npz`` for the animation.
 """
 
@@ -89,6 +89,7 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
         alpha = controller_gains(config, case).alpha
         t_f, e_px = frame_samples(tr, "tracking_error_px")
         after, late = t_f >= t_move0, t_f >= t_late
+        e_true = tr["true_tracking_error_px"]  # at the same frames
         rows = np.asarray(tr["target_new_frame"], bool)
         residual = miscalibration_residual(tr["T_b_cl"][rows, :3, :3], tr["R_b_cl_assumed"], tr["R_V_cl"],
                                            tr["W_task_dot"][rows], alpha, bool(case["feedforward"]))
@@ -102,6 +103,10 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
             # after the recovery window: what is left, and what the rig-rotation residual predicts
             rms_late_tracking_error_px=_rms(e_px[late]),
             rms_predicted_residual_px=_rms(residual[late]),
+            # the same without detection noise: the end-effector's own error (E4's true_* columns)
+            true_peak_transient_px=float(np.nanmax(e_true[after])),
+            true_recovery_time_s=recovery_time(t_f[after], e_true[after], t_move1, threshold),
+            true_rms_late_tracking_error_px=_rms(e_true[late]),
             peak_gt_position_error_mm=float(1e3 * np.max(dp[t >= t_move0])),
             peak_gt_rotation_error_deg=float(np.degrees(np.max(dr[t >= t_move0]))),
             final_gt_position_error_mm=float(1e3 * dp[-1]),
@@ -113,7 +118,8 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
         if grab is not None and grab.left:
             out.write_npz(f"frames_{name}.npz", {"left": np.stack(grab.left), "right": np.stack(grab.right),
                                                  "every": np.array(grab.every), "vision_period_s": np.array(config["scene"]["vision_period_s"])})
-    return {"metrics": out.metrics, "headline": [f"{n}.recovery_time_s" for n in out.metrics],
+    return {"metrics": out.metrics,
+            "headline": [f"{n}.{k}" for n in out.metrics for k in ("recovery_time_s", "true_recovery_time_s")],
             "rig_transient_s": [t_move0, t_move1]}
 
 

@@ -9,8 +9,9 @@ and shares no state with the parent (``fork`` would copy a PyBullet client and O
 Its scene is :class:`sim.world.World` built from the parent's :class:`~sim.world.WorldSettings`;
 per frame it is sent the arm's joint positions, the marker, target and camera poses, the regions
 and the occluder boxes added since the last frame, and it sends back the detections only. The arm's
-links are placed by ``resetJointState`` at the parent's joint positions, which reproduces the
-parent's rendering pixel for pixel (tested). It ignores SIGINT (the parent handles it) and ends when
+links are placed at the parent's joint positions (:meth:`sim.world.World.place_arm`, as the parent
+places its own scene's arm), which reproduces the parent's rendering pixel for pixel (tested). It
+ignores SIGINT (the parent handles it) and ends when
 told to or when the parent's end of the socket closes (the parent exited).
 """
 
@@ -47,8 +48,10 @@ def marker_colours(settings: WorldSettings) -> dict[str, np.ndarray]:
 Spans = list[tuple[float, float]]
 
 
-def detect_in_regions(client, detector: MarkerDetector, camera: PinholeCamera, T_b_c: np.ndarray,
-                      rois: list[tuple[Roi, list[str]]], lighting: Lighting) -> tuple[dict[str, View], Spans, float]:
+def detect_in_regions(client, detector: MarkerDetector, camera: PinholeCamera, T_b_c: np.ndarray | None,
+                      rois: list[tuple[Roi, list[str]]], lighting: Lighting,
+                      view: list[float] | None = None, memo: dict | None = None,
+                      supersampling: int = 1) -> tuple[dict[str, View], Spans, float]:
     """Render the regions of one camera and detect the markers of each.
 
     Parameters
@@ -58,33 +61,56 @@ def detect_in_regions(client, detector: MarkerDetector, camera: PinholeCamera, T
     detector : MarkerDetector
     camera : PinholeCamera
         The full camera [px].
-    T_b_c : (4, 4)
-        Camera pose in the base (world) frame.
+    T_b_c : (4, 4) or None
+        Camera pose in the base (world) frame (None with ``view``).
     rois : list of (Roi, list of marker names)
         Regions of the full image and the markers to look for in each (a marker in no region is not
         visible).
     lighting : Lighting
+    view : list of 16 floats, optional
+        The view matrix of ``T_b_c`` (:func:`sim.render.view_from_T_w_c`), when already made.
+    memo : dict, optional
+        This camera's regions, images and detections of the previous call with the same detector,
+        replaced by this call's: a region rendered byte for byte as before (a static target seen
+        from a static rig) keeps its detections, which detecting it again would reproduce exactly.
+        The detections' arrays are read-only (shared by the observations).
+    supersampling : int
+        Samples per pixel side (:func:`sim.render.render_view`).
 
     Returns
     -------
     found : dict name -> View
         In full-image pixels [px].
     intervals : list of (start, end), s
-        ``time.perf_counter()`` spans of the rendering calls (one clock for all processes).
+        ``time.perf_counter()`` spans of the rendering proper (:func:`sim.render.render_view`; one
+        clock for all processes).
     detect_s : float, s
         Time spent detecting.
     """
-    found = {name: View(np.full((n, 2), np.nan), np.zeros(n, bool)) for name, n in zip(detector.names, detector.sizes)}
-    view = view_from_T_w_c(T_b_c, check=False)
-    intervals, detect_s = [], 0.0
+    if view is None:
+        view = view_from_T_w_c(T_b_c, check=False)
+    found, intervals, detect_s, seen = {}, [], 0.0, {}
     for roi, names in rois:
-        t0 = time.perf_counter()
-        image = render_view(client, camera, view, roi, lighting)
+        image = render_view(client, camera, view, roi, lighting, intervals, supersampling)
         t1 = time.perf_counter()
-        detected = detector.detect(image, (roi.u0, roi.v0), names)
+        key = (roi, tuple(names))
+        previous = memo.get(key) if memo is not None else None
+        # the bytes (a memcmp): a third of np.array_equal's cost
+        if previous is not None and previous[0].shape == image.shape and previous[0].tobytes() == image.tobytes():
+            detected = previous[1]
+        else:
+            detected = detector.detect(image, (roi.u0, roi.v0), names)
+            for v in detected.values():
+                v.uv.flags.writeable = v.visible.flags.writeable = False
+        seen[key] = (image, detected)
         found.update(detected)
-        intervals.append((t0, t1))
         detect_s += time.perf_counter() - t1
+    if memo is not None:
+        memo.clear()
+        memo.update(seen)
+    for name, n in zip(detector.names, detector.sizes):
+        if name not in found:  # in no region
+            found[name] = View(np.full((n, 2), np.nan), np.zeros(n, bool))
     return found, intervals, detect_s
 
 
@@ -98,6 +124,8 @@ class CameraProcess:
     camera : PinholeCamera
     detector : DetectorSettings
     lighting : Lighting
+    supersampling : int
+        Samples per pixel side (:func:`sim.render.render_view`).
 
     Attributes
     ----------
@@ -107,7 +135,8 @@ class CameraProcess:
         The process's CPU time at its last reply.
     """
 
-    def __init__(self, settings: WorldSettings, camera: PinholeCamera, detector: DetectorSettings, lighting: Lighting):
+    def __init__(self, settings: WorldSettings, camera: PinholeCamera, detector: DetectorSettings, lighting: Lighting,
+                 supersampling: int = 1):
         ours, theirs = socket.socketpair()
         self.conn = Connection(ours.detach())
         fd = theirs.detach()
@@ -118,7 +147,7 @@ class CameraProcess:
                                             pass_fds=(fd,), env=env)
         finally:
             os.close(fd)
-        self.conn.send((settings, camera, detector, lighting))
+        self.conn.send((settings, camera, detector, lighting, supersampling))
         self.occluders_sent = 0
         self.cpu_s = 0.0
 
@@ -173,19 +202,22 @@ def main(fd: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     cv2.setNumThreads(1)  # one core per camera
     conn = Connection(fd)
-    settings, camera, detector_settings, lighting = conn.recv()
+    settings, camera, detector_settings, lighting, supersampling = conn.recv()
     world = World(settings)
     detector = MarkerDetector(marker_colours(settings), detector_settings)
+    memo: dict = {}
     conn.send(time.process_time())
     try:
         while (frame := conn.recv()) is not None:
             try:
                 q, T_b_ee, T_b_target, T_b_c, rois, new_occluders = frame
-                world.arm.reset(q)
+                world.place_arm(q)
                 world.place_markers(T_b_ee, T_b_target)
                 for box in new_occluders:
                     world.add_box(*box)
-                reply = (*detect_in_regions(world.client, detector, camera, T_b_c, rois, lighting), time.process_time())
+                found = detect_in_regions(world.client, detector, camera, T_b_c, rois, lighting, memo=memo,
+                                          supersampling=supersampling)
+                reply = (*found, time.process_time())
             except Exception:
                 reply = traceback.format_exc()
             conn.send(reply)

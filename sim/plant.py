@@ -1,18 +1,23 @@
 """The PyBullet plant: the simulated arm, markers, target and moving stereo rig behind the library's
 plant protocol (:class:`stereo6d.plants.Plant`).
 
-* ``apply(command, dt)`` holds a joint torque (re-applied before every physics step: PyBullet clears
-  torques after each step), a joint-velocity servo target, or an end-effector twist (a
+* ``apply(command, dt)`` holds a joint torque (re-applied before every ``stepSimulation`` call:
+  PyBullet clears torques after each), a joint-velocity servo target, or an end-effector twist (a
   position-controlled robot: resolved rate ``q_dot = J_R^+ u`` through damped least squares on the
-  marker Jacobian, recomputed at every call, fed to the joint-velocity servo), and steps physics
-  ``dt / physics_dt`` times; the rig schedule and target trajectory are then evaluated at the new
-  time.
+  marker Jacobian, recomputed at every call, fed to the joint-velocity servo), and advances the
+  physics by ``dt / physics_dt`` steps, as internal substeps of one call where that is bitwise the
+  same (:meth:`sim.world.World.substeps`); the rig schedule and target trajectory are then evaluated at
+  the new time.
 * ``observe()`` renders both cameras (TinyRenderer) and detects both markers with
   :mod:`stereo6d.detection`. By default each camera renders only regions of interest around the
   markers' current projections (grown by the sphere's image radius and a margin), through
   off-centre projections whose pixels are exactly those of the full camera (tested), and the
   detected centroids are offset back to full-image pixels. This changes cost, not pixels: the
   scene holds no other marker colour, and a region grows to hold each whole sphere.
+* Kept from frame to frame (exactly what computing them again gives): what depends only on poses
+  that are the same read-only arrays as before (a static rig: ``RigSchedule`` at rest; a static
+  target: ``StaticTarget``), i.e. the view matrices and the target's projections and regions, and
+  the detections of a region rendered byte for byte as before (``detect_in_regions`` ``memo``).
 * ``vision.camera_processes``: each camera is rendered and detected in a process of its own
   (:class:`sim.camera_process.CameraProcess`) with its own copy of the scene, sending back only
   the detections; the two cameras then render at once on two cores. Same detections as full frames
@@ -24,12 +29,14 @@ plant protocol (:class:`stereo6d.plants.Plant`).
 
 from __future__ import annotations
 
+import functools
 import os
 import time as _time
 import weakref
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from stereo6d import se3
@@ -71,11 +78,17 @@ class VisionSettings:
         Added around each sphere's projected disc.
     camera_processes : bool
         Render and detect each camera in a process of its own (see the module docstring); read once,
-        when the plant is made. Measured on 2 cores shared with other jobs, the rendered loop of
-        :func:`rendered_loop_timing` ran 0.8-2.3x real time this way (2.1x with the cores otherwise
-        idle) against 1.2-1.55x in process, and the processes take ~1 s to start: off by default.
+        when the plant is made. Measured on 2 cores shared with other jobs (load average 0.6-1.3),
+        the rendered loop of :func:`rendered_loop_timing` ran 1.4-2.4x real time this way against
+        1.83-1.87x in process, and the processes take ~1 s to start: off by default.
     detector : DetectorSettings
     lighting : Lighting
+    supersampling : int
+        Samples per pixel side (:mod:`sim.render`): 1 renders each pixel once; ``s > 1`` renders
+        ``s^2`` samples per pixel and averages them to the camera's pixels (anti-aliased edges; use
+        with ``DetectorSettings(centroid="coverage")``). Measured on the default scene: the
+        noise of ``z_s`` over sub-millimetre end-effector poses fell from 2.7 px (1, moments) to
+        0.52 px (2, coverage); rendering a stereo pair costs about 2.7x as much at 2.
     """
 
     use_roi: bool = True
@@ -83,6 +96,11 @@ class VisionSettings:
     camera_processes: bool = False
     detector: DetectorSettings = field(default_factory=DetectorSettings)
     lighting: Lighting = field(default_factory=Lighting)
+    supersampling: int = 1
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.supersampling, int) and self.supersampling >= 1):
+            raise ConfigError(f"VisionSettings.supersampling: expected an integer >= 1, got {self.supersampling!r}")
 
 
 def default_rig(f_px: float = 800.0, baseline_m: float = 0.12, width: int = 640, height: int = 480) -> StereoRig:
@@ -104,9 +122,18 @@ def default_T_b_target() -> np.ndarray:
 
 def dls_solve(J: np.ndarray, u: np.ndarray, damping: float) -> np.ndarray:
     """Damped least squares ``x = J^T (J J^T + damping^2 I)^-1 u`` for ``J`` (m, n), ``u`` (m,)."""
-    A = J @ J.T
-    A.flat[:: A.shape[0] + 1] += damping**2
-    return J.T @ np.linalg.solve(A, u)
+    # through OpenCV (J J^T, then Cholesky): half the cost of numpy (matmul, linalg.solve) for 6 x 6
+    A = cv2.mulTransposed(np.asarray(J, dtype=float), False)
+    A += _damping_matrix(A.shape[0], damping)
+    ok, y = cv2.solve(A, np.asarray(u, dtype=float)[:, None], flags=cv2.DECOMP_CHOLESKY)
+    return J.T @ (y[:, 0] if ok else np.linalg.solve(A, u))
+
+
+@functools.lru_cache(maxsize=8)
+def _damping_matrix(m: int, damping: float) -> np.ndarray:
+    D = damping**2 * np.eye(m)
+    D.flags.writeable = False
+    return D
 
 
 @dataclass
@@ -121,7 +148,8 @@ class PlantTiming:
         Wall time inside ``observe()``.
     render_s : float
         Wall time during which at least one camera was rendering (TinyRenderer and the conversion of
-        its buffer): the union of the rendering intervals of both cameras.
+        its buffer, not the setting up of the call): the union of the rendering intervals of both
+        cameras.
     render_calls_s : float
         Sum of the rendering calls' durations over both cameras (equals ``render_s`` in process).
     detect_s : float
@@ -129,8 +157,8 @@ class PlantTiming:
     camera_processes_cpu_s : float
         CPU time of the camera processes (0 without them).
     apply_s, physics_s : float
-        Wall time inside ``apply()``, and inside its physics steps (with the torques, re-applied
-        before each step in torque mode).
+        Wall time inside ``apply()``, and inside its ``stepSimulation`` calls (with the torques,
+        re-applied before each call in torque mode).
     physics_steps : int
     """
 
@@ -215,16 +243,20 @@ class PyBulletPlant:
             self.arm.set_velocity(np.zeros(self.arm.n_joints))
         self.P_ee = world.ee_marker.P_marker
         self.P_target = world.target_marker.P_marker
+        self._points = {"ee": self.P_ee, "target": self.P_target}
         self.detector = MarkerDetector(marker_colours(world), vision.detector)
         self._radius = {"ee": world.ee_marker.sphere_radius_m, "target": world.target_marker.sphere_radius_m}
         self._steps = 0
         self._pose_cache: tuple[int, np.ndarray] = (-1, np.eye(4))
         self._joint_cache: tuple[int, JointState | None] = (-1, None)
+        self._rig_cache: tuple = (None, None)
+        self._projection_cache: dict[str, tuple] = {}
+        self._detection_memos: tuple[dict, dict] = ({}, {})  # per camera, see detect_in_regions
         self.T_b_cl = self.rig_motion(0.0)
         self.timing = PlantTiming()
         self._camera_processes: list[CameraProcess] = []
         if vision.camera_processes:
-            self._camera_processes = [CameraProcess(world, cam, vision.detector, vision.lighting)
+            self._camera_processes = [CameraProcess(world, cam, vision.detector, vision.lighting, vision.supersampling)
                                       for cam in self._cameras()]
         # stops the processes of a plant dropped without close(), or still open at exit
         self._stop_camera_processes = weakref.finalize(self, _close_all, list(self._camera_processes))
@@ -250,19 +282,20 @@ class PyBulletPlant:
         if n < 1 or abs(n * self.world.settings.physics_dt - dt) > 1e-9:
             raise ConfigError(f"apply: expected dt a multiple of physics_dt = {self.world.settings.physics_dt} s, got {dt}")
         t0 = _time.perf_counter()
-        step = self.world.client.stepSimulation
+        k = self.world.substeps(n)
+        self.world.set_substeps(k)
         if self.command_kind is CommandKind.JOINT_TORQUE:
             t1 = t0
-            for _ in range(n):
-                self.arm.set_torque(command)
-                step()
+            for _ in range(n // k):
+                self.arm.set_torque(command)  # PyBullet holds it over a call's substeps, then clears it
+                self.world.step()
         else:
             if self.command_kind is CommandKind.EE_TWIST:
                 command = dls_solve(self.dynamics.marker_jacobian(self.joint_state().q), command, RESOLVED_RATE_DAMPING)
-            self.arm.set_velocity(command)
+            self.arm.set_velocity(command, k)
             t1 = _time.perf_counter()
-            for _ in range(n):
-                step()
+            for _ in range(n // k):
+                self.world.step()
         t2 = _time.perf_counter()
         self._steps += n
         self.T_b_cl = self.rig_motion(self.time)
@@ -304,8 +337,10 @@ class PyBulletPlant:
                 self.timing.camera_processes_cpu_s += r[3] - p.cpu_s
                 p.cpu_s = r[3]
         else:
-            replies = [detect_in_regions(self.world.client, self.detector, cam, T_b_c, rois, self.vision.lighting)
-                       for cam, T_b_c, rois in zip(self._cameras(), self._camera_poses(), prepared)]
+            views = self._rig_frames()[1]
+            client, detector, lighting = self.world.client, self.detector, self.vision.lighting
+            replies = [detect_in_regions(client, detector, cam, None, rois, lighting, view, memo, self.vision.supersampling)
+                       for cam, view, rois, memo in zip(self._cameras(), views, prepared, self._detection_memos)]
         intervals = [span for r in replies for span in r[1]]
         self.timing.frames += 1
         self.timing.render_s += union_length(intervals)
@@ -320,9 +355,9 @@ class PyBulletPlant:
         """The images ``observe()`` detects on: per camera a list of ``(roi, rgb)`` (one full image
         when ``full`` or when regions of interest are off)."""
         out = []
-        for cam, T_b_c, rois in zip(self._cameras(), self._camera_poses(), self._prepare(full)):
-            view = view_from_T_w_c(T_b_c, check=False)
-            out.append([(roi, render_view(self.world.client, cam, view, roi, self.vision.lighting)) for roi, _ in rois])
+        for cam, view, rois in zip(self._cameras(), self._rig_frames()[1], self._prepare(full)):
+            out.append([(roi, render_view(self.world.client, cam, view, roi, self.vision.lighting, supersampling=self.vision.supersampling))
+                        for roi, _ in rois])
         return out
 
     def close(self) -> None:
@@ -349,19 +384,58 @@ class PyBulletPlant:
     def _camera_poses(self) -> tuple[np.ndarray, np.ndarray]:
         return self.T_b_cl, self.T_b_cl @ self.rig.T_cl_cr
 
-    def _projections(self, T_b_ee: np.ndarray, T_b_target: np.ndarray) -> list[dict[str, tuple]]:
-        """Per camera, per marker: exact ``(uv (N, 2), visible (N,), Z (N,))`` [px, -, m]."""
-        out = [{}, {}]
-        for name, T_b_m, P_m in (("ee", T_b_ee, self.P_ee), ("target", T_b_target, self.P_target)):
-            P_cl = se3.transform_points(se3.inv(self.T_b_cl) @ T_b_m, P_m)
-            for i, (cam, P_c) in enumerate(zip(self._cameras(), (P_cl, se3.transform_points(self.rig.T_cr_cl, P_cl)))):
-                out[i][name] = (*cam.project_visible(P_c), P_c[:, 2])
+    def _rig_frames(self) -> tuple[np.ndarray, list[list[float]]]:
+        """``T_c_b`` (6, 4), the top rows of ``T_cl_b`` then of ``T_cr_b``, and the cameras' view
+        matrices, for the rig pose now (kept while it is the same read-only array)."""
+        T_b_cl = self.T_b_cl
+        if self._rig_cache[0] is not T_b_cl:
+            T_cl_b = se3.inv(T_b_cl)
+            T_c_b = np.concatenate([T_cl_b[:3], (self.rig.T_cr_cl @ T_cl_b)[:3]])
+            views = [view_from_T_w_c(T_b_c, check=False) for T_b_c in self._camera_poses()]
+            self._rig_cache = (T_b_cl if not T_b_cl.flags.writeable else None, (T_c_b, views))
+            return T_c_b, views
+        return self._rig_cache[1]
+
+    def _marker_projections(self, name: str, T_b_m: np.ndarray) -> list[tuple]:
+        """Per camera: exact ``(uv (N, 2), visible (N,), Z (N,), region)`` [px, -, m] of marker
+        ``name`` at pose ``T_b_m`` (4, 4), ``region`` the :class:`Roi` to render it in (None when a
+        point is behind the camera or nothing is in the image). Kept while the marker and rig poses
+        are the same read-only arrays (a static target in a static rig)."""
+        key = (self.T_b_cl, T_b_m, self.vision)
+        cached = self._projection_cache.get(name)
+        if cached is not None and all(a is b for a, b in zip(cached[0], key)):
+            return cached[1]
+        T_c_b, _ = self._rig_frames()
+        # both cameras in one product: (N, 6), left then right camera coordinates
+        T_c_m = T_c_b @ T_b_m
+        P_c = self._points[name] @ T_c_m[:, :3].T + T_c_m[:, 3]
+        out = []
+        for cam, P in zip(self._cameras(), (P_c[:, :3], P_c[:, 3:])):
+            uv, visible = cam.project_visible(P)
+            Z = P[:, 2]
+            z_min = min(Z.tolist())
+            region = None  # a point behind the camera: the marker cannot be measured whole
+            if z_min > 0:
+                radius_px = max(cam.fx, cam.fy) * self._radius[name] / z_min
+                region = roi_around(cam, uv, radius_px + self.vision.roi_margin_px)
+            out.append((uv, visible, Z, region))
+        if not (self.T_b_cl.flags.writeable or T_b_m.flags.writeable):
+            for uv, visible, Z, _ in out:
+                # shared by the observations made from them
+                uv.flags.writeable = visible.flags.writeable = False
+            self._projection_cache[name] = (key, out)
         return out
 
+    def _projections(self, T_b_ee: np.ndarray, T_b_target: np.ndarray) -> list[dict[str, tuple]]:
+        """Per camera, per marker: :meth:`_marker_projections`."""
+        ee, target = self._marker_projections("ee", T_b_ee), self._marker_projections("target", T_b_target)
+        return [{"ee": e, "target": t} for e, t in zip(ee, target)]
+
     def _prepare(self, full: bool) -> list[list[tuple[Roi, list[str]]]]:
-        """Place the markers for rendering; per camera the regions to render and the markers to look
-        for in each."""
+        """Place the arm and the markers for rendering; per camera the regions to render and the
+        markers to look for in each."""
         T_b_ee, T_b_target = self.true_pose(), self.true_target_pose()
+        self.world.place_arm(self.joint_state().q)
         self.world.place_markers(T_b_ee, T_b_target)
         cams = self._projections(T_b_ee, T_b_target)
         return [self._rois(cam, proj, full) for cam, proj in zip(self._cameras(), cams)]
@@ -369,21 +443,13 @@ class PyBulletPlant:
     def _rois(self, camera: PinholeCamera, projections: dict[str, tuple], full: bool) -> list[tuple[Roi, list[str]]]:
         if full or not self.vision.use_roi:
             return [(Roi(0, 0, camera.width, camera.height), list(projections))]
-        rois = []
-        for name, (uv, _, Z) in projections.items():
-            if np.any(Z <= 0):
-                continue  # a point behind the camera: the marker cannot be measured whole
-            radius_px = max(camera.fx, camera.fy) * self._radius[name] / Z.min()
-            roi = roi_around(camera, uv, radius_px + self.vision.roi_margin_px)
-            if roi is not None:
-                rois.append((roi, [name]))
+        rois = [(p[3], [name]) for name, p in projections.items() if p[3] is not None]
         if len(rois) == 2:
             (a, na), (b, nb) = rois
             u = a.union(b)
             if u.area - a.area - b.area < ROI_CALL_COST_PX:
                 rois = [(u, na + nb)]
         return rois
-
 
 # ------------------------------------------------------------------------------- benchmarks
 def _bench_frames(full: bool, n: int) -> float:
@@ -419,10 +485,12 @@ def bench_detect_ms() -> float:
 
 
 class _TimedController:
-    """A controller whose ``step`` calls are timed (wall, ``seconds``)."""
+    """A controller whose ``step`` calls are timed (wall, ``seconds``), otherwise the controller itself
+    to the runner (its ``constant_between_frames`` declaration included)."""
 
     def __init__(self, controller):
         self.controller, self.command_kind, self.seconds = controller, controller.command_kind, 0.0
+        self.constant_between_frames = getattr(controller, "constant_between_frames", False)
 
     def initial_state(self, obs, joints):
         return self.controller.initial_state(obs, joints)

@@ -21,11 +21,19 @@ PyBullet flips the rows), ``x_win = (x_ndc + 1) W / 2``, the projection that rep
 (near ``n`` and far ``f`` clipping planes). A region of interest ``(u0, v0, w, h)`` of the full camera
 is the camera with principal point ``(cx - u0, cy - v0)`` and size ``w x h``: the same formula, so its
 pixels are exactly those of the full frame (tested).
+
+Supersampling. TinyRenderer samples each pixel once, so a marker's edge moves in whole-pixel steps
+and its centroid in steps of ~0.05-0.1 px. A real sensor integrates the light over each pixel's
+area: with ``supersampling = s`` a region is rendered at ``s x s`` samples per pixel (the camera of
+:func:`supersampled_camera`) and each block averaged (``cv2.INTER_AREA``), giving the camera's own
+pixels with anti-aliased edges whose grey levels carry the sub-pixel position (detect them with
+``DetectorSettings(centroid="coverage")``). The cost grows with the samples.
 """
 
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import cv2
@@ -48,7 +56,8 @@ NEAR_M = 0.05
 FAR_M = 10.0
 
 
-def projection_from_K(camera: PinholeCamera, near: float = NEAR_M, far: float = FAR_M) -> list[float]:
+def projection_from_K(camera: PinholeCamera, near: float = NEAR_M, far: float = FAR_M,
+                      roi: Roi | None = None) -> list[float]:
     """PyBullet projection matrix (16 floats, column-major) of a pinhole camera (see module docstring).
 
     Parameters
@@ -57,19 +66,20 @@ def projection_from_K(camera: PinholeCamera, near: float = NEAR_M, far: float = 
         Intrinsics [px] and image size [px].
     near, far : float, m
         Clipping planes, ``0 < near < far``.
+    roi : Roi, optional
+        The matrix of this region of the image instead: that of :func:`roi_camera` ``(camera, roi)``.
     """
     if not (0.0 < near < far):
         raise ConfigError(f"projection_from_K: expected 0 < near < far [m], got near={near}, far={far}")
-    W, H = camera.width, camera.height
-    P = np.zeros((4, 4))
-    P[0, 0] = 2.0 * camera.fx / W
-    P[0, 2] = 1.0 - 2.0 * (camera.cx + OFFSET_U) / W
-    P[1, 1] = 2.0 * camera.fy / H
-    P[1, 2] = 2.0 * (camera.cy + OFFSET_V) / H - 1.0
-    P[2, 2] = -(far + near) / (far - near)
-    P[2, 3] = -2.0 * far * near / (far - near)
-    P[3, 2] = -1.0
-    return P.ravel(order="F").tolist()
+    cx, cy, W, H = camera.cx, camera.cy, camera.width, camera.height
+    if roi is not None:
+        cx, cy, W, H = cx - roi.u0, cy - roi.v0, roi.width, roi.height
+    # plain floats, column by column: a 4 x 4 array costs more than the arithmetic
+    return [2.0 * camera.fx / W, 0.0, 0.0, 0.0,
+            0.0, 2.0 * camera.fy / H, 0.0, 0.0,
+            1.0 - 2.0 * (cx + OFFSET_U) / W, 2.0 * (cy + OFFSET_V) / H - 1.0,
+            -(far + near) / (far - near), -1.0,
+            0.0, 0.0, -2.0 * far * near / (far - near), 0.0]
 
 
 def K_from_projection(projection: list[float], width: int, height: int) -> PinholeCamera:
@@ -123,15 +133,15 @@ class Roi:
 def roi_around(camera: PinholeCamera, uv: np.ndarray, margin_px: float) -> Roi | None:
     """The smallest integer region of ``camera``'s image holding every finite pixel of ``uv`` (N, 2)
     grown by ``margin_px`` [px] and clipped to the image; None when nothing of it is in the image."""
-    uv = np.asarray(uv, float)
-    uv = uv[np.isfinite(uv).all(axis=1)]
-    if uv.shape[0] == 0:
+    # plain floats: for a marker's few points several times cheaper than small-array reductions
+    points = [(u, v) for u, v in np.asarray(uv, float).tolist() if math.isfinite(u) and math.isfinite(v)]
+    if not points:
         return None
-    (u_min, v_min), (u_max, v_max) = uv.min(axis=0).tolist(), uv.max(axis=0).tolist()
-    u0 = max(math.floor(u_min - margin_px), 0)
-    v0 = max(math.floor(v_min - margin_px), 0)
-    u1 = min(math.ceil(u_max + margin_px) + 1, camera.width)
-    v1 = min(math.ceil(v_max + margin_px) + 1, camera.height)
+    us, vs = [p[0] for p in points], [p[1] for p in points]
+    u0 = max(math.floor(min(us) - margin_px), 0)
+    v0 = max(math.floor(min(vs) - margin_px), 0)
+    u1 = min(math.ceil(max(us) + margin_px) + 1, camera.width)
+    v1 = min(math.ceil(max(vs) + margin_px) + 1, camera.height)
     if u1 <= u0 or v1 <= v0:
         return None
     return Roi(u0, v0, u1 - u0, v1 - v0)
@@ -141,6 +151,17 @@ def roi_camera(camera: PinholeCamera, roi: Roi) -> PinholeCamera:
     """The camera whose image is the region ``roi`` of ``camera``'s: principal point shifted by
     ``(-u0, -v0)``, size ``roi.width x roi.height``."""
     return PinholeCamera(camera.fx, camera.fy, camera.cx - roi.u0, camera.cy - roi.v0, roi.width, roi.height)
+
+
+def supersampled_camera(camera: PinholeCamera, s: int) -> PinholeCamera:
+    """The camera with ``s x s`` samples per pixel of ``camera``: sample ``(i, j)`` of pixel ``(u, v)``
+    at ``(u + (i + 0.5)/s - 0.5, v + (j + 0.5)/s - 0.5)``, so that the mean of each ``s x s`` block is
+    the pixel's mean over its area: focal lengths times ``s``, principal point
+    ``(c + 0.5) s - 0.5``, size times ``s``."""
+    if not (isinstance(s, int) and s >= 1):
+        raise ConfigError(f"supersampling: expected an integer >= 1, got {s!r}")
+    return PinholeCamera(camera.fx * s, camera.fy * s, (camera.cx + 0.5) * s - 0.5, (camera.cy + 0.5) * s - 0.5,
+                         camera.width * s, camera.height * s)
 
 
 @dataclass(frozen=True)
@@ -159,7 +180,8 @@ class Lighting:
     diffuse: float = 0.5
 
 
-def render_rgb(client, camera: PinholeCamera, T_w_c: np.ndarray, roi: Roi | None = None, lighting: Lighting = Lighting()) -> np.ndarray:
+def render_rgb(client, camera: PinholeCamera, T_w_c: np.ndarray, roi: Roi | None = None, lighting: Lighting = Lighting(),
+               supersampling: int = 1) -> np.ndarray:
     """Render an RGB image with TinyRenderer (CPU).
 
     Parameters
@@ -172,29 +194,48 @@ def render_rgb(client, camera: PinholeCamera, T_w_c: np.ndarray, roi: Roi | None
     roi : Roi, optional
         Render only this region of the full image; its pixels equal those of the full frame.
     lighting : Lighting
+    supersampling : int
+        Samples per pixel side (module docstring).
 
     Returns
     -------
     (h, w, 3) uint8 RGB (C-contiguous), the full image or the region (row 0 at the top).
     """
-    return render_view(client, camera, view_from_T_w_c(T_w_c), roi, lighting)
+    return render_view(client, camera, view_from_T_w_c(T_w_c), roi, lighting, supersampling=supersampling)
 
 
-def render_view(client, camera: PinholeCamera, view: list[float], roi: Roi | None, lighting: Lighting) -> np.ndarray:
+def render_view(client, camera: PinholeCamera, view: list[float], roi: Roi | None, lighting: Lighting,
+                spans: list[tuple[float, float]] | None = None, supersampling: int = 1) -> np.ndarray:
     """:func:`render_rgb` with the view matrix already made (:func:`view_from_T_w_c`): one matrix
-    serves every region of a camera's frame."""
-    cam = camera if roi is None else roi_camera(camera, roi)
+    serves every region of a camera's frame. ``spans``, if given, gets the ``time.perf_counter()``
+    interval [s] of the rendering proper (TinyRenderer, the conversion of its buffer and the
+    averaging of the samples), not of setting it up. ``supersampling``: samples per pixel side
+    (module docstring); the result has the camera's (region's) pixels either way."""
+    width, height = (camera.width, camera.height) if roi is None else (roi.width, roi.height)
+    if supersampling == 1:
+        projection = projection_from_K(camera, roi=roi)
+    else:
+        camera = supersampled_camera(camera if roi is None else roi_camera(camera, roi), supersampling)
+        projection = projection_from_K(camera)
+    light = list(lighting.direction_w)
+    t0 = time.perf_counter()
     _, _, rgba, _, _ = client.getCameraImage(
-        cam.width,
-        cam.height,
+        width * supersampling,
+        height * supersampling,
         viewMatrix=view,
-        projectionMatrix=projection_from_K(cam),
+        projectionMatrix=projection,
         renderer=pybullet.ER_TINY_RENDERER,
         flags=pybullet.ER_NO_SEGMENTATION_MASK,
         shadow=0,
-        lightDirection=list(lighting.direction_w),
+        lightDirection=light,
         lightAmbientCoeff=lighting.ambient,
         lightDiffuseCoeff=lighting.diffuse,
         lightSpecularCoeff=0.0,
     )
-    return cv2.cvtColor(np.asarray(rgba, dtype=np.uint8).reshape(cam.height, cam.width, 4), cv2.COLOR_RGBA2RGB)
+    rgb = cv2.cvtColor(np.asarray(rgba, dtype=np.uint8).reshape(height * supersampling, width * supersampling, 4),
+                       cv2.COLOR_RGBA2RGB)
+    if supersampling > 1:
+        rgb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)  # exact block means
+    if spans is not None:
+        spans.append((t0, time.perf_counter()))
+    return rgb

@@ -71,7 +71,10 @@ class RigSchedule:
     """
 
     def __init__(self, T_b_cl, moves=(), p_cl_pivot=(0.0, 0.0, 0.0)):
-        self.T_b_cl0 = as_transform(T_b_cl, "T_b_cl")
+        # read-only, and returned as such while the rig is at rest there: what depends on the rig pose
+        # only can be cached (sim.plant.PyBulletPlant does)
+        self.T_b_cl0 = np.array(as_transform(T_b_cl, "T_b_cl"))
+        self.T_b_cl0.flags.writeable = False
         self.moves = sorted(moves, key=lambda m: m.t_start)
         self.p_cl_pivot = as_array(p_cl_pivot, "p_cl_pivot", (3,))
         for a, b in zip(self.moves, self.moves[1:]):

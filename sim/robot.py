@@ -12,6 +12,14 @@ its URDF inertias, under torque or joint-velocity control.
   PyBullet would zero them; the copy lifts them minimally. ``Arm.urdf_path`` names that copy.
 * ``low_poly_visuals``: the arm is drawn with its own convex collision meshes (about 2.8k triangles
   instead of 50k), which makes CPU rendering several times cheaper; physics is unchanged.
+* ``shapes=False``: the arm without visual and collision shapes, for a client that only simulates
+  it: with the inertias read from the file the dynamics are bitwise those of the arm with shapes
+  (tested), and a physics step skips the links' bounding boxes.
+* Substeps: with ``stepSimulation`` calls of ``n`` internal substeps (``numSubSteps``, time step
+  ``n dt``) set first, ``set_velocity(dq, substeps=n)`` bounds each motor's force by ``tau_max`` in
+  every substep: PyBullet limits a motor's impulse per substep by its force times the time step
+  current when the target is set, so the force is passed as ``tau_max / n`` (bitwise the trajectory
+  of ``n`` single steps; tested). Torques hold over all the substeps of a call.
 """
 
 from __future__ import annotations
@@ -24,7 +32,6 @@ from xml.etree import ElementTree
 import numpy as np
 import pybullet
 
-from stereo6d import se3
 from stereo6d.checks import as_array
 from stereo6d.dynamics import default_xarm6_urdf
 from stereo6d.errors import ConfigError
@@ -52,10 +59,11 @@ _INERTIA_KEYS = ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")
 
 
 @functools.lru_cache(maxsize=None)
-def simulation_urdf(urdf_path: str, low_poly_visuals: bool) -> str:
+def simulation_urdf(urdf_path: str, low_poly_visuals: bool, shapes: bool = True) -> str:
     """The URDF the simulator loads, derived from ``urdf_path`` and written once per process to a
     temporary directory: every inertia made realisable (:func:`realisable_inertia`), mesh paths made
-    absolute, and with ``low_poly_visuals`` the visual meshes replaced by the collision meshes.
+    absolute, and with ``low_poly_visuals`` the visual meshes replaced by the collision meshes;
+    without ``shapes``, no visual and no collision elements at all (same kinematics and inertias).
     Build the controller's dynamics model from this file to match the simulated arm exactly.
 
     Returns
@@ -76,10 +84,21 @@ def simulation_urdf(urdf_path: str, low_poly_visuals: bool) -> str:
             mesh.set("filename", collision[link.get("name")].get("filename"))
     for mesh in tree.getroot().iter("mesh"):
         mesh.set("filename", mesh.get("filename").replace("package://", root + "/"))
-    name = os.path.basename(urdf_path).replace(".urdf", "_low_poly.urdf" if low_poly_visuals else "_sim.urdf")
+    if not shapes:
+        for link in tree.getroot().iter("link"):
+            for element in link.findall("visual") + link.findall("collision"):
+                link.remove(element)
+    suffix = "_low_poly" if low_poly_visuals else "_sim"
+    name = os.path.basename(urdf_path).replace(".urdf", suffix + ("" if shapes else "_no_shapes") + ".urdf")
     path = os.path.join(tempfile.mkdtemp(prefix="stereo6d_urdf_"), name)
     tree.write(path)
     return path
+
+
+def _clip(x: np.ndarray, bound: list[float]) -> list[float]:
+    """``x`` (n,) clipped to ``[-bound, bound]``, as a list (plain floats: several times cheaper than
+    ``np.clip`` for a handful of joints; NaN stays NaN)."""
+    return [min(max(v, -b), b) for v, b in zip(np.asarray(x, dtype=float).tolist(), bound)]
 
 
 class Arm:
@@ -96,11 +115,14 @@ class Arm:
         Draw the arm with its collision meshes (see module docstring).
     joint_damping : float, N m s/rad
         Viscous joint damping (0: the URDF rigid-body dynamics only).
+    shapes : bool
+        Load the visual and collision shapes (False: an arm for simulation only, never rendered).
 
     Attributes
     ----------
     urdf_path : str
-        The file actually loaded (:func:`simulation_urdf`); build dynamics models from it.
+        The file with shapes (:func:`simulation_urdf`), same kinematics and inertias as the one
+        loaded; build dynamics models from it.
     n_joints : int
     q_lower, q_upper : (n,) rad
     tau_max : (n,) N m
@@ -108,11 +130,11 @@ class Arm:
     """
 
     def __init__(self, client, urdf_path: str | None = None, *, flange_link: str = "link6",
-                 low_poly_visuals: bool = True, joint_damping: float = 0.0):
+                 low_poly_visuals: bool = True, joint_damping: float = 0.0, shapes: bool = True):
         self.client = client
         path = urdf_path or default_xarm6_urdf()
         self.urdf_path = simulation_urdf(path, low_poly_visuals)
-        self.body = client.loadURDF(self.urdf_path, useFixedBase=True,
+        self.body = client.loadURDF(simulation_urdf(path, low_poly_visuals, shapes), useFixedBase=True,
                                     flags=pybullet.URDF_USE_INERTIA_FROM_FILE)
         infos = [client.getJointInfo(self.body, j) for j in range(client.getNumJoints(self.body))]
         self.joints = [i[0] for i in infos if i[2] == pybullet.JOINT_REVOLUTE]
@@ -124,19 +146,26 @@ class Arm:
         self.q_lower = np.array([infos[j][8] for j in self.joints])
         self.q_upper = np.array([infos[j][9] for j in self.joints])
         self.tau_max = np.array([infos[j][10] for j in self.joints])
-        self._tau_max_list = self.tau_max.tolist()
         self.v_max = np.array([infos[j][11] for j in self.joints])
+        self._tau_max_list, self._v_max_list = self.tau_max.tolist(), self.v_max.tolist()
+        self._motor_forces = {1: self._tau_max_list}  # substeps -> force bounds
         for k, link in enumerate([-1, *range(len(infos))]):
             client.changeDynamics(self.body, link, linearDamping=0.0, angularDamping=0.0, jointDamping=joint_damping)
-            client.changeVisualShape(self.body, link, rgbaColor=ARM_GREYS[k % 2])
+            if shapes:
+                client.changeVisualShape(self.body, link, rgbaColor=ARM_GREYS[k % 2])
+        # bound once: BulletClient builds a new partial at every attribute access (~2 us a call)
+        self._motor_control = client.setJointMotorControlArray
+        self._reset_joints = client.resetJointStatesMultiDof
+        self._joint_states = client.getJointStates
+        self._link_state = client.getLinkState
+        self._matrix = client.getMatrixFromQuaternion
         self.torque_mode()
 
     def reset(self, q: np.ndarray, dq: np.ndarray | None = None) -> None:
         """Teleport the joints to ``q`` (n,) [rad] with velocities ``dq`` (n,) [rad/s] (default 0)."""
-        q = as_array(q, "q", (self.n_joints,))
-        dq = np.zeros(self.n_joints) if dq is None else as_array(dq, "dq", (self.n_joints,))
-        for j, qj, dqj in zip(self.joints, q, dq):
-            self.client.resetJointState(self.body, j, qj, dqj)
+        q = as_array(q, "q", (self.n_joints,)).tolist()
+        dq = [0.0] * self.n_joints if dq is None else as_array(dq, "dq", (self.n_joints,)).tolist()
+        self._reset_joints(self.body, self.joints, [[x] for x in q], [[x] for x in dq])
 
     def torque_mode(self) -> None:
         """Switch PyBullet's default velocity motors off (force 0): torques drive the joints alone."""
@@ -145,22 +174,28 @@ class Arm:
 
     def set_torque(self, tau: np.ndarray) -> None:
         """Torques ``tau`` (n,) [N m], clipped to ``±tau_max``, for the next physics step."""
-        tau = np.clip(tau, -self.tau_max, self.tau_max)
-        self.client.setJointMotorControlArray(self.body, self.joints, pybullet.TORQUE_CONTROL, forces=tau.tolist())
+        forces = _clip(tau, self._tau_max_list)
+        self._motor_control(self.body, self.joints, pybullet.TORQUE_CONTROL, forces=forces)
 
-    def set_velocity(self, dq: np.ndarray) -> None:
+    def set_velocity(self, dq: np.ndarray, substeps: int = 1) -> None:
         """Joint velocity servo targets ``dq`` (n,) [rad/s], clipped to ``±v_max``; motor force bounded
-        by ``tau_max``. Holds until changed."""
-        dq = np.clip(dq, -self.v_max, self.v_max)
-        self.client.setJointMotorControlArray(self.body, self.joints, pybullet.VELOCITY_CONTROL,
-                                              targetVelocities=dq.tolist(), forces=self._tau_max_list)
+        by ``tau_max`` in each substep when the client's ``stepSimulation`` calls are already set to
+        ``substeps`` internal substeps (see the module docstring). Holds until changed."""
+        forces = self._motor_forces.get(substeps)
+        if forces is None:
+            forces = self._motor_forces[substeps] = (self.tau_max / substeps).tolist()
+        self._motor_control(self.body, self.joints, pybullet.VELOCITY_CONTROL,
+                            targetVelocities=_clip(dq, self._v_max_list), forces=forces)
 
     def joint_state(self) -> tuple[np.ndarray, np.ndarray]:
         """Joint positions ``q`` (n,) [rad] and velocities ``dq`` (n,) [rad/s]."""
-        states = self.client.getJointStates(self.body, self.joints)
+        states = self._joint_states(self.body, self.joints)
         return np.array([s[0] for s in states]), np.array([s[1] for s in states])
 
     def T_b_flange(self) -> np.ndarray:
         """Pose (4, 4) of the flange link frame (the URDF link frame, not its centre of mass)."""
-        state = self.client.getLinkState(self.body, self.flange, computeForwardKinematics=True)
-        return se3.make_T(np.reshape(self.client.getMatrixFromQuaternion(state[5]), (3, 3)), state[4])
+        state = self._link_state(self.body, self.flange, computeForwardKinematics=True)
+        (x, y, z), m = state[4], self._matrix(state[5])
+        # one array from a nested list: a quarter of the cost of filling a 4x4 block by block
+        return np.array([[m[0], m[1], m[2], x], [m[3], m[4], m[5], y], [m[6], m[7], m[8], z],
+                         [0.0, 0.0, 0.0, 1.0]])

@@ -16,12 +16,15 @@ from stereo6d.trajectories import quintic_blend
 
 @dataclass(frozen=True)
 class StaticTarget:
-    """The target stays at ``T_b_target`` (4, 4)."""
+    """The target stays at ``T_b_target`` (4, 4), returned as one read-only array (so that what
+    depends on it only can be cached: :class:`sim.plant.PyBulletPlant` does)."""
 
     T_b_target: np.ndarray
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "T_b_target", as_transform(self.T_b_target, "T_b_target"))
+        T = np.array(as_transform(self.T_b_target, "T_b_target"))
+        T.flags.writeable = False
+        object.__setattr__(self, "T_b_target", T)
 
     def __call__(self, t: float) -> np.ndarray:
         return self.T_b_target

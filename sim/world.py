@@ -1,5 +1,6 @@
-"""The PyBullet scene: its own DIRECT client, gravity and time step, the arm, the
-end-effector marker, the target with its marker, and occluders.
+"""The PyBullet scene: the simulated arm (gravity, time step) in a DIRECT client of its own, and the
+rendered scene in another: a copy of the arm, the end-effector marker, the target with its marker,
+and occluders.
 
 Marker design: 4 coplanar spheres of radius ``sphere_radius_m`` on the corners of a square of half
 side ``half_side_m``, one saturated colour each, in cyclic order, in front of a thin grey board. A
@@ -16,9 +17,22 @@ collision shape). The background is white, hence unsaturated.
 Both markers are kinematic, visual-only bodies (no mass, no collision): the end-effector marker is
 moved onto the flange before each rendering, the target along its trajectory.
 
-Collision detection is off for every body: nothing can touch the bolted-down arm (no floor, no
-self-collision), so contacts never occur; leaving the bodies out of the broad phase took a physics
-step from 35 to 30 us with bitwise the same trajectories (joint limits are constraints, not contacts).
+Two clients: ``physics`` simulates the arm alone, loaded without shapes (:class:`sim.robot.Arm`
+``shapes=False``); ``client`` holds the scene that is rendered (a kinematic copy of the arm, posed
+at the simulated joint positions before each rendering by :meth:`World.place_arm`, the markers and
+the occluders) and is never stepped. A physics step then costs what the arm costs: every body of a
+stepped world is a multibody integrated at every step (each marker about 2.8 us, each occluder
+0.5 us), and the arm's links need no bounding boxes (30 -> 20 us a step in velocity control, bitwise
+the same trajectories; tested). Posing the copy by its joint positions renders the simulated arm
+pixel for pixel (tested).
+
+Substeps: ``n`` steps of ``physics_dt`` can be one ``stepSimulation`` call of ``n`` internal
+substeps (``numSubSteps``; :meth:`World.set_substeps`, :meth:`World.step`), about 5 us a step
+cheaper with velocity motors. Commands are held over the substeps (torques; velocity targets with
+the force bound of :meth:`sim.robot.Arm.set_velocity`), so the trajectory is bitwise that of ``n``
+single steps (tested). It falls back to single steps where that would not hold: with joint damping
+(PyBullet computes the damping torque once per call) or when ``n * physics_dt / n`` is not
+``physics_dt`` exactly in floating point.
 """
 
 from __future__ import annotations
@@ -173,7 +187,8 @@ class WorldSettings:
 
 
 class World:
-    """The scene in its own PyBullet DIRECT client (never the global one).
+    """The simulated arm and the rendered scene, each in its own PyBullet DIRECT client (never the
+    global one; see the module docstring).
 
     Parameters
     ----------
@@ -181,10 +196,16 @@ class World:
 
     Attributes
     ----------
+    physics : BulletClient
+        Simulates the arm (gravity, ``physics_dt``); changes of dynamics go here.
     client : BulletClient
+        The scene that is rendered (never stepped).
     arm : sim.robot.Arm
+        The simulated arm (in ``physics``).
+    scene_arm : sim.robot.Arm
+        Its kinematic copy in ``client``, posed by :meth:`place_arm`.
     ee_body, target_body : int
-        The markers' bodies.
+        The markers' bodies (in ``client``).
     occluders : list of int
         Bodies added by :meth:`add_box`.
     occluder_boxes : list of (T_b_box (4, 4), half extents (3,) [m], rgba (4,))
@@ -194,19 +215,53 @@ class World:
     def __init__(self, settings: WorldSettings = WorldSettings()):
         self.settings = settings
         with _quiet_stdout():
+            self.physics = BulletClient(connection_mode=pybullet.DIRECT)
             self.client = BulletClient(connection_mode=pybullet.DIRECT)
+        self.physics.setGravity(*settings.gravity)
+        self.physics.setTimeStep(settings.physics_dt)
+        self.arm = Arm(self.physics, low_poly_visuals=settings.low_poly_visuals,
+                       joint_damping=settings.joint_damping, shapes=False)
         c = self.client
-        c.setGravity(*settings.gravity)
-        c.setTimeStep(settings.physics_dt)
-        self.arm = Arm(c, low_poly_visuals=settings.low_poly_visuals, joint_damping=settings.joint_damping)
+        self.scene_arm = Arm(c, low_poly_visuals=settings.low_poly_visuals)
         self.ee_body = create_marker_body(c, settings.ee_marker)
         self.target_body = create_marker_body(c, settings.target_marker)
-        for body in (self.arm.body, self.ee_body, self.target_body):
-            for link in range(-1, c.getNumJoints(body)):
-                c.setCollisionFilterGroupMask(body, link, 0, 0)
         self.occluders: list[int] = []
         self.occluder_boxes: list[tuple] = []
+        self._substeps = 1
+        self._substeps_of: dict[int, int] = {}
+        self._placed: dict[int, np.ndarray] = {}  # marker body -> the read-only pose it was last placed at
+        self._step = self.physics.stepSimulation
         self._closed = False
+
+    def set_substeps(self, k: int) -> None:
+        """Make each :meth:`step` call ``k`` internal substeps of ``physics_dt`` (``k`` is 1 or a
+        value of :meth:`substeps`). Set it before the velocity targets: PyBullet bounds a motor's
+        impulse by its force times the time step current when the target is set."""
+        if k != self._substeps:
+            if k != 1 and self.substeps(k) != k:
+                raise ConfigError(f"World.set_substeps: expected 1 or a count from World.substeps, got {k!r}")
+            self.physics.setPhysicsEngineParameter(fixedTimeStep=k * self.settings.physics_dt, numSubSteps=k)
+            self._substeps = k
+
+    def step(self) -> None:
+        """One ``stepSimulation`` call: the substeps of :meth:`set_substeps` (1 by default). Torques
+        last for one call."""
+        self._step()
+
+    def substeps(self, n: int) -> int:
+        """Substeps ``k`` per :meth:`step` call to advance ``n`` physics steps in ``n / k`` calls:
+        ``n``, or 1 where substeps would not give bitwise the trajectory of single steps (see the
+        module docstring)."""
+        k = self._substeps_of.get(n)
+        if k is None:
+            dt = self.settings.physics_dt
+            exact = (n * dt) / n == dt and (n * dt) / dt == n
+            k = self._substeps_of[n] = int(n) if n > 1 and exact and self.settings.joint_damping == 0.0 else 1
+        return k
+
+    def place_arm(self, q: np.ndarray) -> None:
+        """Pose the scene's copy of the arm at joint positions ``q`` (n,) [rad], before rendering."""
+        self.scene_arm.reset(q)
 
     def T_b_ee(self) -> np.ndarray:
         """Pose (4, 4) of the end-effector marker frame (origin at the marker centre)."""
@@ -214,9 +269,12 @@ class World:
 
     def place_markers(self, T_b_ee: np.ndarray, T_b_target: np.ndarray) -> None:
         """Move the end-effector marker to ``T_b_ee`` (4, 4) (where :meth:`T_b_ee` says the flange
-        carries it) and the target to ``T_b_target`` (4, 4), before rendering."""
-        set_body_pose(self.client, self.ee_body, T_b_ee)
-        set_body_pose(self.client, self.target_body, T_b_target)
+        carries it) and the target to ``T_b_target`` (4, 4), before rendering (a marker already at the
+        same read-only pose array is left alone: move the markers through this method only)."""
+        for body, T in ((self.ee_body, T_b_ee), (self.target_body, T_b_target)):
+            if self._placed.get(body) is not T:
+                set_body_pose(self.client, body, T)
+                self._placed[body] = T if not T.flags.writeable else None
 
     def add_box(self, T_b_box: np.ndarray, half_extents_m, rgba=OCCLUDER_RGBA) -> int:
         """A static visual-only box (an occluder) at ``T_b_box`` (4, 4), half extents (3,) [m]."""
@@ -230,7 +288,8 @@ class World:
         return body
 
     def close(self) -> None:
-        """Disconnect the client (idempotent)."""
+        """Disconnect both clients (idempotent)."""
         if not self._closed:
             self._closed = True
             self.client.disconnect()
+            self.physics.disconnect()

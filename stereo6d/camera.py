@@ -95,13 +95,16 @@ class PinholeCamera:
             Pixels; rows of points behind the camera are NaN (and flagged not visible).
         visible : (N,) bool
         """
-        P = as_array(P_c, "P_c", (None, 3))
+        return self._project_visible_rows(as_array(P_c, "P_c", (None, 3)).tolist())
+
+    def _project_visible_rows(self, P_c) -> tuple[np.ndarray, np.ndarray]:
+        # project_visible of already validated points given as (x, y, z) float rows. Plain floats: for a
+        # marker's few points this beats small-array arithmetic several times over (and a flat list
+        # converts to an array faster than a list of pairs)
         fx, fy, cx, cy = self.fx, self.fy, self.cx, self.cy
         u_max, v_max = self.width - 0.5, self.height - 0.5
         uv, visible = [], []
-        # plain floats: for a marker's few points this beats small-array arithmetic several times over
-        # (and a flat list converts to an array faster than a list of pairs)
-        for x, y, z in P.tolist():
+        for x, y, z in P_c:
             if z > MIN_DEPTH:
                 u, v = fx * x / z + cx, fy * y / z + cy
                 uv += (u, v)
@@ -109,7 +112,9 @@ class PinholeCamera:
             else:
                 uv += (np.nan, np.nan)
                 visible.append(False)
-        return np.array(uv).reshape(-1, 2), np.array(visible, dtype=bool)
+        uv = np.array(uv)
+        uv.shape = (-1, 2)  # cheaper than reshape()
+        return uv, np.array(visible, dtype=bool)
 
     def normalized(self, uv: np.ndarray) -> np.ndarray:
         """Normalized image coordinates ``(x, y) = ((u - cx)/fx, (v - cy)/fy)`` (N, 2) of pixels (N, 2)."""

@@ -5,6 +5,19 @@ order. Per colour: hue/saturation/value segmentation (OpenCV HSV), connected com
 centroid of the single accepted blob from its image moments, ``(u, v) = (m10/m00, m01/m00)`` in the
 library's pixel convention (origin at the centre of the top-left pixel).
 
+Sub-pixel estimator (``DetectorSettings.centroid``). ``"moments"``: the binary blob's moments, for
+images without anti-aliasing (TinyRenderer samples each pixel once): as the blob edge crosses pixel
+centres the centroid moves in steps, ~0.05-0.1 px for a disc of 8 px radius, which stereo depth
+magnifies (``dz_s = (Z/B)^2 dd``: ~7 px of ``z_s`` per 0.1 px of disparity at 1 m and 0.12 m).
+``"coverage"``: for anti-aliased images (an area-integrating camera, e.g. the simulator's
+``supersampling``): each pixel within 2 px of the blob is weighted by the fraction of its area the
+blob covers, estimated as its chroma (max - min of R, G, B) over the largest chroma of the blob's
+own pixels within 2 px: a mix of a saturated colour with a grey background keeps the hue and scales
+the chroma by the mixing fraction. On synthetic anti-aliased discs of 7 px radius the noise falls
+from ~0.065 px (moments) to ~0.003 px; a shading gradient (30 % of the colour across the radius)
+biases it towards the bright side by ~0.14 px, smoothly, without adding noise. The blob's
+acceptance (area, fill, border) is the same binary test in both.
+
 Cost: each pixel is classified by one look-up in a table of all 2^24 8-bit colours, precomputed with
 OpenCV's HSV conversion (so exactly as converting the pixel), and the components of all colours are
 labelled together; a region of interest of about 90 x 90 px takes about 0.1-0.15 ms.
@@ -45,6 +58,14 @@ TARGET_COLOURS_RGB = np.array([[1.0, 0.5, 0.0], [0.0, 1.0, 1.0], [0.5, 0.0, 1.0]
 TARGET_COLOURS_RGB.flags.writeable = False
 
 
+#: Sub-pixel centroid estimators of :class:`DetectorSettings` (see the module docstring).
+CENTROID_ESTIMATORS = ("moments", "coverage")
+
+#: ``"coverage"``: a pixel's weight is its chroma over the largest chroma of the blob's own pixels
+#: within this many pixels; the blob's pixels within it are weighed.
+COVERAGE_REACH_PX = 2
+
+
 @dataclass(frozen=True)
 class DetectorSettings:
     """Segmentation and acceptance thresholds.
@@ -60,6 +81,11 @@ class DetectorSettings:
     min_fill : float in (0, 1]
         Least blob area over the area of the disc whose diameter is the blob's larger bounding-box
         side [px]; a whole disc or sphere image scores about 0.9-1, a half-occluded one about 0.5.
+    centroid : {"moments", "coverage"}
+        Sub-pixel estimator (module docstring): binary moments, or coverage-weighted for
+        anti-aliased images.
+    min_chroma : float in [0, 1]
+        ``"coverage"``: pixels of lower chroma carry no weight (their hue is mostly noise).
     """
 
     hue_tolerance_deg: float = 10.0
@@ -67,8 +93,14 @@ class DetectorSettings:
     min_value: float = 0.15
     min_area_px: int = 6
     min_fill: float = 0.75
+    centroid: str = "moments"
+    min_chroma: float = 0.04
 
     def __post_init__(self) -> None:
+        if self.centroid not in CENTROID_ESTIMATORS:
+            raise ConfigError(f"centroid: expected one of {list(CENTROID_ESTIMATORS)}, got {self.centroid!r}")
+        if not 0.0 <= self.min_chroma < 1.0:
+            raise ConfigError(f"min_chroma: expected a value in [0, 1), got {self.min_chroma}")
         if not 0.0 < self.hue_tolerance_deg < 90.0:
             raise ConfigError(f"hue_tolerance_deg: expected a value in (0, 90) deg, got {self.hue_tolerance_deg}")
         if not (0.0 <= self.min_saturation <= 1.0 and 0.0 <= self.min_value <= 1.0):
@@ -126,8 +158,8 @@ class MarkerDetector:
         self._n = palette.shape[0]
         sv_low = (int(np.ceil(255 * settings.min_saturation)), int(np.ceil(255 * settings.min_value)))
         # label of every 8-bit colour (16 MB): one look-up per pixel instead of converting to HSV
-        hue_lut = _hue_lut(hue_deg(palette), settings.hue_tolerance_deg)
-        self._colour_labels = np.concatenate([hue_lut, np.zeros(256, np.uint8)]).take(_hue_codes(*sv_low))
+        self._hue_lut = _hue_lut(hue_deg(palette), settings.hue_tolerance_deg)
+        self._colour_labels = np.concatenate([self._hue_lut, np.zeros(256, np.uint8)]).take(_hue_codes(*sv_low))
         ends = np.cumsum(self.sizes).tolist()
         self._labels = {n: range(e - s + 1, e + 1) for n, s, e in zip(self.names, self.sizes, ends)}  # point i: label i + 1
 
@@ -172,6 +204,9 @@ class MarkerDetector:
         labels = self._colour_labels.take(colour)
         wanted = [k for n in names for k in self._labels[n]]
         found = _blob_centroids(labels, wanted, self.settings)
+        if self.settings.centroid == "coverage":
+            found = {k: _coverage_centroid(image, labels, k, box, self._hue_lut, self.settings.min_chroma)
+                     for k, (_, _, box) in found.items()}
         du, dv = np.asarray(offset_uv, float).tolist()
         points = [found.get(k) for k in wanted]
         uv = np.array([(p[0] + du, p[1] + dv) if p else (np.nan, np.nan) for p in points], float).reshape(-1, 2)
@@ -240,10 +275,11 @@ def _hue_lut(hues_deg: np.ndarray, tol_deg: float) -> np.ndarray:
     return lut
 
 
-def _blob_centroids(labels: np.ndarray, wanted: list[int], settings: DetectorSettings) -> dict[int, tuple[float, float]]:
-    """Centroids ``label -> (u, v)`` [px, in ``labels``' pixels] of the colours ``wanted`` that
-    form one acceptable blob in ``labels`` (H, W) uint8 (colour ``k`` has label ``k + 1``, 0 is
-    background; see the module docstring).
+def _blob_centroids(labels: np.ndarray, wanted: list[int], settings: DetectorSettings) -> dict[int, tuple]:
+    """Binary centroids ``label -> (u, v, box)`` [px, in ``labels``' pixels] of the colours
+    ``wanted`` that form one acceptable blob in ``labels`` (H, W) uint8 (colour ``k`` has label
+    ``k + 1``, 0 is background; see the module docstring); ``box`` is the blob's bounding box
+    ``(u0, v0, width, height)`` [px].
 
     A colour's blobs are the 8-connected components of its pixels. They are labelled for all
     colours at once, in the bounding box of all coloured pixels: a component whose bounding box
@@ -290,17 +326,45 @@ def _label_type(w: int, h: int) -> int:
 
 
 def _accepted_centroid(stat: list[int], centroid: list[float], origin_uv: tuple[int, int], shape: tuple[int, int],
-                       settings: DetectorSettings) -> tuple[float, float] | None:
-    """Centroid [px, in the image's pixels] of a blob with OpenCV statistics ``stat`` (x, y, w, h,
-    area) and ``centroid`` in a sub-image whose top-left pixel is ``origin_uv`` in an image of
-    ``shape`` (H, W); None if the blob is clipped by the image border or bitten into."""
+                       settings: DetectorSettings) -> tuple | None:
+    """``(u, v, box)`` [px, in the image's pixels]: centroid and bounding box of a blob with OpenCV
+    statistics ``stat`` (x, y, w, h, area) and ``centroid`` in a sub-image whose top-left pixel is
+    ``origin_uv`` in an image of ``shape`` (H, W); None if the blob is clipped by the image border or
+    bitten into."""
     x, y, bw, bh, area = stat
     u, v = origin_uv[0] + x, origin_uv[1] + y
     if u == 0 or v == 0 or u + bw == shape[1] or v + bh == shape[0]:
         return None  # clipped by the image border: its centroid would be biased
     if area < settings.min_fill * np.pi / 4.0 * max(bw, bh) ** 2:
         return None  # bitten into by an occluder
-    return centroid[0] + origin_uv[0], centroid[1] + origin_uv[1]
+    return centroid[0] + origin_uv[0], centroid[1] + origin_uv[1], (u, v, bw, bh)
+
+
+def _coverage_centroid(image: np.ndarray, labels: np.ndarray, label: int, box: tuple[int, int, int, int],
+                       hue_lut: np.ndarray, min_chroma: float) -> tuple:
+    """``(u, v, box)`` [px]: the coverage-weighted centroid (module docstring) of the accepted blob
+    of ``label`` with bounding box ``box`` in ``image`` (H, W, 3) uint8 and its ``labels`` (H, W).
+
+    A pixel within :data:`COVERAGE_REACH_PX` of the blob, in the colour's hue band and of chroma
+    ``c >= min_chroma``, weighs ``min(c / c_ref, 1)`` with ``c_ref`` the largest chroma of the
+    blob's pixels in the ``(2 r + 1)^2`` window around it.
+    """
+    u, v, bw, bh = box
+    r = COVERAGE_REACH_PX
+    u0, v0 = max(u - r, 0), max(v - r, 0)
+    u1, v1 = min(u + bw + r, image.shape[1]), min(v + bh + r, image.shape[0])
+    window = image[v0:v1, u0:u1]
+    chroma = (window.max(axis=2).astype(np.float32) - window.min(axis=2)) / 255.0
+    blob = labels[v0:v1, u0:u1] == label
+    k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
+    c_ref = cv2.dilate(np.where(blob, chroma, 0.0).astype(np.float32), k)
+    in_band = hue_lut.take(cv2.cvtColor(window, cv2.COLOR_RGB2HSV_FULL)[:, :, 0]) == label
+    # continuous in the pixel values: a weight that switches as a mask boundary crosses a pixel
+    # (1 inside, a ratio on the rim) brings the quantisation steps back
+    weight = np.where(in_band & (chroma >= min_chroma) & (c_ref > 0.0), np.minimum(chroma / np.maximum(c_ref, 1e-6), 1.0), 0.0)
+    total = weight.sum()
+    rows, cols = np.arange(v0, v1, dtype=float), np.arange(u0, u1, dtype=float)
+    return float(weight.sum(axis=0) @ cols / total), float(weight.sum(axis=1) @ rows / total), box
 
 
 def _single_blob_centroid(labels: np.ndarray, label: int, origin_uv: tuple[int, int], shape: tuple[int, int],

@@ -48,7 +48,7 @@ class View:
 
     @property
     def all_visible(self) -> bool:
-        return bool(np.all(self.visible))
+        return all(self.visible.tolist())  # plain bools: numpy's all() costs more on a few points
 
 
 @dataclass(frozen=True)
@@ -217,16 +217,30 @@ class FreeFlyingEndEffector:
         self.T_b_cl = as_transform(T_b_cl, "T_b_cl")
         self.P_ee = as_array(P_ee, "P_ee", (None, 3))
         self.p_ee_control = self.P_ee.mean(axis=0)
+        self._control_point = tuple(self.p_ee_control.tolist())  # the floats apply() works with
         self.T_b_ee = as_transform(T_b_ee, "T_b_ee")
         self.pixel_noise_px = float(pixel_noise_px)
         self.rng = rng
         self.rig_motion = rig_motion
         self.time = 0.0
+        self._increment: tuple = (None, None, None)  # (command, dt), exp(w dt) row-major, v dt
+        self._points_cache: tuple[bytes, StereoRig, list, list] | None = None
+
+    def _points_in_cameras(self, T_b_ee: np.ndarray) -> tuple[list, list]:
+        """The marker points in the left and the right camera frames, as (x, y, z) float rows [m], with
+        the end-effector at a pose, computed once per pose and rig pose: a vision frame's ``observe()``
+        and ``depths()`` share them (keyed on the poses' bytes, so an in-place change is seen too)."""
+        key = T_b_ee.tobytes() + self.T_b_cl.tobytes()
+        cache = self._points_cache
+        if cache is None or cache[0] != key or cache[1] is not self.rig:
+            P_cl = se3.inv_transform_points(self.T_b_cl, se3.transform_points(T_b_ee, self.P_ee))
+            self._points_cache = cache = (key, self.rig, P_cl.tolist(), se3.transform_points(self.rig.T_cr_cl, P_cl).tolist())
+        return cache[2], cache[3]
 
     def features_at(self, T_b_ee: np.ndarray) -> Observation:
-        P_cl = se3.inv_transform_points(self.T_b_cl, se3.transform_points(T_b_ee, self.P_ee))
-        P_cr = se3.transform_points(self.rig.T_cr_cl, P_cl)
-        return Observation(self.time, (_view(self.rig.left, P_cl), _view(self.rig.right, P_cr)))
+        P_cl, P_cr = self._points_in_cameras(T_b_ee)
+        left, right = self.rig.left._project_visible_rows(P_cl), self.rig.right._project_visible_rows(P_cr)
+        return Observation(self.time, (View(*left), View(*right)))
 
     def observe(self) -> Observation:
         obs = self.features_at(self.T_b_ee)
@@ -238,11 +252,28 @@ class FreeFlyingEndEffector:
         return None
 
     def apply(self, command: np.ndarray, dt: float) -> None:
-        command = np.asarray(command, float)
-        R = self.T_b_ee[:3, :3]
-        R_new = se3.exp_so3(command[3:] * dt) @ R
-        # the control point moves by v dt, the frame turns about it
-        self.T_b_ee = se3.make_T(R_new, self.T_b_ee[:3, 3] + (R - R_new) @ self.p_ee_control + command[:3] * dt)
+        # plain floats: this runs every control step, and a dozen numpy calls on 3x3 blocks cost
+        # several times the arithmetic
+        key = (np.asarray(command, float).tolist(), dt)
+        if key != self._increment[0]:  # a held command repeats its increment: exp(w dt), v dt
+            (vx, vy, vz, wx, wy, wz), _ = key
+            self._increment = (key, se3.exp_so3_floats(wx * dt, wy * dt, wz * dt), (vx * dt, vy * dt, vz * dt))
+        _, (e00, e01, e02, e10, e11, e12, e20, e21, e22), (dx, dy, dz) = self._increment
+        (r00, r01, r02, px), (r10, r11, r12, py), (r20, r21, r22, pz), _ = self.T_b_ee.tolist()
+        # R_new = exp(w dt) R
+        n00, n01, n02 = e00 * r00 + e01 * r10 + e02 * r20, e00 * r01 + e01 * r11 + e02 * r21, e00 * r02 + e01 * r12 + e02 * r22
+        n10, n11, n12 = e10 * r00 + e11 * r10 + e12 * r20, e10 * r01 + e11 * r11 + e12 * r21, e10 * r02 + e11 * r12 + e12 * r22
+        n20, n21, n22 = e20 * r00 + e21 * r10 + e22 * r20, e20 * r01 + e21 * r11 + e22 * r21, e20 * r02 + e21 * r12 + e22 * r22
+        # the control point c moves by v dt, the frame turns about it: p_new = p + (R - R_new) c + v dt
+        cx, cy, cz = self._control_point
+        T_b_ee = np.array([
+            n00, n01, n02, px + (r00 - n00) * cx + (r01 - n01) * cy + (r02 - n02) * cz + dx,
+            n10, n11, n12, py + (r10 - n10) * cx + (r11 - n11) * cy + (r12 - n12) * cz + dy,
+            n20, n21, n22, pz + (r20 - n20) * cx + (r21 - n21) * cy + (r22 - n22) * cz + dz,
+            0.0, 0.0, 0.0, 1.0,
+        ])
+        T_b_ee.shape = (4, 4)  # a flat list converts faster than a nested one, and this beats reshape()
+        self.T_b_ee = T_b_ee
         self.time += dt
         if self.rig_motion is not None:
             self.T_b_cl = as_transform(self.rig_motion(self.time), "rig_motion(t)")
@@ -261,7 +292,7 @@ class FreeFlyingEndEffector:
 
     def depths(self) -> np.ndarray:
         """True depths (N,) [m] of the marker points in the left camera frame."""
-        return se3.inv_transform_points(self.T_b_cl, se3.transform_points(self.T_b_ee, self.P_ee))[:, 2]
+        return np.array([z for _, _, z in self._points_in_cameras(self.T_b_ee)[0]])
 
 
 def require_visible_pixels(view: View, name: str = "view") -> np.ndarray:

@@ -43,7 +43,13 @@ class ControlOutput:
 
 
 class Controller(Protocol):
-    """A control law as explicit state in, state out."""
+    """A control law as explicit state in, state out.
+
+    A controller may also set ``constant_between_frames = True`` when its output depends on nothing
+    but the frame it is given (a velocity-level law with a fixed goal, under zero-order hold): a step
+    on the frame of the previous step would return the previous output. The runner then reuses that
+    output instead of calling :meth:`step` again.
+    """
 
     command_kind: CommandKind
 
@@ -119,39 +125,90 @@ class RunResult:
 
 
 class TraceRecorder:
-    """Per-step records (mappings of floats, bools or small arrays), turned into columns at the end:
-    one array per key, with a row per step (NaN, or False for boolean columns, where a step lacks
-    the key). Appending a row costs far less per step than writing every column in place."""
+    """The per-step trace, kept as references during the run and turned into columns at the end.
 
-    def __init__(self, n_max: int):
-        self.n_max = n_max
-        self.rows: list[Mapping[str, Any]] = []
+    A step records its time, feature error, visibility and frame freshness, the plant's true pose
+    (when the run has a desired pose: the ground-truth pose errors are computed from the stored poses
+    in one batch), the plant's log and the controller's output (mappings of floats, bools or small
+    arrays). Consecutive steps that share the plant log and the output (a held frame) share one
+    conversion; a column has NaN (False for boolean columns) where a step lacks its key."""
+
+    def __init__(self, n_max: int, T_desired: np.ndarray | None = None):
+        self.T_desired = T_desired
+        self.poses = np.empty((n_max, 4, 4)) if T_desired is not None else None
+        # t, feature error, all visible, fresh, plant log, controller output
+        self.steps: list[tuple[float, float, bool, bool, Mapping[str, Any] | None, ControlOutput | None]] = []
 
     @property
     def n(self) -> int:
-        return len(self.rows)
+        return len(self.steps)
 
-    def record(self, values: Mapping[str, Any]) -> None:
-        self.rows.append(values)
+    def record(self, t: float, feature_error: float, visible: bool, fresh: bool, pose: np.ndarray | None,
+               plant_log: Mapping[str, Any] | None, output: ControlOutput | None) -> None:
+        if self.poses is not None:
+            self.poses[len(self.steps)] = pose
+        self.steps.append((t, feature_error, visible, fresh, plant_log, output))
+
+    def row(self, k: int) -> dict[str, Any]:
+        """Step ``k``'s values as one mapping (the ground-truth pose errors excepted)."""
+        t, err, visible, fresh, plant_log, output = self.steps[k]
+        return {"t": t, "feature_error_px": err, "all_visible": visible, "fresh_frame": fresh, **_extras(plant_log, output)}
 
     def arrays(self) -> dict[str, np.ndarray]:
-        keys: dict[str, np.ndarray] = {}
-        for row in self.rows:
-            for key, value in row.items():
-                if key not in keys:
-                    keys[key] = np.asarray(value)
-        columns = {}
-        for key, example in keys.items():
+        if not self.steps:
+            return {}
+        t, err, visible, fresh, plant_logs, outputs = zip(*self.steps)
+        columns = {"t": np.array(t, float), "feature_error_px": np.array(err, float),
+                   "all_visible": np.array(visible, bool), "fresh_frame": np.array(fresh, bool)}
+        if self.poses is not None:
+            dp, dr = se3.pose_errors(self.poses[: self.n], self.T_desired)
+            columns["position_error_m"], columns["rotation_error_deg"] = dp, np.degrees(dr)
+        # the extra values of each run of steps with the same plant log and output, and each step's run
+        starts = [0] + [k for k in range(1, len(outputs))
+                        if outputs[k] is not outputs[k - 1] or plant_logs[k] is not plant_logs[k - 1]]
+        extras = [_extras(plant_logs[k], outputs[k]) for k in starts]
+        new_run = np.zeros(len(outputs), int)
+        new_run[starts[1:]] = 1
+        run_of_step = np.cumsum(new_run)
+        examples: dict[str, np.ndarray] = {}
+        for mapping in extras:
+            for key, value in mapping.items():
+                if key not in examples:
+                    examples[key] = np.asarray(value)
+        for key, example in examples.items():
             boolean = example.dtype == bool
             fill = False if boolean else np.full(example.shape, np.nan)
-            columns[key] = np.array([row.get(key, fill) for row in self.rows], dtype=bool if boolean else float)
+            values = np.array([mapping.get(key, fill) for mapping in extras], dtype=bool if boolean else float)
+            columns[key] = values[run_of_step]
         return columns
+
+
+def _extras(plant_log: Mapping[str, Any] | None, output: ControlOutput | None) -> dict[str, Any]:
+    """A step's trace values beyond the runner's own: the plant's log, the controller's log, the command."""
+    extras = dict(plant_log or {})
+    if output is not None:
+        extras.update(output.log)
+        extras["command"] = output.command
+    return extras
 
 
 def feature_error_px(obs: Observation, desired: Observation) -> float:
     """Largest pixel distance between a point and its desired position, over every point of every
     view [px] (NaN when a point is not measured)."""
-    return max(float(np.sqrt(((v.uv - d.uv) ** 2).sum(axis=1).max())) for v, d in zip(obs.views, desired.views))
+    return _feature_error_px(obs, [view.uv.tolist() for view in desired.views])
+
+
+def _feature_error_px(obs: Observation, goal: list[list]) -> float:
+    # feature_error_px against the desired pixels as float rows per view, which a run converts once;
+    # plain floats: a few points per view, where numpy's per-call cost dominates
+    distances = [d for view, goal_uv in zip(obs.views, goal) for d in map(math.dist, view.uv.tolist(), goal_uv)]
+    return math.nan if math.isnan(sum(distances)) else max(distances)
+
+
+def _mean(values: np.ndarray) -> float:
+    # plain floats: numpy's mean of a few values costs several microseconds
+    values = np.asarray(values, float).tolist()
+    return sum(values) / len(values)
 
 
 def run(
@@ -177,96 +234,123 @@ def run(
         Desired pose, for the logged ground-truth pose errors (``position_error_m``,
         ``rotation_error_deg``) of ``plant.true_pose()``.
     on_step : callable, optional
-        Called with ``(step, record)`` after every step (progress bars, live plots).
+        Called with ``(step, record)`` after every step (progress bars, live plots); ``record`` holds
+        the step's trace values except the ground-truth pose errors, which are computed at the end
+        of the run.
 
     Returns
     -------
     RunResult
-        Trace columns: ``t`` [s], ``feature_error_px``, ``position_error_m``, ``rotation_error_deg``,
-        ``command`` (6,), ``all_visible``, ``fresh_frame``, the controller's log keys, and the
-        plant's ``log()`` keys when it has that method.
+        Trace columns: ``t`` [s], ``feature_error_px``, ``all_visible``, ``fresh_frame``,
+        ``position_error_m``, ``rotation_error_deg``, the plant's ``log()`` keys when it has that
+        method, the controller's log keys and ``command`` (6,).
     """
     if controller.command_kind is not plant.command_kind:
         raise ConfigError(f"controller commands {controller.command_kind.value}, plant takes {plant.command_kind.value}")
     dt = settings.control_period
     vision_period = dt if settings.vision_period is None else settings.vision_period
-    trace = TraceRecorder(settings.max_steps)
+    reuse_on_held_frames = getattr(controller, "constant_between_frames", False)
+    trace = TraceRecorder(settings.max_steps, T_desired)
     events: list[dict] = []
     frames = [plant.observe()]
     obs = frames[0]
     joints = plant.joint_state()
     state = controller.initial_state(obs, joints)
-    initial_error = feature_error_px(obs, desired) if desired is not None else float("nan")
+    goal = [view.uv.tolist() for view in desired.views] if desired is not None else None
+    initial_error = _feature_error_px(obs, goal) if goal is not None else float("nan")
     plant_log = getattr(plant, "log", None)
     depths_of = getattr(plant, "depths", None)
-    initial_depth = float(np.mean(depths_of())) if depths_of is not None else float("nan")
-    depth_ratio = 1.0
+    initial_depth = _mean(depths_of()) if depths_of is not None else float("nan")
     status, message, was_visible = Status.MAX_STEPS, "", True
-    k = 0
+    frame_index, next_frame, out, out_obs = 0, _next_frame_step(0, 0, dt, vision_period), None, None
+    # bound once: a held step on an ideal plant takes a few microseconds, the lookups a measurable part
+    joint_state, true_pose, record, apply = plant.joint_state, plant.true_pose, trace.record, plant.apply
     try:
         for k in range(settings.max_steps):
             t = k * dt
-            # a frame whenever a vision period boundary passed since the last control step: frames keep
-            # their mean period even when it is not a multiple of the control period (30 ms vs 4 ms)
-            fresh = k > 0 and math.floor(k * dt / vision_period + 1e-9) > math.floor((k - 1) * dt / vision_period + 1e-9)
+            fresh = k == next_frame
             if fresh:
+                frame_index = _frame_index(k, dt, vision_period)
+                next_frame = _next_frame_step(k, frame_index, dt, vision_period)
                 frames.append(plant.observe())
                 del frames[: -(settings.latency_frames + 1)]
                 obs = frames[0]
-            joints = plant.joint_state()
-            if fresh or k == 0:  # a held frame keeps its visibility and feature error
+            joints = joint_state()
+            if fresh or k == 0:  # a held frame keeps its visibility, feature error and stopping verdict
                 visible = obs.all_visible
-                err = feature_error_px(obs, desired) if desired is not None else float("nan")
-                if depths_of is not None:
-                    depth_ratio = float(np.mean(depths_of())) / initial_depth
-            if visible != was_visible:
-                events.append({"t": t, "event": "features_recovered" if visible else "features_lost"})
-                was_visible = visible
-            record: dict[str, Any] = {"t": t, "feature_error_px": err, "all_visible": visible, "fresh_frame": fresh}
-            if T_desired is not None:
-                dp, dr = se3.pose_error(plant.true_pose(), T_desired)
-                record["position_error_m"], record["rotation_error_deg"] = dp, math.degrees(dr)
-            if plant_log is not None:
-                record.update(plant_log())
-            if not visible and settings.on_features_lost == "stop":
-                status, message = Status.FEATURES_LOST, "a feature left an image"
-                trace.record(record)
+                err = _feature_error_px(obs, goal) if goal is not None else float("nan")
+                depth_ratio = _mean(depths_of()) / initial_depth if depths_of is not None else 1.0
+                if visible != was_visible:
+                    events.append({"t": t, "event": "features_recovered" if visible else "features_lost"})
+                    was_visible = visible
+                stop = _frame_stop(settings, visible, err, initial_error, depth_ratio)
+            pose = true_pose() if T_desired is not None else None
+            logged = plant_log() if plant_log is not None else None
+            if stop is not None:
+                status, message = stop
+                record(t, err, visible, fresh, pose, logged, None)
                 break
-            if settings.feature_tolerance_px is not None and err < settings.feature_tolerance_px:
-                status = Status.CONVERGED
-                trace.record(record)
-                break
-            # only measured features count: extrapolated pixels of points out of view are not an error
-            if visible and math.isfinite(initial_error) and err > settings.divergence_factor * max(initial_error, 1.0):
-                status, message = Status.DIVERGED, f"feature error {err:.3g} px > {settings.divergence_factor} x initial"
-                trace.record(record)
-                break
-            if depth_ratio > settings.divergence_factor:
-                status, message = Status.DIVERGED, f"mean depth {depth_ratio:.3g} x initial > {settings.divergence_factor}"
-                trace.record(record)
-                break
-            try:
-                out = controller.step(state, obs, joints, t, dt)
-            except DegenerateGeometryError as exc:
-                status = Status.FEATURES_LOST if not visible else Status.SINGULAR
-                message = str(exc)
-                trace.record(record)
-                break
-            record.update(out.log)
-            record["command"] = out.command
-            trace.record(record)
-            if not np.all(np.isfinite(out.command)):
-                status, message = Status.DIVERGED, "non-finite command (not applied)"
-                break
-            if out.log.get("cond", 0.0) > settings.cond_limit:
-                status, message = Status.SINGULAR, f"cond {out.log['cond']:.3g} > {settings.cond_limit:.3g}"
-                break
-            state = out.state
-            plant.apply(out.command, dt)
+            new_output = not (reuse_on_held_frames and obs is out_obs)  # else: same frame, same output
+            if new_output:
+                try:
+                    out, out_obs = controller.step(state, obs, joints, t, dt), obs
+                except DegenerateGeometryError as exc:
+                    status = Status.FEATURES_LOST if not visible else Status.SINGULAR
+                    message = str(exc)
+                    record(t, err, visible, fresh, pose, logged, None)
+                    break
+            record(t, err, visible, fresh, pose, logged, out)
+            if new_output:  # a reused output passed these checks already
+                stop = _output_stop(settings, out)
+                if stop is not None:
+                    status, message = stop
+                    break
+                state = out.state
+            apply(out.command, dt)
             if on_step is not None:
-                on_step(k, record)
+                on_step(k, trace.row(k))
         else:
             status = Status.MAX_STEPS if settings.feature_tolerance_px is not None else Status.COMPLETED
     except KeyboardInterrupt:
         status, message = Status.INTERRUPTED, "interrupted"
     return RunResult(status, trace.n, trace.arrays(), events, message)
+
+
+def _frame_index(k: int, dt: float, vision_period: float) -> int:
+    # the latest vision frame at control step k: a frame whenever a vision period boundary passed since
+    # the last control step, so frames keep their mean period even when it is not a multiple of the
+    # control period (30 ms vs 4 ms)
+    return math.floor(k * dt / vision_period + 1e-9)
+
+
+def _next_frame_step(k: int, frame_index: int, dt: float, vision_period: float) -> int:
+    """The first control step after ``k`` with a frame index above ``frame_index``."""
+    # one step before the estimate of the boundary (rounding), then forward to it
+    k_next = max(k + 1, math.ceil((frame_index + 1) * vision_period / dt) - 1)
+    while _frame_index(k_next, dt, vision_period) <= frame_index:
+        k_next += 1
+    return k_next
+
+
+def _frame_stop(settings: LoopSettings, visible: bool, err: float, initial_error: float, depth_ratio: float) -> tuple[Status, str] | None:
+    """The stopping rule a frame triggers (status, message), or None."""
+    if not visible and settings.on_features_lost == "stop":
+        return Status.FEATURES_LOST, "a feature left an image"
+    if settings.feature_tolerance_px is not None and err < settings.feature_tolerance_px:
+        return Status.CONVERGED, ""
+    # only measured features count: extrapolated pixels of points out of view are not an error
+    if visible and math.isfinite(initial_error) and err > settings.divergence_factor * max(initial_error, 1.0):
+        return Status.DIVERGED, f"feature error {err:.3g} px > {settings.divergence_factor} x initial"
+    if depth_ratio > settings.divergence_factor:
+        return Status.DIVERGED, f"mean depth {depth_ratio:.3g} x initial > {settings.divergence_factor}"
+    return None
+
+
+def _output_stop(settings: LoopSettings, out: ControlOutput) -> tuple[Status, str] | None:
+    """The stopping rule a controller output triggers (status, message), or None; the command of a
+    stopping output is not applied."""
+    if not all(map(math.isfinite, np.asarray(out.command, float).tolist())):
+        return Status.DIVERGED, "non-finite command (not applied)"
+    if out.log.get("cond", 0.0) > settings.cond_limit:
+        return Status.SINGULAR, f"cond {out.log['cond']:.3g} > {settings.cond_limit:.3g}"
+    return None

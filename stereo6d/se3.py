@@ -60,6 +60,30 @@ def exp_so3(rotvec: np.ndarray) -> np.ndarray:
     return pin.exp3(np.asarray(rotvec, dtype=float))
 
 
+def exp_so3_floats(wx: float, wy: float, wz: float) -> tuple[float, ...]:
+    """:func:`exp_so3` on plain floats: the rotation matrix of the rotation vector ``(wx, wy, wz)``
+    [rad] as 9 floats, row-major.
+
+    Rodrigues' formula ``R = I + a K + b K^2``, ``K = skew(w)``, ``a = sin(theta)/theta``,
+    ``b = (1 - cos theta)/theta^2 = 2 sin^2(theta/2)/theta^2`` (the half-angle form keeps full
+    precision for the small angles of one control step). For the per-step integration of the ideal
+    plants, where a numpy call costs more than the whole formula.
+    """
+    theta2 = wx * wx + wy * wy + wz * wz
+    if theta2 < 1e-24:  # theta < 1e-12: a and b at their limits, exact to double precision
+        a, b = 1.0, 0.5
+    else:
+        theta = math.sqrt(theta2)
+        half = math.sin(0.5 * theta)
+        a, b = math.sin(theta) / theta, 2.0 * half * half / theta2
+    bxy, bxz, byz = b * wx * wy, b * wx * wz, b * wy * wz
+    return (
+        1.0 - b * (wy * wy + wz * wz), bxy - a * wz, bxz + a * wy,
+        bxy + a * wz, 1.0 - b * (wx * wx + wz * wz), byz - a * wx,
+        bxz - a * wy, byz + a * wx, 1.0 - b * (wx * wx + wy * wy),
+    )
+
+
 def log_so3(R: np.ndarray) -> np.ndarray:
     """Rotation vector (3,) [rad] of a rotation matrix (3, 3); its norm lies in [0, pi]."""
     return pin.log3(np.asarray(R, dtype=float))
@@ -94,6 +118,20 @@ def pose_error(T_a_b: np.ndarray, T_a_c: np.ndarray) -> tuple[float, float]:
     cos_angle = (trace - 1.0) / 2.0
     cos_angle = 1.0 if cos_angle > 1.0 else -1.0 if cos_angle < -1.0 else cos_angle  # clip, NaN stays NaN
     return dp, math.acos(cos_angle)
+
+
+def pose_errors(T_a_b: np.ndarray, T_a_c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`pose_error` of many poses ``T_a_b`` (n, 4, 4) against one ``T_a_c`` (4, 4), in one
+    batch: position errors (n,) [m] and rotation angles (n,) [rad] in [0, pi].
+
+    They agree with :func:`pose_error` to rounding: the trace of ``R_a_b.T R_a_c`` is summed in the
+    same order, so even near-zero angles, where ``arccos`` amplifies the rounding of its argument,
+    come out the same."""
+    dp = np.sqrt(((T_a_b[:, :3, 3] - T_a_c[:3, 3]) ** 2).sum(axis=1))
+    products = (T_a_b[:, :3, :3] * T_a_c[:3, :3]).reshape(-1, 9)
+    trace = sum(products[:, i] for i in range(9))  # left to right, as pose_error's sum
+    cos_angle = np.clip((trace - 1.0) / 2.0, -1.0, 1.0)
+    return dp, np.arccos(cos_angle)
 
 
 def interpolate(T_a_b: np.ndarray, fraction: float) -> np.ndarray:

@@ -34,11 +34,13 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
+from stereo6d import se3
 from stereo6d.checks import as_array, as_transform
 from stereo6d.errors import ConfigError, DegenerateGeometryError, ShapeError
 from stereo6d.estimation import FilterEvent, TargetFilter, TargetFilterConfig
 from stereo6d.plants import JointState, Observation, View
 from stereo6d.runner import ControlOutput
+from stereo6d.stereo import StereoRig
 from stereo6d.trajectories import SmoothStart, TargetOffset, relative_to_target
 from stereo6d.visual_space import VisualSpace
 
@@ -294,6 +296,47 @@ def visual_task_error(space: VisualSpace, offset: TargetOffset, obs: Observation
     return float(np.linalg.norm(W_ee[:3] - W_sd[:3])), _angle_between(W_sd, W_ee)
 
 
+def true_task_errors(space: VisualSpace, offset: TargetOffset, rig: StereoRig, T_b_cl: np.ndarray, T_b_ee: np.ndarray,
+                     T_b_target: np.ndarray, P_ee: np.ndarray, P_target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The tracking error without detection noise: :func:`visual_task_error` of the exact projections
+    of both markers at their true poses through the true rig at its true (possibly moved) pose,
+    measured with the controller's nominal ``space``. The difference to the measured error is what
+    detection adds; this is the end-effector's own error in the visual space.
+
+    Parameters
+    ----------
+    space : VisualSpace
+        The controller's nominal visual space.
+    offset : TargetOffset
+        The task's offset (e.g. :attr:`TargetTracker.offset`).
+    rig : StereoRig
+        The true rig (intrinsics and ``T_cl_cr``).
+    T_b_cl, T_b_ee, T_b_target : (K, 4, 4)
+        True left-camera, end-effector-marker and target-marker poses in the base frame at K instants.
+    P_ee, P_target : (N, 3) m
+        The markers' points in their frames.
+
+    Returns
+    -------
+    position_px : (K,) px
+    orientation_rad : (K,) rad
+        NaN where a point is behind a camera (a point outside the image still has its pixels).
+    """
+    T_b_cl = as_array(T_b_cl, "T_b_cl", (None, 4, 4))
+    T_b_ee = as_array(T_b_ee, "T_b_ee", (T_b_cl.shape[0], 4, 4))
+    T_b_target = as_array(T_b_target, "T_b_target", (T_b_cl.shape[0], 4, 4))
+    P = {"ee": as_array(P_ee, "P_ee", (None, 3)), "target": as_array(P_target, "P_target", (None, 3))}
+    out = np.full((T_b_cl.shape[0], 2), np.nan)
+    for k in range(T_b_cl.shape[0]):
+        views = {}
+        for name, T_b_m in (("ee", T_b_ee[k]), ("target", T_b_target[k])):
+            P_cl = se3.inv_transform_points(T_b_cl[k], se3.transform_points(T_b_m, P[name]))
+            P_cr = se3.transform_points(rig.T_cr_cl, P_cl)
+            views[name] = tuple(View(*cam.project_visible(P_c)) for cam, P_c in ((rig.left, P_cl), (rig.right, P_cr)))
+        out[k] = visual_task_error(space, offset, Observation(0.0, views["ee"], views["target"]))
+    return out[:, 0], out[:, 1]
+
+
 class TrackingController:
     """A controller run against a :class:`TargetTracker`: binds every frame to the tracker before the
     law's step and adds the tracker's :attr:`TargetTracker.log` to the step's log (so it reaches the
@@ -466,6 +509,7 @@ def recovery_time(t: np.ndarray, error: np.ndarray, t_from: float, threshold: fl
 __all__ = [
     "TargetTracker",
     "TrackingController",
+    "true_task_errors",
     "estimate_lag",
     "frame_samples",
     "miscalibration_residual",

@@ -351,29 +351,27 @@ class VisualSpace:
             A pixel is not measured (NaN), a disparity is zero or negative (rectified), or a point
             triangulates behind a camera / at infinity (DLT).
         """
-        uv_l = np.asarray(uv_l, dtype=float)
-        uv_r = np.asarray(uv_r, dtype=float)
-        if uv_l.ndim != 2 or uv_l.shape[1] != 2 or uv_r.shape != uv_l.shape:
-            raise ShapeError(f"uv_l, uv_r: expected two (N, 2) arrays, got {uv_l.shape} and {uv_r.shape}")
-        ul, ur = uv_l.tolist(), uv_r.tolist()
+        return np.array(self._points_rows(*_pixel_rows(uv_l, uv_r))).reshape(-1, 3)
+
+    def _points_rows(self, ul: list, ur: list) -> list:
+        # points() of pixel rows (lists of (u, v) floats of equal length) as (x, y, z) float rows
         if not math.isfinite(sum(map(sum, ul)) + sum(map(sum, ur))):
             raise DegenerateGeometryError("visual_points: a marker point is not measured (NaN pixels)")
-        if self.rectified:
-            # closed form on Python floats (4 points: cheaper than a dozen numpy calls)
-            k, cx, cy, fx, fyx = self._k, self._cx, self._cy, self._fx, self._fyx
-            rows = []
-            for (u, v), (u_r, _) in zip(ul, ur):
-                d = u - u_r
-                if not d > MIN_DISPARITY_PX:
-                    raise DegenerateGeometryError(f"visual_points: expected positive disparities, got d = {d} px")
-                s = k / d
-                rows.append((s * (u - cx), s * (v - cy) * fyx, s * fx))
-            X = np.array(rows)
-            if self._identity:
-                return X
-            return X @ self.frame.R_V_cl.T - self._offset
-        P_cl = self.rig.triangulate_dlt(uv_l, uv_r)
-        return P_cl @ self._rhoR.T - self._offset
+        if not self.rectified:
+            P_cl = self.rig.triangulate_dlt(np.array(ul, float).reshape(-1, 2), np.array(ur, float).reshape(-1, 2))
+            return (P_cl @ self._rhoR.T - self._offset).tolist()
+        # closed form on Python floats (4 points: cheaper than a dozen numpy calls)
+        k, cx, cy, fx, fyx = self._k, self._cx, self._cy, self._fx, self._fyx
+        rows = []
+        for (u, v), (u_r, _) in zip(ul, ur):
+            d = u - u_r
+            if not d > MIN_DISPARITY_PX:
+                raise DegenerateGeometryError(f"visual_points: expected positive disparities, got d = {d} px")
+            s = k / d
+            rows.append((s * (u - cx), s * (v - cy) * fyx, s * fx))
+        if self._identity:
+            return rows
+        return (np.array(rows) @ self.frame.R_V_cl.T - self._offset).tolist()
 
     # -- pose
     def measure(self, uv_l: np.ndarray, uv_r: np.ndarray) -> VisualMeasurement:
@@ -394,10 +392,10 @@ class VisualSpace:
         DegenerateGeometryError
             See :meth:`points` and :func:`visual_orientation`.
         """
-        X_s = self.points(uv_l, uv_r)
-        if X_s.shape[0] != 4:
-            raise ShapeError(f"uv_l, uv_r: expected (4, 2) marker pixels, got {X_s.shape[0]} points")
-        X = X_s.tolist()
+        ul, ur = _pixel_rows(uv_l, uv_r)
+        if len(ul) != 4:
+            raise ShapeError(f"uv_l, uv_r: expected (4, 2) marker pixels, got {len(ul)} points")
+        X = self._points_rows(ul, ur)
         e1, e2, e3 = _frame_scalar(X)
         alpha, beta, gamma = _euler_zyx_scalar(e1[0], e2[0], e1[1], e2[1], e1[2], e2[2], e3[2])
         W_s = np.array([
@@ -406,7 +404,7 @@ class VisualSpace:
             0.25 * (X[0][2] + X[1][2] + X[2][2] + X[3][2]),
             alpha, beta, gamma,
         ])
-        return VisualMeasurement(W_s, X_s, np.array([e1, e2, e3]).T, math.cos(beta))
+        return VisualMeasurement(W_s, np.array(X), np.array([e1, e2, e3]).T, math.cos(beta))
 
     def pose(self, uv_l: np.ndarray, uv_r: np.ndarray) -> np.ndarray:
         """``W_s`` (6,) [px, rad] of (4, 2) pixel arrays; see :meth:`measure`."""
@@ -471,6 +469,15 @@ class VisualSpace:
         return J
 
 
+def _pixel_rows(uv_l, uv_r) -> tuple[list, list]:
+    """Two pixel arrays (N, 2) [px] of the same shape (NaN allowed: unmeasured points), as float rows."""
+    uv_l = np.asarray(uv_l, dtype=float)
+    uv_r = np.asarray(uv_r, dtype=float)
+    if uv_l.ndim != 2 or uv_l.shape[1] != 2 or uv_r.shape != uv_l.shape:
+        raise ShapeError(f"uv_l, uv_r: expected two (N, 2) arrays, got {uv_l.shape} and {uv_r.shape}")
+    return uv_l.tolist(), uv_r.tolist()
+
+
 def _frame_angular_jacobian(X: np.ndarray, dX: np.ndarray) -> np.ndarray:
     """``omega_s`` (3, K) of the a/b frame of points ``X`` (4, 3) for point rates ``dX`` (4, 3, K)."""
     a, b = _ab_vectors(X)
@@ -533,19 +540,26 @@ def image_jacobian_inv(theta_s: np.ndarray, R_V_b: np.ndarray, rho: float) -> np
     """Closed-form inverse of :func:`image_jacobian`, ``blockdiag(R_V_b^T / rho, R_V_b^T T(theta_s))``
     (6, 6) for one ``theta_s`` (3,) [rad]; finite even at the Euler singularity (no ``1 / cos beta``)."""
     _, beta, gamma = (float(x) for x in theta_s)
+    return _image_jacobian_inv_of_rows(beta, gamma, np.asarray(R_V_b, float).tolist(), 1.0 / rho)
+
+
+def _image_jacobian_inv_of_rows(beta: float, gamma: float, R_V_b: list, k: float) -> np.ndarray:
+    # image_jacobian_inv of R_V_b given as nested float rows (a controller converts its constant matrix
+    # once) and k = 1 / rho. Python floats: a handful of 3x3 numpy products costs more than the whole
+    # measurement
     cb, sb, cg, sg = math.cos(beta), math.sin(beta), math.cos(gamma), math.sin(gamma)
-    # Python floats: a handful of 3x3 numpy products costs more than the whole measurement
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = np.asarray(R_V_b, float).tolist()
-    k = 1.0 / rho
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R_V_b
     t0, t1, t2 = cg * cb, sg * cb, -sb  # first column of T; the others are (-sg, cg, 0) and (0, 0, 1)
-    return np.array([
-        [k * r00, k * r10, k * r20, 0.0, 0.0, 0.0],
-        [k * r01, k * r11, k * r21, 0.0, 0.0, 0.0],
-        [k * r02, k * r12, k * r22, 0.0, 0.0, 0.0],
-        [0.0, 0.0, 0.0, r00 * t0 + r10 * t1 + r20 * t2, -r00 * sg + r10 * cg, r20],
-        [0.0, 0.0, 0.0, r01 * t0 + r11 * t1 + r21 * t2, -r01 * sg + r11 * cg, r21],
-        [0.0, 0.0, 0.0, r02 * t0 + r12 * t1 + r22 * t2, -r02 * sg + r12 * cg, r22],
+    J = np.array([
+        k * r00, k * r10, k * r20, 0.0, 0.0, 0.0,
+        k * r01, k * r11, k * r21, 0.0, 0.0, 0.0,
+        k * r02, k * r12, k * r22, 0.0, 0.0, 0.0,
+        0.0, 0.0, 0.0, r00 * t0 + r10 * t1 + r20 * t2, -r00 * sg + r10 * cg, r20,
+        0.0, 0.0, 0.0, r01 * t0 + r11 * t1 + r21 * t2, -r01 * sg + r11 * cg, r21,
+        0.0, 0.0, 0.0, r02 * t0 + r12 * t1 + r22 * t2, -r02 * sg + r12 * cg, r22,
     ])
+    J.shape = (6, 6)  # a flat list converts faster than a nested one, and this beats reshape()
+    return J
 
 
 def image_jacobian_cond(beta_s: np.ndarray | float) -> np.ndarray | float:
@@ -561,7 +575,7 @@ def image_jacobian_cond(beta_s: np.ndarray | float) -> np.ndarray | float:
     -------
     float (for a scalar) or array of the same shape.
     """
-    if np.ndim(beta_s) == 0:
+    if isinstance(beta_s, float) or np.ndim(beta_s) == 0:  # isinstance first: np.ndim costs more than the formula
         s = abs(math.sin(float(beta_s)))
         return math.sqrt((1.0 + s) / (1.0 - s)) if s < 1.0 else math.inf
     s = np.abs(np.sin(np.asarray(beta_s, dtype=float)))

@@ -27,3 +27,17 @@ def test_visibility_and_errors():
         CAM.project(np.array([[0, np.nan, 1.0]]))
     with pytest.raises(ShapeError):
         PinholeCamera(0.0, 800, 500, 500, 1000, 1000)
+
+
+def test_project_visible_is_project_and_inside_with_nan_behind():
+    # project_visible runs on plain floats: it must agree with the array formula of project() and
+    # inside(), and flag points on or behind the image plane
+    rng = np.random.default_rng(4)
+    P = rng.uniform([-3, -3, -1], [3, 3, 5], (200, 3))
+    uv, visible = CAM.project_visible(P)
+    front = P[:, 2] > 1e-6
+    assert uv.shape == (200, 2) and visible.dtype == bool and 0 < front.sum() < 200
+    np.testing.assert_allclose(uv[front], CAM.project(P[front]), rtol=1e-14, atol=1e-12)
+    assert np.isnan(uv[~front]).all()
+    np.testing.assert_array_equal(visible, front & CAM.inside(uv))
+    assert CAM.project_visible(np.zeros((0, 3)))[0].shape == (0, 2)

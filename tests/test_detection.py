@@ -1,4 +1,5 @@
-"""Tests of stereo6d.detection on synthetic images (discs drawn with OpenCV, no anti-aliasing).
+"""Tests of stereo6d.detection on synthetic images: discs drawn with OpenCV (no anti-aliasing), and
+discs averaged from exact sub-pixel samples (anti-aliased, as an area-integrating camera sees them).
 
 cv2.circle rasterises a disc with a bias of up to ~0.1 px, so single-disc checks allow 0.2 px.
 """
@@ -253,3 +254,53 @@ def test_rendered_regions_and_frames_equal_the_per_colour_reference():
                     assert any(v.visible.all() for v in found.values())
                     for name, view in found.items():
                         assert_same_as_reference(view, colours[name], image, (roi.u0, roi.v0))
+
+
+def antialiased_discs(centres, radius, colours, shade_gradient=0.0, size=(120, 160), s=8, background=0.35):
+    """Discs on a grey background as an area-integrating camera sees them: drawn exactly at ``s x s``
+    samples per pixel, then averaged to camera pixels (cv2.INTER_AREA). ``shade_gradient``: the
+    brightness falls by this fraction of the colour from one side of each disc to its centre."""
+    h, w = size
+    v, u = np.mgrid[0:h * s, 0:w * s]
+    u, v = (u + 0.5) / s - 0.5, (v + 0.5) / s - 0.5  # sample positions in camera pixels
+    hi = np.full((h * s, w * s, 3), background)
+    for (cu, cv), rgb in zip(centres, colours):
+        inside = (u - cu) ** 2 + (v - cv) ** 2 <= radius**2
+        brightness = 1.0 - shade_gradient * (u[inside] - cu) / radius
+        hi[inside] = np.clip(np.asarray(rgb)[None] * brightness[:, None], 0.0, 1.0)
+    return cv2.resize(np.round(255 * hi).astype(np.uint8), (w, h), interpolation=cv2.INTER_AREA)
+
+
+@pytest.mark.parametrize("shade_gradient, max_bias_px", [(0.0, 0.01), (0.3, 0.2)])  # measured 0.0002, 0.14 px
+def test_coverage_centroids_of_antialiased_discs_are_far_finer_than_moments(shade_gradient, max_bias_px):
+    rng = np.random.default_rng(5)
+    moments, coverage = (MarkerDetector({"m": EE_COLOURS_RGB[:2]}, DetectorSettings(centroid=c)) for c in ("moments", "coverage"))
+    errors = {"moments": [], "coverage": []}
+    for _ in range(60):
+        centres = np.array([[45.0, 60.0], [115.0, 60.0]]) + rng.uniform(-0.5, 0.5, (2, 2))
+        img = antialiased_discs(centres, 7.3, EE_COLOURS_RGB[:2], shade_gradient)
+        for name, det in (("moments", moments), ("coverage", coverage)):
+            view = det.detect(img)["m"]
+            assert view.visible.all()
+            errors[name].append(view.uv - centres)
+    e_mom, e_cov = np.array(errors["moments"]).reshape(-1, 2), np.array(errors["coverage"]).reshape(-1, 2)
+    # the noise (what a servo loop feels) drops by an order of magnitude; a shading gradient only biases
+    assert np.all(e_cov.std(axis=0) < 0.01)
+    assert np.all(e_cov.std(axis=0) < 0.2 * e_mom.std(axis=0))
+    assert np.all(np.abs(e_cov.mean(axis=0)) < max_bias_px)
+
+
+def test_coverage_keeps_the_occlusion_policy():
+    img = antialiased_discs([[40.0, 60.0], [120.0, 60.0]], 9.0, EE_COLOURS_RGB[:2])
+    cv2.line(img, (40, 45), (40, 75), (90, 90, 90), 2)  # cuts the first disc in two
+    view = detect_points(img, EE_COLOURS_RGB[:2], settings=DetectorSettings(centroid="coverage"))
+    np.testing.assert_array_equal(view.visible, [False, True])
+    clipped = antialiased_discs([[3.0, 60.0]], 8.0, EE_COLOURS_RGB[:1])
+    assert not detect_points(clipped, EE_COLOURS_RGB[:1], settings=DetectorSettings(centroid="coverage")).visible[0]
+
+
+def test_coverage_settings_are_checked():
+    with pytest.raises(ConfigError, match="centroid"):
+        DetectorSettings(centroid="ellipse")
+    with pytest.raises(ConfigError, match="min_chroma"):
+        DetectorSettings(centroid="coverage", min_chroma=1.5)

@@ -101,3 +101,47 @@ def test_bad_inputs_are_named():
 def test_view_all_visible():
     assert View(np.zeros((2, 2)), np.array([True, True])).all_visible
     assert not View(np.zeros((2, 2)), np.array([True, False])).all_visible
+
+
+def test_end_effector_integration_follows_changing_commands_and_steps():
+    # the increment exp(w dt) is kept while the command repeats: a new command or dt must replace it
+    plant = _eye_to_hand()
+    T = plant.true_pose().copy()
+    c = se3.transform_points(T, plant.p_ee_control[None])[0]
+    for command, dt in [((0.01, 0.0, 0.02, 0.3, -0.2, 0.1), 0.004)] * 3 + [((0.0, -0.03, 0.0, -0.1, 0.4, 0.0), 0.004),
+                                                                           ((0.0, -0.03, 0.0, -0.1, 0.4, 0.0), 0.01)]:
+        plant.apply(np.array(command), dt)
+        R = se3.exp_so3(np.array(command[3:]) * dt) @ T[:3, :3]
+        c = c + np.array(command[:3]) * dt
+        T = se3.make_T(R, c - R @ plant.p_ee_control)
+        np.testing.assert_allclose(plant.true_pose(), T, rtol=0, atol=1e-15)
+
+
+def test_end_effector_observation_follows_in_place_changes_of_the_poses():
+    plant = _eye_to_hand()
+    before = plant.observe().views[0].uv.copy()
+    plant.T_b_ee[:3, 3] += [0.01, 0.0, 0.0]  # same array, new pose
+    moved = plant.observe().views[0].uv.copy()
+    assert not np.allclose(moved, before)
+    plant.T_b_cl[:3, 3] += [0.01, 0.0, 0.0]  # the rig follows: the image is back where it was
+    np.testing.assert_allclose(plant.observe().views[0].uv, before, atol=1e-9)
+    P_cl = se3.inv_transform_points(plant.T_b_cl, se3.transform_points(plant.T_b_ee, plant.P_ee))
+    np.testing.assert_allclose(plant.depths(), P_cl[:, 2], atol=1e-15)
+
+
+def test_end_effector_observation_and_depths_match_the_oracle_on_random_poses():
+    # observe() projects cached float rows of the marker points: compare with the array transform and
+    # PinholeCamera.project, also after the rig moved (the cache must follow it)
+    rng = np.random.default_rng(11)
+    plant = _eye_to_hand()
+    for i in range(20):
+        if i == 10:
+            plant.bump_rig(se3.make_T(se3.exp_so3([0.05, -0.02, 0.03]), [0.02, 0.01, -0.03]))
+        plant.T_b_ee = plant.T_b_cl @ se3.make_T(se3.exp_so3(rng.uniform(-0.5, 0.5, 3)), rng.uniform([-0.1, -0.1, 0.6], [0.1, 0.1, 1.2]))
+        obs = plant.observe()
+        P_cl = se3.inv_transform_points(plant.T_b_cl, se3.transform_points(plant.T_b_ee, plant.P_ee))
+        for view, cam, P_c in ((obs.views[0], plant.rig.left, P_cl),
+                               (obs.views[1], plant.rig.right, se3.transform_points(plant.rig.T_cr_cl, P_cl))):
+            np.testing.assert_allclose(view.uv, cam.project(P_c), rtol=0, atol=1e-9)
+            np.testing.assert_array_equal(view.visible, cam.inside(view.uv))
+        np.testing.assert_allclose(plant.depths(), P_cl[:, 2], rtol=0, atol=1e-12)

@@ -1,6 +1,8 @@
 """The closed-loop runner: stopping rules, statuses, multi-rate vision and latency."""
 
+import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -155,3 +157,224 @@ def test_a_retreat_is_diverged_even_though_the_feature_error_stays_bounded():
     result = run(plant, ConstantTwist((0, 0, -1.0, 0, 0, 0)), LoopSettings(control_period=1.0, max_steps=200), desired=desired)
     assert result.status is Status.DIVERGED and "depth" in result.message
     assert np.nanmax(result.trace["feature_error_px"]) < 20.0 * result.trace["feature_error_px"][0]
+
+
+def test_an_output_constant_between_frames_is_reused_on_held_frames():
+    @dataclass(frozen=True)
+    class Counting(ConstantTwist):
+        calls: list = None
+
+        def step(self, state, obs, joints, t, dt):
+            self.calls.append(t)
+            return super().step(state, obs, joints, t, dt)
+
+    @dataclass(frozen=True)
+    class Declared(Counting):
+        constant_between_frames = True
+
+    settings = LoopSettings(control_period=0.004, vision_period=0.03, latency_frames=1, max_steps=100, feature_tolerance_px=None)
+    every, held = Counting((0.01, 0, 0, 0, 0, 0.02), calls=[]), Declared((0.01, 0, 0, 0, 0, 0.02), calls=[])
+    plant_every, plant_held = _plant(), _plant()
+    a = run(plant_every, every, settings, desired=plant_every.features_at(T_DESIRED), T_desired=T_DESIRED)
+    b = run(plant_held, held, settings, desired=plant_held.features_at(T_DESIRED), T_desired=T_DESIRED)
+    assert len(every.calls) == 100
+    # one call per frame the controller sees: the first one, then each new frame after the latency
+    assert len(held.calls) == b.trace["fresh_frame"].sum() and held.calls[0] == 0.0
+    assert sorted(a.trace) == sorted(b.trace)
+    for key in a.trace:
+        np.testing.assert_array_equal(a.trace[key], b.trace[key], err_msg=key)
+
+
+def test_on_step_sees_each_step_of_the_trace():
+    rows = []
+    plant = _plant()
+    controller, desired = _ibvs(plant)
+    result = run(plant, controller, LoopSettings(control_period=1.0, max_steps=20), desired=desired, T_desired=T_DESIRED,
+                 on_step=lambda k, record: rows.append((k, record)))
+    assert [k for k, _ in rows] == list(range(len(rows))) and len(rows) >= result.steps - 1
+    for k, record in rows:
+        assert "position_error_m" not in record  # computed at the end of the run
+        for key, value in record.items():
+            np.testing.assert_array_equal(result.trace[key][k], value, err_msg=key)
+
+
+@pytest.mark.parametrize("dt, vision_period", [(0.004, 0.03), (0.004, 0.004), (0.001, 1 / 30), (1.0, 2.5), (0.002, 0.0171), (0.1, 0.3)])
+def test_frame_schedule_is_the_frame_index_rule(dt, vision_period):
+    # the runner jumps from frame to frame: the same steps as testing floor(k dt / T + 1e-9) every step
+    from stereo6d.runner import _frame_index, _next_frame_step
+
+    n = 5000
+    expected = [k for k in range(1, n) if _frame_index(k, dt, vision_period) > _frame_index(k - 1, dt, vision_period)]
+    fresh, frame_index, k = [], 0, 0
+    while True:
+        k = _next_frame_step(k, frame_index, dt, vision_period)
+        if k >= n:
+            break
+        fresh.append(k)
+        frame_index = _frame_index(k, dt, vision_period)
+    assert fresh == expected and fresh
+
+
+# ------------------------------------------------------------- pinned traces of every controller
+# The traces of short runs of every controller on the ideal plants (and the torque sliding-mode law
+# on a pinocchio arm), recorded once in tests/data/runner_reference.npz: a faster runner or plant must
+# reproduce them. Regenerate (only after a deliberate change of behaviour) with
+# ``python tests/test_runner.py``.
+REFERENCE = Path(__file__).parent / "data" / "runner_reference.npz"
+
+
+def _eye_to_hand_trial_set(**controller):
+    from stereo6d.stereo import StereoRig
+    from stereo6d.trials import parse_trial_set
+
+    cam = PinholeCamera(800.0, 800.0, 320.0, 240.0, 640, 480)
+    T_b_cl = se3.look_at([1.2, 0.0, 0.8], [0.0, 0.0, 0.5])
+    T_b_ee_desired = T_b_cl @ se3.make_T(se3.exp_so3([np.pi, 0.0, 0.0]), [0.0, 0.0, 1.0])
+    T_b_ee_initial = se3.make_T(se3.exp_so3([0.2, 0.4, 0.3]) @ T_b_ee_desired[:3, :3], T_b_ee_desired[:3, 3] + [0.05, 0.05, -0.05])
+    nominal = StereoRig.rectified(PinholeCamera(880.0, 880.0, 330.0, 230.0, 640, 480), 0.11)
+    T_nominal = se3.make_T(T_b_cl[:3, :3] @ se3.exp_so3([0.0, math.radians(25.0), 0.0]), T_b_cl[:3, 3])
+
+    def rig(r, T):
+        return {"left": r.left.to_dict(), "right": r.right.to_dict(), "T_b_cl": T.tolist(), "T_cl_cr": r.T_cl_cr.tolist()}
+
+    return parse_trial_set({
+        "setup": "eye_to_hand_stereo",
+        "rig": rig(StereoRig.rectified(cam, 0.12), T_b_cl),
+        "nominal_rig": rig(nominal, T_nominal),
+        "marker_points": (0.04 * np.array([[1.0, 1.0, 0.0], [-1.0, 1.0, 0.0], [-1.0, -1.0, 0.0], [1.0, -1.0, 0.0]])).tolist(),
+        "pixel_noise_px": 0.3,
+        "seed": 7,
+        "controller": {"gain": 3.0, "dt": 0.004, "max_steps": 120, "feature_tolerance_px": 0.5,
+                       "on_features_lost": "continue", **controller},
+        "trials": [{"id": "a", "T_b_ee_initial": T_b_ee_initial.tolist(), "T_b_ee_desired": T_b_ee_desired.tolist()}],
+    })
+
+
+def _trial_run(trial_set, method, settings, options=None):
+    from stereo6d.trials import build_controller, make_plant
+
+    trial = trial_set.trials[0]
+    plant = make_plant(trial_set, trial, np.random.default_rng(trial_set.seed) if trial_set.pixel_noise_px > 0 else None)
+    controller = build_controller(method, trial_set, trial, plant, {**trial_set.controller.options, **(options or {})})
+    return run(plant, controller, settings, desired=plant.features_at(trial.T_desired), T_desired=trial.T_desired)
+
+
+def _tracking_6d_run(settings):
+    from stereo6d.control.sixd import SixDController
+    from stereo6d.trials import make_plant
+    from stereo6d.visual_space import VisualSpace
+
+    trial_set = _eye_to_hand_trial_set()
+    trial = trial_set.trials[0]
+    plant = make_plant(trial_set, trial)
+    space = VisualSpace(trial_set.nominal_rig)
+    W_0 = space.pose(*(v.uv for v in plant.features_at(trial.T_desired).views))
+    rate = np.array([20.0, -10.0, 5.0, 0.1, 0.05, -0.1])
+
+    def trajectory(t):
+        return W_0 + rate * t, rate, np.zeros(6)
+
+    controller = SixDController(space, trial_set.T_b_cl_nominal[:3, :3], trajectory, gain=3.0, max_linear_speed=0.05)
+    return run(plant, controller, settings, T_desired=trial.T_desired)
+
+
+class _TorqueArm:
+    """A pinocchio arm (aba at 1 kHz, torque commands) carrying the marker of an exact stereo rig."""
+
+    command_kind = CommandKind.JOINT_TORQUE
+
+    def __init__(self, arm, q0, eye_to_hand):
+        self.arm, self.q, self.dq, self.time = arm, np.array(q0, float), np.zeros(arm.n_joints), 0.0
+        self.eye_to_hand = eye_to_hand
+
+    def features_at(self, T):
+        return self.eye_to_hand.features_at(T)
+
+    def observe(self):
+        return self.features_at(self.true_pose())
+
+    def joint_state(self):
+        from stereo6d.plants import JointState
+
+        return JointState(self.q.copy(), self.dq.copy())
+
+    def apply(self, command, dt):
+        for _ in range(round(dt / 0.001)):
+            self.dq = self.dq + 0.001 * self.arm.forward_dynamics(self.q, self.dq, command)
+            self.q = self.q + 0.001 * self.dq
+        self.time += dt
+
+    def true_pose(self):
+        return self.arm.marker_pose(self.q)
+
+
+def _torque_smc_run(settings):
+    from stereo6d.control.sliding_mode import SlidingModeController
+    from stereo6d.dynamics import default_xarm6_urdf, load_arm
+    from stereo6d.plants import FreeFlyingEndEffector
+    from stereo6d.stereo import StereoRig
+    from stereo6d.visual_space import VisualSpace
+
+    q0 = np.array([0.2, -0.5, -1.3, 0.3, 1.2, 0.2])
+    q_goal = q0 + np.array([0.2, 0.1, -0.15, -0.3, 0.25, 0.3])
+    T_b_cl = se3.look_at([1.2, -0.3, 0.6], [0.35, 0.0, 0.5])
+    arm = load_arm(default_xarm6_urdf(), se3.make_T(se3.exp_so3([2.0, 0.3, -0.4]), [0.0, 0.0, 0.05]))
+    rig = StereoRig.rectified(PinholeCamera(800.0, 800.0, 319.5, 239.5, 640, 480), 0.12)
+    P_ee = 0.04 * np.array([[1.0, 1.0, 0.0], [-1.0, 1.0, 0.0], [-1.0, -1.0, 0.0], [1.0, -1.0, 0.0]])
+    plant = _TorqueArm(arm, q0, FreeFlyingEndEffector(rig, T_b_cl, P_ee, arm.marker_pose(q0)))
+    goal = plant.features_at(arm.marker_pose(q_goal))
+    space = VisualSpace(rig)
+    R_assumed = se3.exp_so3([0.2, 0.2, 0.0]) @ T_b_cl[:3, :3]
+    controller = SlidingModeController(arm, space, R_assumed, space.pose(goal.views[0].uv, goal.views[1].uv),
+                                       theta_hat0=0.5 * arm.theta)
+    return run(plant, controller, settings, desired=goal, T_desired=arm.marker_pose(q_goal))
+
+
+def reference_runs() -> dict:
+    """name -> RunResult of the pinned runs."""
+    from stereo6d.trials import corke_ibvs_example
+
+    held = LoopSettings(0.004, 120, vision_period=0.03, latency_frames=1, feature_tolerance_px=None, on_features_lost="continue")
+    every_step = LoopSettings(0.004, 2000, feature_tolerance_px=0.5)
+    gains = {"ibvs": 2.0, "pbvs": 0.02, "6d": 3.0, "6d-smc": 3.0}  # PBVS: a fraction of the error per step
+    runs = {f"{m}_held": _trial_run(_eye_to_hand_trial_set(gain=g), m, held) for m, g in gains.items()}
+    runs["6d_converging"] = _trial_run(_eye_to_hand_trial_set(), "6d", every_step, {"max_angular_speed": 0.5})
+    runs["6d_tracking"] = _tracking_6d_run(LoopSettings(0.004, 120, vision_period=0.03, feature_tolerance_px=None))
+    corke = corke_ibvs_example()
+    for method in ("ibvs", "pbvs"):
+        runs[f"{method}_eye_in_hand"] = _trial_run(corke, method, LoopSettings(1.0, 40, feature_tolerance_px=0.5))
+    runs["torque_smc"] = _torque_smc_run(LoopSettings(0.004, 60, vision_period=0.03, feature_tolerance_px=None))
+    return runs
+
+
+def _flatten(runs: dict) -> dict:
+    flat = {}
+    for name, result in runs.items():
+        flat[f"{name}/status"] = np.array(result.status.value)
+        flat[f"{name}/steps"] = np.array(result.steps)
+        flat.update({f"{name}/trace/{key}": column for key, column in result.trace.items()})
+    return flat
+
+
+def _comparable(key, column):
+    # a rotation angle near zero amplifies the rounding of its cosine (arccos): compare the cosine
+    return np.cos(np.radians(column)) if key.endswith("rotation_error_deg") else column
+
+
+def test_every_controller_reproduces_its_pinned_trace():
+    reference = dict(np.load(REFERENCE))
+    now = _flatten(reference_runs())
+    assert sorted(now) == sorted(reference)
+    for key, expected in reference.items():
+        assert now[key].dtype == expected.dtype and now[key].shape == expected.shape, key
+        if expected.dtype.kind == "f" and expected.size:
+            # rounding differences of a rewritten computation, relative to the column's scale
+            scale = 1.0 + np.nanmax(np.abs(expected), initial=0.0)
+            np.testing.assert_allclose(_comparable(key, now[key]), _comparable(key, expected), rtol=0, atol=1e-12 * scale, err_msg=key)
+        else:
+            np.testing.assert_array_equal(now[key], expected, err_msg=key)
+
+
+if __name__ == "__main__":
+    REFERENCE.parent.mkdir(exist_ok=True)
+    np.savez_compressed(REFERENCE, **_flatten(reference_runs()))

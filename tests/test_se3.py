@@ -106,3 +106,32 @@ def test_opengl_flip_is_an_involution():
     assert np.allclose(T_GL_CV @ T_GL_CV, np.eye(4))
     # OpenCV's forward (+z) is OpenGL's -z
     assert np.allclose(R_GL_CV @ [0, 0, 1], [0, 0, -1])
+
+
+@given(st.lists(st.floats(-4.0, 4.0), min_size=3, max_size=3))
+def test_exp_so3_floats_matches_pinocchio_and_scipy(w):
+    R = np.array(se3.exp_so3_floats(*w)).reshape(3, 3)
+    np.testing.assert_allclose(R, se3.exp_so3(w), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(R, Rotation.from_rotvec(w).as_matrix(), rtol=0, atol=1e-15)
+
+
+def test_exp_so3_floats_small_and_zero_angles():
+    for w in ([0.0, 0.0, 0.0], [1e-13, -2e-13, 0.0], [1e-7, 3e-8, -2e-7], [4e-3, -1e-3, 2e-3]):
+        np.testing.assert_allclose(np.reshape(se3.exp_so3_floats(*w), (3, 3)), Rotation.from_rotvec(w).as_matrix(), rtol=0, atol=2.3e-16)
+
+
+def test_pose_errors_is_pose_error_in_a_batch():
+    rng = np.random.default_rng(3)
+    T_a_c = se3.make_T(se3.random_rotation(rng), rng.normal(size=3))
+    # rotations from far (up to pi) to tiny (1e-9 rad, where arccos amplifies rounding) and none
+    angles = np.concatenate([rng.uniform(0.0, np.pi, 20), 10.0 ** -rng.uniform(3, 9, 20), [0.0, np.pi]])
+    T_a_b = np.array([T_a_c @ se3.make_T(se3.random_rotation(rng, a) if a < np.pi else se3.exp_so3([0, 0, np.pi]), rng.normal(size=3) * a)
+                      for a in angles])
+    dp, dr = se3.pose_errors(T_a_b, T_a_c)
+    one_by_one = np.array([se3.pose_error(T, T_a_c) for T in T_a_b])
+    np.testing.assert_allclose(dp, one_by_one[:, 0], rtol=1e-15, atol=0)
+    np.testing.assert_array_equal(dr, one_by_one[:, 1])
+    # an independent oracle: the angle of the relative rotation, by scipy
+    relative = Rotation.from_matrix(np.swapaxes(T_a_b[:, :3, :3], 1, 2) @ T_a_c[:3, :3])
+    np.testing.assert_allclose(dr[angles > 1e-3], relative.magnitude()[angles > 1e-3], atol=1e-9)
+

@@ -8,7 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from sim.plant import PyBulletPlant, VisionSettings, rendered_loop_timing, union_length
+from sim.plant import PyBulletPlant, VisionSettings, dls_solve, rendered_loop_timing, union_length
 from sim.rig_motion import RigMove, RigSchedule
 from sim.target_motion import LineTarget
 from sim.plant import default_T_b_cl, default_T_b_target
@@ -108,6 +108,77 @@ def test_rendered_loop_timing_accounts_for_the_wall_time():
     assert all(r[k] > 0 for k in parts)
     assert sum(r[k] for k in parts) == pytest.approx(r["wall_s"])
     assert r["overhead"] == pytest.approx((r["wall_s"] - r["render_s"]) / r["render_s"])
+
+
+def test_dls_solve_matches_the_normal_equations():
+    rng = np.random.default_rng(3)
+    for J in (rng.normal(size=(6, 6)), np.diag([1.0, 1.0, 1.0, 1.0, 1.0, 0.0])):  # the second singular
+        u = rng.normal(size=6)
+        want = J.T @ np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), u)
+        np.testing.assert_allclose(dls_solve(J, u, 1e-3), want, rtol=1e-9, atol=1e-12)
+
+
+def test_cached_static_scene_gives_the_uncached_observations():
+    """A static target and rig (read-only poses: projections, regions and view matrices kept from
+    frame to frame) against the same scene whose poses are fresh arrays at every call."""
+    def fresh_target(t):
+        return np.array(default_T_b_target())
+
+    def fresh_rig(t):
+        return np.array(default_T_b_cl())
+
+    u = np.array([0.3, -0.2, 0.1, 0.4, -0.3, 0.2])
+    kind = CommandKind.JOINT_VELOCITY
+    with PyBulletPlant(kind) as cached, PyBulletPlant(kind, rig_motion=fresh_rig, target_motion=fresh_target) as fresh:
+        assert not cached.true_target_pose().flags.writeable and not cached.T_b_cl.flags.writeable
+        for _ in range(3):
+            for p in (cached, fresh):
+                for _ in range(8):
+                    p.apply(u, 0.004)
+            a, b = cached.observe(), fresh.observe()
+            for got, want in zip(a.views + a.target_views, b.views + b.target_views):
+                np.testing.assert_array_equal(got.visible, want.visible)
+                np.testing.assert_array_equal(got.uv, want.uv)
+        assert cached._projection_cache and not fresh._projection_cache
+        # a vision setting changed later is taken into account
+        cached.vision = replace(cached.vision, roi_margin_px=12.0)
+        wide = [roi for cam in cached.render_stereo() for roi, _ in cam]
+        fresh.vision = replace(fresh.vision, roi_margin_px=12.0)
+        assert wide == [roi for cam in fresh.render_stereo() for roi, _ in cam]
+
+
+def test_detections_of_unchanged_regions_are_kept_and_renewed_when_their_pixels_change():
+    u = np.array([0.3, -0.2, 0.1, 0.4, -0.3, 0.2])
+    with PyBulletPlant(CommandKind.JOINT_VELOCITY) as p, \
+            PyBulletPlant(CommandKind.JOINT_VELOCITY, vision=VisionSettings(use_roi=False)) as full:
+        looked_for = []
+        detect = p.detector.detect
+        def counted(image, offset, names):
+            looked_for.extend(names)
+            return detect(image, offset, names)
+
+        p.detector.detect = counted
+        first = p.observe()
+        for q in (p, full):
+            for _ in range(8):
+                q.apply(u, 0.004)
+        del looked_for[:]
+        moved = p.observe()
+        assert looked_for == ["ee", "ee"]  # the static target's regions rendered as before
+        for got, want in zip(moved.target_views, first.target_views):
+            np.testing.assert_array_equal(got.uv, want.uv)
+        # a box hiding target sphere 0 from the left camera: the target's regions are detected again
+        P_b = se3.transform_points(p.true_target_pose(), p.P_target)
+        for q in (p, full):
+            T_b_box = se3.make_T(q.T_b_cl[:3, :3], P_b[0] + 0.3 * (q.T_b_cl[:3, 3] - P_b[0]))
+            q.world.add_box(T_b_box, [0.015, 0.015, 0.004])
+        del looked_for[:]
+        hidden, want = p.observe(), full.observe()
+        assert "target" in looked_for and "ee" not in looked_for  # the arm has not moved since
+        assert not hidden.target_views[0].visible[0]
+        for got, ref in zip(hidden.views + hidden.target_views, want.views + want.target_views):
+            np.testing.assert_array_equal(got.visible, ref.visible)
+            np.testing.assert_allclose(got.uv, ref.uv, atol=1e-9)
 
 
 def test_union_length():

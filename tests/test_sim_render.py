@@ -1,5 +1,5 @@
 """Tests of sim.render: the OpenCV <-> PyBullet camera conversions, pixel-exact regions of interest,
-and rendered marker centroids against the analytic projection of the marker centres."""
+rendered marker centroids against the analytic projection of the marker centres, and supersampling."""
 
 import numpy as np
 import pybullet
@@ -15,12 +15,14 @@ from sim.render import (
     projection_from_K,
     render_rgb,
     roi_around,
+    roi_camera,
+    supersampled_camera,
     view_from_T_w_c,
 )
 from sim.world import World, WorldSettings, set_body_pose, sphere_centroid_bias_px
 from stereo6d import se3
 from stereo6d.camera import PinholeCamera
-from stereo6d.detection import EE_COLOURS_RGB, MarkerDetector
+from stereo6d.detection import EE_COLOURS_RGB, DetectorSettings, MarkerDetector
 from stereo6d.errors import ConfigError
 
 pytestmark = pytest.mark.sim
@@ -32,7 +34,7 @@ CAM = PinholeCamera(800.0, 800.0, 319.5, 239.5, 640, 480)
 def world():
     w = World(WorldSettings())
     # the arm out of the way: these tests look at the markers alone
-    w.client.resetBasePositionAndOrientation(w.arm.body, [0.0, 0.0, -50.0], [0.0, 0.0, 0.0, 1.0])
+    w.client.resetBasePositionAndOrientation(w.scene_arm.body, [0.0, 0.0, -50.0], [0.0, 0.0, 0.0, 1.0])
     yield w
     w.close()
 
@@ -54,6 +56,18 @@ def test_projection_round_trip_random_K():
         cam = PinholeCamera(rng.uniform(300, 1500), rng.uniform(300, 1500), rng.uniform(0, W), rng.uniform(0, H), W, H)
         back = K_from_projection(projection_from_K(cam), W, H)
         np.testing.assert_allclose(back.K, cam.K, atol=1e-9)
+
+
+def test_projection_of_a_region_is_that_of_the_region_camera():
+    roi = Roi(101, 37, 90, 73)
+    np.testing.assert_array_equal(projection_from_K(CAM, roi=roi), projection_from_K(roi_camera(CAM, roi)))
+    # and the full camera's matrix is the numpy construction of the module docstring
+    n, f = 0.05, 10.0
+    P = np.zeros((4, 4))
+    P[0, 0], P[0, 2] = 2 * CAM.fx / CAM.width, 1 - 2 * (CAM.cx + OFFSET_U) / CAM.width
+    P[1, 1], P[1, 2] = 2 * CAM.fy / CAM.height, 2 * (CAM.cy + OFFSET_V) / CAM.height - 1
+    P[2, 2], P[2, 3], P[3, 2] = -(f + n) / (f - n), -2 * f * n / (f - n), -1.0
+    np.testing.assert_array_equal(projection_from_K(CAM, n, f), P.ravel(order="F"))
 
 
 def test_projection_rejects_bad_clipping_planes():
@@ -137,3 +151,54 @@ def test_sphere_centroid_bias_formula_against_rendering():
     assert abs(view.uv[0, 0] - (u_centre + bias)) < 0.3
     assert abs(view.uv[0, 1] - wide.cy) < 0.3
     assert sphere_centroid_bias_px(800.0, 0.01, 0.7, np.radians(25.0)) < 0.1
+
+
+def test_supersampled_camera_samples_each_pixel_evenly():
+    cam = supersampled_camera(CAM, 3)
+    # the 3 x 3 samples of pixel (10, 20) sit at 10 + (-1/3, 0, 1/3), 20 + (-1/3, 0, 1/3) in CAM's pixels
+    P_c = np.array([[(10.0 - 1 / 3 - CAM.cx) / CAM.fx, (20.0 + 1 / 3 - CAM.cy) / CAM.fy, 1.0]])
+    np.testing.assert_allclose(cam.project(P_c), [[30.0, 62.0]], atol=1e-9)
+    assert (cam.width, cam.height) == (3 * CAM.width, 3 * CAM.height)
+    with pytest.raises(ConfigError, match="supersampling"):
+        supersampled_camera(CAM, 0)
+
+
+def test_supersampled_regions_are_pixel_exact_and_the_block_means_of_the_samples(world):
+    T_w_c = se3.look_at([1.0, 0.1, 0.4], [0.0, 0.0, 0.3])
+    set_body_pose(world.client, world.ee_body, se3.make_T(se3.exp_so3([0.0, np.pi / 2, 0.0]), [0.0, 0.0, 0.3]))
+    full = render_rgb(world.client, CAM, T_w_c, supersampling=2)
+    assert full.shape == (CAM.height, CAM.width, 3)
+    for roi in (Roi(250, 150, 140, 170), Roi(601, 443, 39, 37)):
+        sub = render_rgb(world.client, CAM, T_w_c, roi, supersampling=2)
+        np.testing.assert_array_equal(sub, full[roi.v0:roi.v0 + roi.height, roi.u0:roi.u0 + roi.width])
+    samples = render_rgb(world.client, supersampled_camera(CAM, 2), T_w_c).astype(float)
+    blocks = samples.reshape(CAM.height, 2, CAM.width, 2, 3).mean(axis=(1, 3))
+    assert np.abs(full - blocks).max() <= 0.5 + 1e-9  # rounded to uint8
+
+
+def test_supersampling_with_coverage_centroids_cuts_the_detection_noise(world):
+    """Sub-millimetre moves of the marker 1 m away: the spread of each point's detected-minus-projected
+    error with 2 x 2 samples per pixel and coverage centroids is 0.40 of that with one sample and
+    binary moments (measured 0.019 vs 0.048 px; 0.006 px with 3 x 3). The coverage weights lean
+    towards the lit side of the shaded spheres: a bias of 0.25 px here (0.01 px for moments), the
+    same from frame to frame."""
+    rng = np.random.default_rng(4)
+    P_m = world.settings.ee_marker.P_marker
+    T_w_c = se3.look_at([1.0, 0.0, 0.5], [0.0, 0.0, 0.5])
+    T_c_m0 = se3.make_T(se3.exp_so3([np.pi, 0.2, 0.0]), [0.02, -0.01, 1.0])
+    setups = {"moments": (1, MarkerDetector({"ee": EE_COLOURS_RGB})),
+              "coverage": (2, MarkerDetector({"ee": EE_COLOURS_RGB}, DetectorSettings(centroid="coverage")))}
+    errors = {name: [] for name in setups}
+    for _ in range(30):
+        T_c_m = T_c_m0 @ se3.exp_twist(np.r_[rng.normal(0.0, 5e-4, 3), rng.normal(0.0, 2e-3, 3)])
+        set_body_pose(world.client, world.ee_body, T_w_c @ T_c_m)
+        uv = CAM.project(se3.transform_points(T_c_m, P_m))
+        roi = roi_around(CAM, uv, 15.0)
+        for name, (s, detector) in setups.items():
+            view = detector.detect(render_rgb(world.client, CAM, T_w_c, roi, supersampling=s), (roi.u0, roi.v0))["ee"]
+            assert view.visible.all()
+            errors[name].append(view.uv - uv)
+    spread = {name: np.array(e).std(axis=0).mean() for name, e in errors.items()}
+    assert spread["coverage"] < 0.6 * spread["moments"]
+    for e in errors.values():
+        assert np.abs(np.array(e).mean(axis=0)).max() < 0.35

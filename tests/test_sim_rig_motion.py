@@ -24,6 +24,8 @@ def pivot_b(T_b_cl):
 def test_pose_before_between_and_after_moves():
     s = make()
     np.testing.assert_allclose(s(0.0), T0)
+    # at rest: one read-only copy
+    assert s(0.0) is s(0.5) and not s(0.0).flags.writeable and T0.flags.writeable
     np.testing.assert_allclose(s(0.99), T0)
     T_mid = s(3.2)  # after the rotation, before the translation
     dp, angle = se3.pose_error(T_mid, T0)

@@ -107,3 +107,32 @@ def test_flange_pose_matches_pinocchio(sim):
         q = rng.uniform(-1.0, 1.0, 6)
         arm.reset(q)
         np.testing.assert_allclose(arm.T_b_flange(), dyn.marker_pose(q), atol=1e-6)
+
+
+@pytest.mark.parametrize("control", ["torque", "velocity"])
+def test_an_arm_without_shapes_has_bitwise_the_same_dynamics(control):
+    clients, arms = [], []
+    for shapes in (True, False):
+        c = BulletClient(connection_mode=pybullet.DIRECT)
+        c.setGravity(0.0, 0.0, -9.81)
+        c.setTimeStep(DT)
+        clients.append(c)
+        arms.append(Arm(c, shapes=shapes))
+    try:
+        assert arms[0].urdf_path == arms[1].urdf_path  # the model to build is the file with shapes
+        assert clients[1].getVisualShapeData(arms[1].body) == ()
+        states = []
+        for c, arm in zip(clients, arms):
+            arm.reset(np.array([0.0, -0.3, -0.9, 0.0, 1.2, 0.0]))
+            trajectory = []
+            for k in range(300):
+                u = np.sin(np.arange(6) + 0.05 * k)
+                arm.set_torque(0.2 * u * arm.tau_max) if control == "torque" else arm.set_velocity(u)
+                c.stepSimulation()
+                trajectory.append(np.concatenate([*arm.joint_state(), arm.T_b_flange().ravel()]))
+            states.append(np.array(trajectory))
+        assert np.ptp(states[0][:, :6], axis=0).max() > 0.03  # the arm moves
+        np.testing.assert_array_equal(states[0], states[1])
+    finally:
+        for c in clients:
+            c.disconnect()

@@ -12,6 +12,9 @@ T0 = se3.make_T(se3.exp_so3([0.1, 0.2, 0.3]), [0.4, 0.2, 0.3])
 
 def test_static_and_line():
     np.testing.assert_allclose(StaticTarget(T0)(5.0), T0)
+    static = StaticTarget(T0)
+    assert static(0.0) is static(5.0) and not static(0.0).flags.writeable  # one read-only pose
+    assert T0.flags.writeable  # a copy: the caller's array is left alone
     line = LineTarget(T0, [0.4, 0.0, 0.3], t_start=1.0, duration=2.0)
     np.testing.assert_allclose(line(0.5), T0)
     np.testing.assert_allclose(line(2.0)[:3, 3], [0.4, 0.1, 0.3])

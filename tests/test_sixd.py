@@ -206,3 +206,46 @@ def test_speed_limits_keep_the_direction():
     u = result.trace["command"][:-1]
     assert np.linalg.norm(u[:, :3], axis=1).max() <= 0.02 + 1e-12
     assert np.linalg.norm(u[:, 3:], axis=1).max() <= 0.2 + 1e-12
+
+
+def test_only_the_proportional_law_on_a_fixed_goal_is_constant_between_frames():
+    space, goal = VisualSpace(RIG), np.zeros(6)
+    assert SixDController(space, T_B_CL[:3, :3], goal).constant_between_frames
+    assert not SixDController(space, T_B_CL[:3, :3], goal, law=SixDLaw.SLIDING_MODE).constant_between_frames
+    assert not SixDController(space, T_B_CL[:3, :3], lambda t: (goal, goal, goal)).constant_between_frames
+    # what the runner relies on: a step on the previous step's frame gives the previous output
+    plant = FreeFlyingEndEffector(RIG, T_B_CL, P_EE, T_B_EE_INITIAL)
+    ctrl = SixDController.teach_by_showing(space, T_B_CL[:3, :3], plant.features_at(T_B_EE_DESIRED), gain=2.0)
+    obs = plant.observe()
+    first = ctrl.step(ctrl.initial_state(obs, None), obs, None, 0.0, 0.004)
+    again = ctrl.step(first.state, obs, None, 0.004, 0.004)
+    np.testing.assert_array_equal(again.command, first.command)
+    assert again.log.keys() == first.log.keys()
+    for key in first.log:
+        np.testing.assert_array_equal(again.log[key], first.log[key])
+
+
+@pytest.mark.parametrize("fixed_goal", [True, False])
+def test_step_is_the_documented_proportional_law(fixed_goal):
+    # the frame cache's J_img_hat^-1 (from the controller's stored rotation rows) and the command
+    # against the public functions: u = J_img_hat^-1 (W_sd_dot - lambda dW)
+    from stereo6d.control.sliding_mode import visual_error
+    from stereo6d.visual_space import image_jacobian_cond
+
+    plant = FreeFlyingEndEffector(RIG, T_B_CL, P_EE, T_B_EE_INITIAL)
+    space = VisualSpace(RIG)
+    R_assumed = rotated_about_left_camera([0.0, 1.0, 0.0], 20.0)
+    W_goal = space.pose(*(v.uv for v in plant.features_at(T_B_EE_DESIRED).views))
+    rate = np.array([5.0, -3.0, 1.0, 0.05, -0.02, 0.1])
+    desired = W_goal if fixed_goal else (lambda t: (W_goal + rate * t, rate, np.zeros(6)))
+    ctrl = SixDController(space, R_assumed, desired, gain=2.5)
+    obs = plant.observe()
+    out = ctrl.step(ctrl.initial_state(obs, None), obs, None, 0.1, 0.004)
+    W_s = space.pose(obs.views[0].uv, obs.views[1].uv)
+    J_inv = image_jacobian_inv(W_s[3:], space.frame.R_V_cl @ R_assumed.T, space.rho)
+    np.testing.assert_array_equal(out.state.frame.J_hat_inv, J_inv)
+    W_sd, Wd_dot = (W_goal, np.zeros(6)) if fixed_goal else (W_goal + rate * 0.1, rate)
+    dW = visual_error(W_s, W_sd)
+    np.testing.assert_allclose(out.command, J_inv @ (Wd_dot - 2.5 * dW), rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(out.log["dW"], dW)
+    assert out.log["cond"] == image_jacobian_cond(W_s[4])

@@ -11,6 +11,7 @@ import pytest
 from stereo6d import se3
 from stereo6d.camera import PinholeCamera
 from stereo6d.control.sixd import SixDController
+from stereo6d.control.sliding_mode import visual_error
 from stereo6d.errors import ConfigError, DegenerateGeometryError, ShapeError
 from stereo6d.estimation import TargetFilterConfig
 from stereo6d.plants import FreeFlyingEndEffector, Observation, View
@@ -24,6 +25,7 @@ from stereo6d.target_tracking import (
     miscalibration_residual,
     recovery_time,
     relative_pose_errors,
+    true_task_errors,
     visual_task_error,
 )
 from stereo6d.trajectories import relative_to_target
@@ -125,14 +127,15 @@ def test_offset_from_teach_by_showing_reproduces_the_desired_pose():
     W_ee_desired = space.pose(desired.views[0].uv, desired.views[1].uv)
     W_target = space.pose(desired.target_views[0].uv, desired.target_views[1].uv)
     W_sd = relative_to_target(W_target, np.zeros(6), np.zeros(6), tracker.offset)[0]
-    np.testing.assert_allclose(W_sd, W_ee_desired, atol=1e-9)
+    # angles compared wrapped: the marker's roll sits at +-pi, where rounding picks either sign
+    np.testing.assert_allclose(visual_error(W_sd, W_ee_desired), 0.0, atol=1e-9)
     # the smooth start begins at the end-effector's current pose and ends on the task
     obs = scene.observe()
     W_ee = space.pose(obs.views[0].uv, obs.views[1].uv)
     W0, W0_dot, _ = tracker(0.0, obs)
-    np.testing.assert_allclose(W0, W_ee, atol=1e-9)
+    np.testing.assert_allclose(visual_error(W0, W_ee), 0.0, atol=1e-9)
     np.testing.assert_allclose(W0_dot, 0.0, atol=1e-12)
-    np.testing.assert_allclose(tracker(tracker.start_duration, obs)[0], W_ee_desired, atol=1e-6)
+    np.testing.assert_allclose(visual_error(tracker(tracker.start_duration, obs)[0], W_ee_desired), 0.0, atol=1e-6)
 
 
 def test_task_is_invariant_to_a_rig_move_on_exact_images():
@@ -149,6 +152,34 @@ def test_task_is_invariant_to_a_rig_move_on_exact_images():
         # while the EE 1 cm off the task is seen as about rho * 1 cm
         off = visual_task_error(_space(), tracker.offset, scene.features_at(T_b_ee_desired @ se3.make_T(np.eye(3), [0.01, 0, 0])))[0]
         assert off == pytest.approx(0.01 * _space().rho, rel=0.05)
+
+
+def test_true_task_errors_are_the_task_error_of_exact_images():
+    rng = np.random.default_rng(3)
+    tracker = TargetTracker.teach_by_showing(_space(), TargetScene(static_target).features_at(T_B_EE0))
+    moved = T_B_CL @ se3.make_T(se3.exp_so3([0.0, np.radians(35.0), 0.0]), [0.3, 0.0, 0.0])
+    T_b_cl, T_b_ee, T_b_target, expected = [], [], [], []
+    for k in range(6):
+        rig_pose = T_B_CL if k % 2 == 0 else moved
+        T_ee = T_B_EE0 @ se3.exp_twist(np.r_[rng.normal(0.0, 0.005, 3), rng.normal(0.0, 0.02, 3)])
+        scene = TargetScene(static_target, T_b_ee=T_ee, rig_motion=lambda t, T=rig_pose: T)
+        expected.append(visual_task_error(_space(), tracker.offset, scene.features_at(T_ee)))
+        T_b_cl.append(rig_pose), T_b_ee.append(T_ee), T_b_target.append(T_B_TARGET0)
+    px, rad = true_task_errors(_space(), tracker.offset, RIG, np.array(T_b_cl), np.array(T_b_ee), np.array(T_b_target),
+                               P_MARKER, P_MARKER)
+    np.testing.assert_allclose(np.c_[px, rad], np.array(expected), rtol=1e-9, atol=1e-9)
+    assert np.all(px > 1.0)  # the perturbations are seen
+    # at the taught relative pose it is zero wherever the rig is
+    px0, rad0 = true_task_errors(_space(), tracker.offset, RIG, np.array([T_B_CL, moved]), np.array([T_B_EE0] * 2),
+                                 np.array([T_B_TARGET0] * 2), P_MARKER, P_MARKER)
+    assert np.all(px0 < 1e-6) and np.all(rad0 < 1e-9)
+    # a marker behind a camera has no error
+    behind = T_B_CL @ se3.make_T(np.eye(3), [0.0, 0.0, -1.0])
+    assert np.isnan(true_task_errors(_space(), tracker.offset, RIG, T_B_CL[None], behind[None], T_B_TARGET0[None],
+                                     P_MARKER, P_MARKER)[0][0])
+    with pytest.raises(ShapeError, match="T_b_ee"):
+        true_task_errors(_space(), tracker.offset, RIG, np.array([T_B_CL] * 2), T_B_EE0[None], np.array([T_B_TARGET0] * 2),
+                         P_MARKER, P_MARKER)
 
 
 def test_feedforward_halves_the_tracking_error_of_a_constant_velocity_target():

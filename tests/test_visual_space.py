@@ -349,3 +349,40 @@ def test_documented_shapes():
     assert space.measurement_jacobian(*uv).shape == (6, 16)
     assert image_jacobian(np.zeros((7, 3)), np.eye(3), 1.0).shape == (7, 6, 6)
     assert euler_zyx(np.tile(np.eye(3), (2, 5, 1, 1))).shape == (2, 5, 3)
+
+
+def test_closed_form_inverse_and_cond_on_random_inputs():
+    # image_jacobian_inv (Python floats) against the numerical inverse; the scalar path of
+    # image_jacobian_cond against its array path and the singular values
+    rng = np.random.default_rng(21)
+    for _ in range(50):
+        theta = rng.uniform([-np.pi, -1.5, -np.pi], [np.pi, 1.5, np.pi])
+        R = Rotation.random(random_state=rng).as_matrix()
+        rho = rng.uniform(10.0, 2000.0)
+        J = image_jacobian(theta, R, rho)
+        np.testing.assert_allclose(image_jacobian_inv(theta, R, rho) @ J, np.eye(6), rtol=0, atol=1e-9)
+        cond = image_jacobian_cond(float(theta[1]))
+        assert isinstance(cond, float) and cond == image_jacobian_cond(np.array([theta[1]]))[0]
+        J[:3] /= rho
+        sv = np.linalg.svd(J, compute_uv=False)
+        assert cond == pytest.approx(sv[0] / sv[-1], rel=1e-9)
+
+
+@pytest.mark.parametrize("rectified", [True, False])
+def test_measure_matches_triangulation_in_a_rotated_virtual_frame(rectified):
+    # the float path of measure() against the array formula X_s = rho R_V_cl (P_cl - t_cl_V) on the
+    # rig's own triangulation, with a rotated and shifted virtual frame
+    rig = RIG if rectified else StereoRig(CAM, CAM, se3.make_T(se3.exp_so3([0.0, -0.1, 0.02]), [0.12, 0.01, 0.0]))
+    frame = VirtualFrame(se3.exp_so3([0.3, -0.2, 0.5]), np.array([0.05, -0.02, 0.9]))
+    space = VisualSpace(rig, frame, rho=700.0)
+    P_cl = se3.transform_points(se3.make_T(se3.exp_so3([2.9, 0.2, 0.1]), [0.02, -0.01, 0.8]), P_EE)
+    uv_l, uv_r = rig.project(P_cl)
+    m = space.measure(uv_l, uv_r)
+    P_tri = rig.triangulate_rectified(uv_l, uv_r) if rectified else rig.triangulate_dlt(uv_l, uv_r)
+    X_s = 700.0 * (P_tri - frame.t_cl_V) @ frame.R_V_cl.T
+    np.testing.assert_allclose(m.X_s, X_s, rtol=0, atol=1e-9 * np.abs(X_s).max())
+    np.testing.assert_allclose(m.W_s[:3], X_s.mean(axis=0), rtol=0, atol=1e-9 * np.abs(X_s).max())
+    np.testing.assert_allclose(m.R_s, visual_orientation(X_s), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(m.W_s[3:], euler_zyx(m.R_s), rtol=0, atol=1e-12)
+    assert m.cos_beta == pytest.approx(math.cos(m.W_s[4]), abs=1e-15)
+    np.testing.assert_array_equal(space.points(uv_l, uv_r), m.X_s)

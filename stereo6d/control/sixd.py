@@ -19,7 +19,9 @@ both in the robot base frame; for a free-flying end-effector ``J_R = I``.
   ``dW_dot = J_img_hat u_prev - W_sd_dot``. ``controller.gain`` is the surface's ``alpha``.
 
 The visual pose ``W_s`` and ``J_img_hat`` are recomputed only when a new vision frame arrives (the
-runner holds the last frame between them); the desired pose is re-evaluated every control step.
+runner holds the last frame between them); the desired pose is re-evaluated every control step. The
+proportional law on a fixed goal declares ``constant_between_frames``: its output depends on the
+frame alone, and the runner reuses it on held frames instead of stepping the controller.
 
 Every step logs ``W_s`` (6,), ``dW`` (6,), ``cos_beta_s`` (the ZYX singularity is at 0) and ``cond``
 (the unit-free condition number of ``J_img_hat``, :func:`stereo6d.visual_space.image_jacobian_cond`,
@@ -45,9 +47,9 @@ from stereo6d.runner import ControlOutput
 from stereo6d.visual_space import (
     VisualMeasurement,
     VisualSpace,
+    _image_jacobian_inv_of_rows,
     image_jacobian,
     image_jacobian_cond,
-    image_jacobian_inv,
 )
 
 #: ``t -> (W_sd, W_sd_dot, W_sd_ddot)``, each (6,) [px, rad and rates] (see stereo6d.trajectories).
@@ -87,12 +89,11 @@ class FrameCache:
 @dataclass(frozen=True)
 class SixDState:
     """Controller state: the last frame's cache, the previous command (6,) (the executed twist on a
-    kinematic plant), the sliding surface (sliding-mode law only) and the previous step's log."""
+    kinematic plant) and the sliding surface (sliding-mode law only)."""
 
     frame: FrameCache | None
     command: np.ndarray
     surface: SurfaceState | None
-    log: Mapping[str, Any] | None = None
 
 
 class SixDController:
@@ -118,6 +119,11 @@ class SixDController:
     max_linear_speed : float, optional, m/s
     max_angular_speed : float, optional, rad/s
         When given, the command is scaled down uniformly (direction kept) so that neither is exceeded.
+
+    Attributes
+    ----------
+    constant_between_frames : bool
+        True for the proportional law on a fixed goal (see :class:`stereo6d.runner.Controller`).
 
     Raises
     ------
@@ -151,6 +157,7 @@ class SixDController:
         R = as_transform(se3.make_T(as_array(R_b_cl_assumed, "R_b_cl_assumed", (3, 3)), np.zeros(3)), "R_b_cl_assumed")[:3, :3]
         self.space = space
         self.R_hat_V_b = space.frame.R_V_cl @ R.T
+        self._R_hat_V_b_rows = self.R_hat_V_b.tolist()  # for the per-frame J_img_hat^-1 on floats
         self.gain = float(gain)
         self.law = law
         base = KINEMATIC_SMC_GAINS if smc_gains is None else smc_gains
@@ -163,6 +170,9 @@ class SixDController:
         else:
             self.trajectory = None
             self.W_sd = as_array(desired, "desired", (6,)).copy()
+        # the proportional law on a fixed goal depends on the frame alone: the runner reuses its output
+        # on held frames (the sliding-mode law integrates, a trajectory moves the goal)
+        self.constant_between_frames = law is SixDLaw.PROPORTIONAL and self.trajectory is None
 
     @classmethod
     def teach_by_showing(cls, space: VisualSpace, R_b_cl_assumed: np.ndarray, desired_obs: Observation, **kwargs) -> "SixDController":
@@ -190,10 +200,10 @@ class SixDController:
         """
         # measure() raises DegenerateGeometryError on unmeasured (NaN) pixels
         m = self.space.measure(obs.views[0].uv, obs.views[1].uv)
-        theta = m.W_s[3:]
-        J_hat_inv = image_jacobian_inv(theta, self.R_hat_V_b, self.space.rho)
-        J_hat = image_jacobian(theta, self.R_hat_V_b, self.space.rho) if self.law is SixDLaw.SLIDING_MODE else None
-        return FrameCache(obs, m, J_hat, J_hat_inv, image_jacobian_cond(m.W_s[4]))
+        _, beta, gamma = m.W_s[3:].tolist()
+        J_hat_inv = _image_jacobian_inv_of_rows(beta, gamma, self._R_hat_V_b_rows, 1.0 / self.space.rho)
+        J_hat = image_jacobian(m.W_s[3:], self.R_hat_V_b, self.space.rho) if self.law is SixDLaw.SLIDING_MODE else None
+        return FrameCache(obs, m, J_hat, J_hat_inv, image_jacobian_cond(beta))
 
     def desired(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(W_sd, W_sd_dot, W_sd_ddot)`` at time ``t`` [s]."""
@@ -224,18 +234,17 @@ class SixDController:
         log: dict[str, Any] = {"W_s": W_s, "cos_beta_s": cache.measurement.cos_beta, "cond": cache.cond}
         surface = None
         if self.law is SixDLaw.PROPORTIONAL:
-            if self.trajectory is None and state.frame is cache:
-                # fixed goal, held frame: the command and error are those of the frame's first step
-                return ControlOutput(state.command, state, state.log)
             dW = visual_error(W_s, W_sd)
-            u = cache.J_hat_inv.dot(Wd_dot - self.gain * dW)  # .dot: the same product, half the call cost of @ here
+            # a fixed goal has W_sd_dot = 0: dW * -lambda is exactly 0 - lambda dW, one array operation less
+            e = dW * -self.gain if self.trajectory is None else Wd_dot - self.gain * dW
+            u = cache.J_hat_inv.dot(e)  # .dot: the same product, half the call cost of @ here
         else:
             u, surface, slog = velocity_step(state.surface, W_s, cache.J_hat, _EYE6, state.command, W_sd, Wd_dot, dt, self.smc_gains)
             dW = slog.dW
             log.update(S=slog.S, S_d=slog.S_d, sigma=slog.sigma)
         log["dW"] = dW
         u = self._saturate(u)
-        return ControlOutput(u, SixDState(cache, u, surface, log), log)
+        return ControlOutput(u, SixDState(cache, u, surface), log)
 
     def _saturate(self, u: np.ndarray) -> np.ndarray:
         scale = 1.0

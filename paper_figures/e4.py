@@ -11,8 +11,10 @@ from paper_figures.common import COLORS, VIEW_NAMES, plot_image_trajectories, py
 from stereo6d.target_tracking import frame_samples, relative_pose_errors
 
 
-def error_figure(runs: dict, stem: Path, title: str, transient: tuple[float, float] | None = None) -> list[Path]:
-    """Tracking error over time per run: visual position [px] (log scale) and ground-truth relative
+def error_figure(runs: dict, stem: Path, title: str, transient: tuple[float, float] | None = None,
+                 threshold_px: float | None = None) -> list[Path]:
+    """Tracking error over time per run: visual position [px] (log scale; dashed: the same without
+    detection noise, when saved), a dotted line at ``threshold_px``, and ground-truth relative
     position [mm] / rotation [deg]."""
     plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.4))
@@ -20,6 +22,8 @@ def error_figure(runs: dict, stem: Path, title: str, transient: tuple[float, flo
         c = COLORS[i % len(COLORS)]
         t_f, e = frame_samples(tr, "tracking_error_px")
         axes[0].semilogy(t_f, np.maximum(e, 1e-2), color=c, lw=1.0, label=name)
+        if "true_tracking_error_px" in tr:
+            axes[0].semilogy(tr["true_frame_t"], np.maximum(tr["true_tracking_error_px"], 1e-2), color=c, lw=0.8, ls="--")
         dp, dr = relative_pose_errors(tr["T_b_target"], tr["T_b_ee"], tr["T_target_ee_desired"])
         axes[1].plot(tr["t"], 1e3 * dp, color=c, lw=1.0, label=name)
         axes[2].plot(tr["t"], np.degrees(dr), color=c, lw=1.0, label=name)
@@ -28,6 +32,8 @@ def error_figure(runs: dict, stem: Path, title: str, transient: tuple[float, flo
         ax.set_ylabel(label)
         if transient is not None:
             ax.axvspan(*transient, color="0.85", zorder=0)
+    if threshold_px is not None:
+        axes[0].axhline(threshold_px, color="k", lw=0.8, ls=":")
     axes[0].legend(fontsize=7)
     fig.suptitle(title)
     fig.tight_layout()

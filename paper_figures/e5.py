@@ -17,7 +17,9 @@ def make_figures(results_dir: Path, out_dir: Path) -> list[Path]:
     summary = json.loads((results_dir / "summary.json").read_text())
     transient = tuple(summary.get("rig_transient_s", ())) or None
     runs = traces(results_dir)
-    files = error_figure(runs, out_dir / "e5_errors", "E5: rig moved by hand", transient)
+    config = json.loads((results_dir / "config.resolved.json").read_text())
+    files = error_figure(runs, out_dir / "e5_errors", "E5: rig moved by hand (dashed: without detection noise)",
+                         transient, threshold_px=config.get("rig", {}).get("recovered_px"))
     first = next(iter(runs.values()))
     plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.4))

@@ -22,8 +22,11 @@ plant protocol (:class:`stereo6d.plants.Plant`).
   (:class:`sim.camera_process.CameraProcess`) with its own copy of the scene, sending back only
   the detections; the two cameras then render at once on two cores. Same detections as full frames
   rendered in process (tested). Costs about 1 s to start (two interpreters importing the stack).
-* ``true_pose()`` is ``T_b_ee`` of the marker frame; ``log()`` adds the rig pose ``T_b_cl`` and the
-  target pose ``T_b_target`` to each trace row.
+* ``true_pose()`` is ``T_b_ee`` of the marker frame: the forward kinematics (pinocchio, the
+  simulated arm's URDF) of the simulated joint positions, which PyBullet reports exactly. PyBullet's
+  own link state agrees to its precision (about 1e-7: its quaternions are unit to 1e-7 only; tested).
+  The same computation gives the marker Jacobian of the resolved rate at that step. ``log()`` adds the
+  rig pose ``T_b_cl`` and the target pose ``T_b_target`` to each trace row.
 * ``timing`` (:class:`PlantTiming`) accumulates where the plant's wall time goes, for the benchmarks.
 """
 
@@ -38,10 +41,11 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+import pinocchio as pin
 
 from stereo6d import se3
 from stereo6d.camera import PinholeCamera
-from stereo6d.checks import as_array
+from stereo6d.checks import all_finite, as_array
 from stereo6d.detection import DetectorSettings, MarkerDetector
 from stereo6d.dynamics import load_arm
 from stereo6d.errors import ConfigError
@@ -61,6 +65,8 @@ ROI_CALL_COST_PX = 16000
 
 #: Damping [m] of the resolved-rate inverse (EE_TWIST): negligible away from singularities.
 RESOLVED_RATE_DAMPING = 1e-3
+
+_FLOAT = np.dtype(float)
 
 #: Joint configuration [rad] with the marker 0.45 m in front of the base at 0.35 m height, facing +x.
 Q_HOME = np.array([0.0, -0.2137, -0.7542, -np.pi, 0.6029, 0.0])
@@ -121,19 +127,64 @@ def default_T_b_target() -> np.ndarray:
 
 
 def dls_solve(J: np.ndarray, u: np.ndarray, damping: float) -> np.ndarray:
-    """Damped least squares ``x = J^T (J J^T + damping^2 I)^-1 u`` for ``J`` (m, n), ``u`` (m,)."""
-    # through OpenCV (J J^T, then Cholesky): half the cost of numpy (matmul, linalg.solve) for 6 x 6
-    A = cv2.mulTransposed(np.asarray(J, dtype=float), False)
-    A += _damping_matrix(A.shape[0], damping)
-    ok, y = cv2.solve(A, np.asarray(u, dtype=float)[:, None], flags=cv2.DECOMP_CHOLESKY)
-    return J.T @ (y[:, 0] if ok else np.linalg.solve(A, u))
+    """Damped least squares ``x = J^T (J J^T + damping^2 I)^-1 u`` for ``J`` (m, n), ``u`` (m,): the
+    minimiser of ``|J x - u|^2 + damping^2 |x|^2``, i.e. the least-squares solution of the stacked
+    system ``[J; damping I] x = [u; 0]``, which is solved here (QR; full column rank for
+    ``damping > 0``)."""
+    if not damping > 0:
+        raise ConfigError(f"dls_solve: expected damping > 0, got {damping}")
+    # one QR solve through OpenCV: in the control loop a sixth cheaper than forming J J^T + damping^2 I
+    # and its Cholesky solve, and half the cost of numpy's; no squared condition number either
+    J = np.asarray(J, dtype=float)
+    D, zeros = _dls_padding(J.shape[1], damping)
+    _, x = cv2.solve(np.concatenate([J, D]), np.concatenate([np.asarray(u, dtype=float), zeros])[:, None], flags=cv2.DECOMP_QR)
+    return x[:, 0]
 
 
 @functools.lru_cache(maxsize=8)
-def _damping_matrix(m: int, damping: float) -> np.ndarray:
-    D = damping**2 * np.eye(m)
-    D.flags.writeable = False
-    return D
+def _dls_padding(n: int, damping: float) -> tuple[np.ndarray, np.ndarray]:
+    """``damping I`` (n, n) and zeros (n,), the rows :func:`dls_solve` stacks under ``J`` and ``u``."""
+    D, zeros = damping * np.eye(n), np.zeros(n)
+    D.flags.writeable = zeros.flags.writeable = False
+    return D, zeros
+
+
+class MarkerKinematics:
+    """Pose and Jacobian of the end-effector marker frame from joint positions, one forward pass for
+    both (pinocchio ``computeFrameJacobian``), without re-validating the simulator's own arrays.
+
+    Parameters
+    ----------
+    urdf_path : str
+        The simulated arm's file (:attr:`sim.robot.Arm.urdf_path`).
+    flange_link : str
+        Name of the flange link.
+    T_flange_ee : (4, 4)
+        Marker frame in the flange frame.
+    """
+
+    def __init__(self, urdf_path: str, flange_link: str, T_flange_ee: np.ndarray):
+        model = pin.buildModelFromUrdf(urdf_path)
+        flange = model.getFrameId(flange_link)
+        parent = model.frames[flange]
+        self._frame = model.addFrame(pin.Frame("ee_marker", parent.parentJoint, flange,
+                                               parent.placement * pin.SE3(T_flange_ee), pin.FrameType.OP_FRAME))
+        self.model, self._data = model, model.createData()
+        self._J = np.zeros((6, model.nv))
+
+    def update(self, q: np.ndarray) -> np.ndarray:
+        """Kinematics at ``q`` (n,) [rad] (float array): returns ``T_b_ee`` (4, 4); :meth:`jacobian`
+        is then that of ``q``."""
+        # the Jacobian pass places the joints too; the frame's placement as returned (indexing
+        # data.oMf costs three times as much)
+        self._J = pin.computeFrameJacobian(self.model, self._data, q, self._frame, pin.LOCAL_WORLD_ALIGNED)
+        return pin.updateFramePlacement(self.model, self._data, self._frame).homogeneous
+
+    def jacobian(self) -> np.ndarray:
+        """Geometric Jacobian ``J_R`` (6, n) of the marker frame at the last :meth:`update`: ``(v, omega)
+        = J_R q_dot``, ``v`` the velocity of the marker origin, both in the base frame (pinocchio
+        ``LOCAL_WORLD_ALIGNED``)."""
+        return self._J
 
 
 @dataclass
@@ -239,17 +290,22 @@ class PyBulletPlant:
         self.arm.reset(as_array(q0, "q0", (self.arm.n_joints,)))
         #: The arm's rigid-body model (same file as the simulated arm), marker frame at ``T_flange_ee``.
         self.dynamics = load_arm(self.arm.urdf_path, world.T_flange_ee)
+        self._kinematics = MarkerKinematics(self.arm.urdf_path, self.arm.flange_link, world.T_flange_ee)
         if command_kind is not CommandKind.JOINT_TORQUE:
             self.arm.set_velocity(np.zeros(self.arm.n_joints))
         self.P_ee = world.ee_marker.P_marker
         self.P_target = world.target_marker.P_marker
-        self._points = {"ee": self.P_ee, "target": self.P_target}
+        # homogeneous rows (N, 4): camera coordinates of both cameras in one product
+        self._points_h = {name: np.column_stack([P, np.ones(len(P))]) for name, P in (("ee", self.P_ee), ("target", self.P_target))}
         self.detector = MarkerDetector(marker_colours(world), vision.detector)
         self._radius = {"ee": world.ee_marker.sphere_radius_m, "target": world.target_marker.sphere_radius_m}
         self._steps = 0
-        self._pose_cache: tuple[int, np.ndarray] = (-1, np.eye(4))
+        self._pose_cache: tuple[int, np.ndarray] = (-1, np.eye(4))  # T_b_ee at a step, Jacobian ready
         self._joint_cache: tuple[int, JointState | None] = (-1, None)
         self._rig_cache: tuple = (None, None)
+        self._log_cache: tuple = (None, None, None)  # T_b_cl, T_b_target, the log of both
+        self._command_shape = (self.arm.n_joints,)
+        self._step_plans: dict[float, tuple[int, int]] = {}  # dt -> (physics steps, substeps per call)
         self._projection_cache: dict[str, tuple] = {}
         self._detection_memos: tuple[dict, dict] = ({}, {})  # per camera, see detect_in_regions
         self.T_b_cl = self.rig_motion(0.0)
@@ -277,12 +333,19 @@ class PyBulletPlant:
 
     def apply(self, command: np.ndarray, dt: float) -> None:
         """Hold ``command`` (6,) for ``dt`` [s], a whole number of physics steps."""
-        command = as_array(command, "command", (self.arm.n_joints,))
-        n = round(dt / self.world.settings.physics_dt)
-        if n < 1 or abs(n * self.world.settings.physics_dt - dt) > 1e-9:
-            raise ConfigError(f"apply: expected dt a multiple of physics_dt = {self.world.settings.physics_dt} s, got {dt}")
+        # a float array of the right shape only needs its finiteness checked (the controller's, at every
+        # control step); anything else is converted, or rejected, by as_array
+        if not (type(command) is np.ndarray and command.shape == self._command_shape and command.dtype == _FLOAT
+                and all_finite(command)):
+            command = as_array(command, "command", self._command_shape)
+        plan = self._step_plans.get(dt)
+        if plan is None:
+            n = round(dt / self.world.settings.physics_dt)
+            if n < 1 or abs(n * self.world.settings.physics_dt - dt) > 1e-9:
+                raise ConfigError(f"apply: expected dt a multiple of physics_dt = {self.world.settings.physics_dt} s, got {dt}")
+            plan = self._step_plans[dt] = (n, self.world.substeps(n))
+        n, k = plan
         t0 = _time.perf_counter()
-        k = self.world.substeps(n)
         self.world.set_substeps(k)
         if self.command_kind is CommandKind.JOINT_TORQUE:
             t1 = t0
@@ -291,7 +354,8 @@ class PyBulletPlant:
                 self.world.step()
         else:
             if self.command_kind is CommandKind.EE_TWIST:
-                command = dls_solve(self.dynamics.marker_jacobian(self.joint_state().q), command, RESOLVED_RATE_DAMPING)
+                self.true_pose()  # the kinematics at this step, once (the runner has asked already)
+                command = dls_solve(self._kinematics.jacobian(), command, RESOLVED_RATE_DAMPING)
             self.arm.set_velocity(command, k)
             t1 = _time.perf_counter()
             for _ in range(n // k):
@@ -304,9 +368,9 @@ class PyBulletPlant:
         self.timing.apply_s += _time.perf_counter() - t0
 
     def true_pose(self) -> np.ndarray:
-        """Ground-truth ``T_b_ee`` (4, 4) of the end-effector marker frame."""
-        if self._pose_cache[0] != self._steps:  # the runner asks every control step, observe() too
-            self._pose_cache = (self._steps, self.world.T_b_ee())
+        """Ground-truth ``T_b_ee`` (4, 4) of the end-effector marker frame (module docstring)."""
+        if self._pose_cache[0] != self._steps:  # the runner asks every control step, observe() and apply() too
+            self._pose_cache = (self._steps, self._kinematics.update(self.joint_state().q))
         return self._pose_cache[1]
 
     def true_target_pose(self) -> np.ndarray:
@@ -314,8 +378,17 @@ class PyBulletPlant:
         return self.target_motion(self.time)
 
     def log(self) -> dict[str, np.ndarray]:
-        """Per-step trace columns: the rig pose ``T_b_cl`` and target pose ``T_b_target`` (4, 4)."""
-        return {"T_b_cl": self.T_b_cl, "T_b_target": self.true_target_pose()}
+        """Per-step trace columns: the rig pose ``T_b_cl`` and target pose ``T_b_target`` (4, 4) (one
+        mapping while both are the same read-only arrays: the runner converts it once for the steps
+        that share it)."""
+        T_b_cl, T_b_target = self.T_b_cl, self.true_target_pose()
+        cached_cl, cached_target, logged = self._log_cache
+        if T_b_cl is cached_cl and T_b_target is cached_target:
+            return logged
+        logged = {"T_b_cl": T_b_cl, "T_b_target": T_b_target}
+        if not (T_b_cl.flags.writeable or T_b_target.flags.writeable):
+            self._log_cache = (T_b_cl, T_b_target, logged)
+        return logged
 
     def features_at(self, T_b_ee: np.ndarray) -> Observation:
         """Exact projections of the markers with the end-effector at ``T_b_ee`` (4, 4) and the target
@@ -407,8 +480,7 @@ class PyBulletPlant:
             return cached[1]
         T_c_b, _ = self._rig_frames()
         # both cameras in one product: (N, 6), left then right camera coordinates
-        T_c_m = T_c_b @ T_b_m
-        P_c = self._points[name] @ T_c_m[:, :3].T + T_c_m[:, 3]
+        P_c = self._points_h[name] @ (T_c_b @ T_b_m).T
         out = []
         for cam, P in zip(self._cameras(), (P_c[:, :3], P_c[:, 3:])):
             uv, visible = cam.project_visible(P)

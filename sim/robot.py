@@ -95,10 +95,11 @@ def simulation_urdf(urdf_path: str, low_poly_visuals: bool, shapes: bool = True)
     return path
 
 
-def _clip(x: np.ndarray, bound: list[float]) -> list[float]:
-    """``x`` (n,) clipped to ``[-bound, bound]``, as a list (plain floats: several times cheaper than
-    ``np.clip`` for a handful of joints; NaN stays NaN)."""
-    return [min(max(v, -b), b) for v, b in zip(np.asarray(x, dtype=float).tolist(), bound)]
+def _clip(x: np.ndarray, bound: np.ndarray) -> list[float]:
+    """``x`` (n,) clipped to ``[-bound, bound]`` (``bound`` (2, n): its negation, then itself), as a
+    list (``np.minimum`` of ``np.maximum``: half the cost of ``np.clip`` for a handful of joints; NaN
+    stays NaN)."""
+    return np.minimum(np.maximum(x, bound[0]), bound[1]).tolist()
 
 
 class Arm:
@@ -123,6 +124,7 @@ class Arm:
     urdf_path : str
         The file with shapes (:func:`simulation_urdf`), same kinematics and inertias as the one
         loaded; build dynamics models from it.
+    flange_link : str
     n_joints : int
     q_lower, q_upper : (n,) rad
     tau_max : (n,) N m
@@ -141,14 +143,15 @@ class Arm:
         links = {i[12].decode(): i[0] for i in infos}
         if flange_link not in links:
             raise ConfigError(f"Arm: expected a link named {flange_link!r}, found {sorted(links)}")
-        self.flange = links[flange_link]
+        self.flange, self.flange_link = links[flange_link], flange_link
         self.n_joints = len(self.joints)
         self.q_lower = np.array([infos[j][8] for j in self.joints])
         self.q_upper = np.array([infos[j][9] for j in self.joints])
         self.tau_max = np.array([infos[j][10] for j in self.joints])
         self.v_max = np.array([infos[j][11] for j in self.joints])
-        self._tau_max_list, self._v_max_list = self.tau_max.tolist(), self.v_max.tolist()
-        self._motor_forces = {1: self._tau_max_list}  # substeps -> force bounds
+        self._tau_bounds, self._v_bounds = np.stack([-self.tau_max, self.tau_max]), np.stack([-self.v_max, self.v_max])
+        self._motor_forces = {1: self.tau_max.tolist()}  # substeps -> force bounds
+        self._at_rest = [[0.0]] * self.n_joints  # joint velocities of reset() (PyBullet only reads them)
         for k, link in enumerate([-1, *range(len(infos))]):
             client.changeDynamics(self.body, link, linearDamping=0.0, angularDamping=0.0, jointDamping=joint_damping)
             if shapes:
@@ -164,8 +167,8 @@ class Arm:
     def reset(self, q: np.ndarray, dq: np.ndarray | None = None) -> None:
         """Teleport the joints to ``q`` (n,) [rad] with velocities ``dq`` (n,) [rad/s] (default 0)."""
         q = as_array(q, "q", (self.n_joints,)).tolist()
-        dq = [0.0] * self.n_joints if dq is None else as_array(dq, "dq", (self.n_joints,)).tolist()
-        self._reset_joints(self.body, self.joints, [[x] for x in q], [[x] for x in dq])
+        dq = self._at_rest if dq is None else [[x] for x in as_array(dq, "dq", (self.n_joints,)).tolist()]
+        self._reset_joints(self.body, self.joints, [[x] for x in q], dq)
 
     def torque_mode(self) -> None:
         """Switch PyBullet's default velocity motors off (force 0): torques drive the joints alone."""
@@ -174,7 +177,7 @@ class Arm:
 
     def set_torque(self, tau: np.ndarray) -> None:
         """Torques ``tau`` (n,) [N m], clipped to ``±tau_max``, for the next physics step."""
-        forces = _clip(tau, self._tau_max_list)
+        forces = _clip(tau, self._tau_bounds)
         self._motor_control(self.body, self.joints, pybullet.TORQUE_CONTROL, forces=forces)
 
     def set_velocity(self, dq: np.ndarray, substeps: int = 1) -> None:
@@ -185,7 +188,7 @@ class Arm:
         if forces is None:
             forces = self._motor_forces[substeps] = (self.tau_max / substeps).tolist()
         self._motor_control(self.body, self.joints, pybullet.VELOCITY_CONTROL,
-                            targetVelocities=_clip(dq, self._v_max_list), forces=forces)
+                            targetVelocities=_clip(dq, self._v_bounds), forces=forces)
 
     def joint_state(self) -> tuple[np.ndarray, np.ndarray]:
         """Joint positions ``q`` (n,) [rad] and velocities ``dq`` (n,) [rad/s]."""

@@ -98,9 +98,16 @@ class PinholeCamera:
         return self._project_visible_rows(as_array(P_c, "P_c", (None, 3)).tolist())
 
     def _project_visible_rows(self, P_c) -> tuple[np.ndarray, np.ndarray]:
-        # project_visible of already validated points given as (x, y, z) float rows. Plain floats: for a
-        # marker's few points this beats small-array arithmetic several times over (and a flat list
-        # converts to an array faster than a list of pairs)
+        # project_visible of already validated points given as (x, y, z) float rows
+        uv, visible = self._project_visible_floats(P_c)
+        uv = np.array(uv)
+        uv.shape = (-1, 2)  # cheaper than reshape()
+        return uv, np.array(visible, dtype=bool)
+
+    def _project_visible_floats(self, P_c) -> tuple[list, list]:
+        # the pixels as a flat list (u0, v0, u1, ...) and the visibility flags of (x, y, z) float rows.
+        # Plain floats: for a marker's few points this beats small-array arithmetic several times over
+        # (and a flat list converts to an array faster than a list of pairs)
         fx, fy, cx, cy = self.fx, self.fy, self.cx, self.cy
         u_max, v_max = self.width - 0.5, self.height - 0.5
         uv, visible = [], []
@@ -112,9 +119,7 @@ class PinholeCamera:
             else:
                 uv += (np.nan, np.nan)
                 visible.append(False)
-        uv = np.array(uv)
-        uv.shape = (-1, 2)  # cheaper than reshape()
-        return uv, np.array(visible, dtype=bool)
+        return uv, visible
 
     def normalized(self, uv: np.ndarray) -> np.ndarray:
         """Normalized image coordinates ``(x, y) = ((u - cx)/fx, (v - cy)/fy)`` (N, 2) of pixels (N, 2)."""

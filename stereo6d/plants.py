@@ -7,6 +7,7 @@ and yields camera observations. The PyBullet plant in ``sim/`` implements the sa
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
 from typing import Protocol
@@ -224,23 +225,46 @@ class FreeFlyingEndEffector:
         self.rig_motion = rig_motion
         self.time = 0.0
         self._increment: tuple = (None, None, None)  # (command, dt), exp(w dt) row-major, v dt
-        self._points_cache: tuple[bytes, StereoRig, list, list] | None = None
+        self._cameras: tuple[bytes, StereoRig, np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._points_cache: tuple[bytes, np.ndarray, list, list] | None = None
+
+    def _cameras_matrix(self) -> tuple[np.ndarray, np.ndarray]:
+        """``C`` (6, 4), the top rows of ``T_cl_b`` over those of ``T_cr_b``, and the homogeneous marker
+        points ``P_h`` (4, N), so that ``C T_b_ee P_h`` holds the points in both camera frames; rebuilt
+        when the rig, its pose (keyed on its bytes: an in-place change is seen too) or the marker
+        points change."""
+        key = self.T_b_cl.tobytes()
+        cameras = self._cameras
+        if cameras is None or cameras[0] != key or cameras[1] is not self.rig or cameras[2] is not self.P_ee:
+            T_cl_b = se3.inv(self.T_b_cl)
+            C = np.vstack([T_cl_b[:3], (self.rig.T_cr_cl @ T_cl_b)[:3]])
+            P_h = np.vstack([self.P_ee.T, np.ones(len(self.P_ee))])
+            self._cameras = cameras = (key, self.rig, self.P_ee, C, P_h)
+        return cameras[3], cameras[4]
 
     def _points_in_cameras(self, T_b_ee: np.ndarray) -> tuple[list, list]:
-        """The marker points in the left and the right camera frames, as (x, y, z) float rows [m], with
-        the end-effector at a pose, computed once per pose and rig pose: a vision frame's ``observe()``
-        and ``depths()`` share them (keyed on the poses' bytes, so an in-place change is seen too)."""
-        key = T_b_ee.tobytes() + self.T_b_cl.tobytes()
+        """The marker points in the left and the right camera frames with the end-effector at a pose,
+        as coordinate rows ``[xs, ys, zs]`` of floats per camera [m], computed once per pose and rig
+        pose: a vision frame's ``observe()`` and ``depths()`` share them (keyed on the pose's bytes, so
+        an in-place change is seen too). One product for both cameras: a few small numpy calls cost
+        more than the arithmetic."""
+        C, P_h = self._cameras_matrix()
+        key = T_b_ee.tobytes()
         cache = self._points_cache
-        if cache is None or cache[0] != key or cache[1] is not self.rig:
-            P_cl = se3.inv_transform_points(self.T_b_cl, se3.transform_points(T_b_ee, self.P_ee))
-            self._points_cache = cache = (key, self.rig, P_cl.tolist(), se3.transform_points(self.rig.T_cr_cl, P_cl).tolist())
+        if cache is None or cache[0] != key or cache[1] is not C:
+            rows = C.dot(T_b_ee).dot(P_h).tolist()
+            self._points_cache = cache = (key, C, rows[:3], rows[3:])
         return cache[2], cache[3]
 
     def features_at(self, T_b_ee: np.ndarray) -> Observation:
         P_cl, P_cr = self._points_in_cameras(T_b_ee)
-        left, right = self.rig.left._project_visible_rows(P_cl), self.rig.right._project_visible_rows(P_cr)
-        return Observation(self.time, (View(*left), View(*right)))
+        uv_l, visible_l = self.rig.left._project_visible_floats(zip(*P_cl))
+        uv_r, visible_r = self.rig.right._project_visible_floats(zip(*P_cr))
+        # both views as halves of one array each: numpy's per-call cost dominates here
+        n = len(visible_l)
+        uv, visible = np.array(uv_l + uv_r), np.array(visible_l + visible_r, dtype=bool)
+        uv.shape = (2 * n, 2)  # cheaper than reshape()
+        return Observation(self.time, (View(uv[:n], visible[:n]), View(uv[n:], visible[n:])))
 
     def observe(self) -> Observation:
         obs = self.features_at(self.T_b_ee)
@@ -251,29 +275,48 @@ class FreeFlyingEndEffector:
     def joint_state(self) -> None:
         return None
 
+    @property
+    def T_b_ee(self) -> np.ndarray:
+        """The end-effector pose (4, 4) in the base frame; the array is built on first access after a
+        step (a held step integrates on floats), and in-place changes of it are seen by the plant."""
+        if self._T_b_ee is None:
+            T_b_ee = np.array(self._pose_row)
+            T_b_ee.shape = (4, 4)  # a flat list converts faster than a nested one, and this beats reshape()
+            self._T_b_ee = T_b_ee
+        return self._T_b_ee
+
+    @T_b_ee.setter
+    def T_b_ee(self, T_b_ee: np.ndarray) -> None:
+        self._T_b_ee, self._pose_row = T_b_ee, None
+
+    def _true_pose_row(self) -> list | tuple:
+        """:meth:`true_pose` as 16 floats, row-major, without building the array (the runner's trace
+        of a held step)."""
+        return self._pose_row if self._T_b_ee is None else self._T_b_ee.ravel().tolist()
+
     def apply(self, command: np.ndarray, dt: float) -> None:
         # plain floats: this runs every control step, and a dozen numpy calls on 3x3 blocks cost
         # several times the arithmetic
-        key = (np.asarray(command, float).tolist(), dt)
+        command = np.asarray(command, float)
+        key = (command.tobytes(), dt)
         if key != self._increment[0]:  # a held command repeats its increment: exp(w dt), v dt
-            (vx, vy, vz, wx, wy, wz), _ = key
+            vx, vy, vz, wx, wy, wz = command.tolist()
             self._increment = (key, se3.exp_so3_floats(wx * dt, wy * dt, wz * dt), (vx * dt, vy * dt, vz * dt))
         _, (e00, e01, e02, e10, e11, e12, e20, e21, e22), (dx, dy, dz) = self._increment
-        (r00, r01, r02, px), (r10, r11, r12, py), (r20, r21, r22, pz), _ = self.T_b_ee.tolist()
+        r00, r01, r02, px, r10, r11, r12, py, r20, r21, r22, pz, _, _, _, _ = (
+            self._pose_row if self._T_b_ee is None else self._T_b_ee.ravel().tolist())
         # R_new = exp(w dt) R
         n00, n01, n02 = e00 * r00 + e01 * r10 + e02 * r20, e00 * r01 + e01 * r11 + e02 * r21, e00 * r02 + e01 * r12 + e02 * r22
         n10, n11, n12 = e10 * r00 + e11 * r10 + e12 * r20, e10 * r01 + e11 * r11 + e12 * r21, e10 * r02 + e11 * r12 + e12 * r22
         n20, n21, n22 = e20 * r00 + e21 * r10 + e22 * r20, e20 * r01 + e21 * r11 + e22 * r21, e20 * r02 + e21 * r12 + e22 * r22
         # the control point c moves by v dt, the frame turns about it: p_new = p + (R - R_new) c + v dt
         cx, cy, cz = self._control_point
-        T_b_ee = np.array([
+        self._T_b_ee, self._pose_row = None, (
             n00, n01, n02, px + (r00 - n00) * cx + (r01 - n01) * cy + (r02 - n02) * cz + dx,
             n10, n11, n12, py + (r10 - n10) * cx + (r11 - n11) * cy + (r12 - n12) * cz + dy,
             n20, n21, n22, pz + (r20 - n20) * cx + (r21 - n21) * cy + (r22 - n22) * cz + dz,
             0.0, 0.0, 0.0, 1.0,
-        ])
-        T_b_ee.shape = (4, 4)  # a flat list converts faster than a nested one, and this beats reshape()
-        self.T_b_ee = T_b_ee
+        )
         self.time += dt
         if self.rig_motion is not None:
             self.T_b_cl = as_transform(self.rig_motion(self.time), "rig_motion(t)")
@@ -292,7 +335,17 @@ class FreeFlyingEndEffector:
 
     def depths(self) -> np.ndarray:
         """True depths (N,) [m] of the marker points in the left camera frame."""
-        return np.array([z for _, _, z in self._points_in_cameras(self.T_b_ee)[0]])
+        return np.array(self._points_in_cameras(self.T_b_ee)[0][2])
+
+
+def _pose_row_source(plant) -> Callable[[], list | tuple] | None:
+    """The plant's ``true_pose()`` as a callable returning its 16 floats row-major, when the plant
+    (or the plant a wrapper delegates ``true_pose`` to) is a :class:`FreeFlyingEndEffector` that
+    integrates on floats; else None (use ``true_pose()``)."""
+    true_pose = getattr(plant, "true_pose", None)
+    if getattr(true_pose, "__func__", None) is FreeFlyingEndEffector.true_pose:
+        return true_pose.__self__._true_pose_row
+    return None
 
 
 def require_visible_pixels(view: View, name: str = "view") -> np.ndarray:

@@ -8,6 +8,7 @@ hold and optional latency in frames).
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from enum import Enum
@@ -16,8 +17,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from stereo6d import se3
-from stereo6d.errors import ConfigError, DegenerateGeometryError
-from stereo6d.plants import CommandKind, JointState, Observation, Plant
+from stereo6d.errors import ConfigError, DegenerateGeometryError, ShapeError
+from stereo6d.plants import CommandKind, JointState, Observation, Plant, _pose_row_source
 
 
 class Status(Enum):
@@ -133,9 +134,11 @@ class TraceRecorder:
     arrays). Consecutive steps that share the plant log and the output (a held frame) share one
     conversion; a column has NaN (False for boolean columns) where a step lacks its key."""
 
-    def __init__(self, n_max: int, T_desired: np.ndarray | None = None):
+    def __init__(self, T_desired: np.ndarray | None = None):
         self.T_desired = T_desired
-        self.poses = np.empty((n_max, 4, 4)) if T_desired is not None else None
+        # the steps' poses as 16 floats each, row-major, in one flat list: an extend per step (no
+        # container per step for the garbage collector to track), one conversion at the end
+        self.poses: list[float] | None = [] if T_desired is not None else None
         # t, feature error, all visible, fresh, plant log, controller output
         self.steps: list[tuple[float, float, bool, bool, Mapping[str, Any] | None, ControlOutput | None]] = []
 
@@ -143,10 +146,11 @@ class TraceRecorder:
     def n(self) -> int:
         return len(self.steps)
 
-    def record(self, t: float, feature_error: float, visible: bool, fresh: bool, pose: np.ndarray | None,
+    def record(self, t: float, feature_error: float, visible: bool, fresh: bool, pose: list | tuple | None,
                plant_log: Mapping[str, Any] | None, output: ControlOutput | None) -> None:
+        """Append a step; ``pose`` is the true pose as 16 floats, row-major (a snapshot: it is kept)."""
         if self.poses is not None:
-            self.poses[len(self.steps)] = pose
+            self.poses.extend(pose)
         self.steps.append((t, feature_error, visible, fresh, plant_log, output))
 
     def row(self, k: int) -> dict[str, Any]:
@@ -161,15 +165,16 @@ class TraceRecorder:
         columns = {"t": np.array(t, float), "feature_error_px": np.array(err, float),
                    "all_visible": np.array(visible, bool), "fresh_frame": np.array(fresh, bool)}
         if self.poses is not None:
-            dp, dr = se3.pose_errors(self.poses[: self.n], self.T_desired)
+            dp, dr = se3.pose_errors(_pose_array(self.poses), self.T_desired)
             columns["position_error_m"], columns["rotation_error_deg"] = dp, np.degrees(dr)
         # the extra values of each run of steps with the same plant log and output, and each step's run
-        starts = [0] + [k for k in range(1, len(outputs))
-                        if outputs[k] is not outputs[k - 1] or plant_logs[k] is not plant_logs[k - 1]]
-        extras = [_extras(plant_logs[k], outputs[k]) for k in starts]
-        new_run = np.zeros(len(outputs), int)
-        new_run[starts[1:]] = 1
+        # (the objects are all alive, so equal ids are the same object)
+        n = len(outputs)
+        output_ids, log_ids = (np.fromiter(map(id, objects), np.uintp, n) for objects in (outputs, plant_logs))
+        new_run = np.zeros(n, int)
+        new_run[1:] = (output_ids[1:] != output_ids[:-1]) | (log_ids[1:] != log_ids[:-1])
         run_of_step = np.cumsum(new_run)
+        extras = [_extras(plant_logs[k], outputs[k]) for k in [0, *(np.flatnonzero(new_run)).tolist()]]
         examples: dict[str, np.ndarray] = {}
         for mapping in extras:
             for key, value in mapping.items():
@@ -181,6 +186,20 @@ class TraceRecorder:
             values = np.array([mapping.get(key, fill) for mapping in extras], dtype=bool if boolean else float)
             columns[key] = values[run_of_step]
         return columns
+
+
+def _pose_row(T: np.ndarray) -> list:
+    """A true pose (4, 4) as the 16 floats, row-major, the trace keeps."""
+    T = np.asarray(T, float)
+    if T.shape != (4, 4):
+        raise ShapeError(f"true_pose: expected a (4, 4) pose, got shape {T.shape}")
+    return T.ravel().tolist()
+
+
+def _pose_array(values: list[float]) -> np.ndarray:
+    """Poses (n, 4, 4) of their 16 n floats: packed as doubles, several times cheaper than numpy's
+    conversion of a list."""
+    return np.frombuffer(struct.pack(f"{len(values)}d", *values)).reshape(-1, 4, 4)
 
 
 def _extras(plant_log: Mapping[str, Any] | None, output: ControlOutput | None) -> dict[str, Any]:
@@ -250,7 +269,7 @@ def run(
     dt = settings.control_period
     vision_period = dt if settings.vision_period is None else settings.vision_period
     reuse_on_held_frames = getattr(controller, "constant_between_frames", False)
-    trace = TraceRecorder(settings.max_steps, T_desired)
+    trace = TraceRecorder(T_desired)
     events: list[dict] = []
     frames = [plant.observe()]
     obs = frames[0]
@@ -264,7 +283,12 @@ def run(
     status, message, was_visible = Status.MAX_STEPS, "", True
     frame_index, next_frame, out, out_obs = 0, _next_frame_step(0, 0, dt, vision_period), None, None
     # bound once: a held step on an ideal plant takes a few microseconds, the lookups a measurable part
-    joint_state, true_pose, record, apply = plant.joint_state, plant.true_pose, trace.record, plant.apply
+    joint_state, record, apply = plant.joint_state, trace.record, plant.apply
+    # the true pose as 16 floats per step, straight from an ideal plant that integrates on floats:
+    # building its array every step costs more than integrating it
+    pose_now = None
+    if T_desired is not None:
+        pose_now = _pose_row_source(plant) or (lambda: _pose_row(plant.true_pose()))
     try:
         for k in range(settings.max_steps):
             t = k * dt
@@ -275,7 +299,6 @@ def run(
                 frames.append(plant.observe())
                 del frames[: -(settings.latency_frames + 1)]
                 obs = frames[0]
-            joints = joint_state()
             if fresh or k == 0:  # a held frame keeps its visibility, feature error and stopping verdict
                 visible = obs.all_visible
                 err = _feature_error_px(obs, goal) if goal is not None else float("nan")
@@ -284,16 +307,16 @@ def run(
                     events.append({"t": t, "event": "features_recovered" if visible else "features_lost"})
                     was_visible = visible
                 stop = _frame_stop(settings, visible, err, initial_error, depth_ratio)
-            pose = true_pose() if T_desired is not None else None
+            pose = pose_now() if pose_now is not None else None
             logged = plant_log() if plant_log is not None else None
             if stop is not None:
                 status, message = stop
                 record(t, err, visible, fresh, pose, logged, None)
                 break
             new_output = not (reuse_on_held_frames and obs is out_obs)  # else: same frame, same output
-            if new_output:
+            if new_output:  # proprioception is read when the controller steps (a reused output needs none)
                 try:
-                    out, out_obs = controller.step(state, obs, joints, t, dt), obs
+                    out, out_obs = controller.step(state, obs, joint_state(), t, dt), obs
                 except DegenerateGeometryError as exc:
                     status = Status.FEATURES_LOST if not visible else Status.SINGULAR
                     message = str(exc)

@@ -398,13 +398,17 @@ class VisualSpace:
         X = self._points_rows(ul, ur)
         e1, e2, e3 = _frame_scalar(X)
         alpha, beta, gamma = _euler_zyx_scalar(e1[0], e2[0], e1[1], e2[1], e1[2], e2[2], e3[2])
-        W_s = np.array([
-            0.25 * (X[0][0] + X[1][0] + X[2][0] + X[3][0]),
-            0.25 * (X[0][1] + X[1][1] + X[2][1] + X[3][1]),
-            0.25 * (X[0][2] + X[1][2] + X[2][2] + X[3][2]),
-            alpha, beta, gamma,
+        (x1, y1, z1), (x2, y2, z2), (x3, y3, z3), (x4, y4, z4) = X
+        # W_s, X_s and R_s (columns e1, e2, e3) as views of one array: a numpy array per small block
+        # costs more than the measurement's arithmetic
+        values = np.array([
+            0.25 * (x1 + x2 + x3 + x4), 0.25 * (y1 + y2 + y3 + y4), 0.25 * (z1 + z2 + z3 + z4), alpha, beta, gamma,
+            x1, y1, z1, x2, y2, z2, x3, y3, z3, x4, y4, z4,
+            e1[0], e2[0], e3[0], e1[1], e2[1], e3[1], e1[2], e2[2], e3[2],
         ])
-        return VisualMeasurement(W_s, np.array(X), np.array([e1, e2, e3]).T, math.cos(beta))
+        X_s, R_s = values[6:18], values[18:]
+        X_s.shape, R_s.shape = (4, 3), (3, 3)  # cheaper than reshape()
+        return VisualMeasurement(values[:6], X_s, R_s, math.cos(beta))
 
     def pose(self, uv_l: np.ndarray, uv_r: np.ndarray) -> np.ndarray:
         """``W_s`` (6,) [px, rad] of (4, 2) pixel arrays; see :meth:`measure`."""

@@ -145,3 +145,18 @@ def test_end_effector_observation_and_depths_match_the_oracle_on_random_poses():
             np.testing.assert_allclose(view.uv, cam.project(P_c), rtol=0, atol=1e-9)
             np.testing.assert_array_equal(view.visible, cam.inside(view.uv))
         np.testing.assert_allclose(plant.depths(), P_cl[:, 2], rtol=0, atol=1e-12)
+
+
+def test_end_effector_pose_floats_follow_steps_and_in_place_changes():
+    # apply() integrates on floats and builds the pose array on access: the floats the runner records,
+    # the array and an in-place change of that array must agree
+    plant = _eye_to_hand()
+    command = np.array([0.01, -0.02, 0.03, 0.2, -0.1, 0.3])
+    for _ in range(3):
+        plant.apply(command, 0.004)
+        np.testing.assert_array_equal(np.reshape(plant._true_pose_row(), (4, 4)), plant.true_pose())
+    plant.T_b_ee[:3, 3] += [0.01, 0.0, 0.0]  # same array, new pose: the next step starts from it
+    expected = plant.T_b_ee.copy()
+    np.testing.assert_array_equal(np.reshape(plant._true_pose_row(), (4, 4)), expected)
+    plant.apply(np.zeros(6), 0.004)
+    np.testing.assert_array_equal(plant.true_pose(), expected)

@@ -14,7 +14,7 @@ from sim.target_motion import LineTarget
 from sim.plant import default_T_b_cl, default_T_b_target
 from stereo6d import se3
 from stereo6d.control.sixd import SixDController, SixDLaw
-from stereo6d.errors import ConfigError
+from stereo6d.errors import ConfigError, ShapeError
 from stereo6d.plants import CommandKind, JointState, Observation
 from stereo6d.runner import LoopSettings, Status, run
 from stereo6d.visual_space import VisualSpace
@@ -112,10 +112,41 @@ def test_rendered_loop_timing_accounts_for_the_wall_time():
 
 def test_dls_solve_matches_the_normal_equations():
     rng = np.random.default_rng(3)
-    for J in (rng.normal(size=(6, 6)), np.diag([1.0, 1.0, 1.0, 1.0, 1.0, 0.0])):  # the second singular
-        u = rng.normal(size=6)
-        want = J.T @ np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), u)
+    for J in (rng.normal(size=(6, 6)), np.diag([1.0, 1.0, 1.0, 1.0, 1.0, 0.0]), rng.normal(size=(3, 6))):  # singular, wide
+        u = rng.normal(size=J.shape[0])
+        want = J.T @ np.linalg.solve(J @ J.T + 1e-6 * np.eye(J.shape[0]), u)
         np.testing.assert_allclose(dls_solve(J, u, 1e-3), want, rtol=1e-9, atol=1e-12)
+    with pytest.raises(ConfigError):
+        dls_solve(np.eye(6), np.ones(6), 0.0)
+
+
+def test_true_pose_and_resolved_rate_jacobian_are_the_simulated_arms():
+    """The ground truth (forward kinematics of the simulated joint positions) against PyBullet's link
+    state and the pinocchio model of the same file, and the resolved rate's Jacobian against the
+    model's, along a resolved-rate motion."""
+    rng = np.random.default_rng(5)
+    with PyBulletPlant(CommandKind.EE_TWIST) as p:
+        for _ in range(5):
+            T_b_ee, q = p.true_pose(), p.joint_state().q
+            # PyBullet reports link poses to about 1e-7 (its quaternions are unit to that precision)
+            np.testing.assert_allclose(T_b_ee, p.world.T_b_ee(), atol=1e-6)
+            np.testing.assert_allclose(T_b_ee, p.dynamics.marker_pose(q), atol=1e-12)
+            np.testing.assert_allclose(p._kinematics.jacobian(), p.dynamics.marker_jacobian(q), atol=1e-12)
+            u = np.concatenate([rng.normal(0.0, 0.05, 3), rng.normal(0.0, 0.2, 3)])
+            p.apply(u, 0.004)
+            J = p.dynamics.marker_jacobian(q)
+            np.testing.assert_allclose(p.arm.joint_state()[1], dls_solve(J, u, 1e-3), atol=1e-3)  # the servo's target
+            assert not np.array_equal(p.true_pose(), T_b_ee)
+
+
+def test_log_is_shared_while_the_scene_is_static(plant):
+    a, b = plant.log(), plant.log()
+    assert a is b
+    np.testing.assert_array_equal(a["T_b_cl"], plant.T_b_cl)
+    np.testing.assert_array_equal(a["T_b_target"], plant.true_target_pose())
+    moving = PyBulletPlant(target_motion=lambda t: np.array(default_T_b_target()))  # a fresh array each call
+    with moving:
+        assert moving.log() is not moving.log()
 
 
 def test_cached_static_scene_gives_the_uncached_observations():
@@ -230,6 +261,9 @@ def test_gravity_compensated_torque_hold_does_not_drift():
 def test_apply_checks_its_inputs(plant):
     with pytest.raises(ConfigError):
         plant.apply(np.zeros(6), 0.0045)
+    for bad in (np.array([0.0, 0.0, np.nan, 0.0, 0.0, 0.0]), np.zeros(5), np.zeros((6, 1)), ["a"] * 6):
+        with pytest.raises(ShapeError):
+            plant.apply(bad, 0.001)
     with pytest.raises(ConfigError):
         PyBulletPlant(CommandKind.CAMERA_TWIST)
 

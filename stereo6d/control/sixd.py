@@ -235,9 +235,11 @@ class SixDController:
         surface = None
         if self.law is SixDLaw.PROPORTIONAL:
             dW = visual_error(W_s, W_sd)
-            # a fixed goal has W_sd_dot = 0: dW * -lambda is exactly 0 - lambda dW, one array operation less
-            e = dW * -self.gain if self.trajectory is None else Wd_dot - self.gain * dW
-            u = cache.J_hat_inv.dot(e)  # .dot: the same product, half the call cost of @ here
+            if self.trajectory is None:  # W_sd_dot = 0: u = -lambda J_hat^-1 dW, scaled in place
+                u = cache.J_hat_inv.dot(dW)  # .dot: the same product, half the call cost of @ here
+                u *= -self.gain
+            else:
+                u = cache.J_hat_inv.dot(Wd_dot - self.gain * dW)
         else:
             u, surface, slog = velocity_step(state.surface, W_s, cache.J_hat, _EYE6, state.command, W_sd, Wd_dot, dt, self.smc_gains)
             dW = slog.dW
@@ -358,22 +360,26 @@ def bench_sixd_step_us() -> float:
     return median_us(lambda: controller.step(state, Observation(obs.t, obs.views), None, 0.0, 0.004), n=5000)
 
 
-def bench_ideal_loop_realtime_factor(duration_s: float = 4.0) -> float:
+def bench_ideal_loop_realtime_factor(duration_s: float = 4.0, runs: int = 5) -> float:
     """Simulated seconds per wall-clock second of the ideal eye-to-hand loop with the proportional 6D
     law through :func:`stereo6d.runner.run`: control 4 ms, vision 30 ms (zero-order hold), ground-truth
-    pose errors logged. Key ``ideal_loop_realtime_factor`` (target >= 200)."""
+    pose errors logged; the median over ``runs`` runs of ``duration_s`` from the same start after one
+    warm-up run, like the other keys (:func:`stereo6d.bench.median_us`: a fresh process runs its
+    first few thousand steps ~7 % slower). Key ``ideal_loop_realtime_factor`` (target >= 200)."""
     import time
 
     from stereo6d.runner import LoopSettings, run
 
-    plant, controller, T_desired = _bench_setup()
     settings = LoopSettings(control_period=0.004, vision_period=0.030, max_steps=int(round(duration_s / 0.004)),
                             feature_tolerance_px=None)
-    desired = plant.features_at(T_desired)
-    t0 = time.perf_counter()
-    result = run(plant, controller, settings, desired=desired, T_desired=T_desired)
-    wall = time.perf_counter() - t0
-    return result.steps * settings.control_period / wall
+    factors = []
+    for _ in range(runs + 1):
+        plant, controller, T_desired = _bench_setup()
+        desired = plant.features_at(T_desired)
+        t0 = time.perf_counter()
+        result = run(plant, controller, settings, desired=desired, T_desired=T_desired)
+        factors.append(result.steps * settings.control_period / (time.perf_counter() - t0))
+    return float(np.median(factors[1:]))
 
 
 __all__ = [

@@ -7,7 +7,7 @@ the start pose shifted by ``task.shift_m``) is tracked by :class:`stereo6d.targe
 optionally with 30 % of the frames dropped (:class:`stereo6d.faults.DropFrames`). Metrics per case
 over ``[t_motion + settle_s, end]``: the 6D visual error between ``W_s`` and ``W_sd`` (px, deg), the
 ground-truth error of ``T_target_ee`` (mm, deg), the lag of the end-effector behind its desired
-ground-truth position (s), and the same visual error without detection noise (``true_*``: the exact
+ground-truth position (s), and the same visual error without detection errors (``true_*``: the exact
 projections of the true poses through the true rig, measured with the controller's nominal visual
 space, :func:`stereo6d.target_tracking.true_task_errors`).
 """

@@ -3,7 +3,7 @@ point in front of it and a translation over ``rig.duration_s``, never told to th
 target static or moving as in E4. The task is relative to the target, so the end-effector should keep
 its pose relative to the target (checked on ground truth). Metrics per case: the peak 6D visual error
 from the start of the move on, the recovery time after the move ends (error back below
-``rig.recovered_px`` for good), each also without detection noise (``true_*``, see E4), the
+``rig.recovered_px`` for good), each also without detection errors (``true_*``, see E4), the
 ground-truth peak and final relative-pose errors, and the rig's actual rotation and displacement. Downscaled rendered frames of both cameras (every
 ``animation.every`` frames) go to ``frames.npz`` for the animation.
 """
@@ -103,7 +103,7 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
             # after the recovery window: what is left, and what the rig-rotation residual predicts
             rms_late_tracking_error_px=_rms(e_px[late]),
             rms_predicted_residual_px=_rms(residual[late]),
-            # the same without detection noise: the end-effector's own error (E4's true_* columns)
+            # the same without detection errors: the end-effector's own error (E4's true_* columns)
             true_peak_transient_px=float(np.nanmax(e_true[after])),
             true_recovery_time_s=recovery_time(t_f[after], e_true[after], t_move1, threshold),
             true_rms_late_tracking_error_px=_rms(e_true[late]),

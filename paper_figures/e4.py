@@ -14,7 +14,7 @@ from stereo6d.target_tracking import frame_samples, relative_pose_errors
 def error_figure(runs: dict, stem: Path, title: str, transient: tuple[float, float] | None = None,
                  threshold_px: float | None = None) -> list[Path]:
     """Tracking error over time per run: visual position [px] (log scale; dashed: the same without
-    detection noise, when saved), a dotted line at ``threshold_px``, and ground-truth relative
+    detection errors, when saved), a dotted line at ``threshold_px``, and ground-truth relative
     position [mm] / rotation [deg]."""
     plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.4))

@@ -18,7 +18,7 @@ def make_figures(results_dir: Path, out_dir: Path) -> list[Path]:
     transient = tuple(summary.get("rig_transient_s", ())) or None
     runs = traces(results_dir)
     config = json.loads((results_dir / "config.resolved.json").read_text())
-    files = error_figure(runs, out_dir / "e5_errors", "E5: rig moved by hand (dashed: without detection noise)",
+    files = error_figure(runs, out_dir / "e5_errors", "E5: rig moved by hand (dashed: without detection errors)",
                          transient, threshold_px=config.get("rig", {}).get("recovered_px"))
     first = next(iter(runs.values()))
     plt = pyplot()

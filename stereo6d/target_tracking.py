@@ -298,10 +298,11 @@ def visual_task_error(space: VisualSpace, offset: TargetOffset, obs: Observation
 
 def true_task_errors(space: VisualSpace, offset: TargetOffset, rig: StereoRig, T_b_cl: np.ndarray, T_b_ee: np.ndarray,
                      T_b_target: np.ndarray, P_ee: np.ndarray, P_target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The tracking error without detection noise: :func:`visual_task_error` of the exact projections
+    """The tracking error without detection errors: :func:`visual_task_error` of the exact projections
     of both markers at their true poses through the true rig at its true (possibly moved) pose,
     measured with the controller's nominal ``space``. The difference to the measured error is what
-    detection adds; this is the end-effector's own error in the visual space.
+    detection adds, its noise and its bias (which differs between two markers seen at different
+    angles): the controller drives the measured error to zero, so a bias difference shows here.
 
     Parameters
     ----------

@@ -67,19 +67,20 @@ Decisions [D] (method.md leaves them open):
   (200 px/s^2), which on E5 took ~2 s for the ~200 px/s of the 35 deg rig error. Measured:
   pinocchio arm with exact features, 30 ms vision, rig rotation 35 deg wrong, task at
   (120, -80, 60) px/s (tests/test_sliding_mode.py): steady error 8.15 px (MODEL) vs 0.01 px
-  (MEASURED). E5 (PyBullet, rendered images, 35 deg rig move, target feedforward): late RMS error
-  21.7 -> 9.8 px on the line, 19.1 -> 10.0 px on the circle, the mean error < 1 px; what is left is
-  a real 1-4 Hz motion of a few px that the detection noise of the rendered images (``z_s``
-  above all) drives, also in MODEL. MODEL stays the default because MEASURED is not better
+  (MEASURED). E5 (PyBullet, 35 deg rig move, target feedforward, images with 2 x 2 samples per
+  pixel and coverage centroids): late RMS error 19.4 -> 2.9 px on the line, 19.7 (predicted) ->
+  4.7 px on the circle, with ``filtered_pose`` and ``rate_tau_s = 0.03`` (4.2 px on the line with
+  the raw pose and 0.1 s); what is left is a 1-3 Hz motion of the arm of a few px that is there
+  without any rig move too (line 2.0 px, circle 3.2 px late RMS). MODEL stays the default because MEASURED is not better
   everywhere: without feedforward the measured rate also sees the rig moved by hand (which the
   model rate ignores) while ``W_sd_dot = 0`` says the task is still, so the law drags the arm
   along with the rig (E5 static target without feedforward: RMS 6.3 -> 22.9 px, peak 32 -> 57 px);
   and ``b_hat`` lags a fast regulation transient (``b = (Q - I) u`` follows ``u``), so the arm
   overshoots and settles slower (E3 quick, exact features, 30 deg rig error: regulation final error
   0.06 -> 2.4 px after 3 s, convergence rate 4.9 -> 1.5 1/s; its circle tracking 21.8 -> 5.6 px).
-  :attr:`SlidingModeGains.filtered_pose` (``dW`` from the observer's ``W_s``) did not cut the
-  error on E5 (line 9.8 -> 13.3 px late RMS with MEASURED; static without feedforward 2.4 -> 1.3 px
-  late RMS but recovery still 2.7 s): it stays off.
+  :attr:`SlidingModeGains.filtered_pose` (``dW`` from the observer's ``W_s``) stays off by
+  default: on images with one sample per pixel it did not cut the E5 error (line 9.8 -> 13.3 px
+  late RMS with MEASURED); on supersampled images it helps a little (line 4.2 -> 3.4 px).
 
 Validation happens once, at the public boundaries (:meth:`SmcInputs.checked`,
 :class:`SlidingModeController`); :func:`smc_torque_step` is the hot path and trusts its inputs.

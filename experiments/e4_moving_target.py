@@ -21,7 +21,7 @@ import numpy as np
 
 from stereo6d import schema, se3
 from stereo6d.control.sliding_mode import SlidingModeController, SlidingModeGains
-from stereo6d.detection import DetectorSettings
+from stereo6d.detection import TARGET_COLOURS_RGB, DetectorSettings
 from stereo6d.estimation import MotionModel, TargetFilterConfig
 from stereo6d.experiment import LoggedPlant, Progress, ResultsDir, named_tables
 from stereo6d.errors import ConfigError
@@ -86,8 +86,8 @@ def filter_config(cfg: dict) -> TargetFilterConfig:
 
 
 _SCALAR_GAINS = {"alpha", "kappa", "gamma", "gamma_rot", "lam", "kd_scale", "gamma_theta",
-                 "rate_q_px", "rate_q_rad", "rate_pixel_sigma_px", "rate_tau_s"}
-_OTHER_GAINS = {"rate_source", "filtered_pose"}  # validated by SlidingModeGains
+                 "rate_q_px", "rate_q_rad", "rate_pixel_sigma_px", "rate_tau_s", "rig_tau_s"}
+_OTHER_GAINS = {"rate_source", "filtered_pose", "rig_rotation"}  # validated by SlidingModeGains
 
 
 def controller_gains(config: dict, case: dict | None = None) -> SlidingModeGains:
@@ -105,6 +105,7 @@ def run_case(name: str, case: dict, config: dict, out: ResultsDir, rng: np.rando
              rig_motion=None, on_frame=None) -> tuple[dict, dict]:
     """One closed-loop run; returns (metrics, trace)."""
     from sim.plant import PyBulletPlant, VisionSettings, default_rig, default_T_b_target
+    from sim.world import MarkerDesign, WorldSettings
 
     scene, task, flt = config["scene"], config["task"], config["filter"]
     dt, duration = float(scene["control_period_s"]), float(scene["duration_s"])
@@ -114,7 +115,9 @@ def run_case(name: str, case: dict, config: dict, out: ResultsDir, rng: np.rando
     samples = int(scene.get("supersampling", 1))
     # anti-aliased images (several samples per pixel) carry the sub-pixel position in their edges' grey levels
     vision = VisionSettings(supersampling=samples, detector=DetectorSettings(centroid="coverage" if samples > 1 else "moments"))
-    raw = PyBulletPlant(CommandKind.JOINT_TORQUE, rig, rig_motion=rig_motion, target_motion=motion, vision=vision)
+    half_side = float(scene.get("target_half_side_m", MarkerDesign.half_side_m))
+    world = WorldSettings(target_marker=MarkerDesign(TARGET_COLOURS_RGB, half_side_m=half_side))
+    raw = PyBulletPlant(CommandKind.JOINT_TORQUE, rig, rig_motion=rig_motion, target_motion=motion, vision=vision, world=world)
     plant = raw
     if float(case.get("drop_probability", 0.0)) > 0:
         plant = FaultyPlant(raw, [DropFrames(probability=float(case["drop_probability"]))], rng)
@@ -223,6 +226,9 @@ CONFIG_SCHEMA = {
             "settle_s": schema.number(ge=0),
             "baseline_m": schema.number(gt=0, default=0.12),
             "supersampling": schema.integer(ge=1, default=1),
+            # half the side of the target's marker square [m] (sim.world.MarkerDesign's default; the
+            # end-effector's marker keeps it)
+            "target_half_side_m": schema.number(gt=0, default=0.04),
             "only": schema.list_of(schema.string(), default=[]),
         },
         checks=(schema.ordered("control_period_s", "vision_period_s"), schema.ordered("t_motion_s", "duration_s", strict=True)),

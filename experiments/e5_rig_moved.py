@@ -4,7 +4,9 @@ target static or moving as in E4. The task is relative to the target, so the end
 its pose relative to the target (checked on ground truth). Metrics per case: the peak 6D visual error
 from the start of the move on, the recovery time after the move ends (error back below
 ``rig.recovered_px`` for good), each also without detection errors (``true_*``, see E4), the
-ground-truth peak and final relative-pose errors, and the rig's actual rotation and displacement. Downscaled rendered frames of both cameras (every
+ground-truth peak and final relative-pose errors, the rig's actual rotation and displacement, and for a
+law that estimates the rig orientation (``rig_rotation = "estimated"``) the peak and final error of its
+estimate. Downscaled rendered frames of both cameras (every
 ``animation.every`` frames) go to ``frames.npz`` for the animation.
 """
 
@@ -67,7 +69,8 @@ class FrameGrabber:
         import cv2
 
         if self.k % self.every == 0:
-            ((_, im_l),), ((_, im_r),) = plant.render_stereo(full=True)
+            # one sample per pixel: the pictures are downscaled anyway
+            ((_, im_l),), ((_, im_r),) = plant.render_stereo(full=True, supersampling=1)
             self.left.append(cv2.resize(np.asarray(im_l, np.uint8), self.size, interpolation=cv2.INTER_AREA))
             self.right.append(cv2.resize(np.asarray(im_r, np.uint8), self.size, interpolation=cv2.INTER_AREA))
         self.k += 1
@@ -114,6 +117,12 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
             rig_rotation_deg=float(np.degrees(np.linalg.norm(se3.log_so3(T0[:3, :3].T @ T1[:3, :3])))),
             rig_displacement_m=float(np.linalg.norm(T1[:3, 3] - T0[:3, 3])),
         )
+        if "R_V_b_hat" in tr:  # how well the law's online estimate followed the rig (rig_rotation = "estimated")
+            R_true = np.einsum("ij,tkj->tik", tr["R_V_cl"], tr["T_b_cl"][:, :3, :3])
+            cos = 0.5 * (np.einsum("tji,tji->t", R_true, tr["R_V_b_hat"]) - 1.0)  # trace of R_trueᵀ R_hat
+            err = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+            metrics.update(peak_rig_estimate_error_deg=float(np.nanmax(err[t >= t_move0])),
+                           final_rig_estimate_error_deg=float(err[-1]))
         out.metrics[name] = metrics
         if grab is not None and grab.left:
             out.write_npz(f"frames_{name}.npz", {"left": np.stack(grab.left), "right": np.stack(grab.right),

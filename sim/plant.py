@@ -424,12 +424,14 @@ class PyBulletPlant:
         return Observation(self.time, tuple(f["ee"] for f in found), tuple(f["target"] for f in found))
 
     # ------------------------------------------------------------------ images
-    def render_stereo(self, full: bool = False) -> list[list[tuple[Roi, np.ndarray]]]:
+    def render_stereo(self, full: bool = False, supersampling: int | None = None) -> list[list[tuple[Roi, np.ndarray]]]:
         """The images ``observe()`` detects on: per camera a list of ``(roi, rgb)`` (one full image
-        when ``full`` or when regions of interest are off)."""
+        when ``full`` or when regions of interest are off), rendered with ``supersampling`` samples
+        per pixel side (default: the vision settings'; 1 is much cheaper for pictures)."""
+        samples = self.vision.supersampling if supersampling is None else supersampling
         out = []
         for cam, view, rois in zip(self._cameras(), self._rig_frames()[1], self._prepare(full)):
-            out.append([(roi, render_view(self.world.client, cam, view, roi, self.vision.lighting, supersampling=self.vision.supersampling))
+            out.append([(roi, render_view(self.world.client, cam, view, roi, self.vision.lighting, supersampling=samples))
                         for roi, _ in rois])
         return out
 

@@ -540,6 +540,21 @@ def image_jacobian(theta_s: np.ndarray, R_V_b: np.ndarray, rho: float) -> np.nda
     return J
 
 
+def rig_orientation_from_marker(theta_s: np.ndarray, R_b_m: np.ndarray) -> np.ndarray:
+    """The rig's orientation implied by one marker that both the rig and the arm's kinematics see:
+    ``R_V_b = R_V_s R_b_m^T`` (3, 3), the base frame's axes in the visual frame (the ``R_V_b`` of
+    :func:`image_jacobian`).
+
+    ``R_V_s = Rz(gamma) Ry(beta) Rx(alpha)`` is the marker's measured visual orientation
+    ``theta_s`` (3,) [rad] and ``R_b_m`` (3, 3) its frame's orientation in the base frame from the
+    forward kinematics. Exact when the marker frame is the frame its points define (method.md §2;
+    true of :class:`sim.world.MarkerDesign`) and the rig is as nominal; with a rig miscalibrated in
+    ``f``, ``c`` or ``B`` it is the rotation that the distorted visual orientation implies.
+    """
+    R_b_m = as_array(R_b_m, "R_b_m", (3, 3))
+    return se3.from_euler_zyx(as_array(theta_s, "theta_s", (3,))) @ R_b_m.T
+
+
 def image_jacobian_inv(theta_s: np.ndarray, R_V_b: np.ndarray, rho: float) -> np.ndarray:
     """Closed-form inverse of :func:`image_jacobian`, ``blockdiag(R_V_b^T / rho, R_V_b^T T(theta_s))``
     (6, 6) for one ``theta_s`` (3,) [rad]; finite even at the Euler singularity (no ``1 / cos beta``)."""
@@ -760,6 +775,7 @@ __all__ = [
     "image_jacobian",
     "image_jacobian_cond",
     "image_jacobian_inv",
+    "rig_orientation_from_marker",
     "sample_marker_poses_in_view",
     "stereo_point_jacobian",
     "validate_marker",

@@ -26,26 +26,30 @@ def test_e4_feedforward_cuts_the_line_tracking_error(tmp_path):
     assert (tmp_path / "e4" / "traces" / "line_ff.npz").exists()
 
 
-def test_e5_static_target_recovers_and_a_moving_one_keeps_the_predicted_residual_unless_the_rate_is_measured(tmp_path):
-    config = _shortened("e5_rig_moved", only=["static_no_ff", "line_ff", "line_ff_measured_rate"])
+def test_e5_static_target_recovers_and_a_moving_one_keeps_the_predicted_residual_unless_the_rig_is_estimated(tmp_path):
+    config = _shortened("e5_rig_moved", only=["static_no_ff", "line_ff", "line_ff_estimated_rig"])
     summary = run_experiment(config, tmp_path / "e5", progress=False)
     m = summary["metrics"]["static_no_ff"]
     assert summary["status"] == "completed"
     assert m["rig_rotation_deg"] == pytest.approx(35.0, abs=0.5)
     assert m["rig_displacement_m"] == pytest.approx(0.3, abs=0.01)
-    # back to the measurement-noise level (z_s jitter of the raw end-effector pose) once the rig stops;
-    # measured: 1.5 px RMS, 2.3 mm final ground-truth error
-    assert m["rms_late_tracking_error_px"] < 3.0
-    assert m["final_gt_position_error_mm"] < 5.0
+    # back to the measurement-noise level once the rig stops; measured: 0.1 px RMS, 0.28 mm final
+    # ground-truth error
+    assert m["rms_late_tracking_error_px"] < 2.0
+    assert m["final_gt_position_error_mm"] < 2.0
     assert m["rms_predicted_residual_px"] == pytest.approx(0.0, abs=0.1)
     assert (tmp_path / "e5" / "frames_static_no_ff.npz").exists()
     # a moving target keeps the residual the 35 deg rig error leaves through J_img_hat (measured
-    # 23.4 px against 19.6 px predicted): the 2 px target is not met with target motion
+    # 19.4 px against 19.6 px predicted): the 2 px target is not met with target motion
     line = summary["metrics"]["line_ff"]
     assert line["target_missed"] == 0
     assert 0.7 * line["rms_predicted_residual_px"] < line["rms_late_tracking_error_px"] < 1.5 * line["rms_predicted_residual_px"]
     assert line["recovery_time_s"] is None or line["recovery_time_s"] > 2.0
-    # the surface built from the measured visual rate removes the mean residual; a 1-4 Hz motion of a
-    # few px driven by the detection noise is left (full E5: 9.8 px late RMS against 21.7 px)
-    measured = summary["metrics"]["line_ff_measured_rate"]
-    assert measured["rms_late_tracking_error_px"] < 0.6 * line["rms_late_tracking_error_px"]
+    assert "peak_rig_estimate_error_deg" not in line
+    # with the rig orientation estimated from the end-effector marker and the measured rate carrying
+    # the rig's own motion, the residual goes (measured: 0.91 px late RMS, recovery 1.17 s; estimate
+    # 3.6 deg behind the moving rig at most, 0.06 deg at the end)
+    estimated = summary["metrics"]["line_ff_estimated_rig"]
+    assert estimated["rms_late_tracking_error_px"] < 0.2 * line["rms_late_tracking_error_px"]
+    assert estimated["peak_rig_estimate_error_deg"] < 10.0
+    assert estimated["final_rig_estimate_error_deg"] < 0.5

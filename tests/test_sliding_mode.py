@@ -507,3 +507,67 @@ def test_measured_rate_removes_the_residual_of_a_wrong_rig_rotation():
         else:
             assert np.isfinite(tr["W_s_dot_bias"]).all() and np.isfinite(tr["W_s_filtered"]).all()
     assert steady[RateSource.MEASURED] < 0.2 * steady[RateSource.MODEL]  # measured 0.01 px vs 8.15 px
+
+
+# ------------------------------------------------------------------------ estimated rig rotation
+def test_estimated_rig_rotation_removes_the_residual_without_the_observer():
+    # the same wrong assumption (35 deg): ESTIMATED takes R_V_b from each frame's marker and the
+    # forward kinematics, so J_img_hat is right and the model-rate law keeps no residual
+    from stereo6d import runner
+    from stereo6d.control.sliding_mode import RigRotation, SlidingModeController
+    from stereo6d.plants import CommandKind
+    from stereo6d.visual_space import VisualSpace
+
+    v = np.r_[120.0, -80.0, 60.0, 0.0, 0.0, 0.05]
+    R_error = se3.exp_so3(np.radians(35.0) * np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0))
+    steady = {}
+    for rig_rotation in RigRotation:
+        plant = PinocchioStereoArm(CommandKind.JOINT_TORQUE)
+        space = VisualSpace(plant.rig)
+        W0 = space.pose(*(view.uv for view in plant.observe().views))
+        gains = SlidingModeGains(rig_rotation=rig_rotation.value, rig_tau_s=0.05)
+        controller = SlidingModeController(ARM, space, R_error @ plant.T_b_cl[:3, :3],
+                                           lambda t, obs, W0=W0: (W0 + v * obs.t, v, np.zeros(6)),
+                                           gains=gains, theta_hat0=ARM.theta)
+        settings = runner.LoopSettings(control_period=DT_CONTROL, vision_period=0.03, max_steps=round(3.0 / DT_CONTROL),
+                                       feature_tolerance_px=None)
+        tr = runner.run(plant, controller, settings).trace
+        late = tr["t"] >= 2.0
+        steady[rig_rotation] = np.sqrt(np.mean(np.sum(tr["dW"][late, :3] ** 2, axis=1)))
+        if rig_rotation is RigRotation.ESTIMATED:
+            R_true = space.frame.R_V_cl @ plant.T_b_cl[:3, :3].T
+            err = [np.degrees(np.linalg.norm(se3.log_so3(R_true.T @ R))) for R in tr["R_V_b_hat"]]
+            assert max(err) < 1e-6  # exact features: every frame's estimate is the true orientation
+        else:
+            assert "R_V_b_hat" not in tr
+    assert steady[RigRotation.ASSUMED] > 5.0  # px; the residual of the test above (8.15 px)
+    assert steady[RigRotation.ESTIMATED] < 0.05 * steady[RigRotation.ASSUMED]  # measured 0.03 px vs 8.15 px
+
+
+def test_estimated_rig_rotation_low_pass_and_errors():
+    from stereo6d.control.sliding_mode import RigRotation, SlidingModeController
+    from stereo6d.plants import CommandKind, Observation
+    from stereo6d.visual_space import VisualSpace
+
+    plant = PinocchioStereoArm(CommandKind.JOINT_TORQUE)
+    space = VisualSpace(plant.rig)
+    obs = plant.observe()
+    W = space.pose(*(view.uv for view in obs.views))
+    R_true = space.frame.R_V_cl @ plant.T_b_cl[:3, :3].T
+    controller = SlidingModeController(ARM, space, np.eye(3), W, gains=SlidingModeGains(rig_rotation="estimated", rig_tau_s=0.1))
+    first = controller.frame(obs, Q0)
+    np.testing.assert_allclose(first.R_V_b, R_true, atol=1e-9)  # no previous frame: this frame's estimate
+    # from a previous estimate 20 deg off, one 30 ms frame moves a fraction 1 - exp(-0.3) of the way
+    R_off = se3.exp_so3(np.radians(20.0) * np.array([0.0, 0.0, 1.0])) @ R_true
+    previous = first._replace(obs=Observation(obs.t - 0.03, obs.views, obs.target_views), R_V_b=R_off)
+    nxt = controller.frame(obs, Q0, previous)
+    left = np.degrees(np.linalg.norm(se3.log_so3(R_true.T @ nxt.R_V_b)))
+    assert left == pytest.approx(20.0 * np.exp(-0.3), rel=1e-6)
+    np.testing.assert_allclose(nxt.J_img_hat[:3, :3], space.rho * nxt.R_V_b)
+    with pytest.raises(ConfigError):
+        controller.frame(obs)  # no joint positions
+    with pytest.raises(ConfigError):
+        SlidingModeGains(rig_rotation="calibrated")
+    with pytest.raises(ConfigError):
+        SlidingModeGains(rig_tau_s=-0.1)
+    assert SlidingModeGains().rig_rotation is RigRotation.ASSUMED

@@ -24,6 +24,7 @@ from stereo6d.visual_space import (
     image_jacobian,
     image_jacobian_cond,
     image_jacobian_inv,
+    rig_orientation_from_marker,
     stereo_point_jacobian,
     conditioning_numbers,
     sample_marker_poses_in_view,
@@ -386,3 +387,22 @@ def test_measure_matches_triangulation_in_a_rotated_virtual_frame(rectified):
     np.testing.assert_allclose(m.W_s[3:], euler_zyx(m.R_s), rtol=0, atol=1e-12)
     assert m.cos_beta == pytest.approx(math.cos(m.W_s[4]), abs=1e-15)
     np.testing.assert_array_equal(space.points(uv_l, uv_r), m.X_s)
+
+
+def test_rig_orientation_from_marker_recovers_the_rig_from_projections():
+    # a marker whose points define its own frame (centred, axes along the square's sides), measured
+    # on exact projections; the implied R_V_b is the true one, for any rig pose
+    P = 0.04 * np.array([[1.0, 1.0, 0.0], [-1.0, 1.0, 0.0], [-1.0, -1.0, 0.0], [1.0, -1.0, 0.0]])
+    space = VisualSpace(RIG)
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        T_b_cl = se3.make_T(se3.random_rotation(rng, math.pi), rng.normal(size=3))
+        T_b_m = T_b_cl @ se3.make_T(se3.exp_so3([np.pi, 0.0, 0.0]) @ se3.random_rotation(rng, math.radians(50.0)),
+                                    [rng.uniform(-0.1, 0.1), rng.uniform(-0.08, 0.08), rng.uniform(0.6, 1.2)])
+        P_cl = se3.transform_points(se3.inv(T_b_cl) @ T_b_m, P)
+        W = space.pose(RIG.left.project(P_cl), RIG.right.project(se3.transform_points(RIG.T_cr_cl, P_cl)))
+        R_V_b = rig_orientation_from_marker(W[3:], T_b_m[:3, :3])
+        R_true = space.frame.R_V_cl @ T_b_cl[:3, :3].T
+        assert Rotation.from_matrix(R_true.T @ R_V_b).magnitude() < 1e-9
+    with pytest.raises(ShapeError):
+        rig_orientation_from_marker(np.zeros(2), np.eye(3))

@@ -81,6 +81,21 @@ Decisions [D] (method.md leaves them open):
   :attr:`SlidingModeGains.filtered_pose` (``dW`` from the observer's ``W_s``) stays off by
   default: on images with one sample per pixel it did not cut the E5 error (line 9.8 -> 13.3 px
   late RMS with MEASURED); on supersampled images it helps a little (line 4.2 -> 3.4 px).
+* ``J_img_hat``'s rig orientation (:attr:`SlidingModeGains.rig_rotation`). ``ASSUMED`` (default,
+  method.md §2-3): the ``R_b_cl`` given to the controller, fixed; the law then relies on
+  ``Q + Q^T > 0`` alone. ``ESTIMATED``: each measured frame gives
+  ``R_V_b = R_V_s R_b_m(q)^T`` from the end-effector marker's visual orientation and the arm's
+  forward kinematics at that frame's joint positions
+  (:func:`stereo6d.visual_space.rig_orientation_from_marker`), low-passed on SO(3) with time
+  constant ``rig_tau_s``; the first measured frame starts it. Nothing is told to the controller:
+  the estimate uses only its images and its own kinematic model. It makes ``Q -> I`` once the rig
+  stops, which the measured rate alone does not: with ``Q != I`` the observer's loop
+  ``b_hat = H (Q - I)(Wr_dot - b_hat)`` has a gain of ``2 sin(phi / 2)`` (0.6 at 35 deg) at a
+  phase of ``90 + phi / 2`` deg, which with the observer's lag rings at 1-3 Hz. It does not see the
+  rig's *motion* (a moving rig shifts ``W_s`` with the arm still), so during a hand move the
+  measured rate is still needed. Measured (tests/test_sliding_mode.py, pinocchio arm, exact
+  features, 35 deg wrong, task at (120, -80, 60) px/s): steady error 8.15 px (ASSUMED) vs 0.03 px
+  (ESTIMATED, model rate); E5 numbers in the study's notes.
 
 Validation happens once, at the public boundaries (:meth:`SmcInputs.checked`,
 :class:`SlidingModeController`); :func:`smc_torque_step` is the hot path and trusts its inputs.
@@ -112,6 +127,7 @@ from stereo6d.visual_space import (
     image_jacobian,
     image_jacobian_cond,
     image_jacobian_inv,
+    rig_orientation_from_marker,
 )
 
 _TWO_PI = 2.0 * math.pi
@@ -122,6 +138,13 @@ class RateSource(Enum):
 
     MODEL = "model"  # J_img_hat J_R q_dot (method.md §3 [D])
     MEASURED = "measured"  # J_img_hat J_R q_dot + b_hat, b_hat from the measured W_s (VisualRateObserver)
+
+
+class RigRotation(Enum):
+    """Which rig orientation ``R_V_b`` the image Jacobian ``J_img_hat`` uses (module notes)."""
+
+    ASSUMED = "assumed"  # the one given to the controller, fixed (method.md §2-3)
+    ESTIMATED = "estimated"  # from each frame's end-effector marker and the forward kinematics, low-passed
 
 
 class SlidingModeVariant(Enum):
@@ -196,6 +219,12 @@ class SlidingModeGains:
     rate_tau_s : float >= 0, s
         Time constant of the first-order low-pass applied, per frame, to the filter's rate of
         ``d`` to give ``b_hat`` (0: none).
+    rig_rotation : RigRotation or str
+        ``ASSUMED`` (default): ``J_img_hat`` from the rig orientation given to the controller;
+        ``ESTIMATED``: from the rig orientation each frame's end-effector marker implies
+        (:func:`stereo6d.visual_space.rig_orientation_from_marker`), low-passed on SO(3).
+    rig_tau_s : float >= 0, s
+        Time constant of that low-pass (0: each frame's estimate as it is).
     """
 
     alpha: float = 10.0
@@ -217,6 +246,8 @@ class SlidingModeGains:
     rate_q_rad: float = 0.3
     rate_pixel_sigma_px: float = 0.3
     rate_tau_s: float = 0.1
+    rig_rotation: RigRotation = RigRotation.ASSUMED
+    rig_tau_s: float = 0.1
     gamma_rows: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -225,7 +256,7 @@ class SlidingModeGains:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ConfigError(f"SlidingModeGains.{name}: expected a finite value > 0, got {value}")
-        for name in ("gamma", "gamma_rot", "gamma_theta", "k_sign", "mu_max", "rate_tau_s"):
+        for name in ("gamma", "gamma_rot", "gamma_theta", "k_sign", "mu_max", "rate_tau_s", "rig_tau_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ConfigError(f"SlidingModeGains.{name}: expected a finite value >= 0, got {value}")
@@ -237,12 +268,14 @@ class SlidingModeGains:
         object.__setattr__(self, "gamma_theta_floor", floor)
         if not isinstance(self.variant, SlidingModeVariant):
             raise ConfigError(f"SlidingModeGains.variant: expected a SlidingModeVariant, got {self.variant!r}")
-        if not isinstance(self.rate_source, RateSource):
-            try:  # study configs give the enum's value as a string
-                object.__setattr__(self, "rate_source", RateSource(self.rate_source))
-            except ValueError:
-                raise ConfigError(f"SlidingModeGains.rate_source: expected one of "
-                                  f"{[r.value for r in RateSource]}, got {self.rate_source!r}") from None
+        for name, kind in (("rate_source", RateSource), ("rig_rotation", RigRotation)):
+            value = getattr(self, name)
+            if not isinstance(value, kind):
+                try:  # study configs give the enum's value as a string
+                    object.__setattr__(self, name, kind(value))
+                except ValueError:
+                    raise ConfigError(f"SlidingModeGains.{name}: expected one of "
+                                      f"{[r.value for r in kind]}, got {value!r}") from None
         if not isinstance(self.filtered_pose, bool):
             raise ConfigError(f"SlidingModeGains.filtered_pose: expected a bool, got {self.filtered_pose!r}")
         rows = np.array([self.gamma] * 3 + [self.gamma_rot] * 3)
@@ -981,6 +1014,9 @@ class VisionFrame(NamedTuple):
         Estimated image Jacobian at the measured ``theta_s`` and its closed-form inverse.
     cond : float
         Unit-free condition number of ``J_img_hat`` (:func:`stereo6d.visual_space.image_jacobian_cond`).
+    R_V_b : (3, 3) or None
+        The rig orientation ``J_img_hat`` uses (:attr:`SlidingModeGains.rig_rotation`); None before
+        the first measured frame.
     """
 
     obs: Observation
@@ -988,6 +1024,7 @@ class VisionFrame(NamedTuple):
     J_img_hat: np.ndarray | None
     J_img_hat_inv: np.ndarray | None
     cond: float
+    R_V_b: np.ndarray | None = None
 
 
 class SmcControllerState(NamedTuple):
@@ -1005,6 +1042,8 @@ class SmcControllerState(NamedTuple):
 
 _NAN6 = np.full(6, np.nan)
 _NAN6.flags.writeable = False
+_NAN33 = np.full((3, 3), np.nan)
+_NAN33.flags.writeable = False
 
 
 class SlidingModeController:
@@ -1012,7 +1051,7 @@ class SlidingModeController:
 
     Per step: the 6D visual pose ``W_s`` measured from the latest frame's two views with the
     **nominal** rig (``space``, once per frame), ``J_img_hat`` from the **assumed** rig orientation
-    (once per frame), ``J_R`` from the controller's arm model, the desired pose from ``desired``,
+    or, with :attr:`RigRotation.ESTIMATED`, the one the frame's marker implies (once per frame), ``J_R`` from the controller's arm model, the desired pose from ``desired``,
     then :func:`smc_torque_step` (``command_kind`` JOINT_TORQUE) or the velocity-level law
     (JOINT_VELOCITY, ``q_dot_cmd = q_dot_r`` with the measured ``q_dot``).
 
@@ -1050,7 +1089,8 @@ class SlidingModeController:
     ``cond_J_R`` (Frobenius condition number of ``J_R``), ``mu_J_R`` (its damping), ``cond``
     (unit-free condition number of ``J_img_hat``, the runner's SINGULAR test), ``holding``, and
     the :class:`VisualRateObserver`'s ``W_s_dot_bias`` (``b_hat``, (6,) px/s, rad/s) and
-    ``W_s_filtered`` ((6,) px, rad, at the frame's capture time), NaN without an observer.
+    ``W_s_filtered`` ((6,) px, rad, at the frame's capture time), NaN without an observer; with
+    :attr:`RigRotation.ESTIMATED` also ``R_V_b_hat`` (3, 3), the rig orientation ``J_img_hat`` used.
     ``W_s`` is always the raw frame's pose; ``dW`` uses ``W_s_filtered`` with
     :attr:`SlidingModeGains.filtered_pose`.
     """
@@ -1089,27 +1129,49 @@ class SlidingModeController:
         self._observe = gains.rate_source is RateSource.MEASURED or gains.filtered_pose
 
     # -- per frame
-    def frame(self, obs: Observation) -> VisionFrame:
+    def frame(self, obs: Observation, q: np.ndarray | None = None, previous: VisionFrame | None = None) -> VisionFrame:
         """Measure ``W_s`` and build ``J_img_hat`` and its inverse for a vision frame (method.md §2);
         a frame whose marker is not measured whole gives ``measurement = None``.
+
+        Parameters
+        ----------
+        obs : Observation
+        q : (n,) rad, optional
+            Joint positions at the frame's capture; needed with ``RigRotation.ESTIMATED``.
+        previous : VisionFrame, optional
+            The frame before, whose ``R_V_b`` the estimate low-passes from (none: start at this
+            frame's estimate).
 
         Raises
         ------
         DegenerateGeometryError
             ``J_img_hat`` at the Euler singularity (``cos beta_s = 0``).
+        ConfigError
+            ``RigRotation.ESTIMATED`` without ``q``.
         """
         if len(obs.views) != 2:
             raise ShapeError(f"obs.views: expected (left, right), got {len(obs.views)} views")
+        R_before = None if previous is None else previous.R_V_b
         if not obs.all_visible:
-            return VisionFrame(obs, None, None, None, math.nan)
+            return VisionFrame(obs, None, None, None, math.nan, R_before)
         try:
             m = self.space.measure(obs.views[0].uv, obs.views[1].uv)
         except DegenerateGeometryError:
-            return VisionFrame(obs, None, None, None, math.nan)
+            return VisionFrame(obs, None, None, None, math.nan, R_before)
         theta = m.W_s[3:]
         rho = self.space.rho
-        return VisionFrame(obs, m, image_jacobian(theta, self.R_hat_V_b, rho),
-                           image_jacobian_inv(theta, self.R_hat_V_b, rho), image_jacobian_cond(m.W_s[4]))
+        R_V_b = self.R_hat_V_b
+        if self.gains.rig_rotation is RigRotation.ESTIMATED:
+            if q is None:
+                raise ConfigError("SlidingModeController.frame: rig_rotation 'estimated' needs the joint positions q")
+            R_V_b = rig_orientation_from_marker(theta, self.dynamics.marker_pose(q)[:3, :3])
+            if R_before is not None:
+                # first-order low-pass on SO(3): a fraction 1 - exp(-dt / tau) of the way to the new estimate
+                tau = self.gains.rig_tau_s
+                k = 1.0 - math.exp(-(obs.t - previous.obs.t) / tau) if tau > 0.0 else 1.0
+                R_V_b = R_before @ se3.exp_so3(k * se3.log_so3(R_before.T @ R_V_b))
+        return VisionFrame(obs, m, image_jacobian(theta, R_V_b, rho), image_jacobian_inv(theta, R_V_b, rho),
+                           image_jacobian_cond(m.W_s[4]), R_V_b)
 
     # -- protocol
     def initial_state(self, obs: Observation, joints: JointState | None) -> SmcControllerState:
@@ -1125,7 +1187,7 @@ class SlidingModeController:
         params = None
         if self.command_kind is CommandKind.JOINT_TORQUE:
             params = make_smc_params(self.dynamics, q0, self.theta_hat0, self.gains)
-        return SmcControllerState(self.frame(obs), init_smc_state(self.theta_hat0), params)
+        return SmcControllerState(self.frame(obs, q0), init_smc_state(self.theta_hat0), params)
 
     def _joints(self, joints: JointState | None) -> tuple[np.ndarray, np.ndarray]:
         if joints is None:
@@ -1167,7 +1229,7 @@ class SlidingModeController:
         if not dt > 0.0:
             raise ShapeError(f"dt: expected a control period > 0 s, got {dt}")
         new_frame = state.frame.obs is not obs
-        frame = self.frame(obs) if new_frame else state.frame
+        frame = self.frame(obs, q, state.frame) if new_frame else state.frame
         m = frame.measurement
         law = state.law
         observer = state.observer
@@ -1180,7 +1242,7 @@ class SlidingModeController:
             else:
                 command = self.gains.alpha * (q_hold - q)
             log = self._log(_NAN6, _NAN6, _NAN6, _NAN6, law.surface.sigma, self._nan_n, command, _norm(law.theta_hat),
-                            math.nan, math.nan, math.nan, math.nan, True, state.params, observer)
+                            math.nan, math.nan, math.nan, math.nan, True, state.params, observer, frame)
             return ControlOutput(command, SmcControllerState(frame, law, state.params, q_hold, observer), log)
         W_sd, Wd_dot, Wd_ddot = self.desired(t, obs)
         _check_desired(W_sd, Wd_dot, Wd_ddot)
@@ -1199,14 +1261,14 @@ class SlidingModeController:
             inputs = SmcInputs(q, dq, W_s, frame.J_img_hat, frame.J_img_hat_inv, W_sd, Wd_dot, Wd_ddot, bias)
             command, law, slog = smc_torque_step(law, inputs, self.dynamics, state.params, dt)
             log = self._log(m.W_s, W_sd, slog.dW, slog.S_s, slog.sigma, slog.S_q, command, slog.theta_hat_norm, m.cos_beta,
-                            slog.cond_J_R, slog.mu, frame.cond, False, state.params, observer)
+                            slog.cond_J_R, slog.mu, frame.cond, False, state.params, observer, frame)
         else:
             J_R = self.dynamics.marker_jacobian(q)
             command, surface, slog = _velocity_law(law.surface, W_s, frame.J_img_hat, frame.J_img_hat_inv, J_R, dq,
                                                    W_sd, Wd_dot, dt, self.gains, bias)
             law = SmcState(surface, law.theta_hat)
             log = self._log(m.W_s, W_sd, slog.dW, slog.S_s, slog.sigma, self._nan_n, None, _norm(law.theta_hat), m.cos_beta,
-                            slog.cond_J_R, slog.mu, frame.cond, False, None, observer)
+                            slog.cond_J_R, slog.mu, frame.cond, False, None, observer, frame)
         if observer is not None:
             observer.advance(slog.W_s_dot_model, dt)
         return ControlOutput(command, SmcControllerState(frame, law, state.params, None, observer), log)
@@ -1217,9 +1279,9 @@ class SlidingModeController:
         return self.gains.rate_pixel_sigma_px**2 * (J @ J.T)
 
     def _log(self, W_s, W_sd, dW, S_s, sigma, S_q, tau, theta_hat_norm, cos_beta, cond_J_R, mu, cond, holding,
-             params, observer) -> dict[str, Any]:
+             params, observer, frame) -> dict[str, Any]:
         torque = tau is not None and params is not None
-        return {
+        log = {
             "W_s": W_s, "W_sd": W_sd, "dW": dW, "S_s": S_s, "sigma": sigma, "S_q": S_q,
             "tau": tau if torque else self._nan_n,
             "saturated": bool(torque and (np.abs(tau) >= params.tau_max).any()),
@@ -1228,6 +1290,9 @@ class SlidingModeController:
             "W_s_dot_bias": _NAN6 if observer is None else observer.bias,
             "W_s_filtered": _NAN6 if observer is None else observer.W_s,
         }
+        if self.gains.rig_rotation is RigRotation.ESTIMATED:
+            log["R_V_b_hat"] = _NAN33 if frame.R_V_b is None else frame.R_V_b
+        return log
 
 
 def _norm(x: np.ndarray) -> float:
@@ -1273,6 +1338,7 @@ __all__ = [
     "DampedInverse",
     "DesiredProvider",
     "RateSource",
+    "RigRotation",
     "SlidingModeController",
     "SlidingModeGains",
     "SlidingModeVariant",

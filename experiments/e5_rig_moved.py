@@ -119,8 +119,7 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
         )
         if "R_V_b_hat" in tr:  # how well the law's online estimate followed the rig (rig_rotation = "estimated")
             R_true = np.einsum("ij,tkj->tik", tr["R_V_cl"], tr["T_b_cl"][:, :3, :3])
-            cos = 0.5 * (np.einsum("tji,tji->t", R_true, tr["R_V_b_hat"]) - 1.0)  # trace of R_trueᵀ R_hat
-            err = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+            err = np.degrees(se3.rotation_angles(R_true, tr["R_V_b_hat"]))
             metrics.update(peak_rig_estimate_error_deg=float(np.nanmax(err[t >= t_move0])),
                            final_rig_estimate_error_deg=float(err[-1]))
         out.metrics[name] = metrics

@@ -134,6 +134,16 @@ def pose_errors(T_a_b: np.ndarray, T_a_c: np.ndarray) -> tuple[np.ndarray, np.nd
     return dp, np.arccos(cos_angle)
 
 
+def rotation_angles(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
+    """Angles (...,) [rad] in [0, pi] of ``R_a^T R_b`` for stacks of rotations (..., 3, 3), from
+    ``atan2(sin, cos)`` of the relative rotation (accurate near 0 and pi, unlike ``arccos`` of the
+    trace); NaN where an input is NaN."""
+    R = np.einsum("...ji,...jk->...ik", np.asarray(R_a, float), np.asarray(R_b, float))
+    cos = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
+    axis = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], axis=-1)
+    return np.arctan2(0.5 * np.linalg.norm(axis, axis=-1), cos)
+
+
 def interpolate(T_a_b: np.ndarray, fraction: float) -> np.ndarray:
     """A fraction of a motion, translation and rotation each scaled separately (Corke's
     ``SE3.interp1``): translation ``fraction * p``, rotation ``exp(fraction * log(R))``.

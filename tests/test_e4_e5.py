@@ -39,16 +39,16 @@ def test_e5_static_target_recovers_and_a_moving_one_keeps_the_predicted_residual
     assert m["final_gt_position_error_mm"] < 2.0
     assert m["rms_predicted_residual_px"] == pytest.approx(0.0, abs=0.1)
     assert (tmp_path / "e5" / "frames_static_no_ff.npz").exists()
-    # a moving target keeps the residual the 35 deg rig error leaves through J_img_hat (measured
-    # 19.4 px against 19.6 px predicted): the 2 px target is not met with target motion
+    # a moving target keeps the residual the 35 deg rig error leaves through J_img_hat (full E5:
+    # 15.7 px against 15.7 px predicted): the 2 px target is not met with target motion
     line = summary["metrics"]["line_ff"]
     assert line["target_missed"] == 0
     assert 0.7 * line["rms_predicted_residual_px"] < line["rms_late_tracking_error_px"] < 1.5 * line["rms_predicted_residual_px"]
     assert line["recovery_time_s"] is None or line["recovery_time_s"] > 2.0
     assert "peak_rig_estimate_error_deg" not in line
     # with the rig orientation estimated from the end-effector marker and the measured rate carrying
-    # the rig's own motion, the residual goes (measured: 0.91 px late RMS, recovery 1.17 s; estimate
-    # 3.6 deg behind the moving rig at most, 0.06 deg at the end)
+    # the rig's own motion, the residual goes (quick E5: 0.94 px late RMS; the estimate 3.6 deg behind
+    # the moving rig at most, 0.04 deg at the end)
     estimated = summary["metrics"]["line_ff_estimated_rig"]
     assert estimated["rms_late_tracking_error_px"] < 0.2 * line["rms_late_tracking_error_px"]
     assert estimated["peak_rig_estimate_error_deg"] < 10.0

@@ -135,3 +135,14 @@ def test_pose_errors_is_pose_error_in_a_batch():
     relative = Rotation.from_matrix(np.swapaxes(T_a_b[:, :3, :3], 1, 2) @ T_a_c[:3, :3])
     np.testing.assert_allclose(dr[angles > 1e-3], relative.magnitude()[angles > 1e-3], atol=1e-9)
 
+
+
+def test_rotation_angles_match_scipy_and_stay_accurate_near_zero_and_pi():
+    R_a = Rotation.random(200, random_state=1).as_matrix()
+    rotvec = Rotation.random(200, random_state=2).as_rotvec()
+    rotvec[:5] *= 1e-9 / np.linalg.norm(rotvec[:5], axis=1, keepdims=True)  # tiny angles
+    rotvec[5:10] *= (np.pi - 1e-7) / np.linalg.norm(rotvec[5:10], axis=1, keepdims=True)  # near pi
+    R_b = R_a @ Rotation.from_rotvec(rotvec).as_matrix()
+    angles = se3.rotation_angles(R_a, R_b)
+    np.testing.assert_allclose(angles, np.linalg.norm(rotvec, axis=1), rtol=1e-6, atol=1e-12)
+    assert np.isnan(se3.rotation_angles(np.full((3, 3), np.nan), np.eye(3)))

@@ -85,8 +85,8 @@ Decisions [D] (method.md leaves them open):
   method.md §2-3): the ``R_b_cl`` given to the controller, fixed; the law then relies on
   ``Q + Q^T > 0`` alone. ``ESTIMATED``: each measured frame gives
   ``R_V_b = R_V_s R_b_m(q)^T`` from the end-effector marker's visual orientation and the arm's
-  forward kinematics at that frame's joint positions
-  (:func:`stereo6d.visual_space.rig_orientation_from_marker`), low-passed on SO(3) with time
+  forward kinematics at the joint positions of the step the frame arrives at (its capture, unless
+  the loop adds frame latency; :func:`stereo6d.visual_space.rig_orientation_from_marker`), low-passed on SO(3) with time
   constant ``rig_tau_s``; the first measured frame starts it. Nothing is told to the controller:
   the estimate uses only its images and its own kinematic model. It makes ``Q -> I`` once the rig
   stops, which the measured rate alone does not: with ``Q != I`` the observer's loop
@@ -1051,8 +1051,8 @@ class SlidingModeController:
 
     Per step: the 6D visual pose ``W_s`` measured from the latest frame's two views with the
     **nominal** rig (``space``, once per frame), ``J_img_hat`` from the **assumed** rig orientation
-    or, with :attr:`RigRotation.ESTIMATED`, the one the frame's marker implies (once per frame), ``J_R`` from the controller's arm model, the desired pose from ``desired``,
-    then :func:`smc_torque_step` (``command_kind`` JOINT_TORQUE) or the velocity-level law
+    or, with :attr:`RigRotation.ESTIMATED`, the one the frame's marker implies (once per frame),
+    ``J_R`` from the controller's arm model, the desired pose from ``desired``, then :func:`smc_torque_step` (``command_kind`` JOINT_TORQUE) or the velocity-level law
     (JOINT_VELOCITY, ``q_dot_cmd = q_dot_r`` with the measured ``q_dot``).
 
     Lost features (a point not measured or not visible, with the runner's

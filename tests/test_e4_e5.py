@@ -33,7 +33,7 @@ def test_e5_static_target_recovers_and_a_moving_one_keeps_the_predicted_residual
     assert summary["status"] == "completed"
     assert m["rig_rotation_deg"] == pytest.approx(35.0, abs=0.5)
     assert m["rig_displacement_m"] == pytest.approx(0.3, abs=0.01)
-    # back to the measurement-noise level once the rig stops; measured: 0.1 px RMS, 0.28 mm final
+    # back to the measurement-noise level once the rig stops; measured: 0.09 px RMS, 0.08 mm final
     # ground-truth error
     assert m["rms_late_tracking_error_px"] < 2.0
     assert m["final_gt_position_error_mm"] < 2.0
@@ -47,7 +47,7 @@ def test_e5_static_target_recovers_and_a_moving_one_keeps_the_predicted_residual
     assert line["recovery_time_s"] is None or line["recovery_time_s"] > 2.0
     assert "peak_rig_estimate_error_deg" not in line
     # with the rig orientation estimated from the end-effector marker and the measured rate carrying
-    # the rig's own motion, the residual goes (quick E5: 0.94 px late RMS; the estimate 3.6 deg behind
+    # the rig's own motion, the residual goes (quick E5: 0.47 px late RMS; the estimate 3.7 deg behind
     # the moving rig at most, 0.04 deg at the end)
     estimated = summary["metrics"]["line_ff_estimated_rig"]
     assert estimated["rms_late_tracking_error_px"] < 0.2 * line["rms_late_tracking_error_px"]

@@ -475,33 +475,46 @@ def test_bias_enters_the_surface_and_the_reference():
         SlidingModeGains(filtered_pose=1)
 
 
-def test_measured_rate_removes_the_residual_of_a_wrong_rig_rotation():
-    # a visual target at constant velocity (W_sd at the frame's capture time, as TargetTracker does),
-    # rig rotation assumed 35 deg wrong: MODEL keeps (I - Q^-1) v / alpha, MEASURED removes it
+#: A visual task at constant velocity under a rig rotation assumed 35 deg wrong (the two tests below).
+TASK_RATE = np.r_[120.0, -80.0, 60.0, 0.0, 0.0, 0.05]
+R_RIG_ERROR = se3.exp_so3(np.radians(35.0) * np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0))
+
+
+def _track_constant_rate_task(gains):
+    """3 s of the torque law on the pinocchio arm, W_sd moving at TASK_RATE (at the frame's capture
+    time, as TargetTracker does), the rig assumed R_RIG_ERROR off: (plant, space, trace)."""
     from stereo6d import runner
     from stereo6d.control.sliding_mode import SlidingModeController
     from stereo6d.plants import CommandKind
-    from stereo6d.target_tracking import miscalibration_residual
     from stereo6d.visual_space import VisualSpace
 
-    v = np.r_[120.0, -80.0, 60.0, 0.0, 0.0, 0.05]
-    R_error = se3.exp_so3(np.radians(35.0) * np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0))
+    plant = PinocchioStereoArm(CommandKind.JOINT_TORQUE)
+    space = VisualSpace(plant.rig)
+    W0 = space.pose(*(view.uv for view in plant.observe().views))
+    controller = SlidingModeController(ARM, space, R_RIG_ERROR @ plant.T_b_cl[:3, :3],
+                                       lambda t, obs: (W0 + TASK_RATE * obs.t, TASK_RATE, np.zeros(6)),
+                                       gains=gains, theta_hat0=ARM.theta)
+    settings = runner.LoopSettings(control_period=DT_CONTROL, vision_period=0.03, max_steps=round(3.0 / DT_CONTROL),
+                                   feature_tolerance_px=None)
+    return plant, space, runner.run(plant, controller, settings).trace
+
+
+def _steady_error_px(trace) -> float:
+    late = trace["t"] >= 2.0
+    return float(np.sqrt(np.mean(np.sum(trace["dW"][late, :3] ** 2, axis=1))))
+
+
+def test_measured_rate_removes_the_residual_of_a_wrong_rig_rotation():
+    # MODEL keeps (I - Q^-1) v / alpha, MEASURED removes it
+    from stereo6d.target_tracking import miscalibration_residual
+
     steady = {}
     for source in RateSource:
-        plant = PinocchioStereoArm(CommandKind.JOINT_TORQUE)
-        space = VisualSpace(plant.rig)
-        W0 = space.pose(*(view.uv for view in plant.observe().views))
-        controller = SlidingModeController(ARM, space, R_error @ plant.T_b_cl[:3, :3],
-                                           lambda t, obs, W0=W0: (W0 + v * obs.t, v, np.zeros(6)),
-                                           gains=SlidingModeGains(rate_source=source), theta_hat0=ARM.theta)
-        settings = runner.LoopSettings(control_period=DT_CONTROL, vision_period=0.03, max_steps=round(3.0 / DT_CONTROL),
-                                       feature_tolerance_px=None)
-        tr = runner.run(plant, controller, settings).trace
-        late = tr["t"] >= 2.0
-        steady[source] = np.sqrt(np.mean(np.sum(tr["dW"][late, :3] ** 2, axis=1)))
+        plant, _, tr = _track_constant_rate_task(SlidingModeGains(rate_source=source))
+        steady[source] = _steady_error_px(tr)
         if source is RateSource.MODEL:
-            predicted = miscalibration_residual(plant.T_b_cl[None, :3, :3], R_error @ plant.T_b_cl[:3, :3], np.eye(3),
-                                                v[None], SlidingModeGains().alpha, True)[0]
+            predicted = miscalibration_residual(plant.T_b_cl[None, :3, :3], R_RIG_ERROR @ plant.T_b_cl[:3, :3], np.eye(3),
+                                                TASK_RATE[None], SlidingModeGains().alpha, True)[0]
             assert steady[source] == pytest.approx(predicted, rel=0.2)  # measured 8.15 px
             assert np.isnan(tr["W_s_dot_bias"]).all()
         else:
@@ -511,29 +524,14 @@ def test_measured_rate_removes_the_residual_of_a_wrong_rig_rotation():
 
 # ------------------------------------------------------------------------ estimated rig rotation
 def test_estimated_rig_rotation_removes_the_residual_without_the_observer():
-    # the same wrong assumption (35 deg): ESTIMATED takes R_V_b from each frame's marker and the
-    # forward kinematics, so J_img_hat is right and the model-rate law keeps no residual
-    from stereo6d import runner
-    from stereo6d.control.sliding_mode import RigRotation, SlidingModeController
-    from stereo6d.plants import CommandKind
-    from stereo6d.visual_space import VisualSpace
+    # the same wrong assumption: ESTIMATED takes R_V_b from each frame's marker and the forward
+    # kinematics, so J_img_hat is right and the model-rate law keeps no residual
+    from stereo6d.control.sliding_mode import RigRotation
 
-    v = np.r_[120.0, -80.0, 60.0, 0.0, 0.0, 0.05]
-    R_error = se3.exp_so3(np.radians(35.0) * np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0))
     steady = {}
     for rig_rotation in RigRotation:
-        plant = PinocchioStereoArm(CommandKind.JOINT_TORQUE)
-        space = VisualSpace(plant.rig)
-        W0 = space.pose(*(view.uv for view in plant.observe().views))
-        gains = SlidingModeGains(rig_rotation=rig_rotation.value, rig_tau_s=0.05)
-        controller = SlidingModeController(ARM, space, R_error @ plant.T_b_cl[:3, :3],
-                                           lambda t, obs, W0=W0: (W0 + v * obs.t, v, np.zeros(6)),
-                                           gains=gains, theta_hat0=ARM.theta)
-        settings = runner.LoopSettings(control_period=DT_CONTROL, vision_period=0.03, max_steps=round(3.0 / DT_CONTROL),
-                                       feature_tolerance_px=None)
-        tr = runner.run(plant, controller, settings).trace
-        late = tr["t"] >= 2.0
-        steady[rig_rotation] = np.sqrt(np.mean(np.sum(tr["dW"][late, :3] ** 2, axis=1)))
+        plant, space, tr = _track_constant_rate_task(SlidingModeGains(rig_rotation=rig_rotation.value, rig_tau_s=0.05))
+        steady[rig_rotation] = _steady_error_px(tr)
         if rig_rotation is RigRotation.ESTIMATED:
             R_true = space.frame.R_V_cl @ plant.T_b_cl[:3, :3].T
             err = [np.degrees(np.linalg.norm(se3.log_so3(R_true.T @ R))) for R in tr["R_V_b_hat"]]

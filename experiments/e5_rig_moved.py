@@ -14,12 +14,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from stereo6d import schema, se3
-from stereo6d.experiment import Progress, ResultsDir
-from stereo6d.target_tracking import frame_samples, miscalibration_residual, recovery_time, relative_pose_errors
-
 from experiments.e4_moving_target import CONFIG_SCHEMA as E4_SCHEMA
 from experiments.e4_moving_target import _nonzero, controller_gains, run_case, selected_cases, validate_config  # noqa: F401
+from stereo6d import schema, se3
+from stereo6d.experiment import Progress, ResultsDir
+from stereo6d.target_tracking import (
+    frame_samples,
+    miscalibration_residual,
+    recovery_time,
+    relative_pose_errors,
+)
+from stereo6d.visual_space import rig_orientation_errors
 
 #: E4's sections plus the rig motion and the animation (``validate_config`` is E4's, re-exported).
 CONFIG_SCHEMA = {
@@ -118,8 +123,7 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
             rig_displacement_m=float(np.linalg.norm(T1[:3, 3] - T0[:3, 3])),
         )
         if "R_V_b_hat" in tr:  # how well the law's online estimate followed the rig (rig_rotation = "estimated")
-            R_true = np.einsum("ij,tkj->tik", tr["R_V_cl"], tr["T_b_cl"][:, :3, :3])
-            err = np.degrees(se3.rotation_angles(R_true, tr["R_V_b_hat"]))
+            err = np.degrees(rig_orientation_errors(tr["R_V_cl"], tr["T_b_cl"][:, :3, :3], tr["R_V_b_hat"]))
             metrics.update(peak_rig_estimate_error_deg=float(np.nanmax(err[t >= t_move0])),
                            final_rig_estimate_error_deg=float(err[-1]))
         out.metrics[name] = metrics

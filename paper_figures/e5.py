@@ -11,7 +11,7 @@ import numpy as np
 
 from paper_figures.common import COLORS, plot_rig_pose, pyplot, save, traces, write_animation
 from paper_figures.e4 import error_figure, image_figure
-from stereo6d import se3
+from stereo6d.visual_space import rig_orientation_errors
 
 
 def make_figures(results_dir: Path, out_dir: Path) -> list[Path]:
@@ -30,7 +30,8 @@ def make_figures(results_dir: Path, out_dir: Path) -> list[Path]:
     if estimated:
         ax = axes[2]
         for j, (name, tr) in enumerate(estimated.items()):
-            ax.semilogy(tr["t"], rig_estimate_error_deg(tr), color=COLORS[j % len(COLORS)], label=name)
+            err = np.degrees(rig_orientation_errors(tr["R_V_cl"], tr["T_b_cl"][:, :3, :3], tr["R_V_b_hat"]))
+            ax.semilogy(tr["t"], err, color=COLORS[j % len(COLORS)], label=name)
         if transient is not None:
             ax.axvspan(*transient, color="0.85", zorder=0, label="rig moving")
         ax.set_xlabel("t [s]")
@@ -46,9 +47,3 @@ def make_figures(results_dir: Path, out_dir: Path) -> list[Path]:
             files.append(write_animation(z["left"], z["right"], out_dir / f"e5_{path.stem[7:]}.gif", fps=fps))
     return files
 
-
-def rig_estimate_error_deg(trace) -> np.ndarray:
-    """Angle [deg] (T,) between the rig orientation the law estimated (``R_V_b_hat``) and the true
-    one, ``R_V_cl R_b_cl^T`` of the moving rig."""
-    R_true = np.einsum("ij,tkj->tik", trace["R_V_cl"], trace["T_b_cl"][:, :3, :3])
-    return np.degrees(se3.rotation_angles(R_true, trace["R_V_b_hat"]))

@@ -555,6 +555,14 @@ def rig_orientation_from_marker(theta_s: np.ndarray, R_b_m: np.ndarray) -> np.nd
     return se3.from_euler_zyx(as_array(theta_s, "theta_s", (3,))) @ R_b_m.T
 
 
+def rig_orientation_errors(R_V_cl: np.ndarray, R_b_cl: np.ndarray, R_V_b_hat: np.ndarray) -> np.ndarray:
+    """Angles [rad] (T,) between estimated rig orientations ``R_V_b_hat`` (T, 3, 3) (e.g. the
+    sliding-mode law's ``R_V_b_hat`` log) and the true ones ``R_V_cl R_b_cl^T`` of a rig whose left
+    camera has the orientations ``R_b_cl`` (T, 3, 3), for the virtual frame ``R_V_cl`` (3, 3)."""
+    R_true = np.einsum("ij,tkj->tik", as_array(R_V_cl, "R_V_cl", (3, 3)), as_array(R_b_cl, "R_b_cl", (None, 3, 3)))
+    return se3.rotation_angles(R_true, as_array(R_V_b_hat, "R_V_b_hat", R_true.shape))
+
+
 def image_jacobian_inv(theta_s: np.ndarray, R_V_b: np.ndarray, rho: float) -> np.ndarray:
     """Closed-form inverse of :func:`image_jacobian`, ``blockdiag(R_V_b^T / rho, R_V_b^T T(theta_s))``
     (6, 6) for one ``theta_s`` (3,) [rad]; finite even at the Euler singularity (no ``1 / cos beta``)."""
@@ -775,6 +783,7 @@ __all__ = [
     "image_jacobian",
     "image_jacobian_cond",
     "image_jacobian_inv",
+    "rig_orientation_errors",
     "rig_orientation_from_marker",
     "sample_marker_poses_in_view",
     "stereo_point_jacobian",

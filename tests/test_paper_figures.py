@@ -155,14 +155,3 @@ def test_flatten_keeps_scalars_only():
     assert flatten({"a": {"b": 1, "c": [1]}, "d": None, "e": "s"}) == {"a.b": 1, "d": None, "e": "s"}
     assert json.dumps(flatten({"x": {"y": {"z": 2.0}}})) == '{"x.y.z": 2.0}'
 
-
-def test_rig_estimate_error_is_the_angle_to_the_moving_rig():
-    from paper_figures.e5 import rig_estimate_error_deg
-
-    T = 5
-    T_b_cl = np.stack([se3.make_T(se3.exp_so3([0.0, 0.0, 0.1 * k]), np.zeros(3)) for k in range(T)])
-    R_V_cl = se3.exp_so3([0.3, -0.2, 0.1])
-    # an estimate that lags the rig by one step about the same axis: 0.1 rad from the second step on
-    R_hat = np.stack([R_V_cl @ T_b_cl[max(k - 1, 0), :3, :3].T for k in range(T)])
-    err = rig_estimate_error_deg({"R_V_cl": R_V_cl, "T_b_cl": T_b_cl, "R_V_b_hat": R_hat})
-    np.testing.assert_allclose(err, np.degrees([0.0, 0.1, 0.1, 0.1, 0.1]), atol=1e-6)

@@ -24,6 +24,7 @@ from stereo6d.visual_space import (
     image_jacobian,
     image_jacobian_cond,
     image_jacobian_inv,
+    rig_orientation_errors,
     rig_orientation_from_marker,
     stereo_point_jacobian,
     conditioning_numbers,
@@ -406,3 +407,14 @@ def test_rig_orientation_from_marker_recovers_the_rig_from_projections():
         assert Rotation.from_matrix(R_true.T @ R_V_b).magnitude() < 1e-9
     with pytest.raises(ShapeError):
         rig_orientation_from_marker(np.zeros(2), np.eye(3))
+
+
+def test_rig_orientation_errors_are_the_angles_to_the_moving_rig():
+    T = 5
+    R_b_cl = np.stack([se3.exp_so3([0.0, 0.0, 0.1 * k]) for k in range(T)])
+    R_V_cl = se3.exp_so3([0.3, -0.2, 0.1])
+    # an estimate that lags the rig by one step about the same axis: 0.1 rad from the second step on
+    R_hat = np.stack([R_V_cl @ R_b_cl[max(k - 1, 0)].T for k in range(T)])
+    np.testing.assert_allclose(rig_orientation_errors(R_V_cl, R_b_cl, R_hat), [0.0, 0.1, 0.1, 0.1, 0.1], atol=1e-12)
+    with pytest.raises(ShapeError):
+        rig_orientation_errors(R_V_cl, R_b_cl, R_hat[:3])

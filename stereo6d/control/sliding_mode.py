@@ -1052,7 +1052,8 @@ class SlidingModeController:
     Per step: the 6D visual pose ``W_s`` measured from the latest frame's two views with the
     **nominal** rig (``space``, once per frame), ``J_img_hat`` from the **assumed** rig orientation
     or, with :attr:`RigRotation.ESTIMATED`, the one the frame's marker implies (once per frame),
-    ``J_R`` from the controller's arm model, the desired pose from ``desired``, then :func:`smc_torque_step` (``command_kind`` JOINT_TORQUE) or the velocity-level law
+    ``J_R`` from the controller's arm model, the desired pose from ``desired``, then
+    :func:`smc_torque_step` (``command_kind`` JOINT_TORQUE) or the velocity-level law
     (JOINT_VELOCITY, ``q_dot_cmd = q_dot_r`` with the measured ``q_dot``).
 
     Lost features (a point not measured or not visible, with the runner's

@@ -247,8 +247,10 @@ class PyBulletPlant:
     command_kind : CommandKind
         ``JOINT_TORQUE`` [N m], ``JOINT_VELOCITY`` [rad/s] or ``EE_TWIST`` (velocity of the marker
         centre and angular velocity, base frame [m/s, rad/s]), (6,).
-    rig : StereoRig
-        True intrinsics, image sizes and ``T_cl_cr``.
+    rig : StereoRig or callable, optional
+        True intrinsics, image sizes and ``T_cl_cr``, or ``t -> StereoRig`` when they change during
+        the run (:class:`sim.rig_motion.PairSchedule`: one camera moved alone, a zoom); default
+        :func:`default_rig`. Never shown to the controller (``plant.rig`` is the pair now).
     rig_motion : callable or (4, 4), optional
         ``t -> T_b_cl(t)`` (e.g. :class:`sim.rig_motion.RigSchedule`), or a fixed pose; default
         :func:`default_T_b_cl`. Never shown to the controller.
@@ -279,7 +281,11 @@ class PyBulletPlant:
         if command_kind not in (CommandKind.JOINT_TORQUE, CommandKind.JOINT_VELOCITY, CommandKind.EE_TWIST):
             raise ConfigError(f"PyBulletPlant: expected a joint_torque, joint_velocity or ee_twist command, got {command_kind.value}")
         self.command_kind = command_kind
-        self.rig = rig or default_rig()
+        self._pair_schedule = rig if callable(rig) else None
+        if self._pair_schedule is not None and vision.camera_processes:
+            raise ConfigError("PyBulletPlant: a rig whose cameras change (rig callable) needs "
+                              "vision.camera_processes = False (the processes keep their camera)")
+        self.rig = rig(0.0) if callable(rig) else (rig or default_rig())
         if rig_motion is None or not callable(rig_motion):
             rig_motion = RigSchedule(default_T_b_cl() if rig_motion is None else rig_motion)
         self.rig_motion = rig_motion
@@ -302,7 +308,7 @@ class PyBulletPlant:
         self._steps = 0
         self._pose_cache: tuple[int, np.ndarray] = (-1, np.eye(4))  # T_b_ee at a step, Jacobian ready
         self._joint_cache: tuple[int, JointState | None] = (-1, None)
-        self._rig_cache: tuple = (None, None)
+        self._rig_cache: tuple = (None, None, None)  # T_b_cl, the pair, their frames
         self._log_cache: tuple = (None, None, None)  # T_b_cl, T_b_target, the log of both
         self._command_shape = (self.arm.n_joints,)
         self._step_plans: dict[float, tuple[int, int]] = {}  # dt -> (physics steps, substeps per call)
@@ -363,6 +369,8 @@ class PyBulletPlant:
         t2 = _time.perf_counter()
         self._steps += n
         self.T_b_cl = self.rig_motion(self.time)
+        if self._pair_schedule is not None:
+            self.rig = self._pair_schedule(self.time)
         self.timing.physics_s += t2 - t1
         self.timing.physics_steps += n
         self.timing.apply_s += _time.perf_counter() - t0
@@ -461,22 +469,23 @@ class PyBulletPlant:
 
     def _rig_frames(self) -> tuple[np.ndarray, list[list[float]]]:
         """``T_c_b`` (6, 4), the top rows of ``T_cl_b`` then of ``T_cr_b``, and the cameras' view
-        matrices, for the rig pose now (kept while it is the same read-only array)."""
-        T_b_cl = self.T_b_cl
-        if self._rig_cache[0] is not T_b_cl:
+        matrices, for the rig pose now (kept while it is the same read-only array and the pair the
+        same object)."""
+        T_b_cl, rig = self.T_b_cl, self.rig
+        if self._rig_cache[0] is not T_b_cl or self._rig_cache[1] is not rig:
             T_cl_b = se3.inv(T_b_cl)
-            T_c_b = np.concatenate([T_cl_b[:3], (self.rig.T_cr_cl @ T_cl_b)[:3]])
+            T_c_b = np.concatenate([T_cl_b[:3], (rig.T_cr_cl @ T_cl_b)[:3]])
             views = [view_from_T_w_c(T_b_c, check=False) for T_b_c in self._camera_poses()]
-            self._rig_cache = (T_b_cl if not T_b_cl.flags.writeable else None, (T_c_b, views))
+            self._rig_cache = (T_b_cl if not T_b_cl.flags.writeable else None, rig, (T_c_b, views))
             return T_c_b, views
-        return self._rig_cache[1]
+        return self._rig_cache[2]
 
     def _marker_projections(self, name: str, T_b_m: np.ndarray) -> list[tuple]:
         """Per camera: exact ``(uv (N, 2), visible (N,), Z (N,), region)`` [px, -, m] of marker
         ``name`` at pose ``T_b_m`` (4, 4), ``region`` the :class:`Roi` to render it in (None when a
         point is behind the camera or nothing is in the image). Kept while the marker and rig poses
-        are the same read-only arrays (a static target in a static rig)."""
-        key = (self.T_b_cl, T_b_m, self.vision)
+        are the same read-only arrays (a static target in a static rig) and the pair the same object."""
+        key = (self.T_b_cl, T_b_m, self.vision, self.rig)
         cached = self._projection_cache.get(name)
         if cached is not None and all(a is b for a, b in zip(cached[0], key)):
             return cached[1]

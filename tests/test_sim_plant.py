@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from sim.plant import PyBulletPlant, VisionSettings, dls_solve, rendered_loop_timing, union_length
-from sim.rig_motion import RigMove, RigSchedule
+from sim.rig_motion import PairSchedule, RigMove, RigSchedule, Zoom
 from sim.target_motion import LineTarget
-from sim.plant import default_T_b_cl, default_T_b_target
+from sim.plant import default_rig, default_T_b_cl, default_T_b_target
 from stereo6d import se3
 from stereo6d.control.sixd import SixDController, SixDLaw
 from stereo6d.errors import ConfigError, ShapeError
@@ -287,6 +287,32 @@ def test_rig_schedule_moves_the_cameras_and_the_images():
         assert_views_match(after, p.features_at(p.true_pose()))
     finally:
         p.close()
+
+
+def test_zoom_and_a_camera_moved_alone_change_the_rendered_images():
+    # the left camera zooms in 25 %, the right one turns 3 deg about a point 1 m ahead of it
+    rig0 = default_rig()
+    pair = PairSchedule(rig0, [RigMove(0.02, 0.1, rotvec_b=np.radians(3.0) * np.array([0.0, 0.6, 0.8]))],
+                        p_cr_pivot=[0.0, 0.0, 1.0], zooms=[Zoom("left", 0.02, 0.1, 1.25)])
+    with PyBulletPlant(CommandKind.JOINT_VELOCITY, rig=pair) as p:
+        assert p.rig is rig0
+        before = p.observe()
+        for _ in range(40):
+            p.apply(np.zeros(6), 0.004)
+        assert p.rig is pair(p.time) and p.rig.left.fx == pytest.approx(1.25 * rig0.left.fx)
+        np.testing.assert_allclose(p.rig.T_cl_cr, pair.T_cl_cr(0.16), atol=0)
+        after = p.observe()
+        # the rendered images follow the new intrinsics and extrinsics: detections match the exact
+        # projections through the changed pair ...
+        assert_views_match(after, p.features_at(p.true_pose()))
+        # ... the zoom scales the left image about the principal point (the arm held still) ...
+        c = np.array([rig0.left.cx, rig0.left.cy])
+        for got, was in ((after.views[0], before.views[0]), (after.target_views[0], before.target_views[0])):
+            np.testing.assert_allclose(got.uv - c, 1.25 * (was.uv - c), atol=2 * RENDER_TOL_PX)
+        # ... and the right image turned about the workspace (5-9 px here) while nothing moved in the scene
+        assert np.min(np.linalg.norm(after.views[1].uv - before.views[1].uv, axis=1)) > 4.0
+    with pytest.raises(ConfigError, match="camera_processes"):
+        PyBulletPlant(rig=pair, vision=VisionSettings(camera_processes=True))
 
 
 @pytest.mark.parametrize("law", [SixDLaw.PROPORTIONAL, SixDLaw.SLIDING_MODE])

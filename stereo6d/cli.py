@@ -129,6 +129,10 @@ def _cmd_trials_run(args: argparse.Namespace) -> int:
     return 0
 
 
+METHOD_HELP = ("a built-in method (ibvs, pbvs, 6d, 6d-smc: stereo6d.trials.METHODS), a factory 'package.module:function', "
+               "or the name of an installed 'stereo6d.methods' entry point")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stereo6d", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -138,7 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("trials", help="replay trial sets")
     trials_sub = p.add_subparsers(dest="trials_command", required=True)
     p = trials_sub.add_parser("run", help="run a trial file; write DIR/trials.csv, DIR/summary.json, DIR/traces/")
-    p.add_argument("--method", required=True, help="ibvs, pbvs, 6d, 6d-smc (stereo6d.trials.METHODS)")
+    p.add_argument("--method", required=True, help=METHOD_HELP)
     p.add_argument("--trials", required=True, help="trial file (JSON)")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--interaction", choices=["current", "desired", "mean"], help="IBVS interaction matrix (default: current)")

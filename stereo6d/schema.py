@@ -29,6 +29,7 @@ import numpy as np
 
 from stereo6d.checks import as_array, as_transform
 from stereo6d.errors import ConfigError, ShapeError
+from stereo6d.plugins import check_method_name
 
 _MISSING = object()
 
@@ -320,8 +321,9 @@ def _integer_multiple(d: Mapping, name: str) -> None:
 #: the schema sits below the trial runner; a test keeps the two equal).
 METHODS = ("ibvs", "pbvs", "6d", "6d-smc")
 
-#: A ``method`` key of an experiment config.
-METHOD = string(choices=METHODS)
+#: A ``method`` key of an experiment config: a built-in name, ``package.module:function`` or an
+#: installed entry point's name (:mod:`stereo6d.plugins`), resolved to its factory when validated.
+METHOD = {**string(), "checks": (check_method_name(METHODS),)}
 
 CAMERA = obj(
     {

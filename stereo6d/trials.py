@@ -49,7 +49,6 @@ e.g. TRUE depths: ``plant.depths()`` of the eye-in-hand plant). ``options`` are 
 
 from __future__ import annotations
 
-import importlib
 import math
 import sys
 from collections.abc import Mapping
@@ -60,7 +59,7 @@ from typing import Any
 
 import numpy as np
 
-from stereo6d import schema, se3
+from stereo6d import plugins, schema, se3
 from stereo6d.camera import PinholeCamera
 from stereo6d.errors import ConfigError
 from stereo6d.plants import FreeFlyingCamera, FreeFlyingEndEffector, Plant
@@ -303,11 +302,13 @@ def make_pbvs(trial_set: TrialSet, trial: Trial, plant: Plant, options: Mapping[
 
 
 def build_controller(method: str, trial_set: TrialSet, trial: Trial, plant: Plant, options: Mapping[str, Any]) -> Controller:
-    """The controller of ``method`` (a :data:`METHODS` key) for a trial, through its factory."""
-    if method not in METHODS:
-        raise ConfigError(f"method: expected one of {sorted(METHODS)}, found {method!r}")
-    module, func = METHODS[method].split(":")
-    return getattr(importlib.import_module(module), func)(trial_set, trial, plant, options)
+    """The controller of ``method`` for a trial, through its factory: ``method`` is a :data:`METHODS`
+    key, ``package.module:function`` or an installed ``stereo6d.methods`` entry point
+    (:mod:`stereo6d.plugins`). Raises :class:`ConfigError` for a name that resolves to nothing, a
+    broken factory, or a controller of another command kind than the plant's."""
+    factory = plugins.load_factory(method, METHODS)
+    return plugins.call_factory(method, factory, (trial_set, trial, plant, options), plant.command_kind,
+                                external=method not in METHODS)
 
 
 # -------------------------------------------------------------------------------------------- running

@@ -41,7 +41,7 @@ MISSING = object()
 # (study, dotted key, new value or MISSING, the message must match)
 MALFORMED = [
     ("e1_pi_rotation", "scene.depth_m", MISSING, r"scene\.depth_m: missing \(expected a number > 0\)"),
-    ("e1_pi_rotation", "methods.sixd.method", "7d", r"methods\.sixd\.method: expected one of .*got '7d'"),
+    ("e1_pi_rotation", "methods.sixd.method", "7d", r"methods\.sixd\.method: method '7d' is unknown: expected a built-in method"),
     ("e1_pi_rotation", "methods.ibvs_mono.setup", "trinocular", r"methods\.ibvs_mono\.setup: expected one of \['mono', 'stereo'\]"),
     ("e1_pi_rotation", "methods.pbvs.controller.dt", 0.0, r"methods\.pbvs\.controller\.dt: expected a number > 0, got 0\.0"),
     ("e1_pi_rotation", "scene.T_b_cl", [[2.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], r"scene\.T_b_cl"),

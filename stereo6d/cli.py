@@ -129,7 +129,7 @@ def _cmd_trials_run(args: argparse.Namespace) -> int:
     return 0
 
 
-METHOD_HELP = ("a built-in method (ibvs, pbvs, 6d, 6d-smc: stereo6d.trials.METHODS), a factory 'package.module:function', "
+METHOD_HELP = ("a built-in method (ibvs, ibvs-est, ibvs-mean, ibvs-partitioned, 2.5d, pbvs, 6d, 6d-smc: stereo6d.trials.METHODS), a factory 'package.module:function', "
                "or the name of an installed 'stereo6d.methods' entry point")
 
 

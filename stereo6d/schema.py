@@ -319,7 +319,7 @@ def _integer_multiple(d: Mapping, name: str) -> None:
 # --------------------------------------------------------------------------- the project's schemas
 #: Controller methods a config may name: the keys of :data:`stereo6d.trials.METHODS` (not imported:
 #: the schema sits below the trial runner; a test keeps the two equal).
-METHODS = ("ibvs", "pbvs", "6d", "6d-smc")
+METHODS = ("ibvs", "ibvs-est", "ibvs-mean", "ibvs-partitioned", "2.5d", "pbvs", "6d", "6d-smc")
 
 #: A ``method`` key of an experiment config: a built-in name, ``package.module:function`` or an
 #: installed entry point's name (:mod:`stereo6d.plugins`), resolved to its factory when validated.

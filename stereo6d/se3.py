@@ -51,8 +51,12 @@ def inv_transform_points(T_a_b: np.ndarray, P_a: np.ndarray) -> np.ndarray:
 
 
 def skew(w: np.ndarray) -> np.ndarray:
-    """Skew-symmetric matrix (3, 3) of a vector (3,), so that ``skew(w) @ x == cross(w, x)``."""
-    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    """Skew-symmetric matrices (..., 3, 3) of vectors (..., 3), so that ``skew(w) @ x == cross(w, x)``."""
+    w = np.asarray(w, dtype=float)
+    S = np.zeros(w.shape + (3,))
+    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    S[..., 1, 0], S[..., 2, 0], S[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
+    return S
 
 
 def exp_so3(rotvec: np.ndarray) -> np.ndarray:
@@ -116,7 +120,7 @@ def pose_error(T_a_b: np.ndarray, T_a_c: np.ndarray) -> tuple[float, float]:
     # trace(R_a_b.T R_a_c) is the sum of the products of the rotation blocks' entries
     trace = sum(a[i][j] * c[i][j] for i in range(3) for j in range(3))
     cos_angle = (trace - 1.0) / 2.0
-    cos_angle = 1.0 if cos_angle > 1.0 else -1.0 if cos_angle < -1.0 else cos_angle  # clip, NaN stays NaN
+    cos_angle = 1.0 if cos_angle > 1.0 else max(cos_angle, -1.0)  # clip, NaN stays NaN
     return dp, math.acos(cos_angle)
 
 

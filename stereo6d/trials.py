@@ -44,6 +44,13 @@ e.g. TRUE depths: ``plant.depths()`` of the eye-in-hand plant). ``options`` are 
 * ``ibvs``: ``interaction`` (current|desired|mean, default current), ``depth``
   (true|constant|desired|estimated, default true), ``solver`` (pseudo_inverse|damped_least_squares),
   ``damping`` (mu, default 0), ``depth_constant_m`` (default: the mean true depth at the goal).
+* ``ibvs-est``: ``ibvs`` with ``depth = "estimated"`` (triangulated with the nominal rig; stereo).
+* ``ibvs-mean``: ``ibvs`` with ``interaction = "mean"`` (the mean of the current and the desired
+  matrices, Chaumette & Hutchinson 2006 §IV-A; TRUE depths unless ``depth`` says otherwise).
+  The two presets refuse a contradicting ``depth`` / ``interaction`` option.
+* ``ibvs-partitioned``: Corke & Hutchinson's XY/Z-partitioned IBVS
+  (:mod:`stereo6d.control.partitioned`); the options of ``ibvs`` for its point part and ``pair``.
+* ``2.5d``: 2 1/2-D visual servoing, stereo (:mod:`stereo6d.control.two_half_d`); no options.
 * ``pbvs``: none (the fraction ``lambda`` is ``controller.gain``).
 """
 
@@ -69,6 +76,10 @@ from stereo6d.stereo import StereoRig
 
 METHODS: dict[str, str] = {
     "ibvs": "stereo6d.trials:make_ibvs",
+    "ibvs-est": "stereo6d.trials:make_ibvs_estimated",
+    "ibvs-mean": "stereo6d.trials:make_ibvs_mean",
+    "ibvs-partitioned": "stereo6d.control.partitioned:make_controller",
+    "2.5d": "stereo6d.control.two_half_d:make_controller",
     "pbvs": "stereo6d.trials:make_pbvs",
     "6d": "stereo6d.control.sixd:make_controller",
     "6d-smc": "stereo6d.control.sixd:make_smc_controller",
@@ -285,6 +296,22 @@ def make_ibvs(trial_set: TrialSet, trial: Trial, plant: Plant, options: Mapping[
     return IBVS.eye_to_hand_stereo(
         trial_set.nominal_rig, trial_set.T_b_cl_nominal, desired.views[0].uv, desired.views[1].uv, **params
     )
+
+
+def _preset(options: Mapping[str, Any], key: str, value: str, method: str) -> dict:
+    if options.get(key, value) != value:
+        raise ConfigError(f"{key}: the {method} method fixes {key} = {value!r}, found {options[key]!r} (use method ibvs)")
+    return {**options, key: value}
+
+
+def make_ibvs_estimated(trial_set: TrialSet, trial: Trial, plant: Plant, options: Mapping[str, Any]) -> Controller:
+    """Factory of ``"ibvs-est"``: :func:`make_ibvs` with depths triangulated with the nominal rig."""
+    return make_ibvs(trial_set, trial, plant, _preset(options, "depth", "estimated", "ibvs-est"))
+
+
+def make_ibvs_mean(trial_set: TrialSet, trial: Trial, plant: Plant, options: Mapping[str, Any]) -> Controller:
+    """Factory of ``"ibvs-mean"``: :func:`make_ibvs` with the mean of the current and the desired matrices."""
+    return make_ibvs(trial_set, trial, plant, _preset(options, "interaction", "mean", "ibvs-mean"))
 
 
 def make_pbvs(trial_set: TrialSet, trial: Trial, plant: Plant, options: Mapping[str, Any]) -> Controller:

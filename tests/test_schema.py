@@ -157,7 +157,7 @@ def test_malformed_sections(config, message):
 
 def test_unknown_method_name():
     assert validate("6d", schema.METHOD, "method") == "6d"
-    with pytest.raises(ConfigError, match=r"method: method 'sixd' is unknown: expected a built-in method \['6d', '6d-smc', 'ibvs', 'pbvs'\]"):
+    with pytest.raises(ConfigError, match=r"method: method 'sixd' is unknown: expected a built-in method \['2.5d', '6d', '6d-smc', 'ibvs', 'ibvs-est', 'ibvs-mean', 'ibvs-partitioned', 'pbvs'\]"):
         validate("sixd", schema.METHOD, "method")
 
 

@@ -335,16 +335,23 @@ class IBVS:
         """
         uvs = [require_visible_pixels(v, f"views[{k}]") for k, v in enumerate(obs.views[: len(self.cameras)])]
         e = np.concatenate(uvs, axis=None) - self._s_desired
-        if self.interaction is InteractionMatrix.DESIRED:
-            J, depth_mean = self._L_desired, float(np.mean(self.Z_desired)) if self.Z_desired is not None else float("nan")
-        else:
-            depths = self._depths(uvs, desired=False)
-            # fmean on plain floats: np.mean's overhead on a handful of depths is ~10x the sum
-            J, depth_mean = self._jacobian(uvs, depths), fmean(depths[0].ravel().tolist())
-            if self.interaction is InteractionMatrix.MEAN:
-                J = 0.5 * (J + self._L_desired)
+        J, depth_mean, _ = self.interaction_at(uvs)
         u, cond = ibvs_velocity(J, e, self.gain, self.solver, self.damping)
         return ControlOutput(u, None, {"cond": cond, "depth_mean_m": depth_mean})
+
+    def interaction_at(self, uvs: Sequence[np.ndarray]) -> tuple[np.ndarray, float, tuple[np.ndarray, list | None] | None]:
+        """``L_hat`` (eye-in-hand, 2N x 6) or ``J_x`` (eye-to-hand, 4N x 6) for the current pixels
+        ``uvs`` (one (N, 2) array per view) as :attr:`interaction` says, the mean depth [m] of the
+        first view it used, and the current depths ``(Z (n_views, N) m, points (N, 3) m per camera or
+        None)`` (None for the DESIRED matrix, which uses none)."""
+        if self.interaction is InteractionMatrix.DESIRED:
+            return self._L_desired, float(np.mean(self.Z_desired)) if self.Z_desired is not None else float("nan"), None
+        depths = self._depths(uvs, desired=False)
+        # fmean on plain floats: np.mean's overhead on a handful of depths is ~10x the sum
+        J, depth_mean = self._jacobian(uvs, depths), fmean(depths[0].ravel().tolist())
+        if self.interaction is InteractionMatrix.MEAN:
+            J = 0.5 * (J + self._L_desired)
+        return J, depth_mean, depths
 
 
 def bench_step_us() -> float:

@@ -1,0 +1,329 @@
+"""XY/Z-partitioned IBVS (Corke & Hutchinson, "A new partitioned approach to image-based visual
+servo control", IEEE T-RA 17(4), 2001): the translation along and the rotation about the optical
+axis are driven by two image features of their own, the other four degrees of freedom by the point
+features through the reduced interaction matrix.
+
+Features of the reference view (pixels ``s = (u_1, v_1, ..., u_N, v_N)``, N >= 3, a polygon in
+cyclic order)::
+
+    theta_z = atan2(v_j - v_i, u_j - u_i)      orientation of the segment from point i to point j [rad]
+    sigma   = sqrt(|A|),  A = 1/2 sum_k (u_k v_{k+1} - u_{k+1} v_k)   (shoelace area, px^2)  [px]
+
+``(i, j)`` is the pair farthest apart in the desired image (the longest segment: the paper's advice
+for conditioning; a diagonal of a square marker). Their rows of the interaction matrix follow from
+the point rows ``L_k`` (2 x 6) by the chain rule::
+
+    d theta_z = (du dv' - dv du') / |d|^2,   d = s_j - s_i, d' = L_j - L_i (rows)
+    d ln sigma = dA / (2 A),   dA/du_k = (v_{k+1} - v_{k-1}) / 2,  dA/dv_k = (u_{k-1} - u_{k+1}) / 2
+
+The law, with the twist ``xi = (v, w)`` of the reference camera's coordinates split into
+``xi_z = (v_z, w_z)`` and ``xi_xy = (v_x, v_y, w_x, w_y)`` and the point Jacobian's columns
+``J = [J_xy | J_z]`` alike::
+
+    w_z   = -lambda wrap(theta_z - theta_z*) / a_theta,   a_theta = d theta_z / d w_z
+    v_z   = -lambda ln(sigma / sigma*) / a_sigma,          a_sigma = d ln sigma / d v_z
+    xi_xy = J_xy^+ (-lambda (s - s*) - J_z xi_z)            (paper Eq. 9: the z motion's image flow removed)
+
+The paper sets the gains ``gamma_wz``, ``gamma_Tz`` of ``w_z = gamma_wz (theta_z* - theta_z)``,
+``T_z = gamma_Tz ln(sigma*/sigma)`` by hand; here they are ``lambda`` over the features' own
+sensitivity (``|a_theta| = 1`` for ``fx = fy``, ``|a_sigma| ~ 1/Z``) so that both decay at the
+rate ``lambda`` of the point features, and their signs come from the sensitivities, which also
+covers the eye-to-hand sign. The angle error is wrapped to [-pi, pi): on the pi rotation about the
+optical axis the scheme turns (in either direction) instead of retreating. The paper's repulsive
+potential that keeps features in view is not part of this law (a feature that leaves the image is
+reported by the runner).
+
+Monocular eye-in-hand: ``xi`` is the camera twist (the command, ``CommandKind.CAMERA_TWIST``) and
+``J = L``. Stereo eye-to-hand (how the second camera enters): ``theta_z`` and ``sigma`` are measured
+in the LEFT image, and ``xi`` is the marker's twist about the left camera's origin in its frame, so
+``(v_z, w_z)`` are along and about the left optical axis; both cameras' point rows are stacked in
+``J = J_x M_l^-1`` (16 x 6), ``J_x = [L_l M_l; L_r M_r]`` of :mod:`stereo6d.control.ibvs` (the
+right rows are ``L_r Ad(T_cr_cl)``), and the command is ``u = M_l^-1 xi`` (centroid velocity and
+angular velocity, base frame, ``CommandKind.EE_TWIST``). Depths, the interaction variant
+(current/desired/mean), the solver and the nominal rig are those of the wrapped
+:class:`~stereo6d.control.ibvs.IBVS`.
+
+Logged per step: ``cond`` (of ``J_xy``), ``depth_mean_m``, ``theta_z_error_rad``,
+``log_sigma_ratio``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from stereo6d import se3
+from stereo6d.checks import as_array
+from stereo6d.control.ibvs import IBVS, Solver, ibvs_velocity
+from stereo6d.errors import ConfigError, DegenerateGeometryError
+from stereo6d.plants import CommandKind, JointState, Observation, require_visible_pixels
+from stereo6d.runner import ControlOutput
+
+#: Columns of a twist ``(vx, vy, vz, wx, wy, wz)`` in the xy partition and the z partition.
+XY_COLUMNS = (0, 1, 3, 4)
+Z_COLUMNS = (2, 5)
+
+#: Sensitivities ``|a_theta|`` [rad/rad] and ``|a_sigma|`` [1/m] below this are degenerate (the
+#: segment or the polygon seen edge-on).
+MIN_SENSITIVITY = 1e-9
+
+
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    """Angles (...) [rad] wrapped to [-pi, pi)."""
+    return np.mod(np.asarray(a, float) + np.pi, 2.0 * np.pi) - np.pi
+
+
+def segment_angle(uv: np.ndarray, pair: tuple[int, int]) -> np.ndarray:
+    """``theta_z`` (...) [rad]: the orientation of the image segment from point ``pair[0]`` to point
+    ``pair[1]``, ``atan2(dv, du)`` (image axes: u right, v down).
+
+    Parameters
+    ----------
+    uv : (..., N, 2) px
+    pair : (i, j)
+    """
+    uv = np.asarray(uv, float)
+    d = uv[..., pair[1], :] - uv[..., pair[0], :]
+    return np.arctan2(d[..., 1], d[..., 0])
+
+
+def segment_angle_jacobian(uv: np.ndarray, L: np.ndarray, pair: tuple[int, int]) -> np.ndarray:
+    """Row ``d theta_z / d xi`` (..., 6) from the point rows ``L`` (..., 2N, 6) of the same view
+    (rows ``u_1, v_1, ...``; any twist coordinates ``xi``).
+
+    Raises
+    ------
+    DegenerateGeometryError
+        The two points coincide.
+    """
+    uv, L = np.asarray(uv, float), np.asarray(L, float)
+    i, j = pair
+    d = uv[..., j, :] - uv[..., i, :]
+    dd = L[..., 2 * j : 2 * j + 2, :] - L[..., 2 * i : 2 * i + 2, :]
+    n2 = np.sum(d * d, axis=-1)
+    if np.any(n2 <= 0):
+        raise DegenerateGeometryError(f"segment_angle_jacobian: points {i} and {j} coincide in the image")
+    return (d[..., 0, None] * dd[..., 1, :] - d[..., 1, None] * dd[..., 0, :]) / n2[..., None]
+
+
+def polygon_area(uv: np.ndarray) -> np.ndarray:
+    """Signed area ``A`` (...) [px^2] of the image polygon through the points in order (shoelace;
+    positive when the points turn from +u towards +v).
+
+    Parameters
+    ----------
+    uv : (..., N, 2) px
+    """
+    uv = np.asarray(uv, float)
+    nxt = np.roll(uv, -1, axis=-2)
+    return 0.5 * np.sum(uv[..., 0] * nxt[..., 1] - nxt[..., 0] * uv[..., 1], axis=-1)
+
+
+def log_sigma_jacobian(uv: np.ndarray, L: np.ndarray) -> np.ndarray:
+    """Row ``d ln sigma / d xi = dA / (2 A)`` (..., 6), ``sigma = sqrt(|A|)``, from the point rows
+    ``L`` (..., 2N, 6) of the same view.
+
+    Raises
+    ------
+    DegenerateGeometryError
+        The polygon has zero area.
+    """
+    uv, L = np.asarray(uv, float), np.asarray(L, float)
+    A = polygon_area(uv)
+    if np.any(A == 0):
+        raise DegenerateGeometryError("log_sigma_jacobian: the image polygon has zero area")
+    prv, nxt = np.roll(uv, 1, axis=-2), np.roll(uv, -1, axis=-2)
+    grad = 0.5 * np.stack([nxt[..., 1] - prv[..., 1], prv[..., 0] - nxt[..., 0]], axis=-1)  # (..., N, 2)
+    dA = np.einsum("...k,...kj->...j", grad.reshape(*grad.shape[:-2], -1), L)
+    return dA / (2.0 * A[..., None])
+
+
+def partitioned_twist(
+    J: np.ndarray,
+    e: np.ndarray,
+    theta_error: float,
+    log_sigma_ratio: float,
+    J_theta: np.ndarray,
+    J_log_sigma: np.ndarray,
+    gain: float,
+    solver: Solver = Solver.PSEUDO_INVERSE,
+    damping: float = 0.0,
+) -> tuple[np.ndarray, float]:
+    """The partitioned law (module docstring) in the twist coordinates ``xi`` of ``J``.
+
+    Parameters
+    ----------
+    J : (M, 6)
+        Stacked point interaction matrix [px/m, px/rad], columns ``(vx, vy, vz, wx, wy, wz)`` of the
+        reference camera.
+    e : (M,) px
+        Point feature error ``s - s*``.
+    theta_error : float, rad
+        ``wrap(theta_z - theta_z*)``.
+    log_sigma_ratio : float
+        ``ln(sigma / sigma*)``.
+    J_theta, J_log_sigma : (6,)
+        The rows of ``theta_z`` [rad per unit twist] and ``ln sigma`` (:func:`segment_angle_jacobian`,
+        :func:`log_sigma_jacobian`).
+    gain : float, 1/s
+    solver, damping
+        How ``J_xy`` is inverted (:func:`stereo6d.control.ibvs.ibvs_velocity`).
+
+    Returns
+    -------
+    xi : (6,)
+        Twist [m/s, rad/s].
+    cond : float
+        Condition number of ``J_xy`` (M x 4).
+
+    Raises
+    ------
+    DegenerateGeometryError
+        ``|a_theta|`` or ``|a_sigma|`` below :data:`MIN_SENSITIVITY`.
+    """
+    a_theta, a_sigma = float(J_theta[5]), float(J_log_sigma[2])
+    if abs(a_theta) < MIN_SENSITIVITY or abs(a_sigma) < MIN_SENSITIVITY:
+        raise DegenerateGeometryError(f"partitioned_twist: degenerate z features (a_theta {a_theta:.3g}, a_sigma {a_sigma:.3g})")
+    xi = np.zeros(6)
+    xi[2] = -gain * log_sigma_ratio / a_sigma
+    xi[5] = -gain * theta_error / a_theta
+    J_z = J[:, Z_COLUMNS]
+    # ibvs_velocity gives -gain J_xy^+ r; r = e + J_z xi_z / gain makes it J_xy^+ (-gain e - J_z xi_z)
+    xi_xy, cond = ibvs_velocity(J[:, XY_COLUMNS], e + (J_z @ xi[list(Z_COLUMNS)]) / gain, gain, solver, damping)
+    xi[list(XY_COLUMNS)] = xi_xy
+    return xi, cond
+
+
+def twist_map_inv(R_c_b: np.ndarray, c_c: np.ndarray) -> np.ndarray:
+    """``M^-1`` (6, 6) of :func:`stereo6d.control.ibvs.stereo_twist_map` in closed form: the body
+    twist about the camera origin (camera frame) to the end-effector command (centroid velocity and
+    angular velocity, base frame), ``[[R^T, -R^T [c]x], [0, R^T]]``.
+
+    Parameters
+    ----------
+    R_c_b : (3, 3)
+    c_c : (3,) m
+        The control point in the camera frame.
+    """
+    R_b_c = np.asarray(R_c_b, float).T
+    M_inv = np.zeros((6, 6))
+    M_inv[:3, :3] = R_b_c
+    M_inv[:3, 3:] = -R_b_c @ se3.skew(c_c)
+    M_inv[3:, 3:] = R_b_c
+    return M_inv
+
+
+def longest_pair(uv: np.ndarray) -> tuple[int, int]:
+    """The pair ``(i, j)``, ``i < j``, of points farthest apart in an image (N, 2) px."""
+    uv = as_array(uv, "uv", (None, 2))
+    d = np.linalg.norm(uv[:, None, :] - uv[None, :, :], axis=-1)
+    i, j = np.unravel_index(int(np.argmax(d)), d.shape)
+    return (int(min(i, j)), int(max(i, j)))
+
+
+@dataclass(frozen=True)
+class PartitionedIBVS:
+    """XY/Z-partitioned IBVS as a controller (stateless; state in, state out).
+
+    Attributes
+    ----------
+    point : IBVS
+        The point-feature part: desired pixels, depths, interaction variant, solver, gain, nominal rig
+        and assumed rig orientation (eye-to-hand).
+    pair : (i, j), optional
+        The segment of ``theta_z``; default :func:`longest_pair` of the desired reference view.
+    """
+
+    point: IBVS
+    pair: tuple[int, int] | None = None
+    _theta_desired: float = field(init=False, repr=False)
+    _log_sigma_desired: float = field(init=False, repr=False)
+    _s_desired: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        uv_d = self.point.uv_desired[0]
+        pair = longest_pair(uv_d) if self.pair is None else tuple(int(k) for k in self.pair)
+        n = uv_d.shape[0]
+        if len(pair) != 2 or pair[0] == pair[1] or not all(0 <= k < n for k in pair):
+            raise ConfigError(f"pair: expected two different point indices in [0, {n}), got {self.pair!r}")
+        A = float(polygon_area(uv_d))
+        if A == 0:
+            raise ConfigError("uv_desired: the desired image polygon has zero area")
+        object.__setattr__(self, "pair", pair)
+        object.__setattr__(self, "_theta_desired", float(segment_angle(uv_d, pair)))
+        object.__setattr__(self, "_log_sigma_desired", 0.5 * float(np.log(abs(A))))
+        object.__setattr__(self, "_s_desired", np.concatenate([uv.ravel() for uv in self.point.uv_desired]))
+
+    @property
+    def command_kind(self) -> CommandKind:
+        return self.point.command_kind
+
+    def initial_state(self, obs: Observation, joints: JointState | None) -> None:
+        """The partitioned law keeps no state."""
+        return
+
+    def step(self, state: None, obs: Observation, joints: JointState | None, t: float, dt: float) -> ControlOutput:
+        """One control step (module docstring).
+
+        Returns
+        -------
+        ControlOutput
+            ``command`` (6,): camera twist (eye-in-hand) or EE twist in the base frame (eye-to-hand);
+            log ``cond``, ``depth_mean_m``, ``theta_z_error_rad``, ``log_sigma_ratio``.
+        """
+        p = self.point
+        uvs = [require_visible_pixels(v, f"views[{k}]") for k, v in enumerate(obs.views[: len(p.cameras)])]
+        e = np.concatenate(uvs, axis=None) - self._s_desired
+        J, depth_mean, depths = p.interaction_at(uvs)
+        M_inv = None
+        if p.nominal_rig is not None:
+            if depths is None:  # the DESIRED matrix: the control point at the goal
+                P_l = p.cameras[0].back_project(p.uv_desired[0], p.Z_desired[0])
+            else:
+                P_l = depths[1][0] if depths[1] is not None else p.cameras[0].back_project(uvs[0], depths[0][0])
+            M_inv = twist_map_inv(p.T_b_cl_nominal[:3, :3].T, P_l.mean(axis=0))
+            J = J @ M_inv  # s_dot = J_x u = J_x M_l^-1 xi
+        uv_ref, L_ref = uvs[0], J[: 2 * uvs[0].shape[0]]
+        A = float(polygon_area(uv_ref))
+        theta_error = float(wrap_angle(segment_angle(uv_ref, self.pair) - self._theta_desired))
+        log_sigma_ratio = 0.5 * float(np.log(abs(A))) - self._log_sigma_desired if A != 0 else float("nan")
+        if not np.isfinite(log_sigma_ratio):
+            raise DegenerateGeometryError("partitioned IBVS: the image polygon has zero area")
+        xi, cond = partitioned_twist(J, e, theta_error, log_sigma_ratio, segment_angle_jacobian(uv_ref, L_ref, self.pair),
+                                     log_sigma_jacobian(uv_ref, L_ref), p.gain, p.solver, p.damping)
+        u = xi if M_inv is None else M_inv @ xi
+        return ControlOutput(u, None, {"cond": cond, "depth_mean_m": depth_mean, "theta_z_error_rad": theta_error,
+                                       "log_sigma_ratio": log_sigma_ratio})
+
+
+def make_controller(trial_set, trial, plant, options: Mapping[str, Any]) -> PartitionedIBVS:
+    """Factory of the ``"ibvs-partitioned"`` method (:data:`stereo6d.trials.METHODS`), eye-in-hand or
+    eye-to-hand stereo. Options: those of ``ibvs`` (``interaction``, ``depth``, ``solver``,
+    ``damping``, ``depth_constant_m``; defaults CURRENT matrix, TRUE depths as Corke's) for the point
+    part, and ``pair`` (two point indices, default the longest desired segment of the left view)."""
+    from stereo6d.trials import make_ibvs
+
+    pair = options.get("pair")
+    if pair is not None and not (isinstance(pair, (list, tuple)) and len(pair) == 2 and all(isinstance(k, int) for k in pair)):
+        raise ConfigError(f"pair: expected two point indices, found {pair!r}")
+    return PartitionedIBVS(make_ibvs(trial_set, trial, plant, options), None if pair is None else tuple(pair))
+
+
+__all__ = [
+    "MIN_SENSITIVITY",
+    "XY_COLUMNS",
+    "Z_COLUMNS",
+    "PartitionedIBVS",
+    "log_sigma_jacobian",
+    "longest_pair",
+    "make_controller",
+    "partitioned_twist",
+    "polygon_area",
+    "segment_angle",
+    "segment_angle_jacobian",
+    "twist_map_inv",
+    "wrap_angle",
+]

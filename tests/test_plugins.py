@@ -83,7 +83,7 @@ def test_module_function_runs_like_the_builtin(user_module):
 @pytest.mark.parametrize(
     "method, message",
     [
-        ("nonexistent", r"method 'nonexistent' is unknown: expected a built-in method \['6d', .*'package.module:function'"),
+        ("nonexistent", r"method 'nonexistent' is unknown: expected a built-in method \['2.5d', '6d', .*'package.module:function'"),
         ("no_such_pkg.mod:f", r"method 'no_such_pkg.mod:f': module 'no_such_pkg.mod' not found"),
         ("my_methods.sub:f", r"module 'my_methods.sub' not found"),
         ("broken_import:f", r"importing 'broken_import' failed: No module named 'no_such_dependency_xyz'"),

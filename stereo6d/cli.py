@@ -72,6 +72,37 @@ def _cmd_figures(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_measure(args: argparse.Namespace) -> int:
+    from stereo6d.errors import ConfigError
+    from stereo6d.fiducial import FiducialSpec
+    from stereo6d.measure import StereoMeasurer, csv_text
+    from stereo6d.results import write_text
+    from stereo6d.rig_file import load_rig
+    from stereo6d.sources import StereoSource, open_source
+
+    source = None
+    try:
+        spec = FiducialSpec.parse(args.marker)
+        measurer = StereoMeasurer(load_rig(args.rig), spec)
+        source = StereoSource(open_source(args.left), open_source(args.right))
+        rows = measurer.measure(source)
+    except ConfigError as exc:
+        print(f"stereo6d measure: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if source is not None:
+            source.close()
+    text = csv_text(rows)
+    if args.out:
+        write_text(args.out, text)  # only once every frame is measured: an error leaves nothing behind
+    else:
+        sys.stdout.write(text)
+    print(f"stereo6d measure: {len(rows)} frame pairs, marker visible in {sum(r['visible'] for r in rows)}", file=sys.stderr)
+    return 0
+
+
+
+
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
@@ -149,6 +180,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--depth", choices=["true", "constant", "desired", "estimated"], help="IBVS depths (default: true)")
     p.add_argument("--no-traces", action="store_true", help="do not write DIR/traces/<id>.npz")
     p.set_defaults(func=_cmd_trials_run)
+    p = sub.add_parser("measure", help="the 6D visual pose of every frame pair of recorded stereo images (CSV)")
+    p.add_argument("--rig", required=True, help="stereo calibration: OpenCV FileStorage (YAML/XML: K1 D1 K2 D2 R T "
+                   "image_width image_height) or the project's JSON rig")
+    p.add_argument("--left", required=True, help="left images: a folder (sorted file names), a video file, or device:<index>")
+    p.add_argument("--right", required=True, help="right images, paired with the left ones by index")
+    p.add_argument("--marker", required=True, metavar="SPEC", help="aruco:<DICTIONARY>:<id>:<side_m>, e.g. aruco:DICT_4X4_50:7:0.08")
+    p.add_argument("--out", metavar="CSV", help="CSV file (default: standard output); columns "
+                   "frame, visible, x_s, y_s, z_s, alpha_s, beta_s, gamma_s, cos_beta_s")
+    p.set_defaults(func=_cmd_measure)
     p = sub.add_parser("run", help="run one study from its config into its results folder")
     _add_study_arguments(p)
     p.set_defaults(func=_cmd_run)

@@ -1,0 +1,233 @@
+"""Stereo calibration files: the nominal rig a real setup brings, as OpenCV's stereo calibration
+leaves it or as this project's JSON rig.
+
+OpenCV FileStorage (YAML ``.yml``/``.yaml`` or XML ``.xml``), the keys of ``cv2.stereoCalibrate``'s
+outputs::
+
+    K1, K2       (3, 3) camera matrices [px] (no skew)
+    D1, D2       distortion coefficients (OpenCV's model: k1 k2 p1 p2 [k3 [k4 k5 k6 [s1..s4 [tx ty]]]])
+    R, T         the right camera from the left: X_r = R X_l + T  (T in metres)
+    image_width, image_height   [px]
+
+so ``T_cr_cl = [R T]`` and the library's ``T_cl_cr`` is its inverse. The project's JSON rig is the
+``rig`` object of a trial set (``{"left": {fx, fy, cx, cy, width, height}, "right": {...}, "T_b_cl":
+[[4x4]], "T_cl_cr": [[4x4]]}``; no distortion), or a trial set itself (its ``nominal_rig`` when
+given, else its ``rig``).
+
+Every problem raises :class:`~stereo6d.errors.ConfigError` naming the file and the key.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from stereo6d import schema, se3
+from stereo6d.camera import PinholeCamera
+from stereo6d.errors import ConfigError, Stereo6dError
+from stereo6d.stereo import StereoRig
+
+#: The keys of an OpenCV stereo calibration file.
+OPENCV_KEYS = ("K1", "D1", "K2", "D2", "R", "T", "image_width", "image_height")
+
+#: Lengths of OpenCV's distortion vectors.
+DISTORTION_LENGTHS = (4, 5, 8, 12, 14)
+
+
+@dataclass(frozen=True)
+class CalibratedRig:
+    """A nominal stereo rig with its lens distortion.
+
+    Attributes
+    ----------
+    rig : StereoRig
+        Intrinsics [px], image sizes [px] and ``T_cl_cr`` [m] (distortion-free pinhole model).
+    D_left, D_right : (k,) float
+        OpenCV distortion coefficients (k in :data:`DISTORTION_LENGTHS`; zeros when none).
+    T_b_cl : (4, 4) or None
+        Left camera in the robot base frame, when the file gives it (the JSON rig).
+    source : str
+        The file it was read from.
+    """
+
+    rig: StereoRig
+    D_left: np.ndarray
+    D_right: np.ndarray
+    T_b_cl: np.ndarray | None
+    source: str
+
+    @property
+    def distorted(self) -> bool:
+        """Whether either lens has a non-zero distortion coefficient."""
+        return bool(np.any(self.D_left) or np.any(self.D_right))
+
+    def undistort(self, uv: np.ndarray, camera: int) -> np.ndarray:
+        """Pixels (N, 2) of the distortion-free pinhole camera (same ``K``) for measured pixels
+        ``uv`` (N, 2) [px] of camera ``camera`` (0 left, 1 right): ``cv2.undistortPoints`` with
+        ``P = K``. NaN rows stay NaN."""
+        uv = np.asarray(uv, float).reshape(-1, 2)
+        D = (self.D_left, self.D_right)[camera]
+        if not np.any(D):
+            return uv.copy()
+        K = (self.rig.left, self.rig.right)[camera].K
+        out = np.full_like(uv, np.nan)
+        ok = np.isfinite(uv).all(axis=1)
+        if ok.any():
+            out[ok] = cv2.undistortPoints(uv[ok][:, None, :], K, D, P=K).reshape(-1, 2)
+        return out
+
+
+def load_rig(path: str | Path) -> CalibratedRig:
+    """Read a stereo calibration file (module docstring): ``.json`` as the project's rig, anything
+    else as OpenCV FileStorage (YAML or XML).
+
+    Raises
+    ------
+    ConfigError
+        Unreadable file, a missing key, or a value of the wrong shape or meaning (named with the
+        file).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: rig file not found")
+    if path.suffix.lower() == ".json":
+        return _load_json(path)
+    return _load_opencv(path)
+
+
+def _load_json(path: Path) -> CalibratedRig:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"{path}: expected a JSON rig, could not parse it ({exc})") from None
+    prefix = ""
+    if isinstance(data, dict) and "setup" in data:  # a trial set: the rig the controller believes in
+        prefix = "nominal_rig" if data.get("nominal_rig") is not None else "rig"
+        data = data.get(prefix)
+    try:
+        d = schema.validate(data, schema.RIG, prefix)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    try:
+        rig = StereoRig(PinholeCamera.from_dict(d["left"]), PinholeCamera.from_dict(d["right"]), d["T_cl_cr"])
+    except Stereo6dError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    return CalibratedRig(rig, np.zeros(5), np.zeros(5), d["T_b_cl"], str(path))
+
+
+def _load_opencv(path: Path) -> CalibratedRig:
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except (cv2.error, SystemError) as exc:  # the Python binding wraps the parser's cv2.error in a SystemError
+        cause = exc.__cause__ or exc
+        raise ConfigError(f"{path}: expected an OpenCV FileStorage file (YAML or XML), could not parse it "
+                          f"({str(cause).strip().splitlines()[-1]})") from None
+    if not fs.isOpened():
+        raise ConfigError(f"{path}: expected an OpenCV FileStorage file (YAML or XML), could not open it")
+    try:
+        values = {key: _node(fs, key, path) for key in OPENCV_KEYS}
+    finally:
+        fs.release()
+    width, height = (_size(values[k], k, path) for k in ("image_width", "image_height"))
+    K1, K2 = (_camera_matrix(values[k], k, path) for k in ("K1", "K2"))
+    D1, D2 = (_distortion(values[k], k, path) for k in ("D1", "D2"))
+    R = _matrix(values["R"], "R", (3, 3), path)
+    T = _matrix(values["T"], "T", (3,), path)
+    if not (np.allclose(R.T @ R, np.eye(3), atol=1e-6) and np.linalg.det(R) > 0):
+        raise ConfigError(f"{path}: R: expected a rotation matrix (orthonormal, det +1), got det {np.linalg.det(R):.6g}")
+    if not np.linalg.norm(T) > 1e-9:
+        raise ConfigError(f"{path}: T: expected a positive baseline |T| [m], got {T.tolist()}")
+    T_cl_cr = se3.inv(se3.make_T(R, T))
+    try:
+        rig = StereoRig(_camera(K1, width, height), _camera(K2, width, height), T_cl_cr)
+    except Stereo6dError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    return CalibratedRig(rig, D1, D2, None, str(path))
+
+
+def _node(fs, key: str, path: Path):
+    node = fs.getNode(key)
+    if node.empty() or node.isNone():
+        raise ConfigError(f"{path}: {key}: missing (expected the keys {list(OPENCV_KEYS)} of a stereo calibration)")
+    if node.isInt() or node.isReal():
+        return node.real()
+    m = node.mat() if node.isMap() else None
+    if m is None:
+        raise ConfigError(f"{path}: {key}: expected a number or an OpenCV matrix (!!opencv-matrix), got {_type_name(node)}")
+    return np.asarray(m, float)
+
+
+def _type_name(node) -> str:
+    return {cv2.FILE_NODE_STRING: "a string", cv2.FILE_NODE_SEQ: "a sequence", cv2.FILE_NODE_MAP: "a mapping"}.get(
+        node.type() & 7, "something else")
+
+
+def _size(x, key: str, path: Path) -> int:
+    if isinstance(x, np.ndarray) or not (math.isfinite(x) and x == int(x) and x > 0):
+        raise ConfigError(f"{path}: {key}: expected a positive integer [px], got {x!r}")
+    return int(x)
+
+
+def _matrix(x, key: str, shape: tuple[int, ...], path: Path) -> np.ndarray:
+    a = np.asarray(x, float)
+    if a.size != int(np.prod(shape)):
+        raise ConfigError(f"{path}: {key}: expected a matrix of {int(np.prod(shape))} entries {shape}, got shape {a.shape}")
+    a = a.reshape(shape)
+    if not np.all(np.isfinite(a)):
+        raise ConfigError(f"{path}: {key}: expected finite values, got {a.tolist()}")
+    return a
+
+
+def _camera_matrix(x, key: str, path: Path) -> np.ndarray:
+    K = _matrix(x, key, (3, 3), path)
+    if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1]) and K[1, 0] == 0 and abs(K[0, 1]) < 1e-9 * K[0, 0]):
+        raise ConfigError(f"{path}: {key}: expected a camera matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, "
+                          f"got {K.tolist()}")
+    return K
+
+
+def _distortion(x, key: str, path: Path) -> np.ndarray:
+    D = np.asarray(x, float).ravel()
+    if D.size not in DISTORTION_LENGTHS or not np.all(np.isfinite(D)):
+        raise ConfigError(f"{path}: {key}: expected {' / '.join(map(str, DISTORTION_LENGTHS))} finite distortion "
+                          f"coefficients, got {D.size}: {D.tolist()}")
+    return D
+
+
+def _camera(K: np.ndarray, width: int, height: int) -> PinholeCamera:
+    return PinholeCamera(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), width, height)
+
+
+def write_opencv_rig(path: str | Path, rig: StereoRig, D_left=None, D_right=None) -> None:
+    """Write ``rig`` (and distortion coefficients, default none) as an OpenCV FileStorage stereo
+    calibration (module docstring; YAML or XML by the suffix), readable by :func:`load_rig` and by
+    ``cv2.FileStorage``."""
+    if rig.left.width != rig.right.width or rig.left.height != rig.right.height:
+        raise ConfigError(f"write_opencv_rig: expected cameras of one image size, got {rig.left.width}x{rig.left.height} "
+                          f"and {rig.right.width}x{rig.right.height}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # atomically: FileStorage picks the format from the suffix, so the temporary file keeps it
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
+    os.close(fd)
+    fs = cv2.FileStorage(tmp, cv2.FILE_STORAGE_WRITE)
+    try:
+        T_cr_cl = rig.T_cr_cl
+        for key, value in (("K1", rig.left.K), ("D1", D_left), ("K2", rig.right.K), ("D2", D_right),
+                           ("R", T_cr_cl[:3, :3]), ("T", T_cr_cl[:3, 3:])):
+            fs.write(key, np.zeros((1, 5)) if value is None else np.asarray(value, float).reshape(1, -1) if key[0] == "D"
+                     else np.asarray(value, float))
+        fs.write("image_width", int(rig.left.width))
+        fs.write("image_height", int(rig.left.height))
+        fs.release()
+        os.replace(tmp, path)
+    finally:
+        fs.release()
+        Path(tmp).unlink(missing_ok=True)

@@ -1,0 +1,242 @@
+"""Calibration files, camera sources and ``stereo6d measure`` on synthetic recorded stereo images:
+W_s per frame against the exact projections, distortion removed, and bad input refused with
+nothing written."""
+
+import csv
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+from fiducial_images import render_marker, random_marker_pose
+
+from stereo6d import se3
+from stereo6d.camera import PinholeCamera
+from stereo6d.cli import main
+from stereo6d.errors import ConfigError
+from stereo6d.fiducial import FiducialSpec
+from stereo6d.measure import COLUMNS
+from stereo6d.rig_file import OPENCV_KEYS, load_rig, write_opencv_rig
+from stereo6d.sources import FolderSource, StereoSource, open_source
+from stereo6d.stereo import StereoRig
+from stereo6d.visual_space import VisualSpace
+
+CAM = PinholeCamera(800.0, 800.0, 319.5, 239.5, 640, 480)
+# a general (not rectified) rig: the right camera 0.12 m to the right, turned 4 deg towards the left
+T_CL_CR = se3.make_T(se3.exp_so3([0.0, -np.radians(4.0), 0.0]), [0.12, 0.0, 0.0])
+RIG = StereoRig(CAM, PinholeCamera(790.0, 792.0, 322.0, 236.0, 640, 480), T_CL_CR)
+SPEC = FiducialSpec("DICT_4X4_50", 7, 0.08)
+D_LEFT = np.array([-0.3, 0.12, 0.001, -0.0005, 0.0])
+
+
+def _poses(n, seed=0):
+    rng = np.random.default_rng(seed)
+    return [random_marker_pose(rng, (0.6, 0.8), lateral=0.08) for _ in range(n)]
+
+
+def _write_pair(root, poses, D_left=None, suffix=".png", hide=()):
+    """Left and right image folders of the marker at ``poses`` (T_cl_m); frames in ``hide`` show no
+    marker in the right image."""
+    left, right = root / "left", root / "right"
+    left.mkdir(parents=True), right.mkdir(parents=True)
+    for k, T_cl_m in enumerate(poses):
+        imgs = [render_marker(RIG.left, T_cl_m, SPEC, D=D_left), render_marker(RIG.right, RIG.T_cr_cl @ T_cl_m, SPEC)]
+        if k in hide:
+            imgs[1][:] = 255
+        for folder, img in zip((left, right), imgs):
+            cv2.imwrite(str(folder / f"frame_{k:04d}{suffix}"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    return left, right
+
+
+def _exact_W(T_cl_m):
+    P_cl = se3.transform_points(T_cl_m, SPEC.P_marker)
+    return VisualSpace(RIG).pose(*RIG.project(P_cl))
+
+
+def _read_csv(path):
+    with open(path) as f:
+        rows = list(csv.DictReader(f))
+    return rows, [{k: float(v) for k, v in r.items()} for r in rows]
+
+
+def _check_W(rows, poses, hidden=()):
+    for r, T in zip(rows, poses):
+        if r["frame"] in hidden:
+            assert r["visible"] == 0 and all(math.isnan(r[c]) for c in COLUMNS[2:])
+            continue
+        W = np.array([r[c] for c in COLUMNS[2:8]])
+        dW = W - _exact_W(T)
+        # corner errors of ~0.2 px: a few px of z_s (34 px per px of disparity at 0.7 m)
+        assert r["visible"] == 1 and np.all(np.abs(dW[:2]) < 2.0) and abs(dW[2]) < 15.0, dW
+        assert np.all(np.abs(dW[3:]) < np.radians(1.5)), np.degrees(dW[3:])
+        assert r["cos_beta_s"] == pytest.approx(math.cos(r["beta_s"]))
+
+
+def test_measure_png_sequences_with_distortion_and_an_opencv_rig_file(tmp_path):
+    poses = _poses(6)
+    left, right = _write_pair(tmp_path, poses, D_left=D_LEFT, hide=(2,))
+    write_opencv_rig(tmp_path / "rig.yml", RIG, D_left=D_LEFT)
+    out = tmp_path / "w.csv"
+    assert main(["measure", "--rig", str(tmp_path / "rig.yml"), "--left", str(left), "--right", str(right),
+                 "--marker", str(SPEC), "--out", str(out)]) == 0
+    raw, rows = _read_csv(out)
+    assert list(raw[0]) == list(COLUMNS) and [r["frame"] for r in rows] == list(range(6))
+    assert raw[2]["x_s"] == "nan"
+    _check_W(rows, poses, hidden=(2,))
+    # without the distortion model the same images measure worse: the undistortion did something
+    write_opencv_rig(tmp_path / "rig_nodist.xml", RIG)
+    out2 = tmp_path / "w2.csv"
+    assert main(["measure", "--rig", str(tmp_path / "rig_nodist.xml"), "--left", str(left), "--right", str(right),
+                 "--marker", str(SPEC), "--out", str(out2)]) == 0
+    _, rows2 = _read_csv(out2)
+    z_err = [[abs(r["z_s"] - _exact_W(T)[2]) for r, T in zip(rs, poses) if r["visible"]] for rs in (rows, rows2)]
+    assert np.mean(z_err[1]) > 4 * np.mean(z_err[0])
+
+
+def test_measure_video_files_and_a_json_rig(tmp_path):
+    poses = _poses(5, seed=1)
+    left, right = _write_pair(tmp_path / "png", poses)
+    for folder in (left, right):
+        writer = cv2.VideoWriter(str(tmp_path / f"{folder.name}.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (640, 480))
+        assert writer.isOpened()
+        for f in sorted(folder.iterdir()):
+            writer.write(cv2.imread(str(f)))
+        writer.release()
+    rig = {"left": RIG.left.to_dict(), "right": RIG.right.to_dict(), "T_b_cl": np.eye(4).tolist(),
+           "T_cl_cr": RIG.T_cl_cr.tolist()}
+    (tmp_path / "rig.json").write_text(json.dumps(rig))
+    out = tmp_path / "w.csv"
+    assert main(["measure", "--rig", str(tmp_path / "rig.json"), "--left", str(tmp_path / "left.mp4"),
+                 "--right", str(tmp_path / "right.mp4"), "--marker", str(SPEC), "--out", str(out)]) == 0
+    _, rows = _read_csv(out)
+    assert len(rows) == 5
+    _check_W(rows, poses)  # MPEG-4 compression costs little at this size
+
+
+def test_rig_files_round_trip_and_opencv_reads_them(tmp_path):
+    for name in ("rig.yml", "rig.yaml", "rig.xml"):
+        write_opencv_rig(tmp_path / name, RIG, D_left=D_LEFT)
+        c = load_rig(tmp_path / name)
+        assert np.allclose(c.rig.T_cl_cr, RIG.T_cl_cr, atol=1e-12) and c.rig.right == RIG.right
+        assert np.array_equal(c.D_left, D_LEFT) and not np.any(c.D_right) and c.distorted
+        fs = cv2.FileStorage(str(tmp_path / name), cv2.FILE_STORAGE_READ)
+        R, T = fs.getNode("R").mat(), fs.getNode("T").mat()
+        fs.release()
+        # X_r = R X_l + T
+        X_l = np.array([0.1, -0.2, 0.9])
+        assert np.allclose(R @ X_l + T.ravel(), se3.transform_points(RIG.T_cr_cl, X_l[None])[0])
+
+
+def test_undistort_inverts_opencvs_projection(tmp_path):
+    write_opencv_rig(tmp_path / "rig.yml", RIG, D_left=D_LEFT)
+    c = load_rig(tmp_path / "rig.yml")
+    P = np.random.default_rng(0).uniform([-0.3, -0.2, 0.6], [0.3, 0.2, 1.0], (20, 3))
+    distorted = cv2.projectPoints(P, np.zeros(3), np.zeros(3), CAM.K, D_LEFT)[0].reshape(-1, 2)
+    assert np.allclose(c.undistort(distorted, 0), CAM.project(P), atol=1e-4)
+    assert np.isnan(c.undistort(np.full((1, 2), np.nan), 0)).all()
+
+
+def _opencv_text(drop=None, **replace):
+    fields = {"K1": CAM.K, "D1": np.zeros((1, 5)), "K2": CAM.K, "D2": np.zeros((1, 5)), "R": np.eye(3),
+              "T": np.array([[-0.12], [0.0], [0.0]]), "image_width": 640, "image_height": 480, **replace}
+    lines = ["%YAML:1.0", "---"]
+    for key, value in fields.items():
+        if key == drop:
+            continue
+        if isinstance(value, np.ndarray):
+            rows, cols = value.shape
+            data = ", ".join(repr(float(x)) for x in value.ravel())
+            lines.append(f"{key}: !!opencv-matrix\n   rows: {rows}\n   cols: {cols}\n   dt: d\n   data: [ {data} ]")
+        else:
+            lines.append(f"{key}: {value}")
+    return "\n".join(lines) + "\n"
+
+
+@pytest.mark.parametrize("key", OPENCV_KEYS)
+def test_rig_file_missing_a_key_names_it(tmp_path, key):
+    path = tmp_path / "rig.yml"
+    path.write_text(_opencv_text(drop=key))
+    with pytest.raises(ConfigError, match=f"rig.yml: {key}: missing"):
+        load_rig(path)
+
+
+@pytest.mark.parametrize("replace, match", [
+    ({"K1": np.eye(3) * 0.0}, "K1: expected a camera matrix"),
+    ({"D2": np.zeros((1, 3))}, "D2: expected 4 / 5 / 8 / 12 / 14"),
+    ({"R": np.diag([1.0, 1.0, -1.0])}, "R: expected a rotation"),
+    ({"T": np.zeros((3, 1))}, "T: expected a positive baseline"),
+    ({"T": np.zeros((2, 1))}, "T: expected a matrix of 3 entries"),
+    ({"image_width": "wide"}, "image_width: expected a number or an OpenCV matrix"),
+    ({"image_height": -4}, "image_height: expected a positive integer"),
+])
+def test_rig_file_bad_values_name_the_key(tmp_path, replace, match):
+    path = tmp_path / "rig.yml"
+    path.write_text(_opencv_text(**replace))
+    with pytest.raises(ConfigError, match=match):
+        load_rig(path)
+
+
+def test_rig_file_unreadable_or_bad_json(tmp_path):
+    (tmp_path / "junk.yml").write_text("K1: [unclosed\n")
+    with pytest.raises(ConfigError, match="junk.yml: expected an OpenCV FileStorage"):
+        load_rig(tmp_path / "junk.yml")
+    with pytest.raises(ConfigError, match="not found"):
+        load_rig(tmp_path / "none.yml")
+    (tmp_path / "rig.json").write_text(json.dumps({"left": CAM.to_dict(), "right": CAM.to_dict(), "T_b_cl": np.eye(4).tolist()}))
+    with pytest.raises(ConfigError, match="rig.json: T_cl_cr: missing"):
+        load_rig(tmp_path / "rig.json")
+    (tmp_path / "bad.json").write_text("{")
+    with pytest.raises(ConfigError, match="bad.json: expected a JSON rig"):
+        load_rig(tmp_path / "bad.json")
+
+
+def test_sources_pair_by_index_and_refuse_different_lengths(tmp_path):
+    left, right = _write_pair(tmp_path, _poses(3))
+    pairs = list(StereoSource(open_source(left), open_source(right)))
+    assert len(pairs) == 3 and pairs[0][0].shape == (480, 640, 3) and pairs[0][0].dtype == np.uint8
+    (right / "frame_0002.png").unlink()
+    with pytest.raises(ConfigError, match="frame counts differ: 3 frames in .*left, 2 in .*right"):
+        StereoSource(FolderSource(left), FolderSource(right))
+    with pytest.raises(ConfigError, match="expected an image folder, a video file or device"):
+        open_source(tmp_path / "nothing")
+    with pytest.raises(ConfigError, match="could not open the camera"):
+        open_source("device:/dev/no_such_camera")
+
+
+def _measure_args(tmp_path, left, right, rig, marker=str(SPEC)):
+    return ["measure", "--rig", str(rig), "--left", str(left), "--right", str(right), "--marker", marker,
+            "--out", str(tmp_path / "out.csv")]
+
+
+@pytest.mark.parametrize("case, match", [
+    ("unreadable", "frame_0001.png: could not decode the image"),
+    ("counts", "frame counts differ: 4 frames in .*left, 3 in .*right"),
+    ("size", "frame 0 is 320x240 px, the rig file .* has image_width x image_height 640x480"),
+    ("dictionary", "dictionary: expected one of .* got 'DICT_3X3_50'"),
+    ("spec", "--marker: expected aruco:<DICTIONARY>:<id>:<side_m>"),
+    ("rig_key", "rig.yml: D2: missing"),
+])
+def test_measure_bad_input_names_it_and_writes_nothing(tmp_path, capsys, case, match):
+    left, right = _write_pair(tmp_path, _poses(3))
+    rig = tmp_path / "rig.yml"
+    write_opencv_rig(rig, RIG)
+    marker = str(SPEC)
+    if case == "unreadable":
+        (right / "frame_0001.png").write_bytes(b"\x89PNG not really")
+    elif case == "counts":
+        (left / "frame_0003.png").write_bytes((left / "frame_0000.png").read_bytes())
+    elif case == "size":
+        for f in list(left.iterdir()) + list(right.iterdir()):
+            cv2.imwrite(str(f), cv2.resize(cv2.imread(str(f)), (320, 240)))
+    elif case == "dictionary":
+        marker = "aruco:DICT_3X3_50:7:0.08"
+    elif case == "spec":
+        marker = "aruco:DICT_4X4_50:0.08"
+    elif case == "rig_key":
+        rig.write_text(_opencv_text(drop="D2"))
+    assert main(_measure_args(tmp_path, left, right, rig, marker)) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("stereo6d measure: ") and "Traceback" not in err
+    assert __import__("re").search(match, err), err
+    assert not (tmp_path / "out.csv").exists()

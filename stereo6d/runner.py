@@ -50,6 +50,11 @@ class Controller(Protocol):
     but the frame it is given (a velocity-level law with a fixed goal, under zero-order hold): a step
     on the frame of the previous step would return the previous output. The runner then reuses that
     output instead of calling :meth:`step` again.
+
+    A controller whose command depends on how long it is held (a step per image, such as PBVS's
+    fraction ``lambda``) declares the ``vision_period`` it was built for (s; None: a frame every
+    control step) and takes the hold from :func:`frame_hold_s`; the runner refuses it in a loop with
+    another vision period.
     """
 
     command_kind: CommandKind
@@ -268,6 +273,10 @@ def run(
         raise ConfigError(f"controller commands {controller.command_kind.value}, plant takes {plant.command_kind.value}")
     dt = settings.control_period
     vision_period = dt if settings.vision_period is None else settings.vision_period
+    declared = getattr(controller, "vision_period", vision_period)
+    if (dt if declared is None else declared) != vision_period:
+        raise ConfigError(f"vision_period: the controller was built for a frame every {declared or dt} s, "
+                          f"the loop delivers one every {vision_period} s")
     reuse_on_held_frames = getattr(controller, "constant_between_frames", False)
     trace = TraceRecorder(T_desired)
     events: list[dict] = []
@@ -337,6 +346,26 @@ def run(
     except KeyboardInterrupt:
         status, message = Status.INTERRUPTED, "interrupted"
     return RunResult(status, trace.n, trace.arrays(), events, message)
+
+
+def frame_hold_s(t: float, dt: float, vision_period: float | None) -> float:
+    """How long [s] a command given at control time ``t`` is held before the runner delivers the next
+    vision frame, by the runner's own frame schedule: at 4 ms control and 30 ms vision, 32 ms and
+    28 ms in turn from the frames, less from a step between frames.
+
+    Parameters
+    ----------
+    t : float, s
+        Control time (a multiple of ``dt``).
+    dt : float, s
+        Control period.
+    vision_period : float or None, s
+        :attr:`LoopSettings.vision_period` (None: a frame every control step, the hold is ``dt``).
+    """
+    if vision_period is None:
+        return dt
+    k = round(t / dt)
+    return (_next_frame_step(k, _frame_index(k, dt, vision_period), dt, vision_period) - k) * dt
 
 
 def _frame_index(k: int, dt: float, vision_period: float) -> int:

@@ -204,6 +204,8 @@ class SafetyEnvelope:
         self.jacobian = jacobian
         self.gravity = gravity
         self.command_kind = controller.command_kind
+        if hasattr(controller, "vision_period"):  # the frame schedule it was built for, for the runner's check
+            self.vision_period = controller.vision_period
         self.torque = self.command_kind is CommandKind.JOINT_TORQUE
         if self.torque and gravity is None:
             raise ConfigError("SafetyEnvelope: a torque-level controller needs gravity(q) for its hold command")

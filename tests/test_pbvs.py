@@ -63,18 +63,36 @@ def test_gain_must_be_a_fraction():
         PBVSEyeInHand(ts.camera, ts.points, np.eye(4), gain=1.5)
 
 
-def test_pbvs_moves_lambda_per_vision_frame_under_zero_order_hold():
-    """With vision at 30 ms and control at 4 ms the fraction is taken once per image, not per
-    control step: after one frame period the remaining motion shrinks by (1 - lambda)."""
+def _multi_rate_run(setup, gain):
+    """PBVS at 4 ms control and 30 ms vision (frames 32 and 28 ms apart in turn): the true position
+    and rotation errors at every frame, the first included."""
+    from dataclasses import replace
+
     from stereo6d.runner import LoopSettings, run
 
-    ts = parse_trial_set(rotation_set(np.pi / 2))
+    ts = parse_trial_set(rotation_set(np.pi / 2) if setup == "eye_in_hand" else stereo_set())
+    if setup == "eye_to_hand":  # a 5 cm, 30 deg start error
+        ts = replace(ts, trials=(replace(ts.trials[0], T_initial=ts.trials[0].T_desired @ se3.make_T(se3.exp_so3([0.3, -0.3, 0.3]), [0.03, -0.03, 0.03])),))
     trial = ts.trials[0]
     plant = make_plant(ts, trial)
-    controller = build_controller("pbvs", ts, trial, plant, {})
-    settings = LoopSettings(control_period=0.004, vision_period=0.03, max_steps=200, feature_tolerance_px=None)
+    settings = LoopSettings(control_period=0.004, vision_period=0.03, max_steps=120, feature_tolerance_px=None)
+    controller = replace(build_controller("pbvs", ts, trial, plant, {}), gain=gain, vision_period=settings.vision_period)
     result = run(plant, controller, settings, T_desired=trial.T_desired)
-    rot = result.trace["rotation_error_deg"]
-    fresh = np.flatnonzero(result.trace["fresh_frame"])
-    ratios = rot[fresh[1:6]] / rot[fresh[0:5]]
-    assert np.allclose(ratios, 1.0 - ts.controller.gain, atol=0.02), ratios
+    frames = np.r_[0, np.flatnonzero(result.trace["fresh_frame"])]
+    return result.trace["position_error_m"][frames], result.trace["rotation_error_deg"][frames]
+
+
+@pytest.mark.parametrize("setup", ["eye_in_hand", "eye_to_hand"])
+@pytest.mark.parametrize("gain", [0.1, 0.3])
+def test_pbvs_leaves_one_minus_lambda_per_vision_frame_with_slower_vision(setup, gain):
+    """The fraction is taken once per image (Corke §15.1): each command is held until the next frame,
+    so every frame, the first included, leaves exactly (1 - lambda) of the remaining error, whether
+    the frames come 32 or 28 ms apart. Before the command was divided by the previous interval (the
+    control period at the first frame): lambda = 0.1 left 0.2 of the error after frame 1 and 0.3
+    overshot, then the fraction alternated 0.875 lambda / 1.14 lambda."""
+    dp, dr = _multi_rate_run(setup, gain)
+    for errors in (dp, dr) if setup == "eye_to_hand" else (dr,):  # eye-in-hand: a pure rotation
+        assert errors[0] > 0
+        np.testing.assert_allclose(errors[1:] / errors[:-1], 1.0 - gain, rtol=1e-6)
+    if setup == "eye_in_hand":
+        assert np.all(dp < 1e-9)

@@ -198,6 +198,35 @@ def test_on_step_sees_each_step_of_the_trace():
             np.testing.assert_array_equal(result.trace[key][k], value, err_msg=key)
 
 
+@pytest.mark.parametrize("dt, vision_period", [(0.004, 0.03), (0.004, 0.004), (0.001, 1 / 30), (0.1, 0.3)])
+def test_frame_hold_is_the_time_to_the_runners_next_frame(dt, vision_period):
+    from stereo6d.runner import frame_hold_s
+
+    result = run(_plant(), ConstantTwist((0.0,) * 6), LoopSettings(dt, 400, vision_period=vision_period, feature_tolerance_px=None))
+    frames = np.r_[0, np.flatnonzero(result.trace["fresh_frame"]), len(result.trace["t"])]
+    for start, end in zip(frames[:-2], frames[1:-1]):  # every step of a frame, up to the next one
+        for k in range(start, end):
+            assert frame_hold_s(k * dt, dt, vision_period) == pytest.approx((end - k) * dt, abs=1e-12)
+    assert frame_hold_s(0.3, 0.004, None) == 0.004
+
+
+def test_a_controller_built_for_another_frame_schedule_is_refused():
+    from dataclasses import replace
+
+    from stereo6d.safety import SafetyEnvelope, SafetyLimits
+    from stereo6d.trials import build_controller, corke_ibvs_example, make_plant
+
+    ts = corke_ibvs_example()
+    plant = make_plant(ts, ts.trials[0])
+    pbvs = build_controller("pbvs", ts, ts.trials[0], plant, {})  # a frame every control step
+    multi_rate = LoopSettings(1.0, 10, vision_period=3.0)
+    for controller in (pbvs, SafetyEnvelope(pbvs, SafetyLimits(vision_timeout=None))):
+        with pytest.raises(ConfigError, match="vision_period"):
+            run(plant, controller, multi_rate)
+    assert run(plant, replace(pbvs, vision_period=3.0), multi_rate).steps == 10
+    assert run(make_plant(ts, ts.trials[0]), pbvs, LoopSettings(1.0, 10, vision_period=1.0)).steps > 0
+
+
 @pytest.mark.parametrize("dt, vision_period", [(0.004, 0.03), (0.004, 0.004), (0.001, 1 / 30), (1.0, 2.5), (0.002, 0.0171), (0.1, 0.3)])
 def test_frame_schedule_is_the_frame_index_rule(dt, vision_period):
     # the runner jumps from frame to frame: the same steps as testing floor(k dt / T + 1e-9) every step
@@ -250,12 +279,16 @@ def _eye_to_hand_trial_set(**controller):
     })
 
 
-def _trial_run(trial_set, method, settings, options=None):
+def _trial_run(trial_set, method, settings, options=None, vision_period=None):
+    from dataclasses import replace
+
     from stereo6d.trials import build_controller, make_plant
 
     trial = trial_set.trials[0]
     plant = make_plant(trial_set, trial, np.random.default_rng(trial_set.seed) if trial_set.pixel_noise_px > 0 else None)
     controller = build_controller(method, trial_set, trial, plant, {**trial_set.controller.options, **(options or {})})
+    if hasattr(controller, "vision_period"):  # PBVS: held until the next frame of the loop's schedule
+        controller = replace(controller, vision_period=vision_period)
     return run(plant, controller, settings, desired=plant.features_at(trial.T_desired), T_desired=trial.T_desired)
 
 
@@ -337,7 +370,8 @@ def reference_runs() -> dict:
     held = LoopSettings(0.004, 120, vision_period=0.03, latency_frames=1, feature_tolerance_px=None, on_features_lost="continue")
     every_step = LoopSettings(0.004, 2000, feature_tolerance_px=0.5)
     gains = {"ibvs": 2.0, "pbvs": 0.02, "6d": 3.0, "6d-smc": 3.0}  # PBVS: a fraction of the error per step
-    runs = {f"{m}_held": _trial_run(_eye_to_hand_trial_set(gain=g), m, held) for m, g in gains.items()}
+    runs = {f"{m}_held": _trial_run(_eye_to_hand_trial_set(gain=g), m, held, vision_period=held.vision_period)
+            for m, g in gains.items()}
     runs["6d_converging"] = _trial_run(_eye_to_hand_trial_set(), "6d", every_step, {"max_angular_speed": 0.5})
     runs["6d_tracking"] = _tracking_6d_run(LoopSettings(0.004, 120, vision_period=0.03, feature_tolerance_px=None))
     corke = corke_ibvs_example()

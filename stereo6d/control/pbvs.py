@@ -7,7 +7,12 @@ Eye-in-hand (one camera, Corke §15.1)::
     T_c_t_hat  = PnP(P_t, s, K_nominal)                 pose of the target in the camera
     T_delta    = T_c_t_hat @ inv(T_c*_t)                camera motion to the goal (Corke's xi_Delta)
     T_step     = interp(T_delta, lambda)                translation lambda p, rotation exp(lambda log R)
-    command    = log(T_step) / dt                       camera twist; the ideal plant moves exactly T_step
+    command    = log(T_step) / T_hold                   camera twist; the ideal plant moves exactly T_step
+
+``T_hold`` is the time until the next frame (:func:`stereo6d.runner.frame_hold_s`): the runner holds
+the command that long, so each image moves the camera ``lambda`` of the way whatever the interval
+between frames (at 4 ms control and 30 ms vision, 32 and 28 ms in turn). The controller declares the
+vision period it was built for (``vision_period``) and the runner refuses it in another loop.
 
 The PnP solver is OpenCV's ``SOLVEPNP_SQPNP`` (globally optimal, no initial guess, valid for the
 4 coplanar points of the baselines). ``SOLVEPNP_IPPE``, the planar method, was rejected: in OpenCV
@@ -20,7 +25,7 @@ Eye-to-hand (stereo rig)::
     T_cl_ee_hat = rigid alignment of the marker model P_ee to P_cl_hat (Kabsch, via scipy's
                   Rotation.align_vectors; Umeyama without scale)
     T_step      = interp(inv(T_cl_ee_hat) @ T_cl_ee*_hat, lambda)   body-frame motion of the EE
-    command     = (R_b_cl_nom dc_cl, R_b_cl_nom R_cl_ee_hat log(R_step)) / dt
+    command     = (R_b_cl_nom dc_cl, R_b_cl_nom R_cl_ee_hat log(R_step)) / T_hold
 
 with ``dc_cl = R_cl_ee_hat (R_step c_ee + p_step - c_ee)`` the centroid's displacement (the plant's
 control point). The goal ``T_cl_ee*_hat`` is estimated from the desired features with the same
@@ -41,7 +46,7 @@ from stereo6d.camera import PinholeCamera
 from stereo6d.checks import all_finite, as_array, as_transform
 from stereo6d.errors import ConfigError, DegenerateGeometryError
 from stereo6d.plants import CommandKind, JointState, Observation, require_visible_pixels
-from stereo6d.runner import ControlOutput
+from stereo6d.runner import ControlOutput, frame_hold_s
 from stereo6d.stereo import StereoRig
 
 def estimate_pose_pnp(P_t: np.ndarray, uv: np.ndarray, camera: PinholeCamera) -> np.ndarray:
@@ -116,22 +121,15 @@ def _held(state: _HeldStep | None, obs: Observation) -> ControlOutput | None:
     return ControlOutput(state.command, state, state.log) if state is not None and state.obs is obs else None
 
 
-def _frame_period(state: _HeldStep | None, obs: Observation, dt: float) -> float:
-    """Time the command will be held [s]: the interval since the previous frame (``dt`` at the first
-    frame and when vision runs at every control step)."""
-    if state is None:
-        return dt
-    period = obs.t - state.obs.t
-    return period if period > dt else dt
-
-
 def _new_step(obs: Observation, command: np.ndarray, log: dict) -> ControlOutput:
     return ControlOutput(command, _HeldStep(obs, command, log), log)
 
 
-def _check_fraction(gain: float) -> None:
+def _check_settings(gain: float, vision_period: float | None) -> None:
     if not (np.isfinite(gain) and 0 < gain <= 1):
         raise ConfigError(f"gain: expected the PBVS fraction lambda in (0, 1], got {gain}")
+    if vision_period is not None and not (np.isfinite(vision_period) and vision_period > 0):
+        raise ConfigError(f"vision_period: expected a positive number of seconds or None, got {vision_period}")
 
 
 @dataclass(frozen=True)
@@ -147,13 +145,17 @@ class PBVSEyeInHand:
     T_camera_target_desired : (4, 4)
         Desired pose of the target in the camera frame (Corke's ``pose_d``).
     gain : float
-        Fraction ``lambda`` in (0, 1] of the remaining motion per control step.
+        Fraction ``lambda`` in (0, 1] of the remaining motion per vision frame.
+    vision_period : float or None, s
+        The loop's :attr:`~stereo6d.runner.LoopSettings.vision_period` (None: a frame every control
+        step); each command is held until the next frame of that schedule.
     """
 
     camera: PinholeCamera
     P_target: np.ndarray
     T_camera_target_desired: np.ndarray
     gain: float = 0.1
+    vision_period: float | None = None
     command_kind: CommandKind = field(default=CommandKind.CAMERA_TWIST, init=False)
     _T_target_cdesired: np.ndarray = field(init=False, repr=False)
 
@@ -161,7 +163,7 @@ class PBVSEyeInHand:
         P = as_array(self.P_target, "P_target", (None, 3))
         if P.shape[0] < 4:
             raise ConfigError(f"P_target: expected >= 4 points for PnP, got {P.shape[0]}")
-        _check_fraction(self.gain)
+        _check_settings(self.gain, self.vision_period)
         object.__setattr__(self, "P_target", P)
         object.__setattr__(self, "_T_target_cdesired", se3.inv(as_transform(self.T_camera_target_desired, "T_camera_target_desired")))
 
@@ -176,7 +178,7 @@ class PBVSEyeInHand:
         Returns
         -------
         ControlOutput
-            ``command`` (6,) camera twist [m/s, rad/s] (``log(T_step)/period``); log ``cond`` (NaN: no
+            ``command`` (6,) camera twist [m/s, rad/s] (``log(T_step)/T_hold``); log ``cond`` (NaN: no
             interaction matrix is inverted), ``est_position_error_m`` and ``est_rotation_error_deg``
             (the estimated remaining motion).
         """
@@ -186,7 +188,7 @@ class PBVSEyeInHand:
         uv = require_visible_pixels(obs.views[0], "views[0]")
         T_c_t = estimate_pose_pnp(self.P_target, uv, self.camera)
         T_delta = T_c_t @ self._T_target_cdesired
-        command = se3.log_twist(se3.interpolate(T_delta, self.gain)) / _frame_period(state, obs, dt)
+        command = se3.log_twist(se3.interpolate(T_delta, self.gain)) / frame_hold_s(t, dt, self.vision_period)
         return _new_step(obs, command, _log(T_delta))
 
 
@@ -206,7 +208,10 @@ class PBVSStereo:
     uv_desired_l, uv_desired_r : (N, 2) px
         Desired features; the goal pose ``T_cl_ee*`` is estimated from them with the nominal rig.
     gain : float
-        Fraction ``lambda`` in (0, 1] per control step.
+        Fraction ``lambda`` in (0, 1] of the remaining motion per vision frame.
+    vision_period : float or None, s
+        The loop's :attr:`~stereo6d.runner.LoopSettings.vision_period` (None: a frame every control
+        step); each command is held until the next frame of that schedule.
     """
 
     nominal_rig: StereoRig
@@ -215,11 +220,12 @@ class PBVSStereo:
     uv_desired_l: np.ndarray
     uv_desired_r: np.ndarray
     gain: float = 0.1
+    vision_period: float | None = None
     command_kind: CommandKind = field(default=CommandKind.EE_TWIST, init=False)
     _T_cl_ee_desired: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        _check_fraction(self.gain)
+        _check_settings(self.gain, self.vision_period)
         object.__setattr__(self, "T_b_cl_nominal", as_transform(self.T_b_cl_nominal, "T_b_cl_nominal"))
         object.__setattr__(self, "P_ee", as_array(self.P_ee, "P_ee", (None, 3)))
         object.__setattr__(self, "_T_cl_ee_desired", self.estimate_T_cl_ee(self.uv_desired_l, self.uv_desired_r))
@@ -254,7 +260,7 @@ class PBVSStereo:
         dc_cl = R_cl_ee @ (T_step[:3, :3] @ c_ee + T_step[:3, 3] - c_ee)
         w_cl = R_cl_ee @ se3.log_so3(T_step[:3, :3])
         R_b_cl = self.T_b_cl_nominal[:3, :3]
-        command = np.concatenate([R_b_cl @ dc_cl, R_b_cl @ w_cl]) / _frame_period(state, obs, dt)
+        command = np.concatenate([R_b_cl @ dc_cl, R_b_cl @ w_cl]) / frame_hold_s(t, dt, self.vision_period)
         return _new_step(obs, command, _log(T_delta))
 
 

@@ -34,9 +34,9 @@ def test_e3_quick_regulation_converges_exponentially_and_tracks(e3):
     assert reg["final_position_error_px"] < 1.0 and reg["final_orientation_error_deg"] < 0.2
     # exact features: steady state (mean over the last 0.5 s) below 1 px and 0.1 deg
     assert reg["steady_position_error_px"] < 1.0 and reg["steady_orientation_error_deg"] < 0.1
-    assert reg["convergence_rate_per_s"] > 2.0
+    assert reg["convergence_rate_per_s"] > 2.4  # measured 4.88 /s
     assert reg["saturated_fraction"] < 0.05
-    assert m["tracking"]["rms_tracking_error_px"] < 60.0
+    assert m["tracking"]["rms_tracking_error_px"] < 45.0  # measured 21.8 px
     trace = load_trace(out / "traces" / "regulation.npz")
     assert trace["tau"].shape[1] == 6 and not trace["holding"].any()
     np.testing.assert_allclose(json.loads((out / "summary.json").read_text())["metrics"]["regulation"]["final_position_error_px"],
@@ -47,8 +47,9 @@ def test_e6_quick_adaptation_and_chattering(e6):
     _, summary = e6
     assert summary["status"] == "completed"
     m = summary["metrics"]
-    assert m["payload"]["payload_rms_reduction"] >= 0.5
-    assert m["chattering"]["torque_hf_energy_ratio"] >= 10.0
+    # measured: reduction 0.964 (3.6 % of the fixed-parameter error left), ratio 2.5e4
+    assert m["payload"]["payload_rms_reduction"] >= 0.9
+    assert m["chattering"]["torque_hf_energy_ratio"] >= 1e4
     assert m["chattering"]["adaptive"]["final_position_error_px"] < 2.0
 
 

@@ -21,7 +21,8 @@ def test_e4_feedforward_cuts_the_line_tracking_error(tmp_path):
     summary = run_experiment(config, tmp_path / "e4", progress=False)
     m = summary["metrics"]
     assert summary["status"] == "completed"
-    assert m["line_ff"]["rms_tracking_error_px"] < 0.5 * m["line_no_ff"]["rms_tracking_error_px"]
+    # measured 2.00 px against 72.0 px (0.028x)
+    assert m["line_ff"]["rms_tracking_error_px"] < 0.07 * m["line_no_ff"]["rms_tracking_error_px"]
     assert m["line_ff"]["lag_s"] < m["line_no_ff"]["lag_s"]
     assert (tmp_path / "e4" / "traces" / "line_ff.npz").exists()
 

@@ -256,7 +256,7 @@ def test_adaptive_law_converges_exponentially_with_30ms_vision():
     run = simulate(SlidingModeVariant.ADAPTIVE_SECOND_ORDER, T_end=3.5, vision_period=0.032)
     assert run["e_px"][0] > 400 and run["e_deg"][0] > 30
     assert run["e_px"][-1] < 1.0 and run["e_deg"][-1] < 0.1
-    assert convergence_rate(run) > 1.0
+    assert convergence_rate(run) > 3.0  # measured 6.4 /s
     assert not run["saturated"].any()
     # no reaching phase: S_s starts at zero
     assert run["S_s"][0] == 0.0
@@ -269,7 +269,7 @@ def test_first_order_sign_law_chatters():
     sign = simulate(SlidingModeVariant.FIRST_ORDER_SIGN, T_end=4.0, theta_scale=1.0)
     assert sign["e_px"][-1] < 5.0
     ratio = high_frequency_energy(sign["tau"], 1.0) / high_frequency_energy(smooth["tau"], 1.0)
-    assert ratio >= 10.0
+    assert ratio >= 1.5e4  # measured 3.4e4
 
 
 @pytest.mark.slow
@@ -280,8 +280,9 @@ def test_adaptation_beats_fixed_parameters_with_unknown_payload():
     for variant in (SlidingModeVariant.ADAPTIVE_SECOND_ORDER, SlidingModeVariant.NON_ADAPTIVE):
         run = simulate(variant, T_end=10.0, payload=2.0, theta_scale=1.0, track=track)
         rms[variant] = np.sqrt(np.mean(run["e_px"][run["t"] >= 4.0] ** 2))
-    assert rms[SlidingModeVariant.ADAPTIVE_SECOND_ORDER] < 0.5 * rms[SlidingModeVariant.NON_ADAPTIVE]
-    assert rms[SlidingModeVariant.ADAPTIVE_SECOND_ORDER] < 20.0  # px; 5.4 px measured with the default gains
+    # measured 4.6 px against 1597 px (0.0029x)
+    assert rms[SlidingModeVariant.ADAPTIVE_SECOND_ORDER] < 0.008 * rms[SlidingModeVariant.NON_ADAPTIVE]
+    assert rms[SlidingModeVariant.ADAPTIVE_SECOND_ORDER] < 10.0
 
 
 # ------------------------------------------------------------------- the controller, closed loop
@@ -515,11 +516,11 @@ def test_measured_rate_removes_the_residual_of_a_wrong_rig_rotation():
         if source is RateSource.MODEL:
             predicted = miscalibration_residual(plant.T_b_cl[None, :3, :3], R_RIG_ERROR @ plant.T_b_cl[:3, :3], np.eye(3),
                                                 TASK_RATE[None], SlidingModeGains().alpha, True)[0]
-            assert steady[source] == pytest.approx(predicted, rel=0.2)  # measured 8.15 px
+            assert steady[source] == pytest.approx(predicted, rel=0.01)  # measured 8.150 px, predicted 8.114 (0.44 %)
             assert np.isnan(tr["W_s_dot_bias"]).all()
         else:
             assert np.isfinite(tr["W_s_dot_bias"]).all() and np.isfinite(tr["W_s_filtered"]).all()
-    assert steady[RateSource.MEASURED] < 0.2 * steady[RateSource.MODEL]  # measured 0.01 px vs 8.15 px
+    assert steady[RateSource.MEASURED] < 0.01 * steady[RateSource.MODEL]  # measured 0.024 px vs 8.15 px
 
 
 # ------------------------------------------------------------------------ estimated rig rotation

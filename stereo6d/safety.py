@@ -13,11 +13,14 @@ singularity           on ``c = cond(J_R(q))``, when the command moves towards a 
                       condition number grows along it): scale by ``(c_high - c)/(c_high - c_low)``
                       for ``c_low < c < c_high``; stop (hold) for ``c >= c_high``
 joint limits          a joint inside ``joint_margin`` of a limit may not be driven towards it
+                      (velocity: its command is zeroed; torque: the damped hold on every joint,
+                      since the inertia coupling lets any joint's torque drive the blocked one)
 velocity / torque     the command is scaled (direction kept) so that no component exceeds the limit
 ====================  ==========================================================================
 
 The hold command is zero for velocity-level controllers and ``tau = g(q) - D q_dot`` (gravity
-compensation plus damping ``D = hold_damping``) for torque-level ones.
+compensation plus damping ``D = hold_damping``) for torque-level ones, through the torque limit like
+any torque command (``TORQUE_LIMITED`` is then flagged with the hold).
 
 Every step logs ``safety_status`` (the most severe :class:`SafetyStatus` of the step, an int code),
 ``safety_flags`` (bit ``1 << status`` set for every intervention of the step), ``safety_scale`` (the
@@ -271,20 +274,29 @@ class SafetyEnvelope:
             if flags & (1 << SafetyStatus.STOP_SINGULARITY):
                 command = None
         if command is None:
-            command = self._hold(joints)
+            command, flags = self._hold(joints, flags)
             scale = 0.0
         worst = SafetyStatus(max((s for s in SafetyStatus if flags & (1 << s)), default=SafetyStatus.OK))
         log = {**inner_log, "safety_status": int(worst), "safety_flags": flags, "safety_scale": scale, "cond_J_R": cond}
         return ControlOutput(command, SafetyState(inner, ready, last_uv, last_t, outlier_t), log)
 
     # ---------------------------------------------------------------- internals
-    def _hold(self, joints: JointState | None) -> np.ndarray:
+    def _hold(self, joints: JointState | None, flags: int) -> tuple[np.ndarray, int]:
+        """The hold command and the flags with ``TORQUE_LIMITED`` added when the torque limit cut the
+        damping part of a torque hold (gravity compensation is kept, as for any torque command)."""
         if not self.torque:
             n = 6 if joints is None or self.command_kind is not CommandKind.JOINT_VELOCITY else len(joints.q)
-            return np.zeros(n)
+            return np.zeros(n), flags
         if joints is None:
             raise ConfigError("SafetyEnvelope: a torque-level hold needs the plant's joint state")
-        return np.asarray(self.gravity(joints.q), float) - self.limits.hold_damping * joints.dq
+        g = np.asarray(self.gravity(joints.q), float)
+        tau = g - self.limits.hold_damping * joints.dq
+        if self.limits.torque_limit is not None:
+            limited, _ = scale_to_limit(tau, self.limits.torque_limit, g)
+            if not np.array_equal(limited, tau):
+                flags |= 1 << SafetyStatus.TORQUE_LIMITED
+            tau = limited
+        return tau, flags
 
     def _joint_velocity(self, command: np.ndarray, joints: JointState, J: np.ndarray) -> np.ndarray:
         """The joint motion the command produces (for the look-ahead), rad/s."""
@@ -300,19 +312,23 @@ class SafetyEnvelope:
         scale, cond = 1.0, float("nan")
         joint_space = self.command_kind in (CommandKind.JOINT_VELOCITY, CommandKind.JOINT_TORQUE)
         if joints is not None and joint_space and lim.q_lower is not None:
-            # a torque pushes towards a limit when its part beyond gravity compensation does
+            # a torque pushes towards a limit when its part beyond gravity compensation does; a joint
+            # already moving towards it is driven there too (the torque law may be only slowing it)
             push = command - g
+            up, down = push > 0, push < 0
+            if self.torque:
+                up, down = up | (joints.dq > 0), down | (joints.dq < 0)
             near_hi = joints.q >= lim.q_upper - lim.joint_margin
             near_lo = joints.q <= lim.q_lower + lim.joint_margin
-            blocked = (near_hi & (push > 0)) | (near_lo & (push < 0))
+            blocked = (near_hi & up) | (near_lo & down)
             if np.any(blocked):
                 flags |= 1 << SafetyStatus.JOINT_LIMIT
-                command = command.copy()
                 if self.torque:
-                    toward = (near_hi & (joints.dq > 0)) | (near_lo & (joints.dq < 0))
-                    damping = np.broadcast_to(lim.hold_damping, command.shape)
-                    command[blocked] = g[blocked] - damping[blocked] * joints.dq[blocked] * toward[blocked]
+                    # the damped hold on every joint: through the inertia coupling, the other joints'
+                    # torques would drive the blocked one on past its limit
+                    command = g - lim.hold_damping * joints.dq
                 else:
+                    command = command.copy()
                     command[blocked] = 0.0
         if joints is not None and self.jacobian is not None:
             J = self.jacobian(joints.q)

@@ -10,7 +10,7 @@ from stereo6d import se3
 from stereo6d.camera import PinholeCamera
 from stereo6d.control.ibvs import IBVS, DepthMode
 from stereo6d.dynamics import default_xarm6_urdf, load_arm
-from stereo6d.errors import ConfigError
+from stereo6d.errors import ConfigError, DegenerateGeometryError
 from stereo6d.faults import FaultyPlant, LoseAllPoints
 from stereo6d.plants import CommandKind, FreeFlyingEndEffector, JointState, Observation, View
 from stereo6d.runner import ControlOutput, LoopSettings, Status, run
@@ -301,3 +301,116 @@ def test_torque_hold_is_gravity_compensated_and_recovers():
 
 def _q_during(result, mask):
     return result.trace["q"][mask]
+
+
+# ------------------------------------------------------------------------------ the torque limiter
+Q_TORQUE_GOAL = Q0 + np.array([0.1, 0.05, -0.05, 0.1, -0.1, 0.1])
+HOLD_DAMPING = 20.0 * np.diag(ARM.mass_matrix(Q0))  # 20/s on each joint's own inertia
+# headroom over gravity at Q0 of 0.1 N m plus half of gravity: the law's torques beyond gravity
+# (0.8 N m on the base at the start, 0.05 on the wrist) are cut, gravity compensation fits
+TIGHT_TORQUE = 1.5 * np.abs(ARM.gravity(Q0)) + 0.1
+
+
+class RecordsTorque:
+    """A torque law whose log carries its own (unlimited) torque, ``tau_law``."""
+
+    def __init__(self, law):
+        self.law, self.command_kind = law, law.command_kind
+
+    def initial_state(self, obs, joints):
+        return self.law.initial_state(obs, joints)
+
+    def step(self, state, obs, joints, t, dt):
+        out = self.law.step(state, obs, joints, t, dt)
+        return ControlOutput(out.command, out.state, {**out.log, "tau_law": out.command})
+
+
+def _torque_run(limits, faults=(), steps=1000, q_goal=Q_TORQUE_GOAL, jacobian=None):
+    plant = ArmPlant(Q0, CommandKind.JOINT_TORQUE)
+    vel, desired = arm_ibvs(plant, q_goal)
+    env = SafetyEnvelope(RecordsTorque(GravityCompensatedVelocity(vel)), limits, gravity=ARM.gravity, jacobian=jacobian)
+    return run(FaultyPlant(plant, list(faults), np.random.default_rng(0)), env, settings(steps), desired=desired), plant
+
+
+def _flagged(result, status):
+    return (result.trace["safety_flags"].astype(np.int64) & (1 << status)) != 0
+
+
+def test_torque_limit_cuts_the_part_beyond_gravity_and_the_arm_still_converges():
+    result, plant = _torque_run(SafetyLimits(vision_timeout=0.1, torque_limit=TIGHT_TORQUE, hold_damping=HOLD_DAMPING))
+    tr = result.trace
+    limited = _flagged(result, SafetyStatus.TORQUE_LIMITED)
+    assert limited.sum() > 20  # measured 72 steps
+    assert np.all(tr["safety_status"][limited] == SafetyStatus.TORQUE_LIMITED)
+    tau, tau_law = tr["command"], tr["tau_law"]
+    assert np.all(np.abs(tau) <= TIGHT_TORQUE + 1e-9)
+    # a limited step has a joint at its limit, and only the part beyond gravity was scaled, all of it
+    # by the logged factor
+    g = np.array([ARM.gravity(q) for q in tr["q"]])
+    s = tr["safety_scale"]
+    assert np.all(s[limited] < 1.0) and np.all(s[~limited] == 1.0)
+    np.testing.assert_allclose(np.max(np.abs(tau[limited]) / TIGHT_TORQUE, axis=1), 1.0, rtol=1e-9)
+    np.testing.assert_allclose(tau - g, s[:, None] * (tau_law - g), atol=1e-9)
+    assert result.final("feature_error_px") < 0.5
+    np.testing.assert_allclose(plant.q, Q_TORQUE_GOAL, atol=1e-4)
+
+
+def test_torque_hold_goes_through_the_torque_limit():
+    # points lost while the arm moves: the damping of the hold, D q_dot, would exceed the limit
+    limits = SafetyLimits(vision_timeout=0.1, torque_limit=TIGHT_TORQUE, hold_damping=HOLD_DAMPING)
+    result, plant = _torque_run(limits, [LoseAllPoints.starting(0.3, 0.3)])
+    tr = result.trace
+    holding = tr["safety_status"] == SafetyStatus.HOLD_FEATURES_LOST
+    assert holding.sum() > 60
+    assert np.all(np.abs(tr["command"]) <= TIGHT_TORQUE + 1e-9)  # the unlimited hold reached 6.8x the limit
+    assert np.any(holding & _flagged(result, SafetyStatus.TORQUE_LIMITED))
+    assert result.final("feature_error_px") < 0.5
+    np.testing.assert_allclose(plant.q, Q_TORQUE_GOAL, atol=1e-4)
+
+
+def test_torque_joint_limit_stops_the_arm_inside_the_margin():
+    margin = 0.05
+    q_goal = Q0.copy()
+    q_goal[2] = ARM.q_upper[2] + 0.15  # beyond the elbow limit
+    limits = SafetyLimits(joint_margin=margin, q_lower=ARM.q_lower, q_upper=ARM.q_upper, hold_damping=HOLD_DAMPING,
+                          torque_limit=ARM.tau_max)
+    result, plant = _torque_run(limits, q_goal=q_goal, jacobian=ARM.marker_jacobian)
+    q2 = result.trace["q"][:, 2]
+    assert _flagged(result, SafetyStatus.JOINT_LIMIT).sum() > 100
+    # never past the limit, stopped in the margin (measured 12.5 mm short of it); before, the law
+    # slowing the joint towards q_dot_ref counted as no push and the arm reached the goal, 0.15 rad
+    # beyond the limit
+    assert np.max(q2) < ARM.q_upper[2]
+    assert q2[-1] > ARM.q_upper[2] - margin
+    assert np.ptp(q2[-100:]) < 1e-6
+    bare, _ = _torque_run(SafetyLimits(vision_timeout=None, torque_limit=ARM.tau_max, hold_damping=HOLD_DAMPING), q_goal=q_goal)
+    assert np.max(bare.trace["q"][:, 2]) > ARM.q_upper[2] + 0.1  # the scene does drive the joint past it
+
+
+class DegenerateBetween:
+    """Wraps a controller; its step raises DegenerateGeometryError for frames captured in [t0, t1)."""
+
+    def __init__(self, inner, t0, t1):
+        self.inner, self.t0, self.t1, self.command_kind = inner, t0, t1, inner.command_kind
+
+    def initial_state(self, obs, joints):
+        return self.inner.initial_state(obs, joints)
+
+    def step(self, state, obs, joints, t, dt):
+        if self.t0 <= obs.t < self.t1:
+            raise DegenerateGeometryError("degenerate frame")
+        return self.inner.step(state, obs, joints, t, dt)
+
+
+def test_degenerate_geometry_is_held_and_the_arm_keeps_still():
+    plant = ArmPlant(Q0)
+    ctrl, desired = arm_ibvs(plant, Q_TORQUE_GOAL)
+    result = run(plant, SafetyEnvelope(DegenerateBetween(ctrl, 0.5, 0.8), SafetyLimits()), settings(1000), desired=desired)
+    tr = result.trace
+    during = (tr["t"] >= 0.5 + VISION) & (tr["t"] < 0.8)
+    degenerate = tr["safety_status"] == SafetyStatus.HOLD_DEGENERATE
+    assert np.all(degenerate[during]) and np.all(tr["command"][degenerate] == 0.0)
+    assert np.ptp(tr["q"][degenerate], axis=0).max() < 1e-12  # the arm does not move while held
+    assert np.ptp(tr["q"][during], axis=0).max() < 1e-12
+    assert result.final("feature_error_px") < 0.5
+    np.testing.assert_allclose(plant.q, Q_TORQUE_GOAL, atol=1e-4)

@@ -109,12 +109,16 @@ def test_occlusion_touches_one_point_of_the_chosen_camera():
 
 
 def test_all_points_lost_for_half_a_second():
-    plant, result = run_scene([LoseAllPoints.starting(1.0, 0.5)])
+    plant, controller, desired = scene([LoseAllPoints.starting(1.0, 0.5)])
+    poses = []  # the true pose after each step
+    result = run(plant, controller, SETTINGS, desired=desired, T_desired=T_B_EE_DESIRED,
+                 on_step=lambda k, record: poses.append(plant.true_pose().copy()))
     during = window(result, 1.0 + VISION, 1.5)
     assert held(result, during)
-    # the pose does not move during the hold
-    dp = result.trace["position_error_m"][during]
-    assert np.ptp(dp) < 1e-12
+    # the end-effector does not move during the hold: it keeps the pose it had when the hold began
+    first = np.flatnonzero(during)[0]
+    np.testing.assert_allclose(np.array(poses)[during], np.broadcast_to(poses[first - 1], (during.sum(), 4, 4)), rtol=0, atol=1e-12)
+    assert se3.pose_error(poses[first - 1], poses[0])[0] > 0.01  # and it had moved before
     after = window(result, 1.5 + VISION, 1.6)
     assert np.all(result.trace["safety_status"][after] == SafetyStatus.OK)
     assert result.final("feature_error_px") < 0.5 and result.final("position_error_m") < 1e-4
@@ -143,6 +147,21 @@ def test_rig_bump_is_absorbed_in_the_image():
     assert result.final("position_error_m") > 0.01
     np.testing.assert_allclose(se3.pose_error(plant.plant.T_b_cl, T_B_CL)[1], math.radians(5.0), atol=1e-9)
     assert plant.events == [{"t": pytest.approx(2.0, abs=DT), "fault": "rig_bump", "index": 0, "event": "applied"}]
+
+
+def test_rig_bump_with_the_outlier_gate_costs_exactly_one_held_frame():
+    # the bump moves every point ~70 px at once: the gate rejects the first frame after it, and the
+    # next frame, compared with that one, is trusted again
+    limits = SafetyLimits(vision_timeout=0.1, max_feature_jump_px=15.0)
+    plant, result = run_scene([RigBump(2.0, angle_deg=5.0)], limits=limits)
+    tr = result.trace
+    gated = tr["safety_status"] == SafetyStatus.HOLD_OUTLIER
+    k = np.flatnonzero(gated)
+    first_frame_after = np.flatnonzero(tr["fresh_frame"] & (tr["t"] >= 2.0))[0]
+    next_frame = np.flatnonzero(tr["fresh_frame"] & (tr["t"] > tr["t"][first_frame_after]))[0]
+    np.testing.assert_array_equal(k, np.arange(first_frame_after, next_frame))  # that frame's steps, no more
+    assert held(result, gated) and np.all(tr["safety_status"][~gated] == SafetyStatus.OK)
+    assert result.final("feature_error_px") < 0.5
 
 
 def test_bump_rig_needs_a_rig():

@@ -101,13 +101,32 @@ def test_camera_processes_report_errors_and_stop_when_the_plant_is_dropped():
     assert all(p.wait(5.0) == 0 for p in processes)
 
 
-def test_rendered_loop_timing_accounts_for_the_wall_time():
-    r = rendered_loop_timing(0.3)
+def test_rendered_loop_timing_puts_the_time_where_it_is_spent(monkeypatch):
+    # known delays in the controller's step and in the plant's log (which only the runner calls): each
+    # lands in its own part, and neither in the other (runner_s is what the other parts leave)
+    import time
+
+    from stereo6d.control.sixd import SixDController
+
+    calls = {"step": 0, "log": 0}
+
+    def delayed(name, seconds, f):
+        def wrapper(*args, **kwargs):
+            calls[name] += 1
+            time.sleep(seconds)
+            return f(*args, **kwargs)
+        return wrapper
+
+    monkeypatch.setattr(SixDController, "step", delayed("step", 0.02, SixDController.step))
+    monkeypatch.setattr(PyBulletPlant, "log", delayed("log", 0.003, PyBulletPlant.log))
+    r = rendered_loop_timing(0.3, camera_processes=False)
     assert r["sim_s"] == pytest.approx(0.3) and r["frames"] == 10
-    parts = ("render_s", "observe_other_s", "physics_s", "apply_other_s", "controller_s", "runner_s")
-    assert all(r[k] > 0 for k in parts)
-    assert sum(r[k] for k in parts) == pytest.approx(r["wall_s"])
-    assert r["overhead"] == pytest.approx((r["wall_s"] - r["render_s"]) / r["render_s"])
+    assert all(r[k] > 0 for k in ("render_s", "observe_other_s", "physics_s", "apply_other_s", "controller_s", "runner_s"))
+    in_controller, in_runner = 0.02 * calls["step"], 0.003 * calls["log"]
+    assert calls["step"] >= 10 and calls["log"] == 75
+    assert in_controller <= r["controller_s"] < in_controller + in_runner
+    assert in_runner <= r["runner_s"] < in_runner + in_controller
+    assert r["render_s"] <= r["render_calls_s"] and r["physics_s"] < r["wall_s"] - in_controller - in_runner
 
 
 def test_dls_solve_matches_the_normal_equations():

@@ -8,7 +8,7 @@ on the same machine::
 
 It times ``IBVS.step`` (project the points, build the Jacobian with the true depths, pseudo-inverse,
 update the camera pose) on Corke's standard example (RVC §15.2.2), the same example and the same
-per-iteration work as ``stereo6d.control.ibvs.bench_step_us``, and prints one JSON object.
+per-iteration work as ``stereo6d.bench.ibvs_step_us``, and prints one JSON object.
 """
 
 import json

@@ -1,4 +1,5 @@
-"""Target-motion estimation: a Kalman filter on the target's 6D visual pose (method.md §4).
+"""Visual-pose estimation: a Kalman filter on the target's 6D visual pose (method.md §4) and the
+end-effector's visual-rate observer.
 
 The target's visual pose ``W_target = [x_s, y_s, z_s, alpha, beta, gamma]`` (6,) [px, px, px, rad,
 rad, rad] is measured at the vision rate (30 ms) and needed at the control rate (4 ms). One adapter,
@@ -18,6 +19,10 @@ Each axis is an independent chain of integrators driven by continuous white nois
 density ``q`` (white acceleration for constant velocity, white jerk for constant acceleration;
 Bar-Shalom, Li & Kirubarajan, *Estimation with Applications to Tracking and Navigation*, 2001,
 §6.2-6.3). Position and angle axes get separate densities because their units differ.
+
+The same filter, on the discrepancy between the end-effector's measured ``W_s`` and the model rate's
+integral, estimates the visual-rate bias ``b_hat`` of the sliding-mode law
+(:class:`VisualRateObserver`).
 """
 
 from __future__ import annotations
@@ -418,3 +423,90 @@ def _frozen(a: np.ndarray) -> np.ndarray:
     a = np.array(a, dtype=float)
     a.flags.writeable = False
     return a
+
+
+class VisualRateObserver:
+    """Complementary estimate of the end-effector's visual rate and pose (the sliding-mode law's
+    :attr:`stereo6d.control.sliding_mode.RateSource.MEASURED`).
+
+    The model rate ``u = J_img_hat J_R q_dot`` (px/s, rad/s) is exact up to the unknown
+    ``Q = J_img J_img_hat^-1``; the true rate is ``W_s_dot = u + b`` with ``b = (Q - I) u`` plus
+    whatever moves the marker in the images without ``q_dot`` (the rig moved by hand). The
+    observer is a Kalman filter on ``W_s`` with ``u`` as a known input and ``b`` a random walk::
+
+        W_model(t) = W_s(t0) + int_t0^t u dt            per control step (:meth:`advance`)
+        d_k        = W_s,meas(t_k) - W_model(t_k)        per frame (:meth:`update`)
+        d          ~ constant velocity, rate b           TargetFilter on d
+        tau b_hat_dot = d_dot_hat_k - b_hat              per control step, d_dot_hat_k of the last frame
+        W_s_hat_k  = W_model(t_k) + d_hat_k              filtered pose at the capture time
+
+    (a Kalman filter on ``[W_s, b]`` with ``W_s_dot = u + b`` is the same filter on ``d``). The fast
+    part of the motion comes from ``u`` at the control rate, only the slow discrepancy from the
+    30 ms images: ``b_hat`` needs no difference of images and no model of the arm's accelerations,
+    and ``W_s_hat`` follows the arm without the filter's lag while smoothing the detection noise
+    of ``W_s`` (``z_s`` above all). Measurement covariance ``R = sigma_uv^2 J J^T`` with
+    ``J = dW_s/duv`` (:meth:`stereo6d.visual_space.VisualSpace.measurement_jacobian`). A frame with
+    a latency is compared with ``W_model(t_k) = W_model(t) - (t - t_k) u``.
+
+    Mutable (one instance per run, carried in the controller's state,
+    :class:`stereo6d.control.sliding_mode.SmcControllerState`).
+
+    Parameters
+    ----------
+    W_s0 : (6,) px, rad
+        First measured visual pose, at ``t0``.
+    t0 : float, s
+        Its capture time.
+    config : TargetFilterConfig
+        The constant-velocity filter on ``d`` (the law's ``rate_q_px``, ``rate_q_rad``).
+    tau_s : float >= 0, s
+        Time constant of the low-pass from the filter's rate of ``d`` to ``b_hat`` (0: none).
+    b0 : (6,) px/s, rad/s, optional
+        Initial bias (e.g. the previous estimate when restarting after lost features); zero by default.
+
+    Raises
+    ------
+    ConfigError
+        ``tau_s`` negative or not finite.
+    """
+
+    def __init__(self, W_s0: np.ndarray, t0: float, config: TargetFilterConfig, tau_s: float,
+                 b0: np.ndarray | None = None):
+        if not (math.isfinite(tau_s) and tau_s >= 0.0):
+            raise ConfigError(f"VisualRateObserver.tau_s: expected a finite value >= 0, got {tau_s}")
+        W_s0 = as_array(W_s0, "W_s0", (6,))
+        b = np.zeros(6) if b0 is None else as_array(b0, "b0", (6,)).copy()
+        self.tau = tau_s
+        self._dt_gain = (math.nan, 1.0)  # (dt, 1 - exp(-dt / tau)) of the last control period
+        self.filter = TargetFilter(np.zeros(6), config, W_dot0=b)
+        self._W_model = W_s0.copy()
+        self._u = np.zeros(6)
+        self._t = self.t_frame = float(t0)
+        self.bias = b
+        self._d_dot = b
+        self.W_s = W_s0.copy()
+
+    def advance(self, W_s_dot_model: np.ndarray, dt: float) -> None:
+        """Integrate the model rate ``u`` (6,) [px/s, rad/s] over one control period ``dt`` [s] and
+        move ``b_hat`` towards the last frame's rate of ``d`` (first-order low-pass, continuous)."""
+        self._W_model += dt * W_s_dot_model
+        self._u = W_s_dot_model
+        self._t += dt
+        if dt != self._dt_gain[0]:
+            self._dt_gain = (dt, 1.0 if self.tau == 0.0 else -math.expm1(-dt / self.tau))
+        self.bias = self.bias + self._dt_gain[1] * (self._d_dot - self.bias)
+
+    def update(self, t_frame: float, W_s_meas: np.ndarray | None, R: np.ndarray | None = None) -> None:
+        """Correct with the frame captured at ``t_frame`` [s]: ``W_s_meas`` (6,) [px, rad] with
+        covariance ``R`` (6, 6), or None (not measured: prediction only)."""
+        dt = t_frame - self.t_frame
+        if not dt > 0.0:
+            return
+        self.filter.predict(dt)
+        self.t_frame = t_frame
+        W_model = self._W_model - (self._t - t_frame) * self._u
+        self.filter.update(None if W_s_meas is None else W_s_meas - W_model, R)
+        d, self._d_dot, _ = self.filter.extrapolate(0.0)
+        W_s = W_model + d
+        W_s[3:] = wrap_angle(W_s[3:])  # the filter's angles are continuous
+        self.W_s = W_s

@@ -21,6 +21,7 @@ from stereo6d.estimation import (
     TargetFilter,
     TargetFilterConfig,
     TargetFilterLog,
+    VisualRateObserver,
     process_noise,
     transition_matrix,
 )
@@ -316,3 +317,29 @@ def test_an_abrupt_start_resets_the_filter_with_the_new_rate():
     assert all(e is FilterEvent.UPDATED for e in events[2:])
     np.testing.assert_allclose(filt.W_dot, rate, rtol=1e-6, atol=1e-6)
     assert filt.n_gated == 2
+
+
+# ------------------------------------------------------------------------ measured visual rate
+def test_rate_observer_recovers_the_bias_and_the_pose():
+    from stereo6d.control.sliding_mode import visual_error
+
+    # true rate = model rate u + b, frames every 30 ms, control every 4 ms
+    rng = np.random.default_rng(3)
+    b, u = np.r_[40.0, -25.0, 10.0, 0.02, -0.01, 0.03], np.r_[100.0, 50.0, -30.0, 0.1, 0.0, -0.05]
+    W0 = np.r_[10.0, 20.0, 5000.0, 0.3, -0.2, np.pi - 0.05]  # gamma_s crosses +-pi
+    obs = VisualRateObserver(W0, 0.0, TargetFilterConfig(q_px=1e3, q_rad=1e-3), tau_s=0.1)
+    W_true, t = W0.copy(), 0.0
+    for k in range(1, 745):  # ends on a frame: W_s is the pose at the last capture time
+        obs.advance(u, DT_CONTROL)
+        W_true, t = W_true + DT_CONTROL * (u + b), k * DT_CONTROL
+        if k % 8 == 0:  # 32 ms frames with 0.3 px / 3 mrad noise
+            noisy = W_true + rng.normal(size=6) * np.r_[0.3, 0.3, 0.3, 3e-3, 3e-3, 3e-3]
+            obs.update(t, visual_error(noisy, np.zeros(6)), np.diag(np.r_[[0.09] * 3, [9e-6] * 3]))
+    assert np.all(np.abs(obs.bias - b) < np.r_[[3.0] * 3, [0.02] * 3]), obs.bias - b
+    assert np.all(np.abs(visual_error(obs.W_s, W_true)) < np.r_[[1.0] * 3, [0.01] * 3]), visual_error(obs.W_s, W_true)
+    assert -np.pi < obs.W_s[5] <= np.pi
+
+
+def test_rate_observer_refuses_a_negative_time_constant():
+    with pytest.raises(ConfigError, match="tau_s"):
+        VisualRateObserver(np.zeros(6), 0.0, TargetFilterConfig(), tau_s=-1.0)

@@ -417,7 +417,7 @@ if __name__ == "__main__":
 def test_trace_poses_of_the_float_path_match_true_pose():
     # an end-effector plant hands the runner its pose as floats; a wrapper with its own true_pose()
     # takes the array path: both traces must agree exactly
-    from stereo6d.control.sixd import _bench_setup
+    from stereo6d.bench import ideal_eye_to_hand_setup
 
     class ArrayPose:
         def __init__(self, plant):
@@ -432,7 +432,7 @@ def test_trace_poses_of_the_float_path_match_true_pose():
     settings = LoopSettings(0.004, 60, vision_period=0.03, feature_tolerance_px=None)
     traces = []
     for wrap in (lambda p: p, ArrayPose):
-        plant, controller, T_desired = _bench_setup()
+        plant, controller, T_desired = ideal_eye_to_hand_setup()
         traces.append(run(wrap(plant), controller, settings, desired=plant.features_at(T_desired), T_desired=T_desired).trace)
     for key in ("position_error_m", "rotation_error_deg", "command", "feature_error_px"):
         np.testing.assert_array_equal(traces[0][key], traces[1][key], err_msg=key)

@@ -352,21 +352,3 @@ class IBVS:
         if self.interaction is InteractionMatrix.MEAN:
             J = 0.5 * (J + self._L_desired)
         return J, depth_mean, depths
-
-
-def bench_step_us() -> float:
-    """Median time [us] of one closed-loop iteration of Corke's 4-point monocular IBVS example on the
-    ideal plant: observe (project), build ``L_hat`` (CURRENT, TRUE depth), solve, integrate the pose."""
-    from stereo6d.bench import median_us
-    from stereo6d.trials import build_controller, corke_ibvs_example, make_plant
-
-    trial_set = corke_ibvs_example()
-    trial = trial_set.trials[0]
-    plant = make_plant(trial_set, trial)
-    controller = build_controller("ibvs", trial_set, trial, plant, {})
-
-    def iteration() -> None:
-        out = controller.step(None, plant.observe(), None, plant.time, 1.0)
-        plant.apply(out.command, 1.0)
-
-    return median_us(iteration, n=2000)

@@ -267,21 +267,3 @@ class PBVSStereo:
 def _log(T_delta: np.ndarray) -> dict:
     dp, dr = se3.pose_error(np.eye(4), T_delta)
     return {"cond": float("nan"), "est_position_error_m": dp, "est_rotation_error_deg": float(np.degrees(dr))}
-
-
-def bench_step_us() -> float:
-    """Median time [us] of one closed-loop iteration of monocular PBVS (SQPnP) on the ideal plant,
-    Corke's 4-point example: observe, estimate the pose, interpolate, integrate the pose."""
-    from stereo6d.bench import median_us
-    from stereo6d.trials import build_controller, corke_ibvs_example, make_plant
-
-    trial_set = corke_ibvs_example()
-    trial = trial_set.trials[0]
-    plant = make_plant(trial_set, trial)
-    controller = build_controller("pbvs", trial_set, trial, plant, {})
-
-    def iteration() -> None:
-        out = controller.step(None, plant.observe(), None, plant.time, 1.0)
-        plant.apply(out.command, 1.0)
-
-    return median_us(iteration, n=2000)

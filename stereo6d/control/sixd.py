@@ -316,81 +316,12 @@ def make_smc_controller(trial_set, trial, plant, options: Mapping[str, Any]) -> 
     return _build(trial_set, trial, plant, options, SixDLaw.SLIDING_MODE)
 
 
-# ------------------------------------------------------------------------------- benchmarks
-def _bench_setup():
-    """A rectified rig 1.2 m in front of an 8 cm square marker, the rig orientation guessed 20 deg off,
-    the goal 0.1 m and 30 deg away."""
-    from stereo6d.camera import PinholeCamera
-    from stereo6d.plants import FreeFlyingEndEffector
-    from stereo6d.stereo import StereoRig
-
-    cam = PinholeCamera(800.0, 800.0, 320.0, 240.0, 640, 480)
-    rig = StereoRig.rectified(cam, 0.12)
-    T_b_cl = se3.look_at([1.2, 0.0, 0.8], [0.0, 0.0, 0.5])
-    P_ee = 0.04 * np.array([[1.0, 1.0, 0.0], [-1.0, 1.0, 0.0], [-1.0, -1.0, 0.0], [1.0, -1.0, 0.0]])
-    T_b_ee_desired = T_b_cl @ se3.make_T(se3.exp_so3([np.pi, 0.0, 0.0]), [0.0, 0.0, 1.0])
-    T_b_ee = se3.make_T(se3.exp_so3([0.2, 0.4, 0.3]) @ T_b_ee_desired[:3, :3], T_b_ee_desired[:3, 3] + [0.05, 0.05, -0.05])
-    plant = FreeFlyingEndEffector(rig, T_b_cl, P_ee, T_b_ee)
-    R_assumed = se3.exp_so3([0.0, 0.0, np.radians(20.0)]) @ T_b_cl[:3, :3]
-    controller = SixDController.teach_by_showing(VisualSpace(rig), R_assumed, plant.features_at(T_b_ee_desired), gain=2.0)
-    return plant, controller, T_b_ee_desired
-
-
-def bench_visual_pose_us() -> float:
-    """Median time [us] of one 6D visual pose, 16 pixel coordinates in, ``W_s`` out (rectified
-    closed form, :meth:`VisualSpace.pose`). Key ``visual_pose_us``."""
-    from stereo6d.bench import median_us
-
-    plant, controller, _ = _bench_setup()
-    obs = plant.observe()
-    uv_l, uv_r = obs.views[0].uv, obs.views[1].uv
-    return median_us(lambda: controller.space.pose(uv_l, uv_r), n=5000)
-
-
-def bench_sixd_step_us() -> float:
-    """Median time [us] of one 6D control iteration on a fresh vision frame (the frame cache missed):
-    ``W_s`` from the 16 pixel coordinates, ``J_img_hat^-1``, ``cond``, the proportional command.
-    Observing and integrating the plant are not included (they belong to the plant). Key
-    ``sixd_step_us`` (target <= 60)."""
-    from stereo6d.bench import median_us
-
-    plant, controller, _ = _bench_setup()
-    obs = plant.observe()
-    state = controller.initial_state(obs, None)
-    return median_us(lambda: controller.step(state, Observation(obs.t, obs.views), None, 0.0, 0.004), n=5000)
-
-
-def bench_ideal_loop_realtime_factor(duration_s: float = 4.0, runs: int = 5) -> float:
-    """Simulated seconds per wall-clock second of the ideal eye-to-hand loop with the proportional 6D
-    law through :func:`stereo6d.runner.run`: control 4 ms, vision 30 ms (zero-order hold), ground-truth
-    pose errors logged; the median over ``runs`` runs of ``duration_s`` from the same start after one
-    warm-up run, like the other keys (:func:`stereo6d.bench.median_us`: a fresh process runs its
-    first few thousand steps ~7 % slower). Key ``ideal_loop_realtime_factor`` (target >= 200)."""
-    import time
-
-    from stereo6d.runner import LoopSettings, run
-
-    settings = LoopSettings(control_period=0.004, vision_period=0.030, max_steps=int(round(duration_s / 0.004)),
-                            feature_tolerance_px=None)
-    factors = []
-    for _ in range(runs + 1):
-        plant, controller, T_desired = _bench_setup()
-        desired = plant.features_at(T_desired)
-        t0 = time.perf_counter()
-        result = run(plant, controller, settings, desired=desired, T_desired=T_desired)
-        factors.append(result.steps * settings.control_period / (time.perf_counter() - t0))
-    return float(np.median(factors[1:]))
-
-
 __all__ = [
     "KINEMATIC_SMC_GAINS",
     "FrameCache",
     "SixDController",
     "SixDLaw",
     "SixDState",
-    "bench_ideal_loop_realtime_factor",
-    "bench_sixd_step_us",
-    "bench_visual_pose_us",
     "make_controller",
     "make_smc_controller",
 ]

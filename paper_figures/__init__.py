@@ -22,6 +22,7 @@ FIGURES: dict[str, str] = {
     "e5_rig_moved": "paper_figures.e5:make_figures",
     "e6_payload_chattering": "paper_figures.e6:make_figures",
     "e7_faults": "paper_figures.e7:make_figures",
+    "e8_robustness": "paper_figures.e8:make_figures",
 }
 
 

@@ -15,7 +15,8 @@ with ``p`` the pivot in the base frame at ``t_k`` and ``d = translation_b``. A t
 The same schedule, with the left camera frame in place of the base frame, moves the right camera
 alone (``T_cl_cr(t)``); :class:`PairSchedule` turns that and the cameras' zooms (:class:`Zoom`) into
 the true pair over time, ``t -> StereoRig``. :func:`draw_rig_move` draws a move of a given size
-whose random axis and direction keep the workspace in view.
+whose random axis and direction keep the workspace in view, :func:`draw_right_camera_turn` a turn of
+the right camera alone.
 """
 
 from __future__ import annotations
@@ -328,12 +329,54 @@ def draw_rig_move(rng: np.random.Generator, rig: StereoRig, T_b_cl: np.ndarray, 
     if not (rotation_rad >= 0 and translation_m >= 0):
         raise ConfigError(f"draw_rig_move: expected rotation_rad >= 0 and translation_m >= 0, got {rotation_rad}, {translation_m}")
     T_b_cl = np.array(as_transform(T_b_cl, "T_b_cl"))
-    for _ in range(max_attempts):
+
+    def propose():
         axis, direction = (v / np.linalg.norm(v) for v in rng.normal(size=(2, 3)))
-        move = RigMove(t_start, duration, rotvec_b=rotation_rad * axis, translation_b=translation_m * direction, profile=profile)
+        return RigMove(t_start, duration, rotvec_b=rotation_rad * axis, translation_b=translation_m * direction, profile=profile)
+
+    def accept(move):
         schedule = RigSchedule(T_b_cl, [move], p_cl_pivot=p_cl_pivot)
-        if all(workspace_in_view(rig, schedule(t_start + s * duration), points_b, normals_b, **view)
-               for s in np.linspace(0.0, 1.0, n_checks)):
-            return move
-    raise ConfigError(f"draw_rig_move: no rotation of {np.degrees(rotation_rad):.1f} deg with a translation of "
-                      f"{translation_m} m kept the workspace in view in {max_attempts} draws")
+        return all(workspace_in_view(rig, schedule(t_start + s * duration), points_b, normals_b, **view)
+                   for s in np.linspace(0.0, 1.0, n_checks))
+
+    return _first_accepted(propose, accept, max_attempts,
+                           f"draw_rig_move: no rotation of {np.degrees(rotation_rad):.1f} deg with a translation of "
+                           f"{translation_m} m kept the workspace in view in {max_attempts} draws")
+
+
+def draw_right_camera_turn(rng: np.random.Generator, rig: StereoRig, T_b_cl: np.ndarray, p_cr_pivot, points_b: np.ndarray,
+                           rotation_rad: float, t_start: float, duration: float, *, normals_b: np.ndarray | None = None,
+                           n_checks: int = 11, max_attempts: int = 5000, **view) -> RigMove:
+    """A turn of the right camera alone by ``rotation_rad`` [rad] about a random axis (uniform on the
+    sphere, left-camera axes) through ``p_cr_pivot`` (3,) [m] of its frame, for
+    :class:`PairSchedule`, drawn until the workspace stays in view of both cameras all along
+    (:func:`workspace_in_view`, the left camera at ``T_b_cl``). Arguments as :func:`draw_rig_move`.
+
+    Raises
+    ------
+    ConfigError
+        No accepted draw in ``max_attempts``.
+    """
+    if not rotation_rad >= 0:
+        raise ConfigError(f"draw_right_camera_turn: expected rotation_rad >= 0, got {rotation_rad}")
+
+    def propose():
+        axis = rng.normal(size=3)
+        return RigMove(t_start, duration, rotvec_b=rotation_rad * axis / np.linalg.norm(axis))
+
+    def accept(move):
+        pair = PairSchedule(rig, [move], p_cr_pivot=p_cr_pivot)
+        return all(workspace_in_view(pair(t_start + s * duration), T_b_cl, points_b, normals_b, **view)
+                   for s in np.linspace(0.0, 1.0, n_checks))
+
+    return _first_accepted(propose, accept, max_attempts,
+                           f"draw_right_camera_turn: no turn of {np.degrees(rotation_rad):.1f} deg kept the workspace "
+                           f"in view in {max_attempts} draws")
+
+
+def _first_accepted(propose, accept, max_attempts: int, failure: str):
+    for _ in range(max_attempts):
+        candidate = propose()
+        if accept(candidate):
+            return candidate
+    raise ConfigError(failure)

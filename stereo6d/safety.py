@@ -6,9 +6,10 @@ the wrapped controller compute a command and shapes it:
 
 ====================  ==========================================================================
 hold (no command)     the vision frame is older than ``vision_timeout``; a point is lost or not
-                      visible; a pixel is NaN; a point jumped more than ``max_feature_jump_px``
-                      since the previous frame; the controller raised DegenerateGeometryError;
-                      its command is non-finite
+                      visible; a pixel is NaN; a point triangulates (with the rig the controller
+                      believes) outside ``[min_depth_m, max_depth_m]``; a point jumped more than
+                      ``max_feature_jump_px`` since the previous frame; the controller raised
+                      DegenerateGeometryError; its command is non-finite
 singularity           on ``c = cond(J_R(q))``, when the command moves towards a singularity (the
                       condition number grows along it): scale by ``(c_high - c)/(c_high - c_low)``
                       for ``c_low < c < c_high``; stop (hold) for ``c >= c_high``
@@ -21,6 +22,11 @@ velocity / torque     the command is scaled (direction kept) so that no componen
 The hold command is zero for velocity-level controllers and ``tau = g(q) - D q_dot`` (gravity
 compensation plus damping ``D = hold_damping``) for torque-level ones, through the torque limit like
 any torque command (``TORQUE_LIMITED`` is then flagged with the hold).
+
+The depth gate stands in front of the law because nothing behind it bounds a stereo measurement:
+the triangulation accepts any positive disparity, so a wrong correspondence 0.1 px apart puts the
+point at a thousand times its depth and the law turns that into a huge error and command.
+:func:`workspace_depth_range` gives the range from the rig and a workspace ball.
 
 Every step logs ``safety_status`` (the most severe :class:`SafetyStatus` of the step, an int code),
 ``safety_flags`` (bit ``1 << status`` set for every intervention of the step), ``safety_scale`` (the
@@ -47,10 +53,12 @@ from stereo6d.errors import ConfigError, DegenerateGeometryError
 from stereo6d.plants import CommandKind, JointState, Observation
 from stereo6d.runner import ControlOutput, Controller
 from stereo6d.schema import SAFETY, validate
+from stereo6d.stereo import StereoRig
 
 
 class SafetyStatus(IntEnum):
-    """What the envelope did in a step; a larger value is more severe (holds are the largest)."""
+    """What the envelope did in a step; a larger value is more severe (holds are the largest). The
+    codes are logged in traces: a new status is appended, never renumbered."""
 
     OK = 0
     VELOCITY_LIMITED = 1
@@ -64,6 +72,7 @@ class SafetyStatus(IntEnum):
     HOLD_NONFINITE_MEASUREMENT = 9
     HOLD_DEGENERATE = 10
     HOLD_NONFINITE_COMMAND = 11
+    HOLD_IMPLAUSIBLE_DEPTH = 12
 
 
 @dataclass(frozen=True)
@@ -89,6 +98,10 @@ class SafetyLimits:
         ``D`` than the shoulder for the hold to be stable at the physics step).
     max_feature_jump_px : float or None, px
         Hold for one frame when a point moves more than this between consecutive frames.
+    min_depth_m, max_depth_m : float or None, m
+        Plausible depths of the measured points in the left camera of the envelope's ``rig``: a
+        frame with a point triangulated outside them (or not at all: a zero or negative disparity)
+        is held (``HOLD_IMPLAUSIBLE_DEPTH``); None: no bound on that side.
     resume : {"reinitialise", "continue"}
         What happens to the wrapped controller's state after a hold (module docstring).
     probe_dt : float, s
@@ -105,6 +118,8 @@ class SafetyLimits:
     torque_limit: float | np.ndarray | None = None
     hold_damping: float | np.ndarray = 5.0
     max_feature_jump_px: float | None = None
+    min_depth_m: float | None = None
+    max_depth_m: float | None = None
     resume: str = "reinitialise"
     probe_dt: float = 0.05
 
@@ -113,6 +128,9 @@ class SafetyLimits:
             raise ConfigError(f"SafetyLimits: expected 1 <= cond_low < cond_high, got {self.cond_low}, {self.cond_high}")
         if self.resume not in ("reinitialise", "continue"):
             raise ConfigError(f"SafetyLimits.resume: expected 'reinitialise' or 'continue', got {self.resume!r}")
+        lo, hi = self.min_depth_m, self.max_depth_m
+        if (lo is not None and not lo > 0) or (hi is not None and not hi > 0) or (lo is not None and hi is not None and not lo < hi):
+            raise ConfigError(f"SafetyLimits: expected 0 < min_depth_m < max_depth_m, got {lo}, {hi}")
         if (self.q_lower is None) != (self.q_upper is None):
             raise ConfigError("SafetyLimits: expected both q_lower and q_upper or neither")
         if self.q_lower is not None:
@@ -187,11 +205,14 @@ class SafetyEnvelope:
         (``J_R = I``: no check).
     gravity : callable, optional
         ``g(q)`` (n,) [N m], e.g. ``ArmDynamics.gravity``; required for torque-level controllers.
+    rig : StereoRig, optional
+        The rig the controller believes (nominal), for the depth gate; required with
+        ``limits.min_depth_m`` or ``max_depth_m``.
 
     Raises
     ------
     ConfigError
-        A torque-level controller without ``gravity``.
+        A torque-level controller without ``gravity``; a depth bound without ``rig``.
     """
 
     def __init__(
@@ -201,11 +222,16 @@ class SafetyEnvelope:
         *,
         jacobian: Callable[[np.ndarray], np.ndarray] | None = None,
         gravity: Callable[[np.ndarray], np.ndarray] | None = None,
+        rig: StereoRig | None = None,
     ):
         self.controller = controller
         self.limits = limits
         self.jacobian = jacobian
         self.gravity = gravity
+        self.rig = rig
+        self.depth_gate = limits.min_depth_m is not None or limits.max_depth_m is not None
+        if self.depth_gate and rig is None:
+            raise ConfigError("SafetyEnvelope: min_depth_m / max_depth_m need the rig the controller believes (rig=)")
         self.command_kind = controller.command_kind
         if hasattr(controller, "vision_period"):  # the frame schedule it was built for, for the runner's check
             self.vision_period = controller.vision_period
@@ -217,7 +243,7 @@ class SafetyEnvelope:
     def initial_state(self, obs: Observation, joints: JointState | None) -> SafetyState:
         """Initialise the wrapped controller when the first frame is trusted (else at the first
         trusted frame)."""
-        inner, ok = None, _measurement_status(obs) is SafetyStatus.OK
+        inner, ok = None, self._measurement_status(obs) is SafetyStatus.OK
         if ok:
             try:
                 inner = self.controller.initial_state(obs, joints)
@@ -235,7 +261,7 @@ class SafetyEnvelope:
             ``safety_flags``, ``safety_scale``, ``cond_J_R``.
         """
         lim = self.limits
-        status = _measurement_status(obs)
+        status = self._measurement_status(obs)
         fresh = state.last_t is None or obs.t != state.last_t
         if status is SafetyStatus.OK and lim.vision_timeout is not None and t - obs.t > lim.vision_timeout:
             status = SafetyStatus.HOLD_VISION_TIMEOUT
@@ -281,6 +307,21 @@ class SafetyEnvelope:
         return ControlOutput(command, SafetyState(inner, ready, last_uv, last_t, outlier_t), log)
 
     # ---------------------------------------------------------------- internals
+    def _measurement_status(self, obs: Observation) -> SafetyStatus:
+        status = _measurement_status(obs)
+        if status is SafetyStatus.OK and self.depth_gate:
+            lo, hi = self.limits.min_depth_m, self.limits.max_depth_m
+            for views in (obs.views, obs.target_views or ()):
+                if len(views) != 2:
+                    continue
+                try:
+                    z = self.rig.triangulate(views[0].uv, views[1].uv)[:, 2]
+                except DegenerateGeometryError:  # zero or negative disparity, a point at infinity or behind
+                    return SafetyStatus.HOLD_IMPLAUSIBLE_DEPTH
+                if (lo is not None and z.min() < lo) or (hi is not None and z.max() > hi):
+                    return SafetyStatus.HOLD_IMPLAUSIBLE_DEPTH
+        return status
+
     def _hold(self, joints: JointState | None, flags: int) -> tuple[np.ndarray, int]:
         """The hold command and the flags with ``TORQUE_LIMITED`` added when the torque limit cut the
         damping part of a torque hold (gravity compensation is kept, as for any torque command)."""
@@ -352,6 +393,40 @@ class SafetyEnvelope:
                 flags |= 1 << SafetyStatus.VELOCITY_LIMITED
             command, scale = limited, scale * s
         return command, flags, scale, cond
+
+
+def workspace_depth_range(rig: StereoRig, T_b_cl: np.ndarray, centre_b, radius_m: float, margin_m: float = 0.0) -> tuple[float, float]:
+    """Plausible depths ``(min_depth_m, max_depth_m)`` [m] of points inside a workspace ball seen by a
+    stereo rig: the ball's nearest and farthest extent from the left camera centre (``d -/+ r``, ``d``
+    the distance to its centre, widened by ``margin_m``: the believed rig pose is not the true one),
+    no nearer than the depth at which the disparity of a rectified pair fills the image width
+    (``fx B / width``: nearer points cannot be in both images).
+
+    Parameters
+    ----------
+    rig : StereoRig
+        The rig the controller believes.
+    T_b_cl : (4, 4)
+        Its left camera's pose in the base frame (assumed).
+    centre_b : (3,) m
+        Workspace centre in the base frame (e.g. the arm's shoulder).
+    radius_m : float, m
+        Workspace radius (e.g. the arm's reach).
+    margin_m : float, m
+
+    Raises
+    ------
+    ConfigError
+        A non-positive radius, a negative margin, or a workspace wholly behind the near bound.
+    """
+    if not (np.isfinite(radius_m) and radius_m > 0) or not (np.isfinite(margin_m) and margin_m >= 0):
+        raise ConfigError(f"workspace_depth_range: expected radius_m > 0 and margin_m >= 0, got {radius_m}, {margin_m}")
+    d = float(np.linalg.norm(np.asarray(centre_b, float) - np.asarray(T_b_cl, float)[:3, 3]))
+    near = rig.left.fx * rig.baseline / rig.left.width
+    lo, hi = max(d - radius_m - margin_m, near), d + radius_m + margin_m
+    if not lo < hi:
+        raise ConfigError(f"workspace_depth_range: the workspace lies nearer than {near:.3g} m to the rig")
+    return lo, hi
 
 
 def _pixels(obs: Observation) -> tuple[np.ndarray, ...]:

@@ -398,10 +398,12 @@ SAFETY = obj(
         "torque_limit": number(gt=0, default=None, nullable=True),
         "hold_damping": number(ge=0, default=5.0),
         "max_feature_jump_px": number(gt=0, default=None, nullable=True),
+        "min_depth_m": number(gt=0, default=None, nullable=True),
+        "max_depth_m": number(gt=0, default=None, nullable=True),
         "resume": string(choices=("reinitialise", "continue"), default="reinitialise"),
         "probe_dt": number(gt=0, default=0.05),
     },
-    checks=(ordered("cond_low", "cond_high", strict=True),),
+    checks=(ordered("cond_low", "cond_high", strict=True), ordered("min_depth_m", "max_depth_m", strict=True)),
 )
 
 #: The trial files' ``controller`` section; keys beyond these are method options (passed through).

@@ -26,7 +26,7 @@ from stereo6d.faults import (
     bump_rig,
     faults_from_config,
 )
-from stereo6d.plants import FreeFlyingCamera, FreeFlyingEndEffector
+from stereo6d.plants import FreeFlyingCamera, FreeFlyingEndEffector, Observation, View
 from stereo6d.runner import LoopSettings, Status, run
 from stereo6d.safety import SafetyEnvelope, SafetyLimits, SafetyStatus, safety_summary
 from stereo6d.stereo import StereoRig
@@ -255,3 +255,67 @@ def test_log_and_summary_list_every_fault():
     assert [e["fault"] for e in summary["events"]] == ["occlude_point", "occlude_point", "rig_bump", "nan_measurement"]
     assert summary["counts"]["corrupted_frames"] >= 1 + int(0.2 / VISION)
     assert summary["faults"][1]["kind"] == "rig_bump"
+
+
+class WrongCorrespondence:
+    """A plant whose detections in ``[t0, t1)`` pair point 0 of the right image with a pixel
+    ``disparity_px`` from its left one (still flagged visible): a point triangulated at a hundreds
+    of times its depth."""
+
+    def __init__(self, plant, t0, t1, disparity_px=0.1):
+        self.plant, self.t0, self.t1, self.disparity_px = plant, t0, t1, disparity_px
+        self.command_kind = plant.command_kind
+
+    def __getattr__(self, name):
+        return getattr(self.plant, name)
+
+    def observe(self):
+        obs = self.plant.observe()
+        if not self.t0 <= obs.t < self.t1:
+            return obs
+        left, right = obs.views
+        uv = right.uv.copy()
+        uv[0] = left.uv[0] - [self.disparity_px, 0.0]
+        return Observation(obs.t, (left, View(uv, right.visible)), obs.target_views)
+
+
+def _law(name, desired):
+    from stereo6d.control.pbvs import PBVSStereo
+    from stereo6d.control.sixd import SixDController
+    from stereo6d.visual_space import VisualSpace
+
+    uv_l, uv_r = desired.views[0].uv, desired.views[1].uv
+    if name == "ibvs":
+        return IBVS.eye_to_hand_stereo(RIG, T_B_CL, uv_l, uv_r, gain=2.0, depth=DepthMode.ESTIMATED)
+    if name == "pbvs":
+        return PBVSStereo(RIG, T_B_CL, P_EE, uv_l, uv_r, gain=0.1, vision_period=VISION)
+    return SixDController.teach_by_showing(VisualSpace(RIG), T_B_CL[:3, :3], desired, gain=2.0)
+
+
+@pytest.mark.parametrize("law", ["ibvs", "pbvs", "6d"])
+def test_an_implausible_depth_is_held_by_the_depth_gate(law):
+    # one wrong correspondence (0.1 px disparity: 800x its 1 m depth) in the frame taken at 1.024 s;
+    # the gate (the workspace 0.3-2 m from the rig) holds that frame; without it the law acts on it
+    depth_range = dict(min_depth_m=0.3, max_depth_m=2.0)
+    runs = {}
+    for gated in (False, True):
+        base = FreeFlyingEndEffector(RIG, T_B_CL, P_EE, T_B_EE_INITIAL)
+        desired = base.features_at(T_B_EE_DESIRED)
+        limits = SafetyLimits(vision_timeout=0.1, **(depth_range if gated else {}))
+        env = SafetyEnvelope(_law(law, desired), limits, rig=RIG)
+        runs[gated] = run(WrongCorrespondence(base, 1.0, 1.0 + VISION), env, SETTINGS, desired=desired, T_desired=T_B_EE_DESIRED)
+    tr = runs[True].trace
+    steps = np.arange(len(tr["t"]))
+    frame_t = tr["t"][np.maximum.accumulate(np.where(tr["fresh_frame"], steps, 0))]  # capture time of each step's frame
+    corrupted = (frame_t >= 1.0) & (frame_t < 1.0 + VISION)
+    assert corrupted.sum() == round(VISION / DT)
+    assert np.all(tr["safety_status"][corrupted] == SafetyStatus.HOLD_IMPLAUSIBLE_DEPTH)
+    assert np.all(tr["safety_status"][~corrupted] == SafetyStatus.OK)
+    assert held(runs[True], corrupted) and "HOLD_IMPLAUSIBLE_DEPTH" in safety_summary(tr)["steps"]
+    assert runs[True].final("feature_error_px") < 0.5 and runs[True].final("position_error_m") < 1e-4
+    # without the gate the one frame throws the marker: its command dwarfs the ones before it
+    # (measured 200x IBVS, 4000x 6D, 10000x PBVS) and the marker leaves the view or ends far from the goal
+    bare = runs[False].trace
+    before = (frame_t >= 0.8) & (frame_t < 1.0)
+    assert np.abs(bare["command"][corrupted]).max() > 20.0 * np.abs(bare["command"][before]).max()
+    assert not bare["all_visible"].all() or runs[False].final("position_error_m") > 1e-3

@@ -414,3 +414,32 @@ def test_degenerate_geometry_is_held_and_the_arm_keeps_still():
     assert np.ptp(tr["q"][during], axis=0).max() < 1e-12
     assert result.final("feature_error_px") < 0.5
     np.testing.assert_allclose(plant.q, Q_TORQUE_GOAL, atol=1e-4)
+
+
+def test_depth_gate_settings_and_the_workspace_range():
+    from stereo6d.safety import workspace_depth_range
+
+    with pytest.raises(ConfigError, match="min_depth_m"):
+        SafetyLimits(min_depth_m=2.0, max_depth_m=1.0)
+    with pytest.raises(ConfigError, match="rig"):
+        SafetyEnvelope(Constant(np.zeros(6)), SafetyLimits(max_depth_m=2.0))
+    with pytest.raises(ConfigError, match=r"safety\.max_depth_m"):
+        SafetyLimits.from_config({"min_depth_m": 2.0, "max_depth_m": 1.0})
+    assert SafetyLimits.from_config({"min_depth_m": 0.3}).max_depth_m is None
+    # a ball of 0.7 m radius 1.5 m from the camera: 0.8-2.2 m, widened by the margin; the near bound
+    # of the rig (fx B / width = 800 x 0.1 / 640 = 0.125 m) takes over for a ball around the camera
+    T_b_cl = se3.make_T(np.eye(3), [0.0, 0.0, 1.5])
+    assert workspace_depth_range(RIG, T_b_cl, [0.0, 0.0, 0.0], 0.7, 0.1) == pytest.approx((0.7, 2.3))
+    assert workspace_depth_range(RIG, T_b_cl, [0.0, 0.0, 1.4], 0.7) == pytest.approx((0.125, 0.8))
+    with pytest.raises(ConfigError, match="radius_m"):
+        workspace_depth_range(RIG, T_b_cl, [0.0, 0.0, 0.0], 0.0)
+    # a frame whose disparity is zero, or which triangulates outside the range, is held
+    env = SafetyEnvelope(Constant(np.ones(6)), SafetyLimits(min_depth_m=0.5, max_depth_m=1.5), rig=RIG)
+    near = obs_at(0.0)  # disparity 80 px: 1 m
+    out = env.step(env.initial_state(near, None), near, None, 0.0, DT)
+    assert out.log["safety_status"] == SafetyStatus.OK
+    left = near.views[0]
+    for disparity in (0.0, 40.0, 200.0):  # infinity, 2 m, 0.4 m
+        obs = Observation(0.1, (left, View(left.uv - [disparity, 0.0], left.visible)))
+        out = env.step(out.state, obs, None, 0.1, DT)
+        assert out.log["safety_status"] == SafetyStatus.HOLD_IMPLAUSIBLE_DEPTH and np.all(out.command == 0.0), disparity

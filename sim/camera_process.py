@@ -31,10 +31,11 @@ import numpy as np
 
 from stereo6d.camera import PinholeCamera
 from stereo6d.detection import DetectorSettings, MarkerDetector
+from stereo6d.fiducial import FiducialDetector
 from stereo6d.plants import View
 
 from sim.render import Lighting, Roi, render_view, view_from_T_w_c
-from sim.world import World, WorldSettings
+from sim.world import FiducialDesign, World, WorldSettings
 
 #: Seconds a camera process gets to stop by itself before it is killed.
 STOP_TIMEOUT_S = 5.0
@@ -43,6 +44,16 @@ STOP_TIMEOUT_S = 5.0
 def marker_colours(settings: WorldSettings) -> dict[str, np.ndarray]:
     """The detector's markers of a scene: name -> colours (4, 3) in point order."""
     return {"ee": settings.ee_marker.colours_rgb, "target": settings.target_marker.colours_rgb}
+
+
+def make_detector(settings: WorldSettings, detector: DetectorSettings) -> MarkerDetector | FiducialDetector:
+    """The detector of a scene's markers ``ee`` and ``target``: colour spheres
+    (:class:`~stereo6d.detection.MarkerDetector` with ``detector``) or fiducials
+    (:class:`~stereo6d.fiducial.FiducialDetector`, by id)."""
+    ee, target = settings.ee_marker, settings.target_marker
+    if isinstance(ee, FiducialDesign):
+        return FiducialDetector(ee.dictionary, {"ee": ee.marker_id, "target": target.marker_id})
+    return MarkerDetector(marker_colours(settings), detector)
 
 
 Spans = list[tuple[float, float]]
@@ -204,7 +215,7 @@ def main(fd: int) -> None:
     conn = Connection(fd)
     settings, camera, detector_settings, lighting, supersampling = conn.recv()
     world = World(settings)
-    detector = MarkerDetector(marker_colours(settings), detector_settings)
+    detector = make_detector(settings, detector_settings)
     memo: dict = {}
     conn.send(time.process_time())
     try:

@@ -9,7 +9,8 @@ plant protocol (:class:`stereo6d.plants.Plant`).
   same (:meth:`sim.world.World.substeps`); the rig schedule and target trajectory are then evaluated at
   the new time.
 * ``observe()`` renders both cameras (TinyRenderer) and detects both markers with
-  :mod:`stereo6d.detection`. By default each camera renders only regions of interest around the
+  :mod:`stereo6d.detection` (colour spheres) or :mod:`stereo6d.fiducial` (the fiducial scene,
+  :func:`sim.world.fiducial_settings`). By default each camera renders only regions of interest around the
   markers' current projections (grown by the sphere's image radius and a margin), through
   off-centre projections whose pixels are exactly those of the full camera (tested), and the
   detected centroids are offset back to full-image pixels. This changes cost, not pixels: the
@@ -46,13 +47,13 @@ import pinocchio as pin
 from stereo6d import se3
 from stereo6d.camera import PinholeCamera
 from stereo6d.checks import all_finite, as_array
-from stereo6d.detection import DetectorSettings, MarkerDetector
+from stereo6d.detection import DetectorSettings
 from stereo6d.dynamics import load_arm
 from stereo6d.errors import ConfigError
 from stereo6d.plants import CommandKind, JointState, Observation, View
 from stereo6d.stereo import StereoRig
 
-from sim.camera_process import CameraProcess, detect_in_regions, marker_colours
+from sim.camera_process import CameraProcess, detect_in_regions, make_detector
 from sim.render import Lighting, Roi, render_view, roi_around, view_from_T_w_c
 from sim.rig_motion import RigSchedule
 from sim.target_motion import StaticTarget
@@ -303,8 +304,8 @@ class PyBulletPlant:
         self.P_target = world.target_marker.P_marker
         # homogeneous rows (N, 4): camera coordinates of both cameras in one product
         self._points_h = {name: np.column_stack([P, np.ones(len(P))]) for name, P in (("ee", self.P_ee), ("target", self.P_target))}
-        self.detector = MarkerDetector(marker_colours(world), vision.detector)
-        self._radius = {"ee": world.ee_marker.sphere_radius_m, "target": world.target_marker.sphere_radius_m}
+        self.detector = make_detector(world, vision.detector)
+        self._radius = {"ee": world.ee_marker.reach_m, "target": world.target_marker.reach_m}
         self._steps = 0
         self._pose_cache: tuple[int, np.ndarray] = (-1, np.eye(4))  # T_b_ee at a step, Jacobian ready
         self._joint_cache: tuple[int, JointState | None] = (-1, None)

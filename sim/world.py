@@ -14,6 +14,16 @@ about 0.15 ms per 1000 pixels to every rendered region (TinyRenderer scans each 
 clipped bounding box and culls no back faces; a body without a visual shape is drawn from its
 collision shape). The background is white, hence unsaturated.
 
+Fiducial design (:class:`FiducialDesign`): a printed ArUco / AprilTag marker, a textured square
+(TinyRenderer samples the texture of a two-triangle mesh with texture coordinates) of the marker
+with a white margin of ``margin_cells`` cells, detected with :class:`stereo6d.fiducial.FiducialDetector`.
+Its corners in OpenCV's order are the marker's points. With ``frame = "visual"`` the frame carrying
+it is the visual frame its corners define (method.md §2: its z into the printed face, which looks
+along -z), as for the spheres; :func:`fiducial_settings` puts such a marker on the flange (the frame
+turned by pi about y, so the face looks away from the flange like the spheres) and an
+``frame = "aruco"`` one on the target (OpenCV's marker frame: the face looks along +z, towards the
+rig, like the target's spheres). :func:`fiducial_settings` is the fiducial scene.
+
 Both markers are kinematic, visual-only bodies (no mass, no collision): the end-effector marker is
 moved onto the flange before each rendering, the target along its trajectory.
 
@@ -40,11 +50,13 @@ from __future__ import annotations
 import ctypes
 import os
 import sys
+import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 import pinocchio as pin
 import pybullet
@@ -54,6 +66,7 @@ from stereo6d import se3
 from stereo6d.checks import as_array, as_transform
 from stereo6d.detection import EE_COLOURS_RGB, TARGET_COLOURS_RGB, check_palette
 from stereo6d.errors import ConfigError
+from stereo6d.fiducial import DICTIONARIES, FiducialSpec, fiducial_points, marker_image
 
 from sim.robot import Arm
 
@@ -94,6 +107,82 @@ class MarkerDesign:
         h = self.half_side_m
         return np.array([[h, h, 0.0], [-h, h, 0.0], [-h, -h, 0.0], [h, -h, 0.0]])
 
+    @property
+    def reach_m(self) -> float:
+        """How far [m] the marker's image extends beyond its points (the sphere radius)."""
+        return self.sphere_radius_m
+
+
+#: Rotation from OpenCV's marker frame to the visual frame of its corners (pi about y).
+R_ARUCO_VISUAL = np.diag([-1.0, 1.0, -1.0])
+R_ARUCO_VISUAL.flags.writeable = False
+
+#: Fiducial marker frames of :class:`FiducialDesign`.
+FIDUCIAL_FRAMES = ("visual", "aruco")
+
+
+@dataclass(frozen=True)
+class FiducialDesign:
+    """A printed square fiducial (module docstring).
+
+    Attributes
+    ----------
+    dictionary : str
+        A dictionary of :data:`stereo6d.fiducial.DICTIONARIES`.
+    marker_id : int
+    side_m : float, m
+        Side of the black square.
+    margin_cells : int
+        White margin around it, in cells (the dictionary's bits plus its black border span
+        ``markerSize + 2`` cells across the square).
+    frame : {"visual", "aruco"}
+        The carrying frame: the corners' visual frame (the face looks along -z) or OpenCV's marker
+        frame (the face looks along +z).
+    texture_px_per_cell : int
+        Texture resolution.
+    """
+
+    dictionary: str = "DICT_4X4_50"
+    marker_id: int = 7
+    side_m: float = 0.08
+    margin_cells: int = 1
+    frame: str = "visual"
+    texture_px_per_cell: int = 32
+
+    def __post_init__(self) -> None:
+        FiducialSpec(self.dictionary, self.marker_id, self.side_m)
+        if self.frame not in FIDUCIAL_FRAMES:
+            raise ConfigError(f"FiducialDesign.frame: expected one of {list(FIDUCIAL_FRAMES)}, got {self.frame!r}")
+        if not (isinstance(self.margin_cells, int) and self.margin_cells >= 1):
+            raise ConfigError(f"FiducialDesign.margin_cells: expected an integer >= 1, got {self.margin_cells!r}")
+
+    @property
+    def cells(self) -> int:
+        """Cells across the black square (bits and black border)."""
+        return int(cv2.aruco.getPredefinedDictionary(DICTIONARIES[self.dictionary]).markerSize) + 2
+
+    @property
+    def R_frame_aruco(self) -> np.ndarray:
+        """Orientation (3, 3) of OpenCV's marker frame in the carrying frame."""
+        return R_ARUCO_VISUAL.T if self.frame == "visual" else np.eye(3)
+
+    @property
+    def P_marker(self) -> np.ndarray:
+        """Corners (4, 3) [m] in OpenCV's order, in the carrying frame."""
+        return fiducial_points(self.side_m) @ self.R_frame_aruco.T
+
+    @property
+    def reach_m(self) -> float:
+        """How far [m] the marker's image extends beyond its corners (the white margin)."""
+        return self.margin_cells * self.side_m / self.cells
+
+    def texture(self) -> np.ndarray:
+        """The printed image (n, n) uint8: the marker and its white margin."""
+        k = self.texture_px_per_cell
+        image = marker_image(self.dictionary, self.marker_id, k * self.cells)
+        m = k * self.margin_cells
+        return cv2.copyMakeBorder(image, m, m, m, m, cv2.BORDER_CONSTANT, value=255)
+
 
 def sphere_centroid_bias_px(f_px: float, radius_m: float, distance_m: float, off_axis_rad: float) -> float:
     """Distance [px] between the centre of a sphere's image (an ellipse) and the projection of the
@@ -114,8 +203,46 @@ def create_quad(client, half_x: float, half_y: float, z: float, rgba) -> int:
                                     normals=[[0.0, 0.0, 1.0]] * 4, rgbaColor=list(rgba))
 
 
-def create_marker_body(client, design: MarkerDesign) -> int:
-    """A static visual-only multibody: the board as its base, one sphere link per point."""
+def create_fiducial_body(client, design: FiducialDesign) -> int:
+    """A static visual-only body: the textured square of ``design`` in the plane ``z = 0`` of its
+    frame."""
+    # PyBullet loads textures from files only
+    fd, path = tempfile.mkstemp(suffix=".png")
+    os.close(fd)
+    try:
+        cv2.imwrite(path, design.texture())
+        texture = client.loadTexture(path)
+    finally:
+        os.unlink(path)
+    H = 0.5 * design.side_m * (design.cells + 2 * design.margin_cells) / design.cells
+    corners_aruco = np.array([[-H, -H, 0.0], [H, -H, 0.0], [H, H, 0.0], [-H, H, 0.0]])
+    # TinyRenderer's texture rows run bottom-up: texture (s, t) = ((x + H), (y + H)) / 2H in the
+    # marker frame puts the image's top-left corner at (-H, H) (tested against the analytic projection)
+    uvs = ((corners_aruco[:, :2] + H) / (2 * H)).tolist()
+    R = design.R_frame_aruco
+    shape = client.createVisualShape(pybullet.GEOM_MESH, vertices=(corners_aruco @ R.T).tolist(), indices=[0, 1, 2, 0, 2, 3],
+                                     uvs=uvs, normals=[R[:, 2].tolist()] * 4, rgbaColor=[1.0, 1.0, 1.0, 1.0])
+    body = client.createMultiBody(0.0, -1, shape)
+    client.changeVisualShape(body, -1, textureUniqueId=texture, rgbaColor=[1.0, 1.0, 1.0, 1.0])
+    return body
+
+
+def fiducial_settings(ee: FiducialDesign | None = None, target: FiducialDesign | None = None, **kw) -> WorldSettings:
+    """The fiducial scene (module docstring): ``ee`` on the flange (default ``DICT_4X4_50`` id 7,
+    8 cm, ``frame = "visual"``), ``target`` on the target (default id 11, 8 cm, ``frame = "aruco"``),
+    the end-effector marker frame 35 mm off the flange turned by pi about y; ``kw``: the other
+    :class:`WorldSettings` fields."""
+    ee = ee or FiducialDesign(marker_id=7, frame="visual")
+    target = target or FiducialDesign(marker_id=11, frame="aruco")
+    T_flange_ee = kw.pop("T_flange_ee", se3.make_T(R_ARUCO_VISUAL, [0.0, 0.0, 0.035]))
+    return WorldSettings(ee_marker=ee, target_marker=target, T_flange_ee=T_flange_ee, **kw)
+
+
+def create_marker_body(client, design: MarkerDesign | FiducialDesign) -> int:
+    """A static visual-only multibody: the board as its base, one sphere link per point (or the
+    fiducial's textured square)."""
+    if isinstance(design, FiducialDesign):
+        return create_fiducial_body(client, design)
     r, h = design.sphere_radius_m, design.half_side_m
     board = -1
     if design.board_gap_m > 0:
@@ -164,7 +291,8 @@ class WorldSettings:
     physics_dt : float, s
         Physics time step (1 ms or finer).
     gravity : (3,) m/s^2, world frame
-    ee_marker, target_marker : MarkerDesign
+    ee_marker, target_marker : MarkerDesign or FiducialDesign
+        Both of one kind; two fiducials of one dictionary with different ids.
     T_flange_ee : (4, 4)
         Pose of the end-effector marker frame in the flange frame.
     low_poly_visuals : bool
@@ -174,8 +302,8 @@ class WorldSettings:
 
     physics_dt: float = 1e-3
     gravity: tuple[float, float, float] = (0.0, 0.0, -9.81)
-    ee_marker: MarkerDesign = field(default_factory=lambda: MarkerDesign(EE_COLOURS_RGB))
-    target_marker: MarkerDesign = field(default_factory=lambda: MarkerDesign(TARGET_COLOURS_RGB))
+    ee_marker: MarkerDesign | FiducialDesign = field(default_factory=lambda: MarkerDesign(EE_COLOURS_RGB))
+    target_marker: MarkerDesign | FiducialDesign = field(default_factory=lambda: MarkerDesign(TARGET_COLOURS_RGB))
     T_flange_ee: np.ndarray = field(default_factory=lambda: se3.make_T(np.eye(3), [0.0, 0.0, 0.035]))
     low_poly_visuals: bool = True
     joint_damping: float = 0.0
@@ -184,6 +312,12 @@ class WorldSettings:
         if not (0.0 < self.physics_dt <= 1e-3):
             raise ConfigError(f"physics_dt: expected a step in (0, 1e-3] s (1 kHz or finer), got {self.physics_dt}")
         object.__setattr__(self, "T_flange_ee", as_transform(self.T_flange_ee, "T_flange_ee"))
+        ee, target = self.ee_marker, self.target_marker
+        if type(ee) is not type(target):
+            raise ConfigError(f"WorldSettings: expected markers of one kind, got {type(ee).__name__} and {type(target).__name__}")
+        if isinstance(ee, FiducialDesign) and (ee.dictionary != target.dictionary or ee.marker_id == target.marker_id):
+            raise ConfigError(f"WorldSettings: expected fiducials of one dictionary with different ids, got "
+                              f"{ee.dictionary}:{ee.marker_id} and {target.dictionary}:{target.marker_id}")
 
 
 class World:

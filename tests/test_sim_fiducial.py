@@ -1,0 +1,84 @@
+"""The fiducial scene in PyBullet: textured markers whose detected corners match the analytic
+projection of the marker model, partial markers dropped, and recorded sequences (PNG, MP4) written
+by the simulator measured by ``stereo6d measure``."""
+
+import csv
+
+import numpy as np
+import pytest
+
+from stereo6d import se3
+from stereo6d.cli import main
+from stereo6d.measure import COLUMNS
+from stereo6d.plants import CommandKind
+from stereo6d.rig_file import write_opencv_rig
+from stereo6d.visual_space import VisualSpace, visual_orientation
+
+pytestmark = pytest.mark.sim
+
+
+def _plant(command_kind=CommandKind.JOINT_TORQUE, supersampling=1):
+    from sim.plant import PyBulletPlant, VisionSettings
+    from sim.world import fiducial_settings
+
+    return PyBulletPlant(command_kind, world=fiducial_settings(), vision=VisionSettings(supersampling=supersampling))
+
+
+@pytest.mark.parametrize("supersampling, tol_px", [(1, 1.0), (2, 0.5)])
+def test_detected_corners_match_the_projection_of_the_model(supersampling, tol_px):
+    with _plant(supersampling=supersampling) as plant:
+        obs, exact = plant.observe(), plant.features_at(plant.true_pose())
+        for views, exact_views in ((obs.views, exact.views), (obs.target_views, exact.target_views)):
+            for v, e in zip(views, exact_views):
+                assert v.all_visible and np.abs(v.uv - e.uv).max() < tol_px
+
+
+def test_the_end_effector_frame_is_the_corners_visual_frame():
+    from sim.world import FiducialDesign
+
+    ee, target = FiducialDesign(frame="visual"), FiducialDesign(frame="aruco")
+    assert np.allclose(visual_orientation(ee.P_marker), np.eye(3), atol=1e-12)
+    assert np.allclose(visual_orientation(target.P_marker), se3.exp_so3([0.0, np.pi, 0.0]), atol=1e-12)
+
+
+def test_a_marker_with_a_corner_covered_is_not_visible():
+    with _plant() as plant:
+        T = plant.true_pose()
+        corner_b = se3.transform_points(T, plant.P_ee[2:3])[0]
+        toward_rig = plant.T_b_cl[:3, 3] - corner_b
+        centre = corner_b + 0.03 * toward_rig / np.linalg.norm(toward_rig)  # in front of the corner
+        plant.world.add_box(se3.make_T(np.eye(3), centre), [0.006, 0.006, 0.006])
+        obs = plant.observe()
+        # dropped whole in the camera(s) it is covered in, never measured partially
+        assert not all(v.visible.any() for v in obs.views) and all(v.visible.all() == v.visible.any() for v in obs.views)
+        assert all(v.all_visible for v in obs.target_views)
+
+
+def test_simulated_recordings_measure_as_the_exact_projections(tmp_path):
+    from sim.recorded import stereo_frames, write_frames, write_video
+
+    frames, W_exact = [], []
+    with _plant(CommandKind.JOINT_VELOCITY, supersampling=2) as plant:
+        space = VisualSpace(plant.rig)
+        for _ in range(6):
+            frames.append(stereo_frames(plant))
+            exact = plant.features_at(plant.true_pose())
+            W_exact.append(space.pose(exact.views[0].uv, exact.views[1].uv))
+            plant.apply(np.array([0.3, 0.2, -0.2, 0.0, 0.4, 0.5]), 0.05)
+        write_opencv_rig(tmp_path / "rig.xml", plant.rig)
+    for side, k in (("left", 0), ("right", 1)):
+        assert write_frames(tmp_path / side, [f[k] for f in frames]) == 6
+        assert write_video(tmp_path / f"{side}.mp4", [f[k] for f in frames], fps=20.0) == 6
+    for left, right in ((tmp_path / "left", tmp_path / "right"), (tmp_path / "left.mp4", tmp_path / "right.mp4")):
+        out = tmp_path / f"{left.name}.csv"
+        assert main(["measure", "--rig", str(tmp_path / "rig.xml"), "--left", str(left), "--right", str(right),
+                     "--marker", "aruco:DICT_4X4_50:7:0.08", "--out", str(out)]) == 0
+        with open(out) as f:
+            rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+        assert len(rows) == 6
+        for r, W in zip(rows, W_exact):
+            dW = np.array([r[c] for c in COLUMNS[2:8]]) - W
+            dW[3:] = np.pi - np.remainder(np.pi - dW[3:], 2.0 * np.pi)
+            # measured: up to 2.4 px in x_s, y_s, 8.8 px in z_s, 0.06 rad (MP4 as PNG)
+            assert r["visible"] == 1 and np.all(np.abs(dW[:2]) < 4.0) and abs(dW[2]) < 20.0, dW
+            assert np.all(np.abs(dW[3:]) < 0.1), dW

@@ -149,7 +149,7 @@ class FiducialDetector:
     """
 
     def __init__(self, dictionary: str, markers: Mapping[str, int], *, refinement: str = "subpix",
-                 border_margin_px: float = 2.0, max_edge_offset_px: float = 0.75):
+                 border_margin_px: float = 2.0, max_edge_offset_px: float = 1.5):
         n = dictionary_size(dictionary)
         if refinement not in REFINEMENTS:
             raise ConfigError(f"corner refinement: expected one of {list(REFINEMENTS)}, got {refinement!r}")

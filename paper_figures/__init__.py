@@ -23,6 +23,7 @@ FIGURES: dict[str, str] = {
     "e6_payload_chattering": "paper_figures.e6:make_figures",
     "e7_faults": "paper_figures.e7:make_figures",
     "e8_robustness": "paper_figures.e8:make_figures",
+    "benchmark": "paper_figures.benchmark:make_figures",
 }
 
 

@@ -164,6 +164,37 @@ METHOD_HELP = ("a built-in method (ibvs, ibvs-est, ibvs-mean, ibvs-partitioned, 
                "or the name of an installed 'stereo6d.methods' entry point")
 
 
+def _cmd_benchmark(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from stereo6d.benchmark import benchmark_config
+    from stereo6d.errors import ConfigError
+    from stereo6d.experiment import parse_assignment, run_experiment
+
+    if args.method is None:
+        print("stereo6d benchmark: expected --method NAME", file=sys.stderr)
+        return 2
+    try:
+        options = {}
+        for text in args.option:
+            options.update(parse_assignment(text))
+        config = benchmark_config(args.method, gain=args.gain, options=options if args.option else None,
+                                  baselines=args.baselines, quick=args.quick, overrides=[parse_assignment(s) for s in args.set])
+        config["sweep"].update(workers=args.workers)
+        out = Path(args.out or f"results/benchmark_{args.method.replace(':', '_')}")
+        summary = run_experiment(config, out, progress=not args.no_progress)
+    except ConfigError as exc:
+        print(f"stereo6d benchmark: {exc}", file=sys.stderr)
+        return 2
+    from paper_figures import make_figures
+
+    files = make_figures(out)
+    print((out / "benchmark.md").read_text(), end="")
+    print(f"benchmark: {summary['status']} in {summary['wall_time_s']:.1f} s; table {out / 'benchmark.md'}, "
+          f"{out / 'benchmark.csv'}; {len(files)} figure files in {out / 'figures'}", file=sys.stderr)
+    return _study_exit_code(summary)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stereo6d", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -189,6 +220,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="CSV", help="CSV file (default: standard output); columns "
                    "frame, visible, x_s, y_s, z_s, alpha_s, beta_s, gamma_s, cos_beta_s")
     p.set_defaults(func=_cmd_measure)
+    p = sub.add_parser("benchmark", help="run a method on the versioned trial suites beside the built-in methods; "
+                                         "write the comparison table (Markdown, CSV) and figures")
+    p.add_argument("--method", help=METHOD_HELP)
+    p.add_argument("--quick", action="store_true", help="a few cases of each group (the suites' [quick] selection)")
+    p.add_argument("--out", help="results folder (default: results/benchmark_<method>)")
+    p.add_argument("--gain", type=float, help="the method's controller.gain (default 3)")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="a method option (repeatable)")
+    p.add_argument("--baselines", nargs="+", metavar="NAME", help="built-in methods to compare with (default: all)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a value of stereo6d/suites/benchmark.toml, e.g. --set suites.e2.cases_per_group=5")
+    p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_benchmark)
     p = sub.add_parser("run", help="run one study from its config into its results folder")
     _add_study_arguments(p)
     p.set_defaults(func=_cmd_run)

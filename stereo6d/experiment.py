@@ -301,6 +301,11 @@ class ResultsDir:
         results.write_csv(self.path(relative), rows, columns)
         self._written(relative)
 
+    def write_text(self, relative: str, text: str) -> None:
+        """Text (UTF-8), atomically."""
+        results.write_text(self.path(relative), text)
+        self._written(relative)
+
     def read_json(self, relative: str) -> Any:
         return json.loads(self.path(relative).read_text())
 

@@ -1,0 +1,422 @@
+"""The benchmark: any method, built-in or external, run on the project's versioned trial suites beside
+the built-in methods, and the comparison table (``stereo6d benchmark``; performance timings are
+:mod:`stereo6d.bench`).
+
+Suites
+------
+A suite is a versioned JSON file in ``stereo6d/suites/`` (``<name>_v<version>.json``), written by
+:func:`write_suite` and never edited by hand, so that results stay comparable across releases: a
+change of the draw is a new version, and the old file stays. Its format::
+
+    {"suite": "e2", "version": 1, "description": "...", "group_key": "rotation_deg",
+     "command": "stereo6d benchmark --write-suites stereo6d/suites",
+     "cases": [{"id": "mc0000", "group": "0-30", "tags": {...}, "trial_set": {trial-set mapping}}, ...]}
+
+Each case's ``trial_set`` is a complete one-trial set of :mod:`stereo6d.trials` (replayable alone
+with ``stereo6d trials run``); its ``controller`` section gives the loop settings, and each method of
+the benchmark sets its own ``gain`` and options on top. ``group`` is the column the table reports
+success by (``group_key`` names it: the rotation bin of the E2 draw). ``tags`` are the case's draws
+(JSON values), copied into the per-trial CSV.
+
+The study
+---------
+The benchmark is a study (:mod:`stereo6d.experiment`; config ``stereo6d/suites/benchmark.toml``,
+entry :func:`run`): every case of every suite is one sweep trial (:func:`run_case`) that runs every
+method of ``[methods]`` on the identical trial set, so ``--workers``, Ray and resuming work as for
+any sweep. ``[suites.<name>]`` has ``file`` (relative to ``stereo6d/suites/``) and
+``cases_per_group`` (the first that many cases of each group; 0: all). Results folder:
+``summary.json`` (``metrics.suites.<suite>.methods.<name>``: the keys of :func:`method_metrics`),
+``benchmark.md`` and ``benchmark.csv`` (the comparison table, :data:`TABLE_COLUMNS`),
+``trials_<suite>_<method>.csv`` (one row per case: the trial-set CSV row, ``depth_excursion_m``,
+``failure``, ``group`` and the case's tags).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import re
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stereo6d import plugins, schema
+from stereo6d.errors import ConfigError
+from stereo6d.experiment import SWEEP, Progress, ResultsDir, named_tables
+from stereo6d.results import write_text
+from stereo6d.runner import Status
+from stereo6d.sweep import run_sweep
+from stereo6d.trials import CSV_COLUMNS, EXTRA_COLUMNS, METHODS, build_controller, make_plant, parse_trial_set, run_trial
+
+#: The folder of the suite files and the benchmark's config.
+SUITES_DIR = Path(__file__).parent / "suites"
+
+#: The benchmark's config.
+CONFIG = SUITES_DIR / "benchmark.toml"
+
+#: Failure classes of an unsuccessful trial, in table order (:func:`failure_class`); ``singular``:
+#: the controller's matrix lost rank (the runner's SINGULAR); ``error``: an external method raised
+#: while it ran.
+FAILURES = ("local_minimum", "features_lost", "diverged", "max_steps", "singular", "error")
+
+#: A suite file (module docstring).
+SUITE = schema.obj(
+    {
+        "suite": schema.string(),
+        "version": schema.integer(ge=1),
+        "description": schema.string(),
+        "group_key": schema.string(),
+        "command": schema.string(),
+        "cases": schema.list_of(
+            schema.obj({"id": schema.string(), "group": schema.string(), "tags": schema.obj({}, extra=True),
+                        "trial_set": schema.obj({}, extra=True)}),
+            min_items=1,
+        ),
+    }
+)
+
+#: The study's sections (checked before anything runs).
+CONFIG_SCHEMA = {
+    "methods": named_tables(
+        schema.obj({"method": schema.METHOD, "gain": schema.number(gt=0), "options": schema.obj({}, extra=True, default={})})
+    ),
+    "suites": named_tables(schema.obj({"file": schema.string(), "cases_per_group": schema.integer(ge=0)})),
+    "diagnosis": schema.obj({"local_minimum_command_norm": schema.number(gt=0)}),
+    # the method under test: its [methods] key (the table shows it first, in bold)
+    "benchmark": schema.obj({"method": schema.string(default="")}),
+    "sweep": SWEEP,
+}
+
+
+# ------------------------------------------------------------------------------------------- suites
+def _rounded(x: Any) -> Any:
+    """JSON-able ``x`` with floats at 12 significant digits: the file's digits do not depend on the
+    last bits of the machine that drew it."""
+    if isinstance(x, Mapping):
+        return {str(k): _rounded(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple, np.ndarray)):
+        return [_rounded(v) for v in (x.tolist() if isinstance(x, np.ndarray) else x)]
+    if isinstance(x, (float, np.floating)):
+        return float(f"{float(x):.12g}")
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
+def suite_text(suite: Mapping[str, Any]) -> str:
+    """A suite as the text of its file: the header keys, then one case per line (stable diffs)."""
+    suite = _rounded(suite)
+    header = {k: v for k, v in suite.items() if k != "cases"}
+    lines = [f"  {json.dumps(k)}: {json.dumps(v)}," for k, v in header.items()]
+    cases = ",\n".join("    " + json.dumps(c, separators=(",", ":")) for c in suite["cases"])
+    return "{\n" + "\n".join(lines) + '\n  "cases": [\n' + cases + "\n  ]\n}\n"
+
+
+def write_suite(path: str | Path, suite: Mapping[str, Any]) -> None:
+    """Write a suite file atomically (validated first: a suite that would not load is not written)."""
+    text = suite_text(suite)
+    check_suite(json.loads(text), str(path))
+    write_text(Path(path), text)
+
+
+def check_suite(data: Any, where: str) -> dict:
+    """Validate a suite mapping (:data:`SUITE`, unique case ids, every case a valid one-trial set);
+    raises :class:`ConfigError` naming ``where`` and the key."""
+    suite = schema.validate(data, SUITE, where)
+    ids = [c["id"] for c in suite["cases"]]
+    if len(set(ids)) != len(ids):
+        raise ConfigError(f"{where}.cases: expected unique ids, found duplicates {sorted({i for i in ids if ids.count(i) > 1})}")
+    for i, case in enumerate(suite["cases"]):
+        try:
+            ts = parse_trial_set(case["trial_set"])
+        except ConfigError as exc:
+            raise ConfigError(f"{where}.cases[{i}].trial_set.{exc}") from None
+        if len(ts.trials) != 1:
+            raise ConfigError(f"{where}.cases[{i}].trial_set.trials: expected one trial, found {len(ts.trials)}")
+    return suite
+
+
+@functools.lru_cache(maxsize=8)
+def _load_suite(path: str) -> dict:
+    return check_suite(schema.load_file(path), Path(path).name)
+
+
+def load_suite(file: str | Path) -> dict:
+    """A suite file (a name relative to :data:`SUITES_DIR`, or a path), validated; cached per
+    process (the files are versioned, never changed in place)."""
+    path = Path(file) if Path(file).is_absolute() else SUITES_DIR / file
+    if not path.exists():
+        raise ConfigError(f"suite file: expected {path} to exist, found no such file")
+    return _load_suite(str(path))
+
+
+def selected_cases(suite: Mapping[str, Any], cases_per_group: int) -> list[dict]:
+    """The first ``cases_per_group`` cases of each group (all with 0), in file order."""
+    seen: dict[str, int] = {}
+    out = []
+    for case in suite["cases"]:
+        seen[case["group"]] = seen.get(case["group"], 0) + 1
+        if cases_per_group == 0 or seen[case["group"]] <= cases_per_group:
+            out.append(case)
+    return out
+
+
+# -------------------------------------------------------------------------------------- one case
+def method_trial_set(case: Mapping[str, Any], entry: Mapping[str, Any]):
+    """The case's trial set for a ``[methods.<name>]`` entry: its gain and options set on the case's
+    controller section."""
+    d = dict(case["trial_set"])
+    d["controller"] = {**d["controller"], **entry.get("options", {}), "gain": float(entry["gain"])}
+    return parse_trial_set(d)
+
+
+def failure_class(outcome, tolerance_px: float, command_norm: float) -> str:
+    """The class of an unsuccessful trial (:data:`FAILURES`): the runner's ``features_lost`` or
+    ``diverged``, else ``local_minimum`` when the last command's norm is below ``command_norm``
+    (m/s and rad/s together) while the feature error is still above ``tolerance_px``, else
+    ``features_lost`` when the run ran out of steps with a feature outside an image (a run that
+    continues without its features, ``on_features_lost = "continue"``), else ``max_steps``. An
+    unsuccessful trial that converged in the images ended away from the goal pose:
+    ``local_minimum`` as well."""
+    status = outcome.result.status
+    if status in (Status.FEATURES_LOST, Status.DIVERGED, Status.SINGULAR):
+        return status.value
+    command = outcome.result.trace.get("command")
+    error = outcome.row["final_feature_error_px"]
+    stalled = command is not None and len(command) and float(np.linalg.norm(command[-1])) < command_norm
+    if status is Status.CONVERGED or (stalled and error > tolerance_px):
+        return "local_minimum"
+    visible = outcome.result.trace.get("all_visible")
+    if status is Status.MAX_STEPS and visible is not None and len(visible) and not visible[-1]:
+        return "features_lost"
+    return "max_steps" if status is Status.MAX_STEPS else status.value
+
+
+def _error_row(case_id: str, exc: BaseException) -> dict:
+    return {"id": case_id, "status": "error", "success": False, "failure": "error", "message": f"{type(exc).__name__}: {exc}"}
+
+
+def run_case(config: Mapping, trial: Mapping, rng: np.random.Generator) -> dict:
+    """The sweep task: one case of one suite, every method of ``[methods]`` on the same trial set.
+
+    Returns
+    -------
+    dict
+        ``{"methods": {name: row}}``: the trial-set CSV row plus ``depth_excursion_m`` (largest
+        camera-to-marker distance beyond the larger of the initial and final ones) [m] and
+        ``failure`` (:func:`failure_class`, ``""`` on success). An external method that raises
+        while it runs gets the row of status and failure ``error`` with the message."""
+    suite = load_suite(config["suites"][trial["suite"]]["file"])
+    case = next(c for c in suite["cases"] if c["id"] == trial["case"])
+    command_norm = float(config["diagnosis"]["local_minimum_command_norm"])
+    rows = {}
+    for name, entry in config["methods"].items():
+        external = entry["method"] not in METHODS
+        try:
+            ts = method_trial_set(case, entry)
+            outcome = run_trial(ts, 0, entry["method"])
+        except Exception as exc:  # the user's code: whatever it raises is that trial's outcome
+            if not external:
+                raise
+            rows[name] = _error_row(case["id"], exc)
+            continue
+        row = dict(outcome.row)
+        row["depth_excursion_m"] = row["max_distance_m"] - max(row["initial_distance_m"], row["final_distance_m"])
+        row["failure"] = "" if row["success"] else failure_class(outcome, ts.controller.feature_tolerance_px, command_norm)
+        rows[name] = row
+    return {"methods": rows}
+
+
+# -------------------------------------------------------------------------------------- metrics
+def _median(values: Sequence[float]) -> float | None:
+    finite = [v for v in values if v is not None and math.isfinite(v)]
+    return float(np.median(finite)) if finite else None
+
+
+def method_metrics(rows: Sequence[Mapping[str, Any]], groups: Sequence[str], group_key: str) -> dict:
+    """One method's metrics on one suite.
+
+    Returns
+    -------
+    dict
+        ``n``, ``success_rate``, ``success_rate_by_<group_key>`` (group -> rate, groups in first-seen
+        order), ``failures`` (class -> count, every class of :data:`FAILURES`),
+        ``median_time_to_converge_s`` (over successful trials), ``max_depth_excursion_m``,
+        ``median_depth_excursion_m``, ``trials_features_left_image``.
+    """
+    by_group: dict[str, list[bool]] = {}
+    for r, g in zip(rows, groups):
+        by_group.setdefault(g, []).append(bool(r["success"]))
+    excursions = [r["depth_excursion_m"] for r in rows if "depth_excursion_m" in r]
+    return {
+        "n": len(rows),
+        "success_rate": float(np.mean([bool(r["success"]) for r in rows])),
+        f"success_rate_by_{group_key}": {g: float(np.mean(v)) for g, v in by_group.items()},
+        "failures": {f: sum(r.get("failure") == f for r in rows) for f in FAILURES},
+        "median_time_to_converge_s": _median([r.get("time_to_converge_s") for r in rows if r["success"]]),
+        "max_depth_excursion_m": float(max(excursions)) if excursions else None,
+        "median_depth_excursion_m": _median(excursions),
+        "trials_features_left_image": int(sum(bool(r.get("features_left_image")) for r in rows)),
+    }
+
+
+def method_kind(method: str) -> str:
+    """``built-in``, ``module:function`` or ``entry point`` (:func:`stereo6d.plugins.method_kind`)."""
+    return plugins.method_kind(method, METHODS)
+
+
+def trials_csv_name(suite: str, method: str) -> str:
+    """``trials_<suite>_<method>.csv``, the method's name with every character but letters, digits
+    and ``_.+-`` as ``_`` (``pkg.mod:f`` -> ``pkg.mod_f``)."""
+    return f"trials_{suite}_{re.sub(r'[^A-Za-z0-9_.+-]', '_', method)}.csv"
+
+
+# -------------------------------------------------------------------------------------- tables
+#: Columns of ``benchmark.csv`` before the per-group and per-failure ones: ``success_<group>`` per
+#: group of the suite, then ``failures_<class>`` per :data:`FAILURES`, then the timing and excursions.
+TABLE_COLUMNS = ["suite", "method", "factory", "kind", "runs", "n", "success_rate"]
+TABLE_TAIL = ["median_time_to_converge_s", "max_depth_excursion_m", "median_depth_excursion_m", "trials_features_left_image"]
+
+
+def table_rows(metrics: Mapping[str, Any]) -> tuple[list[dict], list[str]]:
+    """The rows of ``benchmark.csv`` (one per suite and method) and their columns."""
+    rows, columns = [], list(TABLE_COLUMNS)
+    for suite, s in metrics["suites"].items():
+        key = f"success_rate_by_{s['group_key']}"
+        for name, m in s["methods"].items():
+            row = {"suite": suite, "method": name, "factory": m["factory"], "kind": m["kind"], "runs": m["runs"],
+                   "n": m["n"], "success_rate": m["success_rate"]}
+            for g, v in m[key].items():
+                row[f"success_{g}"] = v
+                if f"success_{g}" not in columns:
+                    columns.append(f"success_{g}")
+            row.update({f"failures_{f}": m["failures"][f] for f in FAILURES})
+            row.update({k: m[k] for k in TABLE_TAIL})
+            rows.append(row)
+    columns += [f"failures_{f}" for f in FAILURES] + TABLE_TAIL
+    return rows, columns
+
+
+def _cell(x: Any, fmt: str) -> str:
+    return "—" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, fmt)
+
+
+def markdown_table(metrics: Mapping[str, Any], highlight: str | None = None) -> str:
+    """The comparison as Markdown: one table per suite, one row per method (``highlight`` in bold),
+    success overall and by group, failure counts, median time to converge, depth excursions."""
+    out = []
+    for suite, s in metrics["suites"].items():
+        key = f"success_rate_by_{s['group_key']}"
+        groups = list(next(iter(s["methods"].values()))[key])
+        out.append(f"### {suite} (v{s['version']}, {s['n_cases']} cases)\n")
+        out.append(f"{s['description']}\n")
+        head = ["method", "kind", "runs", "success"] + [f"{s['group_key']} {g}" for g in groups] + list(FAILURES)
+        head += ["median t_conv [s]", "max depth exc. [mm]"]
+        out.append("| " + " | ".join(head) + " |")
+        out.append("|" + "---|" * len(head))
+        for name, m in s["methods"].items():
+            label = f"**{name}**" if name == highlight else name
+            cells = [label, m["kind"], m["runs"], _cell(m["success_rate"], ".0%")]
+            cells += [_cell(m[key].get(g), ".0%") for g in groups]
+            cells += [str(m["failures"][f]) for f in FAILURES]
+            exc = m["max_depth_excursion_m"]
+            cells += [_cell(m["median_time_to_converge_s"], ".2f"), _cell(None if exc is None else 1e3 * exc, ".1f")]
+            out.append("| " + " | ".join(cells) + " |")
+        out.append("")
+    out.append("Success: final true pose within the trial set's tolerance of the goal (stereo6d.trials.SUCCESS_TOLERANCE). "
+               "Failure classes: stereo6d.benchmark.failure_class. `runs`: per trial (each trial through the "
+               "single-trial runner).")
+    return "\n".join(out) + "\n"
+
+
+# ------------------------------------------------------------------------------------------ study
+def validate_config(config: Mapping) -> None:
+    """Checks across sections before anything runs: every suite file loads, and every method builds
+    its controller on the first case of every suite (a factory that refuses a suite's setup, or
+    raises, is reported here by name instead of as a table of errors)."""
+    for name, s in config["suites"].items():
+        try:
+            suite = load_suite(s["file"])
+        except ConfigError as exc:
+            raise ConfigError(f"suites.{name}.file: {exc}") from None
+        case = suite["cases"][0]
+        for mname, entry in config["methods"].items():
+            ts = method_trial_set(case, entry)
+            plant = make_plant(ts, ts.trials[0])
+            try:
+                build_controller(entry["method"], ts, ts.trials[0], plant, {**ts.controller.options})
+            except ConfigError as exc:
+                raise ConfigError(f"methods.{mname} on suite {name!r} (case {case['id']}): {exc}") from None
+
+
+def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progress) -> dict:
+    """The benchmark study (module docstring); returns the metrics and the headline."""
+    selected = {name: selected_cases(load_suite(s["file"]), int(s["cases_per_group"])) for name, s in config["suites"].items()}
+    trials = [{"id": f"{name}.{c['id']}", "suite": name, "case": c["id"]} for name, cases in selected.items() for c in cases]
+    records = {r["id"]: r for r in run_sweep(config, out, trials=trials, progress=progress)}
+    metrics: dict[str, Any] = {"suites": {}}
+    for name, cases in selected.items():
+        suite = load_suite(config["suites"][name]["file"])
+        groups = [c["group"] for c in cases]
+        methods = {}
+        for mname, entry in config["methods"].items():
+            rows = [{**c["tags"], "group": c["group"], **records[f"{name}.{c['id']}"]["result"]["methods"][mname]} for c in cases]
+            out.write_csv(trials_csv_name(name, mname), rows,
+                          CSV_COLUMNS + EXTRA_COLUMNS + ["depth_excursion_m", "failure", "group", *cases[0]["tags"]])
+            methods[mname] = {"factory": entry["method"], "kind": method_kind(entry["method"]), "runs": "per trial",
+                              **method_metrics(rows, groups, suite["group_key"])}
+        metrics["suites"][name] = {"version": suite["version"], "file": config["suites"][name]["file"],
+                                   "description": suite["description"], "group_key": suite["group_key"],
+                                   "n_cases": len(cases), "methods": methods}
+    out.metrics.update(metrics)
+    rows, columns = table_rows(metrics)
+    out.write_csv("benchmark.csv", rows, columns)
+    out.write_text("benchmark.md", markdown_table(metrics, config["benchmark"]["method"]))
+    headline = [f"suites.{s}.methods.{m}.success_rate" for s, v in metrics["suites"].items() for m in v["methods"]]
+    return {"metrics": out.metrics, "headline": headline}
+
+
+def benchmark_config(method: str, *, gain: float | None = None, options: Mapping[str, Any] | None = None,
+                     baselines: Sequence[str] | None = None, quick: bool = False,
+                     overrides: Sequence[Mapping] = ()) -> dict:
+    """The resolved benchmark config for the method under test (what ``stereo6d benchmark`` runs).
+
+    Parameters
+    ----------
+    method : str
+        A built-in name, ``package.module:function`` or an installed entry point's name; its
+        ``[methods]`` key is the name itself, first in the table. A key of the built-in table
+        (``ibvs-est``) with neither ``gain`` nor ``options`` given runs as the table has it.
+    gain : float, optional
+        The method's ``controller.gain``; default 3 (1/s: the built-in velocity laws' gain at the
+        suites' dt = 10 ms).
+    options : mapping, optional
+        The method's options.
+    baselines : sequence of str, optional
+        The built-in ``[methods]`` keys to compare with; default all.
+    quick : bool
+        The config's ``[quick]`` overrides.
+    overrides : sequence of mapping
+        Further nested overrides (``stereo6d.experiment.parse_assignment``).
+
+    Raises
+    ------
+    ConfigError
+        A baseline that is not a key of the built-in table.
+    """
+    from stereo6d.experiment import load_config
+
+    config = load_config(CONFIG, quick=quick, overrides=list(overrides))
+    table = config["methods"]
+    unknown = [b for b in (baselines or ()) if b not in table]
+    if unknown:
+        raise ConfigError(f"baselines: expected keys of the built-in table {sorted(table)}, found {unknown}")
+    kept = {k: v for k, v in table.items() if baselines is None or k in baselines}
+    entry = table[method] if method in table and options is None and gain is None else \
+        {"method": method, "gain": 3.0 if gain is None else gain, "options": dict(options or {})}
+    config["methods"] = {method: entry, **{k: v for k, v in kept.items() if k != method}}
+    config["benchmark"]["method"] = method
+    return config

@@ -168,3 +168,25 @@ def test_cli_trials_run_an_entry_point(monkeypatch, tmp_path, capsys):
     save_trial_set(tmp_path / "t.json", ts)
     assert main(["trials", "run", "--method", "points-dls", "--trials", str(tmp_path / "t.json"), "--out", str(tmp_path / "o")]) == 0
     assert json.loads(capsys.readouterr().out)["success_rate"] == 1.0
+
+
+def test_readme_factory_runs_by_module_function(monkeypatch, tmp_path):
+    """The factory README shows ("Benchmark your controller") is real: written to a module, named
+    ``module:function``, it servos a pure translation to the goal."""
+    import re
+
+    import numpy as np
+
+    from stereo6d import se3
+    from test_ibvs import stereo_set
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = readme[readme.index("## Benchmark your controller"):]
+    (tmp_path / "readme_factory.py").write_text(re.search(r"```python\n(.*?)```", section, re.S).group(1))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    d = stereo_set()
+    T_d = np.asarray(d["trials"][0]["T_b_ee_desired"])
+    d["trials"][0]["T_b_ee_initial"] = (se3.make_T(np.eye(3), [0.05, -0.04, 0.03]) @ T_d).tolist()
+    d["controller"].update(gain=3.0, dt=0.01, feature_tolerance_px=0.005, max_steps=2000)
+    outcome = run_trial(parse_trial_set(d), 0, "readme_factory:make_controller")
+    assert outcome.row["status"] == "converged" and outcome.row["success"], outcome.row

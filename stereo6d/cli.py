@@ -146,12 +146,23 @@ def _add_study_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
+def _method_options(texts: list[str]) -> dict:
+    """``--option KEY=VALUE`` arguments as a method's options (VALUE read as TOML, bare words as strings)."""
+    from stereo6d.experiment import parse_assignment
+
+    options: dict = {}
+    for text in texts:
+        options.update(parse_assignment(text))
+    return options
+
+
 def _cmd_trials_run(args: argparse.Namespace) -> int:
     from stereo6d.errors import ConfigError
     from stereo6d.trials import load_trial_set, run_trials
 
-    options = {k: v for k, v in (("interaction", args.interaction), ("depth", args.depth)) if v is not None}
     try:
+        options = {**_method_options(args.option),
+                   **{k: v for k, v in (("interaction", args.interaction), ("depth", args.depth)) if v is not None}}
         summary = run_trials(load_trial_set(args.trials), args.method, args.out, options, save_traces=not args.no_traces)
     except ConfigError as exc:
         print(f"stereo6d trials run: {exc}", file=sys.stderr)
@@ -175,10 +186,7 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
         print("stereo6d benchmark: expected --method NAME", file=sys.stderr)
         return 2
     try:
-        options = {}
-        for text in args.option:
-            options.update(parse_assignment(text))
-        config = benchmark_config(args.method, gain=args.gain, options=options if args.option else None,
+        config = benchmark_config(args.method, gain=args.gain, options=_method_options(args.option) if args.option else None,
                                   baselines=args.baselines, quick=args.quick, overrides=[parse_assignment(s) for s in args.set])
         config["sweep"].update(workers=args.workers)
         out = Path(args.out or f"results/benchmark_{args.method.replace(':', '_')}")
@@ -209,6 +217,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--interaction", choices=["current", "desired", "mean"], help="IBVS interaction matrix (default: current)")
     p.add_argument("--depth", choices=["true", "constant", "desired", "estimated"], help="IBVS depths (default: true)")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="a method option, e.g. --option damping=0.05 (repeatable; overrides the file's)")
     p.add_argument("--no-traces", action="store_true", help="do not write DIR/traces/<id>.npz")
     p.set_defaults(func=_cmd_trials_run)
     p = sub.add_parser("measure", help="the 6D visual pose of every frame pair of recorded stereo images (CSV)")

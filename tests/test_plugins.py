@@ -166,8 +166,13 @@ def test_cli_trials_run_an_entry_point(monkeypatch, tmp_path, capsys):
     register_example(monkeypatch, tmp_path)
     ts = stereo_trial_set()
     save_trial_set(tmp_path / "t.json", ts)
-    assert main(["trials", "run", "--method", "points-dls", "--trials", str(tmp_path / "t.json"), "--out", str(tmp_path / "o")]) == 0
+    assert main(["trials", "run", "--method", "points-dls", "--trials", str(tmp_path / "t.json"), "--out", str(tmp_path / "o"),
+                 "--option", "damping=0.02"]) == 0
     assert json.loads(capsys.readouterr().out)["success_rate"] == 1.0
+    assert json.loads((tmp_path / "o" / "summary.json").read_text())["options"] == {"damping": 0.02}
+    assert main(["trials", "run", "--method", "points-dls", "--trials", str(tmp_path / "t.json"), "--out", str(tmp_path / "o2"),
+                 "--option", "damping=-1"]) == 2
+    assert "method 'points-dls': damping: expected >= 0, found -1.0" in capsys.readouterr().err
 
 
 def test_readme_factory_runs_by_module_function(monkeypatch, tmp_path):

@@ -43,11 +43,14 @@ from typing import Any
 
 import numpy as np
 
-from stereo6d import plugins, schema
+from stereo6d import plugins, schema, se3
+from stereo6d.camera import PinholeCamera
 from stereo6d.errors import ConfigError
 from stereo6d.experiment import SWEEP, Progress, ResultsDir, named_tables
 from stereo6d.results import write_text
+from stereo6d.plants import FreeFlyingEndEffector
 from stereo6d.runner import Status
+from stereo6d.stereo import StereoRig
 from stereo6d.sweep import run_sweep
 from stereo6d.trials import CSV_COLUMNS, EXTRA_COLUMNS, METHODS, build_controller, make_plant, parse_trial_set, run_trial
 
@@ -164,6 +167,149 @@ def selected_cases(suite: Mapping[str, Any], cases_per_group: int) -> list[dict]
     return out
 
 
+def bins(edges: Sequence[float]) -> list[str]:
+    """Group labels ``"lo-hi"`` of consecutive bin edges (``[0, 30, 60]`` -> ``["0-30", "30-60"]``)."""
+    return [f"{lo:g}-{hi:g}" for lo, hi in zip(edges[:-1], edges[1:])]
+
+
+#: A suite recipe (``stereo6d/suites/<name>_v<version>.toml``): what :func:`write_suites` draws the
+#: suite file from; the generator's own tables are checked by the generator.
+RECIPE = schema.obj(
+    {
+        "suite": schema.string(),
+        "version": schema.integer(ge=1),
+        "description": schema.string(),
+        "generator": schema.string(),
+        "seed": schema.integer(ge=0),
+    },
+    extra=True,
+)
+
+#: ``[scene]`` of a recipe: the true rectified rig looking at the workspace, the square marker and the
+#: goal (the marker facing the left camera on its optical axis), E2's scene.
+SCENE = schema.obj(
+    {
+        "camera": schema.CAMERA,
+        "baseline_m": schema.number(gt=0),
+        "eye_m": schema.array((3,)),
+        "look_at_m": schema.array((3,)),
+        "marker_half_size_m": schema.number(gt=0),
+        "goal_depth_m": schema.number(gt=0),
+    }
+)
+
+
+def _scene(s: Mapping[str, Any]) -> dict:
+    cam = PinholeCamera.from_dict(s["camera"])
+    h = float(s["marker_half_size_m"])
+    T_b_cl = se3.look_at(s["eye_m"], s["look_at_m"])
+    return {
+        "camera": cam, "baseline_m": float(s["baseline_m"]), "T_b_cl": T_b_cl,
+        "P_ee": h * np.array([[1.0, 1.0, 0.0], [-1.0, 1.0, 0.0], [-1.0, -1.0, 0.0], [1.0, -1.0, 0.0]]),
+        "T_b_goal": T_b_cl @ se3.make_T(se3.exp_so3([np.pi, 0.0, 0.0]), [0.0, 0.0, float(s["goal_depth_m"])]),
+    }
+
+
+def _unit(rng: np.random.Generator) -> np.ndarray:
+    d = rng.normal(size=3)
+    return d / np.linalg.norm(d)
+
+
+#: ``[draw]`` of the rig-error grid (:func:`rig_error_suite`).
+RIG_ERROR_DRAW = schema.obj(
+    {
+        "rig_rotation_error_deg": schema.list_of(schema.number(ge=0, le=180), min_items=2),
+        "cases_per_group": schema.integer(gt=0),
+        "start_rotation_deg": schema.number(ge=0, le=90),
+        "start_translation_m": schema.number(ge=0),
+        "max_attempts": schema.integer(gt=0),
+    }
+)
+
+
+def rig_error_suite(recipe: Mapping[str, Any], rng: np.random.Generator) -> dict:
+    """The robustness grid: the rig's orientation assumed wrong, by an angle in each bin of
+    ``draw.rig_rotation_error_deg``, on the ideal eye-to-hand plant of ``[scene]``.
+
+    Case ``k`` of a bin: the start is the goal turned by ``draw.start_rotation_deg`` about a uniform
+    random axis through the marker centroid and moved by ``draw.start_translation_m`` in a uniform
+    random direction (redrawn until every point is in both images); the controller's rig is the
+    true one (intrinsics, baseline) with the left camera's assumed orientation ``R_b_cl R_err``,
+    ``R_err`` about a uniform random axis by an angle uniform in the bin. The theory of the 6D law
+    (method.md) needs the assumed orientation within 90 deg of the true one; the grid runs past it.
+    Tags: ``rig_rotation_error_deg``, ``start_rotation_deg``.
+
+    Parameters
+    ----------
+    recipe : mapping
+        ``[scene]`` (:data:`SCENE`), ``[controller]`` (a trial set's, :data:`stereo6d.schema.TRIAL_CONTROLLER`),
+        ``[draw]`` (:data:`RIG_ERROR_DRAW`) and the header keys of :data:`RECIPE`.
+    rng : numpy.random.Generator
+    """
+    sc = _scene(schema.validate(recipe.get("scene"), SCENE, "scene"))
+    draw = schema.validate(recipe.get("draw"), RIG_ERROR_DRAW, "draw")
+    controller = schema.validate(recipe.get("controller"), schema.TRIAL_CONTROLLER, "controller")
+    edges = draw["rig_rotation_error_deg"]
+    if any(b <= a for a, b in zip(edges[:-1], edges[1:])):
+        raise ConfigError(f"draw.rig_rotation_error_deg: expected increasing bin edges, found {edges}")
+    cam, T_b_cl, P_ee, T_goal = sc["camera"], sc["T_b_cl"], sc["P_ee"], sc["T_b_goal"]
+    rig = {"left": cam.to_dict(), "right": cam.to_dict(), "T_b_cl": T_b_cl.tolist(),
+           "T_cl_cr": se3.make_T(np.eye(3), [sc["baseline_m"], 0.0, 0.0]).tolist()}
+    probe = FreeFlyingEndEffector(StereoRig.rectified(cam, sc["baseline_m"]), T_b_cl, P_ee, T_goal)
+    c_b = se3.transform_points(T_goal, P_ee.mean(axis=0)[None])[0]
+    cases = []
+    for group, lo, hi in zip(bins(edges), edges[:-1], edges[1:]):
+        for k in range(draw["cases_per_group"]):
+            for _ in range(draw["max_attempts"]):
+                R = se3.exp_so3(math.radians(draw["start_rotation_deg"]) * _unit(rng))
+                T_initial = se3.make_T(R, c_b - R @ c_b + draw["start_translation_m"] * _unit(rng)) @ T_goal
+                if probe.features_at(T_initial).all_visible:
+                    break
+            else:
+                raise ConfigError(f"draw: no start pose in view in {draw['max_attempts']} draws")
+            error_deg = float(rng.uniform(lo, hi))
+            R_err = se3.exp_so3(math.radians(error_deg) * _unit(rng))
+            nominal = {**rig, "T_b_cl": se3.make_T(T_b_cl[:3, :3] @ R_err, T_b_cl[:3, 3]).tolist()}
+            case_id = f"rig{group.replace('-', '_')}_{k:02d}"
+            cases.append({"id": case_id, "group": group,
+                          "tags": {"rig_rotation_error_deg": error_deg, "start_rotation_deg": float(draw["start_rotation_deg"])},
+                          "trial_set": {"setup": "eye_to_hand_stereo", "rig": rig, "nominal_rig": nominal,
+                                        "marker_points": P_ee.tolist(), "controller": controller,
+                                        "trials": [{"id": case_id, "T_b_ee_initial": T_initial.tolist(),
+                                                    "T_b_ee_desired": T_goal.tolist()}]}})
+    return {"suite": recipe["suite"], "version": recipe["version"], "description": recipe["description"],
+            "group_key": "rig_rotation_error_deg", "command": WRITE_COMMAND, "cases": cases}
+
+
+#: The command that writes every suite file from its recipe.
+WRITE_COMMAND = "stereo6d benchmark --write-suites"
+
+
+def generate_suite(recipe_path: str | Path) -> dict:
+    """The suite of a recipe file (:data:`RECIPE`): its ``generator`` (``"module:function"``,
+    ``(recipe, rng) -> suite``) with ``numpy.random.default_rng(seed)``."""
+    from stereo6d.experiment import resolve
+
+    recipe = schema.validate(schema.load_file(recipe_path), RECIPE, Path(recipe_path).name)
+    suite = resolve(recipe["generator"], "generator")(recipe, np.random.default_rng(recipe["seed"]))
+    return suite
+
+
+def write_suites(out_dir: str | Path = SUITES_DIR) -> list[Path]:
+    """Write the suite file of every recipe in :data:`SUITES_DIR` (``<name>_v<version>.toml`` ->
+    ``<out_dir>/<name>_v<version>.json``); returns the files written."""
+    written = []
+    for recipe in sorted(SUITES_DIR.glob("*_v*.toml")):
+        suite = generate_suite(recipe)
+        if f"{suite['suite']}_v{suite['version']}" != recipe.stem:
+            raise ConfigError(f"{recipe.name}: expected suite and version to match the file name, found "
+                              f"{suite['suite']!r} version {suite['version']}")
+        path = Path(out_dir) / f"{recipe.stem}.json"
+        write_suite(path, suite)
+        written.append(path)
+    return written
+
+
 # -------------------------------------------------------------------------------------- one case
 def method_trial_set(case: Mapping[str, Any], entry: Mapping[str, Any]):
     """The case's trial set for a ``[methods.<name>]`` entry: its gain and options set on the case's
@@ -244,13 +390,14 @@ def method_metrics(rows: Sequence[Mapping[str, Any]], groups: Sequence[str], gro
     dict
         ``n``, ``success_rate``, ``success_rate_by_<group_key>`` (group -> rate, groups in first-seen
         order), ``failures`` (class -> count, every class of :data:`FAILURES`),
-        ``median_time_to_converge_s`` (over successful trials), ``max_depth_excursion_m``,
-        ``median_depth_excursion_m``, ``trials_features_left_image``.
+        ``median_time_to_converge_s``, ``max_depth_excursion_m`` and ``median_depth_excursion_m``
+        (over the successful trials: a failed run's excursion is its failure), and
+        ``trials_features_left_image`` (over all).
     """
     by_group: dict[str, list[bool]] = {}
     for r, g in zip(rows, groups):
         by_group.setdefault(g, []).append(bool(r["success"]))
-    excursions = [r["depth_excursion_m"] for r in rows if "depth_excursion_m" in r]
+    excursions = [r["depth_excursion_m"] for r in rows if r["success"]]
     return {
         "n": len(rows),
         "success_rate": float(np.mean([bool(r["success"]) for r in rows])),
@@ -314,7 +461,7 @@ def markdown_table(metrics: Mapping[str, Any], highlight: str | None = None) -> 
         out.append(f"### {suite} (v{s['version']}, {s['n_cases']} cases)\n")
         out.append(f"{s['description']}\n")
         head = ["method", "kind", "runs", "success"] + [f"{s['group_key']} {g}" for g in groups] + list(FAILURES)
-        head += ["median t_conv [s]", "max depth exc. [mm]"]
+        head += ["median t_conv [s]", "max depth exc. [mm]"]  # both over the successful trials
         out.append("| " + " | ".join(head) + " |")
         out.append("|" + "---|" * len(head))
         for name, m in s["methods"].items():
@@ -327,8 +474,8 @@ def markdown_table(metrics: Mapping[str, Any], highlight: str | None = None) -> 
             out.append("| " + " | ".join(cells) + " |")
         out.append("")
     out.append("Success: final true pose within the trial set's tolerance of the goal (stereo6d.trials.SUCCESS_TOLERANCE). "
-               "Failure classes: stereo6d.benchmark.failure_class. `runs`: per trial (each trial through the "
-               "single-trial runner).")
+               "Failure classes: stereo6d.benchmark.failure_class. Time to converge and depth excursion: over the "
+               "successful trials. `runs`: per trial (each trial through the single-trial runner).")
     return "\n".join(out) + "\n"
 
 
@@ -380,7 +527,7 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
 
 
 def benchmark_config(method: str, *, gain: float | None = None, options: Mapping[str, Any] | None = None,
-                     baselines: Sequence[str] | None = None, quick: bool = False,
+                     baselines: Sequence[str] | None = None, suites: Sequence[str] | None = None, quick: bool = False,
                      overrides: Sequence[Mapping] = ()) -> dict:
     """The resolved benchmark config for the method under test (what ``stereo6d benchmark`` runs).
 
@@ -397,6 +544,9 @@ def benchmark_config(method: str, *, gain: float | None = None, options: Mapping
         The method's options.
     baselines : sequence of str, optional
         The built-in ``[methods]`` keys to compare with; default all.
+    suites : sequence of str, optional
+        ``[suites]`` keys to run, or paths of suite files (``*.json``: every case, named by the
+        file's stem); default every ``[suites]`` entry.
     quick : bool
         The config's ``[quick]`` overrides.
     overrides : sequence of mapping
@@ -405,7 +555,8 @@ def benchmark_config(method: str, *, gain: float | None = None, options: Mapping
     Raises
     ------
     ConfigError
-        A baseline that is not a key of the built-in table.
+        A baseline that is not a key of the built-in table, a suite that is neither a ``[suites]``
+        key nor a ``.json`` file.
     """
     from stereo6d.experiment import load_config
 
@@ -419,4 +570,14 @@ def benchmark_config(method: str, *, gain: float | None = None, options: Mapping
         {"method": method, "gain": 3.0 if gain is None else gain, "options": dict(options or {})}
     config["methods"] = {method: entry, **{k: v for k, v in kept.items() if k != method}}
     config["benchmark"]["method"] = method
+    if suites is not None:
+        chosen = {}
+        for name in suites:
+            if name in config["suites"]:
+                chosen[name] = config["suites"][name]
+            elif name.endswith(".json"):
+                chosen[Path(name).stem] = {"file": str(Path(name).resolve()), "cases_per_group": 0}
+            else:
+                raise ConfigError(f"suites: expected keys of [suites] {sorted(config['suites'])} or .json suite files, found {name!r}")
+        config["suites"] = chosen
     return config

@@ -182,12 +182,22 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     from stereo6d.errors import ConfigError
     from stereo6d.experiment import parse_assignment, run_experiment
 
+    if args.write_suites is not None:
+        from stereo6d.benchmark import SUITES_DIR, write_suites
+
+        try:
+            for path in write_suites(args.write_suites or SUITES_DIR):
+                print(path)
+        except ConfigError as exc:
+            print(f"stereo6d benchmark --write-suites: {exc}", file=sys.stderr)
+            return 2
+        return 0
     if args.method is None:
-        print("stereo6d benchmark: expected --method NAME", file=sys.stderr)
+        print("stereo6d benchmark: expected --method NAME (or --write-suites)", file=sys.stderr)
         return 2
     try:
         config = benchmark_config(args.method, gain=args.gain, options=_method_options(args.option) if args.option else None,
-                                  baselines=args.baselines, quick=args.quick, overrides=[parse_assignment(s) for s in args.set])
+                                  baselines=args.baselines, suites=args.suites, quick=args.quick, overrides=[parse_assignment(s) for s in args.set])
         config["sweep"].update(workers=args.workers)
         out = Path(args.out or f"results/benchmark_{args.method.replace(':', '_')}")
         summary = run_experiment(config, out, progress=not args.no_progress)
@@ -238,10 +248,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gain", type=float, help="the method's controller.gain (default 3)")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="a method option (repeatable)")
     p.add_argument("--baselines", nargs="+", metavar="NAME", help="built-in methods to compare with (default: all)")
+    p.add_argument("--suites", nargs="+", metavar="SUITE",
+                   help="suites to run: names of the config's [suites] or suite files (.json) (default: every [suites] entry)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a value of stereo6d/suites/benchmark.toml, e.g. --set suites.e2.cases_per_group=5")
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--write-suites", nargs="?", const="", metavar="DIR",
+                   help="write every suite file from its recipe (stereo6d/suites/*_v*.toml) into DIR "
+                        "(default: stereo6d/suites) and exit")
     p.set_defaults(func=_cmd_benchmark)
     p = sub.add_parser("run", help="run one study from its config into its results folder")
     _add_study_arguments(p)

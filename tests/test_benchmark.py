@@ -105,58 +105,97 @@ def laws(monkeypatch, tmp_path):
 
 
 def test_failure_classes_and_error_rows(laws, suite_file, tmp_path):
-    from stereo6d.experiment import parse_assignment, run_experiment
+    from stereo6d.experiment import run_experiment
 
     rows = {}
     for method in ("bad_laws:still", "bad_laws:away", "bad_laws:crash"):
-        config = benchmark.benchmark_config(method, baselines=["6d"], quick=True,
-                                            overrides=[parse_assignment(f'suites.e2.file="{suite_file}"')])
+        config = benchmark.benchmark_config(method, baselines=["6d"], suites=[str(suite_file)])
         out = tmp_path / method.replace(":", "_")
         summary = run_experiment(config, out, progress=False)
         assert summary["status"] == "completed"
-        rows[method] = summary["metrics"]["suites"]["e2"]["methods"][method]
-        assert summary["metrics"]["suites"]["e2"]["methods"]["6d"]["success_rate"] == 1.0
-    assert rows["bad_laws:still"]["failures"]["local_minimum"] == 2 and rows["bad_laws:still"]["success_rate"] == 0.0
-    assert rows["bad_laws:away"]["failures"]["diverged"] + rows["bad_laws:away"]["failures"]["features_lost"] == 2
-    assert rows["bad_laws:crash"]["failures"]["error"] == 2
-    crash_rows = list(csv.DictReader((tmp_path / "bad_laws_crash" / "trials_e2_bad_laws_crash.csv").open()))
+        rows[method] = summary["metrics"]["suites"]["small_v1"]["methods"][method]
+        assert summary["metrics"]["suites"]["small_v1"]["methods"]["6d"]["success_rate"] == 1.0
+    assert rows["bad_laws:still"]["failures"]["local_minimum"] == 4 and rows["bad_laws:still"]["success_rate"] == 0.0
+    assert rows["bad_laws:away"]["failures"]["diverged"] + rows["bad_laws:away"]["failures"]["features_lost"] == 4
+    assert rows["bad_laws:crash"]["failures"]["error"] == 4
+    crash_rows = list(csv.DictReader((tmp_path / "bad_laws_crash" / "trials_small_v1_bad_laws_crash.csv").open()))
     assert crash_rows[0]["message"] == "RuntimeError: numerical trouble" and crash_rows[0]["status"] == "error"
 
 
-def test_benchmark_command_with_the_example_plugin(monkeypatch, tmp_path, capsys, suite_file):
-    from test_plugins import register_example
+def test_benchmark_quick_on_the_example_plugin(monkeypatch, tmp_path):
+    """``stereo6d benchmark --quick`` in its own process on the example plugin, found as an installed
+    distribution's ``stereo6d.methods`` entry point, beside a built-in method, on the shipped suites."""
+    import os
+    import subprocess
+    import sys
 
-    register_example(monkeypatch, tmp_path)
+    from test_plugins import EXAMPLE, register_example
+
+    register_example(monkeypatch, tmp_path)  # writes the .dist-info; the child gets the path
     out = tmp_path / "bench"
-    code = main(["benchmark", "--method", "points-dls", "--quick", "--out", str(out), "--baselines", "6d", "ibvs",
-                 "--set", f'suites.e2.file="{suite_file}"', "--no-progress"])
-    captured = capsys.readouterr()
-    assert code == 0, captured.err
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path / "site"), str(EXAMPLE)]), "MPLBACKEND": "Agg"}
+    proc = subprocess.run([sys.executable, "-m", "stereo6d.cli", "benchmark", "--method", "points-dls", "--quick",
+                           "--baselines", "6d", "--out", str(out), "--no-progress"],
+                          capture_output=True, text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr
     summary = json.loads((out / "summary.json").read_text())
-    methods = summary["metrics"]["suites"]["e2"]["methods"]
-    assert list(methods) == ["points-dls", "6d", "ibvs"]
-    assert methods["points-dls"]["kind"] == "entry point" and methods["6d"]["kind"] == "built-in"
-    assert methods["points-dls"]["success_rate_by_rotation_deg"] == {"0-30": 1.0, "30-60": 1.0}
-    assert methods["points-dls"]["n"] == 2 and methods["points-dls"]["median_time_to_converge_s"] > 0
+    assert summary["status"] == "completed" and summary["quick"]
+    for name, s in summary["metrics"]["suites"].items():
+        suite = benchmark.load_suite(s["file"])
+        groups = list(dict.fromkeys(c["group"] for c in suite["cases"]))
+        assert list(s["methods"]) == ["points-dls", "6d"]
+        mine = s["methods"]["points-dls"]
+        assert mine["kind"] == "entry point" and mine["factory"] == "points-dls" and mine["runs"] == "per trial"
+        assert mine["n"] == s["n_cases"] == len(groups)  # one case per group
+        assert list(mine[f"success_rate_by_{s['group_key']}"]) == groups
+        assert sum(mine["failures"].values()) == round(mine["n"] * (1 - mine["success_rate"]))
+        assert (out / benchmark.trials_csv_name(name, "points-dls")).exists()
     table = (out / "benchmark.md").read_text()
-    assert captured.out == table and "| **points-dls** | entry point | per trial | 100% | 100% | 100% |" in table
+    assert proc.stdout == table and "| **points-dls** | entry point | per trial |" in table
     rows = list(csv.DictReader((out / "benchmark.csv").open()))
-    assert [r["method"] for r in rows] == ["points-dls", "6d", "ibvs"]
-    assert rows[0]["factory"] == "points-dls" and rows[0]["success_0-30"] == "1.0" and rows[0]["failures_local_minimum"] == "0"
-    for stem in ("e2_success_by_group", "e2_failures", "e2_time_to_converge"):
-        assert (out / "figures" / f"{stem}.png").stat().st_size > 1000
+    assert [r["method"] for r in rows][:2] == ["points-dls", "6d"]
+    for stem in ("success_by_group", "failures", "time_to_converge"):
+        assert all((out / "figures" / f"{suite}_{stem}.png").stat().st_size > 1000 for suite in summary["metrics"]["suites"])
 
 
 def test_benchmark_command_refuses_bad_methods_cleanly(laws, tmp_path, capsys, suite_file):
-    suite = ["--set", f'suites.e2.file="{suite_file}"']
+    suite = ["--suites", str(suite_file)]
     for argv, message in (
         (["--method", "nonexistent"], "method 'nonexistent' is unknown"),
         (["--method", "bad_laws:absent"], "has no attribute 'absent'"),
         (["--method", "6d", "--baselines", "7d"], "baselines: expected keys of the built-in table"),
+        (["--method", "6d", "--suites", "e3"], "suites: expected keys of [suites] ['rig_error'] or .json suite files, found 'e3'"),
+        (["--method", "6d", "--suites", "absent.json"], "absent.json to exist"),
+        (["--method", "bad_laws:still", "--option", "x"], "--set 'x': expected KEY=VALUE"),
         ([], "expected --method NAME"),
     ):
         out = tmp_path / "o"
-        assert main(["benchmark", *argv, "--quick", "--out", str(out), *suite]) == 2
+        assert main(["benchmark", *argv, "--quick", "--out", str(out), *([] if "--suites" in argv else suite)]) == 2
         err = capsys.readouterr().err
         assert message in err and "Traceback" not in err, err
         assert not out.exists()
+
+
+def test_shipped_suites_are_what_their_recipes_write(tmp_path, capsys):
+    assert main(["benchmark", "--write-suites", str(tmp_path)]) == 0
+    written = sorted(p.name for p in tmp_path.glob("*.json"))
+    recipes = sorted(p.stem + ".json" for p in benchmark.SUITES_DIR.glob("*_v*.toml"))
+    assert written == recipes and written
+    for name in written:
+        assert (tmp_path / name).read_bytes() == (benchmark.SUITES_DIR / name).read_bytes(), name
+    # every shipped suite is one the benchmark runs
+    config = benchmark.benchmark_config("6d")
+    assert sorted(s["file"] for s in config["suites"].values()) == written
+
+
+def test_rig_error_suite_draws_what_it_says():
+    suite = benchmark.load_suite("rig_error_v1.json")
+    assert [c["group"] for c in suite["cases"][::5]] == benchmark.bins([0, 30, 60, 90, 120, 150, 180])
+    for case in suite["cases"]:
+        ts = parse_trial_set(case["trial_set"])
+        lo, hi = map(float, case["group"].split("-"))
+        error = math.degrees(se3.rotation_angles(ts.T_b_cl[:3, :3], ts.T_b_cl_nominal[:3, :3]))
+        assert lo <= error < hi and error == pytest.approx(case["tags"]["rig_rotation_error_deg"], abs=1e-6)
+        start = math.degrees(se3.rotation_angles(ts.trials[0].T_initial[:3, :3], ts.trials[0].T_desired[:3, :3]))
+        assert start == pytest.approx(30.0, abs=1e-6)
+        assert ts.rig.left == ts.nominal_rig.left and ts.rig.baseline == ts.nominal_rig.baseline

@@ -2,9 +2,9 @@
 
 The proportional 6D law (:class:`stereo6d.control.sixd.SixDController`, calibrated rig, goal taught
 by showing) wrapped in :class:`stereo6d.safety.SafetyEnvelope` (``[safety]``) servos a marker on the
-ideal free-flying end-effector (:class:`stereo6d.plants.FreeFlyingEndEffector`, scene as E2's
-``[scene]``) from a start displaced by ``[start]`` (rotation vector ``rotation_deg`` and translation
-``translation_m`` in the marker frame at the goal). One run per entry of the ``[[faults]]`` list (each
+ideal free-flying end-effector (:class:`stereo6d.plants.FreeFlyingEndEffector`, E2's ``[scene]``,
+:func:`stereo6d.scene.eye_to_hand_scene`) from a start displaced by ``[start]`` (rotation vector
+``rotation_deg`` and translation ``translation_m`` in the marker frame at the goal). One run per entry of the ``[[faults]]`` list (each
 entry one :class:`stereo6d.faults.FaultyPlant` fault, built by
 :func:`stereo6d.faults.faults_from_config`), plus a fault-free ``reference`` run. Every run lasts
 ``loop.max_steps`` control steps (the runner never stops at convergence, so every fault window is
@@ -45,15 +45,16 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from experiments.monte_carlo import SCENE, scene
 from stereo6d import schema, se3
 from stereo6d.control.sixd import SixDController
 from stereo6d.errors import ConfigError
 from stereo6d.experiment import Progress, ResultsDir
-from stereo6d.faults import FaultyPlant, NaNMeasurement, RigBump, faults_from_config
+from stereo6d.faults import FaultyPlant, faults_from_config
+from stereo6d.metrics import time_to_converge
 from stereo6d.plants import FreeFlyingEndEffector
 from stereo6d.runner import LoopSettings, Status, run as run_loop
 from stereo6d.safety import SafetyEnvelope, SafetyLimits, safety_summary
+from stereo6d.scene import SCENE, eye_to_hand_scene
 from stereo6d.visual_space import VisualSpace
 
 #: The study's own sections; ``loop``, ``faults`` and ``safety`` have the shared formats
@@ -82,32 +83,12 @@ def case_names(faults: list) -> list[str]:
     return [k if kinds.count(k) == 1 else f"{k}_{i}" for i, k in enumerate(kinds)]
 
 
-def fault_window(fault, t_end_run: float) -> tuple[float, float]:
-    """``(t_start, t_end)`` [s] of a fault: ``(t, t)`` for the one-off faults, the run's end for an
-    open window."""
-    if isinstance(fault, (RigBump, NaNMeasurement)):
-        return fault.t_start, fault.t_start
-    return fault.t_start, t_end_run if fault.t_end is None else fault.t_end
-
-
-def time_to_converge(t: np.ndarray, err: np.ndarray, t_from: float, tol: float) -> float | None:
-    """Time [s] after ``t_from`` from which ``err`` (T,) [px] stays below ``tol`` to the end (0 when it
-    already does at ``t_from``); None when it is not below at the end. NaN (unmeasured) counts as
-    above."""
-    above = ~(err < tol)
-    if above[-1]:
-        return None
-    last = np.flatnonzero(above)
-    t_ok = t[last[-1] + 1] if len(last) else t[0]
-    return max(0.0, float(t_ok) - t_from)
-
-
 def run_case(name: str, faults: list, config: dict, sections: dict, out: ResultsDir, rng: np.random.Generator,
              progress: Progress) -> dict:
     """One closed-loop run with ``faults`` (empty for the reference); saves ``traces/<name>.npz`` and
     returns the case's metrics (module docstring). ``sections`` are the resolved ``loop`` and
     ``safety`` (:func:`stereo6d.schema.validate_sections`)."""
-    loop, sc, start = sections["loop"], scene(config), config["start"]
+    loop, sc, start = sections["loop"], eye_to_hand_scene(config["scene"]), config["start"]
     T_off = se3.make_T(se3.exp_so3(np.radians(np.asarray(start["rotation_deg"], float))),
                        np.asarray(start["translation_m"], float))
     plant = FreeFlyingEndEffector(sc["rig"], sc["T_b_cl"], sc["P_ee"], sc["T_b_goal"] @ T_off)
@@ -128,7 +109,7 @@ def run_case(name: str, faults: list, config: dict, sections: dict, out: Results
     tr = result.trace
     t, err = tr["t"], tr["feature_error_px"]
     t_run_end = float(t[-1]) if len(t) else 0.0
-    windows = [fault_window(f, t_run_end) for f in faults]
+    windows = [f.window(t_run_end) for f in faults]
     t0 = min((w[0] for w in windows), default=0.0)
     t_cleared = max((w[1] for w in windows), default=0.0)
     outcome = out.save_run(name, result, extra={

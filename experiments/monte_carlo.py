@@ -39,6 +39,7 @@ from stereo6d.checks import as_array
 from stereo6d.errors import ConfigError
 from stereo6d.experiment import SWEEP, Progress, ResultsDir, named_tables
 from stereo6d.runner import run as run_loop
+from stereo6d.scene import SCENE, eye_to_hand_scene
 from stereo6d.stereo import StereoRig
 from stereo6d.sweep import run_sweep
 from stereo6d.trials import (
@@ -65,18 +66,6 @@ def _increasing(a: np.ndarray, name: str) -> None:
     if not a[0] < a[1]:
         raise ConfigError(f"{name}: expected [low, high] with low < high, got {a.tolist()}")
 
-
-#: ``[scene]``: the true rig, its placement and the marker (:func:`scene`).
-SCENE = schema.obj(
-    {
-        "camera": schema.CAMERA,
-        "baseline_m": schema.number(gt=0),
-        "eye_m": schema.array((3,)),
-        "look_at_m": schema.array((3,)),
-        "marker_half_size_m": schema.number(gt=0),
-        "goal_depth_m": schema.number(gt=0),
-    }
-)
 
 #: ``[paths]``: the 6D-vs-PBVS path comparison on a few of the trials (:func:`paths_study`).
 PATHS = schema.obj(
@@ -127,19 +116,9 @@ CONFIG_SCHEMA = {
 }
 
 
-# ------------------------------------------------------------------------------------ scene
 def scene(config: Mapping) -> dict:
     """The true rig, its pose, the marker and the goal from ``[scene]``."""
-    s = config["scene"]
-    cam = PinholeCamera.from_dict(s["camera"])
-    h = float(s["marker_half_size_m"])
-    T_b_cl = se3.look_at(s["eye_m"], s["look_at_m"])
-    return {
-        "rig": StereoRig.rectified(cam, float(s["baseline_m"])),
-        "T_b_cl": T_b_cl,
-        "P_ee": h * np.array([[1.0, 1.0, 0.0], [-1.0, 1.0, 0.0], [-1.0, -1.0, 0.0], [1.0, -1.0, 0.0]]),
-        "T_b_goal": T_b_cl @ se3.make_T(se3.exp_so3([np.pi, 0.0, 0.0]), [0.0, 0.0, float(s["goal_depth_m"])]),
-    }
+    return eye_to_hand_scene(config["scene"])
 
 
 def trial_set_dict(config: Mapping, trial: Mapping, method: str) -> dict:

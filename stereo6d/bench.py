@@ -21,6 +21,7 @@ from stereo6d.dynamics import default_xarm6_urdf, load_arm
 from stereo6d.errors import ConfigError
 from stereo6d.plants import FreeFlyingEndEffector, Observation
 from stereo6d.runner import LoopSettings, run
+from stereo6d.scene import square_marker
 from stereo6d.stereo import StereoRig
 from stereo6d.trials import build_controller, corke_ibvs_example, make_plant
 from stereo6d.visual_space import VisualSpace, image_jacobian
@@ -99,7 +100,7 @@ def ideal_eye_to_hand_setup() -> tuple[FreeFlyingEndEffector, SixDController, np
     cam = PinholeCamera(800.0, 800.0, 320.0, 240.0, 640, 480)
     rig = StereoRig.rectified(cam, 0.12)
     T_b_cl = se3.look_at([1.2, 0.0, 0.8], [0.0, 0.0, 0.5])
-    P_ee = 0.04 * np.array([[1.0, 1.0, 0.0], [-1.0, 1.0, 0.0], [-1.0, -1.0, 0.0], [1.0, -1.0, 0.0]])
+    P_ee = square_marker(0.04)
     T_b_ee_desired = T_b_cl @ se3.make_T(se3.exp_so3([np.pi, 0.0, 0.0]), [0.0, 0.0, 1.0])
     T_b_ee = se3.make_T(se3.exp_so3([0.2, 0.4, 0.3]) @ T_b_ee_desired[:3, :3], T_b_ee_desired[:3, 3] + [0.05, 0.05, -0.05])
     plant = FreeFlyingEndEffector(rig, T_b_cl, P_ee, T_b_ee)

@@ -37,12 +37,21 @@ class Fault:
     """Base of every fault: a window ``[t_start, t_end)`` [s] of simulated time."""
 
     kind: ClassVar[str] = ""
+    #: True for a fault that happens once, at ``t_start`` (its window is that instant).
+    one_off: ClassVar[bool] = False
     t_start: float = 0.0
     t_end: float | None = None
 
     def active(self, t: float) -> bool:
         """True when ``t`` [s] lies in the window."""
         return self.t_start <= t and (self.t_end is None or t < self.t_end)
+
+    def window(self, t_end_run: float) -> tuple[float, float]:
+        """``(t_start, t_end)`` [s] of the fault in a run that ends at ``t_end_run`` [s]: ``(t, t)`` for
+        a one-off fault (:attr:`one_off`), the run's end for an open window."""
+        if self.one_off:
+            return self.t_start, self.t_start
+        return self.t_start, t_end_run if self.t_end is None else self.t_end
 
 
 @dataclass(frozen=True)
@@ -110,6 +119,7 @@ class NaNMeasurement(Fault):
     ``index`` of camera ``camera`` while still flagging it visible (a corrupt detection)."""
 
     kind: ClassVar[str] = "nan_measurement"
+    one_off: ClassVar[bool] = True
     camera: int = 0
     index: int = 0
 
@@ -120,6 +130,7 @@ class RigBump(Fault):
     frame, through its optical centre) and stays there: a knock the controller is not told of."""
 
     kind: ClassVar[str] = "rig_bump"
+    one_off: ClassVar[bool] = True
     angle_deg: float = 5.0
     axis: tuple[float, float, float] = (0.0, 1.0, 0.0)
 

@@ -11,7 +11,7 @@ import pytest
 
 import paper_figures
 from experiments import STUDIES, config_path
-from experiments.e7_faults import case_names, time_to_converge
+from experiments.e7_faults import case_names
 from stereo6d.experiment import load_config, load_trace, run_experiment
 from stereo6d.faults import faults_from_config
 from stereo6d.safety import SafetyStatus
@@ -106,11 +106,3 @@ def test_figure_from_saved_results(results, tmp_path):
     files = paper_figures.make_figures(out, tmp_path)
     assert sorted(p.name for p in files) == ["fault_cases.pdf", "fault_cases.png"]
     assert all(p.stat().st_size > 0 for p in files)
-
-
-def test_time_to_converge():
-    t = np.arange(6.0)
-    err = np.array([5.0, np.nan, 0.1, 2.0, 0.1, 0.1])
-    assert time_to_converge(t, err, 1.0, 0.5) == 3.0  # below for good from t = 4
-    assert time_to_converge(t, err, 4.5, 0.5) == 0.0
-    assert time_to_converge(t, np.append(err[:-1], 1.0), 0.0, 0.5) is None

@@ -320,6 +320,7 @@ def test_an_implausible_depth_is_held_by_the_depth_gate(law):
     assert np.abs(bare["command"][corrupted]).max() > 20.0 * np.abs(bare["command"][before]).max()
     assert not bare["all_visible"].all() or runs[False].final("position_error_m") > 1e-3
 
+
 def test_fault_windows():
     # one-off faults last an instant; an open window ends with the run
     assert RigBump(2.0).window(10.0) == (2.0, 2.0)

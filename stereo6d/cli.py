@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
@@ -37,6 +39,19 @@ def _load_study(args: argparse.Namespace) -> dict:
     return load_config(args.config, quick=args.quick, overrides=[parse_assignment(s) for s in args.set])
 
 
+@contextmanager
+def _recorded(path: str | None) -> Iterator[None]:
+    """Record every closed-loop run of the block into the rerun file ``path`` (none when None)."""
+    if not path:
+        yield
+        return
+    from stereo6d.recording import Recording
+    from stereo6d.runner import observed
+
+    with Recording(path) as recording, observed(recording):
+        yield
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from stereo6d.errors import ConfigError
     from stereo6d.experiment import results_root, run_experiment
@@ -48,7 +63,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
                 raise ConfigError(f"sweep: {args.config} has no [sweep] table")
             config["sweep"].update(workers=args.workers, backend=args.backend, address=args.address or "")
         out = results_root(config, args.out)
-        summary = run_experiment(config, out, progress=not args.no_progress)
+        with _recorded(getattr(args, "record", None)):
+            summary = run_experiment(config, out, progress=not args.no_progress)
     except ConfigError as exc:
         print(f"config error: {exc}", file=sys.stderr)
         return 2
@@ -80,23 +96,33 @@ def _cmd_measure(args: argparse.Namespace) -> int:
     from stereo6d.rig_file import load_rig
     from stereo6d.sources import StereoSource, open_source
 
-    source = None
+    source = recording = None
     try:
         spec = FiducialSpec.parse(args.marker)
         measurer = StereoMeasurer(load_rig(args.rig), spec)
+        if args.record:
+            from stereo6d.recording import Recording
+
+            recording = Recording(args.record)
         source = StereoSource(open_source(args.left), open_source(args.right))
-        rows = measurer.measure(source)
+        space, T_b_cl = measurer.space, measurer.calibration.T_b_cl
+        rows = measurer.measure(source, None if recording is None else lambda f: recording.measured_frame(f, space, T_b_cl))
     except ConfigError as exc:
         print(f"stereo6d measure: {exc}", file=sys.stderr)
+        if recording is not None:
+            recording.close(keep=False)
         return 2
     finally:
         if source is not None:
             source.close()
     text = csv_text(rows)
+    # only once every frame is measured: an error leaves nothing behind
     if args.out:
-        write_text(args.out, text)  # only once every frame is measured: an error leaves nothing behind
+        write_text(args.out, text)
     else:
         sys.stdout.write(text)
+    if recording is not None:
+        recording.close()
     print(f"stereo6d measure: {len(rows)} frame pairs, marker visible in {sum(r['visible'] for r in rows)}", file=sys.stderr)
     return 0
 
@@ -239,6 +265,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--marker", required=True, metavar="SPEC", help="aruco:<DICTIONARY>:<id>:<side_m>, e.g. aruco:DICT_4X4_50:7:0.08")
     p.add_argument("--out", metavar="CSV", help="CSV file (default: standard output); columns "
                    "frame, visible, x_s, y_s, z_s, alpha_s, beta_s, gamma_s, cos_beta_s")
+    p.add_argument("--record", metavar="FILE.rrd", help="also write a rerun recording (needs the [viz] extra): both images, "
+                   "the detected corners, W_s, the rig and marker frames")
     p.set_defaults(func=_cmd_measure)
     p = sub.add_parser("benchmark", help="run a method on the versioned trial suites beside the built-in methods; "
                                          "write the comparison table (Markdown, CSV) and figures")
@@ -260,6 +288,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_benchmark)
     p = sub.add_parser("run", help="run one study from its config into its results folder")
     _add_study_arguments(p)
+    p.add_argument("--record", metavar="FILE.rrd", help="also write a rerun recording of every closed-loop run (needs the "
+                   "[viz] extra): images with detected and desired points, W_s and W_sd, ground-truth errors, joint "
+                   "torques, rig and marker frames, on the simulation clock")
     p.set_defaults(func=_cmd_run)
     p = sub.add_parser("sweep", help="run a study's trials over worker processes or a Ray cluster (resumes)")
     _add_study_arguments(p)

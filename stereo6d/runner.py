@@ -7,9 +7,11 @@ hold and optional latency in frames).
 
 from __future__ import annotations
 
+import contextvars
 import math
 import struct
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any, Protocol
@@ -278,6 +280,7 @@ def run(
         raise ConfigError(f"vision_period: the controller was built for a frame every {declared or dt} s, "
                           f"the loop delivers one every {vision_period} s")
     reuse_on_held_frames = getattr(controller, "constant_between_frames", False)
+    observer = _OBSERVER.get()
     trace = TraceRecorder(T_desired)
     events: list[dict] = []
     frames = [plant.observe()]
@@ -291,6 +294,8 @@ def run(
     initial_depth = _mean(depths_of()) if depths_of is not None else float("nan")
     status, message, was_visible = Status.MAX_STEPS, "", True
     frame_index, next_frame, out, out_obs = 0, _next_frame_step(0, 0, dt, vision_period), None, None
+    if observer is not None:
+        observer.begin(plant, controller, desired, T_desired)
     # bound once: a held step on an ideal plant takes a few microseconds, the lookups a measurable part
     joint_state, record, apply = plant.joint_state, trace.record, plant.apply
     # the true pose as 16 floats per step, straight from an ideal plant that integrates on floats:
@@ -332,6 +337,8 @@ def run(
                     record(t, err, visible, fresh, pose, logged, None)
                     break
             record(t, err, visible, fresh, pose, logged, out)
+            if observer is not None:
+                observer.step(t, fresh or k == 0, obs, out, logged)
             if new_output:  # a reused output passed these checks already
                 stop = _output_stop(settings, out)
                 if stop is not None:
@@ -345,7 +352,35 @@ def run(
             status = Status.MAX_STEPS if settings.feature_tolerance_px is not None else Status.COMPLETED
     except KeyboardInterrupt:
         status, message = Status.INTERRUPTED, "interrupted"
+    if observer is not None:
+        observer.end(status)
     return RunResult(status, trace.n, trace.arrays(), events, message)
+
+
+class RunObserver(Protocol):
+    """Something that watches every run made while it is active (:func:`observed`), e.g. a recording
+    (:class:`stereo6d.recording.Recording`). Called by :func:`run` before the first step, after each
+    step's trace row (before the command is applied, so the plant is still in that step's state) and
+    at the end."""
+
+    def begin(self, plant: Plant, controller: Controller, desired: Observation | None, T_desired: np.ndarray | None) -> None: ...
+
+    def step(self, t: float, fresh: bool, obs: Observation, out: ControlOutput, logged: Mapping[str, Any] | None) -> None: ...
+
+    def end(self, status: Status) -> None: ...
+
+
+_OBSERVER: contextvars.ContextVar[RunObserver | None] = contextvars.ContextVar("stereo6d_run_observer", default=None)
+
+
+@contextmanager
+def observed(observer: RunObserver) -> Iterator[RunObserver]:
+    """Let ``observer`` watch every :func:`run` made in this context (this thread or task)."""
+    token = _OBSERVER.set(observer)
+    try:
+        yield observer
+    finally:
+        _OBSERVER.reset(token)
 
 
 def frame_hold_s(t: float, dt: float, vision_period: float | None) -> float:

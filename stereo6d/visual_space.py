@@ -540,6 +540,28 @@ def image_jacobian(theta_s: np.ndarray, R_V_b: np.ndarray, rho: float) -> np.nda
     return J
 
 
+def pose_of_visual_pose(space: VisualSpace, W_s: np.ndarray) -> np.ndarray:
+    """The metric pose ``T_cl_s`` (4, 4) [m] of the visual frame a 6D visual pose ``W_s`` (6,)
+    [px, rad] describes, under the rig ``space`` believes in: the inverse of the virtual cameras
+    (method.md §1), ``p_cl = R_V_cl^T x_s / rho + t_cl_V``, ``R_cl_s = R_V_cl^T R_s(theta_s)``.
+    Metric only as far as the believed rig is right (for display: recordings, desired points)."""
+    W_s = as_array(W_s, "W_s", (6,))
+    R_cl_V = space.frame.R_V_cl.T
+    return se3.make_T(R_cl_V @ se3.from_euler_zyx(W_s[3:]), R_cl_V @ W_s[:3] / space.rho + space.frame.t_cl_V)
+
+
+def visual_pose_pixels(space: VisualSpace, W_s: np.ndarray, P_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels ``(uv_l, uv_r)`` (N, 2) [px] at which the believed rig of ``space`` would see marker
+    points ``P_m`` (N, 3) [m, any frame of the marker] at the 6D visual pose ``W_s`` (6,): the points
+    placed in the visual frame they define (:func:`visual_orientation`, centroid at its origin) at
+    :func:`pose_of_visual_pose`, then projected. Measuring them gives ``W_s`` back (tested); what a
+    goal ``W_sd`` looks like, for display."""
+    P_m = as_array(P_m, "P_m", (None, 3))
+    R_m_s = visual_orientation(P_m)
+    P_s = (P_m - P_m.mean(axis=0)) @ R_m_s
+    return space.rig.project(se3.transform_points(pose_of_visual_pose(space, W_s), P_s))
+
+
 def rig_orientation_from_marker(theta_s: np.ndarray, R_b_m: np.ndarray) -> np.ndarray:
     """The rig's orientation implied by one marker that both the rig and the arm's kinematics see:
     ``R_V_b = R_V_s R_b_m^T`` (3, 3), the base frame's axes in the visual frame (the ``R_V_b`` of
@@ -783,6 +805,7 @@ __all__ = [
     "image_jacobian",
     "image_jacobian_cond",
     "image_jacobian_inv",
+    "pose_of_visual_pose",
     "rig_orientation_errors",
     "rig_orientation_from_marker",
     "sample_marker_poses_in_view",
@@ -791,4 +814,5 @@ __all__ = [
     "visual_orientation",
     "visual_points",
     "visual_pose",
+    "visual_pose_pixels",
 ]

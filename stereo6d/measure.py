@@ -25,7 +25,7 @@ import numpy as np
 
 from stereo6d.errors import ConfigError, DegenerateGeometryError
 from stereo6d.fiducial import FiducialDetector, FiducialSpec
-from stereo6d.plants import View
+from stereo6d.plants import Observation, View
 from stereo6d.rig_file import CalibratedRig
 from stereo6d.sources import StereoSource
 from stereo6d.visual_space import VisualMeasurement, VisualSpace
@@ -101,6 +101,25 @@ class StereoMeasurer:
             except DegenerateGeometryError:
                 measurement = None  # behind a camera or at infinity under the nominal rig: not a pose
         return FrameMeasurement(frame, (left, right), views, measurement)
+
+    def observation(self, source: StereoSource, t: float) -> Observation | None:
+        """The next frame pair of ``source`` (recorded or live) as the controllers' input: an
+        :class:`~stereo6d.plants.Observation` at time ``t`` [s] of the marker's undistorted corners
+        (the pixels of the nominal pinhole cameras), NaN and not visible unless whole in both
+        images; None when the source has ended. What a real rig's plant returns from ``observe()``.
+
+        Raises
+        ------
+        ConfigError
+            See :meth:`measure_pair`.
+        """
+        pair = source.read()
+        if pair is None:
+            return None
+        views = self.measure_pair(source.index - 1, *pair, (source.left.name, source.right.name)).views
+        whole = all(v.all_visible for v in views)
+        return Observation(t, tuple(View(self.calibration.undistort(v.uv, k), v.visible.copy()) if whole else
+                                    View(np.full((4, 2), np.nan), np.zeros(4, bool)) for k, v in enumerate(views)))
 
     def measure(self, source: StereoSource, on_frame: Callable[[FrameMeasurement], None] | None = None
                 ) -> list[dict[str, float]]:

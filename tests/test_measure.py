@@ -204,6 +204,28 @@ def test_sources_pair_by_index_and_refuse_different_lengths(tmp_path):
         open_source("device:/dev/no_such_camera")
 
 
+def test_frames_as_controller_observations(tmp_path):
+    from stereo6d.control.sixd import SixDController
+    from stereo6d.measure import StereoMeasurer
+
+    poses = _poses(3)
+    left, right = _write_pair(tmp_path, poses, D_left=D_LEFT, hide=(1,))
+    write_opencv_rig(tmp_path / "rig.yml", RIG, D_left=D_LEFT)
+    measurer = StereoMeasurer(load_rig(tmp_path / "rig.yml"), SPEC)
+    source = StereoSource(open_source(left), open_source(right))
+    observations = []
+    while (obs := measurer.observation(source, 0.03 * len(observations))) is not None:
+        observations.append(obs)
+    assert [o.all_visible for o in observations] == [True, False, True] and observations[2].t == pytest.approx(0.06)
+    exact = RIG.project(se3.transform_points(poses[0], SPEC.P_marker))
+    for view, uv in zip(observations[0].views, exact):
+        assert np.abs(view.uv - uv).max() < 0.6  # undistorted: the nominal pinhole's pixels
+    # a controller steps on them as on a plant's
+    controller = SixDController.teach_by_showing(measurer.space, np.eye(3), observations[2], gain=1.0)
+    out = controller.step(controller.initial_state(observations[0], None), observations[0], None, 0.0, 0.03)
+    assert np.all(np.isfinite(out.command)) and np.linalg.norm(out.command) > 0
+
+
 def _measure_args(tmp_path, left, right, rig, marker=str(SPEC)):
     return ["measure", "--rig", str(rig), "--left", str(left), "--right", str(right), "--marker", marker,
             "--out", str(tmp_path / "out.csv")]

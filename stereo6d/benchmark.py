@@ -45,14 +45,17 @@ import numpy as np
 
 from stereo6d import plugins, schema, se3
 from stereo6d.camera import PinholeCamera
+from stereo6d.canonical import CanonicalTasks, canonical_trials, path_metrics
+from stereo6d.diagnosis import FAILURE_CLASSES, DiagnosisSettings, classify_failure
+from stereo6d.draws import CalibrationDraw, RotationDraw, draw_calibration, draw_trials, stereo_trial_set
 from stereo6d.errors import ConfigError
 from stereo6d.experiment import SWEEP, Progress, ResultsDir, named_tables
-from stereo6d.results import write_text
 from stereo6d.plants import FreeFlyingEndEffector
-from stereo6d.runner import Status
+from stereo6d.results import write_text
 from stereo6d.stereo import StereoRig
 from stereo6d.sweep import run_sweep
 from stereo6d.trials import CSV_COLUMNS, EXTRA_COLUMNS, METHODS, build_controller, make_plant, parse_trial_set, run_trial
+from stereo6d.visibility import facing_angles_deg
 
 #: The folder of the suite files and the benchmark's config.
 SUITES_DIR = Path(__file__).parent / "suites"
@@ -60,10 +63,12 @@ SUITES_DIR = Path(__file__).parent / "suites"
 #: The benchmark's config.
 CONFIG = SUITES_DIR / "benchmark.toml"
 
-#: Failure classes of an unsuccessful trial, in table order (:func:`failure_class`); ``singular``:
-#: the controller's matrix lost rank (the runner's SINGULAR); ``error``: an external method raised
-#: while it ran.
-FAILURES = ("local_minimum", "features_lost", "diverged", "max_steps", "singular", "error")
+#: Failure classes of an unsuccessful trial, in table order: those of :mod:`stereo6d.diagnosis`
+#: (:func:`failure_class`), and ``error``: an external method raised while it ran.
+FAILURES = (*FAILURE_CLASSES, "error")
+
+#: Path metrics of a run (:func:`stereo6d.canonical.path_metrics`) in the per-trial rows.
+PATH_COLUMNS = ["feature_excursion_px", "path_deviation_m", "path_length_m", "path_length_ratio"]
 
 #: A suite file (module docstring).
 SUITE = schema.obj(
@@ -87,7 +92,9 @@ CONFIG_SCHEMA = {
         schema.obj({"method": schema.METHOD, "gain": schema.number(gt=0), "options": schema.obj({}, extra=True, default={})})
     ),
     "suites": named_tables(schema.obj({"file": schema.string(), "cases_per_group": schema.integer(ge=0)})),
-    "diagnosis": schema.obj({"local_minimum_command_norm": schema.number(gt=0)}),
+    # the thresholds of stereo6d.diagnosis.DiagnosisSettings
+    "diagnosis": schema.obj({"command_ratio": schema.number(gt=0, lt=1), "min_residual_px": schema.number(ge=0),
+                             "facing_lost_deg": schema.number(gt=0, le=180)}),
     # the method under test: its [methods] key (the table shows it first, in bold)
     "benchmark": schema.obj({"method": schema.string(default="")}),
     "sweep": SWEEP,
@@ -246,16 +253,15 @@ def rig_error_suite(recipe: Mapping[str, Any], rng: np.random.Generator) -> dict
         ``[draw]`` (:data:`RIG_ERROR_DRAW`) and the header keys of :data:`RECIPE`.
     rng : numpy.random.Generator
     """
-    sc = _scene(schema.validate(recipe.get("scene"), SCENE, "scene"))
+    sc, true_rig, controller = _scene_rig(recipe)
     draw = schema.validate(recipe.get("draw"), RIG_ERROR_DRAW, "draw")
-    controller = schema.validate(recipe.get("controller"), schema.TRIAL_CONTROLLER, "controller")
     edges = draw["rig_rotation_error_deg"]
     if any(b <= a for a, b in zip(edges[:-1], edges[1:])):
         raise ConfigError(f"draw.rig_rotation_error_deg: expected increasing bin edges, found {edges}")
     cam, T_b_cl, P_ee, T_goal = sc["camera"], sc["T_b_cl"], sc["P_ee"], sc["T_b_goal"]
     rig = {"left": cam.to_dict(), "right": cam.to_dict(), "T_b_cl": T_b_cl.tolist(),
            "T_cl_cr": se3.make_T(np.eye(3), [sc["baseline_m"], 0.0, 0.0]).tolist()}
-    probe = FreeFlyingEndEffector(StereoRig.rectified(cam, sc["baseline_m"]), T_b_cl, P_ee, T_goal)
+    probe = FreeFlyingEndEffector(true_rig, T_b_cl, P_ee, T_goal)
     c_b = se3.transform_points(T_goal, P_ee.mean(axis=0)[None])[0]
     cases = []
     for group, lo, hi in zip(bins(edges), edges[:-1], edges[1:]):
@@ -277,8 +283,53 @@ def rig_error_suite(recipe: Mapping[str, Any], rng: np.random.Generator) -> dict
                                         "marker_points": P_ee.tolist(), "controller": controller,
                                         "trials": [{"id": case_id, "T_b_ee_initial": T_initial.tolist(),
                                                     "T_b_ee_desired": T_goal.tolist()}]}})
+    return _suite(recipe, "rig_rotation_error_deg", cases)
+
+
+def _scene_rig(recipe: Mapping[str, Any]) -> tuple[dict, StereoRig, dict]:
+    sc = _scene(schema.validate(recipe.get("scene"), SCENE, "scene"))
+    controller = schema.validate(recipe.get("controller"), schema.TRIAL_CONTROLLER, "controller")
+    return sc, StereoRig.rectified(sc["camera"], sc["baseline_m"]), controller
+
+
+def _suite(recipe: Mapping[str, Any], group_key: str, cases: list[dict]) -> dict:
     return {"suite": recipe["suite"], "version": recipe["version"], "description": recipe["description"],
-            "group_key": "rig_rotation_error_deg", "command": WRITE_COMMAND, "cases": cases}
+            "group_key": group_key, "command": WRITE_COMMAND, "cases": cases}
+
+
+def e2_suite(recipe: Mapping[str, Any], rng: np.random.Generator) -> dict:
+    """E2's Monte Carlo as a suite: the general-rotation draw (:func:`stereo6d.draws.draw_trials`,
+    ``[trials]``: :class:`~stereo6d.draws.RotationDraw`), then one nominal rig per trial
+    (:func:`stereo6d.draws.draw_calibration` at the trial's goal, ``[calibration]``:
+    :class:`~stereo6d.draws.CalibrationDraw`), in ``[scene]`` (:data:`SCENE`) with the
+    ``[controller]`` loop. Groups: the rotation bins (``rotation_bin``); tags: ``kind``
+    (``general``/``half_turn``), ``angle_deg``, ``translation_m``, ``rig_rotation_error_deg``,
+    ``margin``."""
+    sc, rig, controller = _scene_rig(recipe)
+    draw = RotationDraw.from_config(recipe.get("trials", {}))
+    cal = CalibrationDraw.from_config(recipe.get("calibration", {}))
+    trials = draw_trials(draw, rig, sc["T_b_cl"], sc["P_ee"], sc["T_b_goal"], rng)
+    cases = []
+    for t in trials:
+        nominal = draw_calibration(cal, rig, sc["T_b_cl"], sc["P_ee"], np.asarray(t["T_b_ee_desired"]), rng)
+        tags = {"kind": t["kind"], "angle_deg": t["angle_deg"], "translation_m": t["translation_m"],
+                "rig_rotation_error_deg": nominal["rig_rotation_error_deg"], "margin": nominal["margin"]}
+        cases.append({"id": t["id"], "group": t["rotation_bin"], "tags": tags,
+                      "trial_set": stereo_trial_set(rig, sc["T_b_cl"], sc["P_ee"], sc["T_b_goal"], t, controller, nominal)})
+    return _suite(recipe, "rotation_deg", cases)
+
+
+def canonical_suite(recipe: Mapping[str, Any], rng: np.random.Generator) -> dict:
+    """The canonical performance tasks as a suite (:func:`stereo6d.canonical.canonical_trials`,
+    ``[canonical]``: :class:`~stereo6d.canonical.CanonicalTasks`) in ``[scene]`` with the exact rig
+    (Gans, Hutchinson & Corke compare the laws themselves, calibrated). Groups: the task; tags:
+    ``task``, ``value`` (deg or m). ``rng`` is unused (the tasks are fixed)."""
+    sc, rig, controller = _scene_rig(recipe)
+    tasks = CanonicalTasks.from_config(recipe.get("canonical", {}))
+    cases = [{"id": t["id"], "group": t["task"], "tags": {"task": t["task"], "value": t["value"]},
+              "trial_set": stereo_trial_set(rig, sc["T_b_cl"], sc["P_ee"], sc["T_b_goal"], t, controller)}
+             for t in canonical_trials(tasks, rig, sc["T_b_cl"], sc["P_ee"], sc["T_b_goal"])]
+    return _suite(recipe, "task", cases)
 
 
 #: The command that writes every suite file from its recipe.
@@ -319,26 +370,21 @@ def method_trial_set(case: Mapping[str, Any], entry: Mapping[str, Any]):
     return parse_trial_set(d)
 
 
-def failure_class(outcome, tolerance_px: float, command_norm: float) -> str:
-    """The class of an unsuccessful trial (:data:`FAILURES`): the runner's ``features_lost`` or
-    ``diverged``, else ``local_minimum`` when the last command's norm is below ``command_norm``
-    (m/s and rad/s together) while the feature error is still above ``tolerance_px``, else
-    ``features_lost`` when the run ran out of steps with a feature outside an image (a run that
-    continues without its features, ``on_features_lost = "continue"``), else ``max_steps``. An
-    unsuccessful trial that converged in the images ended away from the goal pose:
-    ``local_minimum`` as well."""
-    status = outcome.result.status
-    if status in (Status.FEATURES_LOST, Status.DIVERGED, Status.SINGULAR):
-        return status.value
-    command = outcome.result.trace.get("command")
-    error = outcome.row["final_feature_error_px"]
-    stalled = command is not None and len(command) and float(np.linalg.norm(command[-1])) < command_norm
-    if status is Status.CONVERGED or (stalled and error > tolerance_px):
-        return "local_minimum"
-    visible = outcome.result.trace.get("all_visible")
-    if status is Status.MAX_STEPS and visible is not None and len(visible) and not visible[-1]:
-        return "features_lost"
-    return "max_steps" if status is Status.MAX_STEPS else status.value
+def failure_class(ts, outcome, settings: DiagnosisSettings) -> str:
+    """The class of an unsuccessful trial of an eye-to-hand or eye-in-hand trial set
+    (:func:`stereo6d.diagnosis.classify_failure` on the run's trace, with the marker's facing angles
+    to the true cameras along its true path for eye-to-hand sets); ``""`` for a successful one."""
+    trace = outcome.result.trace
+    facing = None
+    if ts.rig is not None:
+        T_cl_ee = se3.inv(ts.T_b_cl) @ outcome.T_true
+        facing = np.concatenate([facing_angles_deg(T_cl_ee, ts.points), facing_angles_deg(ts.rig.T_cr_cl @ T_cl_ee, ts.points)])
+    n = len(trace.get("t", ()))
+    c = classify_failure(outcome.row["status"], bool(outcome.row["success"]),
+                         feature_error_px=trace.get("feature_error_px", np.zeros(0)),
+                         command=trace.get("command", np.full((n, 6), np.nan)),
+                         all_visible=trace.get("all_visible", np.ones(0, bool)), facing_deg=facing, settings=settings)
+    return "" if c is None else c.value
 
 
 def _error_row(case_id: str, exc: BaseException) -> dict:
@@ -352,12 +398,14 @@ def run_case(config: Mapping, trial: Mapping, rng: np.random.Generator) -> dict:
     -------
     dict
         ``{"methods": {name: row}}``: the trial-set CSV row plus ``depth_excursion_m`` (largest
-        camera-to-marker distance beyond the larger of the initial and final ones) [m] and
-        ``failure`` (:func:`failure_class`, ``""`` on success). An external method that raises
-        while it runs gets the row of status and failure ``error`` with the message."""
+        camera-to-marker distance beyond the larger of the initial and final ones) [m],
+        ``failure`` (:func:`failure_class`, ``""`` on success) and, for eye-to-hand sets,
+        :data:`PATH_COLUMNS` (:func:`stereo6d.canonical.path_metrics` of the true path). An
+        external method that raises while it runs gets the row of status and failure ``error``
+        with the message."""
     suite = load_suite(config["suites"][trial["suite"]]["file"])
     case = next(c for c in suite["cases"] if c["id"] == trial["case"])
-    command_norm = float(config["diagnosis"]["local_minimum_command_norm"])
+    settings = DiagnosisSettings(**config["diagnosis"])
     rows = {}
     for name, entry in config["methods"].items():
         external = entry["method"] not in METHODS
@@ -371,7 +419,9 @@ def run_case(config: Mapping, trial: Mapping, rng: np.random.Generator) -> dict:
             continue
         row = dict(outcome.row)
         row["depth_excursion_m"] = row["max_distance_m"] - max(row["initial_distance_m"], row["final_distance_m"])
-        row["failure"] = "" if row["success"] else failure_class(outcome, ts.controller.feature_tolerance_px, command_norm)
+        row["failure"] = failure_class(ts, outcome, settings)
+        if ts.rig is not None:
+            row.update(path_metrics(outcome.T_true, ts.rig, ts.T_b_cl, ts.points, ts.trials[0].T_desired))
         rows[name] = row
     return {"methods": rows}
 
@@ -390,14 +440,23 @@ def method_metrics(rows: Sequence[Mapping[str, Any]], groups: Sequence[str], gro
     dict
         ``n``, ``success_rate``, ``success_rate_by_<group_key>`` (group -> rate, groups in first-seen
         order), ``failures`` (class -> count, every class of :data:`FAILURES`),
-        ``median_time_to_converge_s``, ``max_depth_excursion_m`` and ``median_depth_excursion_m``
-        (over the successful trials: a failed run's excursion is its failure), and
+        ``median_time_to_converge_s``, ``max_depth_excursion_m``, ``median_depth_excursion_m``,
+        ``max_feature_excursion_px`` (from the principal point), ``max_path_deviation_m`` (of the
+        marker centroid from the straight line) and ``median_path_length_ratio`` (path length over
+        the straight line's, trials moving the centroid at least 1 mm), all over the successful
+        trials (a failed run's excursion is its failure; None without any), and
         ``trials_features_left_image`` (over all).
     """
     by_group: dict[str, list[bool]] = {}
     for r, g in zip(rows, groups):
         by_group.setdefault(g, []).append(bool(r["success"]))
-    excursions = [r["depth_excursion_m"] for r in rows if r["success"]]
+    ok = [r for r in rows if r["success"]]
+    excursions = [r["depth_excursion_m"] for r in ok]
+
+    def largest(key: str) -> float | None:
+        values = [r[key] for r in ok if r.get(key) is not None and math.isfinite(r[key])]
+        return float(max(values)) if values else None
+
     return {
         "n": len(rows),
         "success_rate": float(np.mean([bool(r["success"]) for r in rows])),
@@ -407,6 +466,9 @@ def method_metrics(rows: Sequence[Mapping[str, Any]], groups: Sequence[str], gro
         "max_depth_excursion_m": float(max(excursions)) if excursions else None,
         "median_depth_excursion_m": _median(excursions),
         "trials_features_left_image": int(sum(bool(r.get("features_left_image")) for r in rows)),
+        "max_feature_excursion_px": largest("feature_excursion_px"),
+        "max_path_deviation_m": largest("path_deviation_m"),
+        "median_path_length_ratio": _median([r.get("path_length_ratio") for r in ok]),
     }
 
 
@@ -425,7 +487,8 @@ def trials_csv_name(suite: str, method: str) -> str:
 #: Columns of ``benchmark.csv`` before the per-group and per-failure ones: ``success_<group>`` per
 #: group of the suite, then ``failures_<class>`` per :data:`FAILURES`, then the timing and excursions.
 TABLE_COLUMNS = ["suite", "method", "factory", "kind", "runs", "n", "success_rate"]
-TABLE_TAIL = ["median_time_to_converge_s", "max_depth_excursion_m", "median_depth_excursion_m", "trials_features_left_image"]
+TABLE_TAIL = ["median_time_to_converge_s", "max_depth_excursion_m", "median_depth_excursion_m", "max_feature_excursion_px",
+              "max_path_deviation_m", "median_path_length_ratio", "trials_features_left_image"]
 
 
 def table_rows(metrics: Mapping[str, Any]) -> tuple[list[dict], list[str]]:
@@ -461,7 +524,8 @@ def markdown_table(metrics: Mapping[str, Any], highlight: str | None = None) -> 
         out.append(f"### {suite} (v{s['version']}, {s['n_cases']} cases)\n")
         out.append(f"{s['description']}\n")
         head = ["method", "kind", "runs", "success"] + [f"{s['group_key']} {g}" for g in groups] + list(FAILURES)
-        head += ["median t_conv [s]", "max depth exc. [mm]"]  # both over the successful trials
+        # over the successful trials
+        head += ["median t_conv [s]", "max depth exc. [mm]", "max feature exc. [px]", "max path dev. [mm]", "median path ratio"]
         out.append("| " + " | ".join(head) + " |")
         out.append("|" + "---|" * len(head))
         for name, m in s["methods"].items():
@@ -469,13 +533,17 @@ def markdown_table(metrics: Mapping[str, Any], highlight: str | None = None) -> 
             cells = [label, m["kind"], m["runs"], _cell(m["success_rate"], ".0%")]
             cells += [_cell(m[key].get(g), ".0%") for g in groups]
             cells += [str(m["failures"][f]) for f in FAILURES]
-            exc = m["max_depth_excursion_m"]
-            cells += [_cell(m["median_time_to_converge_s"], ".2f"), _cell(None if exc is None else 1e3 * exc, ".1f")]
+            mm = {k: None if m[k] is None else 1e3 * m[k] for k in ("max_depth_excursion_m", "max_path_deviation_m")}
+            cells += [_cell(m["median_time_to_converge_s"], ".2f"), _cell(mm["max_depth_excursion_m"], ".1f"),
+                      _cell(m["max_feature_excursion_px"], ".0f"), _cell(mm["max_path_deviation_m"], ".1f"),
+                      _cell(m["median_path_length_ratio"], ".2f")]
             out.append("| " + " | ".join(cells) + " |")
         out.append("")
     out.append("Success: final true pose within the trial set's tolerance of the goal (stereo6d.trials.SUCCESS_TOLERANCE). "
-               "Failure classes: stereo6d.benchmark.failure_class. Time to converge and depth excursion: over the "
-               "successful trials. `runs`: per trial (each trial through the single-trial runner).")
+               "Failure classes: stereo6d.diagnosis (`error`: the method raised). Times, excursions and path ratios: "
+               "over the successful trials (feature excursion from the principal point, path deviation of the marker "
+               "centroid from the straight line, path length over the straight line's). `runs`: per trial (each trial "
+               "through the single-trial runner).")
     return "\n".join(out) + "\n"
 
 
@@ -512,7 +580,7 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
         for mname, entry in config["methods"].items():
             rows = [{**c["tags"], "group": c["group"], **records[f"{name}.{c['id']}"]["result"]["methods"][mname]} for c in cases]
             out.write_csv(trials_csv_name(name, mname), rows,
-                          CSV_COLUMNS + EXTRA_COLUMNS + ["depth_excursion_m", "failure", "group", *cases[0]["tags"]])
+                          CSV_COLUMNS + EXTRA_COLUMNS + ["depth_excursion_m", "failure", *PATH_COLUMNS, "group", *cases[0]["tags"]])
             methods[mname] = {"factory": entry["method"], "kind": method_kind(entry["method"]), "runs": "per trial",
                               **method_metrics(rows, groups, suite["group_key"])}
         metrics["suites"][name] = {"version": suite["version"], "file": config["suites"][name]["file"],

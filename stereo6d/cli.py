@@ -205,7 +205,7 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from stereo6d.benchmark import benchmark_config
-    from stereo6d.errors import ConfigError
+    from stereo6d.errors import ConfigError, Stereo6dError
     from stereo6d.experiment import parse_assignment, run_experiment
 
     if args.write_suites is not None:
@@ -227,7 +227,7 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
         config["sweep"].update(workers=args.workers)
         out = Path(args.out or f"results/benchmark_{args.method.replace(':', '_')}")
         summary = run_experiment(config, out, progress=not args.no_progress)
-    except ConfigError as exc:
+    except Stereo6dError as exc:
         print(f"stereo6d benchmark: {exc}", file=sys.stderr)
         return 2
     from paper_figures import make_figures

@@ -26,7 +26,6 @@ from enum import Enum
 
 import numpy as np
 
-from stereo6d.checks import as_array
 from stereo6d.errors import ConfigError
 
 
@@ -99,7 +98,8 @@ def classify_failure(
     """
     if success:
         return None
-    err = as_array(feature_error_px, "feature_error_px", (None,)) if len(feature_error_px) else np.zeros(0)
+    # NaN where no point was measured (behind a camera): a lost run, not bad input
+    err = np.asarray(feature_error_px, float).reshape(-1)
     visible = np.asarray(all_visible, bool)
     lost = status == "features_lost" or not bool(np.all(visible))
     if facing_deg is not None and len(facing_deg):

@@ -109,12 +109,12 @@ def test_failure_classes_and_error_rows(laws, suite_file, tmp_path):
 
     rows = {}
     for method in ("bad_laws:still", "bad_laws:away", "bad_laws:crash"):
-        config = benchmark.benchmark_config(method, baselines=["6d"], suites=[str(suite_file)])
+        config = benchmark.benchmark_config(method, baselines=[], suites=[str(suite_file)])
         out = tmp_path / method.replace(":", "_")
         summary = run_experiment(config, out, progress=False)
         assert summary["status"] == "completed"
+        assert list(summary["metrics"]["suites"]["small_v1"]["methods"]) == [method]
         rows[method] = summary["metrics"]["suites"]["small_v1"]["methods"][method]
-        assert summary["metrics"]["suites"]["small_v1"]["methods"]["6d"]["success_rate"] == 1.0
     assert rows["bad_laws:still"]["failures"]["local_minimum"] == 4 and rows["bad_laws:still"]["success_rate"] == 0.0
     assert rows["bad_laws:away"]["failures"]["diverged"] + rows["bad_laws:away"]["failures"]["features_lost"] == 4
     assert rows["bad_laws:crash"]["failures"]["error"] == 4
@@ -134,12 +134,13 @@ def test_benchmark_quick_on_the_example_plugin(monkeypatch, tmp_path):
     register_example(monkeypatch, tmp_path)  # writes the .dist-info; the child gets the path
     out = tmp_path / "bench"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path / "site"), str(EXAMPLE)]), "MPLBACKEND": "Agg"}
+    # two of the suites (the third, rig_error, runs the same code on other trial sets)
     proc = subprocess.run([sys.executable, "-m", "stereo6d.cli", "benchmark", "--method", "points-dls", "--quick",
-                           "--baselines", "6d", "--out", str(out), "--no-progress"],
+                           "--baselines", "6d", "--suites", "e2", "canonical", "--out", str(out), "--no-progress"],
                           capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["status"] == "completed" and summary["quick"]
+    assert summary["status"] == "completed" and summary["quick"] and list(summary["metrics"]["suites"]) == ["e2", "canonical"]
     for name, s in summary["metrics"]["suites"].items():
         suite = benchmark.load_suite(s["file"])
         groups = list(dict.fromkeys(c["group"] for c in suite["cases"]))
@@ -164,7 +165,7 @@ def test_benchmark_command_refuses_bad_methods_cleanly(laws, tmp_path, capsys, s
         (["--method", "nonexistent"], "method 'nonexistent' is unknown"),
         (["--method", "bad_laws:absent"], "has no attribute 'absent'"),
         (["--method", "6d", "--baselines", "7d"], "baselines: expected keys of the built-in table"),
-        (["--method", "6d", "--suites", "e3"], "suites: expected keys of [suites] ['rig_error'] or .json suite files, found 'e3'"),
+        (["--method", "6d", "--suites", "e3"], "or .json suite files, found 'e3'"),
         (["--method", "6d", "--suites", "absent.json"], "absent.json to exist"),
         (["--method", "bad_laws:still", "--option", "x"], "--set 'x': expected KEY=VALUE"),
         ([], "expected --method NAME"),

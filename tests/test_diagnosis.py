@@ -42,6 +42,10 @@ def test_classes_in_order():
     assert classify_failure("max_steps", False, **t) is FailureClass.LOCAL_MINIMUM
     # the image error met, the pose not: a minimum away from the goal
     assert classify_failure("converged", False, **_trace()) is FailureClass.LOCAL_MINIMUM
+    # the points went behind a camera: the error is NaN from then on, the run lost its features
+    t = _trace(visible=False)
+    t["feature_error_px"][60:] = np.nan
+    assert classify_failure("max_steps", False, **t) is FailureClass.FEATURES_LOST
 
 
 def test_counts_and_settings():

@@ -44,7 +44,6 @@ from typing import Any
 import numpy as np
 
 from stereo6d import plugins, schema, se3
-from stereo6d.camera import PinholeCamera
 from stereo6d.canonical import CanonicalTasks, canonical_trials, path_metrics
 from stereo6d.diagnosis import FAILURE_CLASSES, DiagnosisSettings, classify_failure
 from stereo6d.draws import CalibrationDraw, RotationDraw, draw_calibration, draw_trials, stereo_trial_set
@@ -52,6 +51,7 @@ from stereo6d.errors import ConfigError
 from stereo6d.experiment import SWEEP, Progress, ResultsDir, named_tables
 from stereo6d.plants import FreeFlyingEndEffector
 from stereo6d.results import write_text
+from stereo6d.scene import SCENE, eye_to_hand_scene
 from stereo6d.stereo import StereoRig
 from stereo6d.sweep import run_sweep
 from stereo6d.trials import CSV_COLUMNS, EXTRA_COLUMNS, METHODS, build_controller, make_plant, parse_trial_set, run_trial
@@ -192,31 +192,6 @@ RECIPE = schema.obj(
     extra=True,
 )
 
-#: ``[scene]`` of a recipe: the true rectified rig looking at the workspace, the square marker and the
-#: goal (the marker facing the left camera on its optical axis), E2's scene.
-SCENE = schema.obj(
-    {
-        "camera": schema.CAMERA,
-        "baseline_m": schema.number(gt=0),
-        "eye_m": schema.array((3,)),
-        "look_at_m": schema.array((3,)),
-        "marker_half_size_m": schema.number(gt=0),
-        "goal_depth_m": schema.number(gt=0),
-    }
-)
-
-
-def _scene(s: Mapping[str, Any]) -> dict:
-    cam = PinholeCamera.from_dict(s["camera"])
-    h = float(s["marker_half_size_m"])
-    T_b_cl = se3.look_at(s["eye_m"], s["look_at_m"])
-    return {
-        "camera": cam, "baseline_m": float(s["baseline_m"]), "T_b_cl": T_b_cl,
-        "P_ee": h * np.array([[1.0, 1.0, 0.0], [-1.0, 1.0, 0.0], [-1.0, -1.0, 0.0], [1.0, -1.0, 0.0]]),
-        "T_b_goal": T_b_cl @ se3.make_T(se3.exp_so3([np.pi, 0.0, 0.0]), [0.0, 0.0, float(s["goal_depth_m"])]),
-    }
-
-
 def _unit(rng: np.random.Generator) -> np.ndarray:
     d = rng.normal(size=3)
     return d / np.linalg.norm(d)
@@ -249,7 +224,7 @@ def rig_error_suite(recipe: Mapping[str, Any], rng: np.random.Generator) -> dict
     Parameters
     ----------
     recipe : mapping
-        ``[scene]`` (:data:`SCENE`), ``[controller]`` (a trial set's, :data:`stereo6d.schema.TRIAL_CONTROLLER`),
+        ``[scene]`` (:data:`stereo6d.scene.SCENE`), ``[controller]`` (a trial set's, :data:`stereo6d.schema.TRIAL_CONTROLLER`),
         ``[draw]`` (:data:`RIG_ERROR_DRAW`) and the header keys of :data:`RECIPE`.
     rng : numpy.random.Generator
     """
@@ -258,9 +233,9 @@ def rig_error_suite(recipe: Mapping[str, Any], rng: np.random.Generator) -> dict
     edges = draw["rig_rotation_error_deg"]
     if any(b <= a for a, b in zip(edges[:-1], edges[1:])):
         raise ConfigError(f"draw.rig_rotation_error_deg: expected increasing bin edges, found {edges}")
-    cam, T_b_cl, P_ee, T_goal = sc["camera"], sc["T_b_cl"], sc["P_ee"], sc["T_b_goal"]
-    rig = {"left": cam.to_dict(), "right": cam.to_dict(), "T_b_cl": T_b_cl.tolist(),
-           "T_cl_cr": se3.make_T(np.eye(3), [sc["baseline_m"], 0.0, 0.0]).tolist()}
+    T_b_cl, P_ee, T_goal = sc["T_b_cl"], sc["P_ee"], sc["T_b_goal"]
+    rig = {"left": true_rig.left.to_dict(), "right": true_rig.right.to_dict(), "T_b_cl": T_b_cl.tolist(),
+           "T_cl_cr": true_rig.T_cl_cr.tolist()}
     probe = FreeFlyingEndEffector(true_rig, T_b_cl, P_ee, T_goal)
     c_b = se3.transform_points(T_goal, P_ee.mean(axis=0)[None])[0]
     cases = []
@@ -287,9 +262,9 @@ def rig_error_suite(recipe: Mapping[str, Any], rng: np.random.Generator) -> dict
 
 
 def _scene_rig(recipe: Mapping[str, Any]) -> tuple[dict, StereoRig, dict]:
-    sc = _scene(schema.validate(recipe.get("scene"), SCENE, "scene"))
+    sc = eye_to_hand_scene(schema.validate(recipe.get("scene"), SCENE, "scene"))
     controller = schema.validate(recipe.get("controller"), schema.TRIAL_CONTROLLER, "controller")
-    return sc, StereoRig.rectified(sc["camera"], sc["baseline_m"]), controller
+    return sc, sc["rig"], controller
 
 
 def _suite(recipe: Mapping[str, Any], group_key: str, cases: list[dict]) -> dict:
@@ -301,7 +276,7 @@ def e2_suite(recipe: Mapping[str, Any], rng: np.random.Generator) -> dict:
     """E2's Monte Carlo as a suite: the general-rotation draw (:func:`stereo6d.draws.draw_trials`,
     ``[trials]``: :class:`~stereo6d.draws.RotationDraw`), then one nominal rig per trial
     (:func:`stereo6d.draws.draw_calibration` at the trial's goal, ``[calibration]``:
-    :class:`~stereo6d.draws.CalibrationDraw`), in ``[scene]`` (:data:`SCENE`) with the
+    :class:`~stereo6d.draws.CalibrationDraw`), in ``[scene]`` (:data:`stereo6d.scene.SCENE`) with the
     ``[controller]`` loop. Groups: the rotation bins (``rotation_bin``); tags: ``kind``
     (``general``/``half_turn``), ``angle_deg``, ``translation_m``, ``rig_rotation_error_deg``,
     ``margin``."""

@@ -158,10 +158,28 @@ def _node(fs, key: str, path: Path):
         raise ConfigError(f"{path}: {key}: missing (expected the keys {list(OPENCV_KEYS)} of a stereo calibration)")
     if node.isInt() or node.isReal():
         return node.real()
-    m = node.mat() if node.isMap() else None
-    if m is None:
+    if not node.isMap():
         raise ConfigError(f"{path}: {key}: expected a number or an OpenCV matrix (!!opencv-matrix), got {_type_name(node)}")
-    return np.asarray(m, float)
+    return _matrix_node(node, key, path)
+
+
+def _matrix_node(node, key: str, path: Path) -> np.ndarray:
+    """An ``!!opencv-matrix`` map (``rows``, ``cols``, ``dt``, ``data``) read entry by entry: OpenCV's
+    own ``FileNode.mat()`` asserts (and on some malformed files corrupts memory) instead of failing."""
+    fields = {name: node.getNode(name) for name in ("rows", "cols", "dt", "data")}
+    missing = [name for name, n in fields.items() if n.empty() or n.isNone()]
+    if missing:
+        raise ConfigError(f"{path}: {key}: expected an OpenCV matrix with rows, cols, dt and data, missing {missing}")
+    rows, cols, data = fields["rows"], fields["cols"], fields["data"]
+    if not (rows.isInt() and cols.isInt() and fields["dt"].isString() and data.isSeq()):
+        raise ConfigError(f"{path}: {key}: expected integer rows and cols, a dt string and a data sequence")
+    shape = (int(rows.real()), int(cols.real()))
+    entries = [data.at(i) for i in range(data.size())]
+    if not all(e.isInt() or e.isReal() for e in entries):
+        raise ConfigError(f"{path}: {key}: expected numbers in data")
+    if shape[0] < 1 or shape[1] < 1 or shape[0] * shape[1] != len(entries):
+        raise ConfigError(f"{path}: {key}: expected rows x cols = {shape[0]} x {shape[1]} entries in data, got {len(entries)}")
+    return np.array([e.real() for e in entries], float).reshape(shape)
 
 
 def _type_name(node) -> str:

@@ -169,12 +169,31 @@ def test_rig_file_missing_a_key_names_it(tmp_path, key):
     ({"T": np.zeros((2, 1))}, "T: expected a matrix of 3 entries"),
     ({"image_width": "wide"}, "image_width: expected a number or an OpenCV matrix"),
     ({"image_height": -4}, "image_height: expected a positive integer"),
+    ({"K2": np.zeros((1, 5))}, "K2: expected a matrix of 9 entries"),
 ])
 def test_rig_file_bad_values_name_the_key(tmp_path, replace, match):
     path = tmp_path / "rig.yml"
     path.write_text(_opencv_text(**replace))
     with pytest.raises(ConfigError, match=match):
         load_rig(path)
+
+
+def test_rig_file_mutations_raise_config_errors_only(tmp_path):
+    """Seeded random edits of a good YAML and XML file: every one loads or raises ConfigError (OpenCV's
+    FileNode.mat() asserted, and corrupted memory, on some of them; the reader no longer calls it)."""
+    rng = np.random.default_rng(5)
+    for suffix in (".yml", ".xml"):
+        write_opencv_rig(tmp_path / f"good{suffix}", RIG, D_left=D_LEFT)
+        good = (tmp_path / f"good{suffix}").read_text()
+        for i in range(150):
+            k = int(rng.integers(len(good)))
+            text = good[:k] + str(rng.choice(["", "x", "]", "[", "{", ":", "-1", "nan", "\n", "9999999999"])) + good[k + int(rng.integers(1, 20)):]
+            path = tmp_path / f"m{i}{suffix}"
+            path.write_text(text)
+            try:
+                load_rig(path)
+            except ConfigError as exc:
+                assert str(path) in str(exc)
 
 
 def test_rig_file_unreadable_or_bad_json(tmp_path):
@@ -186,6 +205,9 @@ def test_rig_file_unreadable_or_bad_json(tmp_path):
     (tmp_path / "rig.json").write_text(json.dumps({"left": CAM.to_dict(), "right": CAM.to_dict(), "T_b_cl": np.eye(4).tolist()}))
     with pytest.raises(ConfigError, match="rig.json: T_cl_cr: missing"):
         load_rig(tmp_path / "rig.json")
+    (tmp_path / "short.yml").write_text(_opencv_text().replace("rows: 3\n   cols: 3\n   dt: d\n   data: [ 800.0", "rows: 3\n   cols: 4\n   dt: d\n   data: [ 800.0", 1))
+    with pytest.raises(ConfigError, match="short.yml: K1: expected rows x cols = 3 x 4 entries in data, got 9"):
+        load_rig(tmp_path / "short.yml")
     (tmp_path / "bad.json").write_text("{")
     with pytest.raises(ConfigError, match="bad.json: expected a JSON rig"):
         load_rig(tmp_path / "bad.json")

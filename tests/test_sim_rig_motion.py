@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from sim.rig_motion import PairSchedule, RigMove, RigSchedule, RigTremor, Zoom, draw_rig_move, workspace_in_view
+from sim.rig_motion import (PairSchedule, RigMove, RigSchedule, RigTremor, Zoom, draw_right_camera_turn, draw_rig_move,
+                            workspace_in_view)
 from stereo6d import se3
 from stereo6d.camera import PinholeCamera
 from stereo6d.errors import ConfigError
@@ -159,6 +160,21 @@ def test_drawn_moves_have_the_asked_size_and_keep_the_workspace_in_view(rotation
             uv, visible = cam.project_visible(se3.transform_points(se3.inv(T_b_c), P))
             assert visible.all()
             assert np.all((T_b_c[:3, 3] - P) @ n[0] > 0)  # the board's front
+
+
+def test_a_drawn_turn_of_the_right_camera_has_the_asked_angle_and_keeps_the_workspace_in_its_view():
+    rig = StereoRig.rectified(PinholeCamera(800.0, 800.0, 319.5, 239.5, 640, 480), 0.12)
+    P, n = workspace()
+    turn = draw_right_camera_turn(np.random.default_rng(5), rig, T0, [0.0, 0.0, 1.0], P, np.radians(15.0), 1.0, 1.0, normals_b=n)
+    assert np.degrees(np.linalg.norm(turn.rotvec_b)) == pytest.approx(15.0)
+    pair = PairSchedule(rig, [turn], p_cr_pivot=[0.0, 0.0, 1.0])
+    for t in np.linspace(1.0, 2.0, 21):
+        T_b_cr = T0 @ pair(t).T_cl_cr
+        assert pair(t).right.project_visible(se3.transform_points(se3.inv(T_b_cr), P))[1].all()
+    np.testing.assert_array_equal(pair(5.0).T_cl_cr[:3, :3], se3.exp_so3(turn.rotvec_b))  # T_cl_cr0 has R = I
+    with pytest.raises(ConfigError, match="in view"):  # a turn about a point 1 m ahead keeps the board 1 m away
+        draw_right_camera_turn(np.random.default_rng(0), rig, T0, [0.0, 0.0, 1.0], P, np.radians(15.0), 1.0, 1.0,
+                               normals_b=n, max_attempts=50, depth_range_m=(0.4, 0.9))
 
 
 def test_workspace_in_view_rejects_what_a_camera_cannot_see_and_impossible_moves_raise():

@@ -135,14 +135,18 @@ def controller_gains(config: dict, variant: str) -> SlidingModeGains:
 
 
 def trials(config: dict, rng: np.random.Generator) -> list[dict]:
-    """One trial per motion table, combination of its lists, target, seed and variant. The random
-    draws of a motion (``draw_seed``) depend on the study seed and the motion's parameters only, so
-    both variants and both targets meet the same draw where the view allows it."""
+    """One trial per motion table, combination of its lists, target, seed and variant, seed by seed
+    (every cell's first seed before any cell's second: a sweep stopped early has covered every cell).
+    The random draws of a motion (``draw_seed``) depend on the study seed and the motion's parameters
+    only, so both variants and both targets meet the same draw where the view allows it."""
     seed = int(config["experiment"]["seed"])
+    motions = selected_motions(config)
     out = []
-    for name, m in selected_motions(config).items():
-        for rot, tr, dur, zoom in itertools.product(m["rig_rotation_deg"], m["rig_translation_m"], m["duration_s"], m["zoom_factor"]):
-            for k in range(int(m["seeds"])):
+    for k in range(max(int(m["seeds"]) for m in motions.values())):
+        for name, m in motions.items():
+            if k >= int(m["seeds"]):
+                continue
+            for rot, tr, dur, zoom in itertools.product(m["rig_rotation_deg"], m["rig_translation_m"], m["duration_s"], m["zoom_factor"]):
                 group = f"{name}-r{rot:g}-t{tr:g}-d{dur:g}-z{zoom:g}-s{k}"
                 draw_seed = int(np.random.SeedSequence([seed, zlib.crc32(group.encode())]).generate_state(1)[0])
                 for target, variant in itertools.product(m["targets"], VARIANTS):

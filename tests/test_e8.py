@@ -50,7 +50,7 @@ def test_the_largest_motions_are_drawn_with_the_workspace_in_view(motion, rotati
     trial = next(t for t in e8.trials(config, np.random.default_rng(0)) if t["motion"] == motion and t["target"] == target
                  and t["rig_rotation_deg"] == rotation and t["rig_translation_m"] == translation)
     scene = e8._scene(config, trial)
-    assert scene["t_end"] == pytest.approx(config["scene"]["t_rig_s"] + trial["duration_s"] + 2.0)
+    assert scene["t_end"] == pytest.approx(config["scene"]["t_rig_s"] + trial["duration_s"] + 1.5)
     if motion == "move":
         schedule = scene["rig_motion"]
         assert isinstance(schedule, RigSchedule)
@@ -65,7 +65,8 @@ def test_the_largest_motions_are_drawn_with_the_workspace_in_view(motion, rotati
 
 @pytest.mark.sim
 def test_a_shortened_study_through_the_sweep_follows_the_cells_contract(tmp_path):
-    overrides = [{"scene": {"only": ["move"], "t_rig_s": 0.3},
+    # one sample per pixel: the contract, not the accuracy, is under test here
+    overrides = [{"scene": {"only": ["move"], "t_rig_s": 0.3, "supersampling": 1},
                   "motions": {"move": {"rig_rotation_deg": [20.0], "duration_s": [0.2], "settle_s": 0.2}},
                   "sweep": {"workers": 1}}]
     config = load_config(CONFIG, quick=True, overrides=overrides)

@@ -88,7 +88,7 @@ def classify_failure(
     success : bool
         Final pose within the success tolerance.
     feature_error_px : (T,) px
-        Per-step feature error (the runner's trace).
+        Per-step feature error (the runner's trace; NaN where a point was not measured).
     command : (T, 6)
         Per-step command (NaN rows where none was given).
     all_visible : (T,) bool

@@ -34,6 +34,8 @@ def test_classes_in_order():
     t = _trace()
     t["all_visible"][40] = False
     assert classify_failure("max_steps", False, **t) is FailureClass.FEATURES_LOST
+    t["feature_error_px"][40] = np.nan  # a point behind a camera
+    assert classify_failure("max_steps", False, **t) is FailureClass.FEATURES_LOST
     assert classify_failure("max_steps", False, **_trace(), facing_deg=np.array([10.0, 95.0])) is FailureClass.FEATURES_LOST
     assert classify_failure("max_steps", False, **_trace(), facing_deg=np.array([10.0, 85.0])) is FailureClass.LOCAL_MINIMUM
     # the stop step has no command (NaN row): the last command given counts

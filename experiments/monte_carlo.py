@@ -1,27 +1,36 @@
-"""E2: Monte Carlo study of the 6D methods against stacked stereo IBVS and stereo PBVS.
+"""E2, the decisive comparison: the 6D methods against the strongest classical baselines on general
+rotations, with failure diagnosis, the canonical performance tasks and a rendered subset on the arm.
 
-Every trial is one eye-to-hand trial set (:mod:`stereo6d.trials`) with its own nominal rig, run by
-every method of ``[methods]`` through :func:`stereo6d.trials.run_trial`, so all methods see the
-identical trial. Trial ``k``:
+Trials (the library draws them; this script only wires config to library):
 
-* the goal: the marker facing the left camera at ``scene.goal_depth_m`` on its optical axis;
-* the initial pose: the goal rotated about the marker centroid by an angle uniform in
-  [0, ``trials.max_rotation_deg``] about the x, y or z axis of the left camera (``k mod 3``), every
-  ``trials.half_turn_every``-th trial exactly 180 deg about the optical axis (z), and the centroid
-  moved uniformly in a ball of ``trials.max_translation_m``; redrawn until every point is in both
-  images;
-* the calibration: focal lengths, principal points, baseline and assumed rig orientation drawn from
-  ``[calibration]``, redrawn until the convergence margin ``min eig (Q + Q^T)/2`` at the goal
-  (:func:`stereo6d.visual_space.convergence_margin` with the exact ``J_img``) exceeds
-  ``calibration.min_margin``.
+* ``[trials]``: the general-rotation draw of :func:`stereo6d.draws.draw_trials` (random axis, angle
+  stratified in 30 deg bins up to 180 deg, a drawn goal and offset, the marker facing the left camera
+  within ``facing_max_deg`` at start and goal and inside both images with ``image_margin_px``; every
+  ``half_turn_every``-th trial exactly 180 deg about the left optical axis), each with its own
+  nominal rig from :func:`stereo6d.draws.draw_calibration` (``[calibration]``);
+* ``[canonical]``: the canonical tasks of :mod:`stereo6d.canonical` (Gans, Hutchinson & Corke), with
+  the exact rig;
+* ``[rendered]``: ``rendered.n_trials`` trials of the same draw (its ranges overridden by
+  ``rendered.trials``) on the PyBullet xArm6 with rendered images and detection, the goal the home
+  marker pose, the start reached by inverse kinematics; ``6d-smc`` at torque level, the others at
+  velocity level (the resolved-rate ``EE_TWIST`` plant), each run for ``rendered.duration_s`` and
+  judged by the final ground-truth errors against ``rendered.success_position_m`` and
+  ``rendered.success_rotation_deg``.
 
-Results folder (``results/e2_monte_carlo/``): ``trials/<id>.json`` (sweep records),
-``trials_<method>.csv`` (one row per trial: the trial-set CSV row plus the trial's draws),
-``conditioning.npz`` (``theta_s, sv_img, sv_stacked, cond_img, cond_stacked, depth_m`` over
-``conditioning.n_poses`` poses), ``summary.json`` (metrics per method: success rate, success on the
-180 deg trials, median time to converge, largest depth excursion, trials with features leaving an
-image; the conditioning percentiles; ``paths``: the 6D-vs-PBVS comparison), ``paths.npz`` (its
-path traces, :func:`paths_study`).
+Every method of ``[methods]`` runs every ideal-plant trial through :func:`stereo6d.trials.run_trial`;
+each unsuccessful run gets a failure class (:mod:`stereo6d.diagnosis`, ``[diagnosis]``). All three
+sets run through the sweep engine (``[sweep]``; processes or Ray), resumably.
+
+Results folder (``results/e2_monte_carlo/``): ``trials/``, ``canonical/``, ``rendered/`` (sweep
+records), ``trials_<method>.csv`` (one row per trial: the trial-set CSV row, the failure class, the
+path metrics and the trial's draws), ``canonical.csv``, ``rendered.csv``, ``conditioning.npz``,
+``local_minimum.npz`` (the image trajectories of the first IBVS local minimum and of 6D on the same
+trial), ``paths.npz`` (:func:`paths_study`) and ``summary.json``: ``metrics.n_trials``;
+``methods.<name>.success_rate``, ``.success_rate_by_rotation_deg`` (keys
+:data:`stereo6d.draws.ROTATION_BINS`: geodesic angle between start and goal), ``.failures``
+(:data:`stereo6d.diagnosis.FAILURE_CLASSES`) and more; ``canonical.<task>.<method>.*``;
+``rendered.n_trials``, ``rendered.methods.<name>.success_rate`` and the final errors; the
+conditioning percentiles; ``paths``.
 """
 
 from __future__ import annotations
@@ -34,13 +43,23 @@ from collections.abc import Mapping
 import numpy as np
 
 from stereo6d import schema, se3
-from stereo6d.camera import PinholeCamera
+from stereo6d.canonical import CANONICAL_TASKS, CanonicalTasks, canonical_trials, path_metrics
 from stereo6d.checks import as_array
-from stereo6d.errors import ConfigError
+from stereo6d.diagnosis import DiagnosisSettings, classify_failure, count_failures
+from stereo6d.draws import (
+    CALIBRATION_DRAW,
+    ROTATION_BINS,
+    ROTATION_DRAW,
+    CalibrationDraw,
+    RotationDraw,
+    draw_calibration,
+    draw_trials,
+    stereo_trial_set,
+)
+from stereo6d.errors import ConfigError, DegenerateGeometryError
 from stereo6d.experiment import SWEEP, Progress, ResultsDir, named_tables
 from stereo6d.runner import run as run_loop
 from stereo6d.scene import SCENE, eye_to_hand_scene
-from stereo6d.stereo import StereoRig
 from stereo6d.sweep import run_sweep
 from stereo6d.trials import (
     CSV_COLUMNS,
@@ -50,14 +69,8 @@ from stereo6d.trials import (
     parse_trial_set,
     run_trial,
 )
-from stereo6d.visual_space import (
-    VisualSpace,
-    conditioning_numbers,
-    convergence_margin,
-    exact_image_jacobian,
-    image_jacobian_inv,
-    sample_marker_poses_in_view,
-)
+from stereo6d.visibility import facing_angles_deg
+from stereo6d.visual_space import conditioning_numbers, sample_marker_poses_in_view
 
 AXES = ("x", "y", "z")
 
@@ -78,32 +91,35 @@ PATHS = schema.obj(
     }
 )
 
+METHOD_TABLE = schema.obj({"method": schema.METHOD, "gain": schema.number(gt=0), "options": schema.obj({}, extra=True, default={})})
+
+#: ``[rendered]``: the subset on the PyBullet arm (:func:`rendered_trial`).
+RENDERED = schema.obj(
+    {
+        "n_trials": schema.integer(ge=0),
+        "duration_s": schema.number(gt=0),
+        "control_period_s": schema.number(gt=0),
+        "vision_period_s": schema.number(gt=0),
+        "success_position_m": schema.number(gt=0),
+        "success_rotation_deg": schema.number(gt=0),
+        "theta_scale": schema.number(gt=0),
+        "trials": schema.obj({}, extra=True, default={}),
+        "methods": named_tables(METHOD_TABLE),
+    }
+)
+
 #: The study's sections (checked by :func:`stereo6d.experiment.validate` before anything runs).
 CONFIG_SCHEMA = {
     "scene": SCENE,
-    "methods": named_tables(
-        schema.obj({"method": schema.METHOD, "gain": schema.number(gt=0), "options": schema.obj({}, extra=True, default={})})
-    ),
+    "methods": named_tables(METHOD_TABLE),
     # the trial files' controller section; the gain is per method
     "controller": schema.obj({k: v for k, v in schema.TRIAL_CONTROLLER["keys"].items() if k != "gain"}, extra=True),
-    "trials": schema.obj(
-        {
-            "n_trials": schema.integer(gt=0),
-            "max_translation_m": schema.number(ge=0),
-            "max_rotation_deg": schema.number(ge=0, le=180),
-            "half_turn_every": schema.integer(ge=0),
-            "max_attempts": schema.integer(gt=0),
-        }
-    ),
-    "calibration": schema.obj(
-        {
-            "focal_rel": schema.number(ge=0, lt=1),
-            "principal_point_px": schema.number(ge=0),
-            "baseline_rel": schema.number(ge=0, lt=1),
-            "rig_rotation_deg": schema.number(ge=0, le=180),
-            "min_margin": schema.number(ge=0),
-        }
-    ),
+    "trials": ROTATION_DRAW,
+    "calibration": CALIBRATION_DRAW,
+    "diagnosis": schema.obj({"command_ratio": schema.number(gt=0, lt=1), "min_residual_px": schema.number(ge=0),
+                             "facing_lost_deg": schema.number(gt=0, le=180)}),
+    "canonical": CANONICAL_TASKS,
+    "rendered": RENDERED,
     "conditioning": schema.obj(
         {
             "n_poses": schema.integer(gt=0),
@@ -117,119 +133,237 @@ CONFIG_SCHEMA = {
 
 
 def scene(config: Mapping) -> dict:
-    """The true rig, its pose, the marker and the goal from ``[scene]``."""
+    """The true rig, its pose, the marker and the reference goal from ``[scene]``
+    (:func:`stereo6d.scene.eye_to_hand_scene`)."""
     return eye_to_hand_scene(config["scene"])
 
 
-def trial_set_dict(config: Mapping, trial: Mapping, method: str) -> dict:
-    """The trial-set mapping of one trial for ``methods.<method>``."""
-    sc = scene(config)
-    rig, cam = sc["rig"], sc["rig"].left
-    n = trial["nominal"]
-    cam_n = {**cam.to_dict(), "fx": n["fx"], "fy": n["fy"], "cx": n["cx"], "cy": n["cy"]}
-    T_initial = np.asarray(trial["T_b_ee_initial"], float)
-    return {
-        "setup": "eye_to_hand_stereo",
-        "rig": {"left": cam.to_dict(), "right": cam.to_dict(), "T_b_cl": sc["T_b_cl"].tolist(), "T_cl_cr": rig.T_cl_cr.tolist()},
-        "nominal_rig": {"left": cam_n, "right": cam_n, "T_b_cl": n["T_b_cl"],
-                        "T_cl_cr": se3.make_T(np.eye(3), [n["baseline_m"], 0.0, 0.0]).tolist()},
-        "marker_points": sc["P_ee"].tolist(),
-        "controller": {**config["controller"], **config["methods"][method].get("options", {}),
-                       "gain": float(config["methods"][method]["gain"])},
-        "trials": [{"id": trial["id"], "T_b_ee_initial": T_initial.tolist(), "T_b_ee_desired": sc["T_b_goal"].tolist()}],
-    }
+def _scene_args(sc: Mapping) -> tuple:
+    return sc["rig"], sc["T_b_cl"], sc["P_ee"], sc["T_b_goal"]
+
+
+def _controller(config: Mapping, table: Mapping) -> dict:
+    return {**config["controller"], **table.get("options", {}), "gain": float(table["gain"])}
+
+
+def trial_set_dict(config: Mapping, trial: Mapping, method: str, *, calibrated: bool = False) -> dict:
+    """The trial-set mapping of one trial for ``methods.<method>`` (the trial's nominal rig unless
+    ``calibrated`` or the trial has none)."""
+    nominal = None if calibrated else trial.get("nominal")
+    return stereo_trial_set(*_scene_args(scene(config)), trial, _controller(config, config["methods"][method]), nominal)
+
+
+def dominant_axis(axis_cl) -> str:
+    """``"x"``, ``"y"`` or ``"z"``: the left-camera axis nearest a rotation axis (3,)."""
+    return AXES[int(np.argmax(np.abs(np.asarray(axis_cl, float))))]
 
 
 # ------------------------------------------------------------------------------- generation
-def _draw_calibration(config: Mapping, sc: dict, rng: np.random.Generator) -> dict:
-    c, cam = config["calibration"], sc["rig"].left
-    for _ in range(int(config["trials"]["max_attempts"])):
-        f = cam.fx * (1.0 + rng.uniform(-1.0, 1.0) * float(c["focal_rel"]))
-        cx, cy = cam.cx + rng.uniform(-1.0, 1.0, 2) * float(c["principal_point_px"])
-        B = sc["rig"].baseline * (1.0 + rng.uniform(-1.0, 1.0) * float(c["baseline_rel"]))
-        R_err = se3.random_rotation(rng, math.radians(float(c["rig_rotation_deg"])))
-        T_b_cl_nominal = se3.make_T(sc["T_b_cl"][:3, :3] @ R_err, sc["T_b_cl"][:3, 3])
-        space = VisualSpace(StereoRig.rectified(PinholeCamera(f, f, cx, cy, cam.width, cam.height), B))
-        plant = make_plant_for_goal(sc)
-        W = space.pose(*[v.uv for v in plant.features_at(sc["T_b_goal"]).views])
-        J = exact_image_jacobian(space, sc["rig"], se3.inv(sc["T_b_cl"]), se3.transform_points(sc["T_b_goal"], sc["P_ee"]))
-        margin = convergence_margin(J, image_jacobian_inv(W[3:], T_b_cl_nominal[:3, :3].T, space.rho))
-        if margin > float(c["min_margin"]):
-            return {"fx": f, "fy": f, "cx": float(cx), "cy": float(cy), "baseline_m": B, "T_b_cl": T_b_cl_nominal.tolist(),
-                    "rig_rotation_error_deg": math.degrees(float(np.linalg.norm(se3.log_so3(R_err)))), "margin": margin}
-    raise ConfigError("calibration: no draw inside min_margin in trials.max_attempts draws")
-
-
-def make_plant_for_goal(sc: dict):
-    from stereo6d.plants import FreeFlyingEndEffector
-
-    return FreeFlyingEndEffector(sc["rig"], sc["T_b_cl"], sc["P_ee"], sc["T_b_goal"])
-
-
 def mc_trials(config: Mapping, rng: np.random.Generator) -> list[dict]:
-    """The seeded trials (JSON-able): ``id, axis, angle_deg, T_b_ee_initial, nominal`` (module docstring)."""
-    t = config["trials"]
+    """The seeded Monte Carlo trials (JSON-able): :func:`stereo6d.draws.draw_trials` plus ``axis``
+    (:func:`dominant_axis`) and ``nominal`` (:func:`stereo6d.draws.draw_calibration` at the trial's goal)."""
     sc = scene(config)
-    plant = make_plant_for_goal(sc)
-    c_b = se3.transform_points(sc["T_b_goal"], sc["P_ee"].mean(axis=0)[None])[0]
-    R_b_cl = sc["T_b_cl"][:3, :3]
-    trials = []
-    for k in range(int(t["n_trials"])):
-        half_turn = int(t["half_turn_every"]) > 0 and k % int(t["half_turn_every"]) == 0
-        axis = 2 if half_turn else k % 3
-        for _ in range(int(t["max_attempts"])):
-            angle = 180.0 if half_turn else rng.uniform(0.0, float(t["max_rotation_deg"]))
-            direction = rng.normal(size=3)
-            p_cl = direction / np.linalg.norm(direction) * float(t["max_translation_m"]) * rng.uniform() ** (1.0 / 3.0)
-            # rotation about the left camera's axis, applied about the marker centroid (base frame)
-            R_b = R_b_cl @ se3.exp_so3(math.radians(angle) * np.eye(3)[axis]) @ R_b_cl.T
-            T_about_c = se3.make_T(R_b, c_b - R_b @ c_b + R_b_cl @ p_cl)
-            T_initial = T_about_c @ sc["T_b_goal"]
-            if plant.features_at(T_initial).all_visible:
-                break
-        else:
-            raise ConfigError(f"trials: no visible initial pose for trial {k} in max_attempts draws")
-        trials.append({"id": f"mc{k:04d}", "axis": AXES[axis], "angle_deg": angle,
-                       "translation_m": float(np.linalg.norm(p_cl)), "T_b_ee_initial": T_initial.tolist(),
-                       "nominal": _draw_calibration(config, sc, rng)})
+    cal = CalibrationDraw.from_config(config["calibration"])
+    trials = draw_trials(RotationDraw.from_config(config["trials"]), *_scene_args(sc), rng)
+    for t in trials:
+        t["axis"] = dominant_axis(t["axis_cl"])
+        t["nominal"] = draw_calibration(cal, sc["rig"], sc["T_b_cl"], sc["P_ee"], np.array(t["T_b_ee_desired"]), rng)
     return trials
 
 
 # ------------------------------------------------------------------------------------- tasks
+def _facing_deg(T_true: np.ndarray, sc: Mapping) -> np.ndarray:
+    """Facing angles (2T,) [deg] of the marker to the left and the right camera over a run."""
+    T_cl = np.einsum("ij,tjk->tik", se3.inv(sc["T_b_cl"]), T_true)
+    return np.concatenate([facing_angles_deg(T_cl, sc["P_ee"]), facing_angles_deg(np.einsum("ij,tjk->tik", sc["rig"].T_cr_cl, T_cl), sc["P_ee"])])
+
+
+def _run_row(config: Mapping, sc: Mapping, ts, method: str, diagnosis: DiagnosisSettings) -> dict:
+    out = run_trial(ts, 0, method)
+    row = dict(out.row)
+    tr = out.result.trace
+    facing = _facing_deg(out.T_true, sc)
+    failure = classify_failure(row["status"], row["success"], feature_error_px=tr.get("feature_error_px", np.zeros(0)),
+                               command=tr.get("command", np.zeros((0, 6))), all_visible=tr.get("all_visible", np.ones(0, bool)),
+                               facing_deg=facing, settings=diagnosis)
+    row["failure"] = "" if failure is None else failure.value
+    row["max_facing_deg"] = float(np.max(facing))
+    row["depth_excursion_m"] = row["max_distance_m"] - max(row["initial_distance_m"], row["final_distance_m"])
+    metrics = path_metrics(out.T_true, sc["rig"], sc["T_b_cl"], sc["P_ee"], ts.trials[0].T_desired)
+    row.update({k: metrics[k] for k in ("feature_excursion_px", "path_deviation_m", "path_length_m", "path_length_ratio")})
+    return row
+
+
 def mc_trial(config: Mapping, trial: Mapping, rng: np.random.Generator) -> dict:
-    """The sweep task: one trial, every method; ``{"methods": {name: row}}`` (trial-set CSV rows)."""
+    """The sweep task of the Monte Carlo and the canonical trials: one trial, every method;
+    ``{"methods": {name: row}}`` (trial-set CSV rows with the failure class and path metrics).
+    Canonical trials (``kind == "canonical"``) run with the exact rig."""
+    sc = scene(config)
+    diagnosis = DiagnosisSettings(**config["diagnosis"])
     methods = {}
     for name, m in config["methods"].items():
-        ts = parse_trial_set(trial_set_dict(config, trial, name))
-        row = dict(run_trial(ts, 0, m["method"]).row)
-        row["depth_excursion_m"] = row["max_distance_m"] - max(row["initial_distance_m"], row["final_distance_m"])
-        methods[name] = row
+        ts = parse_trial_set(trial_set_dict(config, trial, name, calibrated=trial.get("kind") == "canonical"))
+        methods[name] = _run_row(config, sc, ts, m["method"], diagnosis)
     return {"methods": methods}
 
 
+# ----------------------------------------------------------------------------- rendered subset
+def rendered_scene() -> dict:
+    """The arm's scene: the simulator's default rig and left-camera pose, the world's end-effector
+    marker, the reference goal the home marker pose, and the arm model (inverse kinematics)."""
+    from sim.plant import Q_HOME, default_rig, default_T_b_cl
+    from sim.world import WorldSettings
+    from stereo6d.dynamics import default_xarm6_urdf, load_arm
+
+    world = WorldSettings()
+    arm = load_arm(default_xarm6_urdf(), world.T_flange_ee)
+    return {"rig": default_rig(), "T_b_cl": default_T_b_cl(), "P_ee": world.ee_marker.P_marker,
+            "T_b_goal": arm.marker_pose(Q_HOME), "arm": arm, "q_home": Q_HOME}
+
+
+def rendered_trials(config: Mapping, rng: np.random.Generator) -> list[dict]:
+    """``rendered.n_trials`` trials of the general-rotation draw on the arm's scene (``[trials]``
+    with ``rendered.trials`` overriding its ranges, no half turns unless asked), accepted when the
+    arm reaches both poses (:meth:`stereo6d.dynamics.ArmDynamics.inverse_kinematics` from home),
+    each with ``q_initial`` and a nominal rig from ``[calibration]``."""
+    r = config["rendered"]
+    if int(r["n_trials"]) == 0:
+        return []
+    sc = rendered_scene()
+    arm, q_home = sc["arm"], sc["q_home"]
+
+    def reach(T_b_ee: np.ndarray) -> np.ndarray | None:
+        try:
+            return arm.inverse_kinematics(T_b_ee, q_home)
+        except DegenerateGeometryError:
+            return None
+
+    draw = RotationDraw.from_config({**config["trials"], "half_turn_every": 0, **r["trials"], "n_trials": int(r["n_trials"])})
+    trials = draw_trials(draw, *_scene_args(sc), rng, id_prefix="r",
+                         accept=lambda T0, Td: reach(T0) is not None and reach(Td) is not None)
+    cal = CalibrationDraw.from_config(config["calibration"])
+    for t in trials:
+        t["axis"] = dominant_axis(t["axis_cl"])
+        t["q_initial"] = reach(np.array(t["T_b_ee_initial"])).tolist()
+        t["nominal"] = draw_calibration(cal, sc["rig"], sc["T_b_cl"], sc["P_ee"], np.array(t["T_b_ee_desired"]), rng)
+    return trials
+
+
+def rendered_trial(config: Mapping, trial: Mapping, rng: np.random.Generator) -> dict:
+    """The sweep task of the rendered subset: one trial, every method of ``rendered.methods`` on a
+    fresh PyBullet plant (rendered images, detection); ``6d-smc`` is the adaptive sliding-mode TORQUE
+    law (:class:`stereo6d.control.sliding_mode.SlidingModeController`, ``Theta_hat(0) =
+    rendered.theta_scale Theta``), every other method its registry controller at velocity level
+    (``EE_TWIST``). Goal taught by showing (the exact features at the goal); each run lasts
+    ``rendered.duration_s``. Returns ``{"methods": {name: row}}`` with ``status``, ``success``,
+    ``final_position_error_m``, ``final_rotation_error_deg``, ``final_feature_error_px``."""
+    from sim.plant import PyBulletPlant
+    from stereo6d.control.pbvs import PBVSStereo
+    from stereo6d.control.sliding_mode import SlidingModeController, SlidingModeGains
+    from stereo6d.plants import CommandKind
+    from stereo6d.runner import LoopSettings
+    from stereo6d.visual_space import VisualSpace
+
+    r = config["rendered"]
+    dt = float(r["control_period_s"])
+    settings = LoopSettings(control_period=dt, vision_period=float(r["vision_period_s"]), max_steps=round(float(r["duration_s"]) / dt),
+                            feature_tolerance_px=None, on_features_lost="continue")
+    T_d = np.array(trial["T_b_ee_desired"])
+    rows = {}
+    for name, m in r["methods"].items():
+        torque = m["method"] == "6d-smc"
+        with PyBulletPlant(CommandKind.JOINT_TORQUE if torque else CommandKind.EE_TWIST, q0=np.array(trial["q_initial"])) as plant:
+            controller_section = {"gain": float(m["gain"]), "dt": dt, "max_steps": settings.max_steps, **m.get("options", {})}
+            ts = parse_trial_set(stereo_trial_set(plant.rig, plant.T_b_cl, plant.P_ee, T_d, trial, controller_section, trial["nominal"]))
+            desired = plant.features_at(T_d)
+            if torque:
+                space = VisualSpace(ts.nominal_rig)
+                controller = SlidingModeController(plant.dynamics, space, ts.T_b_cl_nominal[:3, :3],
+                                                   space.pose(desired.views[0].uv, desired.views[1].uv), gains=SlidingModeGains(),
+                                                   theta_hat0=float(r["theta_scale"]) * plant.dynamics.theta)
+            elif m["method"] == "pbvs":  # built for the loop's frame period (its fraction is per frame)
+                controller = PBVSStereo(ts.nominal_rig, ts.T_b_cl_nominal, ts.points, desired.views[0].uv, desired.views[1].uv,
+                                        gain=float(m["gain"]), vision_period=settings.vision_period)
+            else:
+                controller = build_controller(m["method"], ts, ts.trials[0], plant, ts.controller.options)
+            result = run_loop(plant, controller, settings, desired=desired, T_desired=T_d)
+            dp, dr = se3.pose_error(plant.true_pose(), T_d)
+        rows[name] = {"status": result.status.value, "final_position_error_m": dp, "final_rotation_error_deg": math.degrees(dr),
+                      "final_feature_error_px": result.final("feature_error_px"),
+                      "success": bool(dp < float(r["success_position_m"]) and math.degrees(dr) < float(r["success_rotation_deg"]))}
+    return {"methods": rows}
+
+
+# ----------------------------------------------------------------------------------- metrics
+def _rate(rows: list[dict]) -> float | None:
+    return float(np.mean([r["success"] for r in rows])) if rows else None
+
+
 def _method_metrics(rows: list[dict], trials: list[dict]) -> dict:
-    half = [r for r, t in zip(rows, trials) if t["angle_deg"] == 180.0 and t["axis"] == "z"]
+    half = [r for r, t in zip(rows, trials) if t["kind"] == "half_turn"]
     times = [r["time_to_converge_s"] for r in rows if r["success"] and r["time_to_converge_s"] is not None
              and math.isfinite(r["time_to_converge_s"])]
+    bins = [b for b in ROTATION_BINS if any(t["rotation_bin"] == b for t in trials)]
+    bins += sorted({t["rotation_bin"] for t in trials} - set(bins))
     statuses: dict[str, int] = {}
     for r in rows:
         statuses[r["status"]] = statuses.get(r["status"], 0) + 1
+    ratios = [r["path_length_ratio"] for r in rows if r["success"] and r["path_length_ratio"] is not None]
     return {
         "n": len(rows),
-        "success_rate": float(np.mean([r["success"] for r in rows])),
+        "success_rate": _rate(rows),
+        "success_rate_by_rotation_deg": {b: _rate([r for r, t in zip(rows, trials) if t["rotation_bin"] == b]) for b in bins},
+        "n_by_rotation_deg": {b: sum(t["rotation_bin"] == b for t in trials) for b in bins},
+        "failures": count_failures(r["failure"] or None for r in rows),
+        "failures_by_rotation_deg": {b: count_failures(r["failure"] or None for r, t in zip(rows, trials) if t["rotation_bin"] == b)
+                                     for b in bins},
         # the ideal plant still projects points outside the image (as Corke's toolbox does); a real
         # camera would have lost them, so this rate counts such trials as failures
         "success_rate_in_view": float(np.mean([r["success"] and not r["features_left_image"] for r in rows])),
-        "success_rate_half_turn_optical_axis": float(np.mean([r["success"] for r in half])) if half else None,
+        "success_rate_half_turn_optical_axis": _rate(half),
         "n_half_turn_optical_axis": len(half),
-        "success_rate_by_axis": {a: float(np.mean([r["success"] for r, t in zip(rows, trials) if t["axis"] == a]))
-                                 for a in AXES if any(t["axis"] == a for t in trials)},
+        "success_rate_by_axis": {a: _rate([r for r, t in zip(rows, trials) if t["axis"] == a]) for a in AXES
+                                 if any(t["axis"] == a for t in trials)},
         "median_time_to_converge_s": float(np.median(times)) if times else None,
         "max_depth_excursion_m": float(max(r["depth_excursion_m"] for r in rows)),
         "median_depth_excursion_m": float(np.median([r["depth_excursion_m"] for r in rows])),
+        "median_path_length_ratio": float(np.median(ratios)) if ratios else None,
+        "median_feature_excursion_px": float(np.median([r["feature_excursion_px"] for r in rows])),
         "trials_features_left_image": int(sum(bool(r["features_left_image"]) for r in rows)),
         "statuses": statuses,
     }
+
+
+#: Per canonical task and method: the metrics kept in the summary.
+CANONICAL_KEYS = ("success", "status", "failure", "time_to_converge_s", "feature_excursion_px", "path_deviation_m",
+                  "path_length_m", "path_length_ratio", "depth_excursion_m")
+
+
+def _finite_or_none(v):
+    return None if isinstance(v, float) and not math.isfinite(v) else v
+
+
+def _canonical_metrics(records: list[dict]) -> dict:
+    return {r["id"]: {m: {k: _finite_or_none(row[k]) for k in CANONICAL_KEYS} for m, row in r["result"]["methods"].items()}
+            for r in records}
+
+
+def _rendered_metrics(records: list[dict]) -> dict:
+    if not records:
+        return {"n_trials": 0, "methods": {}}
+    names = list(records[0]["result"]["methods"])
+    out = {}
+    for m in names:
+        rows = [r["result"]["methods"][m] for r in records]
+        dp = [r["final_position_error_m"] for r in rows]
+        dr = [r["final_rotation_error_deg"] for r in rows]
+        statuses: dict[str, int] = {}
+        for r in rows:
+            statuses[r["status"]] = statuses.get(r["status"], 0) + 1
+        out[m] = {"success_rate": _rate(rows), "median_final_position_error_m": float(np.median(dp)),
+                  "max_final_position_error_m": float(np.max(dp)), "median_final_rotation_error_deg": float(np.median(dr)),
+                  "max_final_rotation_error_deg": float(np.max(dr)), "statuses": statuses}
+    return {"n_trials": len(records), "methods": out}
 
 
 # ------------------------------------------------------------------------------------- study
@@ -245,29 +379,87 @@ def conditioning(config: Mapping, out: ResultsDir, rng: np.random.Generator) -> 
             for k in ("cond_img", "cond_stacked")} | {"n_poses": int(c["n_poses"])}
 
 
+#: Which failed method's local minimum the example shows, by preference.
+EXAMPLE_METHODS = ("ibvs", "ibvs-est", "ibvs-mean", "ibvs-partitioned")
+
+
+def local_minimum_example(config: Mapping, out: ResultsDir, trials: list[dict], rows: Mapping[str, list[dict]]) -> dict | None:
+    """The first trial (id order) where a method of :data:`EXAMPLE_METHODS` (in that order) ended in
+    a local minimum, replayed with it and with ``methods.6d``: ``local_minimum.npz`` holds per
+    method ``<m>.uv_l``, ``<m>.uv_r`` (T, N, 2) px (exact pixels of the true poses), ``<m>.t`` (T,)
+    s, ``<m>.feature_error_px`` (T,), ``<m>.command_norm`` (T,), and ``uv_l_desired``,
+    ``uv_r_desired`` (N, 2). Returns ``{"trial", "method"}`` or None when there is none."""
+    for m in EXAMPLE_METHODS:
+        if m not in rows or "6d" not in config["methods"]:
+            continue
+        hit = next((t for t, r in zip(trials, rows[m]) if r["failure"] == "local_minimum"), None)
+        if hit is None:
+            continue
+        arrays: dict[str, np.ndarray] = {}
+        for name in (m, "6d"):
+            ts = parse_trial_set(trial_set_dict(config, hit, name))
+            o = run_trial(ts, 0, config["methods"][name]["method"])
+            plant = make_plant(ts, ts.trials[0])
+            views = [plant.features_at(T).views for T in o.T_true]
+            arrays[f"{name}.uv_l"] = np.array([v[0].uv for v in views])
+            arrays[f"{name}.uv_r"] = np.array([v[1].uv for v in views])
+            arrays[f"{name}.t"] = o.result.trace["t"]
+            arrays[f"{name}.feature_error_px"] = o.result.trace["feature_error_px"]
+            arrays[f"{name}.command_norm"] = np.linalg.norm(o.result.trace["command"], axis=1)
+            desired = plant.features_at(ts.trials[0].T_desired).views
+        arrays["uv_l_desired"], arrays["uv_r_desired"] = desired[0].uv, desired[1].uv
+        out.write_npz("local_minimum.npz", arrays)
+        return {"trial": hit["id"], "method": m, "angle_deg": hit["angle_deg"], "rotation_bin": hit["rotation_bin"]}
+    return None
+
+
 def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progress) -> dict:
-    """E2: the conditioning study, then the Monte Carlo sweep; returns the metrics and the headline.
-    The config was validated against :data:`CONFIG_SCHEMA` before this runs."""
+    """E2: the conditioning study, the Monte Carlo, the canonical tasks and the rendered subset (each
+    a sweep), the local-minimum example and the 6D-vs-PBVS paths; returns the metrics and the
+    headline. The config was validated against :data:`CONFIG_SCHEMA` before this runs."""
     out.metrics["conditioning"] = conditioning(config, out, rng)
     trials = mc_trials(config, rng)
     records = run_sweep(config, out, trials=trials, progress=progress)
     by_id = {t["id"]: t for t in trials}
     ordered = [by_id[r["id"]] for r in records]
-    draws = [{"axis": t["axis"], "angle_deg": t["angle_deg"], "translation_m": t["translation_m"],
+    draws = [{"kind": t["kind"], "rotation_bin": t["rotation_bin"], "angle_deg": t["angle_deg"], "axis": t["axis"],
+              "axis_cl": " ".join(f"{a:.4f}" for a in t["axis_cl"]), "translation_m": t["translation_m"],
+              "facing_initial_deg": t["facing_initial_deg"], "facing_desired_deg": t["facing_desired_deg"],
               "rig_rotation_error_deg": t["nominal"]["rig_rotation_error_deg"], "margin": t["nominal"]["margin"],
               "nominal_fx": t["nominal"]["fx"], "nominal_baseline_m": t["nominal"]["baseline_m"]} for t in ordered]
-    methods = {}
+    extra = ["failure", "max_facing_deg", "depth_excursion_m", "feature_excursion_px", "path_deviation_m", "path_length_m",
+             "path_length_ratio"]
+    methods, rows_by_method = {}, {}
     for name in config["methods"]:
         rows = [{**r["result"]["methods"][name], **d} for r, d in zip(records, draws)]
-        out.write_csv(f"trials_{name}.csv", rows, CSV_COLUMNS + EXTRA_COLUMNS + ["depth_excursion_m", *draws[0]])
+        rows_by_method[name] = rows
+        out.write_csv(f"trials_{name}.csv", rows, CSV_COLUMNS + EXTRA_COLUMNS + extra + list(draws[0]) if draws else CSV_COLUMNS)
         methods[name] = _method_metrics(rows, ordered)
     out.metrics.update(methods=methods, n_trials=len(records))
+    sc = scene(config)
+    canonical = canonical_trials(CanonicalTasks.from_config(config["canonical"]), *_scene_args(sc))
+    c_records = run_sweep(config, out, trials=canonical, progress=progress, subdir="canonical") if canonical else []
+    out.metrics["canonical"] = _canonical_metrics(c_records)
+    if c_records:
+        out.write_csv("canonical.csv", [{"task": r["id"], "method": m, **{k: row[k] for k in CANONICAL_KEYS}}
+                                        for r in c_records for m, row in r["result"]["methods"].items()], ["task", "method", *CANONICAL_KEYS])
+    rendered = rendered_trials(config, rng)
+    r_records = run_sweep(config, out, trials=rendered, task="experiments.monte_carlo:rendered_trial", progress=progress,
+                          subdir="rendered") if rendered else []
+    out.metrics["rendered"] = _rendered_metrics(r_records)
+    if r_records:
+        out.write_csv("rendered.csv", [{"id": r["id"], "method": m, **row} for r in r_records for m, row in r["result"]["methods"].items()],
+                      ["id", "method", "status", "success", "final_position_error_m", "final_rotation_error_deg", "final_feature_error_px"])
+    out.metrics["local_minimum_example"] = local_minimum_example(config, out, ordered, rows_by_method)
     out.metrics["paths"] = paths_study(config, out, ordered)
-    headline = [f"methods.{m}.{k}" for m in methods
-                for k in ("success_rate", "success_rate_in_view", "success_rate_half_turn_optical_axis", "max_depth_excursion_m")]
-    headline += ["conditioning.cond_img.p100", "conditioning.cond_stacked.p50"]
-    headline += ["paths.summary.calibrated.centroid_max_distance_m", "paths.summary.miscalibrated.centroid_max_distance_m",
-                 "paths.finding"]
+    if config["experiment"].get("quick"):
+        out.metrics["note"] = (f"Smoke run: {len(records)} trials say nothing about a Monte Carlo; the full run "
+                               f"(docs/results/full/e2_monte_carlo) is the comparison.")
+    headline = ["note"] if "note" in out.metrics else []
+    headline += ["n_trials"] + [f"methods.{m}.success_rate" for m in methods]
+    headline += [f"methods.{m}.failures.local_minimum" for m in methods]
+    headline += ["rendered.n_trials"] + [f"rendered.methods.{m}.success_rate" for m in out.metrics["rendered"]["methods"]]
+    headline += ["conditioning.cond_img.p100", "conditioning.cond_stacked.p50", "paths.finding"]
     return {"metrics": out.metrics, "headline": headline}
 
 
@@ -279,12 +471,12 @@ PATH_METHODS = ("6d", "pbvs")
 
 def path_trials(trials: list[dict], n: int) -> list[dict]:
     """``n`` trials for the path comparison, by priority: the first exact half turn about the optical
-    axis, then the largest rotation about y, about x (tilts) and about z, then the largest
-    translation, then the others in id order."""
+    axis, then the largest rotation about an axis nearest y, x (tilts) and z (:func:`dominant_axis`),
+    then the largest translation, then the others in id order."""
     def largest(key, pool):
         return max(pool, key=key) if pool else None
 
-    half = [t for t in trials if t["angle_deg"] == 180.0 and t["axis"] == "z"]
+    half = [t for t in trials if t["kind"] == "half_turn"]
     other = [t for t in trials if t not in half]
     picks = [half[0] if half else None]
     # y first: a tilt about the camera's y axis past 90 deg crosses the ZYX pitch range of theta_s
@@ -517,9 +709,9 @@ def paths_finding(summary: Mapping, config: Mapping) -> str:
         f"rounding, hence E2's identical depth excursions. They differ in the rotation. PBVS turns along the estimated "
         f"geodesic and with the exact rig never left it by more than {cal['geodesic_deviation_max_deg']['pbvs']:.1g} deg; "
         f"6D lets each ZYX angle of theta_s decay on its own and left it by up to "
-        f"{cal['geodesic_deviation_max_deg']['6d']:.0f} deg (largest by the trial's rotation axis: {by_axis}), the two "
-        f"orientations up to {cal['max_angle_between_deg']:.0f} deg apart: a turn about one camera axis changes one ZYX "
-        f"angle unless a tilt about y carries beta_s past 90 deg, where all three jump. With the drawn rig-orientation errors neither path is geodesic "
+        f"{cal['geodesic_deviation_max_deg']['6d']:.0f} deg (largest by the camera axis nearest the trial's rotation axis: "
+        f"{by_axis}), the two orientations up to {cal['max_angle_between_deg']:.0f} deg apart: a turn about a general axis "
+        f"changes all three ZYX angles, which then do not stay in step. With the drawn rig-orientation errors neither path is geodesic "
         f"(largest deviation 6D {mis['geodesic_deviation_max_deg']['6d']:.0f} deg, PBVS "
         f"{mis['geodesic_deviation_max_deg']['pbvs']:.0f} deg). Every run of both ended within {final_p * 1e3:.2g} mm and "
         f"{final_r:.2g} deg of the goal. PBVS needs a metric marker model and 6D does not, but with the goal taught by "

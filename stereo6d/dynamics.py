@@ -31,7 +31,7 @@ import numpy as np
 import pinocchio as pin
 
 from stereo6d.checks import as_array, as_transform
-from stereo6d.errors import ConfigError
+from stereo6d.errors import ConfigError, DegenerateGeometryError
 
 #: Number of inertial parameters per link in ``Theta``.
 PARAMS_PER_LINK = 10
@@ -311,6 +311,31 @@ class ArmDynamics:
         :meth:`marker_jacobian`, so that the marker's twist acceleration is ``J_R q_ddot + J_R_dot q_dot``."""
         q, v = self._q_v_a(q, q_dot)
         return self._marker_jacobian_and_rate(q, v)
+
+    def inverse_kinematics(self, T_b_marker: np.ndarray, q0: np.ndarray, *, tol_m: float = 1e-6, tol_rad: float = 1e-6,
+                           max_iter: int = 200, damping: float = 1e-3) -> np.ndarray:
+        """Joint positions ``q`` (n,) [rad] inside the joint limits with ``marker_pose(q) = T_b_marker``,
+        by damped Gauss-Newton from ``q0`` (n,): ``q <- clip(q + J^T (J J^T + mu^2 I)^-1 e)`` with
+        ``e = (p* - p, log(R* R^T))`` (base frame, the :meth:`marker_jacobian` convention) and
+        ``mu = damping``.
+
+        Raises
+        ------
+        DegenerateGeometryError
+            No solution within ``tol_m`` / ``tol_rad`` in ``max_iter`` iterations (unreachable, or a
+            limit in the way from ``q0``).
+        """
+        T_goal = as_transform(T_b_marker, "T_b_marker")
+        q = np.clip(np.asarray(q0, float).copy(), self.q_lower, self.q_upper)
+        for _ in range(max_iter):
+            T = self.marker_pose(q)
+            e = np.concatenate([T_goal[:3, 3] - T[:3, 3], pin.log3(T_goal[:3, :3] @ T[:3, :3].T)])
+            if np.linalg.norm(e[:3]) < tol_m and np.linalg.norm(e[3:]) < tol_rad:
+                return q
+            J = self.marker_jacobian(q)
+            q = np.clip(q + J.T @ np.linalg.solve(J @ J.T + damping**2 * np.eye(6), e), self.q_lower, self.q_upper)
+        raise DegenerateGeometryError(f"inverse_kinematics: no joint positions within tolerance in {max_iter} iterations "
+                                      f"(position error {np.linalg.norm(e[:3]):.3g} m, rotation {np.linalg.norm(e[3:]):.3g} rad)")
 
     def _marker_jacobian_and_rate(self, q, v):
         model, data = self.model, self._data

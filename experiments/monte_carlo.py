@@ -303,8 +303,8 @@ def _method_metrics(rows: list[dict], trials: list[dict]) -> dict:
     half = [r for r, t in zip(rows, trials) if t["kind"] == "half_turn"]
     times = [r["time_to_converge_s"] for r in rows if r["success"] and r["time_to_converge_s"] is not None
              and math.isfinite(r["time_to_converge_s"])]
-    bins = [b for b in ROTATION_BINS if any(t["rotation_bin"] == b for t in trials)]
-    bins += sorted({t["rotation_bin"] for t in trials} - set(bins))
+    # every bin of the contract, empty ones too (rate None), then any other bin width's
+    bins = list(ROTATION_BINS) + sorted({t["rotation_bin"] for t in trials} - set(ROTATION_BINS))
     statuses: dict[str, int] = {}
     for r in rows:
         statuses[r["status"]] = statuses.get(r["status"], 0) + 1

@@ -1,7 +1,10 @@
-"""E2 figures: success rates (overall, by rotation axis, on the 180 deg optical-axis turns), the
-condition numbers of ``J_img`` against the stacked 16x6 ``J_x``, every method's per-trial outcomes
-against 6D's on the same trials, and the measured 6D-vs-PBVS comparison (``paths.npz``, the
-``metrics.paths`` of :func:`experiments.monte_carlo.paths_study`)."""
+"""E2 figures: success rates (overall, by nearest rotation axis, on the 180 deg optical-axis turns),
+success and failure classes by rotation bin, the image trajectories of an IBVS local minimum beside
+6D on the same trial (``local_minimum.npz``), the canonical tasks, the condition numbers of
+``J_img`` against the stacked 16x6 ``J_x``, every method's per-trial outcomes against 6D's on the
+same trials, and the measured 6D-vs-PBVS comparison (``paths.npz``, the ``metrics.paths`` of
+:func:`experiments.monte_carlo.paths_study`). :func:`readme_tables` gives the README's tables of a
+full run's summary (``python -m paper_figures.e2 RESULTS``)."""
 
 from __future__ import annotations
 
@@ -15,6 +18,7 @@ from paper_figures.common import (
     COLORS,
     load_results,
     plot_condition_histograms,
+    plot_image_trajectories,
     plot_success_rates,
     pyplot,
     save,
@@ -34,6 +38,12 @@ def make_figures(results_dir: Path, out_dir: Path) -> list[Path]:
     written: list[Path] = []
     if metrics.get("methods"):
         written += _success_rates(metrics, out_dir)
+        if all("success_rate_by_rotation_deg" in v for v in metrics["methods"].values()):
+            written += _by_rotation(metrics, out_dir)
+    if (results_dir / "local_minimum.npz").exists() and metrics.get("local_minimum_example"):
+        written += _local_minimum(results_dir / "local_minimum.npz", metrics["local_minimum_example"], out_dir)
+    if metrics.get("canonical"):
+        written += _canonical(metrics["canonical"], out_dir)
     if (results_dir / "conditioning.npz").exists():
         written += _conditioning(results_dir / "conditioning.npz", out_dir)
     rows = {m: _read_csv(results_dir / f"trials_{m}.csv") for m in metrics.get("methods", {})
@@ -73,7 +83,7 @@ def _success_rates(metrics: dict, out_dir: Path) -> list[Path]:
     b.set_xticks(range(3), [f"about {ax}" for ax in AXES])
     b.set_ylim(0, 125)
     b.set_ylabel("success rate [%]")
-    b.set_title("by initial rotation axis (left camera)")
+    b.set_title("by the left-camera axis nearest the rotation axis")
     b.legend(fontsize=7, ncol=len(methods), loc="upper center")
     half = {m: v["success_rate_half_turn_optical_axis"] for m, v in methods.items() if v.get("success_rate_half_turn_optical_axis") is not None}
     n_half = next(iter(methods.values())).get("n_half_turn_optical_axis")
@@ -81,9 +91,149 @@ def _success_rates(metrics: dict, out_dir: Path) -> list[Path]:
         plot_success_rates(c, half, n_half, title="exact 180 deg about the optical axis")
     else:
         c.axis("off")
-    fig.suptitle("E2: success (final pose within 1 mm and 0.1 deg) under random calibration errors")
+    fig.suptitle("E2: success (final pose within 1 mm and 0.1 deg) under random calibration errors, general rotations")
     fig.tight_layout()
     return save(fig, out_dir / "success_rates")
+
+
+# ----------------------------------------------------------------------- by rotation, failures
+#: Failure classes (stereo6d.diagnosis.FAILURE_CLASSES) and their colours in the stacked bars.
+FAILURE_COLORS = {"local_minimum": "tab:red", "features_lost": "tab:orange", "diverged": "tab:purple", "max_steps": "tab:gray"}
+
+
+def _by_rotation(metrics: dict, out_dir: Path) -> list[Path]:
+    """Success rate per rotation bin (geodesic start-goal angle) per method, and every method's
+    failures by class."""
+    plt = pyplot()
+    methods = metrics["methods"]
+    bins = list(next(iter(methods.values()))["success_rate_by_rotation_deg"])
+    fig, (a, b) = plt.subplots(1, 2, figsize=(13, 4), gridspec_kw={"width_ratios": [1.6, 1]})
+    width = 0.8 / len(methods)
+    for j, (m, v) in enumerate(methods.items()):
+        rates = [100.0 * (v["success_rate_by_rotation_deg"][k] if v["success_rate_by_rotation_deg"][k] is not None else math.nan)
+                 for k in bins]
+        a.bar(np.arange(len(bins)) + (j - (len(methods) - 1) / 2) * width, rates, width, color=COLORS[j % len(COLORS)], label=m)
+    n_bins = next(iter(methods.values())).get("n_by_rotation_deg", {})
+    a.set_xticks(range(len(bins)), [f"{k} deg\n(n = {n_bins.get(k, '?')})" for k in bins], fontsize=8)
+    a.set_ylim(0, 118)
+    a.set_ylabel("success rate [%]")
+    a.set_title("by the rotation between start and goal")
+    a.legend(fontsize=7, ncol=4, loc="upper center")
+    bottom = np.zeros(len(methods))
+    for cls, color in FAILURE_COLORS.items():
+        counts = np.array([v["failures"][cls] for v in methods.values()], float)
+        b.bar(range(len(methods)), counts, bottom=bottom, color=color, label=cls.replace("_", " "))
+        bottom += counts
+    b.set_xticks(range(len(methods)), list(methods), rotation=25, ha="right", fontsize=8)
+    b.set_ylabel(f"failed trials (of {metrics.get('n_trials')})")
+    b.set_title("failures by class (stereo6d.diagnosis)")
+    b.legend(fontsize=7)
+    fig.tight_layout()
+    return save(fig, out_dir / "success_by_rotation")
+
+
+def _local_minimum(path: Path, example: dict, out_dir: Path) -> list[Path]:
+    """The image trajectories (both cameras) of the example's failed method and of 6D on the same
+    trial, with their feature errors and command norms."""
+    plt = pyplot()
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    m = example["method"]
+    fig, axes = plt.subplots(2, 3, figsize=(14, 8), gridspec_kw={"width_ratios": [1, 1, 1.1]})
+    for i, name in enumerate((m, "6d")):
+        for j, side in enumerate(("l", "r")):
+            # zoomed on the marker (a 640 x 480 image holds it in a small part)
+            plot_image_trajectories(axes[i, j], arrays[f"{name}.uv_{side}"], uv_desired=arrays[f"uv_{side}_desired"],
+                                    title=f"{name}: {'left' if side == 'l' else 'right'} image")
+        ax = axes[i, 2]
+        t = arrays[f"{name}.t"]
+        ax.semilogy(t, np.maximum(arrays[f"{name}.feature_error_px"], 1e-6), label="feature error [px]")
+        ax.semilogy(t, np.maximum(arrays[f"{name}.command_norm"], 1e-12), label="|command| [m/s, rad/s]")
+        ax.set_xlabel("t [s]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+        ax.set_title(f"{name}: error and command")
+    fig.suptitle(f"E2: trial {example['trial']} ({example['angle_deg']:.0f} deg between start and goal): "
+                 f"{m} comes to rest in a local minimum, 6D converges (circles: start, crosses: goal)")
+    fig.tight_layout()
+    return save(fig, out_dir / "local_minimum")
+
+
+def _canonical(canonical: dict, out_dir: Path) -> list[Path]:
+    """The canonical tasks: time to converge and largest feature excursion per task and method
+    (a cross: not successful)."""
+    plt = pyplot()
+    tasks = list(canonical)
+    methods = list(next(iter(canonical.values())))
+    fig, axes = plt.subplots(1, 2, figsize=(14, 0.45 * len(tasks) + 2.2))
+    for ax, key, label in ((axes[0], "time_to_converge_s", "time to converge [s]"),
+                           (axes[1], "path_length_ratio", "centroid path length / straight line")):
+        data = np.array([[canonical[t][m][key] if canonical[t][m]["success"] and canonical[t][m][key] is not None else math.nan
+                          for m in methods] for t in tasks], float)
+        im = ax.imshow(data, cmap="viridis", aspect="auto")
+        for i, t in enumerate(tasks):
+            for j, m in enumerate(methods):
+                if not canonical[t][m]["success"]:
+                    ax.text(j, i, "x", ha="center", va="center", color="tab:red", fontsize=10)
+                elif math.isfinite(data[i, j]):
+                    ax.text(j, i, f"{data[i, j]:.2f}", ha="center", va="center", color="w", fontsize=7)
+        ax.set_xticks(range(len(methods)), methods, rotation=25, ha="right", fontsize=8)
+        ax.set_yticks(range(len(tasks)), tasks, fontsize=8)
+        ax.set_title(label)
+        fig.colorbar(im, ax=ax, shrink=0.8)
+    fig.suptitle("E2: canonical tasks (Gans, Hutchinson & Corke), exact rig (x: not successful; blank: no straight line)")
+    fig.tight_layout()
+    return save(fig, out_dir / "canonical_tasks")
+
+
+def _pct(v) -> str:
+    return "—" if v is None else f"{100.0 * v:.0f}"
+
+
+def readme_tables(summary: dict) -> str:
+    """Markdown of a run's E2 tables: success rate [%] by rotation bin and failures by class per
+    method, the canonical tasks (success, time to converge, feature excursion, path ratio), the
+    rendered subset."""
+    m = summary["metrics"]
+    methods = m["methods"]
+    bins = list(next(iter(methods.values()))["success_rate_by_rotation_deg"])
+    n_bins = next(iter(methods.values())).get("n_by_rotation_deg", {})
+    lines = [(f"Success rate [%] by the rotation between start and goal ({m['n_trials']} trials; trials per bin in brackets), "
+              "and the failures by class:"), "",
+             "| method | all | " + " | ".join(f"{b}° ({n_bins.get(b, '?')})" for b in bins)
+             + " | 180° optical axis | local min. | features lost | diverged | max steps |",
+             "|---|" + "---|" * (len(bins) + 6)]
+    for name, v in methods.items():
+        f = v["failures"]
+        lines.append(f"| `{name}` | {_pct(v['success_rate'])} | " + " | ".join(_pct(v["success_rate_by_rotation_deg"][b]) for b in bins)
+                     + f" | {_pct(v.get('success_rate_half_turn_optical_axis'))} | {f['local_minimum']} | {f['features_lost']} | "
+                       f"{f['diverged']} | {f['max_steps']} |")
+    canonical = m.get("canonical") or {}
+    if canonical:
+        names = list(next(iter(canonical.values())))
+        lines += ["", ("Canonical tasks (exact rig): time to converge [s] / largest feature excursion from the image centre [px] / "
+                       "centroid path over the straight line (✗: not successful):"), "",
+                  "| task | " + " | ".join(f"`{n}`" for n in names) + " |", "|---|" + "---|" * len(names)]
+        for task, per in canonical.items():
+            cells = []
+            for n in names:
+                r = per[n]
+                if not r["success"]:
+                    cells.append(f"✗ ({r['failure'] or r['status']})")
+                else:
+                    ratio = "—" if r["path_length_ratio"] is None else f"{r['path_length_ratio']:.2f}"
+                    cells.append(f"{r['time_to_converge_s']:.2f} / {r['feature_excursion_px']:.0f} / {ratio}")
+            lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    rendered = m.get("rendered") or {}
+    if rendered.get("n_trials"):
+        lines += ["", (f"Rendered subset on the xArm6 ({rendered['n_trials']} trials, rendered images and detection): success [%], "
+                       "median / largest final position error [mm] and rotation error [deg]:"), "",
+                  "| method | success | position error | rotation error |", "|---|---|---|---|"]
+        for n, r in rendered["methods"].items():
+            lines.append(f"| `{n}` | {_pct(r['success_rate'])} | {1e3 * r['median_final_position_error_m']:.2f} / "
+                         f"{1e3 * r['max_final_position_error_m']:.2f} | {r['median_final_rotation_error_deg']:.2f} / "
+                         f"{r['max_final_rotation_error_deg']:.2f} |")
+    return "\n".join(lines) + "\n"
 
 
 # ------------------------------------------------------------------------------- conditioning
@@ -226,3 +376,10 @@ def _model_panel(ax, model: dict) -> None:
     ax.axhline(1.0, color="k", lw=0.6, ls="--")
     ax.legend(fontsize=6, loc="upper right")
     ax.set_xlabel("")
+
+
+if __name__ == "__main__":
+    import json
+    import sys
+
+    print(readme_tables(json.loads((Path(sys.argv[1]) / "summary.json").read_text())), end="")

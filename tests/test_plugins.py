@@ -140,9 +140,9 @@ def test_e2_config_takes_an_external_method(user_module, tmp_path):
     from stereo6d.experiment import load_config, parse_assignment, validate
 
     text = config_path("e2_monte_carlo").read_text()
-    line = 'pbvs = { method = "pbvs", gain = 0.03 }\n'
+    line = 'pbvs = { method = "pbvs", gain = 0.06 }\n'
     assert line in text
-    (tmp_path / "e2.toml").write_text(text.replace(line, line + 'mine = { method = "my_methods:pbvs_again", gain = 0.03 }\n'))
+    (tmp_path / "e2.toml").write_text(text.replace(line, line + 'mine = { method = "my_methods:pbvs_again", gain = 0.06 }\n'))
     config = load_config(tmp_path / "e2.toml", quick=True, overrides=[parse_assignment("trials.n_trials=1")])
     config["methods"] = {k: config["methods"][k] for k in ("pbvs", "mine")}
     trial = mc_trials(config, np.random.default_rng(0))[0]

@@ -151,3 +151,18 @@ def test_boundary_errors(arm, tmp_path):
         Payload(-1.0)
     with pytest.raises(ConfigError):
         Payload(1.0, np.zeros(3), -np.eye(3))
+
+
+def test_inverse_kinematics_round_trips_and_refuses_the_unreachable(arm):
+    rng = np.random.default_rng(21)
+    q0 = np.zeros(arm.n_joints)
+    for _ in range(5):
+        q = np.clip(rng.uniform(-1.0, 1.0, arm.n_joints), arm.q_lower, arm.q_upper)
+        T = arm.marker_pose(q)
+        q_ik = arm.inverse_kinematics(T, np.clip(q + rng.normal(0, 0.2, arm.n_joints), arm.q_lower, arm.q_upper))
+        np.testing.assert_allclose(arm.marker_pose(q_ik), T, atol=1e-5)
+        assert np.all(q_ik >= arm.q_lower) and np.all(q_ik <= arm.q_upper)
+    from stereo6d.errors import DegenerateGeometryError
+
+    with pytest.raises(DegenerateGeometryError, match="inverse_kinematics"):
+        arm.inverse_kinematics(se3.make_T(np.eye(3), [5.0, 0.0, 0.0]), q0)

@@ -238,6 +238,21 @@ def fiducial_settings(ee: FiducialDesign | None = None, target: FiducialDesign |
     return WorldSettings(ee_marker=ee, target_marker=target, T_flange_ee=T_flange_ee, **kw)
 
 
+#: The scenes' marker kinds (the config key ``scene.marker``; :func:`scene_settings`).
+MARKERS = ("spheres", "fiducial")
+
+
+def scene_settings(marker: str = "spheres", target_half_side_m: float = 0.04) -> WorldSettings:
+    """The studies' world with ``marker`` (one of :data:`MARKERS`) markers: the colour spheres, or the
+    fiducials of :func:`fiducial_settings`; the target's square of half side ``target_half_side_m``
+    [m] (the spheres' centres, or half the fiducial's side); the end-effector's the default."""
+    if marker == "spheres":
+        return WorldSettings(target_marker=MarkerDesign(TARGET_COLOURS_RGB, half_side_m=target_half_side_m))
+    if marker == "fiducial":
+        return fiducial_settings(target=FiducialDesign(marker_id=11, side_m=2.0 * target_half_side_m, frame="aruco"))
+    raise ConfigError(f"scene.marker: expected one of {list(MARKERS)}, got {marker!r}")
+
+
 def create_marker_body(client, design: MarkerDesign | FiducialDesign) -> int:
     """A static visual-only multibody: the board as its base, one sphere link per point (or the
     fiducial's textured square)."""

@@ -82,3 +82,17 @@ def test_simulated_recordings_measure_as_the_exact_projections(tmp_path):
             # measured: up to 2.4 px in x_s, y_s, 8.8 px in z_s, 0.06 rad (MP4 as PNG)
             assert r["visible"] == 1 and np.all(np.abs(dW[:2]) < 4.0) and abs(dW[2]) < 20.0, dW
             assert np.all(np.abs(dW[3:]) < 0.1), dW
+
+
+def test_scene_settings_choose_the_marker():
+    from stereo6d.errors import ConfigError
+    from sim.world import FiducialDesign, MarkerDesign, scene_settings
+
+    spheres, fiducial = scene_settings("spheres", 0.08), scene_settings("fiducial", 0.08)
+    assert isinstance(spheres.ee_marker, MarkerDesign) and spheres.target_marker.half_side_m == 0.08
+    assert isinstance(fiducial.ee_marker, FiducialDesign) and fiducial.target_marker.side_m == 0.16
+    # the same geometry: the fiducial's corners where the spheres' centres are, in both markers' frames
+    assert np.allclose(fiducial.ee_marker.P_marker, spheres.ee_marker.P_marker)
+    assert np.allclose(np.abs(fiducial.target_marker.P_marker), np.abs(spheres.target_marker.P_marker))
+    with pytest.raises(ConfigError, match="scene.marker: expected one of"):
+        scene_settings("checkerboard")

@@ -130,7 +130,9 @@ def test_pose_errors_is_pose_error_in_a_batch():
     dp, dr = se3.pose_errors(T_a_b, T_a_c)
     one_by_one = np.array([se3.pose_error(T, T_a_c) for T in T_a_b])
     np.testing.assert_allclose(dp, one_by_one[:, 0], rtol=1e-15, atol=0)
-    np.testing.assert_array_equal(dr, one_by_one[:, 1])
+    # the same trace to the last bit; numpy's arccos and libm's acos may then differ by an ulp, while
+    # another summation order would differ by ~1e-7 relative at the 1e-9 rad angles
+    np.testing.assert_allclose(dr, one_by_one[:, 1], rtol=1e-15, atol=0)
     # an independent oracle: the angle of the relative rotation, by scipy
     relative = Rotation.from_matrix(np.swapaxes(T_a_b[:, :3, :3], 1, 2) @ T_a_c[:3, :3])
     np.testing.assert_allclose(dr[angles > 1e-3], relative.magnitude()[angles > 1e-3], atol=1e-9)

@@ -9,13 +9,14 @@ A suite is a versioned JSON file in ``stereo6d/suites/`` (``<name>_v<version>.js
 change of the draw is a new version, and the old file stays. Its format::
 
     {"suite": "e2", "version": 1, "description": "...", "group_key": "rotation_deg",
-     "command": "stereo6d benchmark --write-suites stereo6d/suites",
+     "groups": ["0-30", "30-60", ...], "command": "stereo6d benchmark --write-suites",
      "cases": [{"id": "mc0000", "group": "0-30", "tags": {...}, "trial_set": {trial-set mapping}}, ...]}
 
 Each case's ``trial_set`` is a complete one-trial set of :mod:`stereo6d.trials` (replayable alone
 with ``stereo6d trials run``); its ``controller`` section gives the loop settings, and each method of
 the benchmark sets its own ``gain`` and options on top. ``group`` is the column the table reports
-success by (``group_key`` names it: the rotation bin of the E2 draw). ``tags`` are the case's draws
+success by (``group_key`` names it: the rotation bin of the E2 draw), one of ``groups`` (the table's
+order). ``tags`` are the case's draws
 (JSON values), copied into the per-trial CSV.
 
 The study
@@ -44,9 +45,9 @@ from typing import Any
 import numpy as np
 
 from stereo6d import plugins, schema, se3
-from stereo6d.canonical import CanonicalTasks, canonical_trials, path_metrics
+from stereo6d.canonical import TASKS, CanonicalTasks, canonical_trials, path_metrics
 from stereo6d.diagnosis import FAILURE_CLASSES, DiagnosisSettings, classify_failure
-from stereo6d.draws import CalibrationDraw, RotationDraw, draw_calibration, draw_trials, stereo_trial_set
+from stereo6d.draws import ROTATION_BINS, CalibrationDraw, RotationDraw, draw_calibration, draw_trials, stereo_trial_set
 from stereo6d.errors import ConfigError
 from stereo6d.experiment import SWEEP, Progress, ResultsDir, named_tables
 from stereo6d.plants import FreeFlyingEndEffector
@@ -77,6 +78,7 @@ SUITE = schema.obj(
         "version": schema.integer(ge=1),
         "description": schema.string(),
         "group_key": schema.string(),
+        "groups": schema.list_of(schema.string(), min_items=1),
         "command": schema.string(),
         "cases": schema.list_of(
             schema.obj({"id": schema.string(), "group": schema.string(), "tags": schema.obj({}, extra=True),
@@ -136,6 +138,9 @@ def check_suite(data: Any, where: str) -> dict:
     """Validate a suite mapping (:data:`SUITE`, unique case ids, every case a valid one-trial set);
     raises :class:`ConfigError` naming ``where`` and the key."""
     suite = schema.validate(data, SUITE, where)
+    unknown = sorted({c["group"] for c in suite["cases"]} - set(suite["groups"]))
+    if unknown:
+        raise ConfigError(f"{where}.cases: expected groups of {suite['groups']}, found {unknown}")
     ids = [c["id"] for c in suite["cases"]]
     if len(set(ids)) != len(ids):
         raise ConfigError(f"{where}.cases: expected unique ids, found duplicates {sorted({i for i in ids if ids.count(i) > 1})}")
@@ -258,7 +263,7 @@ def rig_error_suite(recipe: Mapping[str, Any], rng: np.random.Generator) -> dict
                                         "marker_points": P_ee.tolist(), "controller": controller,
                                         "trials": [{"id": case_id, "T_b_ee_initial": T_initial.tolist(),
                                                     "T_b_ee_desired": T_goal.tolist()}]}})
-    return _suite(recipe, "rig_rotation_error_deg", cases)
+    return _suite(recipe, "rig_rotation_error_deg", bins(edges), cases)
 
 
 def _scene_rig(recipe: Mapping[str, Any]) -> tuple[dict, StereoRig, dict]:
@@ -267,9 +272,10 @@ def _scene_rig(recipe: Mapping[str, Any]) -> tuple[dict, StereoRig, dict]:
     return sc, sc["rig"], controller
 
 
-def _suite(recipe: Mapping[str, Any], group_key: str, cases: list[dict]) -> dict:
+def _suite(recipe: Mapping[str, Any], group_key: str, groups: Sequence[str], cases: list[dict]) -> dict:
+    present = {c["group"] for c in cases}
     return {"suite": recipe["suite"], "version": recipe["version"], "description": recipe["description"],
-            "group_key": group_key, "command": WRITE_COMMAND, "cases": cases}
+            "group_key": group_key, "groups": [g for g in groups if g in present], "command": WRITE_COMMAND, "cases": cases}
 
 
 def e2_suite(recipe: Mapping[str, Any], rng: np.random.Generator) -> dict:
@@ -291,7 +297,7 @@ def e2_suite(recipe: Mapping[str, Any], rng: np.random.Generator) -> dict:
                 "rig_rotation_error_deg": nominal["rig_rotation_error_deg"], "margin": nominal["margin"]}
         cases.append({"id": t["id"], "group": t["rotation_bin"], "tags": tags,
                       "trial_set": stereo_trial_set(rig, sc["T_b_cl"], sc["P_ee"], sc["T_b_goal"], t, controller, nominal)})
-    return _suite(recipe, "rotation_deg", cases)
+    return _suite(recipe, "rotation_deg", ROTATION_BINS, cases)
 
 
 def canonical_suite(recipe: Mapping[str, Any], rng: np.random.Generator) -> dict:
@@ -304,7 +310,7 @@ def canonical_suite(recipe: Mapping[str, Any], rng: np.random.Generator) -> dict
     cases = [{"id": t["id"], "group": t["task"], "tags": {"task": t["task"], "value": t["value"]},
               "trial_set": stereo_trial_set(rig, sc["T_b_cl"], sc["P_ee"], sc["T_b_goal"], t, controller)}
              for t in canonical_trials(tasks, rig, sc["T_b_cl"], sc["P_ee"], sc["T_b_goal"])]
-    return _suite(recipe, "task", cases)
+    return _suite(recipe, "task", TASKS, cases)
 
 
 #: The command that writes every suite file from its recipe.
@@ -407,14 +413,15 @@ def _median(values: Sequence[float]) -> float | None:
     return float(np.median(finite)) if finite else None
 
 
-def method_metrics(rows: Sequence[Mapping[str, Any]], groups: Sequence[str], group_key: str) -> dict:
+def method_metrics(rows: Sequence[Mapping[str, Any]], groups: Sequence[str], group_key: str,
+                   order: Sequence[str] | None = None) -> dict:
     """One method's metrics on one suite.
 
     Returns
     -------
     dict
-        ``n``, ``success_rate``, ``success_rate_by_<group_key>`` (group -> rate, groups in first-seen
-        order), ``failures`` (class -> count, every class of :data:`FAILURES`),
+        ``n``, ``success_rate``, ``success_rate_by_<group_key>`` (group -> rate, the groups present
+        in the order of ``order``, default first seen), ``failures`` (class -> count, every class of :data:`FAILURES`),
         ``median_time_to_converge_s``, ``max_depth_excursion_m``, ``median_depth_excursion_m``,
         ``max_feature_excursion_px`` (from the principal point), ``max_path_deviation_m`` (of the
         marker centroid from the straight line) and ``median_path_length_ratio`` (path length over
@@ -422,7 +429,7 @@ def method_metrics(rows: Sequence[Mapping[str, Any]], groups: Sequence[str], gro
         trials (a failed run's excursion is its failure; None without any), and
         ``trials_features_left_image`` (over all).
     """
-    by_group: dict[str, list[bool]] = {}
+    by_group: dict[str, list[bool]] = {g: [] for g in (order or ()) if g in groups}
     for r, g in zip(rows, groups):
         by_group.setdefault(g, []).append(bool(r["success"]))
     ok = [r for r in rows if r["success"]]
@@ -557,7 +564,7 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
             out.write_csv(trials_csv_name(name, mname), rows,
                           CSV_COLUMNS + EXTRA_COLUMNS + ["depth_excursion_m", "failure", *PATH_COLUMNS, "group", *cases[0]["tags"]])
             methods[mname] = {"factory": entry["method"], "kind": method_kind(entry["method"]), "runs": "per trial",
-                              **method_metrics(rows, groups, suite["group_key"])}
+                              **method_metrics(rows, groups, suite["group_key"], suite["groups"])}
         metrics["suites"][name] = {"version": suite["version"], "file": config["suites"][name]["file"],
                                    "description": suite["description"], "group_key": suite["group_key"],
                                    "n_cases": len(cases), "methods": methods}
@@ -567,6 +574,22 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
     out.write_text("benchmark.md", markdown_table(metrics, config["benchmark"]["method"]))
     headline = [f"suites.{s}.methods.{m}.success_rate" for s, v in metrics["suites"].items() for m in v["methods"]]
     return {"metrics": out.metrics, "headline": headline}
+
+
+def catalogue() -> dict:
+    """What the benchmark can run: ``methods`` (every name a method may take: the built-in ones and
+    the installed entry points, name -> ``{"kind", "factory"}``) and ``suites`` (the config's
+    ``[suites]``, name -> ``{"file", "version", "n_cases", "groups"}``)."""
+    from stereo6d.experiment import load_config
+
+    methods = {name: {"kind": "built-in", "factory": target} for name, target in METHODS.items()}
+    methods.update({name: {"kind": "entry point", "factory": target}
+                    for name, target in plugins.installed_methods().items() if name not in METHODS})
+    suites = {}
+    for name, s in load_config(CONFIG)["suites"].items():
+        suite = load_suite(s["file"])
+        suites[name] = {"file": s["file"], "version": suite["version"], "n_cases": len(suite["cases"]), "groups": suite["groups"]}
+    return {"methods": methods, "suites": suites}
 
 
 def benchmark_config(method: str, *, gain: float | None = None, options: Mapping[str, Any] | None = None,

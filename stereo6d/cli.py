@@ -218,8 +218,13 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
             print(f"stereo6d benchmark --write-suites: {exc}", file=sys.stderr)
             return 2
         return 0
+    if args.list:
+        from stereo6d.benchmark import catalogue
+
+        print(json.dumps(catalogue(), indent=2))
+        return 0
     if args.method is None:
-        print("stereo6d benchmark: expected --method NAME (or --write-suites)", file=sys.stderr)
+        print("stereo6d benchmark: expected --method NAME (or --list, --write-suites)", file=sys.stderr)
         return 2
     try:
         config = benchmark_config(args.method, gain=args.gain, options=_method_options(args.option) if args.option else None,
@@ -230,6 +235,10 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     except Stereo6dError as exc:
         print(f"stereo6d benchmark: {exc}", file=sys.stderr)
         return 2
+    if summary["status"] != "completed":
+        print(f"benchmark: {summary['status']} after {summary['wall_time_s']:.1f} s; the finished trials are kept in {out} "
+              "and the same command resumes", file=sys.stderr)
+        return _study_exit_code(summary)
     from paper_figures import make_figures
 
     files = make_figures(out)
@@ -282,6 +291,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override a value of stereo6d/suites/benchmark.toml, e.g. --set suites.e2.cases_per_group=5")
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--list", action="store_true", help="print the methods (built-in and installed entry points) and the "
+                                                      "suites as JSON and exit")
     p.add_argument("--write-suites", nargs="?", const="", metavar="DIR",
                    help="write every suite file from its recipe (stereo6d/suites/*_v*.toml) into DIR "
                         "(default: stereo6d/suites) and exit")

@@ -36,7 +36,7 @@ def small_suite() -> dict:
                 {"id": trial.id, "T_b_ee_initial": trial.T_initial.tolist(), "T_b_ee_desired": trial.T_desired.tolist()}]}
             cases.append({"id": trial.id, "group": g, "tags": {"rotation_deg": angle}, "trial_set": one})
     return {"suite": "small", "version": 1, "description": "four test cases", "group_key": "rotation_deg",
-            "command": "tests/test_benchmark.py:small_suite", "cases": cases}
+            "groups": list(GROUPS), "command": "tests/test_benchmark.py:small_suite", "cases": cases}
 
 
 @pytest.fixture
@@ -62,6 +62,7 @@ def test_malformed_suites_are_refused_by_key(tmp_path):
     for mutate, match in (
         (lambda s: s.pop("group_key"), r"group_key: missing"),
         (lambda s: s["cases"][1].update(id=s["cases"][0]["id"]), "expected unique ids"),
+        (lambda s: s["cases"][1].update(group="90-120"), r"expected groups of \['0-30', '30-60'\], found \['90-120'\]"),
         (lambda s: s["cases"][0]["trial_set"].pop("rig"), r"cases\[0\]\.trial_set\.rig"),
     ):
         s = json.loads(json.dumps(good))
@@ -143,7 +144,7 @@ def test_benchmark_quick_on_the_example_plugin(monkeypatch, tmp_path):
     assert summary["status"] == "completed" and summary["quick"] and list(summary["metrics"]["suites"]) == ["e2", "canonical"]
     for name, s in summary["metrics"]["suites"].items():
         suite = benchmark.load_suite(s["file"])
-        groups = list(dict.fromkeys(c["group"] for c in suite["cases"]))
+        groups = suite["groups"]
         assert list(s["methods"]) == ["points-dls", "6d"]
         mine = s["methods"]["points-dls"]
         assert mine["kind"] == "entry point" and mine["factory"] == "points-dls" and mine["runs"] == "per trial"
@@ -187,6 +188,17 @@ def test_shipped_suites_are_what_their_recipes_write(tmp_path, capsys):
     # every shipped suite is one the benchmark runs
     config = benchmark.benchmark_config("6d")
     assert sorted(s["file"] for s in config["suites"].values()) == written
+
+
+def test_list_shows_builtin_and_installed_methods_and_the_suites(monkeypatch, tmp_path, capsys):
+    from test_plugins import register_example
+
+    register_example(monkeypatch, tmp_path)
+    assert main(["benchmark", "--list"]) == 0
+    listed = json.loads(capsys.readouterr().out)
+    assert listed["methods"]["points-dls"] == {"kind": "entry point", "factory": "stereo6d_points_dls:make_controller"}
+    assert listed["methods"]["6d"]["kind"] == "built-in"
+    assert listed["suites"]["e2"]["n_cases"] == 120 and listed["suites"]["e2"]["groups"][0] == "0-30"
 
 
 def test_rig_error_suite_draws_what_it_says():

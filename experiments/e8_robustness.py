@@ -16,7 +16,8 @@ Metrics: ``cells`` (:func:`stereo6d.robustness.cells` over ``CELL_KEYS``: ``vari
 ``kind``, ``rig_rotation_deg``, ``rig_translation_m``, ``duration_s``, ``zoom_factor``, ``target``,
 then ``n``, ``success_rate``, ``median_recovery_s``, ``peak_error_mm``, ``median_peak_error_mm``,
 ``n_lost``), ``bound`` (per variant, success rates of the ``move`` runs below and above 90 deg),
-``n_runs``, ``trial_wall_time_s`` and ``runs_per_hour_per_worker``, and ``worst`` (per variant, the
+``n_runs`` (fewer than ``n_runs_planned`` when reported with ``sweep.finished_only``),
+``trial_wall_time_s`` and ``runs_per_hour_per_worker``, and ``worst`` (per variant, the
 run with the largest peak position error, re-run to save its image trajectories in
 ``traces/worst_<variant>.npz``).
 """
@@ -307,12 +308,13 @@ def run_trial(config: dict, trial: dict, rng: np.random.Generator) -> dict:
 
 
 def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progress) -> dict:
-    records = run_sweep(config, out, trials=trials(config, rng), progress=progress)
+    planned = trials(config, rng)
+    records = run_sweep(config, out, trials=planned, progress=progress)
     runs = [{**r["trial"], **r["result"]} for r in records]
     out.write_json("results.json", [{"id": r["id"], "trial": r["trial"], "result": r["result"], "wall_time_s": r["wall_time_s"]}
                                     for r in records])
     wall = float(sum(r["wall_time_s"] for r in records))
-    metrics = {"cells": cells(runs, CELL_KEYS), "n_runs": len(runs), "trial_wall_time_s": wall,
+    metrics = {"cells": cells(runs, CELL_KEYS), "n_runs": len(runs), "n_runs_planned": len(planned), "trial_wall_time_s": wall,
                "runs_per_hour_per_worker": 3600.0 * len(runs) / wall if wall > 0 else None}
     bound = {}
     for variant in VARIANTS:

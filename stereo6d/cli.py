@@ -62,6 +62,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
             if not isinstance(config.get("sweep"), dict):
                 raise ConfigError(f"sweep: {args.config} has no [sweep] table")
             config["sweep"].update(workers=args.workers, backend=args.backend, address=args.address or "")
+            if args.finished_only:
+                config["sweep"]["finished_only"] = True
         out = results_root(config, args.out)
         with _recorded(getattr(args, "record", None)):
             summary = run_experiment(config, out, progress=not args.no_progress)
@@ -308,6 +310,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1, help="worker processes / Ray tasks in flight (default 1)")
     p.add_argument("--backend", choices=("process", "ray"), default="process", help="default: process")
     p.add_argument("--address", help="Ray cluster address (default: start a local Ray instance)")
+    p.add_argument("--finished-only", action="store_true",
+                   help="run no trial: the study reports the trials already finished in its results folder")
     p.set_defaults(func=_cmd_run)
     p = sub.add_parser("reproduce", help="run every study, then draw every figure")
     p.add_argument("--quick", action="store_true", help="short versions of every study (about 7 min on 2 cores)")

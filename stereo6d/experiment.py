@@ -225,6 +225,7 @@ SWEEP = schema.obj(
         "workers": schema.integer(ge=1, default=1),
         "backend": schema.string(choices=("process", "ray"), default="process"),
         "address": schema.string(default=""),
+        "finished_only": schema.boolean(default=False),
         "trials": schema.string(default=None, nullable=True),
         "trial_file": schema.string(default=None, nullable=True),
         "aggregate": schema.string(default=None, nullable=True),

@@ -23,8 +23,10 @@ Config (a ``[sweep]`` table next to ``[experiment]``)::
     workers = 1                           # processes (or Ray tasks in flight)
     backend = "process"                   # "process" | "ray"
     address = ""                          # Ray cluster address; "" starts a local instance
+    finished_only = false                 # run no trial: report those finished (a sweep stopped early)
 
-``stereo6d sweep CONFIG --workers N [--backend ray [--address ADDR]]`` overrides the last three.
+``stereo6d sweep CONFIG --workers N [--backend ray [--address ADDR]] [--finished-only]`` overrides the
+last four.
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ from stereo6d.errors import ConfigError
 from stereo6d.experiment import Progress, ResultsDir, config_hash, interrupts_as_keyboard_interrupt, require, resolve
 
 #: Keys of ``[sweep]`` that say how to run, not what: they do not invalidate finished trials.
-EXECUTION_KEYS = ("sweep.workers", "sweep.backend", "sweep.address")
+EXECUTION_KEYS = ("sweep.workers", "sweep.backend", "sweep.address", "sweep.finished_only")
 
 #: Environment of every worker: one BLAS/OpenMP thread each, or N workers oversubscribe N cores.
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -68,11 +70,15 @@ class SweepSettings:
     backend : {"process", "ray"}
     address : str or None
         Ray cluster address; None starts a local Ray instance with ``num_cpus=workers``.
+    finished_only : bool
+        Run no trial; return the finished ones (those on disk with the current key), e.g. to report
+        a sweep stopped early.
     """
 
     workers: int = 1
     backend: str = "process"
     address: str | None = None
+    finished_only: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1:
@@ -83,7 +89,8 @@ class SweepSettings:
     @classmethod
     def from_config(cls, config: Mapping) -> SweepSettings:
         s = config.get("sweep", {})
-        return cls(int(s.get("workers", 1)), str(s.get("backend", "process")), s.get("address") or None)
+        return cls(int(s.get("workers", 1)), str(s.get("backend", "process")), s.get("address") or None,
+                   bool(s.get("finished_only", False)))
 
 
 def trial_seed_sequence(seed: int, index: int) -> np.random.SeedSequence:
@@ -238,7 +245,8 @@ def run_sweep(
     progress: Progress | None = None,
     subdir: str = "trials",
 ) -> list[dict]:
-    """Run every trial not yet finished, then return all results sorted by trial id.
+    """Run every trial not yet finished (none with ``settings.finished_only``), then return all
+    results sorted by trial id.
 
     Parameters
     ----------
@@ -291,6 +299,8 @@ def run_sweep(
                 done[trial["id"]] = record
                 continue
         jobs.append((task, config, trial, seed, index))
+    if settings.finished_only:
+        return [done[k] for k in sorted(done)]
 
     bar = progress.bar(len(trials), f"{config['experiment']['name']} trials")
     bar.update(len(done))

@@ -122,6 +122,19 @@ def test_a_rerun_skips_finished_trials_and_redoes_changed_ones(tmp_path):
     assert log.read_text() == "" and len(records) == 5
 
 
+def test_finished_only_reports_the_finished_trials_and_runs_none(tmp_path):
+    log = tmp_path / "log.txt"
+    config = load_config(_write_config(tmp_path, n=5, log=str(log), fail_on="t03"))
+    out = ResultsDir(tmp_path / "out")
+    with pytest.raises(RuntimeError, match="t03"):
+        run_sweep(config, out)
+    log.write_text("")
+    config["sweep"]["finished_only"] = True  # an execution key: the finished trials keep their keys
+    records = run_sweep(config, out)
+    assert log.read_text() == "" and [r["id"] for r in records] == ["t00", "t01", "t02"]
+    assert _results(records) == _results(run_sweep(config, out, settings=SweepSettings(finished_only=True)))
+
+
 def test_generic_sweep_study_writes_results_and_success_rates(tmp_path):
     config = load_config(_write_config(tmp_path, n=4))
     summary = run_experiment(config, tmp_path / "out", progress=False)

@@ -193,7 +193,8 @@ def make_controller(plant, config: dict, desired, variant: SlidingModeVariant = 
     dynamics = plant.dynamics
     theta_hat0 = require(config, "controller.theta_scale", float) * dynamics.theta
     return SlidingModeController(dynamics, VisualSpace(plant.rig), assumed_rig_rotation(plant, config), desired,
-                                 gains=gains_from(config, variant), theta_hat0=theta_hat0, command_kind=command_kind)
+                                 gains=gains_from(config, variant), theta_hat0=theta_hat0, command_kind=command_kind,
+                                 marker_points=plant.P_ee)
 
 
 def loop_settings(config: dict, duration_s: float) -> runner.LoopSettings:

@@ -130,7 +130,8 @@ def run_case(name: str, case: dict, config: dict, out: ResultsDir, rng: np.rando
                                              feedforward=bool(case["feedforward"]),
                                              start_duration=float(task["start_duration_s"]),
                                              pixel_sigma_px=float(flt["pixel_sigma_px"]))
-    law = SlidingModeController(raw.dynamics, space, raw.T_b_cl[:3, :3], tracker, gains=controller_gains(config, case))
+    law = SlidingModeController(raw.dynamics, space, raw.T_b_cl[:3, :3], tracker, gains=controller_gains(config, case),
+                                marker_points=raw.P_ee)
     settings = LoopSettings(dt, int(round(duration / dt)), vision_period=float(scene["vision_period_s"]),
                             feature_tolerance_px=None, on_features_lost="continue")
     with progress.bar(settings.max_steps, name) as bar:

@@ -260,7 +260,8 @@ def simulate(config: dict, trial: dict) -> tuple[dict, dict]:
         tracker = TargetTracker.teach_by_showing(space, desired_obs, filter_config=filter_cfg, feedforward=True,
                                                  start_duration=float(task["start_duration_s"]),
                                                  pixel_sigma_px=float(flt["pixel_sigma_px"]))
-        law = SlidingModeController(raw.dynamics, space, raw.T_b_cl[:3, :3], tracker, gains=controller_gains(config, trial["variant"]))
+        law = SlidingModeController(raw.dynamics, space, raw.T_b_cl[:3, :3], tracker, gains=controller_gains(config, trial["variant"]),
+                                    marker_points=raw.P_ee)
         settings = LoopSettings(dt, int(round(sc["t_end"] / dt)), vision_period=float(scene["vision_period_s"]),
                                 feature_tolerance_px=None, on_features_lost="continue")
         result = runner.run(plant, TrackingController(law, tracker), settings)

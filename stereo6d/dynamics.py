@@ -174,6 +174,11 @@ class ArmDynamics:
         model.inertias[flange.parentJoint] = model.inertias[flange.parentJoint] + flange.placement.act(body)
         return ArmDynamics(model, self._flange_frame, self.T_flange_marker)
 
+    def with_marker_frame(self, T_flange_marker: np.ndarray) -> ArmDynamics:
+        """A copy of this arm whose marker frame is ``T_flange_marker`` (4, 4), the pose of the new
+        marker frame in the flange frame (same inertias, so the same regressor and ``Theta``)."""
+        return ArmDynamics(pin.Model(self._urdf_model), self._flange_frame, T_flange_marker)
+
     # ----------------------------------------------------------------------------- dynamics
     def _q_v_a(self, q, q_dot=None, q_ddot=None):
         n = self.n_joints

@@ -284,6 +284,20 @@ def validate_marker(P: np.ndarray, coplanar_tol: float = MARKER_COPLANAR_TOL) ->
     return P
 
 
+def marker_points_frame(P: np.ndarray) -> np.ndarray:
+    """Pose ``T_m_s`` (4, 4) of the frame four marker points define, in the frame ``m`` they are given
+    in: origin at their centroid (the point ``x_s`` follows), axes their a/b frame
+    (:func:`visual_orientation`, what ``theta_s`` measures). Identity when ``m`` is that frame (a
+    centred square listed from its (+x, +y) corner, anticlockwise about +z).
+
+    Parameters
+    ----------
+    P : (4, 3) m, marker points in frame ``m``, in cyclic order (checked by :func:`validate_marker`).
+    """
+    P = validate_marker(P)
+    return se3.make_T(_orientation(P), P.mean(axis=0))
+
+
 # ---------------------------------------------------------------------------- measurement
 @dataclass(frozen=True)
 class VisualMeasurement:
@@ -570,8 +584,10 @@ def rig_orientation_from_marker(theta_s: np.ndarray, R_b_m: np.ndarray) -> np.nd
     ``R_V_s = Rz(gamma) Ry(beta) Rx(alpha)`` is the marker's measured visual orientation
     ``theta_s`` (3,) [rad] and ``R_b_m`` (3, 3) its frame's orientation in the base frame from the
     forward kinematics. Exact when the marker frame is the frame its points define (method.md §2;
-    true of :class:`sim.world.MarkerDesign`) and the rig is as nominal; with a rig miscalibrated in
-    ``f``, ``c`` or ``B`` it is the rotation that the distorted visual orientation implies.
+    true of :class:`sim.world.MarkerDesign`; else pass the kinematics of that frame,
+    ``R_b_m R_m_s`` with ``R_m_s`` from :func:`marker_points_frame`) and the rig is as nominal; with a
+    rig miscalibrated in ``f``, ``c`` or ``B`` it is the rotation that the distorted visual
+    orientation implies.
     """
     R_b_m = as_array(R_b_m, "R_b_m", (3, 3))
     return se3.from_euler_zyx(as_array(theta_s, "theta_s", (3,))) @ R_b_m.T
@@ -805,6 +821,7 @@ __all__ = [
     "image_jacobian",
     "image_jacobian_cond",
     "image_jacobian_inv",
+    "marker_points_frame",
     "pose_of_visual_pose",
     "rig_orientation_errors",
     "rig_orientation_from_marker",

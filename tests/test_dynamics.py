@@ -99,6 +99,24 @@ def test_marker_jacobian_against_finite_differences(arm):
         np.testing.assert_allclose(arm.marker_jacobian(q), numdiff.numjac(pose_coords, q, 1e-6), atol=1e-7)
 
 
+def test_another_marker_frame_keeps_the_dynamics_and_moves_the_kinematics(arm):
+    from stereo6d.visual_space import marker_points_frame
+
+    # a square listed from its last corner first, off the origin: its frame turned -90 deg about z
+    square = 0.04 * np.array([[1.0, 1.0, 0.0], [-1.0, 1.0, 0.0], [-1.0, -1.0, 0.0], [1.0, -1.0, 0.0]])
+    np.testing.assert_allclose(marker_points_frame(square), np.eye(4), atol=1e-15)
+    T_m_s = marker_points_frame(np.roll(square, 1, axis=0) + [0.03, -0.02, 0.01])
+    np.testing.assert_allclose(T_m_s, se3.make_T(se3.exp_so3([0.0, 0.0, -np.pi / 2]), [0.03, -0.02, 0.01]), atol=1e-12)
+    moved = arm.with_marker_frame(arm.T_flange_marker @ T_m_s)
+    q = np.random.default_rng(6).uniform(-2, 2, 6)
+    np.testing.assert_allclose(moved.marker_pose(q), arm.marker_pose(q) @ T_m_s, atol=1e-12)
+    np.testing.assert_array_equal(moved.theta, arm.theta)
+    np.testing.assert_allclose(moved.regressor(q, q, q), arm.regressor(q, q, q), atol=1e-12)
+    # the new origin's velocity: v + omega x r, r the offset in the base frame
+    J, r = arm.marker_jacobian(q), arm.marker_pose(q)[:3, :3] @ T_m_s[:3, 3]
+    np.testing.assert_allclose(moved.marker_jacobian(q), np.vstack([J[:3] - se3.skew(r) @ J[3:], J[3:]]), atol=1e-12)
+
+
 def test_marker_jacobian_rate_against_finite_differences(arm):
     rng = np.random.default_rng(5)
     for _ in range(5):

@@ -286,11 +286,16 @@ def test_adaptation_beats_fixed_parameters_with_unknown_payload():
 
 
 # ------------------------------------------------------------------- the controller, closed loop
+#: The marker of the closed loops below: a centred square listed from its (+x, +y) corner,
+#: anticlockwise, so its points define the arm's marker frame.
+MARKER_SQUARE = 0.04 * np.array([[1.0, 1.0, 0.0], [-1.0, 1.0, 0.0], [-1.0, -1.0, 0.0], [1.0, -1.0, 0.0]])
+
+
 class PinocchioStereoArm:
     """Torque- or velocity-controlled pinocchio arm (aba at 1 kHz) watched by an exact stereo rig;
     features blanked (NaN, not visible) between ``lost_from`` and ``lost_to`` [s]."""
 
-    def __init__(self, command_kind, lost=(np.inf, np.inf)):
+    def __init__(self, command_kind, lost=(np.inf, np.inf), P_ee=None):
         from stereo6d.camera import PinholeCamera
         from stereo6d.plants import FreeFlyingEndEffector
         from stereo6d.stereo import StereoRig
@@ -298,7 +303,7 @@ class PinocchioStereoArm:
         self.command_kind = command_kind
         self.rig = StereoRig.rectified(PinholeCamera(800.0, 800.0, 319.5, 239.5, 640, 480), 0.12)
         self.T_b_cl = se3.look_at([1.2, -0.3, 0.6], [0.35, 0.0, 0.5])
-        P_ee = 0.04 * np.array([[1.0, 1.0, 0.0], [-1.0, 1.0, 0.0], [-1.0, -1.0, 0.0], [1.0, -1.0, 0.0]])
+        P_ee = MARKER_SQUARE if P_ee is None else P_ee  # the marker points in the arm's marker frame
         self.camera = FreeFlyingEndEffector(self.rig, self.T_b_cl, P_ee, ARM.marker_pose(Q0))
         self.q, self.dq, self.time, self.lost = Q0.copy(), np.zeros(6), 0.0, lost
 
@@ -461,20 +466,21 @@ TASK_RATE = np.r_[120.0, -80.0, 60.0, 0.0, 0.0, 0.05]
 R_RIG_ERROR = se3.exp_so3(np.radians(35.0) * np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0))
 
 
-def _track_constant_rate_task(gains):
+def _track_constant_rate_task(gains, P_ee=None, marker_points=None):
     """3 s of the torque law on the pinocchio arm, W_sd moving at TASK_RATE (at the frame's capture
-    time, as TargetTracker does), the rig assumed R_RIG_ERROR off: (plant, space, trace)."""
+    time, as TargetTracker does), the rig assumed R_RIG_ERROR off, the marker ``P_ee`` on the arm
+    (default MARKER_SQUARE) and ``marker_points`` told to the controller: (plant, space, trace)."""
     from stereo6d import runner
     from stereo6d.control.sliding_mode import SlidingModeController
     from stereo6d.plants import CommandKind
     from stereo6d.visual_space import VisualSpace
 
-    plant = PinocchioStereoArm(CommandKind.JOINT_TORQUE)
+    plant = PinocchioStereoArm(CommandKind.JOINT_TORQUE, P_ee=P_ee)
     space = VisualSpace(plant.rig)
     W0 = space.pose(*(view.uv for view in plant.observe().views))
     controller = SlidingModeController(ARM, space, R_RIG_ERROR @ plant.T_b_cl[:3, :3],
                                        lambda t, obs: (W0 + TASK_RATE * obs.t, TASK_RATE, np.zeros(6)),
-                                       gains=gains, theta_hat0=ARM.theta)
+                                       gains=gains, theta_hat0=ARM.theta, marker_points=marker_points)
     settings = runner.LoopSettings(control_period=DT_CONTROL, vision_period=0.03, max_steps=round(3.0 / DT_CONTROL),
                                    feature_tolerance_px=None)
     return plant, space, runner.run(plant, controller, settings).trace
@@ -521,6 +527,35 @@ def test_estimated_rig_rotation_removes_the_residual_without_the_observer():
             assert "R_V_b_hat" not in tr
     assert steady[RigRotation.ASSUMED] > 5.0  # px; the residual of the test above (8.15 px)
     assert steady[RigRotation.ESTIMATED] < 0.05 * steady[RigRotation.ASSUMED]  # measured 0.03 px vs 8.15 px
+
+
+@pytest.mark.parametrize("layout", ["rotated", "offset"])
+def test_a_marker_layout_other_than_the_marker_frame_is_carried_into_J_R_and_the_rig_estimate(layout):
+    # the square listed from its next corner (its points' frame turned 90 deg about z), or the square
+    # off the marker frame's origin by (3, -2, 1) cm; ESTIMATED takes R_V_b from the marker and J_R
+    # at its frame
+    from stereo6d.visual_space import marker_points_frame
+
+    P = np.roll(MARKER_SQUARE, 1, axis=0) if layout == "rotated" else MARKER_SQUARE + [0.03, -0.02, 0.01]
+    T_m_s = marker_points_frame(P)
+    assert (np.degrees(np.linalg.norm(se3.log_so3(T_m_s[:3, :3]))), np.linalg.norm(T_m_s[:3, 3])) == (
+        pytest.approx(90.0) if layout == "rotated" else 0.0, 0.0 if layout == "rotated" else pytest.approx(np.sqrt(0.0014)))
+    gains = SlidingModeGains(rig_rotation="estimated", rig_tau_s=0.05)
+    plant, space, told = _track_constant_rate_task(gains, P, marker_points=P)
+    R_true = space.frame.R_V_cl @ plant.T_b_cl[:3, :3].T
+    err = [np.degrees(np.linalg.norm(se3.log_so3(R_true.T @ R))) for R in told["R_V_b_hat"]]
+    assert len(told["t"]) == round(3.0 / DT_CONTROL) and max(err) < 1e-6
+    assert _steady_error_px(told) < 0.1  # measured 0.027 px (rotated), 0.030 px (offset); the square's 0.030
+    # not told, the controller takes the marker frame for the points' frame: the rotated layout is a
+    # 90 deg rig error (the arm runs off; the run stopped at 1.44 s), the offset one a J_R at the
+    # wrong point (measured 1.16 px steady)
+    _, _, untold = _track_constant_rate_task(gains, P)
+    if layout == "rotated":
+        R_hat = untold["R_V_b_hat"][np.isfinite(untold["R_V_b_hat"]).all(axis=(1, 2))]
+        assert np.degrees(np.linalg.norm(se3.log_so3(R_true.T @ R_hat[0]))) == pytest.approx(90.0)
+        assert len(untold["t"]) < round(3.0 / DT_CONTROL)
+    else:
+        assert _steady_error_px(untold) > 0.5
 
 
 def test_estimated_rig_rotation_low_pass_and_errors():

@@ -82,6 +82,7 @@ from stereo6d.visual_space import (
     image_jacobian,
     image_jacobian_cond,
     image_jacobian_inv,
+    marker_points_frame,
     rig_orientation_from_marker,
 )
 
@@ -181,6 +182,14 @@ class SlidingModeController:
         Initial parameter estimate (default: ``dynamics.theta``, the nominal model).
     command_kind : CommandKind
         ``JOINT_TORQUE`` [N m] or ``JOINT_VELOCITY`` [rad/s].
+    marker_points : (4, 3) m, optional
+        The marker's points in the ``dynamics``' marker frame, in the order the images give them.
+        ``W_s`` measures the frame they define (centroid, a/b axes;
+        :func:`stereo6d.visual_space.marker_points_frame`), so ``J_R`` and the estimated rig
+        orientation are taken at that frame (:attr:`dynamics` is then the arm re-anchored there).
+        None: the marker frame is assumed to be that frame (a centred square listed from its
+        (+x, +y) corner); listing the same square from another corner is then a 90 deg rig error,
+        an off-centre marker a wrong ``J_R``.
 
     Notes
     -----
@@ -198,7 +207,8 @@ class SlidingModeController:
 
     def __init__(self, dynamics: ArmDynamics, space: VisualSpace, R_b_cl_assumed: np.ndarray,
                  desired: DesiredProvider | np.ndarray, *, gains: SlidingModeGains = SlidingModeGains(),
-                 theta_hat0: np.ndarray | None = None, command_kind: CommandKind = CommandKind.JOINT_TORQUE):
+                 theta_hat0: np.ndarray | None = None, command_kind: CommandKind = CommandKind.JOINT_TORQUE,
+                 marker_points: np.ndarray | None = None):
         if not isinstance(dynamics, ArmDynamics):
             raise ConfigError(f"dynamics: expected an ArmDynamics, got {type(dynamics).__name__}")
         if not isinstance(space, VisualSpace):
@@ -211,6 +221,10 @@ class SlidingModeController:
             raise ConfigError(f"dynamics: expected a 6-joint arm (square J_R), got {dynamics.n_joints} joints")
         R = as_array(R_b_cl_assumed, "R_b_cl_assumed", (3, 3))
         as_transform(se3.make_T(R, np.zeros(3)), "R_b_cl_assumed")
+        if marker_points is not None:
+            T_m_s = marker_points_frame(marker_points)
+            if not np.allclose(T_m_s, np.eye(4), rtol=0.0, atol=1e-12):
+                dynamics = dynamics.with_marker_frame(dynamics.T_flange_marker @ T_m_s)
         self.dynamics = dynamics
         self.space = space
         self.R_hat_V_b = space.frame.R_V_cl @ R.T

@@ -70,14 +70,18 @@ def test_visual_oracle_jacobian_against_finite_differences():
     np.testing.assert_allclose(j_img(visual_pose(T), R_V_B, RHO), J_num, rtol=1e-6, atol=1e-4)
 
 
-def simulate(variant, *, T_end, payload=0.0, theta_scale=0.5, vision_period=DT_CONTROL, track=None, gains=None):
+def simulate(variant, *, T_end, payload=0.0, theta_scale=0.5, vision_period=DT_CONTROL, track=None, gains=None,
+             tau_scale=1.0):
     """Closed loop: true arm (optionally with payload) integrated with aba at 1 kHz, the law at 4 ms on
     the nominal model, W_s from the exact visual map held between vision frames, J_img_hat with the
-    rig rotation 30 deg wrong. ``track(t) -> (W_sd, Wd_dot, Wd_ddot)``; default: reach Q_GOAL's pose."""
+    rig rotation 30 deg wrong. ``track(t) -> (W_sd, Wd_dot, Wd_ddot)``; default: reach Q_GOAL's pose.
+    The law's torque limits are ``tau_scale`` times the URDF's."""
     true_arm = ARM if payload == 0.0 else ARM.with_payload(Payload(payload, np.array([0.0, 0.0, 0.05])))
     gains = replace(gains or SlidingModeGains(), variant=variant)
     theta_hat0 = theta_scale * ARM.theta
     params = make_smc_params(ARM, Q0, theta_hat0, gains)
+    if tau_scale != 1.0:
+        params = replace(params, tau_max=tau_scale * ARM.tau_max)
     state = init_smc_state(theta_hat0)
     W_goal = visual_pose(ARM.marker_pose(Q_GOAL))
     if track is None:
@@ -260,6 +264,45 @@ def test_adaptive_law_converges_exponentially_with_30ms_vision():
     assert not run["saturated"].any()
     # no reaching phase: S_s starts at zero
     assert run["S_s"][0] == 0.0
+
+
+def test_anti_windup_recovers_from_a_long_saturation():
+    # torque limits at 0.33 of the URDF's, just above what holding the arm needs, and the estimate
+    # starting at half the parameters: gravity is undercompensated, the torque clips, and S_q stays
+    # large while it does. Integrated on it, |Theta_hat| winds up (measured 1.4e5 x its initial norm
+    # after 2 s, clipped 93 % of the time) and the arm falls off (4800 px at 2 s; the simulation
+    # leaves finite numbers later); with conditional integration the clipping ends at 0.23 s and
+    # the error is below 1 px from 1.5 s (0.11 px at 6 s)
+    runs = {aw: simulate(SlidingModeVariant.ADAPTIVE_SECOND_ORDER, T_end=6.0 if aw else 2.0, vision_period=0.032,
+                         tau_scale=0.33, gains=SlidingModeGains(anti_windup=aw)) for aw in (False, True)}
+    plain, guarded = runs[False], runs[True]
+    assert plain["saturated"].mean() > 0.5 and plain["e_px"][-1] > 1000.0
+    assert plain["theta_hat_norm"].max() > 1e4 * plain["theta_hat_norm"][0]
+    last_clipped = guarded["t"][np.flatnonzero(guarded["saturated"])[-1]]
+    assert guarded["saturated"].any() and last_clipped < 0.5
+    assert guarded["e_px"][-1] < 0.3 and np.all(guarded["e_px"][guarded["t"] >= 3.0] < 1.0)
+    assert guarded["theta_hat_norm"].max() < 2.0 * guarded["theta_hat_norm"][0]
+    # unclipped, the option changes nothing
+    free = simulate(SlidingModeVariant.ADAPTIVE_SECOND_ORDER, T_end=0.5, vision_period=0.032, gains=SlidingModeGains(anti_windup=True))
+    base = simulate(SlidingModeVariant.ADAPTIVE_SECOND_ORDER, T_end=0.5, vision_period=0.032)
+    assert not free["saturated"].any()
+    np.testing.assert_array_equal(free["tau"], base["tau"])
+
+
+def test_anti_windup_freezes_the_integrators_on_a_clipped_step():
+    theta_hat0 = ARM.theta.copy()
+    W0, W_goal = visual_pose(ARM.marker_pose(Q0)), visual_pose(ARM.marker_pose(Q_GOAL))
+    inputs = SmcInputs.checked(Q0, np.full(6, 0.3), W0, j_img(W0, R_V_B, RHO), W_goal, np.zeros(6), np.zeros(6))
+    state = init_smc_state(theta_hat0)._replace(surface=SurfaceState(np.zeros(6), 0.1, np.full(6, 0.01)))
+    for aw, tau_scale in ((False, 1.0), (True, 1.0), (False, 0.05), (True, 0.05)):
+        params = replace(make_smc_params(ARM, Q0, theta_hat0, SlidingModeGains(anti_windup=aw)), tau_max=tau_scale * ARM.tau_max)
+        tau, new, log = smc_torque_step(state, inputs, ARM, params, DT_CONTROL)
+        clipped = log.saturated.any()
+        assert clipped == (tau_scale < 1.0)
+        frozen = aw and clipped
+        assert np.array_equal(new.theta_hat, theta_hat0) == frozen
+        assert np.array_equal(new.surface.sigma, state.surface.sigma) == frozen
+        assert np.all(np.abs(tau) <= params.tau_max)
 
 
 @pytest.mark.slow

@@ -85,6 +85,9 @@ class SlidingModeGains:
     variant : SlidingModeVariant
     saturate : bool
         Clip torques to the arm's limits.
+    anti_windup : bool
+        Conditional integration: on a step whose torque the limits clip, neither ``Theta_hat`` nor
+        ``sigma`` integrates (:mod:`stereo6d.control.sliding_mode.torque`). Off by default.
     rate_source : RateSource or str
         ``MODEL`` (default): ``W_s_dot = J_img_hat J_R q_dot``; ``MEASURED``: plus the bias
         ``b_hat`` of :class:`VisualRateObserver` (a string is read as the enum's value).
@@ -121,6 +124,7 @@ class SlidingModeGains:
     mu_max: float = 0.02
     variant: SlidingModeVariant = SlidingModeVariant.ADAPTIVE_SECOND_ORDER
     saturate: bool = True
+    anti_windup: bool = False
     rate_source: RateSource = RateSource.MODEL
     filtered_pose: bool = False
     rate_q_px: float = 1.0e5
@@ -157,6 +161,8 @@ class SlidingModeGains:
                 except ValueError:
                     raise ConfigError(f"SlidingModeGains.{name}: expected one of "
                                       f"{[r.value for r in kind]}, got {value!r}") from None
+        if not isinstance(self.anti_windup, bool):
+            raise ConfigError(f"SlidingModeGains.anti_windup: expected a bool, got {self.anti_windup!r}")
         if not isinstance(self.filtered_pose, bool):
             raise ConfigError(f"SlidingModeGains.filtered_pose: expected a bool, got {self.filtered_pose!r}")
         rows = np.array([self.gamma] * 3 + [self.gamma_rot] * 3)

@@ -20,7 +20,16 @@ Decisions [D] (method.md leaves them open):
   and the torque uses the updated estimate, which keeps the ``(S_q, Theta_hat)`` oscillation of the
   adaptive loop from gaining energy at the control period.
 * Torques are clipped to the URDF ``effort`` limits; the adaptation law uses the unsaturated
-  ``S_q`` (no anti-windup).
+  ``S_q``. :attr:`SlidingModeGains.anti_windup` (off by default) stops the integration of
+  ``Theta_hat`` and ``sigma`` on clipped steps (conditional integration). Measured
+  (tests/test_sliding_mode.py: pinocchio arm, 430 px / 30 deg start error, ``Theta_hat(0) =
+  Theta / 2``, torque limits scaled): at the URDF limits and down to 0.4 of them nothing clips; at
+  0.35 the torque clips for 0.16 s and the error rebounds to 107 px, 1 px at 1.43 s (0.02 px
+  peak-free, 1.32 s, with the option); at 0.33-0.34, without the option ``|Theta_hat|`` winds up
+  to 1e5 x its start and the arm falls away for good, with it the clipping ends at 0.17-0.23 s
+  and the error is below 1 px from 1.3-1.5 s; at 0.31 neither holds the arm. It stays off by
+  default since the studies' torques clip rarely (E3 regulation: < 5 % of the steps) and it would
+  move their saved results.
 * :attr:`SlidingModeVariant.FIRST_ORDER_SIGN` is the classical first-order sliding-mode law of
   Slotine & Li (1987) with a discontinuous switching term and no adaptation: surface
   ``S = dW_dot + alpha dW`` with a reaching phase (no ``S_d``, no ``sigma``), so
@@ -286,6 +295,13 @@ def smc_torque_step(
     if gains.variant is SlidingModeVariant.FIRST_ORDER_SIGN:
         tau -= params.K_s * np.sign(S_q)
     saturated = np.abs(tau) > params.tau_max
+    if gains.anti_windup and gains.saturate and saturated.any():
+        # the arm cannot follow q_dot_r under clipped torques: S_q measures the limit, not a
+        # parameter or surface error, so this step integrates neither
+        sigma = state.surface.sigma
+        if theta_hat is not state.theta_hat:
+            theta_hat = state.theta_hat
+            tau = Y_r.dot(theta_hat) - params.K_d.dot(S_q)
     if gains.saturate:
         # clipping leaves a torque within its limit unchanged: cheaper than testing first
         tau = np.minimum(np.maximum(tau, params._neg_tau_max), params.tau_max)

@@ -24,12 +24,12 @@ Decisions [D] (method.md leaves them open):
   ``Theta_hat`` and ``sigma`` on clipped steps (conditional integration). Measured
   (tests/test_sliding_mode.py: pinocchio arm, 430 px / 30 deg start error, ``Theta_hat(0) =
   Theta / 2``, torque limits scaled): at the URDF limits and down to 0.4 of them nothing clips; at
-  0.35 the torque clips for 0.16 s and the error rebounds to 107 px, 1 px at 1.43 s (0.02 px
-  peak-free, 1.32 s, with the option); at 0.33-0.34, without the option ``|Theta_hat|`` winds up
+  0.35 the torque clips for 0.16 s and the error rebounds to 107 px, 1 px at 1.43 s (with the
+  option: no rebound, 1 px at 1.32 s); at 0.33-0.34, without the option ``|Theta_hat|`` winds up
   to 1e5 x its start and the arm falls away for good, with it the clipping ends at 0.17-0.23 s
   and the error is below 1 px from 1.3-1.5 s; at 0.31 neither holds the arm. It stays off by
-  default since the studies' torques clip rarely (E3 regulation: < 5 % of the steps) and it would
-  move their saved results.
+  default, as method.md has it; the studies' torques do not clip (E3 quick: no clipped step), so
+  there it would change nothing.
 * :attr:`SlidingModeVariant.FIRST_ORDER_SIGN` is the classical first-order sliding-mode law of
   Slotine & Li (1987) with a discontinuous switching term and no adaptation: surface
   ``S = dW_dot + alpha dW`` with a reaching phase (no ``S_d``, no ``sigma``), so

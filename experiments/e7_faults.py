@@ -95,7 +95,7 @@ def run_case(name: str, faults: list, config: dict, sections: dict, out: Results
     desired = plant.features_at(sc["T_b_goal"])
     law = SixDController.teach_by_showing(VisualSpace(sc["rig"]), sc["T_b_cl"][:3, :3], desired,
                                           gain=float(config["controller"]["gain"]))
-    controller = SafetyEnvelope(law, SafetyLimits.from_config(sections.get("safety", {})))
+    controller = SafetyEnvelope(law, SafetyLimits.from_config(sections.get("safety", {})), rig=sc["rig"])
     faulty = FaultyPlant(plant, faults, rng)
     tol = loop["feature_tolerance_px"]
     settings = LoopSettings(

@@ -24,6 +24,7 @@ STATUS_COLORS = {
     SafetyStatus.HOLD_NONFINITE_MEASUREMENT: "k",
     SafetyStatus.HOLD_DEGENERATE: "tab:gray",
     SafetyStatus.HOLD_NONFINITE_COMMAND: "gold",
+    SafetyStatus.HOLD_IMPLAUSIBLE_DEPTH: "maroon",
 }
 
 

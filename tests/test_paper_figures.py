@@ -155,3 +155,10 @@ def test_flatten_keeps_scalars_only():
     assert flatten({"a": {"b": 1, "c": [1]}, "d": None, "e": "s"}) == {"a.b": 1, "d": None, "e": "s"}
     assert json.dumps(flatten({"x": {"y": {"z": 2.0}}})) == '{"x.y.z": 2.0}'
 
+
+
+def test_every_safety_status_has_a_colour_in_the_fault_figure():
+    from paper_figures.e7 import STATUS_COLORS
+    from stereo6d.safety import SafetyStatus
+
+    assert set(STATUS_COLORS) == set(SafetyStatus)

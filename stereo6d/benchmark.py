@@ -99,6 +99,19 @@ CONFIG_SCHEMA = {
                              "facing_lost_deg": schema.number(gt=0, le=180)}),
     # the method under test: its [methods] key (the table shows it first, in bold)
     "benchmark": schema.obj({"method": schema.string(default="")}),
+    "rendered": schema.obj(
+        {
+            "enabled": schema.boolean(),
+            "trials_function": schema.string(),
+            "task_function": schema.string(),
+            "n_trials": schema.integer(ge=0),
+            "draw": schema.obj({}, extra=True),
+            "calibration": schema.obj({}, extra=True),
+            "methods": named_tables(schema.obj({"method": schema.METHOD, "gain": schema.number(gt=0),
+                                                "options": schema.obj({}, extra=True, default={})}), min_items=0),
+        },
+        extra=True,
+    ),
     "sweep": SWEEP,
 }
 
@@ -474,7 +487,8 @@ TABLE_TAIL = ["median_time_to_converge_s", "max_depth_excursion_m", "median_dept
 
 
 def table_rows(metrics: Mapping[str, Any]) -> tuple[list[dict], list[str]]:
-    """The rows of ``benchmark.csv`` (one per suite and method) and their columns."""
+    """The rows of ``benchmark.csv`` (one per suite and method, then the rendered subset's with its
+    median final errors) and their columns."""
     rows, columns = [], list(TABLE_COLUMNS)
     for suite, s in metrics["suites"].items():
         key = f"success_rate_by_{s['group_key']}"
@@ -489,6 +503,15 @@ def table_rows(metrics: Mapping[str, Any]) -> tuple[list[dict], list[str]]:
             row.update({k: m[k] for k in TABLE_TAIL})
             rows.append(row)
     columns += [f"failures_{f}" for f in FAILURES] + TABLE_TAIL
+    if "rendered" in metrics:
+        for name, m in metrics["rendered"]["methods"].items():
+            row = {"suite": "rendered", "method": name, "factory": m["factory"], "kind": m["kind"], "runs": "per trial",
+                   "n": m["n"], "success_rate": m["success_rate"],
+                   **{f"success_{g}": v for g, v in m["success_rate_by_rotation_deg"].items()},
+                   "median_final_position_error_m": m["median_final_position_error_m"],
+                   "median_final_rotation_error_deg": m["median_final_rotation_error_deg"]}
+            columns += [c for c in row if c not in columns]
+            rows.append(row)
     return rows, columns
 
 
@@ -527,6 +550,99 @@ def markdown_table(metrics: Mapping[str, Any], highlight: str | None = None) -> 
                "centroid from the straight line, path length over the straight line's). `runs`: per trial (each trial "
                "through the single-trial runner).")
     return "\n".join(out) + "\n"
+
+
+# -------------------------------------------------------------------------------------- rendered
+def _e2_config(config: Mapping, methods: Mapping[str, Mapping]) -> dict:
+    """The part of an E2 config E2's rendered functions read, from ``[rendered]``."""
+    r = config["rendered"]
+    rendered = {k: v for k, v in r.items() if k not in ("enabled", "trials_function", "task_function", "draw", "calibration")}
+    return {"trials": dict(r["draw"]), "calibration": dict(r["calibration"]), "rendered": {**rendered, "methods": dict(methods)}}
+
+
+def rendered_methods(config: Mapping) -> dict:
+    """The methods of the rendered subset: the method under test (its ``[methods]`` entry, at
+    velocity level), then ``rendered.methods``."""
+    mine = config["benchmark"]["method"]
+    others = dict(config["rendered"]["methods"])
+    return ({mine: config["methods"][mine]} if mine and mine not in others else {}) | others
+
+
+def run_rendered_case(config: Mapping, trial: Mapping, rng: np.random.Generator) -> dict:
+    """The sweep task of the rendered subset: one of E2's rendered trials, every method of
+    :func:`rendered_methods` through E2's ``rendered.task_function`` (one method at a time, so that an
+    external method that raises gets an ``error`` row and the others still run)."""
+    from stereo6d.experiment import resolve
+
+    task = resolve(config["rendered"]["task_function"], "rendered.task_function")
+    rows = {}
+    for name, entry in rendered_methods(config).items():
+        try:
+            rows.update(task(_e2_config(config, {name: entry}), trial, rng)["methods"])
+        except Exception as exc:  # the user's code: whatever it raises is that trial's outcome
+            if entry["method"] in METHODS:
+                raise
+            rows[name] = _error_row(trial["id"], exc)
+    return {"methods": rows}
+
+
+def rendered_metrics(rows: Sequence[Mapping[str, Any]], trials: Sequence[Mapping[str, Any]]) -> dict:
+    """One method's metrics on the rendered subset: ``n``, ``success_rate``,
+    ``success_rate_by_rotation_deg`` (the bins present), ``median_final_position_error_m``,
+    ``median_final_rotation_error_deg`` (over all its trials), ``statuses`` (status -> count)."""
+    by_bin: dict[str, list[bool]] = {b: [] for b in ROTATION_BINS if any(t["rotation_bin"] == b for t in trials)}
+    for r, t in zip(rows, trials):
+        by_bin[t["rotation_bin"]].append(bool(r["success"]))
+    statuses: dict[str, int] = {}
+    for r in rows:
+        statuses[r["status"]] = statuses.get(r["status"], 0) + 1
+    return {
+        "n": len(rows),
+        "success_rate": float(np.mean([bool(r["success"]) for r in rows])) if rows else None,
+        "success_rate_by_rotation_deg": {b: float(np.mean(v)) for b, v in by_bin.items()},
+        "median_final_position_error_m": _median([r.get("final_position_error_m") for r in rows]),
+        "median_final_rotation_error_deg": _median([r.get("final_rotation_error_deg") for r in rows]),
+        "statuses": statuses,
+    }
+
+
+def _rendered(config: Mapping, out: ResultsDir, rng: np.random.Generator, progress: Progress) -> dict:
+    from stereo6d.experiment import resolve
+
+    methods = rendered_methods(config)
+    trials = resolve(config["rendered"]["trials_function"], "rendered.trials_function")(_e2_config(config, methods), rng)
+    records = run_sweep(config, out, trials=trials, task="stereo6d.benchmark:run_rendered_case", progress=progress,
+                        subdir="rendered")
+    ordered = [r["trial"] for r in records]
+    result = {"n_trials": len(records), "methods": {}}
+    for name, entry in methods.items():
+        rows = [{"rotation_bin": t["rotation_bin"], "angle_deg": t["angle_deg"], **r["result"]["methods"][name]}
+                for r, t in zip(records, ordered)]
+        out.write_csv(trials_csv_name("rendered", name), rows, ["id", "rotation_bin", "angle_deg", "status", "success",
+                      "final_position_error_m", "final_rotation_error_deg", "final_feature_error_px", "message"])
+        result["methods"][name] = {"factory": entry["method"], "kind": method_kind(entry["method"]),
+                                   "level": "joint torque" if entry["method"] == "6d-smc" else "velocity (EE twist)",
+                                   **rendered_metrics(rows, ordered)}
+    return result
+
+
+def rendered_table(r: Mapping[str, Any], highlight: str | None = None) -> str:
+    """The rendered subset as Markdown: one row per method."""
+    bins_present = list(next(iter(r["methods"].values()))["success_rate_by_rotation_deg"]) if r["methods"] else []
+    head = ["method", "kind", "level", "success"] + [f"rotation_deg {b}" for b in bins_present]
+    head += ["median final position error [mm]", "median final rotation error [deg]", "statuses"]
+    out = [f"### rendered (E2's subset on the PyBullet xArm6, {r['n_trials']} trials)\n",
+           "Rendered images and detection; success: the final ground-truth error within rendered.success_position_m "
+           "and rendered.success_rotation_deg. Runs per trial.\n",
+           "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, m in r["methods"].items():
+        p = m["median_final_position_error_m"]
+        cells = [f"**{name}**" if name == highlight else name, m["kind"], m["level"], _cell(m["success_rate"], ".0%")]
+        cells += [_cell(m["success_rate_by_rotation_deg"].get(b), ".0%") for b in bins_present]
+        cells += [_cell(None if p is None else 1e3 * p, ".2f"), _cell(m["median_final_rotation_error_deg"], ".2f"),
+                  ", ".join(f"{k} {v}" for k, v in m["statuses"].items())]
+        out.append("| " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n\n"
 
 
 # ------------------------------------------------------------------------------------------ study
@@ -568,10 +684,13 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
         metrics["suites"][name] = {"version": suite["version"], "file": config["suites"][name]["file"],
                                    "description": suite["description"], "group_key": suite["group_key"],
                                    "n_cases": len(cases), "methods": methods}
+    if config["rendered"]["enabled"] and int(config["rendered"]["n_trials"]) > 0:
+        metrics["rendered"] = _rendered(config, out, rng, progress)
     out.metrics.update(metrics)
     rows, columns = table_rows(metrics)
     out.write_csv("benchmark.csv", rows, columns)
-    out.write_text("benchmark.md", markdown_table(metrics, config["benchmark"]["method"]))
+    mine = config["benchmark"]["method"]
+    out.write_text("benchmark.md", markdown_table(metrics, mine) + (rendered_table(metrics["rendered"], mine) if "rendered" in metrics else ""))
     headline = [f"suites.{s}.methods.{m}.success_rate" for s, v in metrics["suites"].items() for m in v["methods"]]
     return {"metrics": out.metrics, "headline": headline}
 
@@ -593,8 +712,8 @@ def catalogue() -> dict:
 
 
 def benchmark_config(method: str, *, gain: float | None = None, options: Mapping[str, Any] | None = None,
-                     baselines: Sequence[str] | None = None, suites: Sequence[str] | None = None, quick: bool = False,
-                     overrides: Sequence[Mapping] = ()) -> dict:
+                     baselines: Sequence[str] | None = None, suites: Sequence[str] | None = None, rendered: bool = False,
+                     quick: bool = False, overrides: Sequence[Mapping] = ()) -> dict:
     """The resolved benchmark config for the method under test (what ``stereo6d benchmark`` runs).
 
     Parameters
@@ -609,10 +728,13 @@ def benchmark_config(method: str, *, gain: float | None = None, options: Mapping
     options : mapping, optional
         The method's options.
     baselines : sequence of str, optional
-        The built-in ``[methods]`` keys to compare with; default all.
+        The built-in ``[methods]`` keys to compare with (on the rendered subset: those of
+        ``rendered.methods``); default all.
     suites : sequence of str, optional
         ``[suites]`` keys to run, or paths of suite files (``*.json``: every case, named by the
         file's stem); default every ``[suites]`` entry.
+    rendered : bool
+        Also E2's rendered subset on the PyBullet arm (``[rendered]``).
     quick : bool
         The config's ``[quick]`` overrides.
     overrides : sequence of mapping
@@ -632,10 +754,13 @@ def benchmark_config(method: str, *, gain: float | None = None, options: Mapping
     if unknown:
         raise ConfigError(f"baselines: expected keys of the built-in table {sorted(table)}, found {unknown}")
     kept = {k: v for k, v in table.items() if baselines is None or k in baselines}
+    if baselines is not None:
+        config["rendered"]["methods"] = {k: v for k, v in config["rendered"]["methods"].items() if k in baselines}
     entry = table[method] if method in table and options is None and gain is None else \
         {"method": method, "gain": 3.0 if gain is None else gain, "options": dict(options or {})}
     config["methods"] = {method: entry, **{k: v for k, v in kept.items() if k != method}}
     config["benchmark"]["method"] = method
+    config["rendered"]["enabled"] = config["rendered"]["enabled"] or rendered
     if suites is not None:
         chosen = {}
         for name in suites:

@@ -230,7 +230,7 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
         return 2
     try:
         config = benchmark_config(args.method, gain=args.gain, options=_method_options(args.option) if args.option else None,
-                                  baselines=args.baselines, suites=args.suites, quick=args.quick, overrides=[parse_assignment(s) for s in args.set])
+                                  baselines=args.baselines, suites=args.suites, rendered=args.rendered, quick=args.quick, overrides=[parse_assignment(s) for s in args.set])
         config["sweep"].update(workers=args.workers)
         out = Path(args.out or f"results/benchmark_{args.method.replace(':', '_')}")
         summary = run_experiment(config, out, progress=not args.no_progress)
@@ -283,6 +283,8 @@ def build_parser() -> argparse.ArgumentParser:
                                          "write the comparison table (Markdown, CSV) and figures")
     p.add_argument("--method", help=METHOD_HELP)
     p.add_argument("--quick", action="store_true", help="a few cases of each group (the suites' [quick] selection)")
+    p.add_argument("--rendered", action="store_true", help="also E2's rendered subset on the PyBullet arm (the method at "
+                                                          "velocity level, EE twist)")
     p.add_argument("--out", help="results folder (default: results/benchmark_<method>)")
     p.add_argument("--gain", type=float, help="the method's controller.gain (default 3)")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="a method option (repeatable)")

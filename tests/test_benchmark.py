@@ -212,3 +212,24 @@ def test_rig_error_suite_draws_what_it_says():
         start = math.degrees(se3.rotation_angles(ts.trials[0].T_initial[:3, :3], ts.trials[0].T_desired[:3, :3]))
         assert start == pytest.approx(30.0, abs=1e-6)
         assert ts.rig.left == ts.nominal_rig.left and ts.rig.baseline == ts.nominal_rig.baseline
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_benchmark_rendered_subset_runs_the_external_method_on_the_arm(monkeypatch, tmp_path, capsys):
+    """``--rendered``: E2's rendered subset on the PyBullet arm with the example plugin at velocity
+    level beside 6D; one trial."""
+    from test_plugins import register_example
+
+    register_example(monkeypatch, tmp_path)
+    out = tmp_path / "bench"
+    assert main(["benchmark", "--method", "points-dls", "--quick", "--rendered", "--baselines", "6d", "--suites", "canonical",
+                 "--set", "rendered.n_trials=1", "--out", str(out), "--no-progress"]) == 0
+    r = json.loads((out / "summary.json").read_text())["metrics"]["rendered"]
+    assert r["n_trials"] == 1 and list(r["methods"]) == ["points-dls", "6d"]
+    mine = r["methods"]["points-dls"]
+    assert mine["kind"] == "entry point" and mine["level"] == "velocity (EE twist)" and mine["statuses"] == {"completed": 1}
+    # a rendered run ends within millimetres of the goal (E2's success thresholds: 5 mm, 1 deg)
+    assert mine["success_rate"] == 1.0 and mine["median_final_position_error_m"] < 0.005
+    assert "### rendered" in capsys.readouterr().out
+    assert [row["suite"] for row in csv.DictReader((out / "benchmark.csv").open())][-2:] == ["rendered", "rendered"]

@@ -4,6 +4,7 @@ the arm, and the figures."""
 
 from __future__ import annotations
 
+import csv
 import json
 from pathlib import Path
 
@@ -99,7 +100,13 @@ def test_quick_paths_coincide_in_translation_and_differ_in_rotation(quick_run):
         if n.startswith(("scale", "x spacing")):
             assert model[n]["metric_calibrated"]["max_final_position_error_m"] < 1e-4, n
     assert model["true"]["metric_miscalibrated"]["max_final_position_error_m"] > 1e-2
-    assert "identical depth excursions" in paths["finding"]
+    # hence the sweep's depth excursions of 6D and PBVS agree trial by trial (what the finding states)
+    excursions = {m: {r["id"]: float(r["depth_excursion_m"]) for r in csv.DictReader((out / f"trials_{m}.csv").open())}
+                  for m in ("6d", "pbvs")}
+    assert excursions["6d"].keys() == excursions["pbvs"].keys() and len(excursions["6d"]) == summary["metrics"]["n_trials"]
+    for tid, excursion in excursions["6d"].items():
+        # measured: equal to 2.1e-7 m at most (1e-5 m excursions), not bit for bit
+        assert excursion == pytest.approx(excursions["pbvs"][tid], abs=5e-7), tid
     with np.load(out / "paths.npz") as z:
         tid = next(iter(paths["trials"]))
         assert z[f"{tid}.calibrated.6d.T_b_ee"].shape[1:] == (4, 4)

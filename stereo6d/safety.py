@@ -243,7 +243,7 @@ class SafetyEnvelope:
     def initial_state(self, obs: Observation, joints: JointState | None) -> SafetyState:
         """Initialise the wrapped controller when the first frame is trusted (else at the first
         trusted frame)."""
-        inner, ok = None, self._measurement_status(obs) is SafetyStatus.OK
+        inner, ok = None, self._measurement_verdict(obs) is SafetyStatus.OK
         if ok:
             try:
                 inner = self.controller.initial_state(obs, joints)
@@ -261,7 +261,7 @@ class SafetyEnvelope:
             ``safety_flags``, ``safety_scale``, ``cond_J_R``.
         """
         lim = self.limits
-        status = self._measurement_status(obs)
+        status = self._measurement_verdict(obs)
         fresh = state.last_t is None or obs.t != state.last_t
         if status is SafetyStatus.OK and lim.vision_timeout is not None and t - obs.t > lim.vision_timeout:
             status = SafetyStatus.HOLD_VISION_TIMEOUT
@@ -307,7 +307,8 @@ class SafetyEnvelope:
         return ControlOutput(command, SafetyState(inner, ready, last_uv, last_t, outlier_t), log)
 
     # ---------------------------------------------------------------- internals
-    def _measurement_status(self, obs: Observation) -> SafetyStatus:
+    def _measurement_verdict(self, obs: Observation) -> SafetyStatus:
+        """The measurement checks of the module (:func:`_measurement_status`), then the depth gate."""
         status = _measurement_status(obs)
         if status is SafetyStatus.OK and self.depth_gate:
             lo, hi = self.limits.min_depth_m, self.limits.max_depth_m

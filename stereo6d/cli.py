@@ -211,7 +211,7 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     from stereo6d.experiment import parse_assignment, run_experiment
 
     if args.write_suites is not None:
-        from stereo6d.benchmark import SUITES_DIR, write_suites
+        from stereo6d.trial_suites import SUITES_DIR, write_suites
 
         try:
             for path in write_suites(args.write_suites or SUITES_DIR):

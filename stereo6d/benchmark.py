@@ -12,7 +12,10 @@ any sweep. ``[suites.<name>]`` has ``file`` (relative to ``stereo6d/suites/``) a
 ``summary.json`` (``metrics.suites.<suite>.methods.<name>``: the keys of :func:`method_metrics`),
 ``benchmark.md`` and ``benchmark.csv`` (the comparison table, :data:`TABLE_COLUMNS`),
 ``trials_<suite>_<method>.csv`` (one row per case: the trial-set CSV row, ``depth_excursion_m``,
-``failure``, ``group`` and the case's tags).
+``failure``, the path metrics, ``group`` and the case's tags). With ``rendered.enabled``
+(``--rendered``) E2's rendered subset on the PyBullet arm runs as well, through E2's own functions
+named in ``[rendered]`` (:func:`run_rendered_case`): ``metrics.rendered`` and
+``trials_rendered_<method>.csv``.
 """
 
 from __future__ import annotations

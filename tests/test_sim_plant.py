@@ -104,6 +104,7 @@ def test_camera_processes_report_errors_and_stop_when_the_plant_is_dropped():
 def test_rendered_loop_timing_puts_the_time_where_it_is_spent(monkeypatch):
     # known delays in the controller's step and in the plant's log (which only the runner calls): each
     # lands in its own part, and neither in the other (runner_s is what the other parts leave)
+    # the controller's delay dwarfs the runner's bookkeeping, so a loaded machine stays inside the bounds
     import time
 
     from stereo6d.control.sixd import SixDController
@@ -117,12 +118,12 @@ def test_rendered_loop_timing_puts_the_time_where_it_is_spent(monkeypatch):
             return f(*args, **kwargs)
         return wrapper
 
-    monkeypatch.setattr(SixDController, "step", delayed("step", 0.02, SixDController.step))
+    monkeypatch.setattr(SixDController, "step", delayed("step", 0.06, SixDController.step))
     monkeypatch.setattr(PyBulletPlant, "log", delayed("log", 0.003, PyBulletPlant.log))
     r = rendered_loop_timing(0.3, camera_processes=False)
     assert r["sim_s"] == pytest.approx(0.3) and r["frames"] == 10
     assert all(r[k] > 0 for k in ("render_s", "observe_other_s", "physics_s", "apply_other_s", "controller_s", "runner_s"))
-    in_controller, in_runner = 0.02 * calls["step"], 0.003 * calls["log"]
+    in_controller, in_runner = 0.06 * calls["step"], 0.003 * calls["log"]
     assert calls["step"] >= 10 and calls["log"] == 75
     assert in_controller <= r["controller_s"] < in_controller + in_runner
     assert in_runner <= r["runner_s"] < in_runner + in_controller

@@ -16,7 +16,8 @@ Metrics: ``cells`` (:func:`stereo6d.robustness.cells` over ``CELL_KEYS``: ``vari
 ``kind``, ``rig_rotation_deg``, ``rig_translation_m``, ``duration_s``, ``zoom_factor``, ``target``,
 then ``n``, ``success_rate``, ``median_recovery_s``, ``peak_error_mm``, ``median_peak_error_mm``,
 ``n_lost``), ``bound`` (per variant, success rates of the ``move`` runs below and above 90 deg),
-``n_runs``, ``trial_wall_time_s`` and ``runs_per_hour_per_worker``, and ``worst`` (per variant, the
+``n_runs`` (fewer than ``n_runs_planned`` when reported with ``sweep.finished_only``),
+``trial_wall_time_s`` and ``runs_per_hour_per_worker``, and ``worst`` (per variant, the
 run with the largest peak position error, re-run to save its image trajectories in
 ``traces/worst_<variant>.npz``).
 """
@@ -259,7 +260,8 @@ def simulate(config: dict, trial: dict) -> tuple[dict, dict]:
         tracker = TargetTracker.teach_by_showing(space, desired_obs, filter_config=filter_cfg, feedforward=True,
                                                  start_duration=float(task["start_duration_s"]),
                                                  pixel_sigma_px=float(flt["pixel_sigma_px"]))
-        law = SlidingModeController(raw.dynamics, space, raw.T_b_cl[:3, :3], tracker, gains=controller_gains(config, trial["variant"]))
+        law = SlidingModeController(raw.dynamics, space, raw.T_b_cl[:3, :3], tracker, gains=controller_gains(config, trial["variant"]),
+                                    marker_points=raw.P_ee)
         settings = LoopSettings(dt, int(round(sc["t_end"] / dt)), vision_period=float(scene["vision_period_s"]),
                                 feature_tolerance_px=None, on_features_lost="continue")
         result = runner.run(plant, TrackingController(law, tracker), settings)
@@ -307,12 +309,13 @@ def run_trial(config: dict, trial: dict, rng: np.random.Generator) -> dict:
 
 
 def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progress) -> dict:
-    records = run_sweep(config, out, trials=trials(config, rng), progress=progress)
+    planned = trials(config, rng)
+    records = run_sweep(config, out, trials=planned, progress=progress)
     runs = [{**r["trial"], **r["result"]} for r in records]
     out.write_json("results.json", [{"id": r["id"], "trial": r["trial"], "result": r["result"], "wall_time_s": r["wall_time_s"]}
                                     for r in records])
     wall = float(sum(r["wall_time_s"] for r in records))
-    metrics = {"cells": cells(runs, CELL_KEYS), "n_runs": len(runs), "trial_wall_time_s": wall,
+    metrics = {"cells": cells(runs, CELL_KEYS), "n_runs": len(runs), "n_runs_planned": len(planned), "trial_wall_time_s": wall,
                "runs_per_hour_per_worker": 3600.0 * len(runs) / wall if wall > 0 else None}
     bound = {}
     for variant in VARIANTS:

@@ -62,6 +62,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
             if not isinstance(config.get("sweep"), dict):
                 raise ConfigError(f"sweep: {args.config} has no [sweep] table")
             config["sweep"].update(workers=args.workers, backend=args.backend, address=args.address or "")
+            if args.finished_only:
+                config["sweep"]["finished_only"] = True
         out = results_root(config, args.out)
         with _recorded(getattr(args, "record", None)):
             summary = run_experiment(config, out, progress=not args.no_progress)
@@ -209,7 +211,7 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     from stereo6d.experiment import parse_assignment, run_experiment
 
     if args.write_suites is not None:
-        from stereo6d.benchmark import SUITES_DIR, write_suites
+        from stereo6d.trial_suites import SUITES_DIR, write_suites
 
         try:
             for path in write_suites(args.write_suites or SUITES_DIR):
@@ -218,18 +220,27 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
             print(f"stereo6d benchmark --write-suites: {exc}", file=sys.stderr)
             return 2
         return 0
+    if args.list:
+        from stereo6d.benchmark import catalogue
+
+        print(json.dumps(catalogue(), indent=2))
+        return 0
     if args.method is None:
-        print("stereo6d benchmark: expected --method NAME (or --write-suites)", file=sys.stderr)
+        print("stereo6d benchmark: expected --method NAME (or --list, --write-suites)", file=sys.stderr)
         return 2
     try:
         config = benchmark_config(args.method, gain=args.gain, options=_method_options(args.option) if args.option else None,
-                                  baselines=args.baselines, suites=args.suites, quick=args.quick, overrides=[parse_assignment(s) for s in args.set])
+                                  baselines=args.baselines, suites=args.suites, rendered=args.rendered, quick=args.quick, overrides=[parse_assignment(s) for s in args.set])
         config["sweep"].update(workers=args.workers)
         out = Path(args.out or f"results/benchmark_{args.method.replace(':', '_')}")
         summary = run_experiment(config, out, progress=not args.no_progress)
     except Stereo6dError as exc:
         print(f"stereo6d benchmark: {exc}", file=sys.stderr)
         return 2
+    if summary["status"] != "completed":
+        print(f"benchmark: {summary['status']} after {summary['wall_time_s']:.1f} s; the finished trials are kept in {out} "
+              "and the same command resumes", file=sys.stderr)
+        return _study_exit_code(summary)
     from paper_figures import make_figures
 
     files = make_figures(out)
@@ -272,6 +283,8 @@ def build_parser() -> argparse.ArgumentParser:
                                          "write the comparison table (Markdown, CSV) and figures")
     p.add_argument("--method", help=METHOD_HELP)
     p.add_argument("--quick", action="store_true", help="a few cases of each group (the suites' [quick] selection)")
+    p.add_argument("--rendered", action="store_true", help="also E2's rendered subset on the PyBullet arm (the method at "
+                                                          "velocity level, EE twist)")
     p.add_argument("--out", help="results folder (default: results/benchmark_<method>)")
     p.add_argument("--gain", type=float, help="the method's controller.gain (default 3)")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="a method option (repeatable)")
@@ -282,6 +295,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override a value of stereo6d/suites/benchmark.toml, e.g. --set suites.e2.cases_per_group=5")
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--list", action="store_true", help="print the methods (built-in and installed entry points) and the "
+                                                      "suites as JSON and exit")
     p.add_argument("--write-suites", nargs="?", const="", metavar="DIR",
                    help="write every suite file from its recipe (stereo6d/suites/*_v*.toml) into DIR "
                         "(default: stereo6d/suites) and exit")
@@ -297,6 +312,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1, help="worker processes / Ray tasks in flight (default 1)")
     p.add_argument("--backend", choices=("process", "ray"), default="process", help="default: process")
     p.add_argument("--address", help="Ray cluster address (default: start a local Ray instance)")
+    p.add_argument("--finished-only", action="store_true",
+                   help="run no trial: the study reports the trials already finished in its results folder")
     p.set_defaults(func=_cmd_run)
     p = sub.add_parser("reproduce", help="run every study, then draw every figure")
     p.add_argument("--quick", action="store_true", help="short versions of every study (about 7 min on 2 cores)")

@@ -70,14 +70,18 @@ def test_visual_oracle_jacobian_against_finite_differences():
     np.testing.assert_allclose(j_img(visual_pose(T), R_V_B, RHO), J_num, rtol=1e-6, atol=1e-4)
 
 
-def simulate(variant, *, T_end, payload=0.0, theta_scale=0.5, vision_period=DT_CONTROL, track=None, gains=None):
+def simulate(variant, *, T_end, payload=0.0, theta_scale=0.5, vision_period=DT_CONTROL, track=None, gains=None,
+             tau_scale=1.0):
     """Closed loop: true arm (optionally with payload) integrated with aba at 1 kHz, the law at 4 ms on
     the nominal model, W_s from the exact visual map held between vision frames, J_img_hat with the
-    rig rotation 30 deg wrong. ``track(t) -> (W_sd, Wd_dot, Wd_ddot)``; default: reach Q_GOAL's pose."""
+    rig rotation 30 deg wrong. ``track(t) -> (W_sd, Wd_dot, Wd_ddot)``; default: reach Q_GOAL's pose.
+    The law's torque limits are ``tau_scale`` times the URDF's."""
     true_arm = ARM if payload == 0.0 else ARM.with_payload(Payload(payload, np.array([0.0, 0.0, 0.05])))
     gains = replace(gains or SlidingModeGains(), variant=variant)
     theta_hat0 = theta_scale * ARM.theta
     params = make_smc_params(ARM, Q0, theta_hat0, gains)
+    if tau_scale != 1.0:
+        params = replace(params, tau_max=tau_scale * ARM.tau_max)
     state = init_smc_state(theta_hat0)
     W_goal = visual_pose(ARM.marker_pose(Q_GOAL))
     if track is None:
@@ -262,6 +266,45 @@ def test_adaptive_law_converges_exponentially_with_30ms_vision():
     assert run["S_s"][0] == 0.0
 
 
+def test_anti_windup_recovers_from_a_long_saturation():
+    # torque limits at 0.33 of the URDF's, just above what holding the arm needs, and the estimate
+    # starting at half the parameters: gravity is undercompensated, the torque clips, and S_q stays
+    # large while it does. Integrated on it, |Theta_hat| winds up (measured 1.4e5 x its initial norm
+    # after 2 s, clipped 93 % of the time) and the arm falls off (4800 px at 2 s; the simulation
+    # leaves finite numbers later); with conditional integration the clipping ends at 0.23 s and
+    # the error is below 1 px from 1.5 s (0.11 px at 6 s)
+    runs = {aw: simulate(SlidingModeVariant.ADAPTIVE_SECOND_ORDER, T_end=6.0 if aw else 2.0, vision_period=0.032,
+                         tau_scale=0.33, gains=SlidingModeGains(anti_windup=aw)) for aw in (False, True)}
+    plain, guarded = runs[False], runs[True]
+    assert plain["saturated"].mean() > 0.5 and plain["e_px"][-1] > 1000.0
+    assert plain["theta_hat_norm"].max() > 1e4 * plain["theta_hat_norm"][0]
+    last_clipped = guarded["t"][np.flatnonzero(guarded["saturated"])[-1]]
+    assert guarded["saturated"].any() and last_clipped < 0.5
+    assert guarded["e_px"][-1] < 0.3 and np.all(guarded["e_px"][guarded["t"] >= 3.0] < 1.0)
+    assert guarded["theta_hat_norm"].max() < 2.0 * guarded["theta_hat_norm"][0]
+    # unclipped, the option changes nothing
+    free = simulate(SlidingModeVariant.ADAPTIVE_SECOND_ORDER, T_end=0.5, vision_period=0.032, gains=SlidingModeGains(anti_windup=True))
+    base = simulate(SlidingModeVariant.ADAPTIVE_SECOND_ORDER, T_end=0.5, vision_period=0.032)
+    assert not free["saturated"].any()
+    np.testing.assert_array_equal(free["tau"], base["tau"])
+
+
+def test_anti_windup_freezes_the_integrators_on_a_clipped_step():
+    theta_hat0 = ARM.theta.copy()
+    W0, W_goal = visual_pose(ARM.marker_pose(Q0)), visual_pose(ARM.marker_pose(Q_GOAL))
+    inputs = SmcInputs.checked(Q0, np.full(6, 0.3), W0, j_img(W0, R_V_B, RHO), W_goal, np.zeros(6), np.zeros(6))
+    state = init_smc_state(theta_hat0)._replace(surface=SurfaceState(np.zeros(6), 0.1, np.full(6, 0.01)))
+    for aw, tau_scale in ((False, 1.0), (True, 1.0), (False, 0.05), (True, 0.05)):
+        params = replace(make_smc_params(ARM, Q0, theta_hat0, SlidingModeGains(anti_windup=aw)), tau_max=tau_scale * ARM.tau_max)
+        tau, new, log = smc_torque_step(state, inputs, ARM, params, DT_CONTROL)
+        clipped = log.saturated.any()
+        assert clipped == (tau_scale < 1.0)
+        frozen = aw and clipped
+        assert np.array_equal(new.theta_hat, theta_hat0) == frozen
+        assert np.array_equal(new.surface.sigma, state.surface.sigma) == frozen
+        assert np.all(np.abs(tau) <= params.tau_max)
+
+
 @pytest.mark.slow
 def test_first_order_sign_law_chatters():
     # same exact model for both, so both converge and only the switching differs
@@ -286,11 +329,16 @@ def test_adaptation_beats_fixed_parameters_with_unknown_payload():
 
 
 # ------------------------------------------------------------------- the controller, closed loop
+#: The marker of the closed loops below: a centred square listed from its (+x, +y) corner,
+#: anticlockwise, so its points define the arm's marker frame.
+MARKER_SQUARE = 0.04 * np.array([[1.0, 1.0, 0.0], [-1.0, 1.0, 0.0], [-1.0, -1.0, 0.0], [1.0, -1.0, 0.0]])
+
+
 class PinocchioStereoArm:
     """Torque- or velocity-controlled pinocchio arm (aba at 1 kHz) watched by an exact stereo rig;
     features blanked (NaN, not visible) between ``lost_from`` and ``lost_to`` [s]."""
 
-    def __init__(self, command_kind, lost=(np.inf, np.inf)):
+    def __init__(self, command_kind, lost=(np.inf, np.inf), P_ee=None):
         from stereo6d.camera import PinholeCamera
         from stereo6d.plants import FreeFlyingEndEffector
         from stereo6d.stereo import StereoRig
@@ -298,7 +346,7 @@ class PinocchioStereoArm:
         self.command_kind = command_kind
         self.rig = StereoRig.rectified(PinholeCamera(800.0, 800.0, 319.5, 239.5, 640, 480), 0.12)
         self.T_b_cl = se3.look_at([1.2, -0.3, 0.6], [0.35, 0.0, 0.5])
-        P_ee = 0.04 * np.array([[1.0, 1.0, 0.0], [-1.0, 1.0, 0.0], [-1.0, -1.0, 0.0], [1.0, -1.0, 0.0]])
+        P_ee = MARKER_SQUARE if P_ee is None else P_ee  # the marker points in the arm's marker frame
         self.camera = FreeFlyingEndEffector(self.rig, self.T_b_cl, P_ee, ARM.marker_pose(Q0))
         self.q, self.dq, self.time, self.lost = Q0.copy(), np.zeros(6), 0.0, lost
 
@@ -461,20 +509,21 @@ TASK_RATE = np.r_[120.0, -80.0, 60.0, 0.0, 0.0, 0.05]
 R_RIG_ERROR = se3.exp_so3(np.radians(35.0) * np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0))
 
 
-def _track_constant_rate_task(gains):
+def _track_constant_rate_task(gains, P_ee=None, marker_points=None):
     """3 s of the torque law on the pinocchio arm, W_sd moving at TASK_RATE (at the frame's capture
-    time, as TargetTracker does), the rig assumed R_RIG_ERROR off: (plant, space, trace)."""
+    time, as TargetTracker does), the rig assumed R_RIG_ERROR off, the marker ``P_ee`` on the arm
+    (default MARKER_SQUARE) and ``marker_points`` told to the controller: (plant, space, trace)."""
     from stereo6d import runner
     from stereo6d.control.sliding_mode import SlidingModeController
     from stereo6d.plants import CommandKind
     from stereo6d.visual_space import VisualSpace
 
-    plant = PinocchioStereoArm(CommandKind.JOINT_TORQUE)
+    plant = PinocchioStereoArm(CommandKind.JOINT_TORQUE, P_ee=P_ee)
     space = VisualSpace(plant.rig)
     W0 = space.pose(*(view.uv for view in plant.observe().views))
     controller = SlidingModeController(ARM, space, R_RIG_ERROR @ plant.T_b_cl[:3, :3],
                                        lambda t, obs: (W0 + TASK_RATE * obs.t, TASK_RATE, np.zeros(6)),
-                                       gains=gains, theta_hat0=ARM.theta)
+                                       gains=gains, theta_hat0=ARM.theta, marker_points=marker_points)
     settings = runner.LoopSettings(control_period=DT_CONTROL, vision_period=0.03, max_steps=round(3.0 / DT_CONTROL),
                                    feature_tolerance_px=None)
     return plant, space, runner.run(plant, controller, settings).trace
@@ -521,6 +570,35 @@ def test_estimated_rig_rotation_removes_the_residual_without_the_observer():
             assert "R_V_b_hat" not in tr
     assert steady[RigRotation.ASSUMED] > 5.0  # px; the residual of the test above (8.15 px)
     assert steady[RigRotation.ESTIMATED] < 0.05 * steady[RigRotation.ASSUMED]  # measured 0.03 px vs 8.15 px
+
+
+@pytest.mark.parametrize("layout", ["rotated", "offset"])
+def test_a_marker_layout_other_than_the_marker_frame_is_carried_into_J_R_and_the_rig_estimate(layout):
+    # the square listed from its next corner (its points' frame turned 90 deg about z), or the square
+    # off the marker frame's origin by (3, -2, 1) cm; ESTIMATED takes R_V_b from the marker and J_R
+    # at its frame
+    from stereo6d.visual_space import marker_points_frame
+
+    P = np.roll(MARKER_SQUARE, 1, axis=0) if layout == "rotated" else MARKER_SQUARE + [0.03, -0.02, 0.01]
+    T_m_s = marker_points_frame(P)
+    assert (np.degrees(np.linalg.norm(se3.log_so3(T_m_s[:3, :3]))), np.linalg.norm(T_m_s[:3, 3])) == (
+        pytest.approx(90.0) if layout == "rotated" else 0.0, 0.0 if layout == "rotated" else pytest.approx(np.sqrt(0.0014)))
+    gains = SlidingModeGains(rig_rotation="estimated", rig_tau_s=0.05)
+    plant, space, told = _track_constant_rate_task(gains, P, marker_points=P)
+    R_true = space.frame.R_V_cl @ plant.T_b_cl[:3, :3].T
+    err = [np.degrees(np.linalg.norm(se3.log_so3(R_true.T @ R))) for R in told["R_V_b_hat"]]
+    assert len(told["t"]) == round(3.0 / DT_CONTROL) and max(err) < 1e-6
+    assert _steady_error_px(told) < 0.1  # measured 0.027 px (rotated), 0.030 px (offset); the square's 0.030
+    # not told, the controller takes the marker frame for the points' frame: the rotated layout is a
+    # 90 deg rig error (the arm runs off; the run stopped at 1.44 s), the offset one a J_R at the
+    # wrong point (measured 1.16 px steady)
+    _, _, untold = _track_constant_rate_task(gains, P)
+    if layout == "rotated":
+        R_hat = untold["R_V_b_hat"][np.isfinite(untold["R_V_b_hat"]).all(axis=(1, 2))]
+        assert np.degrees(np.linalg.norm(se3.log_so3(R_true.T @ R_hat[0]))) == pytest.approx(90.0)
+        assert len(untold["t"]) < round(3.0 / DT_CONTROL)
+    else:
+        assert _steady_error_px(untold) > 0.5
 
 
 def test_estimated_rig_rotation_low_pass_and_errors():

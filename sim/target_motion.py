@@ -53,6 +53,21 @@ class LineTarget:
 
 
 @dataclass(frozen=True)
+class ConstantVelocityLine:
+    """Target translated at constant velocity ``v_b`` (3,) [m/s] during ``[t_start, t_start + duration]``
+    (``duration`` [s]), orientation kept: a ramp in position, so the target starts and stops abruptly."""
+
+    T_b_target: np.ndarray
+    v_b: np.ndarray
+    t_start: float
+    duration: float
+
+    def __call__(self, t: float) -> np.ndarray:
+        s = min(max(t - self.t_start, 0.0), self.duration)
+        return se3.make_T(self.T_b_target[:3, :3], self.T_b_target[:3, 3] + s * np.asarray(self.v_b, float))
+
+
+@dataclass(frozen=True)
 class CircleTarget:
     """Circle of radius ``radius_m`` [m] through ``T_b_target``'s position in the plane normal to
     ``normal_b`` (3,), period ``period_s`` [s], orientation kept, starting at ``t_start`` [s]:

@@ -385,6 +385,18 @@ class LoggedPlant:
         return record
 
 
+class GroundTruthLog(LoggedPlant):
+    """A :class:`LoggedPlant` that also logs the true end-effector pose ``T_b_ee`` (4, 4) and the
+    target's pixels ``uv_target`` (V, N, 2) of the latest frame (when it has target views)."""
+
+    def log(self) -> dict[str, Any]:
+        record = super().log()
+        record["T_b_ee"] = self.true_pose()
+        if self._last is not None and self._last.target_views is not None:
+            record["uv_target"] = np.stack([v.uv for v in self._last.target_views])
+        return record
+
+
 # --------------------------------------------------------------------------------------- progress
 class Progress:
     """Progress bars for long runs (tqdm on stderr), or nothing when disabled.

@@ -36,7 +36,15 @@ from stereo6d.control.sliding_mode.controller import (
     VisionFrame,
     from_trajectory,
 )
-from stereo6d.control.sliding_mode.gains import RateSource, RigRotation, SlidingModeGains, SlidingModeVariant
+from stereo6d.control.sliding_mode.gains import (
+    RateSource,
+    RigRotation,
+    SlidingModeGains,
+    SlidingModeVariant,
+    check_gain_names,
+    gain_names,
+    gains_with_overrides,
+)
 from stereo6d.control.sliding_mode.joint_reference import DampedInverse, damped_inverse, joint_reference
 from stereo6d.control.sliding_mode.surface import SurfaceLog, SurfaceState, sliding_surface_step, visual_error
 from stereo6d.control.sliding_mode.torque import (
@@ -70,8 +78,11 @@ __all__ = [
     "VelocityLog",
     "VisionFrame",
     "adaptation_gain",
+    "check_gain_names",
     "damped_inverse",
     "from_trajectory",
+    "gain_names",
+    "gains_with_overrides",
     "hold_torque",
     "init_smc_state",
     "joint_reference",

@@ -1,13 +1,16 @@
 """Gains and variants of the sliding-mode laws (method.md §3): which law runs
 (:class:`SlidingModeVariant`), where the surface's visual rate comes from (:class:`RateSource`),
-which rig orientation ``J_img_hat`` uses (:class:`RigRotation`), and :class:`SlidingModeGains`.
+which rig orientation ``J_img_hat`` uses (:class:`RigRotation`), :class:`SlidingModeGains`, and the
+gains of a study's config table (:func:`gains_with_overrides`).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
 from enum import Enum
+from typing import Any
 
 import numpy as np
 
@@ -168,3 +171,43 @@ class SlidingModeGains:
         rows = np.array([self.gamma] * 3 + [self.gamma_rot] * 3)
         rows.flags.writeable = False
         object.__setattr__(self, "gamma_rows", rows)
+
+
+def gain_names() -> list[str]:
+    """The fields of :class:`SlidingModeGains` a config table may set (all but ``variant``)."""
+    return [f.name for f in fields(SlidingModeGains) if f.init and f.name != "variant"]
+
+
+def check_gain_names(table: Mapping[str, Any], name: str) -> None:
+    """Schema check of a gains table: every key a gain (:func:`gain_names`).
+
+    Raises
+    ------
+    ConfigError
+        Naming the first unknown key as ``<name>.<key>``.
+    """
+    known = gain_names()
+    for key in table:
+        if key not in known:
+            raise ConfigError(f"{name}.{key}: unknown gain (expected one of {known})")
+
+
+def gains_with_overrides(table: Mapping[str, Any], name: str = "gains", **fixed: Any) -> SlidingModeGains:
+    """The default gains with a study's gains ``table`` (gain name -> value: numbers for the float
+    gains, 3 numbers for ``gamma_theta_floor``, the enums' values as strings, booleans) and then
+    ``fixed`` (e.g. ``variant``).
+
+    Raises
+    ------
+    ConfigError
+        An unknown gain (:func:`check_gain_names`), a value of the wrong kind, or one the gains refuse.
+    """
+    check_gain_names(table, name)
+    values: dict[str, Any] = {}
+    for key, value in table.items():
+        default = getattr(SlidingModeGains, key)
+        try:
+            values[key] = float(value) if isinstance(default, float) else tuple(value) if isinstance(default, tuple) else value
+        except (TypeError, ValueError):
+            raise ConfigError(f"{name}.{key}: expected a value like {default!r}, got {value!r}") from None
+    return SlidingModeGains(**values, **fixed)

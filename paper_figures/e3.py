@@ -11,19 +11,19 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.e3_smc_regulation_tracking import errors
 from paper_figures.common import COLORS, load_results, plot_cartesian_errors, plot_joint_torques, pyplot, save, traces
+from stereo6d.metrics import visual_error_norms
 
 
 def plot_log_errors(ax, trace: dict, rate_per_s: float | None = None, label: str = "") -> None:
     """Position error [px] and largest angle error [deg] of the measured ``W_s`` (and of the exact
     features of the true pose, dashed, when traced) on a log axis, with the fitted exponential
     ``e(0) exp(-rate t)`` (dotted)."""
-    t, e_px, e_deg = errors(trace)
+    t, e_px, e_deg = visual_error_norms(trace)
     ax.semilogy(t, e_px, color=COLORS[0], label=f"{label}position [px]")
     ax.semilogy(t, e_deg, color=COLORS[1], label=f"{label}angle [deg]")
     if "W_true" in trace:
-        _, true_px, true_deg = errors(trace, true=True)
+        _, true_px, true_deg = visual_error_norms(trace, true=True)
         ax.semilogy(t, true_px, "--", color=COLORS[0], lw=0.8, label="true pose, position [px]")
         ax.semilogy(t, true_deg, "--", color=COLORS[1], lw=0.8, label="true pose, angle [deg]")
     if rate_per_s is not None and np.isfinite(rate_per_s):
@@ -68,7 +68,7 @@ def make_figures(results_dir: str | Path, out_dir: str | Path) -> list[Path]:
             axes[1].plot(t, np.degrees(np.unwrap(tr["W_sd"][:, 3 + j])), "--", color=COLORS[j], lw=1.0)
             axes[1].plot(t, np.degrees(np.unwrap(tr["W_s"][:, 3 + j])), color=COLORS[j], lw=1.0, label=f"$\\{name}$")
         axes[1].set_ylabel("visual angles [deg] (dashed: desired)")
-        _, e_px, e_deg = errors(tr)
+        _, e_px, e_deg = visual_error_norms(tr)
         axes[2].plot(t, e_px, color=COLORS[0], label="position [px]")
         axes[2].plot(t, e_deg, color=COLORS[1], label="angle [deg]")
         axes[2].set_yscale("log")

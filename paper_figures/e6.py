@@ -9,10 +9,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-
-from experiments.e3_smc_regulation_tracking import errors
-from experiments.e6_payload_chattering import torque_spectrum
 from paper_figures.common import COLORS, load_results, pyplot, save, traces
+from stereo6d.metrics import torque_spectrum, visual_error_norms
 
 LABELS = {"adaptive": "adaptive 2nd-order SMC", "non_adaptive": "non-adaptive", "first_order": "1st-order sign SMC"}
 
@@ -28,7 +26,7 @@ def make_figures(results_dir: str | Path, out_dir: str | Path) -> list[Path]:
     if payload:
         fig, axes = plt.subplots(1, 4, figsize=(17, 3.8), layout="constrained")
         for i, (name, tr) in enumerate(sorted(payload.items())):
-            t, e_px, e_deg = errors(tr)
+            t, e_px, e_deg = visual_error_norms(tr)
             rms = metrics.get("payload", {}).get(name, {}).get("rms_tracking_error_px", float("nan"))
             axes[0].semilogy(t, e_px, color=COLORS[i], label=f"{LABELS.get(name, name)} (RMS {rms:.0f} px)")
             axes[1].semilogy(t, e_deg, color=COLORS[i], label=LABELS.get(name, name))

@@ -10,10 +10,19 @@ from typing import Any
 
 import numpy as np
 
-from stereo6d import schema
+from stereo6d import runner, schema, se3
+from stereo6d.control.sliding_mode import (
+    SlidingModeController,
+    SlidingModeVariant,
+    check_gain_names,
+    from_trajectory,
+    gains_with_overrides,
+)
 from stereo6d.detection import TARGET_COLOURS_RGB, DetectorSettings
 from stereo6d.errors import ConfigError
-from stereo6d.plants import CommandKind
+from stereo6d.plants import CommandKind, Observation
+from stereo6d.trajectories import CircleTrajectory, SmoothStart
+from stereo6d.visual_space import VisualSpace
 
 from sim.plant import PyBulletPlant, VisionSettings, default_rig, default_T_b_cl
 from sim.rig_motion import RigMove, RigSchedule
@@ -125,3 +134,153 @@ class FrameGrabber:
             self.left.append(cv2.resize(np.asarray(im_l, np.uint8), self.size, interpolation=cv2.INTER_AREA))
             self.right.append(cv2.resize(np.asarray(im_r, np.uint8), self.size, interpolation=cv2.INTER_AREA))
         self.k += 1
+
+
+# ------------------------------------------------------------- the torque-controlled arm (E3, E6)
+FEATURES = ("rendered", "exact")
+
+#: ``[loop]`` of the arm studies: the rates [s] and where the features come from
+#: (:func:`arm_plant`, :func:`loop_settings`).
+ARM_LOOP = schema.obj(
+    {
+        "control_period_s": schema.number(gt=0),
+        "vision_period_s": schema.number(gt=0),
+        "latency_frames": schema.integer(ge=0),
+        "features": schema.string(choices=FEATURES),
+    },
+    checks=(schema.ordered("control_period_s", "vision_period_s"),),
+)
+
+
+def _nonzero_axis(a: np.ndarray, name: str) -> None:
+    if not np.linalg.norm(a) > 0:
+        raise ConfigError(f"{name}: expected a non-zero axis, got {a.tolist()}")
+
+
+#: ``[controller]`` of the arm studies (:func:`smc_controller`): the initial parameter estimate, the
+#: error of the assumed rig orientation, gain overrides.
+ARM_CONTROLLER = schema.obj(
+    {
+        "theta_scale": schema.number(gt=0),
+        "rig_error_deg": schema.number(ge=0, le=180),
+        "rig_error_axis": schema.array((3,), checks=(_nonzero_axis,)),
+        "gains": schema.obj({}, extra=True, default={}, checks=(check_gain_names,)),
+    }
+)
+
+
+def measured_pose(plant: Any, space: VisualSpace, T_b_ee: np.ndarray) -> np.ndarray:
+    """``W_s`` (6,) [px, rad] of the exact features the plant would give at ``T_b_ee`` (4, 4),
+    measured in ``space`` (teach by showing)."""
+    obs = plant.features_at(T_b_ee)
+    return space.pose(obs.views[0].uv, obs.views[1].uv)
+
+
+class StudyPlant:
+    """The PyBullet plant as the arm studies use it: frames rendered and detected, or (``exact``) the
+    exact projections of the true marker pose; ``log()`` adds ``W_true`` (6,) [px, rad], the visual
+    pose of the exact features of the true pose measured with the nominal ``space`` (the error the
+    controller would see without detection noise). Everything else is the wrapped plant's."""
+
+    def __init__(self, plant: PyBulletPlant, exact: bool, space: VisualSpace):
+        self._plant = plant
+        self._exact = exact
+        self._space = space
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._plant, name)
+
+    def observe(self) -> Observation:
+        return self._plant.features_at(self._plant.true_pose()) if self._exact else self._plant.observe()
+
+    def log(self) -> dict[str, np.ndarray]:
+        return {"W_true": measured_pose(self._plant, self._space, self._plant.true_pose())}
+
+
+def add_payload(plant: PyBulletPlant, payload_kg: float) -> None:
+    """Add ``payload_kg`` [kg] to the flange link of the *simulated* arm only (``changeDynamics``:
+    mass raised, centre of mass kept, inertia scaled by the mass ratio)."""
+    client, body, link = plant.arm.client, plant.arm.body, plant.arm.flange
+    mass, _, inertia = client.getDynamicsInfo(body, link)[:3]
+    scale = (mass + payload_kg) / mass
+    client.changeDynamics(body, link, mass=mass + payload_kg, localInertiaDiagonal=[scale * i for i in inertia])
+
+
+def arm_plant(loop: dict, *, payload_kg: float = 0.0, command_kind: CommandKind = CommandKind.JOINT_TORQUE) -> StudyPlant:
+    """The PyBullet plant of the arm studies (default rig, home pose), with ``payload_kg`` [kg] on the
+    simulated arm (:func:`add_payload`), and exact or rendered features per ``loop.features``
+    (a validated :data:`ARM_LOOP` section)."""
+    plant = PyBulletPlant(command_kind)
+    if payload_kg > 0.0:
+        add_payload(plant, payload_kg)
+    features = loop["features"]
+    if features not in FEATURES:
+        raise ConfigError(f"loop.features: expected one of {FEATURES}, got {features!r}")
+    return StudyPlant(plant, features == "exact", VisualSpace(plant.rig))
+
+
+def trace_extra(loop: dict) -> dict[str, np.ndarray]:
+    """Extra trace columns of an arm-study run: ``features_exact`` (whether the features were exact)."""
+    return {"features_exact": np.array(loop["features"] == "exact")}
+
+
+def loop_settings(loop: dict, duration_s: float) -> runner.LoopSettings:
+    """The runner's settings of a run of ``duration_s`` [s] at the rates of ``[loop]``; features lost
+    are held through (the controller holds the arm)."""
+    dt = float(loop["control_period_s"])
+    return runner.LoopSettings(control_period=dt, vision_period=float(loop["vision_period_s"]),
+                               latency_frames=int(loop["latency_frames"]),
+                               max_steps=int(round(duration_s / dt)), feature_tolerance_px=None, on_features_lost="continue")
+
+
+def assumed_rig_rotation(plant: Any, controller: dict) -> np.ndarray:
+    """``R_b_cl`` (3, 3) the controller assumes: the true one rotated by ``controller.rig_error_deg``
+    about ``controller.rig_error_axis`` (base axes)."""
+    axis = np.asarray(controller["rig_error_axis"], float)
+    angle = np.radians(float(controller["rig_error_deg"]))
+    return se3.exp_so3(angle * axis / np.linalg.norm(axis)) @ plant.T_b_cl[:3, :3]
+
+
+def smc_controller(plant: Any, controller: dict, desired, variant: SlidingModeVariant = SlidingModeVariant.ADAPTIVE_SECOND_ORDER,
+                   command_kind: CommandKind = CommandKind.JOINT_TORQUE) -> SlidingModeController:
+    """The sliding-mode controller of a validated ``[controller]`` section (:data:`ARM_CONTROLLER`):
+    nominal rig = the plant's intrinsics and baseline, rig orientation assumed wrong
+    (:func:`assumed_rig_rotation`), the plant's own arm model (marker frame included) with
+    ``Theta_hat(0) = controller.theta_scale * Theta``, the gains of ``controller.gains``, the plant's
+    marker layout."""
+    dynamics = plant.dynamics
+    theta_hat0 = float(controller["theta_scale"]) * dynamics.theta
+    gains = gains_with_overrides(controller.get("gains", {}), "controller.gains", variant=variant)
+    return SlidingModeController(dynamics, VisualSpace(plant.rig), assumed_rig_rotation(plant, controller), desired,
+                                 gains=gains, theta_hat0=theta_hat0, command_kind=command_kind, marker_points=plant.P_ee)
+
+
+def circle_schema(**keys: dict) -> dict:
+    """Spec of a circle-tracking table (:func:`circle_desired`, :func:`stereo6d.metrics.tracking_metrics`)
+    with the extra ``keys``."""
+    return schema.obj(
+        {
+            "duration_s": schema.number(gt=0),
+            "radius_m": schema.number(gt=0),
+            "frequency_hz": schema.number(gt=0),
+            "angle_amplitude_deg": schema.array((3,)),
+            "blend_s": schema.number(ge=0),
+            "rms_from_s": schema.number(ge=0),
+            **keys,
+        },
+        checks=(schema.ordered("rms_from_s", "duration_s", strict=True),),
+    )
+
+
+def circle_desired(plant: Any, section: dict):
+    """The tracking trajectory of a circle-tracking table (:func:`circle_schema`) as a desired
+    provider, blended in from the initial measured ``W_s``: a visual circle centred on the initial
+    pose (radius ``rho radius_m`` px)."""
+    space = VisualSpace(plant.rig)
+    W0 = measured_pose(plant, space, plant.true_pose())
+    radius_px = space.rho * float(section["radius_m"])
+    amplitude = np.radians(np.asarray(section["angle_amplitude_deg"], float))
+    f = float(section["frequency_hz"])
+    # centre chosen so that the circle passes through the start at phase 0
+    circle = CircleTrajectory(W0 - np.r_[radius_px, 0.0, 0.0, 0.0, 0.0, 0.0], radius_px, f, amplitude, f)
+    return from_trajectory(SmoothStart(W0, circle, 0.0, float(section["blend_s"])))

@@ -50,7 +50,8 @@ import numpy as np
 
 from stereo6d import results, schema
 from stereo6d.errors import ConfigError
-from stereo6d.runner import RunResult, Status
+from stereo6d.runner import LoopSettings, RunResult, Status
+from stereo6d.runner import run as run_loop
 
 #: Status of a study that raised an exception (the runner's :class:`Status` covers the others).
 FAILED = "failed"
@@ -416,6 +417,12 @@ class Progress:
     @staticmethod
     def runner_callback(bar) -> Callable[[int, Mapping[str, Any]], None]:
         return lambda step, record: bar.update(1)
+
+    def run(self, plant, controller, settings: LoopSettings, name: str, **kwargs: Any) -> RunResult:
+        """:func:`stereo6d.runner.run` with a bar named ``name`` over its steps (``kwargs``: the
+        runner's ``desired``, ``T_desired``)."""
+        with self.bar(settings.max_steps, name) as bar:
+            return run_loop(plant, controller, settings, on_step=self.runner_callback(bar), **kwargs)
 
 
 # ------------------------------------------------------------------------------------ interrupts

@@ -10,6 +10,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from stereo6d import se3
+from stereo6d.runner import RunResult
 from stereo6d.target_tracking import frame_samples, miscalibration_residual, recovery_time, relative_pose_errors
 from stereo6d.visual_space import rig_orientation_errors
 
@@ -92,3 +93,100 @@ def rig_move_metrics(trace: Mapping[str, np.ndarray], t_move: tuple[float, float
         err = np.degrees(rig_orientation_errors(trace["R_V_cl"], trace["T_b_cl"][:, :3, :3], trace["R_V_b_hat"]))
         metrics.update(peak_rig_estimate_error_deg=float(np.nanmax(err[t >= t0])), final_rig_estimate_error_deg=float(err[-1]))
     return metrics
+
+
+# ------------------------------------------------------------------- the sliding-mode arm studies
+def visual_error_norms(trace: Mapping[str, np.ndarray], true: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``t`` (T,) [s], position error norm (T,) [px] and largest angle error (T,) [deg] of a
+    sliding-mode trace: of the measured ``W_s`` (``dW``), or with ``true`` of the exact features of
+    the true pose (``W_true - W_sd``, angles wrapped)."""
+    if true:
+        dW = trace["W_true"] - trace["W_sd"]
+        dW[:, 3:] = np.pi - np.remainder(np.pi - dW[:, 3:], 2.0 * np.pi)
+    else:
+        dW = trace["dW"]
+    return trace["t"], np.linalg.norm(dW[:, :3], axis=1), np.degrees(np.abs(dW[:, 3:]).max(axis=1))
+
+
+def convergence_rate(t: np.ndarray, e: np.ndarray, floor: float) -> float:
+    """Slope [1/s] of ``-log e`` fitted (least squares) while ``e`` (T,) falls from 30 % of its
+    initial value to ``floor`` (NaN when it never gets there); ``t`` (T,) [s]."""
+    ok = np.isfinite(e)
+    t, e = t[ok], e[ok]
+    if len(e) < 3:
+        return float("nan")
+    i0 = int(np.argmax(e < 0.3 * e[0]))
+    below = np.flatnonzero(e[i0:] < floor)
+    i1 = i0 + (int(below[0]) if len(below) else len(e) - 1 - i0)
+    if i1 - i0 < 5:
+        return float("nan")
+    return float(-np.polyfit(t[i0:i1], np.log(e[i0:i1]), 1)[0])
+
+
+def regulation_metrics(result: RunResult, steady_window_s: float, floor_px: float, floor_deg: float) -> dict[str, float]:
+    """Initial, final and steady (mean over the last ``steady_window_s`` [s]) errors of a regulation
+    run, measured and true (:func:`visual_error_norms`), the steady mean offsets, the ground-truth
+    final errors, the convergence rates down to ``floor_px`` and ``floor_deg``
+    (:func:`convergence_rate`) and the fraction of steps with a joint at its torque limit."""
+    t, e_px, e_deg = visual_error_norms(result.trace)
+    _, true_px, true_deg = visual_error_norms(result.trace, true=True)
+    steady = t >= t[-1] - steady_window_s
+    dW = result.trace["dW"][steady]
+    return {
+        "true_final_position_error_px": float(true_px[-1]),
+        "true_final_orientation_error_deg": float(true_deg[-1]),
+        "true_steady_position_error_px": float(np.nanmean(true_px[steady])),
+        "true_steady_orientation_error_deg": float(np.nanmean(true_deg[steady])),
+        "steady_mean_position_offset_px": float(np.linalg.norm(np.nanmean(dW[:, :3], axis=0))),
+        "steady_mean_orientation_offset_deg": float(np.degrees(np.abs(np.nanmean(dW[:, 3:], axis=0)).max())),
+        "initial_position_error_px": float(e_px[0]),
+        "initial_orientation_error_deg": float(e_deg[0]),
+        "final_position_error_px": float(e_px[-1]),
+        "final_orientation_error_deg": float(e_deg[-1]),
+        "steady_position_error_px": float(np.nanmean(e_px[steady])),
+        "steady_orientation_error_deg": float(np.nanmean(e_deg[steady])),
+        "final_position_error_mm": 1e3 * result.final("position_error_m"),
+        "final_rotation_error_deg": result.final("rotation_error_deg"),
+        "convergence_rate_per_s": convergence_rate(t, e_px, floor_px),
+        "convergence_rate_rot_per_s": convergence_rate(t, e_deg, floor_deg),
+        "saturated_fraction": float(np.mean(result.trace["saturated"])),
+    }
+
+
+def tracking_metrics(result: RunResult, rms_from_s: float) -> dict[str, float]:
+    """RMS (:func:`rms`) of the measured and true errors (:func:`visual_error_norms`) of a tracking
+    run after ``rms_from_s`` [s], its largest position error there, and the fraction of steps with a
+    joint at its torque limit."""
+    t, e_px, e_deg = visual_error_norms(result.trace)
+    _, true_px, true_deg = visual_error_norms(result.trace, true=True)
+    window = t >= rms_from_s
+    return {
+        "true_rms_tracking_error_px": rms(true_px[window]),
+        "true_rms_tracking_error_deg": rms(true_deg[window]),
+        "rms_tracking_error_px": rms(e_px[window]),
+        "rms_tracking_error_deg": rms(e_deg[window]),
+        "max_tracking_error_px": float(np.nanmax(e_px[window])),
+        "saturated_fraction": float(np.mean(result.trace["saturated"])),
+    }
+
+
+def torque_spectrum(t: np.ndarray, tau: np.ndarray, t_from: float) -> tuple[np.ndarray, np.ndarray]:
+    """One-sided power spectrum of the joint torques ``tau`` (T, n) [N m] after ``t_from`` [s]:
+    frequencies (F,) [Hz] and ``|FFT(tau - mean)|^2`` summed over joints (F,) [(N m)^2]; ``t`` (T,)
+    uniformly spaced."""
+    window = t >= t_from
+    x = tau[window]
+    dt = float(np.median(np.diff(t)))
+    X = np.fft.rfft(x - x.mean(axis=0), axis=0)
+    return np.fft.rfftfreq(len(x), dt), (np.abs(X) ** 2).sum(axis=1)
+
+
+def chattering_metrics(result: RunResult, t_from: float, f_min: float) -> dict[str, float]:
+    """The torque energy above ``f_min`` [Hz] after ``t_from`` [s] (:func:`torque_spectrum`), its
+    fraction of the total, and the final errors (:func:`visual_error_norms`) of a run."""
+    trace = result.trace
+    f, power = torque_spectrum(trace["t"], trace["tau"], t_from)
+    _, e_px, e_deg = visual_error_norms(trace)
+    hf = float(power[f > f_min].sum())
+    return {"torque_hf_energy": hf, "torque_hf_fraction": hf / float(power.sum()),
+            "final_position_error_px": float(e_px[-1]), "final_orientation_error_deg": float(e_deg[-1])}

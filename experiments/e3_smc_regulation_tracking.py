@@ -50,22 +50,12 @@ from stereo6d.experiment import Progress, ResultsDir
 from stereo6d.metrics import regulation_metrics, tracking_metrics
 from stereo6d.visual_space import VisualSpace
 
-from sim.scene import (
-    ARM_CONTROLLER,
-    ARM_LOOP,
-    arm_plant,
-    circle_desired,
-    circle_schema,
-    loop_settings,
-    measured_pose,
-    smc_controller,
-    trace_extra,
-)
+from sim import scene
 
 #: The study's sections (checked by :func:`stereo6d.experiment.validate` before anything runs).
 CONFIG_SCHEMA = {
-    "loop": ARM_LOOP,
-    "controller": ARM_CONTROLLER,
+    "loop": scene.ARM_LOOP,
+    "controller": scene.ARM_CONTROLLER,
     "regulation": schema.obj(
         {
             "duration_s": schema.number(gt=0),
@@ -77,7 +67,7 @@ CONFIG_SCHEMA = {
         },
         checks=(schema.ordered("steady_window_s", "duration_s"),),
     ),
-    "tracking": circle_schema(),
+    "tracking": scene.circle_schema(),
 }
 
 
@@ -85,24 +75,25 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
     """E3: regulation and tracking runs; see the module docstring for the metrics."""
     loop, reg, trk = config["loop"], config["regulation"], config["tracking"]
     # regulation
-    plant = arm_plant(loop)
+    plant = scene.arm_plant(loop)
     T0 = plant.true_pose()
     offset = np.asarray(reg["offset_m"], float)
     rotation = np.radians(float(reg["rotation_deg"]))
     T_desired = se3.make_T(T0[:3, :3] @ se3.exp_so3([0.0, 0.0, rotation]), T0[:3, 3] + offset)
-    W_sd = measured_pose(plant, VisualSpace(plant.rig), T_desired)
-    controller = smc_controller(plant, config["controller"], W_sd)
-    result = progress.run(plant, controller, loop_settings(loop, float(reg["duration_s"])), "regulation", T_desired=T_desired)
+    W_sd = scene.measured_pose(plant, VisualSpace(plant.rig), T_desired)
+    controller = scene.smc_controller(plant, config["controller"], W_sd)
+    settings = scene.loop_settings(loop, float(reg["duration_s"]))
+    result = progress.run(plant, controller, settings, "regulation", T_desired=T_desired)
     plant.close()
-    out.metrics["regulation"] = {**out.save_run("regulation", result, trace_extra(loop)),
+    out.metrics["regulation"] = {**out.save_run("regulation", result, scene.trace_extra(loop)),
                                  **regulation_metrics(result, float(reg["steady_window_s"]), float(reg["rate_floor_px"]),
                                                       float(reg["rate_floor_deg"]))}
     # tracking
-    plant = arm_plant(loop)
-    controller = smc_controller(plant, config["controller"], circle_desired(plant, trk))
-    result = progress.run(plant, controller, loop_settings(loop, float(trk["duration_s"])), "tracking")
+    plant = scene.arm_plant(loop)
+    controller = scene.smc_controller(plant, config["controller"], scene.circle_desired(plant, trk))
+    result = progress.run(plant, controller, scene.loop_settings(loop, float(trk["duration_s"])), "tracking")
     plant.close()
-    out.metrics["tracking"] = {**out.save_run("tracking", result, trace_extra(loop)),
+    out.metrics["tracking"] = {**out.save_run("tracking", result, scene.trace_extra(loop)),
                                **tracking_metrics(result, float(trk["rms_from_s"]))}
     out.metrics["features"] = loop["features"]
     return {"metrics": out.metrics, "headline": [

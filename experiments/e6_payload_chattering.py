@@ -35,25 +35,15 @@ from stereo6d.experiment import Progress, ResultsDir
 from stereo6d.metrics import chattering_metrics, tracking_metrics
 from stereo6d.visual_space import VisualSpace
 
-from sim.scene import (
-    ARM_CONTROLLER,
-    ARM_LOOP,
-    arm_plant,
-    circle_desired,
-    circle_schema,
-    loop_settings,
-    measured_pose,
-    smc_controller,
-    trace_extra,
-)
+from sim import scene
 
 ADAPTIVE = SlidingModeVariant.ADAPTIVE_SECOND_ORDER
 
 #: The study's sections (checked by :func:`stereo6d.experiment.validate` before anything runs).
 CONFIG_SCHEMA = {
-    "loop": ARM_LOOP,
-    "controller": ARM_CONTROLLER,
-    "payload": circle_schema(mass_kg=schema.number(ge=0)),
+    "loop": scene.ARM_LOOP,
+    "controller": scene.ARM_CONTROLLER,
+    "payload": scene.circle_schema(mass_kg=schema.number(ge=0)),
     "chattering": schema.obj(
         {
             "duration_s": schema.number(gt=0),
@@ -72,29 +62,29 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
     out.metrics["features"] = loop["features"]
     # unknown payload: the simulated arm is heavier than the controller's model
     payload = {}
-    settings = loop_settings(loop, float(pay["duration_s"]))
+    settings = scene.loop_settings(loop, float(pay["duration_s"]))
     for name, variant in (("adaptive", ADAPTIVE), ("non_adaptive", SlidingModeVariant.NON_ADAPTIVE)):
-        plant = arm_plant(loop, payload_kg=float(pay["mass_kg"]))
-        controller = smc_controller(plant, config["controller"], circle_desired(plant, pay), variant)
+        plant = scene.arm_plant(loop, payload_kg=float(pay["mass_kg"]))
+        controller = scene.smc_controller(plant, config["controller"], scene.circle_desired(plant, pay), variant)
         result = progress.run(plant, controller, settings, f"payload_{name}")
         plant.close()
-        payload[name] = {**out.save_run(f"payload_{name}", result, trace_extra(loop)),
+        payload[name] = {**out.save_run(f"payload_{name}", result, scene.trace_extra(loop)),
                          **tracking_metrics(result, float(pay["rms_from_s"]))}
         out.metrics["payload"] = payload
     payload["payload_rms_reduction"] = 1.0 - payload["adaptive"]["rms_tracking_error_px"] / payload["non_adaptive"]["rms_tracking_error_px"]
     # chattering: both laws on the exact model, regulation
     chattering = {}
-    settings = loop_settings(loop, float(cht["duration_s"]))
+    settings = scene.loop_settings(loop, float(cht["duration_s"]))
     exact_model = {**config["controller"], "theta_scale": 1.0}
     for name, variant in (("adaptive", ADAPTIVE), ("first_order", SlidingModeVariant.FIRST_ORDER_SIGN)):
-        plant = arm_plant(loop)
+        plant = scene.arm_plant(loop)
         T0 = plant.true_pose()
         T_desired = se3.make_T(T0[:3, :3], T0[:3, 3] + np.asarray(cht["offset_m"], float))
-        W_sd = measured_pose(plant, VisualSpace(plant.rig), T_desired)
-        controller = smc_controller(plant, exact_model, W_sd, variant)
+        W_sd = scene.measured_pose(plant, VisualSpace(plant.rig), T_desired)
+        controller = scene.smc_controller(plant, exact_model, W_sd, variant)
         result = progress.run(plant, controller, settings, f"chattering_{name}", T_desired=T_desired)
         plant.close()
-        chattering[name] = {**out.save_run(f"chattering_{name}", result, trace_extra(loop)),
+        chattering[name] = {**out.save_run(f"chattering_{name}", result, scene.trace_extra(loop)),
                             **chattering_metrics(result, float(cht["t_from_s"]), float(cht["f_min_hz"]))}
         out.metrics["chattering"] = chattering
     chattering["torque_hf_energy_ratio"] = chattering["first_order"]["torque_hf_energy"] / chattering["adaptive"]["torque_hf_energy"]

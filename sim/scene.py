@@ -206,7 +206,8 @@ def add_payload(plant: PyBulletPlant, payload_kg: float) -> None:
     client.changeDynamics(body, link, mass=mass + payload_kg, localInertiaDiagonal=[scale * i for i in inertia])
 
 
-def arm_plant(loop: dict, *, payload_kg: float = 0.0, command_kind: CommandKind = CommandKind.JOINT_TORQUE) -> StudyPlant:
+def arm_plant(loop: dict, *, payload_kg: float = 0.0,
+              command_kind: CommandKind = CommandKind.JOINT_TORQUE) -> StudyPlant:
     """The PyBullet plant of the arm studies (default rig, home pose), with ``payload_kg`` [kg] on the
     simulated arm (:func:`add_payload`), and exact or rendered features per ``loop.features``
     (a validated :data:`ARM_LOOP` section)."""
@@ -230,7 +231,8 @@ def loop_settings(loop: dict, duration_s: float) -> runner.LoopSettings:
     dt = float(loop["control_period_s"])
     return runner.LoopSettings(control_period=dt, vision_period=float(loop["vision_period_s"]),
                                latency_frames=int(loop["latency_frames"]),
-                               max_steps=int(round(duration_s / dt)), feature_tolerance_px=None, on_features_lost="continue")
+                               max_steps=int(round(duration_s / dt)), feature_tolerance_px=None,
+                               on_features_lost="continue")
 
 
 def assumed_rig_rotation(plant: Any, controller: dict) -> np.ndarray:
@@ -241,7 +243,8 @@ def assumed_rig_rotation(plant: Any, controller: dict) -> np.ndarray:
     return se3.exp_so3(angle * axis / np.linalg.norm(axis)) @ plant.T_b_cl[:3, :3]
 
 
-def smc_controller(plant: Any, controller: dict, desired, variant: SlidingModeVariant = SlidingModeVariant.ADAPTIVE_SECOND_ORDER,
+def smc_controller(plant: Any, controller: dict, desired,
+                   variant: SlidingModeVariant = SlidingModeVariant.ADAPTIVE_SECOND_ORDER,
                    command_kind: CommandKind = CommandKind.JOINT_TORQUE) -> SlidingModeController:
     """The sliding-mode controller of a validated ``[controller]`` section (:data:`ARM_CONTROLLER`):
     nominal rig = the plant's intrinsics and baseline, rig orientation assumed wrong

@@ -29,8 +29,10 @@ from typing import Any
 import numpy as np
 
 from stereo6d import schema, se3
+from stereo6d.draws import ball_offset, unit_vector
 from stereo6d.errors import ConfigError
 from stereo6d.experiment import SWEEP, Progress, ResultsDir, named_tables
+from stereo6d.metrics import camera_marker_distance
 from stereo6d.sweep import run_sweep
 from stereo6d.trials import TrialSet, make_plant, parse_trial_set, run_trial
 
@@ -126,15 +128,6 @@ def _outcome(ts: TrialSet, index: int, method: str) -> tuple[dict, Any]:
     return outcome, run
 
 
-def _distance_m(ts: TrialSet, T_true: np.ndarray) -> np.ndarray:
-    """Camera-to-marker-centroid distance (steps + 1,) [m] along a run."""
-    c = ts.points.mean(axis=0)
-    if ts.T_b_cl is None:  # eye-in-hand: T_true is T_target_camera
-        return np.linalg.norm(T_true[:, :3, 3] - c, axis=1)
-    c_b = np.einsum("tij,j->ti", T_true[:, :3, :3], c) + T_true[:, :3, 3]
-    return np.linalg.norm(c_b - ts.T_b_cl[:3, 3], axis=1)
-
-
 # ---------------------------------------------------------------------------------- pi rotation
 def pi_rotation(config: Mapping, out: ResultsDir, progress: Progress) -> dict:
     """Part 1: every method at every ``pi_rotation.angles_deg``; traces ``pi_<method>_<angle>``."""
@@ -156,7 +149,7 @@ def pi_rotation(config: Mapping, out: ResultsDir, progress: Progress) -> dict:
                     "uv": uv.reshape(len(poses), len(desired.views), -1, 2),
                     "uv_desired": np.array([v.uv for v in desired.views]),
                     "image_size": np.array([[c.width, c.height] for c in cameras]),
-                    "distance_m": _distance_m(ts, run.T_true)[: run.result.steps],
+                    "distance_m": camera_marker_distance(run.T_true, ts.points, ts.T_b_cl)[: run.result.steps],
                 })
                 metrics.setdefault(name, {})[f"{angle:g}"] = outcome
                 out.metrics.setdefault("pi_rotation", {})[name] = metrics[name]
@@ -174,10 +167,8 @@ def large_displacement_trials(config: Mapping, rng: np.random.Generator) -> list
     for _ in range(int(ld["max_attempts"])):
         if len(trials) == int(ld["n_trials"]):
             break
-        axis = rng.normal(size=3)
-        rotvec = axis / np.linalg.norm(axis) * math.radians(float(ld["max_rotation_deg"])) * rng.uniform()
-        direction = rng.normal(size=3)
-        p = direction / np.linalg.norm(direction) * float(ld["max_translation_m"]) * rng.uniform() ** (1.0 / 3.0)
+        rotvec = unit_vector(rng) * math.radians(float(ld["max_rotation_deg"])) * rng.uniform()
+        p = ball_offset(rng, float(ld["max_translation_m"]))
         T_off = se3.make_T(se3.exp_so3(rotvec), p)
         if all(_visible(ts, T_off) for ts in probes.values()):
             trials.append({"id": f"r{len(trials):03d}", "rotvec": rotvec.tolist(), "p": p.tolist()})

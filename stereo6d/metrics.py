@@ -21,6 +21,18 @@ def rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.nanmean(np.square(x)))) if np.size(x) else float("nan")
 
 
+def camera_marker_distance(T_true: np.ndarray, P: np.ndarray, T_b_cl: np.ndarray | None) -> np.ndarray:
+    """Distance (T,) [m] from the camera to the marker's centroid along a run (its excursion):
+    eye-in-hand, ``T_true`` (T, 4, 4) is ``T_target_camera`` and ``P`` (N, 3) [m] the target's points
+    in the target frame; eye-to-hand, ``T_true`` is ``T_b_ee``, ``P`` the marker in the end-effector
+    frame and ``T_b_cl`` (4, 4) the left camera."""
+    c = P.mean(axis=0)
+    if T_b_cl is None:
+        return np.linalg.norm(T_true[:, :3, 3] - c, axis=1)
+    c_b = np.einsum("tij,j->ti", T_true[:, :3, :3], c) + T_true[:, :3, 3]
+    return np.linalg.norm(c_b - T_b_cl[:3, 3], axis=1)
+
+
 def time_to_converge(t: np.ndarray, err: np.ndarray, t_from: float, tol: float) -> float | None:
     """Time [s] after ``t_from`` from which ``err`` (T,) [px] stays below ``tol`` to the end (0 when it
     already does at ``t_from``); None when it is not below at the end. NaN (unmeasured) counts as

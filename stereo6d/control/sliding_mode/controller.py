@@ -13,9 +13,9 @@ Decisions [D] (method.md leaves them open):
   ``W_task_dot`` under ``Q = J_img J_img_hat^-1 != I`` leaves ``dW ~ (I - Q^-1) W_task_dot / alpha``
   (:func:`stereo6d.target_tracking.miscalibration_residual`). ``MEASURED``:
   ``W_s_dot = J_img_hat J_R q_dot + b_hat`` with ``b_hat`` the low-frequency discrepancy between
-  the measured visual rate and the model rate (:class:`VisualRateObserver`: a Kalman filter on
-  the end-effector's own ``W_s`` with the model rate as known input, vision rate, then a low-pass
-  of time constant ``rate_tau_s``), and the joint reference asks the model for ``Wr_dot - b_hat``
+  the measured visual rate and the model rate (:class:`stereo6d.estimation.VisualRateObserver`: a
+  Kalman filter on the end-effector's own ``W_s`` with the model rate as known input, vision rate,
+  then a low-pass of time constant ``rate_tau_s``), and the joint reference asks the model for ``Wr_dot - b_hat``
   (``q_dot_r = J_R^# J_img_hat^-1 (Wr_dot - b_hat)``; ``b_hat``'s rate is left out of
   ``q_ddot_r``). Then on the manifold the true ``dW_dot = -alpha dW`` (up to the error of
   ``b_hat``) and ``dW -> 0`` for any ``Q`` with a stable fixed point of

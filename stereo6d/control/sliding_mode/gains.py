@@ -93,7 +93,8 @@ class SlidingModeGains:
         ``sigma`` integrates (:mod:`stereo6d.control.sliding_mode.torque`). Off by default.
     rate_source : RateSource or str
         ``MODEL`` (default): ``W_s_dot = J_img_hat J_R q_dot``; ``MEASURED``: plus the bias
-        ``b_hat`` of :class:`VisualRateObserver` (a string is read as the enum's value).
+        ``b_hat`` of :class:`stereo6d.estimation.VisualRateObserver` (a string is read as the
+        enum's value).
     filtered_pose : bool
         Use the observer's filtered ``W_s`` (at the frame's capture time) in ``dW`` instead of the
         raw frame; independent of ``rate_source`` (either one switches the observer on).

@@ -42,6 +42,11 @@ def laws(monkeypatch, tmp_path):
 
         def crash(trial_set, trial, plant, options):
             return Law(np.zeros(6), fail_at=3)
+
+        def camera(trial_set, trial, plant, options):
+            law = Law(np.zeros(6))
+            law.command_kind = CommandKind.CAMERA_TWIST
+            return law
     """))
     monkeypatch.syspath_prepend(str(tmp_path))
 
@@ -106,6 +111,8 @@ def test_benchmark_command_refuses_bad_methods_cleanly(laws, tmp_path, capsys, s
     for argv, message in (
         (["--method", "nonexistent"], "method 'nonexistent' is unknown"),
         (["--method", "bad_laws:absent"], "has no attribute 'absent'"),
+        (["--method", "bad_laws:camera"], "methods.bad_laws:camera on suite 'small_v1' (case g5_000): method 'bad_laws:camera': "
+                                          "expected command_kind 'ee_twist' (what the plant takes), found 'camera_twist'"),
         (["--method", "6d", "--baselines", "7d"], "baselines: expected keys of the built-in table"),
         (["--method", "6d", "--suites", "e3"], "or .json suite files, found 'e3'"),
         (["--method", "6d", "--suites", "absent.json"], "absent.json to exist"),

@@ -36,7 +36,8 @@ def test_trials_run_every_method_on_an_eye_to_hand_stereo_set(tmp_path, capsys):
 
     # continuous-time laws at 10 ms steps (the sliding surface's kappa = 10 1/s needs dt << 0.1 s);
     # PBVS's gain is its fraction per step
-    for method, gain in (("6d", 3.0), ("6d-smc", 3.0), ("ibvs", 3.0), ("pbvs", 0.03)):
+    for method, gain in (("6d", 3.0), ("6d-smc", 3.0), ("ibvs", 3.0), ("ibvs-est", 3.0), ("ibvs-mean", 3.0),
+                         ("ibvs-partitioned", 3.0), ("2.5d", 3.0), ("pbvs", 0.03)):
         d = stereo_set()
         d["controller"].update(gain=gain, dt=0.01, feature_tolerance_px=0.005, max_steps=3000)
         (tmp_path / f"{method}.json").write_text(json.dumps(d))

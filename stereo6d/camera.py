@@ -51,6 +51,11 @@ class PinholeCamera:
         """Camera from a config mapping with keys ``fx, fy, cx, cy, width, height``."""
         return cls(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]), int(d["width"]), int(d["height"]))
 
+    @property
+    def intrinsics(self) -> np.ndarray:
+        """``(fx, fy, cx, cy)`` (4,) [px], the parameters of :func:`project_points`."""
+        return np.array([self.fx, self.fy, self.cx, self.cy])
+
     def to_dict(self) -> dict:
         return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "width": self.width, "height": self.height}
 
@@ -133,6 +138,39 @@ class PinholeCamera:
         if np.any(Z <= MIN_DEPTH):
             raise DegenerateGeometryError(f"back_project: expected positive depths, got {Z}")
         return np.column_stack([xy * Z[:, None], Z])
+
+
+def project_points(P_c: np.ndarray, intrinsics: np.ndarray, size: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels and visibility of points in a batch of pinhole cameras (the batch form of
+    :meth:`PinholeCamera.project_visible`, the same arithmetic).
+
+    Parameters
+    ----------
+    P_c : (..., N, 3) m
+        Points in each camera's frame.
+    intrinsics : (..., 4) px
+        ``(fx, fy, cx, cy)`` per camera, broadcast against the batch axes of ``P_c``.
+    size : (..., 2) px
+        ``(width, height)`` per camera.
+
+    Returns
+    -------
+    uv : (..., N, 2) px
+        ``u = fx X/Z + cx``, ``v = fy Y/Z + cy``; NaN rows for points on or behind the image plane
+        (``Z <= MIN_DEPTH``).
+    visible : (..., N) bool
+        In front and inside the image (``-0.5 <= u < width - 0.5``, likewise v).
+    """
+    P_c = np.asarray(P_c, float)
+    f = np.asarray(intrinsics, float)[..., None, :]
+    wh = np.asarray(size, float)[..., None, :]
+    x, y, z = P_c[..., 0], P_c[..., 1], P_c[..., 2]
+    front = z > MIN_DEPTH
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.where(front, f[..., 0] * x / z + f[..., 2], np.nan)
+        v = np.where(front, f[..., 1] * y / z + f[..., 3], np.nan)
+        visible = front & (-0.5 <= u) & (u < wh[..., 0] - 0.5) & (-0.5 <= v) & (v < wh[..., 1] - 0.5)
+    return np.stack([u, v], axis=-1), visible
 
 
 def check_uv(uv, name: str, n: int | None = None) -> np.ndarray:

@@ -50,15 +50,22 @@ def point_interaction_matrix(uv: np.ndarray, Z: np.ndarray, camera: PinholeCamer
     n = uv.shape[0]
     Z = np.asarray(Z, dtype=float)
     Z = as_array(Z if Z.shape == (n,) else np.broadcast_to(Z, (n,)), "Z", (n,))
-    fx, fy, cx, cy = camera.fx, camera.fy, camera.cx, camera.cy
-    # per point in plain floats: for the few points of a marker this is ~4x faster than array
-    # arithmetic on (N,) vectors, whose per-call overhead dominates at this size
-    rows: list[float] = []
-    for (u, v), z in zip(uv.tolist(), Z.tolist()):
-        if z <= 0:
-            raise DegenerateGeometryError(f"point_interaction_matrix: expected positive depths, got {Z[Z <= 0]} m")
-        ub, vb = u - cx, v - cy
-        rows += (-fx / z, 0.0, ub / z, ub * vb / fy, -(fx * fx + ub * ub) / fx, fx * vb / fy)
-        rows += (0.0, -fy / z, vb / z, (fy * fy + vb * vb) / fy, -ub * vb / fx, -fy * ub / fx)
-    L = np.array(rows).reshape(2 * n, 6)
+    if np.any(Z <= 0):
+        raise DegenerateGeometryError(f"point_interaction_matrix: expected positive depths, got {Z[Z <= 0]} m")
+    return interaction_matrices(uv, Z, camera.intrinsics, eye_to_hand=eye_to_hand)
+
+
+def interaction_matrices(uv: np.ndarray, Z: np.ndarray, intrinsics: np.ndarray, *, eye_to_hand: bool = False) -> np.ndarray:
+    """:func:`point_interaction_matrix` over leading batch axes, without validation: ``L`` (..., 2N, 6)
+    of pixels ``uv`` (..., N, 2), depths ``Z`` (..., N) [m] and camera intrinsics ``(fx, fy, cx, cy)``
+    (..., 4) [px] (a non-positive depth gives non-finite or meaningless rows: the caller checks)."""
+    uv = np.asarray(uv, float)
+    f = np.asarray(intrinsics, float)[..., None, :]
+    fx, fy, cx, cy = f[..., 0], f[..., 1], f[..., 2], f[..., 3]
+    ub, vb = uv[..., 0] - cx, uv[..., 1] - cy
+    zero = np.zeros_like(ub)
+    row_u = (-fx / Z + zero, zero, ub / Z, ub * vb / fy, -(fx * fx + ub * ub) / fx, fx * vb / fy)
+    row_v = (zero, -fy / Z + zero, vb / Z, (fy * fy + vb * vb) / fy, -ub * vb / fx, -fy * ub / fx)
+    L = np.stack([np.stack(row_u, axis=-1), np.stack(row_v, axis=-1)], axis=-2)  # (..., N, 2, 6)
+    L = L.reshape(*L.shape[:-3], 2 * L.shape[-3], 6)
     return -L if eye_to_hand else L

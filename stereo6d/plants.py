@@ -15,9 +15,10 @@ from typing import Protocol
 import numpy as np
 
 from stereo6d import se3
-from stereo6d.camera import PinholeCamera
+from stereo6d.camera import PinholeCamera, project_points
 from stereo6d.checks import all_finite, as_array, as_transform
 from stereo6d.errors import DegenerateGeometryError
+from stereo6d.linalg import transform
 from stereo6d.stereo import StereoRig
 
 
@@ -225,46 +226,38 @@ class FreeFlyingEndEffector:
         self.rig_motion = rig_motion
         self.time = 0.0
         self._increment: tuple = (None, None, None)  # (command, dt), exp(w dt) row-major, v dt
-        self._cameras: tuple[bytes, StereoRig, np.ndarray, np.ndarray, np.ndarray] | None = None
-        self._points_cache: tuple[bytes, np.ndarray, list, list] | None = None
+        self._cameras_cache: tuple | None = None
+        self._points_cache: tuple[bytes, np.ndarray, np.ndarray, np.ndarray] | None = None
 
-    def _cameras_matrix(self) -> tuple[np.ndarray, np.ndarray]:
-        """``C`` (6, 4), the top rows of ``T_cl_b`` over those of ``T_cr_b``, and the homogeneous marker
-        points ``P_h`` (4, N), so that ``C T_b_ee P_h`` holds the points in both camera frames; rebuilt
-        when the rig, its pose (keyed on its bytes: an in-place change is seen too) or the marker
-        points change."""
+    def _cameras(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``T_c_b`` (2, 4, 4), the base frame in the left and the right camera frames, and the cameras'
+        intrinsics (2, 4) and sizes (2, 2) (:func:`stereo6d.camera.project_points`), rebuilt when the
+        rig or its pose changes (keyed on the pose's bytes: an in-place change is seen too)."""
         key = self.T_b_cl.tobytes()
-        cameras = self._cameras
-        if cameras is None or cameras[0] != key or cameras[1] is not self.rig or cameras[2] is not self.P_ee:
+        cameras = self._cameras_cache
+        if cameras is None or cameras[0] != key or cameras[1] is not self.rig:
+            rig = self.rig
             T_cl_b = se3.inv(self.T_b_cl)
-            C = np.vstack([T_cl_b[:3], (self.rig.T_cr_cl @ T_cl_b)[:3]])
-            P_h = np.vstack([self.P_ee.T, np.ones(len(self.P_ee))])
-            self._cameras = cameras = (key, self.rig, self.P_ee, C, P_h)
-        return cameras[3], cameras[4]
+            self._cameras_cache = cameras = (key, rig, np.stack([T_cl_b, rig.T_cr_cl @ T_cl_b]),
+                                             np.stack([rig.left.intrinsics, rig.right.intrinsics]),
+                                             np.array([[rig.left.width, rig.left.height], [rig.right.width, rig.right.height]], float))
+        return cameras[2], cameras[3], cameras[4]
 
-    def _points_in_cameras(self, T_b_ee: np.ndarray) -> tuple[list, list]:
-        """The marker points in the left and the right camera frames with the end-effector at a pose,
-        as coordinate rows ``[xs, ys, zs]`` of floats per camera [m], computed once per pose and rig
-        pose: a vision frame's ``observe()`` and ``depths()`` share them (keyed on the pose's bytes, so
-        an in-place change is seen too). One product for both cameras: a few small numpy calls cost
-        more than the arithmetic."""
-        C, P_h = self._cameras_matrix()
+    def _points_in_cameras(self, T_b_ee: np.ndarray) -> np.ndarray:
+        """The marker points (2, N, 3) [m] in the left and the right camera frames with the end-effector
+        at a pose, computed once per pose and rig pose: a vision frame's ``observe()`` and
+        ``depths()`` share them (keyed on the pose's bytes, so an in-place change is seen too)."""
+        T_c_b = self._cameras()[0]
         key = T_b_ee.tobytes()
         cache = self._points_cache
-        if cache is None or cache[0] != key or cache[1] is not C:
-            rows = C.dot(T_b_ee).dot(P_h).tolist()
-            self._points_cache = cache = (key, C, rows[:3], rows[3:])
-        return cache[2], cache[3]
+        if cache is None or cache[0] != key or cache[1] is not T_c_b or cache[2] is not self.P_ee:
+            self._points_cache = cache = (key, T_c_b, self.P_ee, marker_points_in_cameras(T_c_b, T_b_ee, self.P_ee))
+        return cache[3]
 
     def features_at(self, T_b_ee: np.ndarray) -> Observation:
-        P_cl, P_cr = self._points_in_cameras(T_b_ee)
-        uv_l, visible_l = self.rig.left._project_visible_floats(zip(*P_cl))
-        uv_r, visible_r = self.rig.right._project_visible_floats(zip(*P_cr))
-        # both views as halves of one array each: numpy's per-call cost dominates here
-        n = len(visible_l)
-        uv, visible = np.array(uv_l + uv_r), np.array(visible_l + visible_r, dtype=bool)
-        uv.shape = (2 * n, 2)  # cheaper than reshape()
-        return Observation(self.time, (View(uv[:n], visible[:n]), View(uv[n:], visible[n:])))
+        _, intrinsics, size = self._cameras()
+        uv, visible = project_points(self._points_in_cameras(T_b_ee), intrinsics, size)
+        return Observation(self.time, (View(uv[0], visible[0]), View(uv[1], visible[1])))
 
     def observe(self) -> Observation:
         obs = self.features_at(self.T_b_ee)
@@ -335,7 +328,19 @@ class FreeFlyingEndEffector:
 
     def depths(self) -> np.ndarray:
         """True depths (N,) [m] of the marker points in the left camera frame."""
-        return np.array(self._points_in_cameras(self.T_b_ee)[0][2])
+        return self._points_in_cameras(self.T_b_ee)[0, :, 2].copy()
+
+    def depths_in_cameras(self) -> np.ndarray:
+        """True depths (2, N) [m] of the marker points in the left and the right camera frames."""
+        return self._points_in_cameras(self.T_b_ee)[:, :, 2].copy()
+
+
+def marker_points_in_cameras(T_c_b: np.ndarray, T_b_ee: np.ndarray, P_ee: np.ndarray) -> np.ndarray:
+    """Marker points (..., V, N, 3) [m] in V camera frames: ``T_c_b`` (..., V, 4, 4) the base frame in
+    each camera, ``T_b_ee`` (..., 4, 4) the end-effector pose, ``P_ee`` (N, 3) the marker points
+    (:func:`stereo6d.linalg.transform`, so one trial and a batch round alike)."""
+    P_b = transform(T_b_ee[..., :3, :3], T_b_ee[..., :3, 3], P_ee)
+    return transform(T_c_b[..., :3, :3], T_c_b[..., :3, 3], P_b[..., None, :, :])
 
 
 def _pose_row_source(plant) -> Callable[[], list | tuple] | None:

@@ -18,6 +18,7 @@ import pinocchio as pin
 from scipy.spatial.transform import Rotation
 
 from stereo6d.checks import as_array
+from stereo6d.linalg import transform
 
 
 def make_T(R_a_b: np.ndarray, p_a_b: np.ndarray) -> np.ndarray:
@@ -30,17 +31,24 @@ def make_T(R_a_b: np.ndarray, p_a_b: np.ndarray) -> np.ndarray:
 
 
 def inv(T_a_b: np.ndarray) -> np.ndarray:
-    """Inverse transform ``T_b_a`` (4, 4) of a rigid transform ``T_a_b`` (4, 4)."""
-    # the transpose already holds R.T in its rotation block; fix the last column and row
-    T_b_a = np.array(T_a_b.T, dtype=float)
-    T_b_a[:3, 3] = -(T_b_a[:3, :3] @ T_a_b[:3, 3])
-    T_b_a[3, :3] = 0.0
+    """Inverse transforms ``T_b_a`` (..., 4, 4) of rigid transforms ``T_a_b`` (..., 4, 4)."""
+    if T_a_b.ndim == 2:
+        # the transpose already holds R.T in its rotation block; fix the last column and row
+        T_b_a = np.array(T_a_b.T, dtype=float)
+        T_b_a[:3, 3] = -(T_b_a[:3, :3] @ T_a_b[:3, 3])
+        T_b_a[3, :3] = 0.0
+        return T_b_a
+    T_b_a = np.array(np.swapaxes(T_a_b, -1, -2), dtype=float)
+    T_b_a[..., :3, 3] = -np.einsum("...ij,...j->...i", T_b_a[..., :3, :3], T_a_b[..., :3, 3])
+    T_b_a[..., 3, :3] = 0.0
     return T_b_a
 
 
 def transform_points(T_a_b: np.ndarray, P_b: np.ndarray) -> np.ndarray:
-    """Points ``P_a`` (N, 3) [m] from points ``P_b`` (N, 3) [m] expressed in frame b."""
-    return P_b @ T_a_b[:3, :3].T + T_a_b[:3, 3]
+    """Points ``P_a`` (..., N, 3) [m] from points ``P_b`` (..., N, 3) [m] expressed in frame b, for
+    transforms ``T_a_b`` (..., 4, 4) (:func:`stereo6d.linalg.transform`)."""
+    T_a_b = np.asarray(T_a_b, float)
+    return transform(T_a_b[..., :3, :3], T_a_b[..., :3, 3], np.asarray(P_b, float))
 
 
 def inv_transform_points(T_a_b: np.ndarray, P_a: np.ndarray) -> np.ndarray:
@@ -60,8 +68,25 @@ def skew(w: np.ndarray) -> np.ndarray:
 
 
 def exp_so3(rotvec: np.ndarray) -> np.ndarray:
-    """Rotation matrix (3, 3) of a rotation vector (3,) [rad] (axis times angle)."""
-    return pin.exp3(np.asarray(rotvec, dtype=float))
+    """Rotation matrices (..., 3, 3) of rotation vectors (..., 3) [rad] (axis times angle): pinocchio's
+    ``exp3`` for one, :func:`exp_so3_floats`' formula on arrays for a stack."""
+    rotvec = np.asarray(rotvec, dtype=float)
+    if rotvec.ndim == 1:
+        return pin.exp3(rotvec)
+    wx, wy, wz = rotvec[..., 0], rotvec[..., 1], rotvec[..., 2]
+    theta2 = wx * wx + wy * wy + wz * wz
+    small = theta2 < 1e-24
+    theta = np.sqrt(np.where(small, 1.0, theta2))
+    half = np.sin(0.5 * theta)
+    a = np.where(small, 1.0, np.sin(theta) / theta)
+    b = np.where(small, 0.5, 2.0 * half * half / np.where(small, 1.0, theta2))
+    bxy, bxz, byz = b * wx * wy, b * wx * wz, b * wy * wz
+    R = np.stack([
+        1.0 - b * (wy * wy + wz * wz), bxy - a * wz, bxz + a * wy,
+        bxy + a * wz, 1.0 - b * (wx * wx + wz * wz), byz - a * wx,
+        bxz - a * wy, byz + a * wx, 1.0 - b * (wx * wx + wy * wy),
+    ], axis=-1)
+    return R.reshape(rotvec.shape[:-1] + (3, 3))
 
 
 def exp_so3_floats(wx: float, wy: float, wz: float) -> tuple[float, ...]:
@@ -89,8 +114,29 @@ def exp_so3_floats(wx: float, wy: float, wz: float) -> tuple[float, ...]:
 
 
 def log_so3(R: np.ndarray) -> np.ndarray:
-    """Rotation vector (3,) [rad] of a rotation matrix (3, 3); its norm lies in [0, pi]."""
-    return pin.log3(np.asarray(R, dtype=float))
+    """Rotation vectors (..., 3) [rad] of rotation matrices (..., 3, 3); their norms lie in [0, pi].
+    pinocchio's ``log3`` for one; for a stack the angle is ``atan2(|v|/2, (tr R - 1)/2)`` with
+    ``v = (R21 - R12, R02 - R20, R10 - R01)`` and, within 1e-3 rad of pi, the axis from the column of
+    ``R + I`` of largest norm (its sign from ``v``)."""
+    R = np.asarray(R, dtype=float)
+    if R.ndim == 2:
+        return pin.log3(R)
+    v = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], axis=-1)
+    s = 0.5 * np.linalg.norm(v, axis=-1)
+    c = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0)
+    theta = np.arctan2(s, c)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scale = np.where(s > 1e-12, theta / (2.0 * np.where(s > 1e-12, s, 1.0)), 0.5 + theta * theta / 12.0)
+    w = v * scale[..., None]
+    near_pi = theta > np.pi - 1e-3
+    if np.any(near_pi):
+        B = R[near_pi] + np.eye(3)
+        col = np.argmax(np.linalg.norm(B, axis=-2), axis=-1)
+        axis = np.take_along_axis(B, col[:, None, None], axis=-1)[..., 0]
+        axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
+        sign = np.where(np.einsum("ni,ni->n", axis, v[near_pi]) < 0, -1.0, 1.0)
+        w[near_pi] = axis * (sign * theta[near_pi])[:, None]
+    return w
 
 
 def exp_twist(xi: np.ndarray) -> np.ndarray:
@@ -114,25 +160,18 @@ def pose_error(T_a_b: np.ndarray, T_a_c: np.ndarray) -> tuple[float, float]:
     rotation_error : float, rad
         Angle of ``R_a_b.T @ R_a_c``, in [0, pi].
     """
-    # plain floats: this runs every control step, and numpy's per-call cost dominates at 4x4
-    a, c = T_a_b.tolist(), T_a_c.tolist()
-    dp = math.dist((a[0][3], a[1][3], a[2][3]), (c[0][3], c[1][3], c[2][3]))
-    # trace(R_a_b.T R_a_c) is the sum of the products of the rotation blocks' entries
-    trace = sum(a[i][j] * c[i][j] for i in range(3) for j in range(3))
-    cos_angle = (trace - 1.0) / 2.0
-    cos_angle = 1.0 if cos_angle > 1.0 else max(cos_angle, -1.0)  # clip, NaN stays NaN
-    return dp, math.acos(cos_angle)
+    dp, dr = pose_errors(np.asarray(T_a_b, float)[None], np.asarray(T_a_c, float))
+    return float(dp[0]), float(dr[0])
 
 
 def pose_errors(T_a_b: np.ndarray, T_a_c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`pose_error` of many poses ``T_a_b`` (n, 4, 4) against one ``T_a_c`` (4, 4), in one
-    batch: position errors (n,) [m] and rotation angles (n,) [rad] in [0, pi].
+    """:func:`pose_error` of many poses ``T_a_b`` (n, 4, 4) against one ``T_a_c`` (4, 4) or one each
+    (n, 4, 4), in one batch: position errors (n,) [m] and rotation angles (n,) [rad] in [0, pi].
 
-    They agree with :func:`pose_error` to rounding: the trace of ``R_a_b.T R_a_c`` is summed in the
-    same order, so even near-zero angles, where ``arccos`` amplifies the rounding of its argument,
-    come out the same."""
-    dp = np.sqrt(((T_a_b[:, :3, 3] - T_a_c[:3, 3]) ** 2).sum(axis=1))
-    products = (T_a_b[:, :3, :3] * T_a_c[:3, :3]).reshape(-1, 9)
+    :func:`pose_error` is this function on one pose. The trace of ``R_a_b.T R_a_c`` is summed in
+    index order, so every pose rounds alike however many are given."""
+    dp = np.sqrt(((T_a_b[:, :3, 3] - T_a_c[..., :3, 3]) ** 2).sum(axis=1))
+    products = (T_a_b[:, :3, :3] * T_a_c[..., :3, :3]).reshape(-1, 9)
     trace = sum(products[:, i] for i in range(9))  # left to right, as pose_error's sum
     cos_angle = np.clip((trace - 1.0) / 2.0, -1.0, 1.0)
     return dp, np.arccos(cos_angle)

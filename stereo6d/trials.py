@@ -292,7 +292,8 @@ def make_ibvs(trial_set: TrialSet, trial: Trial, plant: Plant, options: Mapping[
             params["depth_provider"] = plant.depths
         return IBVS.eye_in_hand(trial_set.nominal_camera, desired.views[0].uv, **params)
     if depth is DepthMode.TRUE:
-        params["depth_provider"] = lambda: true_depths(trial_set, plant.true_pose(), plant.T_b_cl)
+        # the depths the plant's own frame has (the rig may have moved)
+        params["depth_provider"] = getattr(plant, "depths_in_cameras", None) or (lambda: true_depths(trial_set, plant.true_pose(), plant.T_b_cl))
     return IBVS.eye_to_hand_stereo(
         trial_set.nominal_rig, trial_set.T_b_cl_nominal, desired.views[0].uv, desired.views[1].uv, **params
     )

@@ -51,7 +51,8 @@ from stereo6d.camera import MIN_DEPTH
 from stereo6d.checks import as_array, as_transform
 from stereo6d.errors import DegenerateGeometryError, ShapeError
 from stereo6d.features import point_interaction_matrix
-from stereo6d.stereo import MIN_DISPARITY_PX, StereoRig
+from stereo6d.linalg import transform
+from stereo6d.stereo import MIN_DISPARITY_PX, StereoRig, triangulate_dlt_points
 
 #: Relative tolerances of the marker-geometry checks (fractions of the marker's diameter).
 MARKER_COPLANAR_TOL = 1e-3
@@ -99,10 +100,9 @@ def euler_zyx(R: np.ndarray) -> np.ndarray:
     """Roll-pitch-yaw ``(alpha, beta, gamma)`` [rad] of ``R = Rz(gamma) Ry(beta) Rx(alpha)`` (method.md §2).
 
     ``beta = atan2(-R20, hypot(R00, R10))`` in [-pi/2, pi/2], ``alpha = atan2(R21, R22)``,
-    ``gamma = atan2(R10, R00)``. At the singularity (``cos beta < GIMBAL_COS_EPS``) only ``alpha -+ gamma``
+    ``gamma = atan2(R10, R00)`` (``hypot`` as the square root of the sum of squares). At the singularity (``cos beta < GIMBAL_COS_EPS``) only ``alpha -+ gamma``
     is defined: ``gamma = 0`` and ``alpha = atan2(sin(beta) R01, R11)``, so the angles still reproduce
-    ``R``. A fast replacement of :func:`stereo6d.se3.euler_zyx` (same convention, tested against scipy);
-    a single matrix takes a scalar path (about 2 us), a stack a vectorised one.
+    ``R``. A fast replacement of :func:`stereo6d.se3.euler_zyx` (same convention, tested against scipy).
 
     Parameters
     ----------
@@ -113,29 +113,17 @@ def euler_zyx(R: np.ndarray) -> np.ndarray:
     (..., 3) rad.
     """
     R = np.asarray(R, dtype=float)
-    if R.shape == (3, 3):
-        (r00, r01, _), (r10, r11, _), (r20, r21, r22) = R.tolist()
-        return np.array(_euler_zyx_scalar(r00, r01, r10, r11, r20, r21, r22))
-    cb = np.hypot(R[..., 0, 0], R[..., 1, 0])
+    cb = np.sqrt(R[..., 0, 0] * R[..., 0, 0] + R[..., 1, 0] * R[..., 1, 0])
     beta = np.arctan2(-R[..., 2, 0], cb)
     alpha = np.arctan2(R[..., 2, 1], R[..., 2, 2])
     gamma = np.arctan2(R[..., 1, 0], R[..., 0, 0])
     lock = cb < GIMBAL_COS_EPS
     if np.any(lock):
         # R = Rz(g) Ry(+-pi/2) Rx(a) depends only on a -+ g; with g = 0: R01 = sin(b) sin(a), R11 = cos(a)
-        s = np.sign(-R[..., 2, 0])
+        s = np.copysign(1.0, -R[..., 2, 0])
         alpha = np.where(lock, np.arctan2(s * R[..., 0, 1], R[..., 1, 1]), alpha)
         gamma = np.where(lock, 0.0, gamma)
     return np.stack([alpha, beta, gamma], axis=-1)
-
-
-def _euler_zyx_scalar(r00, r01, r10, r11, r20, r21, r22) -> tuple[float, float, float]:
-    # the (3, 3) branch of euler_zyx on Python floats: the per-frame hot path
-    cb = math.hypot(r00, r10)
-    beta = math.atan2(-r20, cb)
-    if cb < GIMBAL_COS_EPS:
-        return math.atan2(math.copysign(1.0, -r20) * r01, r11), beta, 0.0
-    return math.atan2(r21, r22), beta, math.atan2(r10, r00)
 
 
 def euler_rate_matrix(theta: np.ndarray) -> np.ndarray:
@@ -210,27 +198,15 @@ def visual_orientation(X: np.ndarray) -> np.ndarray:
 
 
 def _orientation(X: np.ndarray) -> np.ndarray:
-    e1, e2, e3 = _frame_scalar(X.tolist())
-    return np.array([e1, e2, e3]).T
-
-
-def _frame_scalar(X: list) -> tuple[tuple, tuple, tuple]:
-    # visual_orientation on Python floats (numpy calls on 3-vectors cost ~1 us each; this is the hot path)
-    (x1, y1, z1), (x2, y2, z2), (x3, y3, z3), (x4, y4, z4) = X
-    ax, ay, az = 0.5 * (x1 + x4 - x2 - x3), 0.5 * (y1 + y4 - y2 - y3), 0.5 * (z1 + z4 - z2 - z3)
-    bx, by, bz = 0.5 * (x1 + x2 - x3 - x4), 0.5 * (y1 + y2 - y3 - y4), 0.5 * (z1 + z2 - z3 - z4)
-    na = math.sqrt(ax * ax + ay * ay + az * az)
-    size = math.sqrt(na * na + bx * bx + by * by + bz * bz)
-    if not na > MARKER_DEGENERATE_TOL * size:
-        raise DegenerateGeometryError(f"visual_orientation: expected |a| > 0, got |a| = {na:.3g} (points coincident or not cyclic)")
-    ax, ay, az = ax / na, ay / na, az / na
-    nx, ny, nz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
-    nn = math.sqrt(nx * nx + ny * ny + nz * nz)
-    if not nn > MARKER_DEGENERATE_TOL * size:
-        raise DegenerateGeometryError(f"visual_orientation: expected b not parallel to a, got |e1 x b| = {nn:.3g} (collinear points)")
-    nx, ny, nz = nx / nn, ny / nn, nz / nn
-    e2 = (ny * az - nz * ay, nz * ax - nx * az, nx * ay - ny * ax)
-    return (ax, ay, az), e2, (nx, ny, nz)
+    # visual_orientation of a validated (4, 3) array, raising on the degenerate cases
+    R, ok = visual_orientations(X)
+    if not ok:
+        a, b = _ab_vectors(X)
+        na = float(np.linalg.norm(a))
+        if not na > MARKER_DEGENERATE_TOL * math.sqrt(na * na + float(b @ b)):
+            raise DegenerateGeometryError(f"visual_orientation: expected |a| > 0, got |a| = {na:.3g} (points coincident or not cyclic)")
+        raise DegenerateGeometryError("visual_orientation: expected b not parallel to a (collinear points)")
+    return R
 
 
 # ---------------------------------------------------------------------------------- marker
@@ -353,6 +329,7 @@ class VisualSpace:
         self._rhoR = self.rho * self.frame.R_V_cl
         self._offset = self.frame.R_V_cl @ (self.rho * self.frame.t_cl_V)
         self._identity = self.frame.is_identity
+        self._arrays: SpaceBatch | None = None
 
     # -- points
     def points(self, uv_l: np.ndarray, uv_r: np.ndarray) -> np.ndarray:
@@ -365,27 +342,23 @@ class VisualSpace:
             A pixel is not measured (NaN), a disparity is zero or negative (rectified), or a point
             triangulates behind a camera / at infinity (DLT).
         """
-        return np.array(self._points_rows(*_pixel_rows(uv_l, uv_r))).reshape(-1, 3)
+        uv_l, uv_r = _pixel_pair(uv_l, uv_r)
+        X, ok = self._batch().points(uv_l[None], uv_r[None], _ONE)
+        if not ok[0]:
+            if not (np.isfinite(uv_l).all() and np.isfinite(uv_r).all()):
+                raise DegenerateGeometryError("visual_points: a marker point is not measured (NaN pixels)")
+            if self.rectified:
+                d = uv_l[:, 0] - uv_r[:, 0]
+                raise DegenerateGeometryError(f"visual_points: expected positive disparities, got d = {d[d <= MIN_DISPARITY_PX]} px")
+            self.rig.triangulate_dlt(uv_l, uv_r)  # raises, naming the point
+            raise DegenerateGeometryError("visual_points: a point triangulates behind a camera or at infinity")
+        return X[0]
 
-    def _points_rows(self, ul: list, ur: list) -> list:
-        # points() of pixel rows (lists of (u, v) floats of equal length) as (x, y, z) float rows
-        if not math.isfinite(sum(map(sum, ul)) + sum(map(sum, ur))):
-            raise DegenerateGeometryError("visual_points: a marker point is not measured (NaN pixels)")
-        if not self.rectified:
-            P_cl = self.rig.triangulate_dlt(np.array(ul, float).reshape(-1, 2), np.array(ur, float).reshape(-1, 2))
-            return (P_cl @ self._rhoR.T - self._offset).tolist()
-        # closed form on Python floats (4 points: cheaper than a dozen numpy calls)
-        k, cx, cy, fx, fyx = self._k, self._cx, self._cy, self._fx, self._fyx
-        rows = []
-        for (u, v), (u_r, _) in zip(ul, ur):
-            d = u - u_r
-            if not d > MIN_DISPARITY_PX:
-                raise DegenerateGeometryError(f"visual_points: expected positive disparities, got d = {d} px")
-            s = k / d
-            rows.append((s * (u - cx), s * (v - cy) * fyx, s * fx))
-        if self._identity:
-            return rows
-        return (np.array(rows) @ self.frame.R_V_cl.T - self._offset).tolist()
+    def _batch(self) -> "SpaceBatch":
+        # this space as a batch of one: the single measurement is the batched one
+        if self._arrays is None:
+            self._arrays = SpaceBatch([self])
+        return self._arrays
 
     # -- pose
     def measure(self, uv_l: np.ndarray, uv_r: np.ndarray) -> VisualMeasurement:
@@ -406,23 +379,15 @@ class VisualSpace:
         DegenerateGeometryError
             See :meth:`points` and :func:`visual_orientation`.
         """
-        ul, ur = _pixel_rows(uv_l, uv_r)
-        if len(ul) != 4:
-            raise ShapeError(f"uv_l, uv_r: expected (4, 2) marker pixels, got {len(ul)} points")
-        X = self._points_rows(ul, ur)
-        e1, e2, e3 = _frame_scalar(X)
-        alpha, beta, gamma = _euler_zyx_scalar(e1[0], e2[0], e1[1], e2[1], e1[2], e2[2], e3[2])
-        (x1, y1, z1), (x2, y2, z2), (x3, y3, z3), (x4, y4, z4) = X
-        # W_s, X_s and R_s (columns e1, e2, e3) as views of one array: a numpy array per small block
-        # costs more than the measurement's arithmetic
-        values = np.array([
-            0.25 * (x1 + x2 + x3 + x4), 0.25 * (y1 + y2 + y3 + y4), 0.25 * (z1 + z2 + z3 + z4), alpha, beta, gamma,
-            x1, y1, z1, x2, y2, z2, x3, y3, z3, x4, y4, z4,
-            e1[0], e2[0], e3[0], e1[1], e2[1], e3[1], e1[2], e2[2], e3[2],
-        ])
-        X_s, R_s = values[6:18], values[18:]
-        X_s.shape, R_s.shape = (4, 3), (3, 3)  # cheaper than reshape()
-        return VisualMeasurement(values[:6], X_s, R_s, math.cos(beta))
+        uv_l, uv_r = _pixel_pair(uv_l, uv_r)
+        if len(uv_l) != 4:
+            raise ShapeError(f"uv_l, uv_r: expected (4, 2) marker pixels, got {len(uv_l)} points")
+        X = self.points(uv_l, uv_r)
+        R_s = _orientation(X)
+        W_s = np.empty(6)
+        W_s[:3] = _centroid(X)
+        W_s[3:] = euler_zyx(R_s)
+        return VisualMeasurement(W_s, X, R_s, math.cos(W_s[4]))
 
     def pose(self, uv_l: np.ndarray, uv_r: np.ndarray) -> np.ndarray:
         """``W_s`` (6,) [px, rad] of (4, 2) pixel arrays; see :meth:`measure`."""
@@ -487,13 +452,129 @@ class VisualSpace:
         return J
 
 
-def _pixel_rows(uv_l, uv_r) -> tuple[list, list]:
-    """Two pixel arrays (N, 2) [px] of the same shape (NaN allowed: unmeasured points), as float rows."""
+class SpaceBatch:
+    """The visual spaces of a batch of trials (one nominal rig, frame and ``rho`` each) as arrays, for
+    :meth:`measure`: the batch form of :meth:`VisualSpace.measure`, the same arithmetic.
+
+    Parameters
+    ----------
+    spaces : sequence of VisualSpace
+        Either all rectified (closed form) or all not (DLT).
+    """
+
+    def __init__(self, spaces):
+        spaces = list(spaces)
+        if not spaces:
+            raise ShapeError("SpaceBatch: expected at least one VisualSpace")
+        rectified = {s.rectified for s in spaces}
+        if len(rectified) != 1:
+            raise ShapeError("SpaceBatch: expected all nominal rigs rectified or none")
+        self.n = len(spaces)
+        self.rectified = rectified.pop()
+        self.identity = all(s._identity for s in spaces)
+        self.rho = np.array([s.rho for s in spaces])
+        self.k = np.array([s._k for s in spaces])
+        self.cx, self.cy = np.array([s._cx for s in spaces]), np.array([s._cy for s in spaces])
+        self.fx, self.fyx = np.array([s._fx for s in spaces]), np.array([s._fyx for s in spaces])
+        self.R_V_cl = np.stack([s.frame.R_V_cl for s in spaces])
+        self.rhoR = np.stack([s._rhoR for s in spaces])
+        self.offset = np.stack([s._offset for s in spaces])
+        self.P_left = np.stack([s.rig.P_left for s in spaces])
+        self.P_right = np.stack([s.rig.P_right for s in spaces])
+        self.T_cr_cl = np.stack([s.rig.T_cr_cl for s in spaces])
+
+    def points(self, uv_l: np.ndarray, uv_r: np.ndarray, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Visual points ``X_s`` (n, N, 3) px of pixels (n, N, 2) seen by the spaces ``index`` (n,), and
+        whether each is defined (n,) bool (every pixel measured, positive disparities or points in
+        front of both cameras); see :meth:`VisualSpace.points`."""
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ok = np.isfinite(uv_l).all(axis=(-2, -1)) & np.isfinite(uv_r).all(axis=(-2, -1))
+            if self.rectified:
+                d = uv_l[..., 0] - uv_r[..., 0]
+                ok &= (d > MIN_DISPARITY_PX).all(axis=-1)
+                s = self.k[index, None] / d
+                X = np.stack([s * (uv_l[..., 0] - self.cx[index, None]), s * (uv_l[..., 1] - self.cy[index, None]) * self.fyx[index, None],
+                              s * self.fx[index, None]], axis=-1)
+                if self.identity:
+                    return X, ok
+                return transform(self.R_V_cl[index], -self.offset[index], X), ok
+            P_cl, ok_dlt = triangulate_dlt_points(uv_l, uv_r, self.P_left[index], self.P_right[index], self.T_cr_cl[index])
+            ok &= ok_dlt.all(axis=-1)
+            return transform(self.rhoR[index], -self.offset[index], P_cl), ok
+
+    def measure(self, uv_l: np.ndarray, uv_r: np.ndarray, index: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The 6D visual poses of 4 marker points per trial (method.md §2).
+
+        Parameters
+        ----------
+        uv_l, uv_r : (n, 4, 2) px
+        index : (n,) int, which spaces of the batch see them.
+
+        Returns
+        -------
+        W_s : (n, 6) px, rad (NaN rows where not defined)
+        R_s : (n, 3, 3)
+        ok : (n,) bool, False where :meth:`VisualSpace.measure` raises DegenerateGeometryError.
+        """
+        X, ok = self.points(uv_l, uv_r, index)
+        R_s, ok_frame = visual_orientations(X)
+        ok &= ok_frame
+        W_s = np.empty((len(X), 6))
+        W_s[:, :3] = _centroid(X)
+        W_s[:, 3:] = euler_zyx(R_s)
+        W_s[~ok] = np.nan
+        return W_s, R_s, ok
+
+
+def visual_orientations(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`visual_orientation` over a leading batch axis, without raising: frames ``R_s`` (..., 3, 3)
+    of points ``X`` (..., 4, 3) in cyclic order, and whether each is defined (..., bool: ``|a|`` and
+    ``|e1 x b|`` above :data:`MARKER_DEGENERATE_TOL` times the points' size)."""
+    X = np.asarray(X, float)
+    (x1, y1, z1), (x2, y2, z2), (x3, y3, z3), (x4, y4, z4) = (np.moveaxis(X[..., i, :], -1, 0) for i in range(4))
+    ax, ay, az = 0.5 * (x1 + x4 - x2 - x3), 0.5 * (y1 + y4 - y2 - y3), 0.5 * (z1 + z4 - z2 - z3)
+    bx, by, bz = 0.5 * (x1 + x2 - x3 - x4), 0.5 * (y1 + y2 - y3 - y4), 0.5 * (z1 + z2 - z3 - z4)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        na = np.sqrt(ax * ax + ay * ay + az * az)
+        size = np.sqrt(na * na + bx * bx + by * by + bz * bz)
+        ok = na > MARKER_DEGENERATE_TOL * size
+        ax, ay, az = ax / na, ay / na, az / na
+        nx, ny, nz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+        nn = np.sqrt(nx * nx + ny * ny + nz * nz)
+        ok &= nn > MARKER_DEGENERATE_TOL * size
+        nx, ny, nz = nx / nn, ny / nn, nz / nn
+    e2 = (ny * az - nz * ay, nz * ax - nx * az, nx * ay - ny * ax)
+    R = np.stack([np.stack([ax, e2[0], nx], -1), np.stack([ay, e2[1], ny], -1), np.stack([az, e2[2], nz], -1)], -2)
+    return R, ok
+
+
+def visual_error(W_s: np.ndarray, W_sd: np.ndarray) -> np.ndarray:
+    """``dW = W_s - W_sd`` (..., 6) with the three angle rows wrapped to (-pi, pi] (method.md §3).
+
+    Parameters
+    ----------
+    W_s, W_sd : (..., 6) ``[x_s, y_s, z_s]`` px, ``[alpha_s, beta_s, gamma_s]`` rad.
+    """
+    dW = np.asarray(W_s, float) - W_sd
+    dW[..., 3:] = np.pi - np.remainder(np.pi - dW[..., 3:], 2.0 * np.pi)
+    return dW
+
+
+def _pixel_pair(uv_l, uv_r) -> tuple[np.ndarray, np.ndarray]:
+    """Two pixel arrays (N, 2) [px] of the same shape (NaN allowed: unmeasured points), as floats."""
     uv_l = np.asarray(uv_l, dtype=float)
     uv_r = np.asarray(uv_r, dtype=float)
     if uv_l.ndim != 2 or uv_l.shape[1] != 2 or uv_r.shape != uv_l.shape:
         raise ShapeError(f"uv_l, uv_r: expected two (N, 2) arrays, got {uv_l.shape} and {uv_r.shape}")
-    return uv_l.tolist(), uv_r.tolist()
+    return uv_l, uv_r
+
+
+def _centroid(X: np.ndarray) -> np.ndarray:
+    """``x_s`` (..., 3): the mean of 4 visual points (..., 4, 3), summed in order."""
+    return 0.25 * (((X[..., 0, :] + X[..., 1, :]) + X[..., 2, :]) + X[..., 3, :])
+
+
+_ONE = np.zeros(1, int)  # the index of a batch of one
 
 
 def _frame_angular_jacobian(X: np.ndarray, dX: np.ndarray) -> np.ndarray:
@@ -601,29 +682,30 @@ def rig_orientation_errors(R_V_cl: np.ndarray, R_b_cl: np.ndarray, R_V_b_hat: np
     return se3.rotation_angles(R_true, as_array(R_V_b_hat, "R_V_b_hat", R_true.shape))
 
 
-def image_jacobian_inv(theta_s: np.ndarray, R_V_b: np.ndarray, rho: float) -> np.ndarray:
+def image_jacobian_inv(theta_s: np.ndarray, R_V_b: np.ndarray, rho) -> np.ndarray:
     """Closed-form inverse of :func:`image_jacobian`, ``blockdiag(R_V_b^T / rho, R_V_b^T T(theta_s))``
-    (6, 6) for one ``theta_s`` (3,) [rad]; finite even at the Euler singularity (no ``1 / cos beta``)."""
-    _, beta, gamma = (float(x) for x in theta_s)
-    return _image_jacobian_inv_of_rows(beta, gamma, np.asarray(R_V_b, float).tolist(), 1.0 / rho)
+    (..., 6, 6); finite even at the Euler singularity (no ``1 / cos beta``).
 
-
-def _image_jacobian_inv_of_rows(beta: float, gamma: float, R_V_b: list, k: float) -> np.ndarray:
-    # image_jacobian_inv of R_V_b given as nested float rows (a controller converts its constant matrix
-    # once) and k = 1 / rho. Python floats: a handful of 3x3 numpy products costs more than the whole
-    # measurement
-    cb, sb, cg, sg = math.cos(beta), math.sin(beta), math.cos(gamma), math.sin(gamma)
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R_V_b
+    Parameters
+    ----------
+    theta_s : (..., 3) rad
+    R_V_b : (..., 3, 3)
+    rho : float or (...,) px/m
+    """
+    theta_s = np.asarray(theta_s, float)
+    R = np.asarray(R_V_b, float)
+    beta, gamma = theta_s[..., 1], theta_s[..., 2]
+    cb, sb, cg, sg = np.cos(beta), np.sin(beta), np.cos(gamma), np.sin(gamma)
     t0, t1, t2 = cg * cb, sg * cb, -sb  # first column of T; the others are (-sg, cg, 0) and (0, 0, 1)
-    J = np.array([
-        k * r00, k * r10, k * r20, 0.0, 0.0, 0.0,
-        k * r01, k * r11, k * r21, 0.0, 0.0, 0.0,
-        k * r02, k * r12, k * r22, 0.0, 0.0, 0.0,
-        0.0, 0.0, 0.0, r00 * t0 + r10 * t1 + r20 * t2, -r00 * sg + r10 * cg, r20,
-        0.0, 0.0, 0.0, r01 * t0 + r11 * t1 + r21 * t2, -r01 * sg + r11 * cg, r21,
-        0.0, 0.0, 0.0, r02 * t0 + r12 * t1 + r22 * t2, -r02 * sg + r12 * cg, r22,
-    ])
-    J.shape = (6, 6)  # a flat list converts faster than a nested one, and this beats reshape()
+    k = 1.0 / np.asarray(rho, float)
+    shape = np.broadcast_shapes(theta_s.shape[:-1], R.shape[:-2], np.shape(k))
+    J = np.zeros(shape + (6, 6))
+    Rt = np.swapaxes(R, -1, -2)
+    J[..., :3, :3] = np.asarray(k)[..., None, None] * Rt
+    r0, r1, r2 = R[..., 0, :], R[..., 1, :], R[..., 2, :]  # rows of R: the columns of R^T
+    J[..., 3:, 3] = r0 * t0[..., None] + r1 * t1[..., None] + r2 * t2[..., None]
+    J[..., 3:, 4] = -r0 * sg[..., None] + r1 * cg[..., None]
+    J[..., 3:, 5] = r2
     return J
 
 
@@ -823,6 +905,9 @@ __all__ = [
     "image_jacobian_inv",
     "marker_points_frame",
     "pose_of_visual_pose",
+    "SpaceBatch",
+    "visual_error",
+    "visual_orientations",
     "rig_orientation_errors",
     "rig_orientation_from_marker",
     "sample_marker_poses_in_view",

@@ -41,14 +41,13 @@ from dataclasses import dataclass, field
 from enum import Enum
 from statistics import fmean
 
-import cv2
 import numpy as np
 
 from stereo6d import se3
 from stereo6d.camera import PinholeCamera
 from stereo6d.checks import as_array, as_transform
 from stereo6d.errors import ConfigError
-from stereo6d.features import point_interaction_matrix
+from stereo6d.features import interaction_matrices, point_interaction_matrix
 from stereo6d.plants import CommandKind, JointState, Observation, require_visible_pixels
 from stereo6d.runner import ControlOutput
 from stereo6d.stereo import StereoRig
@@ -107,20 +106,24 @@ def ibvs_velocity(J: np.ndarray, e: np.ndarray, gain: float, solver: Solver, dam
     cond : float
         ``sigma_max / sigma_min`` of ``J`` (inf when rank-deficient).
     """
-    # OpenCV's SVD (singular values descending, thin U): same factors as numpy.linalg.svd, at a third
-    # of the call overhead, which dominates for a 2N x 6 matrix
-    S, U, Vt = cv2.SVDecomp(np.ascontiguousarray(J, dtype=float))
-    S = S.ravel()
-    s_max, s_min = float(S[0]), float(S[-1])
-    cond = s_max / s_min if s_min > 0 else float("inf")
-    if solver is Solver.DAMPED_LEAST_SQUARES:
-        S_inv = S / (S * S + damping * damping)
-    elif s_min > PINV_RCOND * s_max:
-        S_inv = 1.0 / S
-    else:
-        S_inv = np.where(S > PINV_RCOND * s_max, 1.0 / np.maximum(S, np.finfo(float).tiny), 0.0)
+    u, cond = ibvs_velocity_batch(np.asarray(J, float)[None], np.asarray(e, float)[None], np.array([gain]), solver, np.array([damping]))
+    return u[0], float(cond[0])
+
+
+def ibvs_velocity_batch(J: np.ndarray, e: np.ndarray, gain: np.ndarray, solver: Solver, damping: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`ibvs_velocity` of a batch through one batched SVD: ``J`` (n, M, 6), ``e`` (n, M) px,
+    ``gain`` (n,) 1/s, ``damping`` (n,); returns ``u`` (n, 6) and ``cond`` (n,)."""
+    U, S, Vt = np.linalg.svd(J, full_matrices=False)
+    s_max, s_min = S[:, 0], S[:, -1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cond = np.where(s_min > 0, s_max / s_min, np.inf)
+        if solver is Solver.DAMPED_LEAST_SQUARES:
+            S_inv = S / (S * S + (damping * damping)[:, None])
+        else:
+            S_inv = np.where(S > PINV_RCOND * s_max[:, None], 1.0 / np.maximum(S, np.finfo(float).tiny), 0.0)
     # u = -gain V diag(S_inv) U^T e, as row-vector products (e U) and (.) Vt
-    return ((e @ U) * (-gain * S_inv)) @ Vt, cond
+    eU = np.einsum("nm,nmk->nk", e, U)
+    return np.einsum("nk,nkj->nj", eU * (-gain[:, None] * S_inv), Vt), cond
 
 
 def stereo_twist_map(R_c_b: np.ndarray, c_c: np.ndarray) -> np.ndarray:
@@ -137,11 +140,40 @@ def stereo_twist_map(R_c_b: np.ndarray, c_c: np.ndarray) -> np.ndarray:
     c_c : (3,) m
         The control point (marker centroid) in the camera frame.
     """
-    M = np.zeros((6, 6))
-    M[:3, :3] = R_c_b
-    M[:3, 3:] = se3.skew(c_c) @ R_c_b
-    M[3:, 3:] = R_c_b
+    return stereo_twist_maps(np.asarray(R_c_b, float), np.asarray(c_c, float))
+
+
+def stereo_twist_maps(R_c_b: np.ndarray, c_c: np.ndarray) -> np.ndarray:
+    """:func:`stereo_twist_map` over leading batch axes: ``M`` (..., 6, 6) of ``R_c_b`` (..., 3, 3) and
+    ``c_c`` (..., 3) [m]."""
+    shape = np.broadcast_shapes(R_c_b.shape[:-2], c_c.shape[:-1])
+    M = np.zeros(shape + (6, 6))
+    M[..., :3, :3] = R_c_b
+    M[..., :3, 3:] = np.cross(c_c[..., :, None], R_c_b, axis=-2)  # [c]x R, column by column
+    M[..., 3:, 3:] = R_c_b
     return M
+
+
+def stereo_interaction_matrix(uv: np.ndarray, Z: np.ndarray, P: np.ndarray, intrinsics: np.ndarray, R_c_b: np.ndarray) -> np.ndarray:
+    """The stacked eye-to-hand ``J_x = [L_l M_l; L_r M_r]`` (..., V 2N, 6) over leading batch axes.
+
+    Parameters
+    ----------
+    uv : (..., V, N, 2) px
+        Pixels per view.
+    Z : (..., V, N) m
+        Their depths (positive).
+    P : (..., V, N, 3) m
+        The points in each camera (the centroid of the twist map: :func:`stereo_twist_map`).
+    intrinsics : (..., V, 4) px
+        Nominal ``(fx, fy, cx, cy)`` per view.
+    R_c_b : (..., V, 3, 3)
+        Nominal orientation of the base frame in each camera.
+    """
+    L = interaction_matrices(uv, Z, intrinsics, eye_to_hand=True)  # (..., V, 2N, 6)
+    M = stereo_twist_maps(R_c_b, P.mean(axis=-2))  # (..., V, 6, 6)
+    J = np.matmul(L, M)
+    return J.reshape(*J.shape[:-3], J.shape[-3] * J.shape[-2], 6)
 
 
 @dataclass(frozen=True)
@@ -189,6 +221,8 @@ class IBVS:
     nominal_rig: StereoRig | None = None
     T_b_cl_nominal: np.ndarray | None = None
     _R_c_b: tuple[np.ndarray, ...] = field(init=False, repr=False)
+    _R_c_b_stack: np.ndarray | None = field(init=False, repr=False, default=None)
+    _intrinsics: np.ndarray | None = field(init=False, repr=False, default=None)
     _L_desired: np.ndarray | None = field(init=False, repr=False)
     _s_desired: np.ndarray = field(init=False, repr=False)
 
@@ -270,6 +304,8 @@ class IBVS:
             R_b_cl = as_transform(self.T_b_cl_nominal, "T_b_cl_nominal")[:3, :3]
             R_cl_b = R_b_cl.T
             object.__setattr__(self, "_R_c_b", (R_cl_b, self.nominal_rig.T_cr_cl[:3, :3] @ R_cl_b))
+            object.__setattr__(self, "_R_c_b_stack", np.stack(self._R_c_b))
+            object.__setattr__(self, "_intrinsics", np.stack([cam.intrinsics for cam in self.cameras]))
         else:
             object.__setattr__(self, "_R_c_b", ())
         object.__setattr__(self, "_s_desired", np.concatenate([uv.ravel() for uv in uv_d]))
@@ -303,12 +339,8 @@ class IBVS:
         Z, P_ks = depths
         if self.nominal_rig is None:
             return point_interaction_matrix(uvs[0], Z[0], self.cameras[0])
-        blocks = []
-        for k, (uv, cam) in enumerate(zip(uvs, self.cameras)):
-            P_k = P_ks[k] if P_ks is not None else cam.back_project(uv, Z[k])
-            L = point_interaction_matrix(uv, Z[k], cam, eye_to_hand=True)
-            blocks.append(L @ stereo_twist_map(self._R_c_b[k], P_k.mean(axis=0)))
-        return np.vstack(blocks)
+        P = np.stack([P_ks[k] if P_ks is not None else cam.back_project(uv, Z[k]) for k, (uv, cam) in enumerate(zip(uvs, self.cameras))])
+        return stereo_interaction_matrix(np.stack(uvs), Z, P, self._intrinsics, self._R_c_b_stack)
 
     def initial_state(self, obs: Observation, joints: JointState | None) -> None:
         """IBVS keeps no state."""

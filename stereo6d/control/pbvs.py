@@ -22,8 +22,8 @@ NaN for a fronto-parallel view of a centred one; ``SOLVEPNP_ITERATIVE`` needs an
 Eye-to-hand (stereo rig)::
 
     P_cl_hat    = triangulate(s_l, s_r; nominal rig)
-    T_cl_ee_hat = rigid alignment of the marker model P_ee to P_cl_hat (Kabsch, via scipy's
-                  Rotation.align_vectors; Umeyama without scale)
+    T_cl_ee_hat = rigid alignment of the marker model P_ee to P_cl_hat (Kabsch through the SVD of
+                  the cross-covariance; Umeyama without scale)
     T_step      = interp(inv(T_cl_ee_hat) @ T_cl_ee*_hat, lambda)   body-frame motion of the EE
     command     = (R_b_cl_nom dc_cl, R_b_cl_nom R_cl_ee_hat log(R_step)) / T_hold
 
@@ -39,12 +39,12 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from stereo6d import se3
 from stereo6d.camera import PinholeCamera
 from stereo6d.checks import all_finite, as_array, as_transform
 from stereo6d.errors import ConfigError, DegenerateGeometryError
+from stereo6d.linalg import matvec
 from stereo6d.plants import CommandKind, JointState, Observation, require_visible_pixels
 from stereo6d.runner import ControlOutput, frame_hold_s
 from stereo6d.stereo import StereoRig
@@ -80,8 +80,8 @@ def estimate_pose_pnp(P_t: np.ndarray, uv: np.ndarray, camera: PinholeCamera) ->
 
 def rigid_align(P_b: np.ndarray, P_a: np.ndarray) -> np.ndarray:
     """Rigid transform ``T_a_b`` (4, 4) minimising ``sum |P_a - T_a_b P_b|^2`` (Kabsch 1976; Umeyama
-    1991 without scale), through ``scipy.spatial.transform.Rotation.align_vectors`` on the centred
-    points.
+    1991 without scale) through the SVD of the centred points' cross-covariance
+    (:func:`rigid_align_batch`; tested against ``scipy.spatial.transform.Rotation.align_vectors``).
 
     Parameters
     ----------
@@ -102,8 +102,26 @@ def rigid_align(P_b: np.ndarray, P_a: np.ndarray) -> np.ndarray:
     S = np.linalg.svd(Q_b, compute_uv=False)
     if P_b.shape[0] < 3 or S[1] <= 1e-9 * S[0]:
         raise DegenerateGeometryError("rigid_align: expected >= 3 non-collinear model points")
-    R_a_b = Rotation.align_vectors(P_a - mu_a, Q_b)[0].as_matrix()
-    return se3.make_T(R_a_b, mu_a - R_a_b @ mu_b)
+    return rigid_align_batch(P_b[None], P_a[None])[0]
+
+
+def rigid_align_batch(P_b: np.ndarray, P_a: np.ndarray) -> np.ndarray:
+    """:func:`rigid_align` over a leading batch axis, without validation: ``T_a_b`` (n, 4, 4) of
+    point sets ``P_b``, ``P_a`` (n, N, 3) [m], through one batched SVD of the cross-covariances
+    ``H = sum (P_b - mu_b)(P_a - mu_a)^T``: ``R = V diag(1, 1, det(V U^T)) U^T`` (Kabsch)."""
+    mu_b, mu_a = P_b.mean(axis=1), P_a.mean(axis=1)
+    H = np.einsum("nki,nkj->nij", P_b - mu_b[:, None], P_a - mu_a[:, None])
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(np.matmul(U, Vt)))
+    d = np.where(d == 0, 1.0, d)
+    D = np.ones((len(H), 3))
+    D[:, 2] = d
+    R_a_b = np.matmul(np.swapaxes(Vt, -1, -2) * D[:, None, :], np.swapaxes(U, -1, -2))
+    T = np.zeros((len(H), 4, 4))
+    T[:, :3, :3] = R_a_b
+    T[:, :3, 3] = mu_a - np.einsum("nij,nj->ni", R_a_b, mu_b)
+    T[:, 3, 3] = 1.0
+    return T
 
 
 @dataclass(frozen=True)
@@ -253,15 +271,35 @@ class PBVSStereo:
         uv_l = require_visible_pixels(obs.views[0], "views[0]")
         uv_r = require_visible_pixels(obs.views[1], "views[1]")
         T_cl_ee = self.estimate_T_cl_ee(uv_l, uv_r)
-        T_delta = se3.inv(T_cl_ee) @ self._T_cl_ee_desired
-        T_step = se3.interpolate(T_delta, self.gain)
-        c_ee = self.P_ee.mean(axis=0)
-        R_cl_ee = T_cl_ee[:3, :3]
-        dc_cl = R_cl_ee @ (T_step[:3, :3] @ c_ee + T_step[:3, 3] - c_ee)
-        w_cl = R_cl_ee @ se3.log_so3(T_step[:3, :3])
-        R_b_cl = self.T_b_cl_nominal[:3, :3]
-        command = np.concatenate([R_b_cl @ dc_cl, R_b_cl @ w_cl]) / frame_hold_s(t, dt, self.vision_period)
-        return _new_step(obs, command, _log(T_delta))
+        command, T_delta = stereo_pbvs_commands(T_cl_ee[None], self._T_cl_ee_desired[None], np.array([self.gain]),
+                                                self.P_ee.mean(axis=0)[None], self.T_b_cl_nominal[None, :3, :3])
+        return _new_step(obs, command[0] / frame_hold_s(t, dt, self.vision_period), _log(T_delta[0]))
+
+
+def stereo_pbvs_commands(T_cl_ee: np.ndarray, T_cl_ee_desired: np.ndarray, gain: np.ndarray, c_ee: np.ndarray,
+                         R_b_cl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The stereo PBVS step of a batch (module docstring): the motion ``T_delta = inv(T_cl_ee)
+    T_cl_ee*`` (n, 4, 4), its fraction ``gain`` (n,), and the end-effector displacement it asks for
+    over one period, ``(R_b_cl dc_cl, R_b_cl R_cl_ee log(R_step))`` (n, 6) [m, rad] (divide by the
+    period for the command).
+
+    Parameters
+    ----------
+    T_cl_ee, T_cl_ee_desired : (n, 4, 4)
+        Estimated current and goal marker poses in the (nominal) left camera.
+    gain : (n,)
+    c_ee : (n, 3) m
+        The control point (marker centroid) in the end-effector frame.
+    R_b_cl : (n, 3, 3)
+        Assumed left-camera orientation in the base frame.
+    """
+    T_delta = np.matmul(se3.inv(T_cl_ee), T_cl_ee_desired)
+    R_step = se3.exp_so3(gain[:, None] * se3.log_so3(T_delta[:, :3, :3]))
+    p_step = gain[:, None] * T_delta[:, :3, 3]
+    R_cl_ee = T_cl_ee[:, :3, :3]
+    dc_cl = matvec(R_cl_ee, (matvec(R_step, c_ee) + p_step) - c_ee)
+    w_cl = matvec(R_cl_ee, se3.log_so3(R_step))
+    return np.concatenate([matvec(R_b_cl, dc_cl), matvec(R_b_cl, w_cl)], axis=1), T_delta
 
 
 def _log(T_delta: np.ndarray) -> dict:

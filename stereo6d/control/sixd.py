@@ -40,16 +40,18 @@ import numpy as np
 
 from stereo6d import se3
 from stereo6d.checks import as_array, as_transform
-from stereo6d.control.sliding_mode import SlidingModeGains, SurfaceState, velocity_step, visual_error
+from stereo6d.control.sliding_mode import SlidingModeGains, SurfaceState, velocity_step
 from stereo6d.errors import ConfigError
+from stereo6d.linalg import matvec
 from stereo6d.plants import CommandKind, JointState, Observation, require_visible_pixels
 from stereo6d.runner import ControlOutput
 from stereo6d.visual_space import (
     VisualMeasurement,
     VisualSpace,
-    _image_jacobian_inv_of_rows,
     image_jacobian,
     image_jacobian_cond,
+    image_jacobian_inv,
+    visual_error,
 )
 
 #: ``t -> (W_sd, W_sd_dot, W_sd_ddot)``, each (6,) [px, rad and rates] (see stereo6d.trajectories).
@@ -157,7 +159,6 @@ class SixDController:
         R = as_transform(se3.make_T(as_array(R_b_cl_assumed, "R_b_cl_assumed", (3, 3)), np.zeros(3)), "R_b_cl_assumed")[:3, :3]
         self.space = space
         self.R_hat_V_b = space.frame.R_V_cl @ R.T
-        self._R_hat_V_b_rows = self.R_hat_V_b.tolist()  # for the per-frame J_img_hat^-1 on floats
         self.gain = float(gain)
         self.law = law
         base = KINEMATIC_SMC_GAINS if smc_gains is None else smc_gains
@@ -200,8 +201,8 @@ class SixDController:
         """
         # measure() raises DegenerateGeometryError on unmeasured (NaN) pixels
         m = self.space.measure(obs.views[0].uv, obs.views[1].uv)
-        _, beta, gamma = m.W_s[3:].tolist()
-        J_hat_inv = _image_jacobian_inv_of_rows(beta, gamma, self._R_hat_V_b_rows, 1.0 / self.space.rho)
+        beta = float(m.W_s[4])
+        J_hat_inv = image_jacobian_inv(m.W_s[3:], self.R_hat_V_b, self.space.rho)
         J_hat = image_jacobian(m.W_s[3:], self.R_hat_V_b, self.space.rho) if self.law is SixDLaw.SLIDING_MODE else None
         return FrameCache(obs, m, J_hat, J_hat_inv, image_jacobian_cond(beta))
 
@@ -235,11 +236,10 @@ class SixDController:
         surface = None
         if self.law is SixDLaw.PROPORTIONAL:
             dW = visual_error(W_s, W_sd)
-            if self.trajectory is None:  # W_sd_dot = 0: u = -lambda J_hat^-1 dW, scaled in place
-                u = cache.J_hat_inv.dot(dW)  # .dot: the same product, half the call cost of @ here
-                u *= -self.gain
+            if self.trajectory is None:  # W_sd_dot = 0: u = -lambda J_hat^-1 dW
+                u = matvec(cache.J_hat_inv, dW) * -self.gain
             else:
-                u = cache.J_hat_inv.dot(Wd_dot - self.gain * dW)
+                u = matvec(cache.J_hat_inv, Wd_dot - self.gain * dW)
         else:
             u, surface, slog = velocity_step(state.surface, W_s, cache.J_hat, _EYE6, state.command, W_sd, Wd_dot, dt, self.smc_gains)
             dW = slog.dW

@@ -1,0 +1,601 @@
+"""Batched Monte Carlo: the trials of a set stepped together through the ideal eye-to-hand plant.
+
+The single-trial runner (:func:`stereo6d.runner.run`) steps one trial through Python; a Monte Carlo
+repeats the same small computation on hundreds of trials. Here the state of every trial is an array
+with a leading trial axis and one control step is a few array operations for all unfinished trials
+(the finished ones are masked out), with the runner's stopping rules applied per trial. Vision runs
+at every control step (the trial sets' loop), without latency.
+
+API::
+
+    outcomes = run_trials_batched([(trial_set, index), ...], method, options, traces=False)
+
+gives one :class:`stereo6d.trials.TrialOutcome` per item, in order, whose CSV row (status, steps,
+final errors, distances, ...) equals :func:`stereo6d.trials.run_trial`'s (tested per method); its
+``result.trace`` holds the runner's trace columns when ``traces=True`` (else it is empty and
+``T_true`` has the final pose only). The items may come from different trial sets (E2: one nominal
+rig per trial) that share the eye-to-hand setup, the marker and the ``controller`` loop settings.
+
+The laws are built from the single-trial controllers of the method's factory (so a batched law has
+the same goal, options and validation), then stepped on arrays:
+
+* ``6d`` / ``6d-smc`` (:class:`SixDBatch`): ``W_s`` by :class:`stereo6d.visual_space.SpaceBatch`,
+  ``J_img_hat^-1`` by :func:`stereo6d.visual_space.image_jacobian_inv`, the sliding surface of
+  method.md §3 (kinematic form, ``J_R = I``);
+* ``ibvs`` (:class:`IBVSBatch`): stacked ``L M`` of :func:`stereo6d.features.interaction_matrices`
+  and :func:`stereo6d.control.ibvs.stereo_twist_maps`, a batched SVD pseudo-inverse;
+* ``pbvs`` (:class:`PBVSBatch`): triangulation, Kabsch through a batched SVD
+  (:func:`stereo6d.control.pbvs.rigid_align_batch`), the ``lambda`` fraction of the remaining motion.
+
+A trial whose law would raise :class:`~stereo6d.errors.DegenerateGeometryError` in the single-trial
+path ends as there (``FEATURES_LOST`` when a feature is out of view, else ``SINGULAR``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from stereo6d import se3
+from stereo6d.camera import MIN_DEPTH, project_points
+from stereo6d.errors import ConfigError
+from stereo6d.linalg import matvec, transform
+from stereo6d.plants import marker_points_in_cameras
+from stereo6d.runner import LoopSettings, RunResult, Status
+
+#: Methods with a batched law (names of :data:`stereo6d.trials.METHODS`).
+BATCHED_METHODS = ("6d", "6d-smc", "ibvs", "pbvs")
+
+
+# ------------------------------------------------------------------------------------------ the plant
+class EndEffectorBatch:
+    """The ideal eye-to-hand plant (:class:`stereo6d.plants.FreeFlyingEndEffector`) of B trials.
+
+    State: ``T_b_ee`` (B, 4, 4). Command: the marker centroid's velocity and the angular velocity in
+    the base frame (B, 6), integrated exactly (``p_c <- p_c + v dt``, ``R <- exp(w dt) R``).
+
+    Parameters
+    ----------
+    intrinsics : (B, 2, 4) px
+        True ``(fx, fy, cx, cy)`` of the left and right cameras.
+    size : (B, 2, 2) px
+        Their ``(width, height)``.
+    T_c_b : (B, 2, 4, 4)
+        The base frame in the true left and right camera frames.
+    P_ee : (N, 3) m
+        Marker points in the end-effector frame.
+    T_b_ee : (B, 4, 4)
+        Initial poses.
+    pixel_noise_px : float
+    rngs : sequence of numpy.random.Generator or None
+        One per trial, drawn from as :meth:`FreeFlyingEndEffector.observe` draws (left view, then
+        right) when ``pixel_noise_px > 0``.
+    """
+
+    def __init__(self, intrinsics, size, T_c_b, P_ee, T_b_ee, pixel_noise_px: float = 0.0, rngs=None):
+        self.intrinsics = np.asarray(intrinsics, float)
+        self.size = np.asarray(size, float)
+        self.T_c_b = np.asarray(T_c_b, float)
+        self.o_cl_b = se3.inv(self.T_c_b[:, 0])[:, :3, 3]  # the left camera's position in the base frame
+        self.P_ee = np.asarray(P_ee, float)
+        self.c_ee = self.P_ee.mean(axis=0)
+        self.T_b_ee = np.array(T_b_ee, float)
+        self.pixel_noise_px = float(pixel_noise_px)
+        self.rngs = rngs
+
+    @property
+    def n(self) -> int:
+        return len(self.T_b_ee)
+
+    def distances(self, index: np.ndarray) -> np.ndarray:
+        """Distances (n,) [m] from the true left camera to the marker centroid of trials ``index``
+        (the trial sets' ``*_distance_m``)."""
+        T = self.T_b_ee[index]
+        c = self.c_ee
+        centroid = ((T[:, :3, 0] * c[0] + T[:, :3, 1] * c[1]) + T[:, :3, 2] * c[2]) + T[:, :3, 3]
+        return np.linalg.norm(centroid - self.o_cl_b[index], axis=1)
+
+    def points_in_cameras(self, T_b_ee: np.ndarray, index: np.ndarray) -> np.ndarray:
+        """Marker points (n, 2, N, 3) [m] in the left and right true camera frames of trials ``index``."""
+        return marker_points_in_cameras(self.T_c_b[index], T_b_ee, self.P_ee)
+
+    def features_at(self, T_b_ee: np.ndarray, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Exact pixels (n, 2, N, 2) and visibility (n, 2, N) with trials ``index`` at poses ``T_b_ee``."""
+        return project_points(self.points_in_cameras(T_b_ee, index), self.intrinsics[index], self.size[index])
+
+    def observe(self, index: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A frame of trials ``index``: pixels (n, 2, N, 2) (noisy when asked), visibility (n, 2, N),
+        and the true points (n, 2, N, 3) [m] in both cameras."""
+        P_c = self.points_in_cameras(self.T_b_ee[index], index)
+        uv, visible = project_points(P_c, self.intrinsics[index], self.size[index])
+        if self.pixel_noise_px > 0 and self.rngs is not None:
+            n_points = self.P_ee.shape[0]
+            for row, i in enumerate(index.tolist()):
+                rng = self.rngs[i]
+                for view in (0, 1):
+                    uv[row, view] += rng.normal(0.0, self.pixel_noise_px, (n_points, 2))
+        return uv, visible, P_c
+
+    def apply(self, command: np.ndarray, dt: float, index: np.ndarray) -> None:
+        """Hold ``command`` (n, 6) for ``dt`` [s] on trials ``index``; the arithmetic of
+        :meth:`FreeFlyingEndEffector.apply`."""
+        E = se3.exp_so3(command[:, 3:] * dt)
+        T = self.T_b_ee[index]
+        R = T[:, :3, :3]
+        R_new = (E[:, :, 0, None] * R[:, None, 0, :] + E[:, :, 1, None] * R[:, None, 1, :]) + E[:, :, 2, None] * R[:, None, 2, :]
+        c = self.c_ee
+        D = R - R_new
+        T[:, :3, 3] = (((T[:, :3, 3] + D[:, :, 0] * c[0]) + D[:, :, 1] * c[1]) + D[:, :, 2] * c[2]) + command[:, :3] * dt
+        T[:, :3, :3] = R_new
+        self.T_b_ee[index] = T
+
+
+# -------------------------------------------------------------------------------------------- the laws
+@dataclass
+class LawStep:
+    """One batched law step for n trials: ``command`` (n, 6), ``ok`` (n,) (False where the
+    single-trial law raises DegenerateGeometryError), ``cond`` (n,) and per-step log columns."""
+
+    command: np.ndarray
+    ok: np.ndarray
+    cond: np.ndarray
+    log: dict[str, np.ndarray]
+
+
+class SixDBatch:
+    """The 6D laws (:class:`stereo6d.control.sixd.SixDController`, fixed goal) of B trials."""
+
+    def __init__(self, controllers: Sequence):
+        from stereo6d.control.sixd import SixDLaw
+        from stereo6d.visual_space import SpaceBatch
+
+        first = controllers[0]
+        if any(c.trajectory is not None for c in controllers):
+            raise ConfigError("batch: the 6D laws are batched for a fixed goal only")
+        if any(c.law is not first.law for c in controllers):
+            raise ConfigError("batch: expected one 6D law for every trial")
+        self.sliding = first.law is SixDLaw.SLIDING_MODE
+        self.space = SpaceBatch([c.space for c in controllers])
+        self.R_hat_V_b = np.stack([c.R_hat_V_b for c in controllers])
+        self.W_sd = np.stack([c.W_sd for c in controllers])
+        self.gain = np.array([c.gain for c in controllers])
+        self.max_linear = np.array([np.inf if c.max_linear_speed is None else c.max_linear_speed for c in controllers])
+        self.max_angular = np.array([np.inf if c.max_angular_speed is None else c.max_angular_speed for c in controllers])
+        n = len(controllers)
+        self.previous = np.zeros((n, 6))  # the executed twist on a kinematic plant
+        if self.sliding:
+            gains = [c.smc_gains for c in controllers]
+            if any(g.variant is not gains[0].variant for g in gains):
+                raise ConfigError("batch: expected one sliding-mode variant for every trial")
+            self.smc = gains[0]
+            self.alpha = np.array([g.alpha for g in gains])
+            self.kappa = np.array([g.kappa for g in gains])
+            self.lam = np.array([g.lam for g in gains])
+            self.gamma_rows = np.stack([g.gamma_rows for g in gains])
+            self.S0 = np.full((n, 6), np.nan)
+            self.elapsed = np.zeros(n)
+            self.sigma = np.zeros((n, 6))
+
+    def step(self, index: np.ndarray, uv: np.ndarray, P_c: np.ndarray, dt: float, period: float) -> LawStep:
+        from stereo6d.visual_space import image_jacobian_cond, image_jacobian_inv, visual_error
+
+        W_s, _, ok = self.space.measure(uv[:, 0], uv[:, 1], index)
+        theta = W_s[:, 3:]
+        J_inv = image_jacobian_inv(theta, self.R_hat_V_b[index], self.space.rho[index])
+        cos_beta = np.cos(theta[:, 1])
+        cond = image_jacobian_cond(theta[:, 1])
+        dW = visual_error(W_s, self.W_sd[index])
+        log = {"W_s": W_s, "cos_beta_s": cos_beta, "cond": cond}
+        if not self.sliding:
+            u = matvec(J_inv, dW) * -self.gain[index, None]
+        else:
+            u, surface_log, ok_surface = self._sliding_step(index, theta, dW, J_inv, dt)
+            ok &= ok_surface
+            log.update(surface_log)
+        log["dW"] = dW
+        return LawStep(self._saturate(u, index), ok, cond, log)
+
+    def _sliding_step(self, index, theta, dW, J_inv, dt):
+        # velocity_step of stereo6d.control.sliding_mode with J_R = I: dW_dot = J_img_hat u_prev - 0
+        from stereo6d.control.sliding_mode import SlidingModeVariant
+        from stereo6d.visual_space import GIMBAL_COS_EPS, image_jacobian
+
+        ok = np.abs(np.cos(theta[:, 1])) >= GIMBAL_COS_EPS  # image_jacobian raises at the singularity
+        safe = np.where(ok[:, None], theta, 0.0)
+        J = image_jacobian(safe, self.R_hat_V_b[index], self.space.rho[index, None, None])
+        dW_dot = matvec(J, self.previous[index])
+        alpha = self.alpha[index, None]
+        alpha_x = alpha * dW
+        S = dW_dot + alpha_x
+        if self.smc.variant is SlidingModeVariant.FIRST_ORDER_SIGN:
+            S_d, sigma, Wr_dot = np.zeros_like(S), np.zeros_like(S), -alpha_x
+        else:
+            first = np.isnan(self.S0[index, 0])
+            S0 = np.where(first[:, None], S, self.S0[index])
+            S_d = S0 * np.exp(-self.kappa[index] * self.elapsed[index])[:, None]
+            S_s = S - S_d
+            sigma = self.sigma[index] + dt * np.tanh(self.lam[index, None] * S_s)
+            Wr_dot = (-alpha_x + S_d) - self.gamma_rows[index] * sigma
+            self.S0[index] = S0
+            self.elapsed[index] += dt
+            self.sigma[index] = sigma
+        return matvec(J_inv, Wr_dot), {"S": S, "S_d": S_d, "sigma": sigma}, ok
+
+    def _saturate(self, u: np.ndarray, index: np.ndarray) -> np.ndarray:
+        with np.errstate(divide="ignore"):
+            scale = np.minimum(1.0, np.minimum(self.max_linear[index] / np.maximum(np.linalg.norm(u[:, :3], axis=1), 1e-300),
+                                               self.max_angular[index] / np.maximum(np.linalg.norm(u[:, 3:], axis=1), 1e-300)))
+        return np.where((scale < 1.0)[:, None], u * scale[:, None], u)
+
+    def applied(self, index: np.ndarray, command: np.ndarray) -> None:
+        """The commands of trials ``index`` were applied (the next step's executed twist)."""
+        self.previous[index] = command
+
+
+class IBVSBatch:
+    """Stacked stereo eye-to-hand IBVS (:class:`stereo6d.control.ibvs.IBVS`) of B trials."""
+
+    def __init__(self, controllers: Sequence, plant: EndEffectorBatch):
+        from stereo6d.control.ibvs import DepthMode, InteractionMatrix
+
+        first = controllers[0]
+        for name in ("interaction", "depth", "solver"):
+            if any(getattr(c, name) is not getattr(first, name) for c in controllers):
+                raise ConfigError(f"batch: expected one IBVS {name} for every trial")
+        if any(c.nominal_rig is None for c in controllers):
+            raise ConfigError("batch: IBVS is batched for the eye-to-hand stereo setup only")
+        self.interaction, self.depth, self.solver = first.interaction, first.depth, first.solver
+        self.DepthMode, self.InteractionMatrix = DepthMode, InteractionMatrix
+        self.intrinsics = np.stack([[cam.intrinsics for cam in c.cameras] for c in controllers])  # (B, 2, 4)
+        self.R_c_b = np.stack([np.stack(c._R_c_b) for c in controllers])  # (B, 2, 3, 3)
+        self.s_desired = np.stack([c._s_desired for c in controllers])
+        self.gain = np.array([c.gain for c in controllers])
+        self.damping = np.array([c.damping for c in controllers])
+        self.Z_constant = np.array([np.nan if c.Z_constant is None else c.Z_constant for c in controllers])
+        self.Z_desired = np.stack([c.Z_desired for c in controllers]) if first.Z_desired is not None else None
+        self.L_desired = np.stack([c._L_desired for c in controllers]) if first._L_desired is not None else None
+        if self.depth is DepthMode.ESTIMATED:
+            from stereo6d.stereo import RigBatch
+
+            self.rigs = RigBatch([c.nominal_rig for c in controllers])
+
+    def step(self, index: np.ndarray, uv: np.ndarray, P_c: np.ndarray, dt: float, period: float) -> LawStep:
+        from stereo6d.control.ibvs import ibvs_velocity_batch, stereo_interaction_matrix
+
+        n = len(index)
+        ok = np.isfinite(uv).all(axis=(1, 2, 3))
+        e = uv.reshape(n, -1) - self.s_desired[index]
+        if self.interaction is self.InteractionMatrix.DESIRED:
+            J = self.L_desired[index]
+            depth_mean = np.full(n, float(np.mean(self.Z_desired)) if self.Z_desired is not None else np.nan)
+        else:
+            if self.depth is self.DepthMode.ESTIMATED:
+                P_cl, ok_t = self.rigs.triangulate(uv[:, 0], uv[:, 1], index)
+                ok &= ok_t
+                T_cr_cl = self.rigs.T_cr_cl[index]
+                P_cr = transform(T_cr_cl[:, :3, :3], T_cr_cl[:, :3, 3], P_cl)
+                P = np.stack([P_cl, P_cr], axis=1)  # (n, 2, N, 3)
+                Z = P[..., 2]
+            else:
+                if self.depth is self.DepthMode.TRUE:
+                    Z = P_c[..., 2].copy()
+                elif self.depth is self.DepthMode.CONSTANT:
+                    Z = np.broadcast_to(self.Z_constant[index, None, None], uv.shape[:3]).copy()
+                else:
+                    Z = self.Z_desired[index].copy()
+                with np.errstate(invalid="ignore"):
+                    ok &= (Z > MIN_DEPTH).all(axis=(1, 2))  # back_project's bound (the tighter one)
+                f = self.intrinsics[index][:, :, None, :]
+                with np.errstate(invalid="ignore"):
+                    xy = np.stack([(uv[..., 0] - f[..., 2]) / f[..., 0], (uv[..., 1] - f[..., 3]) / f[..., 1]], axis=-1)
+                P = np.concatenate([xy * Z[..., None], Z[..., None]], axis=-1)
+            with np.errstate(invalid="ignore"):
+                ok &= (Z > 0).all(axis=(1, 2))
+            Zs = np.where(ok[:, None, None], Z, 1.0)
+            uvs = np.where(ok[:, None, None, None], uv, 0.0)
+            Ps = np.where(ok[:, None, None, None], P, 0.0)
+            J = stereo_interaction_matrix(uvs, Zs, Ps, self.intrinsics[index], self.R_c_b[index])
+            depth_mean = Z[:, 0].mean(axis=1)
+            if self.interaction is self.InteractionMatrix.MEAN:
+                J = 0.5 * (J + self.L_desired[index])
+        e = np.where(ok[:, None], e, 0.0)
+        u, cond = ibvs_velocity_batch(J, e, self.gain[index], self.solver, self.damping[index])
+        return LawStep(u, ok, cond, {"cond": cond, "depth_mean_m": depth_mean})
+
+    def applied(self, index: np.ndarray, command: np.ndarray) -> None:
+        """IBVS keeps no state."""
+
+
+class PBVSBatch:
+    """Stereo eye-to-hand PBVS (:class:`stereo6d.control.pbvs.PBVSStereo`) of B trials, vision at
+    every control step (the fraction ``lambda`` per step)."""
+
+    def __init__(self, controllers: Sequence):
+        from stereo6d.stereo import RigBatch
+
+        self.rigs = RigBatch([c.nominal_rig for c in controllers])
+        self.P_ee = np.stack([c.P_ee for c in controllers])
+        self.T_cl_ee_desired = np.stack([c._T_cl_ee_desired for c in controllers])
+        self.R_b_cl = np.stack([c.T_b_cl_nominal[:3, :3] for c in controllers])
+        self.gain = np.array([c.gain for c in controllers])
+
+    def step(self, index: np.ndarray, uv: np.ndarray, P_c: np.ndarray, dt: float, period: float) -> LawStep:
+        from stereo6d.control.pbvs import rigid_align_batch, stereo_pbvs_commands
+
+        n = len(index)
+        P_cl, ok = self.rigs.triangulate(uv[:, 0], uv[:, 1], index)
+        P_cl = np.where(ok[:, None, None], P_cl, self.P_ee[index])
+        T_cl_ee = rigid_align_batch(self.P_ee[index], P_cl)
+        command, T_delta = stereo_pbvs_commands(T_cl_ee, self.T_cl_ee_desired[index], self.gain[index],
+                                                self.P_ee[index].mean(axis=1), self.R_b_cl[index])
+        dp, dr = se3.pose_errors(T_delta, np.eye(4))
+        log = {"cond": np.full(n, np.nan), "est_position_error_m": dp, "est_rotation_error_deg": np.degrees(dr)}
+        return LawStep(command / period, ok, log["cond"], log)
+
+    def applied(self, index: np.ndarray, command: np.ndarray) -> None:
+        """PBVS at every frame keeps no state."""
+
+
+# -------------------------------------------------------------------------------------------- the loop
+@dataclass
+class BatchResult:
+    """Per trial (B,): status, steps, message, whether a feature left an image, the distances, the
+    time of the last step; the final poses (B, 4, 4); per-trial traces when recorded."""
+
+    status: list[Status]
+    steps: np.ndarray
+    message: list[str]
+    left_image: np.ndarray
+    t_last: np.ndarray
+    T_final: np.ndarray
+    distance_initial: np.ndarray
+    distance_max: np.ndarray
+    distance_final: np.ndarray
+    traces: list[dict[str, np.ndarray]] | None
+    poses: list[np.ndarray] | None
+
+
+def run_batch(plant: EndEffectorBatch, law, settings: LoopSettings, uv_desired: np.ndarray, T_desired: np.ndarray,
+              *, traces: bool = False) -> BatchResult:
+    """Step B trials together with :func:`stereo6d.runner.run`'s stopping rules (vision every control
+    step, no latency).
+
+    Parameters
+    ----------
+    plant : EndEffectorBatch
+    law : SixDBatch, IBVSBatch or PBVSBatch
+    settings : LoopSettings
+        ``vision_period`` None (or the control period) and ``latency_frames`` 0.
+    uv_desired : (B, 2, N, 2) px
+        Desired features (the feature error and the convergence test).
+    T_desired : (B, 4, 4)
+        Desired poses (the ground-truth pose errors of the traces).
+    traces : bool
+        Record the per-step trace of every trial (``t``, ``feature_error_px``, ``all_visible``,
+        ``fresh_frame``, ``position_error_m``, ``rotation_error_deg``, the law's log, ``command``)
+        and the poses it went through.
+    """
+    if settings.latency_frames != 0 or (settings.vision_period is not None and settings.vision_period > settings.control_period):
+        raise ConfigError("batch: expected vision at every control step without latency")
+    B, dt, factor, tol = plant.n, settings.control_period, settings.divergence_factor, settings.feature_tolerance_px
+    status: list[Status | None] = [None] * B
+    message = [""] * B
+    steps = np.zeros(B, int)
+    left_image = np.zeros(B, bool)
+    t_last = np.full(B, np.nan)
+    records: list[tuple[np.ndarray, int, dict]] = []
+    poses: list[list[np.ndarray]] | None = [[plant.T_b_ee[i].copy()] for i in range(B)] if traces else None
+    everyone = np.arange(B)
+    distance_initial = plant.distances(everyone)
+    distance_max = distance_initial.copy()
+    uv, visible, P_c = plant.observe(everyone)
+    initial_error = _feature_errors(uv, uv_desired)
+    initial_depth = P_c[:, 0, :, 2].mean(axis=1)
+    active = everyone
+    clock = previous_clock = 0.0  # plant.time, summed as the single plants sum it
+    for k in range(settings.max_steps):
+        if not active.size:
+            break
+        if k > 0:
+            previous_clock, clock = clock, clock + dt
+            uv, visible, P_c = plant.observe(active)
+        t = k * dt
+        all_visible = visible.all(axis=(1, 2))
+        err = _feature_errors(uv, uv_desired[active])
+        depth_ratio = P_c[:, 0, :, 2].mean(axis=1) / initial_depth[active]
+        # the frame's stopping rules, in the runner's order
+        stop = np.zeros(len(active), bool)
+        codes: list[tuple[np.ndarray, Status, Any]] = []
+        if settings.on_features_lost == "stop":
+            codes.append((~all_visible, Status.FEATURES_LOST, lambda i: "a feature left an image"))
+        if tol is not None:
+            codes.append((err < tol, Status.CONVERGED, lambda i: ""))
+        initial = initial_error[active]
+        with np.errstate(invalid="ignore"):
+            codes.append((all_visible & np.isfinite(initial) & (err > factor * np.maximum(initial, 1.0)), Status.DIVERGED,
+                          lambda i: f"feature error {err[i]:.3g} px > {factor} x initial"))
+            codes.append((depth_ratio > factor, Status.DIVERGED, lambda i: f"mean depth {depth_ratio[i]:.3g} x initial > {factor}"))
+        for mask, code, text in codes:
+            for i in np.flatnonzero(mask & ~stop).tolist():
+                status[active[i]], message[active[i]] = code, text(i)
+            stop |= mask
+        go = np.flatnonzero(~stop)
+        # the time since the previous frame, as the plants' clocks (sums of dt) give it
+        period = dt if k == 0 or clock - previous_clock <= dt else clock - previous_clock
+        out = law.step(active[go], uv[go], P_c[go], dt, period) if go.size else None
+        degenerate = np.zeros(len(active), bool)
+        output_stop = np.zeros(len(active), bool)
+        if out is not None:
+            degenerate[go] = ~out.ok
+            for i in go[~out.ok].tolist():
+                status[active[i]] = Status.FEATURES_LOST if not all_visible[i] else Status.SINGULAR
+                message[active[i]] = "degenerate geometry (a point not measured, behind a camera, or a degenerate marker image)"
+            finite = np.isfinite(out.command).all(axis=1)
+            with np.errstate(invalid="ignore"):
+                singular = out.cond > settings.cond_limit
+            for j in np.flatnonzero(out.ok).tolist():
+                i = go[j]
+                if not finite[j]:
+                    status[active[i]], message[active[i]], output_stop[i] = Status.DIVERGED, "non-finite command (not applied)", True
+                elif singular[j]:
+                    status[active[i]], message[active[i]], output_stop[i] = Status.SINGULAR, f"cond {out.cond[j]:.3g} > {settings.cond_limit:.3g}", True
+        # every active trial records this step
+        steps[active] += 1
+        t_last[active] = t
+        left_image[active] |= ~all_visible
+        if traces:
+            columns = {"feature_error_px": err, "all_visible": all_visible, "fresh_frame": np.full(len(active), k > 0),
+                       "T": plant.T_b_ee[active].copy()}
+            if out is not None:
+                with_output = np.zeros(len(active), bool)
+                with_output[go[out.ok]] = True
+                columns["_output"] = with_output
+                for key, value in {**out.log, "command": out.command}.items():
+                    full = np.full((len(active),) + value.shape[1:], np.nan)
+                    full[go] = value
+                    columns[key] = full
+            records.append((active.copy(), k, columns))
+        apply = np.zeros(len(active), bool)
+        if out is not None:
+            apply[go] = out.ok
+        apply &= ~output_stop
+        if apply.any():
+            rows = np.flatnonzero(apply)
+            command = out.command[np.searchsorted(go, rows)]
+            law.applied(active[rows], command)
+            plant.apply(command, dt, active[rows])
+            distance_max[active[rows]] = np.maximum(distance_max[active[rows]], plant.distances(active[rows]))
+            if traces:
+                for i, T in zip(active[rows].tolist(), plant.T_b_ee[active[rows]]):
+                    poses[i].append(T.copy())
+        active = active[apply]
+    final = Status.MAX_STEPS if tol is not None else Status.COMPLETED
+    status = [final if s is None else s for s in status]
+    trace_list = _assemble_traces(records, B, dt, T_desired) if traces else None
+    return BatchResult(status, steps, message, left_image, t_last, plant.T_b_ee.copy(), distance_initial, distance_max,
+                       plant.distances(everyone), trace_list,
+                       [np.array(p) for p in poses] if traces else None)
+
+
+def _feature_errors(uv: np.ndarray, uv_desired: np.ndarray) -> np.ndarray:
+    """Largest pixel distance to the goal over every point of every view (n,) (NaN when a point is
+    not measured): :func:`stereo6d.runner.feature_error_px` per trial."""
+    d = uv - uv_desired
+    distances = np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]).reshape(len(uv), -1)
+    with np.errstate(invalid="ignore"):
+        return np.where(np.isnan(distances).any(axis=1), np.nan, distances.max(axis=1, initial=-np.inf))
+
+
+def _assemble_traces(records, B: int, dt: float, T_desired: np.ndarray) -> list[dict[str, np.ndarray]]:
+    """Per-trial trace columns from the per-step records (the runner's column names)."""
+    per_trial: list[list[tuple[int, dict, int]]] = [[] for _ in range(B)]
+    for active, k, columns in records:
+        for row, i in enumerate(active.tolist()):
+            per_trial[i].append((k, columns, row))
+    traces = []
+    for i, entries in enumerate(per_trial):
+        trace: dict[str, np.ndarray] = {"t": np.array([k * dt for k, _, _ in entries])}
+        keys = [key for key in entries[0][1] if key not in ("T", "_output")] if entries else []
+        extra = sorted({key for _, cols, _ in entries for key in cols} - {"T", "_output", "feature_error_px", "all_visible", "fresh_frame"})
+        for key in ("feature_error_px", "all_visible", "fresh_frame"):
+            if key in keys:
+                trace[key] = np.array([cols[key][row] for _, cols, row in entries])
+        T = np.array([cols["T"][row] for _, cols, row in entries])
+        if len(T):
+            dp, dr = se3.pose_errors(T, T_desired[i])
+            trace["position_error_m"], trace["rotation_error_deg"] = dp, np.degrees(dr)
+        for key in extra:
+            example = next(cols[key][row] for _, cols, row in entries if key in cols)
+            fill = np.full(np.shape(example), np.nan)
+            values = []
+            for _, cols, row in entries:
+                has = key in cols and cols["_output"][row]
+                values.append(cols[key][row] if has else fill)
+            trace[key] = np.array(values, float)
+        traces.append(trace)
+    return traces
+
+
+# --------------------------------------------------------------------------------------- trial sets
+def run_trials_batched(items: Sequence[tuple[Any, int]], method: str, options: Mapping[str, Any] | None = None,
+                       *, traces: bool = False) -> list:
+    """Run trials ``items`` (``(trial_set, index)`` pairs) with ``method`` stepped together.
+
+    Returns
+    -------
+    list of TrialOutcome
+        One per item, in order, rows as :func:`stereo6d.trials.run_trial` (see the module docstring).
+
+    Raises
+    ------
+    ConfigError
+        A method without a batched law, a setup other than eye-to-hand stereo, or items whose loop
+        settings or marker differ.
+    """
+    from stereo6d.trials import SUCCESS_TOLERANCE, Setup, TrialOutcome, _trial_rng, build_controller, make_plant
+
+    if method not in BATCHED_METHODS:
+        raise ConfigError(f"method: expected one of {list(BATCHED_METHODS)} for the batched path, found {method!r}")
+    if not items:
+        return []
+    sets = [ts for ts, _ in items]
+    first = sets[0]
+    for ts in sets:
+        if ts.setup is not Setup.EYE_TO_HAND_STEREO:
+            raise ConfigError(f"setup: the batched path runs 'eye_to_hand_stereo', found {ts.setup.value!r}")
+        c, c0 = ts.controller, first.controller
+        if (c.dt, c.max_steps, c.feature_tolerance_px, c.on_features_lost) != (c0.dt, c0.max_steps, c0.feature_tolerance_px, c0.on_features_lost):
+            raise ConfigError("controller: the batched trials must share dt, max_steps, feature_tolerance_px and on_features_lost")
+        if not np.array_equal(ts.points, first.points) or ts.pixel_noise_px != first.pixel_noise_px:
+            raise ConfigError("marker_points, pixel_noise_px: the batched trials must share them")
+    trials = [ts.trials[i] for ts, i in items]
+    plants = [make_plant(ts, trial) for ts, trial in zip(sets, trials)]
+    controllers = [build_controller(method, ts, trial, plant, {**ts.controller.options, **(options or {})})
+                   for ts, trial, plant in zip(sets, trials, plants)]
+    desired = [plant.features_at(trial.T_desired) for plant, trial in zip(plants, trials)]
+    uv_desired = np.stack([np.stack([v.uv for v in obs.views]) for obs in desired])
+    T_desired = np.stack([trial.T_desired for trial in trials])
+    T_c_b, intrinsics, size = (np.stack(arrays) for arrays in zip(*(p._cameras() for p in plants)))
+    rngs = [_trial_rng(ts, i) for ts, i in items]
+    plant = EndEffectorBatch(intrinsics, size, T_c_b, first.points, np.stack([t.T_initial for t in trials]),
+                             first.pixel_noise_px, rngs)
+    if method in ("6d", "6d-smc"):
+        law = SixDBatch(controllers)
+    elif method == "ibvs":
+        law = IBVSBatch(controllers, plant)
+    else:
+        law = PBVSBatch(controllers)
+    result = run_batch(plant, law, first.controller.loop_settings(), uv_desired, T_desired, traces=traces)
+    # rows as run_trial's
+    everyone = np.arange(len(items))
+    uv_final, _ = plant.features_at(result.T_final, everyone)
+    final_errors = _feature_errors(uv_final, uv_desired)
+    dp, dr = se3.pose_errors(result.T_final, T_desired)
+    outcomes = []
+    for i, (ts, trial) in enumerate(zip(sets, trials)):
+        tol_p, tol_r = SUCCESS_TOLERANCE[ts.setup]
+        T_path = result.poses[i] if result.poses is not None else None
+        st = result.status[i]
+        row = {
+            "id": trial.id,
+            "status": st.value,
+            "steps": int(result.steps[i]),
+            "final_feature_error_px": float(final_errors[i]),
+            "final_position_error_m": float(dp[i]),
+            "final_rotation_error_deg": math.degrees(dr[i]),
+            "features_left_image": bool(result.left_image[i]),
+            "success": bool(dp[i] < tol_p and math.degrees(dr[i]) < tol_r),
+            "initial_distance_m": float(result.distance_initial[i]),
+            "max_distance_m": float(result.distance_max[i]),
+            "final_distance_m": float(result.distance_final[i]),
+            "time_to_converge_s": float(result.t_last[i]) if st is Status.CONVERGED else float("nan"),
+            "message": result.message[i],
+        }
+        trace = result.traces[i] if result.traces is not None else {}
+        run_result = RunResult(st, int(result.steps[i]), trace, [], result.message[i])
+        outcomes.append(TrialOutcome(row, run_result, T_path if T_path is not None else result.T_final[i][None]))
+    return outcomes

@@ -1,0 +1,26 @@
+"""Small products over leading batch axes, written so that one trial and a batch of trials round alike.
+
+A BLAS call may sum a product in a different order for a (6, 6) matrix than for a stack of them; the
+batched Monte Carlo (:mod:`stereo6d.batch`) must give the single-trial runner's results to rounding,
+and on the trials that sit on a knife edge (a half turn about the optical axis) rounding decides the
+path. These sum column by column, in index order, for any batch shape.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def matvec(A: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``A x`` (..., r) for ``A`` (..., r, c) and ``x`` (..., c), summed over the columns in order."""
+    out = A[..., 0] * x[..., 0, None]
+    for j in range(1, A.shape[-1]):
+        out = out + A[..., j] * x[..., j, None]
+    return out
+
+
+def transform(R: np.ndarray, t: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """``R P + t`` (..., N, 3) of points ``P`` (..., N, 3) for rotations ``R`` (..., 3, 3) and
+    translations ``t`` (..., 3), summed in order (``(R0 x + R1 y) + R2 z``, then ``+ t``)."""
+    R = R[..., None, :, :]
+    return ((R[..., 0] * P[..., 0, None] + R[..., 1] * P[..., 1, None]) + R[..., 2] * P[..., 2, None]) + t[..., None, :]

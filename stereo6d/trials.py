@@ -397,6 +397,19 @@ def run_trial(trial_set: TrialSet, index: int, method: str, options: Mapping[str
     return TrialOutcome(row, result, np.array(poses))
 
 
+#: Trials stepped together by :func:`run_trials` on the batched path (memory grows with it when
+#: traces are kept: a trial of 2000 steps keeps about 0.5 MB).
+BATCH_SIZE = 500
+
+
+def is_batched(trial_set: TrialSet, method: str) -> bool:
+    """Whether :func:`run_trials` steps the trials of ``trial_set`` together (:mod:`stereo6d.batch`):
+    eye-to-hand sets with a method that has a batched law."""
+    from stereo6d.batch import BATCHED_METHODS
+
+    return trial_set.setup is Setup.EYE_TO_HAND_STEREO and method in BATCHED_METHODS
+
+
 def run_trials(
     trial_set: TrialSet,
     method: str,
@@ -410,6 +423,8 @@ def run_trials(
     :data:`EXTRA_COLUMNS`), ``out_dir/summary.json`` (``method, n, converged, success_rate`` and
     more), ``out_dir/trial_set.json`` (the resolved set) and, with ``save_traces``,
     ``out_dir/traces/<id>.npz`` (the runner's trace columns and ``T_true``), all atomically.
+    Eye-to-hand sets with a batched method step :data:`BATCH_SIZE` trials together
+    (:func:`stereo6d.batch.run_trials_batched`, the same rows as :func:`run_trial`).
 
     Returns
     -------
@@ -420,11 +435,23 @@ def run_trials(
 
     out_dir = Path(out_dir)
     rows = []
-    for i in tqdm(range(len(trial_set.trials)), desc=f"{method} trials", file=sys.stderr, disable=not progress):
-        outcome = run_trial(trial_set, i, method, options)
-        rows.append(outcome.row)
-        if save_traces:
-            write_npz(out_dir / "traces" / f"{outcome.row['id']}.npz", {**outcome.result.trace, "T_true": outcome.T_true})
+    n_trials = len(trial_set.trials)
+    batched = is_batched(trial_set, method)
+    chunk = BATCH_SIZE if batched else 1
+    with tqdm(total=n_trials, desc=f"{method} trials", file=sys.stderr, disable=not progress) as bar:
+        for start in range(0, n_trials, chunk):
+            indices = range(start, min(start + chunk, n_trials))
+            if batched:
+                from stereo6d.batch import run_trials_batched
+
+                outcomes = run_trials_batched([(trial_set, i) for i in indices], method, options, traces=save_traces)
+            else:
+                outcomes = [run_trial(trial_set, i, method, options) for i in indices]
+            for outcome in outcomes:
+                rows.append(outcome.row)
+                if save_traces:
+                    write_npz(out_dir / "traces" / f"{outcome.row['id']}.npz", {**outcome.result.trace, "T_true": outcome.T_true})
+            bar.update(len(indices))
     n = len(rows)
     summary = {
         "method": method,

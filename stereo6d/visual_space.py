@@ -113,17 +113,21 @@ def euler_zyx(R: np.ndarray) -> np.ndarray:
     (..., 3) rad.
     """
     R = np.asarray(R, dtype=float)
-    cb = np.sqrt(R[..., 0, 0] * R[..., 0, 0] + R[..., 1, 0] * R[..., 1, 0])
-    beta = np.arctan2(-R[..., 2, 0], cb)
-    alpha = np.arctan2(R[..., 2, 1], R[..., 2, 2])
-    gamma = np.arctan2(R[..., 1, 0], R[..., 0, 0])
+    return np.stack(_euler_zyx_of(R[..., 0, 0], R[..., 0, 1], R[..., 1, 0], R[..., 1, 1], R[..., 2, 0], R[..., 2, 1], R[..., 2, 2]), axis=-1)
+
+
+def _euler_zyx_of(r00, r01, r10, r11, r20, r21, r22):
+    # euler_zyx of the entries it reads (numpy scalars for one matrix, arrays for a stack: one code path)
+    cb = np.sqrt(r00 * r00 + r10 * r10)
+    beta = np.arctan2(-r20, cb)
+    alpha = np.arctan2(r21, r22)
+    gamma = np.arctan2(r10, r00)
     lock = cb < GIMBAL_COS_EPS
     if np.any(lock):
         # R = Rz(g) Ry(+-pi/2) Rx(a) depends only on a -+ g; with g = 0: R01 = sin(b) sin(a), R11 = cos(a)
-        s = np.copysign(1.0, -R[..., 2, 0])
-        alpha = np.where(lock, np.arctan2(s * R[..., 0, 1], R[..., 1, 1]), alpha)
+        alpha = np.where(lock, np.arctan2(np.copysign(1.0, -r20) * r01, r11), alpha)
         gamma = np.where(lock, 0.0, gamma)
-    return np.stack([alpha, beta, gamma], axis=-1)
+    return alpha, beta, gamma
 
 
 def euler_rate_matrix(theta: np.ndarray) -> np.ndarray:
@@ -343,8 +347,15 @@ class VisualSpace:
             triangulates behind a camera / at infinity (DLT).
         """
         uv_l, uv_r = _pixel_pair(uv_l, uv_r)
-        X, ok = self._batch().points(uv_l[None], uv_r[None], _ONE)
-        if not ok[0]:
+        finite = np.isfinite(uv_l).all() and np.isfinite(uv_r).all()
+        if self.rectified and finite:
+            X, ok = _closed_form_points(uv_l, uv_r, self._k, self._cx, self._cy, self._fx, self._fyx)
+            if not self._identity:
+                X = transform(self.frame.R_V_cl, -self._offset, X)
+        else:
+            X, ok = self._batch().points(uv_l[None], uv_r[None], _ONE)
+            X, ok = X[0], ok[0]
+        if not (finite and ok):
             if not (np.isfinite(uv_l).all() and np.isfinite(uv_r).all()):
                 raise DegenerateGeometryError("visual_points: a marker point is not measured (NaN pixels)")
             if self.rectified:
@@ -352,7 +363,7 @@ class VisualSpace:
                 raise DegenerateGeometryError(f"visual_points: expected positive disparities, got d = {d[d <= MIN_DISPARITY_PX]} px")
             self.rig.triangulate_dlt(uv_l, uv_r)  # raises, naming the point
             raise DegenerateGeometryError("visual_points: a point triangulates behind a camera or at infinity")
-        return X[0]
+        return X
 
     def _batch(self) -> "SpaceBatch":
         # this space as a batch of one: the single measurement is the batched one
@@ -383,10 +394,9 @@ class VisualSpace:
         if len(uv_l) != 4:
             raise ShapeError(f"uv_l, uv_r: expected (4, 2) marker pixels, got {len(uv_l)} points")
         X = self.points(uv_l, uv_r)
-        R_s = _orientation(X)
-        W_s = np.empty(6)
-        W_s[:3] = _centroid(X)
-        W_s[3:] = euler_zyx(R_s)
+        W_s, R_s, ok = _pose_of(X)
+        if not ok:
+            _orientation(X)  # raises, naming the degeneracy
         return VisualMeasurement(W_s, X, R_s, math.cos(W_s[4]))
 
     def pose(self, uv_l: np.ndarray, uv_r: np.ndarray) -> np.ndarray:
@@ -487,20 +497,15 @@ class SpaceBatch:
         """Visual points ``X_s`` (n, N, 3) px of pixels (n, N, 2) seen by the spaces ``index`` (n,), and
         whether each is defined (n,) bool (every pixel measured, positive disparities or points in
         front of both cameras); see :meth:`VisualSpace.points`."""
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ok = np.isfinite(uv_l).all(axis=(-2, -1)) & np.isfinite(uv_r).all(axis=(-2, -1))
-            if self.rectified:
-                d = uv_l[..., 0] - uv_r[..., 0]
-                ok &= (d > MIN_DISPARITY_PX).all(axis=-1)
-                s = self.k[index, None] / d
-                X = np.stack([s * (uv_l[..., 0] - self.cx[index, None]), s * (uv_l[..., 1] - self.cy[index, None]) * self.fyx[index, None],
-                              s * self.fx[index, None]], axis=-1)
-                if self.identity:
-                    return X, ok
-                return transform(self.R_V_cl[index], -self.offset[index], X), ok
-            P_cl, ok_dlt = triangulate_dlt_points(uv_l, uv_r, self.P_left[index], self.P_right[index], self.T_cr_cl[index])
-            ok &= ok_dlt.all(axis=-1)
-            return transform(self.rhoR[index], -self.offset[index], P_cl), ok
+        ok = np.isfinite(uv_l).all(axis=(-2, -1)) & np.isfinite(uv_r).all(axis=(-2, -1))
+        if self.rectified:
+            X, ok_d = _closed_form_points(uv_l, uv_r, self.k[index, None], self.cx[index, None], self.cy[index, None],
+                                          self.fx[index, None], self.fyx[index, None])
+            if not self.identity:
+                X = transform(self.R_V_cl[index], -self.offset[index], X)
+            return X, ok & ok_d
+        P_cl, ok_dlt = triangulate_dlt_points(uv_l, uv_r, self.P_left[index], self.P_right[index], self.T_cr_cl[index])
+        return transform(self.rhoR[index], -self.offset[index], P_cl), ok & ok_dlt.all(axis=-1)
 
     def measure(self, uv_l: np.ndarray, uv_r: np.ndarray, index: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The 6D visual poses of 4 marker points per trial (method.md §2).
@@ -517,13 +522,23 @@ class SpaceBatch:
         ok : (n,) bool, False where :meth:`VisualSpace.measure` raises DegenerateGeometryError.
         """
         X, ok = self.points(uv_l, uv_r, index)
-        R_s, ok_frame = visual_orientations(X)
+        W_s, R_s, ok_frame = _pose_of(X)
         ok &= ok_frame
-        W_s = np.empty((len(X), 6))
-        W_s[:, :3] = _centroid(X)
-        W_s[:, 3:] = euler_zyx(R_s)
         W_s[~ok] = np.nan
         return W_s, R_s, ok
+
+
+def _closed_form_points(uv_l, uv_r, k, cx, cy, fx, fyx):
+    # method.md §1's closed form X_s = k/d (u_l - c_u, (v_l - c_v) fx/fy, fx), k = rho B, on pixels
+    # (..., N, 2) with parameters broadcast against (..., N); and whether every disparity is positive
+    u, v = uv_l[..., 0], uv_l[..., 1]
+    d = u - uv_r[..., 0]
+    X = np.empty(u.shape + (3,))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ok = (d > MIN_DISPARITY_PX).all(axis=-1)
+        s = k / d
+        X[..., 0], X[..., 1], X[..., 2] = s * (u - cx), s * (v - cy) * fyx, s * fx
+    return X, ok
 
 
 def visual_orientations(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -531,7 +546,20 @@ def visual_orientations(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     of points ``X`` (..., 4, 3) in cyclic order, and whether each is defined (..., bool: ``|a|`` and
     ``|e1 x b|`` above :data:`MARKER_DEGENERATE_TOL` times the points' size)."""
     X = np.asarray(X, float)
-    (x1, y1, z1), (x2, y2, z2), (x3, y3, z3), (x4, y4, z4) = (np.moveaxis(X[..., i, :], -1, 0) for i in range(4))
+    e1, e2, e3, ok = _frame_of(X)
+    R = np.empty(X.shape[:-2] + (3, 3))
+    for i in range(3):
+        R[..., i, 0], R[..., i, 1], R[..., i, 2] = e1[i], e2[i], e3[i]
+    return R, ok
+
+
+def _frame_of(X: np.ndarray):
+    # the a/b frame's axes e1, e2, e3 as component triples and whether it is defined, from points
+    # (..., 4, 3): numpy scalars for one set of points, arrays for a batch (one code path)
+    x1, y1, z1 = X[..., 0, 0], X[..., 0, 1], X[..., 0, 2]
+    x2, y2, z2 = X[..., 1, 0], X[..., 1, 1], X[..., 1, 2]
+    x3, y3, z3 = X[..., 2, 0], X[..., 2, 1], X[..., 2, 2]
+    x4, y4, z4 = X[..., 3, 0], X[..., 3, 1], X[..., 3, 2]
     ax, ay, az = 0.5 * (x1 + x4 - x2 - x3), 0.5 * (y1 + y4 - y2 - y3), 0.5 * (z1 + z4 - z2 - z3)
     bx, by, bz = 0.5 * (x1 + x2 - x3 - x4), 0.5 * (y1 + y2 - y3 - y4), 0.5 * (z1 + z2 - z3 - z4)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -541,11 +569,10 @@ def visual_orientations(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ax, ay, az = ax / na, ay / na, az / na
         nx, ny, nz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
         nn = np.sqrt(nx * nx + ny * ny + nz * nz)
-        ok &= nn > MARKER_DEGENERATE_TOL * size
+        ok = ok & (nn > MARKER_DEGENERATE_TOL * size)
         nx, ny, nz = nx / nn, ny / nn, nz / nn
     e2 = (ny * az - nz * ay, nz * ax - nx * az, nx * ay - ny * ax)
-    R = np.stack([np.stack([ax, e2[0], nx], -1), np.stack([ay, e2[1], ny], -1), np.stack([az, e2[2], nz], -1)], -2)
-    return R, ok
+    return (ax, ay, az), e2, (nx, ny, nz), ok
 
 
 def visual_error(W_s: np.ndarray, W_sd: np.ndarray) -> np.ndarray:
@@ -567,6 +594,19 @@ def _pixel_pair(uv_l, uv_r) -> tuple[np.ndarray, np.ndarray]:
     if uv_l.ndim != 2 or uv_l.shape[1] != 2 or uv_r.shape != uv_l.shape:
         raise ShapeError(f"uv_l, uv_r: expected two (N, 2) arrays, got {uv_l.shape} and {uv_r.shape}")
     return uv_l, uv_r
+
+
+def _pose_of(X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``W_s`` (..., 6), ``R_s`` (..., 3, 3) and whether defined (...,) of visual points (..., 4, 3):
+    the centroid, the a/b frame and its ZYX angles (method.md §2), one code path for one and many."""
+    e1, e2, e3, ok = _frame_of(X)
+    R_s = np.empty(X.shape[:-2] + (3, 3))
+    for i in range(3):
+        R_s[..., i, 0], R_s[..., i, 1], R_s[..., i, 2] = e1[i], e2[i], e3[i]
+    W_s = np.empty(X.shape[:-2] + (6,))
+    W_s[..., :3] = _centroid(X)
+    W_s[..., 3], W_s[..., 4], W_s[..., 5] = _euler_zyx_of(e1[0], e2[0], e1[1], e2[1], e1[2], e2[2], e3[2])
+    return W_s, R_s, ok
 
 
 def _centroid(X: np.ndarray) -> np.ndarray:
@@ -698,10 +738,8 @@ def image_jacobian_inv(theta_s: np.ndarray, R_V_b: np.ndarray, rho) -> np.ndarra
     cb, sb, cg, sg = np.cos(beta), np.sin(beta), np.cos(gamma), np.sin(gamma)
     t0, t1, t2 = cg * cb, sg * cb, -sb  # first column of T; the others are (-sg, cg, 0) and (0, 0, 1)
     k = 1.0 / np.asarray(rho, float)
-    shape = np.broadcast_shapes(theta_s.shape[:-1], R.shape[:-2], np.shape(k))
-    J = np.zeros(shape + (6, 6))
-    Rt = np.swapaxes(R, -1, -2)
-    J[..., :3, :3] = np.asarray(k)[..., None, None] * Rt
+    J = np.zeros(np.broadcast_shapes(theta_s.shape[:-1], R.shape[:-2], np.shape(k)) + (6, 6))
+    J[..., :3, :3] = np.swapaxes(R, -1, -2) * k[..., None, None]
     r0, r1, r2 = R[..., 0, :], R[..., 1, :], R[..., 2, :]  # rows of R: the columns of R^T
     J[..., 3:, 3] = r0 * t0[..., None] + r1 * t1[..., None] + r2 * t2[..., None]
     J[..., 3:, 4] = -r0 * sg[..., None] + r1 * cg[..., None]

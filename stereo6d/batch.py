@@ -168,19 +168,14 @@ class SixDBatch:
         n = len(controllers)
         self.previous = np.zeros((n, 6))  # the executed twist on a kinematic plant
         if self.sliding:
-            gains = [c.smc_gains for c in controllers]
-            if any(g.variant is not gains[0].variant for g in gains):
-                raise ConfigError("batch: expected one sliding-mode variant for every trial")
-            self.smc = gains[0]
-            self.alpha = np.array([g.alpha for g in gains])
-            self.kappa = np.array([g.kappa for g in gains])
-            self.lam = np.array([g.lam for g in gains])
-            self.gamma_rows = np.stack([g.gamma_rows for g in gains])
-            self.S0 = np.full((n, 6), np.nan)
-            self.elapsed = np.zeros(n)
+            self.smc = first.smc_gains
+            if any(c.smc_gains != self.smc for c in controllers):
+                raise ConfigError("batch: expected the same sliding-mode gains (and gain) for every trial")
+            self.S0: np.ndarray | None = None  # S(t0), (B, 6) from the first step on
+            self.elapsed = 0.0  # t - t0: the trials step together
             self.sigma = np.zeros((n, 6))
 
-    def step(self, index: np.ndarray, uv: np.ndarray, P_c: np.ndarray, dt: float, period: float) -> LawStep:
+    def step(self, index: np.ndarray, uv: np.ndarray, P_c: np.ndarray, dt: float) -> LawStep:
         from stereo6d.visual_space import image_jacobian_cond, image_jacobian_inv, visual_error
 
         W_s, _, ok = self.space.measure(uv[:, 0], uv[:, 1], index)
@@ -201,29 +196,21 @@ class SixDBatch:
 
     def _sliding_step(self, index, theta, dW, J_inv, dt):
         # velocity_step of stereo6d.control.sliding_mode with J_R = I: dW_dot = J_img_hat u_prev - 0
-        from stereo6d.control.sliding_mode import SlidingModeVariant
+        from stereo6d.control.sliding_mode import SurfaceState, sliding_surface_step
         from stereo6d.visual_space import GIMBAL_COS_EPS, image_jacobian
 
         ok = np.abs(np.cos(theta[:, 1])) >= GIMBAL_COS_EPS  # image_jacobian raises at the singularity
-        safe = np.where(ok[:, None], theta, 0.0)
-        J = image_jacobian(safe, self.R_hat_V_b[index], self.space.rho[index, None, None])
-        dW_dot = matvec(J, self.previous[index])
-        alpha = self.alpha[index, None]
-        alpha_x = alpha * dW
-        S = dW_dot + alpha_x
-        if self.smc.variant is SlidingModeVariant.FIRST_ORDER_SIGN:
-            S_d, sigma, Wr_dot = np.zeros_like(S), np.zeros_like(S), -alpha_x
-        else:
-            first = np.isnan(self.S0[index, 0])
-            S0 = np.where(first[:, None], S, self.S0[index])
-            S_d = S0 * np.exp(-self.kappa[index] * self.elapsed[index])[:, None]
-            S_s = S - S_d
-            sigma = self.sigma[index] + dt * np.tanh(self.lam[index, None] * S_s)
-            Wr_dot = (-alpha_x + S_d) - self.gamma_rows[index] * sigma
-            self.S0[index] = S0
-            self.elapsed[index] += dt
-            self.sigma[index] = sigma
-        return matvec(J_inv, Wr_dot), {"S": S, "S_d": S_d, "sigma": sigma}, ok
+        J = image_jacobian(np.where(ok[:, None], theta, 0.0), self.R_hat_V_b[index], self.space.rho[index, None, None])
+        dW_dot = matvec(J, self.previous[index]) - 0.0
+        zero = np.zeros_like(dW)
+        state = SurfaceState(None if self.S0 is None else self.S0[index], self.elapsed, self.sigma[index])
+        Wr_dot, _, new, log = sliding_surface_step(state, dW, dW_dot, zero, zero, dt, self.smc)
+        if self.S0 is None:
+            self.S0 = np.zeros((len(self.sigma), 6))
+        self.S0[index] = new.S0 if new.S0 is not None else 0.0
+        self.sigma[index] = new.sigma
+        self.elapsed = new.elapsed
+        return matvec(J_inv, Wr_dot), {"S": log.S, "S_d": log.S_d, "sigma": log.sigma}, ok
 
     def _saturate(self, u: np.ndarray, index: np.ndarray) -> np.ndarray:
         with np.errstate(divide="ignore"):
@@ -263,7 +250,7 @@ class IBVSBatch:
 
             self.rigs = RigBatch([c.nominal_rig for c in controllers])
 
-    def step(self, index: np.ndarray, uv: np.ndarray, P_c: np.ndarray, dt: float, period: float) -> LawStep:
+    def step(self, index: np.ndarray, uv: np.ndarray, P_c: np.ndarray, dt: float) -> LawStep:
         from stereo6d.control.ibvs import ibvs_velocity_batch, stereo_interaction_matrix
 
         n = len(index)
@@ -322,8 +309,10 @@ class PBVSBatch:
         self.T_cl_ee_desired = np.stack([c._T_cl_ee_desired for c in controllers])
         self.R_b_cl = np.stack([c.T_b_cl_nominal[:3, :3] for c in controllers])
         self.gain = np.array([c.gain for c in controllers])
+        if any(c.vision_period is not None for c in controllers):
+            raise ConfigError("batch: PBVS is batched with vision at every control step (vision_period None)")
 
-    def step(self, index: np.ndarray, uv: np.ndarray, P_c: np.ndarray, dt: float, period: float) -> LawStep:
+    def step(self, index: np.ndarray, uv: np.ndarray, P_c: np.ndarray, dt: float) -> LawStep:
         from stereo6d.control.pbvs import rigid_align_batch, stereo_pbvs_commands
 
         n = len(index)
@@ -334,7 +323,7 @@ class PBVSBatch:
                                                 self.P_ee[index].mean(axis=1), self.R_b_cl[index])
         dp, dr = se3.pose_errors(T_delta, np.eye(4))
         log = {"cond": np.full(n, np.nan), "est_position_error_m": dp, "est_rotation_error_deg": np.degrees(dr)}
-        return LawStep(command / period, ok, log["cond"], log)
+        return LawStep(command / dt, ok, log["cond"], log)  # the hold of a frame at every step
 
     def applied(self, index: np.ndarray, command: np.ndarray) -> None:
         """PBVS at every frame keeps no state."""
@@ -396,12 +385,10 @@ def run_batch(plant: EndEffectorBatch, law, settings: LoopSettings, uv_desired: 
     initial_error = _feature_errors(uv, uv_desired)
     initial_depth = P_c[:, 0, :, 2].mean(axis=1)
     active = everyone
-    clock = previous_clock = 0.0  # plant.time, summed as the single plants sum it
     for k in range(settings.max_steps):
         if not active.size:
             break
         if k > 0:
-            previous_clock, clock = clock, clock + dt
             uv, visible, P_c = plant.observe(active)
         t = k * dt
         all_visible = visible.all(axis=(1, 2))
@@ -424,9 +411,7 @@ def run_batch(plant: EndEffectorBatch, law, settings: LoopSettings, uv_desired: 
                 status[active[i]], message[active[i]] = code, text(i)
             stop |= mask
         go = np.flatnonzero(~stop)
-        # the time since the previous frame, as the plants' clocks (sums of dt) give it
-        period = dt if k == 0 or clock - previous_clock <= dt else clock - previous_clock
-        out = law.step(active[go], uv[go], P_c[go], dt, period) if go.size else None
+        out = law.step(active[go], uv[go], P_c[go], dt) if go.size else None
         degenerate = np.zeros(len(active), bool)
         output_stop = np.zeros(len(active), bool)
         if out is not None:

@@ -241,7 +241,8 @@ class SixDController:
             else:
                 u = matvec(cache.J_hat_inv, Wd_dot - self.gain * dW)
         else:
-            u, surface, slog = velocity_step(state.surface, W_s, cache.J_hat, _EYE6, state.command, W_sd, Wd_dot, dt, self.smc_gains)
+            u, surface, slog = velocity_step(state.surface, W_s, cache.J_hat, _EYE6, state.command, W_sd, Wd_dot, dt, self.smc_gains,
+                                             J_img_hat_inv=cache.J_hat_inv)
             dW = slog.dW
             log.update(S=slog.S, S_d=slog.S_d, sigma=slog.sigma)
         log["dW"] = dW

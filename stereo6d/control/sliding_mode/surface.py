@@ -16,14 +16,12 @@ needs minutes to cancel.
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import numpy as np
 
 from stereo6d.control.sliding_mode.gains import SlidingModeGains, SlidingModeVariant
-
-_TWO_PI = 2.0 * math.pi
+from stereo6d.visual_space import visual_error  # noqa: F401  (the law's dW, written once there)
 
 _ZERO6 = np.zeros(6)
 _ZERO6.flags.writeable = False
@@ -56,25 +54,6 @@ class SurfaceLog(NamedTuple):
     sigma: np.ndarray
 
 
-def visual_error(W_s: np.ndarray, W_sd: np.ndarray) -> np.ndarray:
-    """``dW = W_s - W_sd`` (6,) with the three angle rows wrapped to (-pi, pi] (method.md §3).
-
-    Parameters
-    ----------
-    W_s, W_sd : (6,) ``[x_s, y_s, z_s]`` px, ``[alpha_s, beta_s, gamma_s]`` rad.
-    """
-    return np.array(_visual_error_list(W_s, W_sd))
-
-
-def _visual_error_list(W_s: np.ndarray, W_sd: np.ndarray) -> list[float]:
-    # visual_error as six Python floats, the form the hot path works in;
-    # stereo6d.conventions.wrap_angle on three floats (a numpy call costs more than all three)
-    dW = (W_s - W_sd).tolist()
-    for i in (3, 4, 5):
-        dW[i] = math.pi - (math.pi - dW[i]) % _TWO_PI
-    return dW
-
-
 def sliding_surface_step(
     state: SurfaceState,
     dW: np.ndarray,
@@ -95,17 +74,18 @@ def sliding_surface_step(
 
     with ``gamma`` per row (:attr:`SlidingModeGains.gamma_rows`).
     :attr:`SlidingModeVariant.FIRST_ORDER_SIGN`: ``S_d = sigma = 0``, ``Wr_dot = W_sd_dot - alpha dW``.
-    Shared by the torque law and the velocity-level law. No input validation (hot path; the public
-    steps validate).
+    Shared by the torque law, the velocity-level law and the batched trials (:mod:`stereo6d.batch`:
+    leading batch axes, ``state.S0`` and ``state.sigma`` (..., 6), ``state.elapsed`` a float or
+    (...,)). No input validation (hot path; the public steps validate).
 
     Parameters
     ----------
     state : SurfaceState
-    dW : (6,) px, rad
-        Wrapped visual error (:func:`visual_error`).
-    dW_dot : (6,) px/s, rad/s
+    dW : (..., 6) px, rad
+        Wrapped visual error (:func:`stereo6d.visual_space.visual_error`).
+    dW_dot : (..., 6) px/s, rad/s
         Its rate, ``J_img_hat J_R q_dot - W_sd_dot``.
-    Wd_dot, Wd_ddot : (6,)
+    Wd_dot, Wd_ddot : (..., 6)
         Desired visual velocity and acceleration.
     dt : float, s
         Control period.
@@ -113,47 +93,25 @@ def sliding_surface_step(
 
     Returns
     -------
-    Wr_dot : (6,) px/s, rad/s
-    Wr_ddot : (6,) px/s^2, rad/s^2
+    Wr_dot : (..., 6) px/s, rad/s
+    Wr_ddot : (..., 6) px/s^2, rad/s^2
     new_state : SurfaceState
     log : SurfaceLog
     """
-    rows = _surface_lists(state, dW.tolist(), dW_dot.tolist(), Wd_dot.tolist(), Wd_ddot.tolist(), dt, gains)
-    S, S_d, S_s, sigma, Wr_dot, Wr_ddot = np.array(rows)  # one allocation, row views
-    return Wr_dot, Wr_ddot, _advanced(state, S, sigma, dt, gains), SurfaceLog(S, S_d, S_s, sigma)
-
-
-def _surface_lists(
-    state: SurfaceState, e: list, e_dot: list, wd: list, wdd: list, dt: float, gains: SlidingModeGains
-) -> list[tuple[float, ...]]:
-    # sliding_surface_step on lists of six Python floats, returning the rows
-    # (S, S_d, S_s, sigma, Wr_dot, Wr_ddot): a numpy call on a 6-vector costs ~1 us, more than the
-    # arithmetic, and this runs every 4 ms. One pass over the six rows of the visual space, each
-    # giving its column of the result (half the cost of one list comprehension per result row).
     alpha = gains.alpha
+    alpha_x = alpha * dW
+    S = dW_dot + alpha_x
     if gains.variant is SlidingModeVariant.FIRST_ORDER_SIGN:
-        cols = []
-        for x, x_dot, w_dot, w_ddot in zip(e, e_dot, wd, wdd):
-            alpha_x = alpha * x
-            s = x_dot + alpha_x
-            cols.append((s, 0.0, s, 0.0, w_dot - alpha_x, w_ddot - alpha * x_dot))
-        return list(zip(*cols))
-    kappa, lam, tanh = gains.kappa, gains.lam, math.tanh
-    decay = math.exp(-kappa * state.elapsed)
-    first = state.S0 is None  # S(t0) is this step's S
-    S0 = e if first else state.S0.tolist()
-    cols = []
-    for x, x_dot, w_dot, w_ddot, s0, sigma, g in zip(
-        e, e_dot, wd, wdd, S0, state.sigma.tolist(), gains.gamma_rows.tolist()
-    ):
-        alpha_x = alpha * x
-        s = x_dot + alpha_x
-        s_d = (s if first else s0) * decay
-        s_s = s - s_d
-        switch = tanh(lam * s_s)
-        sigma += dt * switch
-        cols.append((s, s_d, s_s, sigma, w_dot - alpha_x + s_d - g * sigma, w_ddot - alpha * x_dot - kappa * s_d - g * switch))
-    return list(zip(*cols))
+        zero = np.zeros_like(S)
+        return Wd_dot - alpha_x, Wd_ddot - alpha * dW_dot, state, SurfaceLog(S, zero, S, zero)
+    S_d = (S if state.S0 is None else state.S0) * np.exp(-gains.kappa * np.asarray(state.elapsed))[..., None]
+    S_s = S - S_d
+    switch = np.tanh(gains.lam * S_s)
+    sigma = state.sigma + dt * switch
+    gamma = gains.gamma_rows
+    Wr_dot = ((Wd_dot - alpha_x) + S_d) - gamma * sigma
+    Wr_ddot = ((Wd_ddot - alpha * dW_dot) - gains.kappa * S_d) - gamma * switch
+    return Wr_dot, Wr_ddot, _advanced(state, S, sigma, dt, gains), SurfaceLog(S, S_d, S_s, sigma)
 
 
 def _advanced(state: SurfaceState, S: np.ndarray, sigma: np.ndarray, dt: float, gains: SlidingModeGains) -> SurfaceState:

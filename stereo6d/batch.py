@@ -22,7 +22,7 @@ the same goal, options and validation), then stepped on arrays:
 * ``6d`` / ``6d-smc`` (:class:`SixDBatch`): ``W_s`` by :class:`stereo6d.visual_space.SpaceBatch`,
   ``J_img_hat^-1`` by :func:`stereo6d.visual_space.image_jacobian_inv`, the sliding surface of
   method.md §3 (kinematic form, ``J_R = I``);
-* ``ibvs`` (:class:`IBVSBatch`): stacked ``L M`` of :func:`stereo6d.features.interaction_matrices`
+* ``ibvs``, ``ibvs-est``, ``ibvs-mean`` (:class:`IBVSBatch`): stacked ``L M`` of :func:`stereo6d.features.interaction_matrices`
   and :func:`stereo6d.control.ibvs.stereo_twist_maps`, a batched SVD pseudo-inverse;
 * ``pbvs`` (:class:`PBVSBatch`): triangulation, Kabsch through a batched SVD
   (:func:`stereo6d.control.pbvs.rigid_align_batch`), the ``lambda`` fraction of the remaining motion.
@@ -48,7 +48,7 @@ from stereo6d.plants import marker_points_in_cameras
 from stereo6d.runner import LoopSettings, RunResult, Status
 
 #: Methods with a batched law (names of :data:`stereo6d.trials.METHODS`).
-BATCHED_METHODS = ("6d", "6d-smc", "ibvs", "pbvs")
+BATCHED_METHODS = ("6d", "6d-smc", "ibvs", "ibvs-est", "ibvs-mean", "pbvs")
 
 
 # ------------------------------------------------------------------------------------------ the plant
@@ -376,8 +376,7 @@ def run_batch(plant: EndEffectorBatch, law, settings: LoopSettings, uv_desired: 
     steps = np.zeros(B, int)
     left_image = np.zeros(B, bool)
     t_last = np.full(B, np.nan)
-    records: list[tuple[np.ndarray, int, dict]] = []
-    poses: list[list[np.ndarray]] | None = [[plant.T_b_ee[i].copy()] for i in range(B)] if traces else None
+    recorder = _BatchTrace(B, settings.max_steps, plant.T_b_ee) if traces else None
     everyone = np.arange(B)
     distance_initial = plant.distances(everyone)
     distance_max = distance_initial.copy()
@@ -432,18 +431,15 @@ def run_batch(plant: EndEffectorBatch, law, settings: LoopSettings, uv_desired: 
         steps[active] += 1
         t_last[active] = t
         left_image[active] |= ~all_visible
-        if traces:
+        if recorder is not None:
             columns = {"feature_error_px": err, "all_visible": all_visible, "fresh_frame": np.full(len(active), k > 0),
-                       "T": plant.T_b_ee[active].copy()}
+                       "T": plant.T_b_ee[active]}
             if out is not None:
-                with_output = np.zeros(len(active), bool)
-                with_output[go[out.ok]] = True
-                columns["_output"] = with_output
+                # a step that stopped before its law (or whose law raised) logs no law values (NaN)
+                rows = go[out.ok]
                 for key, value in {**out.log, "command": out.command}.items():
-                    full = np.full((len(active),) + value.shape[1:], np.nan)
-                    full[go] = value
-                    columns[key] = full
-            records.append((active.copy(), k, columns))
+                    recorder.put(key, k, active[rows], value[out.ok])
+            recorder.put_all(columns, k, active)
         apply = np.zeros(len(active), bool)
         if out is not None:
             apply[go] = out.ok
@@ -454,16 +450,14 @@ def run_batch(plant: EndEffectorBatch, law, settings: LoopSettings, uv_desired: 
             law.applied(active[rows], command)
             plant.apply(command, dt, active[rows])
             distance_max[active[rows]] = np.maximum(distance_max[active[rows]], plant.distances(active[rows]))
-            if traces:
-                for i, T in zip(active[rows].tolist(), plant.T_b_ee[active[rows]]):
-                    poses[i].append(T.copy())
+            if recorder is not None:
+                recorder.put("_pose", k + 1, active[rows], plant.T_b_ee[active[rows]])
         active = active[apply]
     final = Status.MAX_STEPS if tol is not None else Status.COMPLETED
     status = [final if s is None else s for s in status]
-    trace_list = _assemble_traces(records, B, dt, T_desired) if traces else None
+    trace_list, poses = recorder.per_trial(steps, dt, T_desired) if recorder is not None else (None, None)
     return BatchResult(status, steps, message, left_image, t_last, plant.T_b_ee.copy(), distance_initial, distance_max,
-                       plant.distances(everyone), trace_list,
-                       [np.array(p) for p in poses] if traces else None)
+                       plant.distances(everyone), trace_list, poses)
 
 
 def _feature_errors(uv: np.ndarray, uv_desired: np.ndarray) -> np.ndarray:
@@ -475,58 +469,65 @@ def _feature_errors(uv: np.ndarray, uv_desired: np.ndarray) -> np.ndarray:
         return np.where(np.isnan(distances).any(axis=1), np.nan, distances.max(axis=1, initial=-np.inf))
 
 
-def _assemble_traces(records, B: int, dt: float, T_desired: np.ndarray) -> list[dict[str, np.ndarray]]:
-    """Per-trial trace columns from the per-step records (the runner's column names)."""
-    per_trial: list[list[tuple[int, dict, int]]] = [[] for _ in range(B)]
-    for active, k, columns in records:
-        for row, i in enumerate(active.tolist()):
-            per_trial[i].append((k, columns, row))
-    traces = []
-    for i, entries in enumerate(per_trial):
-        trace: dict[str, np.ndarray] = {"t": np.array([k * dt for k, _, _ in entries])}
-        keys = [key for key in entries[0][1] if key not in ("T", "_output")] if entries else []
-        extra = sorted({key for _, cols, _ in entries for key in cols} - {"T", "_output", "feature_error_px", "all_visible", "fresh_frame"})
-        for key in ("feature_error_px", "all_visible", "fresh_frame"):
-            if key in keys:
-                trace[key] = np.array([cols[key][row] for _, cols, row in entries])
-        T = np.array([cols["T"][row] for _, cols, row in entries])
-        if len(T):
-            dp, dr = se3.pose_errors(T, T_desired[i])
+class _BatchTrace:
+    """The per-step values of B trials as arrays (steps, B, ...), NaN (False) where a trial has no
+    value; a trial is active over a prefix of the steps, so its trace is the first ``steps`` rows of
+    its column."""
+
+    def __init__(self, B: int, max_steps: int, T_initial: np.ndarray):
+        self.B, self.max_steps = B, max_steps
+        self.columns: dict[str, np.ndarray] = {}
+        self.put("_pose", 0, np.arange(B), T_initial)
+
+    def put(self, key: str, k: int, index: np.ndarray, values: np.ndarray) -> None:
+        values = np.asarray(values)
+        column = self.columns.get(key)
+        if column is None:
+            boolean = values.dtype == bool
+            column = np.full((self.max_steps + 1, self.B) + values.shape[1:], False if boolean else np.nan,
+                             dtype=bool if boolean else float)
+            self.columns[key] = column
+        column[k, index] = values
+
+    def put_all(self, values: Mapping[str, np.ndarray], k: int, index: np.ndarray) -> None:
+        for key, value in values.items():
+            self.put(key, k, index, value)
+
+    def per_trial(self, steps: np.ndarray, dt: float, T_desired: np.ndarray) -> tuple[list[dict], list[np.ndarray]]:
+        """The runner's trace columns of each trial, and the poses it went through (applied steps + 1)."""
+        traces, poses = [], []
+        T_all, pose_all = self.columns.pop("T"), self.columns.pop("_pose")
+        for i, n in enumerate(steps.tolist()):
+            trace: dict[str, np.ndarray] = {"t": np.arange(n) * dt}
+            for key in ("feature_error_px", "all_visible", "fresh_frame"):
+                trace[key] = self.columns[key][:n, i].copy()
+            dp, dr = se3.pose_errors(T_all[:n, i], T_desired[i]) if n else (np.zeros(0), np.zeros(0))
             trace["position_error_m"], trace["rotation_error_deg"] = dp, np.degrees(dr)
-        for key in extra:
-            example = next(cols[key][row] for _, cols, row in entries if key in cols)
-            fill = np.full(np.shape(example), np.nan)
-            values = []
-            for _, cols, row in entries:
-                has = key in cols and cols["_output"][row]
-                values.append(cols[key][row] if has else fill)
-            trace[key] = np.array(values, float)
-        traces.append(trace)
-    return traces
+            for key, column in self.columns.items():
+                if key not in trace:
+                    trace[key] = column[:n, i].copy()
+            traces.append(trace)
+            path = pose_all[: n + 1, i]
+            poses.append(path[~np.isnan(path[:, 0, 0])].copy())
+        return traces, poses
 
 
 # --------------------------------------------------------------------------------------- trial sets
-def run_trials_batched(items: Sequence[tuple[Any, int]], method: str, options: Mapping[str, Any] | None = None,
-                       *, traces: bool = False) -> list:
-    """Run trials ``items`` (``(trial_set, index)`` pairs) with ``method`` stepped together.
-
-    Returns
-    -------
-    list of TrialOutcome
-        One per item, in order, rows as :func:`stereo6d.trials.run_trial` (see the module docstring).
+def prepare_batch(items: Sequence[tuple[Any, int]], method: str, options: Mapping[str, Any] | None = None):
+    """The batched plant, law and loop of trials ``items`` for :func:`run_batch`: ``(plant, law,
+    settings, uv_desired, T_desired)`` (see :func:`run_trials_batched`, which runs them).
 
     Raises
     ------
     ConfigError
-        A method without a batched law, a setup other than eye-to-hand stereo, or items whose loop
-        settings or marker differ.
+        As :func:`run_trials_batched`.
     """
-    from stereo6d.trials import SUCCESS_TOLERANCE, Setup, TrialOutcome, _trial_rng, build_controller, make_plant
+    from stereo6d.trials import Setup, _trial_rng, build_controller, make_plant
 
     if method not in BATCHED_METHODS:
         raise ConfigError(f"method: expected one of {list(BATCHED_METHODS)} for the batched path, found {method!r}")
     if not items:
-        return []
+        raise ConfigError("batch: expected at least one trial")
     sets = [ts for ts, _ in items]
     first = sets[0]
     for ts in sets:
@@ -550,11 +551,36 @@ def run_trials_batched(items: Sequence[tuple[Any, int]], method: str, options: M
                              first.pixel_noise_px, rngs)
     if method in ("6d", "6d-smc"):
         law = SixDBatch(controllers)
-    elif method == "ibvs":
+    elif method in ("ibvs", "ibvs-est", "ibvs-mean"):
         law = IBVSBatch(controllers, plant)
     else:
         law = PBVSBatch(controllers)
-    result = run_batch(plant, law, first.controller.loop_settings(), uv_desired, T_desired, traces=traces)
+    return plant, law, first.controller.loop_settings(), uv_desired, T_desired
+
+
+def run_trials_batched(items: Sequence[tuple[Any, int]], method: str, options: Mapping[str, Any] | None = None,
+                       *, traces: bool = False) -> list:
+    """Run trials ``items`` (``(trial_set, index)`` pairs) with ``method`` stepped together.
+
+    Returns
+    -------
+    list of TrialOutcome
+        One per item, in order, rows as :func:`stereo6d.trials.run_trial` (see the module docstring).
+
+    Raises
+    ------
+    ConfigError
+        A method without a batched law, a setup other than eye-to-hand stereo, or items whose loop
+        settings or marker differ.
+    """
+    from stereo6d.trials import SUCCESS_TOLERANCE, TrialOutcome
+
+    if not items:
+        return []
+    plant, law, settings, uv_desired, T_desired = prepare_batch(items, method, options)
+    sets = [ts for ts, _ in items]
+    trials = [ts.trials[i] for ts, i in items]
+    result = run_batch(plant, law, settings, uv_desired, T_desired, traces=traces)
     # rows as run_trial's
     everyone = np.arange(len(items))
     uv_final, _ = plant.features_at(result.T_final, everyone)

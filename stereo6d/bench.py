@@ -39,6 +39,9 @@ BENCHMARKS: dict[str, str] = {
     "rendered_loop_realtime_factor": "sim.plant:bench_rendered_loop_realtime_factor",
     "rendered_loop_realtime_factor_camera_processes": "sim.plant:bench_rendered_loop_realtime_factor_camera_processes",
     "sweep_speedup_2_workers": "experiments.e1_pi_rotation:bench_sweep_speedup",
+    "mc_6d_trial_step_us": "stereo6d.bench:mc_6d_trial_step_us",
+    "mc_ibvs_trial_step_us": "stereo6d.bench:mc_ibvs_trial_step_us",
+    "e2_full_s": "experiments.monte_carlo:bench_full_s",
 }
 
 
@@ -170,3 +173,53 @@ def smc_step_us(n_steps: int = 2000) -> float:
         _, state, _ = smc_torque_step(state, inputs, dyn, params, 0.004)
         times[k] = time.perf_counter() - t0
     return float(np.median(times) * 1e6)
+
+
+# ------------------------------------------------------------------------------- batched Monte Carlo
+def e2_trial_sets(n_trials: int, method_controller: dict, seed: int = 2014) -> list:
+    """``n_trials`` trial sets of E2's draw (:mod:`stereo6d.draws`: general rotations, one drawn
+    nominal rig each) in E2's scene (640 x 480, f = 800 px, B = 0.12 m, the rig 1.2 m from the 8 cm
+    marker's goal 1 m ahead), seeded, with the given ``controller`` section."""
+    from stereo6d.draws import CalibrationDraw, RotationDraw, draw_calibration, draw_trials, stereo_trial_set
+    from stereo6d.trials import parse_trial_set
+
+    cam = PinholeCamera(800.0, 800.0, 320.0, 240.0, 640, 480)
+    rig = StereoRig.rectified(cam, 0.12)
+    T_b_cl = se3.look_at([1.2, 0.0, 0.8], [0.0, 0.0, 0.5])
+    P_ee = 0.04 * np.array([[1.0, 1.0, 0.0], [-1.0, 1.0, 0.0], [-1.0, -1.0, 0.0], [1.0, -1.0, 0.0]])
+    T_b_goal = T_b_cl @ se3.make_T(se3.exp_so3([np.pi, 0.0, 0.0]), [0.0, 0.0, 1.0])
+    rng = np.random.default_rng(seed)
+    trials = draw_trials(RotationDraw(n_trials=n_trials), rig, T_b_cl, P_ee, T_b_goal, rng)
+    return [parse_trial_set(stereo_trial_set(rig, T_b_cl, P_ee, T_b_goal, trial, method_controller,
+                                             draw_calibration(CalibrationDraw(), rig, T_b_cl, P_ee, T_b_goal, rng)))
+            for trial in trials]
+
+
+def _mc_trial_step_us(method: str, gain: float, n_trials: int = 500, n_steps: int = 200) -> float:
+    """Wall time [us] per trial per control step of ``n_trials`` E2 trials stepped together by
+    :func:`stereo6d.batch.run_batch` (vision every step, no trace), the median of 3 runs of
+    ``n_steps`` steps from the start after a warm-up run; the feature tolerance is never reached,
+    so every trial steps every step unless it stops (the count is of the steps actually taken)."""
+    from stereo6d.batch import prepare_batch, run_batch
+
+    controller = {"gain": gain, "dt": 0.01, "max_steps": n_steps, "feature_tolerance_px": 1e-12, "on_features_lost": "continue"}
+    items = [(ts, 0) for ts in e2_trial_sets(n_trials, controller)]
+    samples = []
+    for _ in range(4):
+        plant, law, settings, uv_desired, T_desired = prepare_batch(items, method)
+        t0 = time.perf_counter()
+        result = run_batch(plant, law, settings, uv_desired, T_desired)
+        samples.append((time.perf_counter() - t0) / int(result.steps.sum()) * 1e6)
+    return float(np.median(samples[1:]))
+
+
+def mc_6d_trial_step_us() -> float:
+    """Cost [us] per trial per control step of the proportional 6D law, 500 E2 trials stepping
+    together (:func:`_mc_trial_step_us`). Key ``mc_6d_trial_step_us``."""
+    return _mc_trial_step_us("6d", 3.0)
+
+
+def mc_ibvs_trial_step_us() -> float:
+    """Cost [us] per trial per control step of stacked stereo IBVS (current L, true depths), 500 E2
+    trials stepping together (:func:`_mc_trial_step_us`). Key ``mc_ibvs_trial_step_us``."""
+    return _mc_trial_step_us("ibvs", 3.0)

@@ -64,6 +64,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
             config["sweep"].update(workers=args.workers, backend=args.backend, address=args.address or "")
             if args.finished_only:
                 config["sweep"]["finished_only"] = True
+            if args.batch_size is not None:
+                config["sweep"]["batch_size"] = args.batch_size
         out = results_root(config, args.out)
         with _recorded(getattr(args, "record", None)):
             summary = run_experiment(config, out, progress=not args.no_progress)
@@ -314,6 +316,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--address", help="Ray cluster address (default: start a local Ray instance)")
     p.add_argument("--finished-only", action="store_true",
                    help="run no trial: the study reports the trials already finished in its results folder")
+    p.add_argument("--batch-size", type=int, help="trials per task of a sweep with a batch_task (default: sweep.batch_size)")
     p.set_defaults(func=_cmd_run)
     p = sub.add_parser("reproduce", help="run every study, then draw every figure")
     p.add_argument("--quick", action="store_true", help="short versions of every study (about 7 min on 2 cores)")

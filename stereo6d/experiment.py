@@ -230,6 +230,8 @@ SWEEP = schema.obj(
         "trials": schema.string(default=None, nullable=True),
         "trial_file": schema.string(default=None, nullable=True),
         "aggregate": schema.string(default=None, nullable=True),
+        "batch_task": schema.string(default=None, nullable=True),
+        "batch_size": schema.integer(ge=1, default=100),
     }
 )
 

@@ -19,14 +19,22 @@ Config (a ``[sweep]`` table next to ``[experiment]``)::
     # trial_file = "trials.json"          # a JSON list of trials (or {"trials": [...]}), relative
     #                                     # to the config file
     task = "module:function"              # (config, trial, rng) -> dict
+    batch_task = "module:function"        # optional: (config, trials, rngs) -> list of dicts, one per
+                                          # trial, equal to task's (one task then runs a batch)
+    batch_size = 100                      # trials per batch task (with batch_task)
     aggregate = "module:function"         # optional: (config, results) -> metrics dict
     workers = 1                           # processes (or Ray tasks in flight)
     backend = "process"                   # "process" | "ray"
     address = ""                          # Ray cluster address; "" starts a local instance
     finished_only = false                 # run no trial: report those finished (a sweep stopped early)
 
-``stereo6d sweep CONFIG --workers N [--backend ray [--address ADDR]] [--finished-only]`` overrides the
-last four.
+``stereo6d sweep CONFIG --workers N [--backend ray [--address ADDR]] [--finished-only] [--batch-size N]``
+overrides the last four and ``batch_size``.
+
+With ``batch_task``, the unfinished trials are cut into chunks of ``batch_size`` (in trial order) and
+one worker process or Ray task runs a chunk: a cluster runs a 100,000-trial Monte Carlo as 1,000
+tasks of 100 trials stepped together (:mod:`stereo6d.batch`). Each trial still gets its own
+generator and its own record, so the results and the resumption are those of ``task``.
 """
 
 from __future__ import annotations
@@ -50,8 +58,10 @@ from stereo6d import schema
 from stereo6d.errors import ConfigError
 from stereo6d.experiment import Progress, ResultsDir, config_hash, interrupts_as_keyboard_interrupt, require, resolve
 
-#: Keys of ``[sweep]`` that say how to run, not what: they do not invalidate finished trials.
-EXECUTION_KEYS = ("sweep.workers", "sweep.backend", "sweep.address", "sweep.finished_only")
+#: Keys of ``[sweep]`` that say how to run, not what: they do not invalidate finished trials (a
+#: ``batch_task`` gives the results of ``task``).
+EXECUTION_KEYS = ("sweep.workers", "sweep.backend", "sweep.address", "sweep.finished_only", "sweep.batch_task",
+                  "sweep.batch_size")
 
 #: Environment of every worker: one BLAS/OpenMP thread each, or N workers oversubscribe N cores.
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -73,24 +83,29 @@ class SweepSettings:
     finished_only : bool
         Run no trial; return the finished ones (those on disk with the current key), e.g. to report
         a sweep stopped early.
+    batch_size : int
+        Trials per task when the sweep has a ``batch_task``; >= 1.
     """
 
     workers: int = 1
     backend: str = "process"
     address: str | None = None
     finished_only: bool = False
+    batch_size: int = 100
 
     def __post_init__(self) -> None:
         if isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1:
             raise ConfigError(f"sweep.workers: expected a positive integer, got {self.workers!r}")
         if self.backend not in ("process", "ray"):
             raise ConfigError(f"sweep.backend: expected 'process' or 'ray', got {self.backend!r}")
+        if isinstance(self.batch_size, bool) or not isinstance(self.batch_size, int) or self.batch_size < 1:
+            raise ConfigError(f"sweep.batch_size: expected a positive integer, got {self.batch_size!r}")
 
     @classmethod
     def from_config(cls, config: Mapping) -> SweepSettings:
         s = config.get("sweep", {})
         return cls(int(s.get("workers", 1)), str(s.get("backend", "process")), s.get("address") or None,
-                   bool(s.get("finished_only", False)))
+                   bool(s.get("finished_only", False)), int(s.get("batch_size", 100)))
 
 
 def trial_seed_sequence(seed: int, index: int) -> np.random.SeedSequence:
@@ -155,6 +170,24 @@ def execute_trial(task: str, config: Mapping, trial: Mapping, seed: int, index: 
     return {"result": dict(result), "wall_time_s": time.perf_counter() - t0}
 
 
+def execute_batch(batch_task: str, config: Mapping, trials: list[Mapping], seed: int, indices: list[int]) -> list[dict]:
+    """Run a chunk of trials in whatever process this is: ``batch_task(config, trials, rngs)`` with
+    each trial's own generator (as :func:`execute_trial`'s). Returns one ``{"result": ...,
+    "wall_time_s": ...}`` per trial (the chunk's time shared equally)."""
+    fn = resolve(batch_task, "sweep.batch_task")
+    t0 = time.perf_counter()
+    results = fn(config, list(trials), [np.random.default_rng(trial_seed_sequence(seed, i)) for i in indices])
+    if not isinstance(results, list) or len(results) != len(trials) or not all(isinstance(r, Mapping) for r in results):
+        raise ConfigError(f"sweep.batch_task {batch_task}: expected a list of {len(trials)} dict results")
+    share = (time.perf_counter() - t0) / len(trials)
+    return [{"result": dict(r), "wall_time_s": share} for r in results]
+
+
+def _execute(job: tuple) -> Any:
+    # a job is (function, *arguments): one trial (execute_trial) or a chunk (execute_batch)
+    return job[0](*job[1:])
+
+
 def _ignore_sigint() -> None:
     # Ctrl-C reaches the whole process group: the parent handles it and stops the workers
     import signal
@@ -180,13 +213,13 @@ def _worker_environment() -> Iterator[None]:
 def _run_local(jobs: list[tuple], workers: int, on_done: Callable[[int, dict], None]) -> None:
     if workers == 1:
         for job in jobs:
-            on_done(job[-1], execute_trial(*job))
+            on_done(job[-1], _execute(job))
         return
     # the pool spawns its children lazily, so the environment must hold for the pool's whole life
     with _worker_environment():
         pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_ignore_sigint)
         try:
-            pending = {pool.submit(execute_trial, *job): job[-1] for job in jobs}
+            pending = {pool.submit(_execute, job): job[-1] for job in jobs}
             while pending:
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in done:
@@ -215,14 +248,14 @@ def _run_ray(jobs: list[tuple], settings: SweepSettings, on_done: Callable[[int,
                      runtime_env={"env_vars": env})
         else:
             ray.init(address=settings.address, runtime_env={"env_vars": env}, log_to_driver=False)
-    remote = ray.remote(num_cpus=1)(execute_trial)
+    remote = ray.remote(num_cpus=1)(_execute)
     try:
         queue = list(jobs)
         pending: dict[Any, int] = {}
         while queue or pending:
             while queue and len(pending) < settings.workers:
                 job = queue.pop(0)
-                pending[remote.remote(*job)] = job[-1]
+                pending[remote.remote(job)] = job[-1]
             done, _ = ray.wait(list(pending), num_returns=1)
             for ref in done:
                 on_done(pending.pop(ref), ray.get(ref))
@@ -244,6 +277,7 @@ def run_sweep(
     settings: SweepSettings | None = None,
     progress: Progress | None = None,
     subdir: str = "trials",
+    batch_task: str | None = None,
 ) -> list[dict]:
     """Run every trial not yet finished (none with ``settings.finished_only``), then return all
     results sorted by trial id.
@@ -264,6 +298,9 @@ def run_sweep(
     progress : Progress, optional
     subdir : str
         Folder of the trial files (a study running several sweeps gives each its own).
+    batch_task : str, optional
+        ``"module:function"`` running a chunk of ``settings.batch_size`` trials in one task
+        (module docstring); default ``sweep.batch_task`` when ``task`` is not given, else none.
 
     Returns
     -------
@@ -281,8 +318,12 @@ def run_sweep(
     if trials is None:
         trials = load_trials(config, np.random.default_rng(seed))
     trials = check_trials(trials, "trials")
-    task = task or require(config, "sweep.task", str)
+    if task is None:
+        task = require(config, "sweep.task", str)
+        batch_task = batch_task or config["sweep"].get("batch_task")
     resolve(task, "sweep.task")  # fail before any work when the task is not importable
+    if batch_task:
+        resolve(batch_task, "sweep.batch_task")
     ckey = config_hash(config, EXECUTION_KEYS)
     done: dict[str, dict] = {}
     jobs = []
@@ -298,18 +339,26 @@ def run_sweep(
             if record.get("key") == key:
                 done[trial["id"]] = record
                 continue
-        jobs.append((task, config, trial, seed, index))
+        jobs.append((execute_trial, task, config, trial, seed, index))
+    if batch_task:
+        n = settings.batch_size
+        jobs = [(execute_batch, batch_task, config, [job[3] for job in chunk], seed, [job[-1] for job in chunk])
+                for chunk in (jobs[i:i + n] for i in range(0, len(jobs), n))]
     if settings.finished_only:
         return [done[k] for k in sorted(done)]
 
     bar = progress.bar(len(trials), f"{config['experiment']['name']} trials")
     bar.update(len(done))
 
-    def on_done(index: int, outcome: dict) -> None:
+    def on_done(index: int | list[int], outcome: dict | list[dict]) -> None:
         if received:
             # a signal during an in-process trial: the runner may have swallowed it and returned an
             # INTERRUPTED run, which must not be stored as finished
             raise KeyboardInterrupt("sweep interrupted")
+        if isinstance(index, list):  # a chunk
+            for i, o in zip(index, outcome):
+                on_done(i, o)
+            return
         trial = trials[index]
         record = {"id": trial["id"], "index": index, "trial": trial, **outcome, "key": trial_key(ckey, trial)}
         out.write_json(f"{subdir}/{trial['id']}.json", record)

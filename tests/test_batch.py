@@ -81,9 +81,9 @@ def _assert_same(sets, method, options=None, traces=False):
     ("6d", None),
     ("6d-smc", None),
     ("ibvs", None),
-    ("ibvs", {"depth": "estimated"}),
+    ("ibvs-est", None),
     ("ibvs", {"interaction": "desired", "depth": "desired"}),
-    ("ibvs", {"interaction": "mean"}),
+    ("ibvs-mean", None),
     ("ibvs", {"depth": "constant", "solver": "damped_least_squares", "damping": 5.0}),
     ("pbvs", {}),
 ])
@@ -179,3 +179,43 @@ def test_batched_log_and_exp_match_pinocchio():
         np.testing.assert_allclose(R[i], se3.exp_so3(w[i]), atol=1e-15)
         np.testing.assert_allclose(se3.exp_so3(se3.log_so3(R[i:i + 1])[0]), R[i], atol=1e-12)
         np.testing.assert_allclose(se3.log_so3(R[i:i + 1])[0], se3.log_so3(R[i]), atol=1e-8)
+
+
+# ---------------------------------------------------------------- sweeps whose task is a batch of trials
+def sweep_trials(config, rng):
+    return [{"id": f"t{k:02d}", "k": k} for k in range(config["sweep"]["n_trials"])]
+
+
+def _sweep_sets(config):
+    return _trial_sets(config["sweep"]["n_trials"], seed=21, max_steps=120)
+
+
+def sweep_task(config, trial, rng):
+    return run_trial(_sweep_sets(config)[trial["k"]], 0, "6d").row
+
+
+def sweep_batch_task(config, trials, rngs):
+    sets = _sweep_sets(config)
+    return [o.row for o in run_trials_batched([(sets[t["k"]], 0) for t in trials], "6d")]
+
+
+@pytest.mark.slow
+def test_a_sweep_of_batches_on_processes_and_ray_gives_the_single_trial_rows(tmp_path):
+    from stereo6d.experiment import ResultsDir, load_config
+    from stereo6d.sweep import SweepSettings, run_sweep
+
+    path = tmp_path / "mc.toml"
+    path.write_text('[experiment]\nname = "mc"\nentry = "stereo6d.sweep:run"\nseed = 1\n[sweep]\n'
+                    'trials = "test_batch:sweep_trials"\ntask = "test_batch:sweep_task"\n'
+                    'batch_task = "test_batch:sweep_batch_task"\nbatch_size = 2\nn_trials = 4\n')
+    config = load_config(path)
+    single = run_sweep(config, ResultsDir(tmp_path / "single"), task="test_batch:sweep_task")
+    runs = [run_sweep(config, ResultsDir(tmp_path / "local"), settings=SweepSettings(workers=2, batch_size=2))]
+    if pytest.importorskip("ray"):  # a local Ray instance
+        runs.append(run_sweep(config, ResultsDir(tmp_path / "ray"), settings=SweepSettings(workers=2, backend="ray", batch_size=2)))
+    for records in runs:
+        assert [r["id"] for r in records] == [r["id"] for r in single]
+        for a, b in zip(single, records):
+            assert (b["result"]["status"], b["result"]["steps"]) == (a["result"]["status"], a["result"]["steps"])
+            for key in ROW_KEYS:
+                assert b["result"][key] == pytest.approx(a["result"][key], abs=1e-9, nan_ok=True)

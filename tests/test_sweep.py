@@ -180,3 +180,26 @@ def test_ray_gives_the_results_of_local_processes(tmp_path):
     local = run_sweep(config, ResultsDir(tmp_path / "local"), settings=SweepSettings(workers=2))
     on_ray = run_sweep(config, ResultsDir(tmp_path / "ray"), settings=SweepSettings(workers=2, backend="ray"))
     assert _results(on_ray) == _results(local)
+    # one Ray task per chunk of trials
+    config["sweep"]["batch_task"] = "test_sweep:square_batch_task"
+    batches = run_sweep(config, ResultsDir(tmp_path / "ray_batches"), settings=SweepSettings(workers=2, backend="ray", batch_size=3))
+    assert _results(batches) == _results(local)
+
+
+def square_batch_task(config, trials, rngs):
+    """The batch form of :func:`square_task`: one call for a chunk of trials."""
+    return [square_task(config, trial, rng) for trial, rng in zip(trials, rngs)]
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_batch_tasks_give_the_results_of_trial_tasks(tmp_path, workers):
+    config = load_config(_write_config(tmp_path, n=7))
+    single = run_sweep(config, ResultsDir(tmp_path / "single"), settings=SweepSettings(workers=1))
+    config["sweep"]["batch_task"] = "test_sweep:square_batch_task"
+    log = tmp_path / "log.txt"
+    config["sweep"]["log"] = str(log)
+    batched = run_sweep(config, ResultsDir(tmp_path / "batched"), settings=SweepSettings(workers=workers, batch_size=3))
+    assert _results(batched) == _results(single)
+    assert sorted(log.read_text().split()) == [f"t{i:02d}" for i in range(7)]
+    with pytest.raises(ConfigError, match="batch_size"):
+        SweepSettings(batch_size=0)

@@ -13,7 +13,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from stereo6d import se3
+from stereo6d import schema, se3
 from stereo6d.camera import PinholeCamera
 from stereo6d.control.sixd import SixDController
 from stereo6d.control.sliding_mode import SmcInputs, init_smc_state, make_smc_params, smc_torque_step
@@ -175,23 +175,18 @@ def smc_step_us(n_steps: int = 2000) -> float:
 
 
 # ------------------------------------------------------------------------------- batched Monte Carlo
-def e2_trial_sets(n_trials: int, method_controller: dict, seed: int = 2014) -> list:
-    """``n_trials`` trial sets of E2's draw (:mod:`stereo6d.draws`: general rotations, one drawn
-    nominal rig each) in E2's scene (640 x 480, f = 800 px, B = 0.12 m, the rig 1.2 m from the 8 cm
-    marker's goal 1 m ahead), seeded, with the given ``controller`` section."""
-    from stereo6d.draws import CalibrationDraw, RotationDraw, draw_calibration, draw_trials, stereo_trial_set
+def e2_trial_sets(n_trials: int, controller: dict) -> list:
+    """``n_trials`` trial sets of E2's draw (the recipe of the ``e2`` suite,
+    ``stereo6d/suites/e2_v1.toml``: :func:`stereo6d.benchmark.e2_suite`, one drawn nominal rig per
+    trial, seeded) with the given ``controller`` section."""
+    from stereo6d.benchmark import SUITES_DIR, e2_suite
     from stereo6d.trials import parse_trial_set
 
-    cam = PinholeCamera(800.0, 800.0, 320.0, 240.0, 640, 480)
-    rig = StereoRig.rectified(cam, 0.12)
-    T_b_cl = se3.look_at([1.2, 0.0, 0.8], [0.0, 0.0, 0.5])
-    P_ee = 0.04 * np.array([[1.0, 1.0, 0.0], [-1.0, 1.0, 0.0], [-1.0, -1.0, 0.0], [1.0, -1.0, 0.0]])
-    T_b_goal = T_b_cl @ se3.make_T(se3.exp_so3([np.pi, 0.0, 0.0]), [0.0, 0.0, 1.0])
-    rng = np.random.default_rng(seed)
-    trials = draw_trials(RotationDraw(n_trials=n_trials), rig, T_b_cl, P_ee, T_b_goal, rng)
-    return [parse_trial_set(stereo_trial_set(rig, T_b_cl, P_ee, T_b_goal, trial, method_controller,
-                                             draw_calibration(CalibrationDraw(), rig, T_b_cl, P_ee, T_b_goal, rng)))
-            for trial in trials]
+    recipe = schema.load_file(SUITES_DIR / "e2_v1.toml")
+    recipe["trials"] = {**recipe["trials"], "n_trials": int(n_trials)}
+    recipe["controller"] = dict(controller)
+    suite = e2_suite(recipe, np.random.default_rng(recipe["seed"]))
+    return [parse_trial_set(case["trial_set"]) for case in suite["cases"]]
 
 
 def _mc_trial_step_us(method: str, gain: float, n_trials: int = 500, n_steps: int = 200) -> float:

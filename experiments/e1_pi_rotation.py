@@ -34,7 +34,8 @@ from stereo6d.errors import ConfigError
 from stereo6d.experiment import SWEEP, Progress, ResultsDir, named_tables
 from stereo6d.metrics import camera_marker_distance
 from stereo6d.sweep import run_sweep
-from stereo6d.trials import TrialSet, make_plant, parse_trial_set, run_trial
+from stereo6d.batch import run_trials_batched
+from stereo6d.trials import TrialSet, is_batched, make_plant, parse_trial_set, run_trial
 
 SETUPS = ("mono", "stereo")
 
@@ -111,6 +112,11 @@ def _outcome(ts: TrialSet, index: int, method: str) -> tuple[dict, Any]:
     """Run trial ``index`` with the registry ``method`` (``ibvs``, ``pbvs``, ``6d``...); the
     JSON-able outcome and the :class:`stereo6d.trials.TrialOutcome`."""
     run = run_trial(ts, index, method)
+    return _summary(run), run
+
+
+def _summary(run: Any) -> dict:
+    """The JSON-able outcome of a :class:`stereo6d.trials.TrialOutcome` (its trace has ``cond``)."""
     row = run.row
     cond = run.result.trace.get("cond")
     outcome = {
@@ -125,7 +131,7 @@ def _outcome(ts: TrialSet, index: int, method: str) -> tuple[dict, Any]:
         "cond_max": float(np.nanmax(cond)) if cond is not None and np.any(np.isfinite(cond)) else None,
         "time_to_converge_s": row["time_to_converge_s"],
     }
-    return outcome, run
+    return outcome
 
 
 # ---------------------------------------------------------------------------------- pi rotation
@@ -185,13 +191,26 @@ def _visible(ts: TrialSet, T_off: np.ndarray) -> bool:
 
 def large_displacement_trial(config: Mapping, trial: Mapping, rng: np.random.Generator) -> dict:
     """The sweep task: one displacement, every method (``{"methods": {name: outcome}}``)."""
-    T_off = se3.make_T(se3.exp_so3(np.asarray(trial["rotvec"], float)), np.asarray(trial["p"], float))
-    methods = {}
+    return large_displacement_batch(config, [trial], [rng])[0]
+
+
+def large_displacement_batch(config: Mapping, trials: list[Mapping], rngs: list[np.random.Generator]) -> list[dict]:
+    """The batch task (``sweep.batch_task``): the displacements of a chunk, every method; the
+    eye-to-hand methods step the chunk's trials together (:mod:`stereo6d.batch`), the others run
+    them one by one. One result per trial, as :func:`large_displacement_trial`'s."""
+    offsets = {t["id"]: se3.make_T(se3.exp_so3(np.asarray(t["rotvec"], float)), np.asarray(t["p"], float)) for t in trials}
+    results = [{"rotation_deg": math.degrees(float(np.linalg.norm(t["rotvec"]))), "translation_m": float(np.linalg.norm(t["p"])),
+                "methods": {}} for t in trials]
     for name in config["methods"]:
-        ts = trial_set(config, name, {trial["id"]: T_off})
-        methods[name] = _outcome(ts, 0, config["methods"][name]["method"])[0]
-    return {"rotation_deg": math.degrees(float(np.linalg.norm(trial["rotvec"]))),
-            "translation_m": float(np.linalg.norm(trial["p"])), "methods": methods}
+        ts = trial_set(config, name, offsets)
+        method = config["methods"][name]["method"]
+        if is_batched(ts, method):
+            runs = run_trials_batched([(ts, i) for i in range(len(trials))], method, traces=True)
+        else:
+            runs = [run_trial(ts, i, method) for i in range(len(trials))]
+        for result, run in zip(results, runs):
+            result["methods"][name] = _summary(run)
+    return results
 
 
 def _rates(records: list[dict]) -> dict[str, float]:

@@ -482,11 +482,14 @@ class _BatchTrace:
     def put(self, key: str, k: int, index: np.ndarray, values: np.ndarray) -> None:
         values = np.asarray(values)
         column = self.columns.get(key)
-        if column is None:
+        if column is None or k >= len(column):
+            # rows grow by doubling (a run rarely uses all of max_steps)
+            rows = min(self.max_steps + 1, max(64, 2 * k + 2))
             boolean = values.dtype == bool
-            column = np.full((self.max_steps + 1, self.B) + values.shape[1:], False if boolean else np.nan,
-                             dtype=bool if boolean else float)
-            self.columns[key] = column
+            grown = np.full((rows, self.B) + values.shape[1:], False if boolean else np.nan, dtype=bool if boolean else float)
+            if column is not None:
+                grown[: len(column)] = column
+            self.columns[key] = column = grown
         column[k, index] = values
 
     def put_all(self, values: Mapping[str, np.ndarray], k: int, index: np.ndarray) -> None:
@@ -496,6 +499,12 @@ class _BatchTrace:
     def per_trial(self, steps: np.ndarray, dt: float, T_desired: np.ndarray) -> tuple[list[dict], list[np.ndarray]]:
         """The runner's trace columns of each trial, and the poses it went through (applied steps + 1)."""
         traces, poses = [], []
+        rows = max(len(c) for c in self.columns.values())
+        for key, column in self.columns.items():  # a law's columns may have stopped growing before the last step
+            if len(column) < rows:
+                grown = np.full((rows,) + column.shape[1:], False if column.dtype == bool else np.nan, dtype=column.dtype)
+                grown[: len(column)] = column
+                self.columns[key] = grown
         T_all, pose_all = self.columns.pop("T"), self.columns.pop("_pose")
         for i, n in enumerate(steps.tolist()):
             trace: dict[str, np.ndarray] = {"t": np.arange(n) * dt}

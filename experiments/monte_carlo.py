@@ -17,8 +17,10 @@ Trials (the library draws them; this script only wires config to library):
   judged by the final ground-truth errors against ``rendered.success_position_m`` and
   ``rendered.success_rotation_deg``.
 
-Every method of ``[methods]`` runs every ideal-plant trial through :func:`stereo6d.trials.run_trial`;
-each unsuccessful run gets a failure class (:mod:`stereo6d.diagnosis`, ``[diagnosis]``). All three
+Every method of ``[methods]`` runs every ideal-plant trial, a chunk of ``sweep.batch_size`` trials
+per task (:func:`mc_batch`): the methods with a batched law step the chunk together
+(:mod:`stereo6d.batch`, rows equal to :func:`stereo6d.trials.run_trial`'s), the others run trial by
+trial; each unsuccessful run gets a failure class (:mod:`stereo6d.diagnosis`, ``[diagnosis]``). All three
 sets run through the sweep engine (``[sweep]``; processes or Ray), resumably.
 
 Results folder (``results/e2_monte_carlo/``): ``trials/``, ``canonical/``, ``rendered/`` (sweep
@@ -61,10 +63,12 @@ from stereo6d.experiment import SWEEP, Progress, ResultsDir, named_tables
 from stereo6d.runner import run as run_loop
 from stereo6d.scene import SCENE, eye_to_hand_scene
 from stereo6d.sweep import run_sweep
+from stereo6d.batch import run_trials_batched
 from stereo6d.trials import (
     CSV_COLUMNS,
     EXTRA_COLUMNS,
     build_controller,
+    is_batched,
     make_plant,
     parse_trial_set,
     run_trial,
@@ -178,8 +182,9 @@ def _facing_deg(T_true: np.ndarray, sc: Mapping) -> np.ndarray:
     return np.concatenate([facing_angles_deg(T_cl, sc["P_ee"]), facing_angles_deg(np.einsum("ij,tjk->tik", sc["rig"].T_cr_cl, T_cl), sc["P_ee"])])
 
 
-def _run_row(config: Mapping, sc: Mapping, ts, method: str, diagnosis: DiagnosisSettings) -> dict:
-    out = run_trial(ts, 0, method)
+def _run_row(config: Mapping, sc: Mapping, ts, out, diagnosis: DiagnosisSettings) -> dict:
+    """The CSV row of a finished trial (a :class:`stereo6d.trials.TrialOutcome` with its trace) with
+    the failure class and the path metrics."""
     row = dict(out.row)
     tr = out.result.trace
     facing = _facing_deg(out.T_true, sc)
@@ -198,13 +203,26 @@ def mc_trial(config: Mapping, trial: Mapping, rng: np.random.Generator) -> dict:
     """The sweep task of the Monte Carlo and the canonical trials: one trial, every method;
     ``{"methods": {name: row}}`` (trial-set CSV rows with the failure class and path metrics).
     Canonical trials (``kind == "canonical"``) run with the exact rig."""
+    return mc_batch(config, [trial], [rng])[0]
+
+
+def mc_batch(config: Mapping, trials: list[Mapping], rngs: list[np.random.Generator]) -> list[dict]:
+    """The batch task (``sweep.batch_task``): a chunk of trials, every method, one result per trial
+    as :func:`mc_trial`'s. A method with a batched law steps the chunk's trials together
+    (:func:`stereo6d.batch.run_trials_batched`, equal to the single-trial runner per trial); the
+    others run them one by one."""
     sc = scene(config)
     diagnosis = DiagnosisSettings(**config["diagnosis"])
-    methods = {}
+    results: list[dict] = [{"methods": {}} for _ in trials]
     for name, m in config["methods"].items():
-        ts = parse_trial_set(trial_set_dict(config, trial, name, calibrated=trial.get("kind") == "canonical"))
-        methods[name] = _run_row(config, sc, ts, m["method"], diagnosis)
-    return {"methods": methods}
+        sets = [parse_trial_set(trial_set_dict(config, t, name, calibrated=t.get("kind") == "canonical")) for t in trials]
+        if is_batched(sets[0], m["method"]):
+            outcomes = run_trials_batched([(ts, 0) for ts in sets], m["method"], traces=True)
+        else:
+            outcomes = [run_trial(ts, 0, m["method"]) for ts in sets]
+        for result, ts, out in zip(results, sets, outcomes):
+            result["methods"][name] = _run_row(config, sc, ts, out, diagnosis)
+    return results
 
 
 # ----------------------------------------------------------------------------- rendered subset

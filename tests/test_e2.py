@@ -146,3 +146,26 @@ def test_rendered_subset_runs_on_the_arm():
     assert set(rows) == {"6d-smc", "pbvs"}
     for row in rows.values():
         assert row["status"] == "completed" and np.isfinite(row["final_position_error_m"])
+
+
+def test_the_batch_task_gives_the_rows_of_the_trial_task():
+    """mc_batch (batched laws stepping the chunk together) equals mc_trial trial by trial."""
+    import experiments.monte_carlo as mc
+    from experiments import config_path
+    from experiments.monte_carlo import mc_batch, mc_trials
+
+    config = load_config(config_path("e2_monte_carlo"), quick=True,
+                         overrides=[parse_assignment("controller.max_steps=60"), parse_assignment("trials.n_trials=3")])
+    trials = mc_trials(config, np.random.default_rng(0))
+    rngs = [np.random.default_rng(i) for i in range(len(trials))]
+    batched = mc_batch(config, trials, rngs)
+    sc = mc.scene(config)
+    diagnosis = mc.DiagnosisSettings(**config["diagnosis"])
+    for trial, result in zip(trials, batched):
+        for name, m in config["methods"].items():
+            ts = mc.parse_trial_set(mc.trial_set_dict(config, trial, name))
+            single = mc._run_row(config, sc, ts, mc.run_trial(ts, 0, m["method"]), diagnosis)
+            row = result["methods"][name]
+            assert (row["status"], row["steps"], row["failure"]) == (single["status"], single["steps"], single["failure"]), name
+            for key in ("final_position_error_m", "final_rotation_error_deg", "max_distance_m", "path_length_m"):
+                assert row[key] == pytest.approx(single[key], abs=1e-9, nan_ok=True), (name, key)

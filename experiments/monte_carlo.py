@@ -45,6 +45,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from stereo6d import schema, se3
+from stereo6d.batch import run_trials_batched
 from stereo6d.canonical import CANONICAL_TASKS, CanonicalTasks, canonical_trials, path_metrics
 from stereo6d.checks import as_array
 from stereo6d.diagnosis import DiagnosisSettings, classify_failure, count_failures
@@ -63,7 +64,6 @@ from stereo6d.experiment import SWEEP, Progress, ResultsDir, named_tables
 from stereo6d.runner import run as run_loop
 from stereo6d.scene import SCENE, eye_to_hand_scene
 from stereo6d.sweep import run_sweep
-from stereo6d.batch import run_trials_batched
 from stereo6d.trials import (
     CSV_COLUMNS,
     EXTRA_COLUMNS,
@@ -742,3 +742,20 @@ def paths_finding(summary: Mapping, config: Mapping) -> str:
         f"{model[moved]['metric_calibrated']['max_final_rotation_error_deg']:.2g} deg off, and the drawn calibration "
         f"errors, with the true model, up to {model['true']['metric_miscalibrated']['max_final_position_error_m'] * 1e3:.0f} mm off."
     )
+
+
+def bench_full_s(n_trials: int | None = None) -> float:
+    """Wall time [s] of the full E2 (its config, the rendered subset off, ``n_trials`` trials when
+    given) into a fresh folder, workers and batches as configured. Key ``e2_full_s``."""
+    import tempfile
+    import time
+
+    from experiments import config_path
+    from stereo6d.experiment import load_config, parse_assignment, run_experiment
+
+    overrides = ["rendered.n_trials=0"] + ([f"trials.n_trials={int(n_trials)}"] if n_trials is not None else [])
+    config = load_config(config_path("e2_monte_carlo"), overrides=[parse_assignment(o) for o in overrides])
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        run_experiment(config, tmp, progress=False)
+        return time.perf_counter() - t0

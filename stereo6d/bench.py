@@ -41,6 +41,7 @@ BENCHMARKS: dict[str, str] = {
     "sweep_speedup_2_workers": "experiments.e1_pi_rotation:bench_sweep_speedup",
     "mc_6d_trial_step_us": "stereo6d.bench:mc_6d_trial_step_us",
     "mc_ibvs_trial_step_us": "stereo6d.bench:mc_ibvs_trial_step_us",
+    "e2_full_s": "experiments.monte_carlo:bench_full_s",
 }
 
 

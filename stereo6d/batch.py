@@ -406,31 +406,37 @@ def run_batch(plant: EndEffectorBatch, law, settings: LoopSettings, uv_desired: 
                           lambda i: f"feature error {err[i]:.3g} px > {factor} x initial"))
             codes.append((depth_ratio > factor, Status.DIVERGED, lambda i: f"mean depth {depth_ratio[i]:.3g} x initial > {factor}"))
         for mask, code, text in codes:
-            for i in np.flatnonzero(mask & ~stop).tolist():
-                status[active[i]], message[active[i]] = code, text(i)
-            stop |= mask
-        go = np.flatnonzero(~stop)
-        out = law.step(active[go], uv[go], P_c[go], dt) if go.size else None
-        degenerate = np.zeros(len(active), bool)
+            if mask.any():
+                for i in np.flatnonzero(mask & ~stop).tolist():
+                    status[active[i]], message[active[i]] = code, text(i)
+                stop |= mask
+        everyone_goes = not stop.any()  # the common step: no index arrays to build
+        go = np.arange(len(active)) if everyone_goes else np.flatnonzero(~stop)
+        if everyone_goes:
+            out = law.step(active, uv, P_c, dt)
+        else:
+            out = law.step(active[go], uv[go], P_c[go], dt) if go.size else None
         output_stop = np.zeros(len(active), bool)
         if out is not None:
-            degenerate[go] = ~out.ok
-            for i in go[~out.ok].tolist():
-                status[active[i]] = Status.FEATURES_LOST if not all_visible[i] else Status.SINGULAR
-                message[active[i]] = "degenerate geometry (a point not measured, behind a camera, or a degenerate marker image)"
+            if not out.ok.all():
+                for i in go[~out.ok].tolist():
+                    status[active[i]] = Status.FEATURES_LOST if not all_visible[i] else Status.SINGULAR
+                    message[active[i]] = "degenerate geometry (a point not measured, behind a camera, or a degenerate marker image)"
             finite = np.isfinite(out.command).all(axis=1)
             with np.errstate(invalid="ignore"):
                 singular = out.cond > settings.cond_limit
-            for j in np.flatnonzero(out.ok).tolist():
+            bad = out.ok & (~finite | singular)
+            for j in np.flatnonzero(bad).tolist():
                 i = go[j]
                 if not finite[j]:
                     status[active[i]], message[active[i]], output_stop[i] = Status.DIVERGED, "non-finite command (not applied)", True
-                elif singular[j]:
+                else:
                     status[active[i]], message[active[i]], output_stop[i] = Status.SINGULAR, f"cond {out.cond[j]:.3g} > {settings.cond_limit:.3g}", True
         # every active trial records this step
         steps[active] += 1
         t_last[active] = t
-        left_image[active] |= ~all_visible
+        if not all_visible.all():
+            left_image[active] |= ~all_visible
         if recorder is not None:
             columns = {"feature_error_px": err, "all_visible": all_visible, "fresh_frame": np.full(len(active), k > 0),
                        "T": plant.T_b_ee[active]}
@@ -440,19 +446,25 @@ def run_batch(plant: EndEffectorBatch, law, settings: LoopSettings, uv_desired: 
                 for key, value in {**out.log, "command": out.command}.items():
                     recorder.put(key, k, active[rows], value[out.ok])
             recorder.put_all(columns, k, active)
-        apply = np.zeros(len(active), bool)
-        if out is not None:
-            apply[go] = out.ok
-        apply &= ~output_stop
-        if apply.any():
+        if out is not None and everyone_goes and out.ok.all() and not output_stop.any():
+            rows, command = go, out.command
+        else:
+            apply = np.zeros(len(active), bool)
+            if out is not None:
+                apply[go] = out.ok
+            apply &= ~output_stop
             rows = np.flatnonzero(apply)
-            command = out.command[np.searchsorted(go, rows)]
-            law.applied(active[rows], command)
-            plant.apply(command, dt, active[rows])
-            distance_max[active[rows]] = np.maximum(distance_max[active[rows]], plant.distances(active[rows]))
+            command = out.command[np.searchsorted(go, rows)] if rows.size else None
+        if rows.size:
+            moved = active if rows.size == len(active) else active[rows]
+            law.applied(moved, command)
+            plant.apply(command, dt, moved)
+            distance_max[moved] = np.maximum(distance_max[moved], plant.distances(moved))
             if recorder is not None:
-                recorder.put("_pose", k + 1, active[rows], plant.T_b_ee[active[rows]])
-        active = active[apply]
+                recorder.put("_pose", k + 1, moved, plant.T_b_ee[moved])
+            active = moved
+        else:
+            active = active[:0]
     final = Status.MAX_STEPS if tol is not None else Status.COMPLETED
     status = [final if s is None else s for s in status]
     trace_list, poses = recorder.per_trial(steps, dt, T_desired) if recorder is not None else (None, None)

@@ -52,7 +52,7 @@ import numpy as np
 from stereo6d.checks import as_array
 from stereo6d.control.sliding_mode.gains import SlidingModeGains, SlidingModeVariant
 from stereo6d.control.sliding_mode.joint_reference import _inverse_image_jacobian, damped_inverse, joint_reference
-from stereo6d.control.sliding_mode.surface import _ZERO6, SurfaceState, sliding_surface_step, visual_error
+from stereo6d.control.sliding_mode.surface import _ZERO6, SurfaceState, _advanced, sliding_surface_step, visual_error
 from stereo6d.dynamics import PARAMS_PER_LINK, ArmDynamics
 from stereo6d.errors import ConfigError
 
@@ -274,8 +274,8 @@ def smc_torque_step(
     if inputs.W_s_dot_bias is not _ZERO6:
         dW_dot += inputs.W_s_dot_bias
     dW = visual_error(inputs.W_s, inputs.W_sd)
-    Wr_dot, Wr_ddot, surface, (S, S_d, S_s, sigma) = sliding_surface_step(state.surface, dW, dW_dot, inputs.Wd_dot,
-                                                                          inputs.Wd_ddot, dt, gains)
+    Wr_dot, Wr_ddot, _, (S, S_d, S_s, sigma) = sliding_surface_step(state.surface, dW, dW_dot, inputs.Wd_dot,
+                                                                    inputs.Wd_ddot, dt, gains)
     if inputs.W_s_dot_bias is not _ZERO6:
         # Wr_dot is the wanted true rate; J_img_hat J_R q_dot has to supply all but b_hat of it
         Wr_dot = Wr_dot - inputs.W_s_dot_bias
@@ -306,7 +306,7 @@ def smc_torque_step(
     log = SmcLog(
         dW, S, S_d, S_s, sigma, S_q, tau, saturated, _norm(theta_hat), inverse.cond, inverse.mu, W_s_dot_model,
     )
-    return tau, SmcState(surface, theta_hat), log
+    return tau, SmcState(_advanced(state.surface, S, sigma, dt, gains), theta_hat), log
 
 
 def hold_torque(

@@ -43,7 +43,7 @@ import numpy as np
 from stereo6d import se3
 from stereo6d.camera import MIN_DEPTH, project_points
 from stereo6d.errors import ConfigError
-from stereo6d.linalg import matvec, transform
+from stereo6d.linalg import matvec, norm3, transform
 from stereo6d.plants import marker_points_in_cameras
 from stereo6d.runner import LoopSettings, RunResult, Status
 
@@ -74,13 +74,16 @@ class EndEffectorBatch:
     rngs : sequence of numpy.random.Generator or None
         One per trial, drawn from as :meth:`FreeFlyingEndEffector.observe` draws (left view, then
         right) when ``pixel_noise_px > 0``.
+    p_b_cl : (B, 3) m, optional
+        The true left camera's position in the base frame (default: from ``T_c_b``).
     """
 
-    def __init__(self, intrinsics, size, T_c_b, P_ee, T_b_ee, pixel_noise_px: float = 0.0, rngs=None):
+    def __init__(self, intrinsics, size, T_c_b, P_ee, T_b_ee, pixel_noise_px: float = 0.0, rngs=None, p_b_cl=None):
         self.intrinsics = np.asarray(intrinsics, float)
         self.size = np.asarray(size, float)
         self.T_c_b = np.asarray(T_c_b, float)
-        self.o_cl_b = se3.inv(self.T_c_b[:, 0])[:, :3, 3]  # the left camera's position in the base frame
+        # the left camera's position in the base frame (the trial sets' T_b_cl, for the distances)
+        self.o_cl_b = se3.inv(self.T_c_b[:, 0])[:, :3, 3] if p_b_cl is None else np.asarray(p_b_cl, float)
         self.P_ee = np.asarray(P_ee, float)
         self.c_ee = self.P_ee.mean(axis=0)
         self.T_b_ee = np.array(T_b_ee, float)
@@ -96,8 +99,8 @@ class EndEffectorBatch:
         (the trial sets' ``*_distance_m``)."""
         T = self.T_b_ee[index]
         c = self.c_ee
-        centroid = ((T[:, :3, 0] * c[0] + T[:, :3, 1] * c[1]) + T[:, :3, 2] * c[2]) + T[:, :3, 3]
-        return np.linalg.norm(centroid - self.o_cl_b[index], axis=1)
+        centroid = transform(T[:, :3, :3], T[:, :3, 3], c[None])[:, 0]
+        return norm3(centroid - self.o_cl_b[index])
 
     def points_in_cameras(self, T_b_ee: np.ndarray, index: np.ndarray) -> np.ndarray:
         """Marker points (n, 2, N, 3) [m] in the left and right true camera frames of trials ``index``."""
@@ -569,7 +572,7 @@ def prepare_batch(items: Sequence[tuple[Any, int]], method: str, options: Mappin
     T_c_b, intrinsics, size = (np.stack(arrays) for arrays in zip(*(p._cameras() for p in plants)))
     rngs = [_trial_rng(ts, i) for ts, i in items]
     plant = EndEffectorBatch(intrinsics, size, T_c_b, first.points, np.stack([t.T_initial for t in trials]),
-                             first.pixel_noise_px, rngs)
+                             first.pixel_noise_px, rngs, p_b_cl=np.stack([ts.T_b_cl[:3, 3] for ts in sets]))
     if method in ("6d", "6d-smc"):
         law = SixDBatch(controllers)
     elif method in ("ibvs", "ibvs-est", "ibvs-mean"):

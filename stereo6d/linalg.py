@@ -24,3 +24,8 @@ def transform(R: np.ndarray, t: np.ndarray, P: np.ndarray) -> np.ndarray:
     translations ``t`` (..., 3), summed in order (``(R0 x + R1 y) + R2 z``, then ``+ t``)."""
     R = R[..., None, :, :]
     return ((R[..., 0] * P[..., 0, None] + R[..., 1] * P[..., 1, None]) + R[..., 2] * P[..., 2, None]) + t[..., None, :]
+
+
+def norm3(v: np.ndarray) -> np.ndarray:
+    """Euclidean norms (...,) of 3-vectors (..., 3), ``sqrt((x^2 + y^2) + z^2)`` in that order."""
+    return np.sqrt((v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1]) + v[..., 2] * v[..., 2])

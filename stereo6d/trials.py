@@ -69,6 +69,7 @@ import numpy as np
 from stereo6d import plugins, schema, se3
 from stereo6d.camera import PinholeCamera
 from stereo6d.errors import ConfigError
+from stereo6d.linalg import norm3
 from stereo6d.plants import FreeFlyingCamera, FreeFlyingEndEffector, Plant
 from stereo6d.results import provenance, write_csv, write_json, write_npz
 from stereo6d.runner import Controller, LoopSettings, RunResult, Status, feature_error_px, run
@@ -359,7 +360,8 @@ def _distance(trial_set: TrialSet, T: np.ndarray) -> float:
     c = trial_set.points.mean(axis=0)
     if trial_set.setup is Setup.EYE_IN_HAND_MONO:
         return float(np.linalg.norm(T[:3, 3] - c))
-    return float(np.linalg.norm(se3.transform_points(T, c[None])[0] - trial_set.T_b_cl[:3, 3]))
+    # norm3: the batched trials' distances round alike (stereo6d.batch)
+    return float(norm3(se3.transform_points(T, c[None])[0] - trial_set.T_b_cl[:3, 3]))
 
 
 def run_trial(trial_set: TrialSet, index: int, method: str, options: Mapping[str, Any] | None = None) -> TrialOutcome:

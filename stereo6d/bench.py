@@ -178,9 +178,9 @@ def smc_step_us(n_steps: int = 2000) -> float:
 # ------------------------------------------------------------------------------- batched Monte Carlo
 def e2_trial_sets(n_trials: int, controller: dict) -> list:
     """``n_trials`` trial sets of E2's draw (the recipe of the ``e2`` suite,
-    ``stereo6d/suites/e2_v1.toml``: :func:`stereo6d.benchmark.e2_suite`, one drawn nominal rig per
+    ``stereo6d/suites/e2_v1.toml``: :func:`stereo6d.trial_suites.e2_suite`, one drawn nominal rig per
     trial, seeded) with the given ``controller`` section."""
-    from stereo6d.benchmark import SUITES_DIR, e2_suite
+    from stereo6d.trial_suites import SUITES_DIR, e2_suite
     from stereo6d.trials import parse_trial_set
 
     recipe = schema.load_file(SUITES_DIR / "e2_v1.toml")

@@ -7,7 +7,7 @@ To add a study:
    :class:`stereo6d.experiment.ResultsDir`; save traces with ``out.save_run``; return a summary with a
    ``metrics`` object whose keys are documented in the module docstring);
 2. write ``experiments/configs/<name>.toml`` with ``[experiment] name/entry/seed`` and a ``[quick]``
-   table of overrides that keeps ``stereo6d reproduce --quick`` under 5 minutes in total;
+   table of overrides that keeps ``stereo6d reproduce --quick`` under 3 minutes in total on 2 cores;
 3. add ``<name>`` to :data:`STUDIES`, and its figure function to :data:`paper_figures.FIGURES`.
 """
 

@@ -319,7 +319,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, help="trials per task of a sweep with a batch_task (default: sweep.batch_size)")
     p.set_defaults(func=_cmd_run)
     p = sub.add_parser("reproduce", help="run every study, then draw every figure")
-    p.add_argument("--quick", action="store_true", help="short versions of every study (about 7 min on 2 cores)")
+    p.add_argument("--quick", action="store_true", help="short versions of every study (about 2 min on 2 cores)")
     p.add_argument("--results", default="results", help="results root (default: results)")
     p.add_argument("--readme", help="regenerate the results section of this README from the summaries")
     p.add_argument("--only", nargs="+", metavar="STUDY", help="only these studies")

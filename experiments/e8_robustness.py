@@ -30,12 +30,10 @@ import zlib
 import numpy as np
 
 from stereo6d import runner, schema, se3
-from stereo6d.control.sliding_mode import SlidingModeController, SlidingModeGains
-from stereo6d.detection import TARGET_COLOURS_RGB, DetectorSettings
+from stereo6d.control.sliding_mode import SlidingModeController, SlidingModeGains, gains_with_overrides
+from stereo6d.detection import TARGET_COLOURS_RGB
 from stereo6d.errors import ConfigError
-from stereo6d.estimation import MotionModel, TargetFilterConfig
-from stereo6d.experiment import SWEEP, LoggedPlant, Progress, ResultsDir, named_tables
-from stereo6d.plants import CommandKind
+from stereo6d.experiment import SWEEP, GroundTruthLog, Progress, ResultsDir, named_tables
 from stereo6d.robustness import SuccessCriteria, cells, run_outcome
 from stereo6d.runner import LoopSettings
 from stereo6d.sweep import run_sweep
@@ -48,9 +46,6 @@ TARGETS = ("static", "line")
 
 #: The trial fields a cell is made of (the summary's ``cells`` carry them).
 CELL_KEYS = ("variant", "motion", "kind", "rig_rotation_deg", "rig_translation_m", "duration_s", "zoom_factor", "target")
-
-_SCALAR_GAINS = {"alpha", "kappa", "gamma", "gamma_rot", "lam", "kd_scale", "gamma_theta",
-                 "rate_q_px", "rate_q_rad", "rate_pixel_sigma_px", "rate_tau_s", "rig_tau_s"}
 
 
 def _nonzero(a, name):
@@ -127,12 +122,7 @@ def selected_motions(config: dict) -> dict:
 
 def controller_gains(config: dict, variant: str) -> SlidingModeGains:
     """The library's gains with ``[gains]`` and then ``[variants.<variant>]`` on top."""
-    overrides = {**config.get("gains", {}), **config["variants"][variant]}
-    known = _SCALAR_GAINS | {"rate_source", "filtered_pose", "rig_rotation"}
-    unknown = sorted(set(overrides) - known)
-    if unknown:
-        raise ConfigError(f"gains / variants.{variant}: unknown keys {unknown}; expected some of {sorted(known)}")
-    return SlidingModeGains(**{k: float(v) if k in _SCALAR_GAINS else v for k, v in overrides.items()})
+    return gains_with_overrides({**config.get("gains", {}), **config["variants"][variant]}, f"variants.{variant}")
 
 
 def trials(config: dict, rng: np.random.Generator) -> list[dict]:
@@ -156,19 +146,6 @@ def trials(config: dict, rng: np.random.Generator) -> list[dict]:
                                 "zoom_factor": float(zoom), "target": target, "variant": variant, "seed": k,
                                 "draw_seed": draw_seed})
     return out
-
-
-class _TruthLog(LoggedPlant):
-    """Adds the true end-effector pose ``T_b_ee`` (4, 4), whether the target marker was measured whole
-    in both views (``target_visible``) and its pixels ``uv_target`` (V, N, 2) to the plant's log."""
-
-    def log(self):
-        record = super().log()
-        record["T_b_ee"] = self.true_pose()
-        if self._last is not None and self._last.target_views is not None:
-            record["uv_target"] = np.stack([v.uv for v in self._last.target_views])
-            record["target_visible"] = all(v.all_visible for v in self._last.target_views)
-        return record
 
 
 def _motion(config: dict, trial: dict, rig, P_b: np.ndarray, n_b: np.ndarray, t_end: float):
@@ -204,7 +181,7 @@ def _motion(config: dict, trial: dict, rig, P_b: np.ndarray, n_b: np.ndarray, t_
 def _scene(config: dict, trial: dict) -> dict:
     """The world, rig, target motion, task and rig motion of a trial (no simulator started)."""
     from sim.plant import Q_HOME, default_rig, default_T_b_target
-    from sim.target_motion import StaticTarget
+    from sim.scene import target_motion
     from sim.world import MarkerDesign, WorldSettings
     from stereo6d.dynamics import default_xarm6_urdf, load_arm
 
@@ -213,12 +190,9 @@ def _scene(config: dict, trial: dict) -> dict:
     t_rig, duration = float(scene["t_rig_s"]), float(trial["duration_s"])
     t_end = t_rig + duration + float(m["settle_s"])
     T_b_target0 = default_T_b_target()
-    if trial["target"] == "static":
-        target = StaticTarget(T_b_target0)
-    else:
-        direction = np.asarray(config["targets"]["line_direction_b"], float)
-        v_b = float(config["targets"]["line_speed_m_s"]) * direction / np.linalg.norm(direction)
-        target = _ConstantVelocity(T_b_target0, v_b, float(scene["t_motion_s"]))
+    # the line at constant speed to the end of the run
+    target = target_motion(trial["target"], {**config["targets"], "line_duration_s": t_end}, T_b_target0,
+                           float(scene["t_motion_s"]), None)
     world = WorldSettings(target_marker=MarkerDesign(TARGET_COLOURS_RGB, half_side_m=float(scene["target_half_side_m"])))
     rig = default_rig(baseline_m=float(scene["baseline_m"]))
     # the workspace the rig must keep in view: both markers at the start, the goal and the end of the target's path
@@ -238,26 +212,21 @@ def _scene(config: dict, trial: dict) -> dict:
 
 def simulate(config: dict, trial: dict) -> tuple[dict, dict]:
     """One run: ``(result, trace)``; ``result`` is JSON-able (:func:`run_trial`)."""
-    from sim.plant import PyBulletPlant, VisionSettings
+    from sim.scene import tracking_plant
+    from sim.tracking_case import filter_config
 
     scene, task, flt = config["scene"], config["task"], config["filter"]
     dt = float(scene["control_period_s"])
     sc = _scene(config, trial)
-    rig, world, t_rig, duration = sc["rig"], sc["world"], sc["t_rig"], sc["duration"]
+    rig, t_rig, duration = sc["rig"], sc["t_rig"], sc["duration"]
     T_b_ee_desired, T_target_ee_desired, drawn = sc["T_b_ee_desired"], sc["T_target_ee_desired"], sc["drawn"]
 
-    samples = int(scene["supersampling"])
-    vision = VisionSettings(supersampling=samples, detector=DetectorSettings(centroid="coverage" if samples > 1 else "moments"))
-    raw = PyBulletPlant(CommandKind.JOINT_TORQUE, sc["pair"], rig_motion=sc["rig_motion"], target_motion=sc["target"],
-                        vision=vision, world=world)
+    raw = tracking_plant(scene, sc["target"], rig_motion=sc["rig_motion"], rig=sc["pair"])
     try:
-        plant = _TruthLog(raw)
+        plant = GroundTruthLog(raw)
         space = VisualSpace(raw.rig)
         desired_obs = raw.features_at(T_b_ee_desired)
-        filter_cfg = TargetFilterConfig(
-            model=MotionModel.CONSTANT_ACCELERATION if flt["model"] == "ca" else MotionModel.CONSTANT_VELOCITY,
-            q_px=float(flt["q_px"]), q_rad=float(flt["q_rad"]), reset_after_gated=flt["reset_after_gated"])
-        tracker = TargetTracker.teach_by_showing(space, desired_obs, filter_config=filter_cfg, feedforward=True,
+        tracker = TargetTracker.teach_by_showing(space, desired_obs, filter_config=filter_config(flt), feedforward=True,
                                                  start_duration=float(task["start_duration_s"]),
                                                  pixel_sigma_px=float(flt["pixel_sigma_px"]))
         law = SlidingModeController(raw.dynamics, space, raw.T_b_cl[:3, :3], tracker, gains=controller_gains(config, trial["variant"]),
@@ -271,7 +240,8 @@ def simulate(config: dict, trial: dict) -> tuple[dict, dict]:
     tr = result.trace
     t = tr["t"]
     dp, dr = relative_pose_errors(tr["T_b_target"], tr["T_b_ee"], T_target_ee_desired)
-    measured = np.asarray(tr["all_visible"], bool) & np.asarray(tr.get("target_visible", np.ones_like(t, bool)), bool)
+    # every point of both markers in both views (the detections are NaN where not visible)
+    measured = np.asarray(tr["all_visible"], bool) & np.isfinite(tr["uv_target"]).all(axis=(1, 2, 3))
     continuous = trial["kind"] in ("drift", "tremor")
     criteria = SuccessCriteria(1e-3 * float(config["success"]["position_mm"]), np.radians(float(config["success"]["rotation_deg"])),
                                float(config["success"]["max_lost_s"]))
@@ -289,16 +259,6 @@ def simulate(config: dict, trial: dict) -> tuple[dict, dict]:
              "position_error_m": dp, "rotation_error_rad": dr, "T_b_cl": tr["T_b_cl"], "measured": measured,
              "t_motion": np.array([t_rig, t_rig + duration])}
     return res, {k: v for k, v in trace.items() if v is not None}
-
-
-class _ConstantVelocity:
-    """Target translated at ``v_b`` (3,) [m/s] from ``t_start`` [s] on, orientation kept."""
-
-    def __init__(self, T_b_target: np.ndarray, v_b: np.ndarray, t_start: float):
-        self.T_b_target, self.v_b, self.t_start = T_b_target, v_b, t_start
-
-    def __call__(self, t: float) -> np.ndarray:
-        return se3.make_T(self.T_b_target[:3, :3], self.T_b_target[:3, 3] + max(t - self.t_start, 0.0) * self.v_b)
 
 
 def run_trial(config: dict, trial: dict, rng: np.random.Generator) -> dict:

@@ -74,12 +74,15 @@ def target_motion(kind: str, section: dict, T_b_target0: np.ndarray, t_start: fl
     raise ConfigError(f"target: expected one of {list(TARGETS)}, got {kind!r}")
 
 
-def tracking_plant(scene: dict, target_motion, rig_motion=None) -> PyBulletPlant:
+def tracking_plant(scene: dict, target_motion, rig_motion=None, rig=None) -> PyBulletPlant:
     """The torque-controlled arm before the default rig (``scene.baseline_m``) and the target board
     (a marker of half side ``scene.target_half_side_m``) moving along ``target_motion``; images with
     ``scene.supersampling`` samples per pixel side (coverage-weighted centroids when > 1); the rig
-    moved along ``rig_motion`` (a :class:`sim.rig_motion.RigSchedule`) when given."""
-    rig = default_rig(baseline_m=float(scene.get("baseline_m", 0.12)))
+    moved along ``rig_motion`` (a :class:`sim.rig_motion.RigSchedule`) when given; ``rig`` the pair
+    instead of the default one (a :class:`~stereo6d.stereo.StereoRig`, or a
+    :class:`sim.rig_motion.PairSchedule` whose cameras change)."""
+    if rig is None:
+        rig = default_rig(baseline_m=float(scene.get("baseline_m", 0.12)))
     samples = int(scene.get("supersampling", 1))
     # anti-aliased images (several samples per pixel) carry the sub-pixel position in their edges' grey levels
     vision = VisionSettings(supersampling=samples, detector=DetectorSettings(centroid="coverage" if samples > 1 else "moments"))

@@ -27,6 +27,9 @@ the same goal, options and validation), then stepped on arrays:
 * ``pbvs`` (:class:`PBVSBatch`): triangulation, Kabsch through a batched SVD
   (:func:`stereo6d.control.pbvs.rigid_align_batch`), the ``lambda`` fraction of the remaining motion.
 
+Methods without a batched law (``ibvs-partitioned``, ``2.5d``, plugins) and eye-in-hand sets run
+trial by trial (:func:`stereo6d.trials.is_batched` says which path a set takes).
+
 A trial whose law would raise :class:`~stereo6d.errors.DegenerateGeometryError` in the single-trial
 path ends as there (``FEATURES_LOST`` when a feature is out of view, else ``SINGULAR``).
 """

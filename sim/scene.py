@@ -18,7 +18,7 @@ from stereo6d.control.sliding_mode import (
     from_trajectory,
     gains_with_overrides,
 )
-from stereo6d.detection import TARGET_COLOURS_RGB, DetectorSettings
+from stereo6d.detection import DetectorSettings
 from stereo6d.errors import ConfigError
 from stereo6d.plants import CommandKind, Observation
 from stereo6d.trajectories import CircleTrajectory, SmoothStart
@@ -27,7 +27,7 @@ from stereo6d.visual_space import VisualSpace
 from sim.plant import PyBulletPlant, VisionSettings, default_rig, default_T_b_cl
 from sim.rig_motion import RigMove, RigSchedule
 from sim.target_motion import CircleTarget, ConstantVelocityLine, SmoothRandomTarget, StaticTarget
-from sim.world import MarkerDesign, WorldSettings
+from sim.world import MARKERS, MarkerDesign, scene_settings
 
 
 def _nonzero(a: np.ndarray, name: str) -> None:
@@ -76,18 +76,19 @@ def target_motion(kind: str, section: dict, T_b_target0: np.ndarray, t_start: fl
 
 def tracking_plant(scene: dict, target_motion, rig_motion=None, rig=None) -> PyBulletPlant:
     """The torque-controlled arm before the default rig (``scene.baseline_m``) and the target board
-    (a marker of half side ``scene.target_half_side_m``) moving along ``target_motion``; images with
-    ``scene.supersampling`` samples per pixel side (coverage-weighted centroids when > 1); the rig
-    moved along ``rig_motion`` (a :class:`sim.rig_motion.RigSchedule`) when given; ``rig`` the pair
-    instead of the default one (a :class:`~stereo6d.stereo.StereoRig`, or a
-    :class:`sim.rig_motion.PairSchedule` whose cameras change)."""
+    (a marker of half side ``scene.target_half_side_m``; spheres or fiducials per ``scene.marker``)
+    moving along ``target_motion``; images with ``scene.supersampling`` samples per pixel side
+    (coverage-weighted centroids when > 1); the rig moved along ``rig_motion`` (a
+    :class:`sim.rig_motion.RigSchedule`) when given; ``rig`` the pair instead of the default one (a
+    :class:`~stereo6d.stereo.StereoRig`, or a :class:`sim.rig_motion.PairSchedule` whose cameras
+    change)."""
     if rig is None:
         rig = default_rig(baseline_m=float(scene.get("baseline_m", 0.12)))
     samples = int(scene.get("supersampling", 1))
     # anti-aliased images (several samples per pixel) carry the sub-pixel position in their edges' grey levels
     vision = VisionSettings(supersampling=samples, detector=DetectorSettings(centroid="coverage" if samples > 1 else "moments"))
     half_side = float(scene.get("target_half_side_m", MarkerDesign.half_side_m))
-    world = WorldSettings(target_marker=MarkerDesign(TARGET_COLOURS_RGB, half_side_m=half_side))
+    world = scene_settings(str(scene.get("marker", "spheres")), half_side)
     return PyBulletPlant(CommandKind.JOINT_TORQUE, rig, rig_motion=rig_motion, target_motion=target_motion, vision=vision,
                          world=world)
 
@@ -150,6 +151,8 @@ ARM_LOOP = schema.obj(
         "vision_period_s": schema.number(gt=0),
         "latency_frames": schema.integer(ge=0),
         "features": schema.string(choices=FEATURES),
+        # the markers rendered: colour spheres or printed fiducials (sim.world.scene_settings)
+        "marker": schema.string(choices=MARKERS, default="spheres"),
     },
     checks=(schema.ordered("control_period_s", "vision_period_s"),),
 )
@@ -212,9 +215,9 @@ def add_payload(plant: PyBulletPlant, payload_kg: float) -> None:
 def arm_plant(loop: dict, *, payload_kg: float = 0.0,
               command_kind: CommandKind = CommandKind.JOINT_TORQUE) -> StudyPlant:
     """The PyBullet plant of the arm studies (default rig, home pose), with ``payload_kg`` [kg] on the
-    simulated arm (:func:`add_payload`), and exact or rendered features per ``loop.features``
-    (a validated :data:`ARM_LOOP` section)."""
-    plant = PyBulletPlant(command_kind)
+    simulated arm (:func:`add_payload`), exact or rendered features per ``loop.features`` of the
+    markers ``loop.marker`` (:func:`sim.world.scene_settings`; a validated :data:`ARM_LOOP` section)."""
+    plant = PyBulletPlant(command_kind, world=scene_settings(str(loop.get("marker", "spheres"))))
     if payload_kg > 0.0:
         add_payload(plant, payload_kg)
     features = loop["features"]

@@ -38,6 +38,7 @@ from stereo6d.visual_space import VisualSpace
 
 from sim.plant import default_T_b_target
 from sim.scene import TARGET_MOTIONS, TARGETS, target_motion, tracking_plant
+from sim.world import MARKERS
 
 #: The sections of the target-tracking studies (E5 adds its own): ``scene`` (rates, length, the
 #: rendered scene of :func:`sim.scene.tracking_plant`, ``only`` the cases to run), ``task``,
@@ -57,6 +58,8 @@ TRACKING_SECTIONS = {
             # half the side of the target's marker square [m] (sim.world.MarkerDesign's default; the
             # end-effector's marker keeps it)
             "target_half_side_m": schema.number(gt=0, default=0.04),
+            # the markers rendered: colour spheres or printed fiducials (sim.world.scene_settings)
+            "marker": schema.string(choices=MARKERS, default="spheres"),
             "only": schema.list_of(schema.string(), default=[]),
         },
         checks=(schema.ordered("control_period_s", "vision_period_s"), schema.ordered("t_motion_s", "duration_s", strict=True)),

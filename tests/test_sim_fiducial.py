@@ -96,3 +96,23 @@ def test_scene_settings_choose_the_marker():
     assert np.allclose(np.abs(fiducial.target_marker.P_marker), np.abs(spheres.target_marker.P_marker))
     with pytest.raises(ConfigError, match="scene.marker: expected one of"):
         scene_settings("checkerboard")
+
+
+def test_studies_run_with_the_fiducial(tmp_path):
+    from sim.scene import tracking_plant
+    from sim.target_motion import StaticTarget
+    from sim.plant import default_T_b_target
+
+    sets = ["loop.marker=fiducial", "loop.features=rendered", "regulation.duration_s=0.3", "regulation.steady_window_s=0.1",
+            "tracking.duration_s=0.3", "tracking.rms_from_s=0.1", "tracking.blend_s=0.1"]
+    out = tmp_path / "e3"
+    assert main(["run", "experiments/configs/e3_smc.toml", "--quick", "--out", str(out), "--no-progress"]
+                + [a for s in sets for a in ("--set", s)]) == 0
+    trace = np.load(out / "traces" / "regulation.npz")
+    assert trace["all_visible"].all() and np.isfinite(trace["W_s"]).all()
+    # the tracking scene: both fiducials whole in both views, the target's 16 cm
+    with tracking_plant({"marker": "fiducial", "target_half_side_m": 0.08, "supersampling": 1},
+                        StaticTarget(default_T_b_target())) as plant:
+        obs = plant.observe()
+        assert obs.all_visible and all(v.all_visible for v in obs.target_views)
+        assert plant.world.settings.target_marker.side_m == 0.16

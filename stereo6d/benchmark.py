@@ -5,9 +5,12 @@
 The study
 ---------
 The benchmark is a study (:mod:`stereo6d.experiment`; config ``stereo6d/suites/benchmark.toml``,
-entry :func:`run`): every case of every suite is one sweep trial (:func:`run_case`) that runs every
-method of ``[methods]`` on the identical trial set, so ``--workers``, Ray and resuming work as for
-any sweep. ``[suites.<name>]`` has ``file`` (relative to ``stereo6d/suites/``) and
+entry :func:`run`): every case of every suite is one sweep trial that runs every method of
+``[methods]`` on the identical trial set, so ``--workers``, Ray and resuming work as for any sweep;
+the sweep's batch task (:func:`run_cases`) takes ``sweep.batch_size`` cases at a time, and a method
+with a batched law (:func:`stereo6d.trials.is_batched`) steps them together
+(:func:`stereo6d.batch.run_trials_batched`) while the others, external methods among them, run
+them one by one (the table's ``runs`` column). ``[suites.<name>]`` has ``file`` (relative to ``stereo6d/suites/``) and
 ``cases_per_group`` (the first that many cases of each group; 0: all). Results folder:
 ``summary.json`` (``metrics.suites.<suite>.methods.<name>``: the keys of :func:`method_metrics`),
 ``benchmark.md`` and ``benchmark.csv`` (the comparison table, :data:`TABLE_COLUMNS`),
@@ -29,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from stereo6d import plugins, schema, se3
+from stereo6d.batch import run_trials_batched
 from stereo6d.canonical import path_metrics
 from stereo6d.diagnosis import FAILURE_CLASSES, DiagnosisSettings, classify_failure
 from stereo6d.draws import ROTATION_BINS
@@ -36,7 +40,7 @@ from stereo6d.errors import ConfigError
 from stereo6d.experiment import SWEEP, Progress, ResultsDir, named_tables
 from stereo6d.sweep import run_sweep
 from stereo6d.trial_suites import SUITES_DIR, load_suite, selected_cases
-from stereo6d.trials import CSV_COLUMNS, EXTRA_COLUMNS, METHODS, build_controller, make_plant, parse_trial_set, run_trial
+from stereo6d.trials import CSV_COLUMNS, EXTRA_COLUMNS, METHODS, build_controller, is_batched, make_plant, parse_trial_set, run_trial
 from stereo6d.visibility import facing_angles_deg
 
 #: The benchmark's config.
@@ -107,39 +111,70 @@ def _error_row(case_id: str, exc: BaseException) -> dict:
     return {"id": case_id, "status": "error", "success": False, "failure": "error", "message": f"{type(exc).__name__}: {exc}"}
 
 
-def run_case(config: Mapping, trial: Mapping, rng: np.random.Generator) -> dict:
-    """The sweep task: one case of one suite, every method of ``[methods]`` on the same trial set.
+def _row(ts, outcome, settings: DiagnosisSettings) -> dict:
+    """A trial's row: the trial-set CSV row, ``depth_excursion_m``, ``failure`` and the path metrics."""
+    row = dict(outcome.row)
+    row["depth_excursion_m"] = row["max_distance_m"] - max(row["initial_distance_m"], row["final_distance_m"])
+    row["failure"] = failure_class(ts, outcome, settings)
+    if ts.rig is not None:
+        row.update(path_metrics(outcome.T_true, ts.rig, ts.T_b_cl, ts.points, ts.trials[0].T_desired))
+    return row
+
+
+def runs(case: Mapping[str, Any], entry: Mapping[str, Any]) -> str:
+    """How a ``[methods]`` entry runs a suite whose first case is ``case``: ``"batched"`` (its
+    trials stepped together, :func:`stereo6d.batch.run_trials_batched`) or ``"per trial"``."""
+    return "batched" if is_batched(method_trial_set(case, entry), entry["method"]) else "per trial"
+
+
+def _method_rows(cases: Sequence[Mapping[str, Any]], entry: Mapping[str, Any], settings: DiagnosisSettings) -> list[dict]:
+    sets = [method_trial_set(c, entry) for c in cases]
+    if is_batched(sets[0], entry["method"]):
+        outcomes = run_trials_batched([(ts, 0) for ts in sets], entry["method"], traces=True)
+        return [_row(ts, o, settings) for ts, o in zip(sets, outcomes)]
+    rows = []
+    for case, ts in zip(cases, sets):
+        try:
+            rows.append(_row(ts, run_trial(ts, 0, entry["method"]), settings))
+        except Exception as exc:  # the user's code: whatever it raises is that trial's outcome
+            if entry["method"] in METHODS:
+                raise
+            rows.append(_error_row(case["id"], exc))
+    return rows
+
+
+def run_cases(config: Mapping, trials: Sequence[Mapping], rngs: Sequence[np.random.Generator]) -> list[dict]:
+    """The sweep's batch task: a chunk of cases, every method of ``[methods]`` on the same trial
+    sets; a method with a batched law steps the chunk's cases of one suite together
+    (:func:`stereo6d.batch.run_trials_batched`, the rows of the single-trial runner), the others run
+    them one by one.
 
     Returns
     -------
-    dict
-        ``{"methods": {name: row}}``: the trial-set CSV row plus ``depth_excursion_m`` (largest
-        camera-to-marker distance beyond the larger of the initial and final ones) [m],
+    list of dict
+        Per case ``{"methods": {name: row}}``: the trial-set CSV row plus ``depth_excursion_m``
+        (largest camera-to-marker distance beyond the larger of the initial and final ones) [m],
         ``failure`` (:func:`failure_class`, ``""`` on success) and, for eye-to-hand sets,
         :data:`PATH_COLUMNS` (:func:`stereo6d.canonical.path_metrics` of the true path). An
         external method that raises while it runs gets the row of status and failure ``error``
         with the message."""
-    suite = load_suite(config["suites"][trial["suite"]]["file"])
-    case = next(c for c in suite["cases"] if c["id"] == trial["case"])
     settings = DiagnosisSettings(**config["diagnosis"])
-    rows = {}
-    for name, entry in config["methods"].items():
-        external = entry["method"] not in METHODS
-        try:
-            ts = method_trial_set(case, entry)
-            outcome = run_trial(ts, 0, entry["method"])
-        except Exception as exc:  # the user's code: whatever it raises is that trial's outcome
-            if not external:
-                raise
-            rows[name] = _error_row(case["id"], exc)
-            continue
-        row = dict(outcome.row)
-        row["depth_excursion_m"] = row["max_distance_m"] - max(row["initial_distance_m"], row["final_distance_m"])
-        row["failure"] = failure_class(ts, outcome, settings)
-        if ts.rig is not None:
-            row.update(path_metrics(outcome.T_true, ts.rig, ts.T_b_cl, ts.points, ts.trials[0].T_desired))
-        rows[name] = row
-    return {"methods": rows}
+    results: list[dict] = [{"methods": {}} for _ in trials]
+    by_suite: dict[str, list[int]] = {}
+    for k, t in enumerate(trials):
+        by_suite.setdefault(t["suite"], []).append(k)
+    for suite_name, indices in by_suite.items():
+        by_id = {c["id"]: c for c in load_suite(config["suites"][suite_name]["file"])["cases"]}
+        cases = [by_id[trials[k]["case"]] for k in indices]
+        for name, entry in config["methods"].items():
+            for k, row in zip(indices, _method_rows(cases, entry, settings)):
+                results[k]["methods"][name] = row
+    return results
+
+
+def run_case(config: Mapping, trial: Mapping, rng: np.random.Generator) -> dict:
+    """The sweep task of one case (:func:`run_cases` of one)."""
+    return run_cases(config, [trial], [rng])[0]
 
 
 # -------------------------------------------------------------------------------------- metrics
@@ -269,8 +304,9 @@ def markdown_table(metrics: Mapping[str, Any], highlight: str | None = None) -> 
     out.append("Success: final true pose within the trial set's tolerance of the goal (stereo6d.trials.SUCCESS_TOLERANCE). "
                "Failure classes: stereo6d.diagnosis (`error`: the method raised). Times, excursions and path ratios: "
                "over the successful trials (feature excursion from the principal point, path deviation of the marker "
-               "centroid from the straight line, path length over the straight line's). `runs`: per trial (each trial "
-               "through the single-trial runner).")
+               "centroid from the straight line, path length over the straight line's). `runs`: batched (the "
+               "trials of a chunk stepped together, stereo6d.batch; the same rows as the single-trial runner) or per "
+               "trial (the single-trial runner: a method without a batched law, e.g. any external one).")
     return "\n".join(out) + "\n"
 
 
@@ -401,7 +437,7 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
             rows = [{**c["tags"], "group": c["group"], **records[f"{name}.{c['id']}"]["result"]["methods"][mname]} for c in cases]
             out.write_csv(trials_csv_name(name, mname), rows,
                           CSV_COLUMNS + EXTRA_COLUMNS + ["depth_excursion_m", "failure", *PATH_COLUMNS, "group", *cases[0]["tags"]])
-            methods[mname] = {"factory": entry["method"], "kind": method_kind(entry["method"]), "runs": "per trial",
+            methods[mname] = {"factory": entry["method"], "kind": method_kind(entry["method"]), "runs": runs(cases[0], entry),
                               **method_metrics(rows, groups, suite["group_key"], suite["groups"])}
         metrics["suites"][name] = {"version": suite["version"], "file": config["suites"][name]["file"],
                                    "description": suite["description"], "group_key": suite["group_key"],

@@ -156,3 +156,28 @@ def test_benchmark_rendered_subset_runs_the_external_method_on_the_arm(monkeypat
     assert mine["success_rate"] == 1.0 and mine["median_final_position_error_m"] < 0.005
     assert "### rendered" in capsys.readouterr().out
     assert [row["suite"] for row in csv.DictReader((out / "benchmark.csv").open())][-2:] == ["rendered", "rendered"]
+
+
+def test_batched_rows_equal_the_single_trial_rows(suite_file):
+    """A method with a batched law runs a chunk of cases together (:func:`benchmark.run_cases`), and
+    its rows are those of the single-trial runner: statuses, steps, failure classes, final errors
+    and path metrics."""
+    import numpy as np
+
+    from stereo6d.diagnosis import DiagnosisSettings
+    from stereo6d.trials import run_trial
+
+    config = benchmark.benchmark_config("6d", baselines=[], suites=[str(suite_file)])
+    cases = trial_suites.load_suite(suite_file)["cases"]
+    assert benchmark.runs(cases[0], config["methods"]["6d"]) == "batched"
+    trials = [{"id": f"small_v1.{c['id']}", "suite": "small_v1", "case": c["id"]} for c in cases]
+    batched = [r["methods"]["6d"] for r in benchmark.run_cases(config, trials, [None] * len(trials))]
+    settings = DiagnosisSettings(**config["diagnosis"])
+    for case, row in zip(cases, batched):
+        ts = benchmark.method_trial_set(case, config["methods"]["6d"])
+        single = benchmark._row(ts, run_trial(ts, 0, "6d"), settings)
+        assert (row["status"], row["steps"], row["failure"], row["success"]) == (single["status"], single["steps"], single["failure"], single["success"])
+        for key in ("final_feature_error_px", "final_position_error_m", "final_rotation_error_deg", "depth_excursion_m",
+                    "feature_excursion_px", "path_deviation_m", "path_length_m"):
+            assert row[key] == pytest.approx(single[key], rel=1e-9, abs=1e-12), key
+    assert np.isfinite([r["path_length_m"] for r in batched]).all()

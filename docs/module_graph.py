@@ -66,10 +66,17 @@ def transitive_reduction(graph: dict[str, set[str]]) -> dict[str, set[str]]:
     reach: dict[str, set[str]] = {}
 
     def reachable(u: str) -> set[str]:
+        # a search of its own per node: the same sets whatever the order (a memo filled during the
+        # recursion would depend on it if lazy imports close a cycle)
         if u not in reach:
-            reach[u] = set()
-            for v in graph[u]:
-                reach[u] |= {v} | reachable(v)
+            seen: set[str] = set()
+            stack = list(graph[u])
+            while stack:
+                v = stack.pop()
+                if v not in seen:
+                    seen.add(v)
+                    stack.extend(graph.get(v, ()))
+            reach[u] = seen
         return reach[u]
 
     return {u: {v for v in vs if not any(v in reachable(w) for w in vs if w != v)} for u, vs in graph.items()}

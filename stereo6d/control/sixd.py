@@ -272,9 +272,8 @@ def _float_option(options: Mapping[str, Any], key: str) -> float | None:
 
 
 def _build(trial_set, trial, plant, options: Mapping[str, Any], law: SixDLaw) -> SixDController:
-    from stereo6d.trials import Setup
-
-    if trial_set.setup is not Setup.EYE_TO_HAND_STEREO:
+    # an eye-in-hand set has no rig (stereo6d.trials.TrialSet); not importing trials keeps the laws below it
+    if trial_set.nominal_rig is None:
         raise ConfigError(f"setup: the 6D methods need 'eye_to_hand_stereo', found {trial_set.setup.value!r}")
     space = VisualSpace(trial_set.nominal_rig, rho=_float_option(options, "rho"))
     smc = None

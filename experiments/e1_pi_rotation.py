@@ -34,8 +34,7 @@ from stereo6d.errors import ConfigError
 from stereo6d.experiment import SWEEP, Progress, ResultsDir, named_tables
 from stereo6d.metrics import camera_marker_distance
 from stereo6d.sweep import run_sweep
-from stereo6d.batch import run_trials_batched
-from stereo6d.trials import TrialSet, is_batched, make_plant, parse_trial_set, run_trial
+from stereo6d.trials import TrialSet, is_batched, make_plant, parse_trial_set, run_trial, run_trials_batched
 
 SETUPS = ("mono", "stereo")
 

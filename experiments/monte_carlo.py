@@ -45,7 +45,6 @@ from collections.abc import Mapping
 import numpy as np
 
 from stereo6d import schema, se3
-from stereo6d.batch import run_trials_batched
 from stereo6d.canonical import CANONICAL_TASKS, CanonicalTasks, canonical_trials, path_metrics
 from stereo6d.checks import as_array
 from stereo6d.diagnosis import DiagnosisSettings, classify_failure, count_failures
@@ -72,6 +71,7 @@ from stereo6d.trials import (
     make_plant,
     parse_trial_set,
     run_trial,
+    run_trials_batched,
 )
 from stereo6d.visibility import facing_angles_deg
 from stereo6d.visual_space import conditioning_numbers, sample_marker_poses_in_view
@@ -209,7 +209,7 @@ def mc_trial(config: Mapping, trial: Mapping, rng: np.random.Generator) -> dict:
 def mc_batch(config: Mapping, trials: list[Mapping], rngs: list[np.random.Generator]) -> list[dict]:
     """The batch task (``sweep.batch_task``): a chunk of trials, every method, one result per trial
     as :func:`mc_trial`'s. A method with a batched law steps the chunk's trials together
-    (:func:`stereo6d.batch.run_trials_batched`, equal to the single-trial runner per trial); the
+    (:func:`stereo6d.trials.run_trials_batched`, equal to the single-trial runner per trial); the
     others run them one by one."""
     sc = scene(config)
     diagnosis = DiagnosisSettings(**config["diagnosis"])

@@ -8,7 +8,7 @@ at every control step (the trial sets' loop), without latency.
 
 API::
 
-    outcomes = run_trials_batched([(trial_set, index), ...], method, options, traces=False)
+    outcomes = stereo6d.trials.run_trials_batched([(trial_set, index), ...], method, options, traces=False)
 
 gives one :class:`stereo6d.trials.TrialOutcome` per item, in order, whose CSV row (status, steps,
 final errors, distances, ...) equals :func:`stereo6d.trials.run_trial`'s (tested per method); its
@@ -537,103 +537,3 @@ class _BatchTrace:
             path = pose_all[: n + 1, i]
             poses.append(path[~np.isnan(path[:, 0, 0])].copy())
         return traces, poses
-
-
-# --------------------------------------------------------------------------------------- trial sets
-def prepare_batch(items: Sequence[tuple[Any, int]], method: str, options: Mapping[str, Any] | None = None):
-    """The batched plant, law and loop of trials ``items`` for :func:`run_batch`: ``(plant, law,
-    settings, uv_desired, T_desired)`` (see :func:`run_trials_batched`, which runs them).
-
-    Raises
-    ------
-    ConfigError
-        As :func:`run_trials_batched`.
-    """
-    from stereo6d.trials import Setup, _trial_rng, build_controller, make_plant
-
-    if method not in BATCHED_METHODS:
-        raise ConfigError(f"method: expected one of {list(BATCHED_METHODS)} for the batched path, found {method!r}")
-    if not items:
-        raise ConfigError("batch: expected at least one trial")
-    sets = [ts for ts, _ in items]
-    first = sets[0]
-    for ts in sets:
-        if ts.setup is not Setup.EYE_TO_HAND_STEREO:
-            raise ConfigError(f"setup: the batched path runs 'eye_to_hand_stereo', found {ts.setup.value!r}")
-        c, c0 = ts.controller, first.controller
-        if (c.dt, c.max_steps, c.feature_tolerance_px, c.on_features_lost) != (c0.dt, c0.max_steps, c0.feature_tolerance_px, c0.on_features_lost):
-            raise ConfigError("controller: the batched trials must share dt, max_steps, feature_tolerance_px and on_features_lost")
-        if not np.array_equal(ts.points, first.points) or ts.pixel_noise_px != first.pixel_noise_px:
-            raise ConfigError("marker_points, pixel_noise_px: the batched trials must share them")
-    trials = [ts.trials[i] for ts, i in items]
-    plants = [make_plant(ts, trial) for ts, trial in zip(sets, trials)]
-    controllers = [build_controller(method, ts, trial, plant, {**ts.controller.options, **(options or {})})
-                   for ts, trial, plant in zip(sets, trials, plants)]
-    desired = [plant.features_at(trial.T_desired) for plant, trial in zip(plants, trials)]
-    uv_desired = np.stack([np.stack([v.uv for v in obs.views]) for obs in desired])
-    T_desired = np.stack([trial.T_desired for trial in trials])
-    T_c_b, intrinsics, size = (np.stack(arrays) for arrays in zip(*(p._cameras() for p in plants)))
-    rngs = [_trial_rng(ts, i) for ts, i in items]
-    plant = EndEffectorBatch(intrinsics, size, T_c_b, first.points, np.stack([t.T_initial for t in trials]),
-                             first.pixel_noise_px, rngs, p_b_cl=np.stack([ts.T_b_cl[:3, 3] for ts in sets]))
-    if method in ("6d", "6d-smc"):
-        law = SixDBatch(controllers)
-    elif method in ("ibvs", "ibvs-est", "ibvs-mean"):
-        law = IBVSBatch(controllers, plant)
-    else:
-        law = PBVSBatch(controllers)
-    return plant, law, first.controller.loop_settings(), uv_desired, T_desired
-
-
-def run_trials_batched(items: Sequence[tuple[Any, int]], method: str, options: Mapping[str, Any] | None = None,
-                       *, traces: bool = False) -> list:
-    """Run trials ``items`` (``(trial_set, index)`` pairs) with ``method`` stepped together.
-
-    Returns
-    -------
-    list of TrialOutcome
-        One per item, in order, rows as :func:`stereo6d.trials.run_trial` (see the module docstring).
-
-    Raises
-    ------
-    ConfigError
-        A method without a batched law, a setup other than eye-to-hand stereo, or items whose loop
-        settings or marker differ.
-    """
-    from stereo6d.trials import SUCCESS_TOLERANCE, TrialOutcome
-
-    if not items:
-        return []
-    plant, law, settings, uv_desired, T_desired = prepare_batch(items, method, options)
-    sets = [ts for ts, _ in items]
-    trials = [ts.trials[i] for ts, i in items]
-    result = run_batch(plant, law, settings, uv_desired, T_desired, traces=traces)
-    # rows as run_trial's
-    everyone = np.arange(len(items))
-    uv_final, _ = plant.features_at(result.T_final, everyone)
-    final_errors = _feature_errors(uv_final, uv_desired)
-    dp, dr = se3.pose_errors(result.T_final, T_desired)
-    outcomes = []
-    for i, (ts, trial) in enumerate(zip(sets, trials)):
-        tol_p, tol_r = SUCCESS_TOLERANCE[ts.setup]
-        T_path = result.poses[i] if result.poses is not None else None
-        st = result.status[i]
-        row = {
-            "id": trial.id,
-            "status": st.value,
-            "steps": int(result.steps[i]),
-            "final_feature_error_px": float(final_errors[i]),
-            "final_position_error_m": float(dp[i]),
-            "final_rotation_error_deg": math.degrees(dr[i]),
-            "features_left_image": bool(result.left_image[i]),
-            "success": bool(dp[i] < tol_p and math.degrees(dr[i]) < tol_r),
-            "initial_distance_m": float(result.distance_initial[i]),
-            "max_distance_m": float(result.distance_max[i]),
-            "final_distance_m": float(result.distance_final[i]),
-            "time_to_converge_s": float(result.t_last[i]) if st is Status.CONVERGED else float("nan"),
-            "message": result.message[i],
-        }
-        trace = result.traces[i] if result.traces is not None else {}
-        run_result = RunResult(st, int(result.steps[i]), trace, [], result.message[i])
-        outcomes.append(TrialOutcome(row, run_result, T_path if T_path is not None else result.T_final[i][None]))
-    return outcomes

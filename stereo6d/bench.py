@@ -195,7 +195,8 @@ def _mc_trial_step_us(method: str, gain: float, n_trials: int = 500, n_steps: in
     :func:`stereo6d.batch.run_batch` (vision every step, no trace), the median of 3 runs of
     ``n_steps`` steps from the start after a warm-up run; the feature tolerance is never reached,
     so every trial steps every step unless it stops (the count is of the steps actually taken)."""
-    from stereo6d.batch import prepare_batch, run_batch
+    from stereo6d.batch import run_batch
+    from stereo6d.trials import prepare_batch
 
     controller = {"gain": gain, "dt": 0.01, "max_steps": n_steps, "feature_tolerance_px": 1e-12, "on_features_lost": "continue"}
     items = [(ts, 0) for ts in e2_trial_sets(n_trials, controller)]

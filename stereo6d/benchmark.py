@@ -9,7 +9,7 @@ entry :func:`run`): every case of every suite is one sweep trial that runs every
 ``[methods]`` on the identical trial set, so ``--workers``, Ray and resuming work as for any sweep;
 the sweep's batch task (:func:`run_cases`) takes ``sweep.batch_size`` cases at a time, and a method
 with a batched law (:func:`stereo6d.trials.is_batched`) steps them together
-(:func:`stereo6d.batch.run_trials_batched`) while the others, external methods among them, run
+(:func:`stereo6d.trials.run_trials_batched`) while the others, external methods among them, run
 them one by one (the table's ``runs`` column). ``[suites.<name>]`` has ``file`` (relative to ``stereo6d/suites/``) and
 ``cases_per_group`` (the first that many cases of each group; 0: all). Results folder:
 ``summary.json`` (``metrics.suites.<suite>.methods.<name>``: the keys of :func:`method_metrics`),
@@ -32,7 +32,6 @@ from typing import Any
 import numpy as np
 
 from stereo6d import plugins, schema, se3
-from stereo6d.batch import run_trials_batched
 from stereo6d.canonical import path_metrics
 from stereo6d.diagnosis import FAILURE_CLASSES, DiagnosisSettings, classify_failure
 from stereo6d.draws import ROTATION_BINS
@@ -40,7 +39,17 @@ from stereo6d.errors import ConfigError
 from stereo6d.experiment import SWEEP, Progress, ResultsDir, named_tables
 from stereo6d.sweep import run_sweep
 from stereo6d.trial_suites import SUITES_DIR, load_suite, selected_cases
-from stereo6d.trials import CSV_COLUMNS, EXTRA_COLUMNS, METHODS, build_controller, is_batched, make_plant, parse_trial_set, run_trial
+from stereo6d.trials import (
+    CSV_COLUMNS,
+    EXTRA_COLUMNS,
+    METHODS,
+    build_controller,
+    is_batched,
+    make_plant,
+    parse_trial_set,
+    run_trial,
+    run_trials_batched,
+)
 from stereo6d.visibility import facing_angles_deg
 
 #: The benchmark's config.
@@ -123,7 +132,7 @@ def _row(ts, outcome, settings: DiagnosisSettings) -> dict:
 
 def runs(case: Mapping[str, Any], entry: Mapping[str, Any]) -> str:
     """How a ``[methods]`` entry runs a suite whose first case is ``case``: ``"batched"`` (its
-    trials stepped together, :func:`stereo6d.batch.run_trials_batched`) or ``"per trial"``."""
+    trials stepped together, :func:`stereo6d.trials.run_trials_batched`) or ``"per trial"``."""
     return "batched" if is_batched(method_trial_set(case, entry), entry["method"]) else "per trial"
 
 
@@ -146,7 +155,7 @@ def _method_rows(cases: Sequence[Mapping[str, Any]], entry: Mapping[str, Any], s
 def run_cases(config: Mapping, trials: Sequence[Mapping], rngs: Sequence[np.random.Generator]) -> list[dict]:
     """The sweep's batch task: a chunk of cases, every method of ``[methods]`` on the same trial
     sets; a method with a batched law steps the chunk's cases of one suite together
-    (:func:`stereo6d.batch.run_trials_batched`, the rows of the single-trial runner), the others run
+    (:func:`stereo6d.trials.run_trials_batched`, the rows of the single-trial runner), the others run
     them one by one.
 
     Returns

@@ -58,7 +58,7 @@ from __future__ import annotations
 
 import math
 import sys
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from enum import Enum
 from pathlib import Path
@@ -67,6 +67,7 @@ from typing import Any
 import numpy as np
 
 from stereo6d import plugins, schema, se3
+from stereo6d.batch import BATCHED_METHODS, EndEffectorBatch, IBVSBatch, PBVSBatch, SixDBatch, _feature_errors, run_batch
 from stereo6d.camera import PinholeCamera
 from stereo6d.errors import ConfigError
 from stereo6d.linalg import norm3
@@ -407,8 +408,6 @@ BATCH_SIZE = 500
 def is_batched(trial_set: TrialSet, method: str) -> bool:
     """Whether :func:`run_trials` steps the trials of ``trial_set`` together (:mod:`stereo6d.batch`):
     eye-to-hand sets with a method that has a batched law."""
-    from stereo6d.batch import BATCHED_METHODS
-
     return trial_set.setup is Setup.EYE_TO_HAND_STEREO and method in BATCHED_METHODS
 
 
@@ -426,7 +425,7 @@ def run_trials(
     more), ``out_dir/trial_set.json`` (the resolved set) and, with ``save_traces``,
     ``out_dir/traces/<id>.npz`` (the runner's trace columns and ``T_true``), all atomically.
     Eye-to-hand sets with a batched method step :data:`BATCH_SIZE` trials together
-    (:func:`stereo6d.batch.run_trials_batched`, the same rows as :func:`run_trial`).
+    (:func:`run_trials_batched`, the same rows as :func:`run_trial`).
 
     Returns
     -------
@@ -444,8 +443,6 @@ def run_trials(
         for start in range(0, n_trials, chunk):
             indices = range(start, min(start + chunk, n_trials))
             if batched:
-                from stereo6d.batch import run_trials_batched
-
                 outcomes = run_trials_batched([(trial_set, i) for i in indices], method, options, traces=save_traces)
             else:
                 outcomes = [run_trial(trial_set, i, method, options) for i in indices]
@@ -538,3 +535,99 @@ def corke_ibvs_example() -> TrialSet:
             "trials": [{"id": "corke", "T_target_camera_initial": T0.tolist(), "T_target_camera_desired": se3.make_T(np.eye(3), [0, 0, 2.0]).tolist()}],
         }
     )
+
+
+# ------------------------------------------------------------------------------ batched trials
+def prepare_batch(items: Sequence[tuple[Any, int]], method: str, options: Mapping[str, Any] | None = None):
+    """The batched plant, law and loop of trials ``items`` for :func:`run_batch`: ``(plant, law,
+    settings, uv_desired, T_desired)`` (see :func:`run_trials_batched`, which runs them).
+
+    Raises
+    ------
+    ConfigError
+        As :func:`run_trials_batched`.
+    """
+    if method not in BATCHED_METHODS:
+        raise ConfigError(f"method: expected one of {list(BATCHED_METHODS)} for the batched path, found {method!r}")
+    if not items:
+        raise ConfigError("batch: expected at least one trial")
+    sets = [ts for ts, _ in items]
+    first = sets[0]
+    for ts in sets:
+        if ts.setup is not Setup.EYE_TO_HAND_STEREO:
+            raise ConfigError(f"setup: the batched path runs 'eye_to_hand_stereo', found {ts.setup.value!r}")
+        c, c0 = ts.controller, first.controller
+        if (c.dt, c.max_steps, c.feature_tolerance_px, c.on_features_lost) != (c0.dt, c0.max_steps, c0.feature_tolerance_px, c0.on_features_lost):
+            raise ConfigError("controller: the batched trials must share dt, max_steps, feature_tolerance_px and on_features_lost")
+        if not np.array_equal(ts.points, first.points) or ts.pixel_noise_px != first.pixel_noise_px:
+            raise ConfigError("marker_points, pixel_noise_px: the batched trials must share them")
+    trials = [ts.trials[i] for ts, i in items]
+    plants = [make_plant(ts, trial) for ts, trial in zip(sets, trials)]
+    controllers = [build_controller(method, ts, trial, plant, {**ts.controller.options, **(options or {})})
+                   for ts, trial, plant in zip(sets, trials, plants)]
+    desired = [plant.features_at(trial.T_desired) for plant, trial in zip(plants, trials)]
+    uv_desired = np.stack([np.stack([v.uv for v in obs.views]) for obs in desired])
+    T_desired = np.stack([trial.T_desired for trial in trials])
+    T_c_b, intrinsics, size = (np.stack(arrays) for arrays in zip(*(p._cameras() for p in plants)))
+    rngs = [_trial_rng(ts, i) for ts, i in items]
+    plant = EndEffectorBatch(intrinsics, size, T_c_b, first.points, np.stack([t.T_initial for t in trials]),
+                             first.pixel_noise_px, rngs, p_b_cl=np.stack([ts.T_b_cl[:3, 3] for ts in sets]))
+    if method in ("6d", "6d-smc"):
+        law = SixDBatch(controllers)
+    elif method in ("ibvs", "ibvs-est", "ibvs-mean"):
+        law = IBVSBatch(controllers, plant)
+    else:
+        law = PBVSBatch(controllers)
+    return plant, law, first.controller.loop_settings(), uv_desired, T_desired
+
+
+def run_trials_batched(items: Sequence[tuple[Any, int]], method: str, options: Mapping[str, Any] | None = None,
+                       *, traces: bool = False) -> list:
+    """Run trials ``items`` (``(trial_set, index)`` pairs) with ``method`` stepped together.
+
+    Returns
+    -------
+    list of TrialOutcome
+        One per item, in order, rows as :func:`stereo6d.trials.run_trial` (see the module docstring).
+
+    Raises
+    ------
+    ConfigError
+        A method without a batched law, a setup other than eye-to-hand stereo, or items whose loop
+        settings or marker differ.
+    """
+    if not items:
+        return []
+    plant, law, settings, uv_desired, T_desired = prepare_batch(items, method, options)
+    sets = [ts for ts, _ in items]
+    trials = [ts.trials[i] for ts, i in items]
+    result = run_batch(plant, law, settings, uv_desired, T_desired, traces=traces)
+    # rows as run_trial's
+    everyone = np.arange(len(items))
+    uv_final, _ = plant.features_at(result.T_final, everyone)
+    final_errors = _feature_errors(uv_final, uv_desired)
+    dp, dr = se3.pose_errors(result.T_final, T_desired)
+    outcomes = []
+    for i, (ts, trial) in enumerate(zip(sets, trials)):
+        tol_p, tol_r = SUCCESS_TOLERANCE[ts.setup]
+        T_path = result.poses[i] if result.poses is not None else None
+        st = result.status[i]
+        row = {
+            "id": trial.id,
+            "status": st.value,
+            "steps": int(result.steps[i]),
+            "final_feature_error_px": float(final_errors[i]),
+            "final_position_error_m": float(dp[i]),
+            "final_rotation_error_deg": math.degrees(dr[i]),
+            "features_left_image": bool(result.left_image[i]),
+            "success": bool(dp[i] < tol_p and math.degrees(dr[i]) < tol_r),
+            "initial_distance_m": float(result.distance_initial[i]),
+            "max_distance_m": float(result.distance_max[i]),
+            "final_distance_m": float(result.distance_final[i]),
+            "time_to_converge_s": float(result.t_last[i]) if st is Status.CONVERGED else float("nan"),
+            "message": result.message[i],
+        }
+        trace = result.traces[i] if result.traces is not None else {}
+        run_result = RunResult(st, int(result.steps[i]), trace, [], result.message[i])
+        outcomes.append(TrialOutcome(row, run_result, T_path if T_path is not None else result.T_final[i][None]))
+    return outcomes

@@ -8,11 +8,10 @@ import numpy as np
 import pytest
 
 from stereo6d import se3
-from stereo6d.batch import run_trials_batched
 from stereo6d.camera import PinholeCamera
 from stereo6d.errors import ConfigError
 from stereo6d.stereo import StereoRig
-from stereo6d.trials import parse_trial_set, run_trial
+from stereo6d.trials import parse_trial_set, run_trial, run_trials_batched
 
 CAM = PinholeCamera(800.0, 800.0, 320.0, 240.0, 640, 480)
 T_B_CL = se3.look_at([1.2, 0.0, 0.8], [0.0, 0.0, 0.5])

@@ -64,9 +64,9 @@ def _deep_merge(base: dict, overrides: Mapping, where: str) -> dict:
     (a typo in an override would otherwise be silently ignored)."""
     out = dict(base)
     for key, value in overrides.items():
-        name = f"{where}.{key}" if where else str(key)
+        name = f"{where}.{schema.key_text(key)}" if where else schema.key_text(key)
         if key not in base:
-            raise ConfigError(f"{name}: override of a key that the config does not define")
+            raise ConfigError(f"{name}: unknown key (expected an override of one of {list(base)})")
         if isinstance(value, Mapping) and isinstance(base[key], Mapping):
             out[key] = _deep_merge(base[key], value, name)
         elif isinstance(value, Mapping) != isinstance(base[key], Mapping):
@@ -83,9 +83,13 @@ def parse_assignment(text: str) -> dict:
     if not sep or not key.strip():
         raise ConfigError(f"--set {text!r}: expected KEY=VALUE with a dotted KEY")
     try:
-        value = tomllib.loads(f"v = {raw.strip()}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw.strip()
+        parsed = tomllib.loads(f"v = {raw.strip()}")
+    except (tomllib.TOMLDecodeError, RecursionError):
+        parsed = {"v": raw.strip()}
+    schema.check_depth(parsed, f"--set {key.strip()}")
+    if set(parsed) != {"v"}:  # a newline in VALUE would smuggle in a second assignment
+        raise ConfigError(f"--set {key.strip()}: expected one TOML value, got {raw.strip()!r}")
+    value = parsed["v"]
     out: dict = {}
     node = out
     parts = key.strip().split(".")
@@ -129,19 +133,32 @@ def load_config(path: str | Path, *, quick: bool = False, overrides: list[dict] 
     config = _deep_merge(raw, quick_table, "") if quick else raw
     for extra in overrides or []:
         config = _deep_merge(config, extra, "")
-    exp = config.get("experiment")
-    if not isinstance(exp, Mapping):
-        raise ConfigError(f"experiment: {path} needs an [experiment] table with name and entry")
-    for key in ("name", "entry"):
-        if not isinstance(exp.get(key), str) or not exp[key]:
-            raise ConfigError(f"experiment.{key}: expected a non-empty string, got {exp.get(key)!r}")
-    if ":" not in exp["entry"]:
-        raise ConfigError(f"experiment.entry: expected 'module:function', got {exp['entry']!r}")
-    seed = exp.get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ConfigError(f"experiment.seed: expected a non-negative integer, got {seed!r}")
+    exp = schema.validate(config.get("experiment"), EXPERIMENT, "experiment")
+    seed = exp["seed"]
     config["experiment"] = {**exp, "seed": seed, "quick": bool(quick), "config_path": str(path.resolve())}
     return config
+
+
+def _entry(value: str, name: str) -> None:
+    module, sep, func = value.partition(":")
+    if not (sep and module and func):
+        raise ConfigError(f"{name}: expected 'module:function', got {value!r}")
+
+
+def _folder_name(value: str, name: str) -> None:
+    if not value or value in (".", "..") or any(c in value for c in "/\\\0"):
+        raise ConfigError(f"{name}: expected a folder name (no '/', '\\', NUL, not '.' or '..'), got {value!r}")
+
+
+#: The ``[experiment]`` table (``name`` names the results folder ``results/<name>/``).
+EXPERIMENT = schema.obj(
+    {
+        "name": schema.string(checks=(_folder_name,)),
+        "entry": schema.string(checks=(_entry,)),
+        "seed": schema.integer(ge=0, default=0),
+        "description": schema.string(default=""),
+    }
+)
 
 
 def config_hash(config: Mapping, exclude: tuple[str, ...] = ()) -> str:
@@ -159,6 +176,13 @@ def config_hash(config: Mapping, exclude: tuple[str, ...] = ()) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+def _import(module_name: str, what: str):
+    try:
+        return importlib.import_module(module_name)
+    except (ImportError, TypeError, ValueError) as exc:  # TypeError, ValueError: a relative or malformed name
+        raise ConfigError(f"{what}: expected an importable module, cannot import {module_name!r} ({exc})") from None
+
+
 def resolve(entry: str, what: str = "experiment.entry") -> Callable:
     """The function named by ``"module:function"``.
 
@@ -170,14 +194,15 @@ def resolve(entry: str, what: str = "experiment.entry") -> Callable:
     module_name, sep, func_name = entry.partition(":")
     if not sep or not module_name or not func_name:
         raise ConfigError(f"{what}: expected 'module:function', got {entry!r}")
-    try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as exc:
-        raise ConfigError(f"{what}: cannot import module {module_name!r} ({exc})") from exc
+    module = _import(module_name, what)
     func = getattr(module, func_name, None)
     if not callable(func):
-        raise ConfigError(f"{what}: module {module_name!r} has no function {func_name!r}")
+        raise ConfigError(f"{what}: expected a function, module {module_name!r} has no function {func_name!r}")
     return func
+
+
+#: Top-level tables every study may have besides those of its ``CONFIG_SCHEMA``.
+SHARED_SECTIONS = ("experiment", "loop", "faults", "safety", "sweep")
 
 
 def validate(config: Mapping) -> None:
@@ -190,14 +215,18 @@ def validate(config: Mapping) -> None:
       ``loop``, ``faults`` and ``safety`` checked by :func:`stereo6d.schema.validate_sections`
       (formats :data:`~stereo6d.schema.LOOP`, :data:`~stereo6d.schema.FAULTS`,
       :data:`~stereo6d.schema.SAFETY` and the rule across them), except those it declares itself
-      (a study whose ``[loop]`` has keys of its own);
+      (a study whose ``[loop]`` has keys of its own); any other top-level table is an error;
     - ``validate_config(config)``: any further check.
 
     Both raise :class:`ConfigError` naming the dotted key, what was expected and what was found.
     """
-    module = importlib.import_module(config["experiment"]["entry"].partition(":")[0])
+    module = _import(config["experiment"]["entry"].partition(":")[0], "experiment.entry")
     sections = getattr(module, "CONFIG_SCHEMA", None)
     if sections is not None:
+        known = [*sections, *SHARED_SECTIONS]
+        unknown = [k for k in config if k not in known]
+        if unknown:  # a misspelt section would otherwise be ignored and its defaults run
+            raise ConfigError(f"{schema.key_text(unknown[0])}: unknown section (expected one of {known})")
         schema.validate_sections({k: v for k, v in config.items() if k not in sections})
         for section, spec in sections.items():
             schema.validate(config.get(section, {}), spec, section)
@@ -214,7 +243,7 @@ def named_tables(entry: dict, *, min_items: int = 1) -> dict:
         if len(tables) < min_items:
             raise ConfigError(f"{name}: expected at least {min_items} [{name}.<name>] tables, got {len(tables)}")
         for key, value in tables.items():
-            schema.validate(value, entry, f"{name}.{key}")
+            schema.validate(value, entry, f"{name}.{schema.key_text(key)}")
 
     return schema.obj({}, extra=True, checks=(check,))
 

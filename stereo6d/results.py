@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import datetime
 import io
 import json
 import os
@@ -52,6 +53,8 @@ def _jsonable(x: Any) -> Any:
         return bool(x)
     if hasattr(x, "value") and hasattr(x, "name"):  # Enum
         return x.value
+    if isinstance(x, (datetime.date, datetime.time)):  # TOML dates and times
+        return x.isoformat()
     return x
 
 

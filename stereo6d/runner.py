@@ -316,7 +316,8 @@ def run(
             if fresh or k == 0:  # a held frame keeps its visibility, feature error and stopping verdict
                 visible = obs.all_visible
                 err = _feature_error_px(obs, goal) if goal is not None else float("nan")
-                depth_ratio = _mean(depths_of()) / initial_depth if depths_of is not None else 1.0
+                # a start with the points at the camera's centre (mean depth 0) has no depth scale to diverge from
+                depth_ratio = _mean(depths_of()) / initial_depth if depths_of is not None and initial_depth > 0 else 1.0
                 if visible != was_visible:
                     events.append({"t": t, "event": "features_recovered" if visible else "features_lost"})
                     was_visible = visible

@@ -18,8 +18,10 @@ researcher needs to fix the file.
 
 from __future__ import annotations
 
+import codecs
 import json
 import math
+import re
 import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -47,9 +49,10 @@ def integer(*, gt=None, ge=None, lt=None, le=None, default=_MISSING, nullable=Fa
     return {"type": "integer", "gt": gt, "ge": ge, "lt": lt, "le": le, "default": default, "nullable": nullable, "checks": ()}
 
 
-def string(*, choices: Sequence[str] | None = None, default=_MISSING, nullable=False) -> dict:
+def string(*, choices: Sequence[str] | None = None, default=_MISSING, nullable=False, checks: Sequence[Check] = ()) -> dict:
     """A string, optionally one of ``choices``."""
-    return {"type": "string", "choices": None if choices is None else tuple(choices), "default": default, "nullable": nullable, "checks": ()}
+    return {"type": "string", "choices": None if choices is None else tuple(choices), "default": default, "nullable": nullable,
+            "checks": tuple(checks)}
 
 
 def boolean(*, default=_MISSING) -> dict:
@@ -121,6 +124,15 @@ def _got(x: Any) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
+_PLAIN_KEY = re.compile(r"^[A-Za-z0-9_+-]+$")
+
+
+def key_text(key: Any) -> str:
+    """A key as a message names it: bare when plain (letters, digits, ``_+-``), quoted otherwise (an
+    empty key, spaces, dots, control characters)."""
+    return key if isinstance(key, str) and _PLAIN_KEY.match(key) else repr(key)
+
+
 def _bounds_text(s: dict) -> str:
     parts = [f"{op} {s[key]}" for key, op in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<=")) if s[key] is not None]
     return " " + " and ".join(parts) if parts else ""
@@ -141,28 +153,43 @@ def _is_real(x: Any) -> bool:
     return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, (bool, np.bool_))
 
 
+def _as_float(x: Any) -> float:
+    """``float(x)`` of a real number; an integer beyond the float range is infinite (not OverflowError)."""
+    try:
+        return float(x)
+    except OverflowError:
+        return math.copysign(math.inf, x)
+
+
 def _number(x: Any, s: dict, name: str) -> float:
     if not _is_real(x):
         raise ConfigError(f"{name}: expected a number{_bounds_text(s)}, got {_got(x)}")
-    if not math.isfinite(float(x)):
+    value = _as_float(x)
+    if not math.isfinite(value):
         raise ConfigError(f"{name}: expected a finite number{_bounds_text(s)}, got {_got(x)}")
-    _check_bounds(float(x), s, name, "a number")
-    return float(x)
+    _check_bounds(value, s, name, "a number")
+    return value
 
 
 def _integer(x: Any, s: dict, name: str) -> int:
-    if not _is_real(x) or not math.isfinite(float(x)) or float(x) != int(x):
+    if not _is_real(x) or not math.isfinite(_as_float(x)) or _as_float(x) != int(x):
         raise ConfigError(f"{name}: expected an integer{_bounds_text(s)}, got {_got(x)}")
     _check_bounds(int(x), s, name, "an integer")
     return int(x)
 
 
+def one_of(x: Any, choices: Sequence[str], name: str) -> str:
+    """``x`` if it is one of the strings ``choices``; anything else (another string, a number, a
+    list or table) raises :class:`ConfigError` naming ``name``."""
+    if not isinstance(x, str) or x not in choices:
+        raise ConfigError(f"{name}: expected one of {list(choices)}, got {_got(x)}")
+    return x
+
+
 def _string(x: Any, s: dict, name: str) -> str:
     if not isinstance(x, str):
         raise ConfigError(f"{name}: expected a string, got {_got(x)}")
-    if s["choices"] is not None and x not in s["choices"]:
-        raise ConfigError(f"{name}: expected one of {list(s['choices'])}, got {x!r}")
-    return x
+    return x if s["choices"] is None else one_of(x, s["choices"], name)
 
 
 def _boolean(x: Any, s: dict, name: str) -> bool:
@@ -171,7 +198,25 @@ def _boolean(x: Any, s: dict, name: str) -> bool:
     return bool(x)
 
 
+def _numeric_leaves(x: Any, name: str, what: str) -> None:
+    """Every entry of the nested lists ``x`` is a real number (``np.asarray`` would read ``"1.5"``
+    and ``true`` as numbers, and overflow on a huge integer)."""
+    stack = [(x, name)]
+    while stack:
+        node, where = stack.pop()
+        if isinstance(node, (list, tuple)):
+            stack.extend((v, f"{where}[{i}]") for i, v in enumerate(node))
+        elif isinstance(node, np.ndarray) and node.dtype.kind in "biuf":
+            if node.dtype.kind == "b":
+                raise ConfigError(f"{where}: expected {what}, got a boolean array")
+        elif not _is_real(node):
+            raise ConfigError(f"{where}: expected a number (in {what}), got {_got(node)}")
+        elif not math.isfinite(_as_float(node)):
+            raise ConfigError(f"{where}: expected a finite number (in {what}), got {_got(node)}")
+
+
 def _array(x: Any, s: dict, name: str) -> np.ndarray:
+    _numeric_leaves(x, name, _describe(s))
     try:
         a = as_array(x, name, s["shape"])
     except ShapeError as exc:
@@ -182,6 +227,7 @@ def _array(x: Any, s: dict, name: str) -> np.ndarray:
 
 
 def _transform(x: Any, s: dict, name: str) -> np.ndarray:
+    _numeric_leaves(x, name, "a 4x4 rigid transform")
     try:
         return as_transform(x, name)
     except ShapeError as exc:
@@ -194,7 +240,7 @@ def _object(x: Any, s: dict, name: str) -> dict:
     prefix = "" if name == "<root>" else name + "."
     unknown = [k for k in x if k not in s["keys"]]
     if unknown and not s["extra"]:
-        raise ConfigError(f"{prefix}{unknown[0]}: unknown key (expected one of {list(s['keys'])})")
+        raise ConfigError(f"{prefix}{key_text(unknown[0])}: unknown key (expected one of {list(s['keys'])})")
     out = {k: x[k] for k in unknown}
     for key, spec in s["keys"].items():
         if key in x:
@@ -231,8 +277,7 @@ def _tagged(x: Any, s: dict, name: str) -> dict:
     tag = s["tag"]
     if not isinstance(x, Mapping) or tag not in x:
         raise ConfigError(f"{name}.{tag}: missing (expected one of {list(s['variants'])})")
-    if x[tag] not in s["variants"]:
-        raise ConfigError(f"{name}.{tag}: expected one of {list(s['variants'])}, got {_got(x[tag])}")
+    one_of(x[tag], list(s["variants"]), f"{name}.{tag}")
     spec = s["variants"][x[tag]]
     rest = {k: v for k, v in x.items() if k != tag}
     return {tag: x[tag], **validate(rest, spec, name)}
@@ -281,16 +326,19 @@ def marker_points(*, coplanar: bool, min_points: int = 4, rel_tol: float = 1e-6)
     def check(P: np.ndarray, name: str) -> None:
         if len(P) < min_points:
             raise ConfigError(f"{name}: expected at least {min_points} marker points, got {len(P)}")
-        dist = np.linalg.norm(P[:, None, :] - P[None, :, :], axis=-1)
+        # the tests are scale-free: on the set scaled to unit size, huge coordinates cannot overflow
+        scale = max(float(np.abs(P).max()), 1e-300)
+        Q = P / scale
+        dist = np.linalg.norm(Q[:, None, :] - Q[None, :, :], axis=-1)
         size = float(dist.max())
-        i, j = np.unravel_index(np.argmin(dist + np.eye(len(P)) * (size + 1.0)), dist.shape)
+        i, j = np.unravel_index(np.argmin(dist + np.eye(len(Q)) * (size + 1.0)), dist.shape)
         if dist[i, j] <= rel_tol * max(size, 1e-12):
             raise ConfigError(f"{name}: expected distinct points, got points {int(i)} and {int(j)} equal ({P[i].tolist()})")
-        sv = np.linalg.svd(P - P.mean(axis=0), compute_uv=False)
+        sv = np.linalg.svd(Q - Q.mean(axis=0), compute_uv=False)
         if sv[1] <= rel_tol * size:
             raise ConfigError(f"{name}: expected points not all on one line, got collinear points {P.tolist()}")
         if coplanar and sv[2] > 1e-3 * size:
-            raise ConfigError(f"{name}: expected coplanar points, got an out-of-plane spread of {sv[2]:.3g} m")
+            raise ConfigError(f"{name}: expected coplanar points, got an out-of-plane spread of {sv[2] * scale:.3g} m")
 
     return check
 
@@ -492,8 +540,7 @@ def validate_trial_set(data: Any, path: str = "") -> dict:
     prefix = path + "." if path else ""
     if not isinstance(data, Mapping) or "setup" not in data:
         raise ConfigError(f"{prefix}setup: missing (expected one of {list(TRIAL_SETS)})")
-    if data["setup"] not in TRIAL_SETS:
-        raise ConfigError(f"{prefix}setup: expected one of {list(TRIAL_SETS)}, got {_got(data['setup'])}")
+    one_of(data["setup"], list(TRIAL_SETS), prefix + "setup")
     return validate(data, TRIAL_SETS[data["setup"]], path)
 
 
@@ -520,19 +567,97 @@ def validate_sections(config: Mapping, path: str = "") -> dict:
     return out
 
 
-def load_file(path: str | Path) -> dict:
-    """Parse a JSON (``.json``) or TOML (``.toml``) file; a syntax error raises :class:`ConfigError`
-    naming the file and the parser's position."""
-    path = Path(path)
+#: Deepest nesting of tables and lists a config or trial file may have (the project's own files
+#: nest at most 5 levels; parsers and writers recurse per level).
+MAX_DEPTH = 32
+
+# Byte-order marks, longest first (the UTF-32-LE mark starts with the UTF-16-LE one).
+_BOMS = (
+    (codecs.BOM_UTF32_LE, "utf-32-le"),
+    (codecs.BOM_UTF32_BE, "utf-32-be"),
+    (codecs.BOM_UTF8, "utf-8"),
+    (codecs.BOM_UTF16_LE, "utf-16-le"),
+    (codecs.BOM_UTF16_BE, "utf-16-be"),
+)
+
+
+def decode(data: bytes, source: str) -> str:
+    """The text of a file's bytes: UTF-8, or UTF-8/16/32 after a byte-order mark (what a Windows
+    shell's ``>`` writes); anything else raises :class:`ConfigError` naming ``source`` and the first
+    byte that is not valid text."""
+    encoding = "utf-8"
+    for bom, name in _BOMS:
+        if data.startswith(bom):
+            data, encoding = data[len(bom):], name
+            break
     try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ConfigError(f"{path}: expected a readable file, got {exc.strerror}") from None
+        return data.decode(encoding)
+    except UnicodeDecodeError as exc:
+        bad = data[exc.start:exc.start + 1]
+        raise ConfigError(
+            f"{source}: expected {encoding.upper()} text, got byte 0x{bad.hex()} at offset {exc.start} that is not "
+            f"{encoding.upper()} (save the file as UTF-8)"
+        ) from None
+
+
+def _no_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict:
+    out: dict = {}
+    for key, value in pairs:
+        if key in out:
+            raise ConfigError(f"{key}: expected each key once in its table, got it twice")
+        out[key] = value
+    return out
+
+
+def check_depth(data: Any, source: str, max_depth: int = MAX_DEPTH) -> Any:
+    """``data`` if its tables and lists nest at most ``max_depth`` levels; else :class:`ConfigError`
+    naming the first key that lies deeper. Iterative: works on any depth the parser produced."""
+    stack = [(data, "", 0)]
+    while stack:
+        node, where, depth = stack.pop()
+        if isinstance(node, Mapping):
+            items = ((f"{where}.{k}" if where else str(k), v) for k, v in node.items())
+        elif isinstance(node, list):
+            items = ((f"{where}[{i}]", v) for i, v in enumerate(node))
+        else:
+            continue
+        if depth >= max_depth:
+            name = where if len(where) <= 80 else where[:40] + "..." + where[-37:]
+            raise ConfigError(f"{name or source}: expected tables and lists nested at most {max_depth} levels deep, got deeper")
+        stack.extend((v, k, depth + 1) for k, v in items)
+    return data
+
+
+def loads(text: str, fmt: str, source: str) -> Any:
+    """Parse JSON or TOML text (``fmt`` ``"json"`` or ``"toml"``) with the checks every reader needs:
+    a syntax error, a JSON key given twice, an integer too long to read, or nesting beyond
+    :data:`MAX_DEPTH` raise :class:`ConfigError` naming ``source`` (or the key) and the position."""
     try:
-        if path.suffix == ".toml":
-            return tomllib.loads(text)
-        if path.suffix == ".json":
-            return json.loads(text)
+        if fmt == "toml":
+            data = tomllib.loads(text)
+        else:
+            data = json.loads(text, object_pairs_hook=_no_duplicate_keys)
     except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
-        raise ConfigError(f"{path}: expected valid {path.suffix[1:].upper()}, got {exc}") from None
-    raise ConfigError(f"{path}: expected a .json or .toml file, got suffix {path.suffix!r}")
+        raise ConfigError(f"{source}: expected valid {fmt.upper()}, got {exc}") from None
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+    except RecursionError:
+        raise ConfigError(f"{source}: expected tables and lists nested at most {MAX_DEPTH} levels deep, got "
+                          f"more than the parser can read") from None
+    except ValueError as exc:  # Python's limit on the digits of an integer
+        raise ConfigError(f"{source}: expected valid {fmt.upper()}, got {exc}") from None
+    return check_depth(data, source)
+
+
+def load_file(path: str | Path) -> Any:
+    """Parse a JSON (``.json``) or TOML (``.toml``) file (:func:`decode`, then :func:`loads`); an
+    unreadable file, undecodable bytes, a syntax error or too deep a nesting raise
+    :class:`ConfigError` naming the file and what was wrong."""
+    path = Path(path)
+    if path.suffix not in (".json", ".toml"):
+        raise ConfigError(f"{path}: expected a .json or .toml file, got suffix {path.suffix!r}")
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"{path}: expected a readable file, got {exc.strerror or exc}") from None
+    return loads(decode(data, str(path)), path.suffix[1:], str(path))

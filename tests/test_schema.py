@@ -94,7 +94,7 @@ TRIAL_CASES = [
     ("mono", "target_points", [[0, 0], [1, 1], [2, 2], [3, 3]], "target_points: expected shape (N, 3), got (4, 2)"),
     ("mono", "target_points", [[0, 0, 0], [1, 0, 0], [0, 1, 0]], "target_points: expected at least 4 marker points, got 3"),
     ("mono", "target_points", _COLLINEAR, "target_points: expected points not all on one line"),
-    ("mono", "target_points", [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, float("inf")]], "target_points: expected finite values"),
+    ("mono", "target_points", [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, float("inf")]], "target_points[3][2]: expected a finite number"),
     ("mono", "trials", [], "trials: expected at least 1 entries, got 0"),
     ("mono", "trials[0].T_target_camera_initial", np.eye(3).tolist(), "trials[0].T_target_camera_initial: expected shape (4, 4)"),
     ("mono", "trials[0].T_target_camera_desired", _NOT_RIGID, "trials[0].T_target_camera_desired: expected a rotation block"),

@@ -274,7 +274,7 @@ def _float_option(options: Mapping[str, Any], key: str) -> float | None:
 def _build(trial_set, trial, plant, options: Mapping[str, Any], law: SixDLaw) -> SixDController:
     # an eye-in-hand set has no rig (stereo6d.trials.TrialSet); not importing trials keeps the laws below it
     if trial_set.nominal_rig is None:
-        raise ConfigError(f"setup: the 6D methods need 'eye_to_hand_stereo', found {trial_set.setup.value!r}")
+        raise ConfigError(f"setup: expected 'eye_to_hand_stereo' for the 6D methods, found {trial_set.setup.value!r}")
     space = VisualSpace(trial_set.nominal_rig, rho=_float_option(options, "rho"))
     smc = None
     if law is SixDLaw.SLIDING_MODE:

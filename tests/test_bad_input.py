@@ -1,0 +1,157 @@
+"""Bad input, fuzzed: every reader accepts a valid document or refuses it with a ConfigError that names
+the key (or file), what was expected and what was found (harness: ``tests/fuzzing.py``)."""
+
+from __future__ import annotations
+
+import copy
+import importlib
+import json
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fuzzing import Reader, all_finite_numbers, fuzz_reader
+from stereo6d import schema, se3
+from stereo6d.checks import as_transform
+from stereo6d.errors import ConfigError
+from stereo6d.experiment import load_config, parse_assignment, resolve, validate
+from stereo6d.faults import Fault, faults_from_config
+from stereo6d.trials import Setup, TrialSet, corke_ibvs_example, load_trial_set, run_trial, trial_set_to_dict
+
+CONFIGS = sorted((Path(__file__).parents[1] / "experiments" / "configs").glob("*.toml"))
+CAMERA = {"fx": 800.0, "fy": 800.0, "cx": 320.0, "cy": 240.0, "width": 640, "height": 480}
+
+
+# ------------------------------------------------------------------------------------ trial sets
+def mono_trial_set() -> dict:
+    return json.loads(json.dumps(trial_set_to_dict(corke_ibvs_example())))
+
+
+def stereo_trial_set() -> dict:
+    T_b_cl = se3.look_at([1.0, -0.8, 0.9], [0.5, 0.0, 0.4])
+    T_d = se3.make_T(se3.exp_so3([np.pi, 0.0, 0.0]), [0.5, 0.0, 0.4])
+    T_0 = T_d @ se3.make_T(se3.exp_so3([0.2, -0.3, 0.5]), [0.05, -0.04, 0.03])
+    rig = {"left": CAMERA, "right": CAMERA, "T_b_cl": T_b_cl.tolist(), "T_cl_cr": se3.make_T(np.eye(3), [0.12, 0, 0]).tolist()}
+    return {
+        "setup": "eye_to_hand_stereo", "rig": rig, "nominal_rig": copy.deepcopy(rig),
+        "marker_points": [[-0.04, -0.04, 0.0], [-0.04, 0.04, 0.0], [0.04, 0.04, 0.0], [0.04, -0.04, 0.0]],
+        "controller": {"gain": 0.1, "dt": 1.0, "max_steps": 600, "feature_tolerance_px": 0.05, "depth": "desired"},
+        "pixel_noise_px": 0.1, "seed": 3,
+        "trials": [{"id": "s0", "T_b_ee_initial": T_0.tolist(), "T_b_ee_desired": T_d.tolist()},
+                   {"id": "s1", "T_b_ee_initial": T_d.tolist(), "T_b_ee_desired": T_d.tolist()}],
+    }
+
+
+def _camera_ok(cam) -> None:
+    assert cam.fx > 0 and cam.fy > 0 and math.isfinite(cam.fx * cam.fy * cam.cx * cam.cy)
+    assert isinstance(cam.width, int) and isinstance(cam.height, int) and cam.width > 0 and cam.height > 0
+
+
+def trial_set_invariants(ts: TrialSet) -> None:
+    """A parsed trial set is usable: typed, finite, rigid, in range; its first trial runs a few steps
+    with every method (a method option it cannot use is refused cleanly)."""
+    assert isinstance(ts.setup, Setup) and len(ts.trials) >= 1
+    c = ts.controller
+    assert math.isfinite(c.gain) and c.gain > 0 and math.isfinite(c.dt) and c.dt > 0
+    assert isinstance(c.max_steps, int) and c.max_steps > 0 and c.feature_tolerance_px > 0
+    assert c.on_features_lost in ("stop", "continue")
+    assert ts.points.ndim == 2 and ts.points.shape[1] == 3 and len(ts.points) >= 4 and np.isfinite(ts.points).all()
+    assert math.isfinite(ts.pixel_noise_px) and ts.pixel_noise_px >= 0 and isinstance(ts.seed, int) and ts.seed >= 0
+    ids = [t.id for t in ts.trials]
+    assert len(set(ids)) == len(ids) and all(isinstance(i, str) and i and "/" not in i for i in ids)
+    for t in ts.trials:
+        as_transform(t.T_initial, "T_initial")
+        as_transform(t.T_desired, "T_desired")
+    if ts.setup is Setup.EYE_IN_HAND_MONO:
+        _camera_ok(ts.camera)
+        _camera_ok(ts.nominal_camera)
+    else:
+        for rig, T_b_cl in ((ts.rig, ts.T_b_cl), (ts.nominal_rig, ts.T_b_cl_nominal)):
+            _camera_ok(rig.left)
+            _camera_ok(rig.right)
+            as_transform(T_b_cl, "T_b_cl")
+            as_transform(rig.T_cl_cr, "T_cl_cr")
+            assert np.linalg.norm(rig.T_cl_cr[:3, 3]) > 0
+    short = replace(ts, controller=replace(c, max_steps=min(c.max_steps, 3)))
+    for method in ("ibvs", "pbvs", "6d", "6d-smc"):
+        try:
+            run_trial(short, 0, method)
+        except ConfigError as exc:
+            assert "expected" in str(exc), str(exc)
+
+
+# ------------------------------------------------------------------------------------ study configs
+def _load_toml(path: Path) -> dict:
+    import tomllib
+
+    return tomllib.loads(path.read_text())
+
+
+def study_config_invariants(config: dict) -> None:
+    """An accepted study config: every number finite, the shared sections resolve, and the parts the
+    study builds from free-form tables (gains, faults) build."""
+    all_finite_numbers(config, "config")
+    own = getattr(importlib.import_module(config["experiment"]["entry"].partition(":")[0]), "CONFIG_SCHEMA", {})
+    resolved = schema.validate_sections({k: v for k, v in config.items() if k not in own})
+    if "faults" in resolved:
+        for f in faults_from_config(config["faults"]):
+            assert isinstance(f, Fault)
+    exp = config["experiment"]
+    assert isinstance(exp["name"], str) and exp["name"] and "/" not in exp["name"] and exp["name"] not in (".", "..")
+    assert isinstance(exp["seed"], int) and exp["seed"] >= 0
+
+
+def read_study(path: Path, quick: bool = False, overrides: list[str] = ()) -> dict:
+    """What ``stereo6d run`` does before it makes the results folder."""
+    config = load_config(path, quick=quick, overrides=[parse_assignment(s) for s in overrides])
+    resolve(config["experiment"]["entry"])
+    validate(config)
+    return config
+
+
+def _study_reader(path: Path, quick: bool) -> Reader:
+    return Reader(f"{path.stem}{'_quick' if quick else ''}", base=lambda: _load_toml(path), fmt="toml",
+                  read=lambda p: read_study(p, quick), check=study_config_invariants)
+
+
+# ------------------------------------------------------------------------------------ faults
+def e7_faults() -> dict:
+    return {"faults": _load_toml(Path(__file__).parents[1] / "experiments" / "configs" / "e7_faults.toml")["faults"]}
+
+
+def read_faults(path: Path) -> list:
+    doc = schema.load_file(path)
+    if not isinstance(doc, dict) or "faults" not in doc:
+        raise ConfigError(f"{path}: expected a table with a faults list, got {type(doc).__name__}")
+    return faults_from_config(schema.validate(doc["faults"], schema.FAULTS, "faults"))
+
+
+def faults_invariants(faults: list) -> None:
+    for f in faults:
+        assert isinstance(f, Fault) and math.isfinite(f.t_start) and f.t_start >= 0
+        assert f.t_end is None or (math.isfinite(f.t_end) and f.t_end > f.t_start)
+        for k, v in f.__dict__.items():
+            if isinstance(v, float):
+                assert math.isfinite(v), (f, k)
+
+
+READERS = [
+    Reader("trials_mono", base=mono_trial_set, fmt="json", read=load_trial_set, check=trial_set_invariants),
+    Reader("trials_stereo", base=stereo_trial_set, fmt="json", read=load_trial_set, check=trial_set_invariants),
+    Reader("faults", base=e7_faults, fmt="toml", read=read_faults, check=faults_invariants),
+    *[_study_reader(p, quick) for p in CONFIGS for quick in (False, True)],
+]
+
+
+def test_the_base_documents_are_accepted(tmp_path):
+    from fuzzing import check_file, serialise
+
+    for reader in READERS:
+        assert check_file(reader, serialise(reader.base(), reader.fmt).encode(), tmp_path) == "accepted", reader.name
+
+
+for _reader in READERS:
+    globals()[f"test_{_reader.name}_fuzzed"] = fuzz_reader(_reader, max_examples=20)

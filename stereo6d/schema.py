@@ -85,6 +85,46 @@ def tagged(tag: str, variants: Mapping[str, dict], *, default=_MISSING) -> dict:
     return {"type": "tagged", "tag": tag, "variants": dict(variants), "default": default, "nullable": False, "checks": ()}
 
 
+def overrides_of(cls: type, *, exclude: Sequence[str] = (), default=_MISSING) -> dict:
+    """A table overriding fields of the frozen dataclass ``cls`` (e.g. a study's ``[gains]``), each
+    key typed by the field's default: a number (float), an integer, true/false, one of an Enum's
+    values, an array for a tuple of numbers; unknown keys are errors. The check builds
+    ``cls(**table)`` so the class's own range checks run when the config is validated, their
+    messages naming the table's key (``gains.alpha: ...``) instead of the class."""
+    import dataclasses
+    from enum import Enum
+
+    keys: dict[str, dict] = {}
+    for f in dataclasses.fields(cls):
+        if not f.init or f.name in exclude:
+            continue
+        d = f.default
+        if isinstance(d, Enum):
+            spec = string(choices=[e.value for e in type(d)], default=d.value)
+        elif isinstance(d, bool):
+            spec = boolean(default=d)
+        elif isinstance(d, int):
+            spec = integer(default=d)
+        elif isinstance(d, float):
+            spec = number(default=d)
+        elif isinstance(d, tuple) and all(_is_real(v) for v in d):
+            spec = array((len(d),), default=list(d))
+        else:
+            continue
+        keys[f.name] = spec
+
+    def builds(table: Mapping, name: str) -> None:
+        values = {k: tuple(v.tolist()) if isinstance(v, np.ndarray) else v for k, v in table.items()}
+        try:
+            cls(**values)
+        except ConfigError as exc:
+            text = str(exc)
+            raise ConfigError(f"{name}.{text.removeprefix(cls.__name__ + '.')}" if text.startswith(cls.__name__ + ".")
+                              else f"{name}: {text}") from None
+
+    return obj(keys, checks=(builds,), default=default)
+
+
 # --------------------------------------------------------------------------- the validator
 def validate(data: Any, schema: dict, path: str = "") -> Any:
     """Check ``data`` against ``schema`` and return the resolved value.

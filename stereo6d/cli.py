@@ -7,6 +7,7 @@ import json
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
+import traceback
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
@@ -56,22 +57,18 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from stereo6d.errors import ConfigError
     from stereo6d.experiment import results_root, run_experiment
 
-    try:
-        config = _load_study(args)
-        if args.command == "sweep":
-            if not isinstance(config.get("sweep"), dict):
-                raise ConfigError(f"sweep: {args.config} has no [sweep] table")
-            config["sweep"].update(workers=args.workers, backend=args.backend, address=args.address or "")
-            if args.finished_only:
-                config["sweep"]["finished_only"] = True
-            if args.batch_size is not None:
-                config["sweep"]["batch_size"] = args.batch_size
-        out = results_root(config, args.out)
-        with _recorded(getattr(args, "record", None)):
-            summary = run_experiment(config, out, progress=not args.no_progress)
-    except ConfigError as exc:
-        print(f"config error: {exc}", file=sys.stderr)
-        return 2
+    config = _load_study(args)
+    if args.command == "sweep":
+        if not isinstance(config.get("sweep"), dict):
+            raise ConfigError(f"sweep: expected a [sweep] table, {args.config} has no [sweep] table")
+        config["sweep"].update(workers=args.workers, backend=args.backend, address=args.address or "")
+        if args.finished_only:
+            config["sweep"]["finished_only"] = True
+        if args.batch_size is not None:
+            config["sweep"]["batch_size"] = args.batch_size
+    out = results_root(config, args.out)
+    with _recorded(getattr(args, "record", None)):
+        summary = run_experiment(config, out, progress=not args.no_progress)
     _print_summary(out)
     return _study_exit_code(summary)
 
@@ -140,29 +137,27 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     from experiments import STUDIES, config_path
     from paper_figures import make_figures
     from paper_figures.readme import results_section, update_readme
-    from stereo6d.errors import ConfigError
-    from stereo6d.experiment import load_config, run_experiment
+    from stereo6d.experiment import load_config, resolve, run_experiment, validate
 
     t0, code = time.perf_counter(), 0
     names = args.only or list(STUDIES)
-    try:
-        configs = [load_config(config_path(n), quick=args.quick) for n in names]
-        for name, config in zip(names, configs):
-            summary = run_experiment(config, Path(args.results) / name, progress=not args.no_progress)
-            print(f"{name}: {summary['status']} in {summary['wall_time_s']:.1f} s", file=sys.stderr)
-            code = code or _study_exit_code(summary)
-            if summary["status"] == "interrupted":
-                return 130
-        for name in names:
-            files = make_figures(Path(args.results) / name)
-            print(f"{name}: {len(files)} figure files", file=sys.stderr)
-        if args.readme:
-            readme = Path(args.readme)
-            # every study with saved results, so that re-running a few (--only) keeps the others
-            update_readme(readme, results_section(args.results, list(STUDIES), readme.parent))
-    except ConfigError as exc:
-        print(f"config error: {exc}", file=sys.stderr)
-        return 2
+    configs = [load_config(config_path(n), quick=args.quick) for n in names]
+    for config in configs:  # every config refused before any study runs
+        resolve(config["experiment"]["entry"])
+        validate(config)
+    for name, config in zip(names, configs):
+        summary = run_experiment(config, Path(args.results) / name, progress=not args.no_progress)
+        print(f"{name}: {summary['status']} in {summary['wall_time_s']:.1f} s", file=sys.stderr)
+        code = code or _study_exit_code(summary)
+        if summary["status"] == "interrupted":
+            return 130
+    for name in names:
+        files = make_figures(Path(args.results) / name)
+        print(f"{name}: {len(files)} figure files", file=sys.stderr)
+    if args.readme:
+        readme = Path(args.readme)
+        # every study with saved results, so that re-running a few (--only) keeps the others
+        update_readme(readme, results_section(args.results, list(STUDIES), readme.parent))
     print(f"reproduce{' --quick' if args.quick else ''}: {len(names)} studies in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
     return code
 
@@ -187,16 +182,11 @@ def _method_options(texts: list[str]) -> dict:
 
 
 def _cmd_trials_run(args: argparse.Namespace) -> int:
-    from stereo6d.errors import ConfigError
     from stereo6d.trials import load_trial_set, run_trials
 
-    try:
-        options = {**_method_options(args.option),
-                   **{k: v for k, v in (("interaction", args.interaction), ("depth", args.depth)) if v is not None}}
-        summary = run_trials(load_trial_set(args.trials), args.method, args.out, options, save_traces=not args.no_traces)
-    except ConfigError as exc:
-        print(f"stereo6d trials run: {exc}", file=sys.stderr)
-        return 2
+    options = {**_method_options(args.option),
+               **{k: v for k, v in (("interaction", args.interaction), ("depth", args.depth)) if v is not None}}
+    summary = run_trials(load_trial_set(args.trials), args.method, args.out, options, save_traces=not args.no_traces)
     print(json.dumps({k: summary[k] for k in ("method", "n", "converged", "success_rate")}))
     return 0
 
@@ -329,12 +319,49 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("results", nargs="+", help="results folders, or roots holding them")
     p.add_argument("--out", help="figure root (default: <results>/figures)")
     p.set_defaults(func=_cmd_figures)
+    _add_debug_option(parser)
     return parser
 
 
+def _add_debug_option(parser: argparse.ArgumentParser, top: bool = True) -> None:
+    """``--debug`` on the command and every subcommand (``stereo6d --debug run ...`` or ``stereo6d run
+    ... --debug``); a subcommand's default never overrides the command's."""
+    parser.add_argument("--debug", action="store_true", default=False if top else argparse.SUPPRESS,
+                        help="print the traceback of an error")
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in {id(p): p for p in action.choices.values()}.values():
+                _add_debug_option(sub, top=False)
+
+
+def _fail(args: argparse.Namespace, message: str) -> None:
+    if args.debug:
+        traceback.print_exc()
+    print(message, file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run a command. Exit codes: 0 done, 2 refused input (any :class:`~stereo6d.errors.Stereo6dError`,
+    its message on one line), 1 an unexpected error (one line; the traceback with ``--debug``), 130
+    interrupted; a study's own status decides the rest (``_study_exit_code``)."""
+    from stereo6d.errors import Stereo6dError
+
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    command = " ".join(c for c in (args.command, getattr(args, "trials_command", None)) if c)
+    try:
+        return args.func(args)
+    except Stereo6dError as exc:
+        _fail(args, f"stereo6d {command}: {exc}")
+        return 2
+    except KeyboardInterrupt:
+        _fail(args, f"stereo6d {command}: interrupted")
+        return 130
+    except Exception as exc:
+        text = str(exc).strip().splitlines()
+        first = text[0][:300] if text else ""
+        _fail(args, f"stereo6d {command}: unexpected {type(exc).__name__}: {first}"
+                    + ("" if args.debug else " (run with --debug for the traceback)"))
+        return 1
 
 
 if __name__ == "__main__":

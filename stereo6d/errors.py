@@ -5,8 +5,21 @@ without reading the code.
 """
 
 
+#: Longest message of a :class:`Stereo6dError`; longer ones keep their head (the key, what was
+#: expected) and their tail, a found value thousands of characters long is elided in between.
+MAX_MESSAGE = 600
+
+
 class Stereo6dError(Exception):
-    """Base class of every error this package raises on purpose."""
+    """Base class of every error this package raises on purpose. Its message is one line of at most
+    :data:`MAX_MESSAGE` characters, however long or multi-line the value it quotes."""
+
+    def __init__(self, message: object = "", *args: object) -> None:
+        text = str(message).replace("\r", "\\r").replace("\n", "\\n")
+        if len(text) > MAX_MESSAGE:
+            half = (MAX_MESSAGE - 5) // 2
+            text = text[:half] + " ... " + text[-half:]
+        super().__init__(text, *args)
 
 
 class ShapeError(Stereo6dError, ValueError):

@@ -698,6 +698,6 @@ def load_file(path: str | Path) -> Any:
         raise ConfigError(f"{path}: expected a .json or .toml file, got suffix {path.suffix!r}")
     try:
         data = path.read_bytes()
-    except OSError as exc:
-        raise ConfigError(f"{path}: expected a readable file, got {exc.strerror or exc}") from None
+    except (OSError, ValueError) as exc:  # ValueError: a NUL in the path
+        raise ConfigError(f"{path}: expected a readable file, got {getattr(exc, 'strerror', None) or exc}") from None
     return loads(decode(data, str(path)), path.suffix[1:], str(path))

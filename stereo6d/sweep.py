@@ -4,8 +4,10 @@ A trial is a JSON-able dict with a unique ``"id"``; a *task* ``task(config, tria
 one trial and returns a JSON-able result. The task must be a pure function of ``(config, trial,
 seed)``: its generator is ``default_rng(trial_seed_sequence(seed, index))``, so any backend and any
 number of workers give identical results. Each finished trial is written atomically as
-``<out>/trials/<id>.json`` with a key (hash of the config and the trial); a rerun skips trials whose
-file carries the current key, so an interrupted sweep resumes where it stopped.
+``<out>/trials/<id>.json`` with a key (hash of the config and the trial) and a digest of its content;
+a rerun skips trials whose file carries the current key and an intact digest, so an interrupted
+sweep, even one killed hard (SIGKILL), resumes where it stopped, and a truncated, corrupted or
+edited trial file is run again (:func:`read_record`).
 
 Config (a ``[sweep]`` table next to ``[experiment]``)::
 
@@ -39,6 +41,7 @@ generator and its own record, so the results and the resumption are those of ``t
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
@@ -54,7 +57,7 @@ from typing import Any
 
 import numpy as np
 
-from stereo6d import schema
+from stereo6d import results, schema
 from stereo6d.errors import ConfigError
 from stereo6d.experiment import Progress, ResultsDir, config_hash, interrupts_as_keyboard_interrupt, require, resolve
 
@@ -104,8 +107,14 @@ class SweepSettings:
     @classmethod
     def from_config(cls, config: Mapping) -> SweepSettings:
         s = config.get("sweep", {})
-        return cls(int(s.get("workers", 1)), str(s.get("backend", "process")), s.get("address") or None,
-                   bool(s.get("finished_only", False)), int(s.get("batch_size", 100)))
+        if not isinstance(s, Mapping):
+            raise ConfigError(f"sweep: expected a table, got {type(s).__name__}")
+        workers = schema.validate(s.get("workers", 1), schema.integer(ge=1), "sweep.workers")
+        backend = schema.validate(s.get("backend", "process"), schema.string(choices=("process", "ray")), "sweep.backend")
+        address = schema.validate(s.get("address") or "", schema.string(), "sweep.address")
+        finished_only = schema.validate(s.get("finished_only", False), schema.boolean(), "sweep.finished_only")
+        batch_size = schema.validate(s.get("batch_size", 100), schema.integer(ge=1), "sweep.batch_size")
+        return cls(workers, backend, address or None, finished_only, batch_size)
 
 
 def trial_seed_sequence(seed: int, index: int) -> np.random.SeedSequence:
@@ -148,8 +157,8 @@ def load_trials(config: Mapping, rng: np.random.Generator) -> list[dict]:
     if ("trials" in s) == ("trial_file" in s):
         raise ConfigError("sweep: expected exactly one of 'trials' (module:function) and 'trial_file'")
     if "trials" in s:
-        return check_trials(resolve(s["trials"], "sweep.trials")(config, rng), "sweep.trials")
-    path = Path(s["trial_file"])
+        return check_trials(resolve(require(config, "sweep.trials", str), "sweep.trials")(config, rng), "sweep.trials")
+    path = Path(require(config, "sweep.trial_file", str))
     if not path.is_absolute():
         path = Path(config["experiment"]["config_path"]).parent / path
     try:
@@ -157,6 +166,17 @@ def load_trials(config: Mapping, rng: np.random.Generator) -> list[dict]:
     except ConfigError as exc:
         raise ConfigError(f"sweep.trial_file: {exc}") from None
     return check_trials(data, "sweep.trial_file")
+
+
+def validate_config(config: Mapping) -> None:
+    """The checks of the generic sweep study before its results folder is made: the ``[sweep]``
+    settings, the task and trial generator importable, and the trials of a ``trial_file``."""
+    SweepSettings.from_config(config)
+    resolve(require(config, "sweep.task", str), "sweep.task")
+    if "trials" in require(config, "sweep", Mapping):
+        resolve(require(config, "sweep.trials", str), "sweep.trials")
+    else:
+        load_trials(config, np.random.default_rng(0))  # exactly one of the two; the file read and checked
 
 
 def execute_trial(task: str, config: Mapping, trial: Mapping, seed: int, index: int) -> dict:
@@ -186,6 +206,55 @@ def execute_batch(batch_task: str, config: Mapping, trials: list[Mapping], seed:
 def _execute(job: tuple) -> Any:
     # a job is (function, *arguments): one trial (execute_trial) or a chunk (execute_batch)
     return job[0](*job[1:])
+
+
+#: A finished trial's file (``sha256`` is the digest of the rest, :func:`sealed`).
+RECORD = schema.obj(
+    {
+        "id": schema.string(),
+        "index": schema.integer(ge=0),
+        "trial": schema.obj({}, extra=True),
+        "result": schema.obj({}, extra=True),
+        "wall_time_s": schema.number(ge=0),
+        "key": schema.string(),
+        "sha256": schema.string(),
+    }
+)
+
+
+def _digest(record: Mapping) -> str:
+    body = {k: v for k, v in record.items() if k != "sha256"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+
+
+def sealed(record: dict) -> dict:
+    """``record`` with its ``sha256``: the digest of its canonical JSON (non-finite floats as null,
+    as the file holds them), so a file altered after it was written is told from a finished trial."""
+    record = results._jsonable(record)
+    return {**record, "sha256": _digest(record)}
+
+
+def read_record(path: Path, key: str, index: int) -> dict | None:
+    """The finished trial stored at ``path`` if it is one of this sweep: a readable :data:`RECORD`
+    with this ``key`` and ``index`` and an intact digest. Anything else (no file, truncated or
+    corrupted bytes, another config's or trial's key, a file edited by hand) is None: the trial
+    is run again, never a crash."""
+    if not path.exists():
+        return None
+    try:
+        record = schema.load_file(path)
+        schema.validate(record, RECORD, str(path))
+    except ConfigError:
+        return None
+    if record["key"] != key or record["index"] != index or record["sha256"] != _digest(record):
+        return None
+    return record
+
+
+def _remove_partial_writes(folder: Path) -> None:
+    # the temporary files of atomic writes a hard kill interrupted (stereo6d.results)
+    for tmp in folder.glob(".*.json.*.tmp") if folder.is_dir() else ():
+        tmp.unlink(missing_ok=True)
 
 
 def _ignore_sigint() -> None:
@@ -325,20 +394,14 @@ def run_sweep(
     if batch_task:
         resolve(batch_task, "sweep.batch_task")
     ckey = config_hash(config, EXECUTION_KEYS)
+    _remove_partial_writes(out.path(subdir))
     done: dict[str, dict] = {}
     jobs = []
     for index, trial in enumerate(trials):
-        rel = f"{subdir}/{trial['id']}.json"
-        path = out.path(rel)
-        key = trial_key(ckey, trial)
-        if path.exists():
-            try:
-                record = json.loads(path.read_text())
-            except json.JSONDecodeError:
-                record = {}
-            if record.get("key") == key:
-                done[trial["id"]] = record
-                continue
+        record = read_record(out.path(f"{subdir}/{trial['id']}.json"), trial_key(ckey, trial), index)
+        if record is not None:
+            done[trial["id"]] = record
+            continue
         jobs.append((execute_trial, task, config, trial, seed, index))
     if batch_task:
         n = settings.batch_size
@@ -361,7 +424,7 @@ def run_sweep(
             return
         trial = trials[index]
         record = {"id": trial["id"], "index": index, "trial": trial, **outcome, "key": trial_key(ckey, trial)}
-        out.write_json(f"{subdir}/{trial['id']}.json", record)
+        out.write_json(f"{subdir}/{trial['id']}.json", sealed(record))
         done[trial["id"]] = record
         bar.update(1)
 

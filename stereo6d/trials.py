@@ -431,10 +431,19 @@ def run_trials(
     -------
     dict
         The summary.
+
+    Raises
+    ------
+    ConfigError
+        The method or an option refused for any trial: checked on every trial before anything is
+        run or written, so a refused set leaves no results folder.
     """
     from tqdm import tqdm
 
     out_dir = Path(out_dir)
+    merged = {**trial_set.controller.options, **(options or {})}
+    for trial in trial_set.trials:
+        build_controller(method, trial_set, trial, make_plant(trial_set, trial), merged)
     rows = []
     n_trials = len(trial_set.trials)
     batched = is_batched(trial_set, method)

@@ -327,11 +327,18 @@ def check_file(reader: Reader, data: bytes, tmp_dir: Path) -> str:
     return "accepted"
 
 
-def fuzz_reader(reader: Reader, *, max_examples: int, deadline_ms: int | None = 2000) -> Callable:
-    """A test function fuzzing ``reader`` with ``max_examples`` drawn files (a fixed budget)."""
+#: Settings of the default run: a fixed budget of examples, the same examples on every run (a
+#: failure in CI is a regression, never a lucky draw); the slow run draws fresh ones.
+DEFAULT_RUN = dict(derandomize=True, database=None, deadline=None,
+                   suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much])
+SLOW_RUN = dict(DEFAULT_RUN, derandomize=False)
 
-    @settings(max_examples=max_examples, deadline=deadline_ms, database=None,
-              suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much])
+
+def fuzz_reader(reader: Reader, *, max_examples: int, slow: bool = False) -> Callable:
+    """A test function fuzzing ``reader`` with ``max_examples`` drawn files (a fixed budget):
+    derandomized in the default run, fresh draws when ``slow``."""
+
+    @settings(max_examples=max_examples, **(SLOW_RUN if slow else DEFAULT_RUN))
     @given(data=malformed_files(reader))
     def test(data: bytes) -> None:
         with tempfile.TemporaryDirectory() as tmp:

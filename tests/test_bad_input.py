@@ -12,8 +12,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from fuzzing import Reader, all_finite_numbers, fuzz_reader
+from fuzzing import DEFAULT_RUN, SLOW_RUN, Reader, all_finite_numbers, assert_clean_refusal, fuzz_reader, values
 from stereo6d import schema, se3
 from stereo6d.checks import as_transform
 from stereo6d.errors import ConfigError
@@ -153,5 +155,109 @@ def test_the_base_documents_are_accepted(tmp_path):
         assert check_file(reader, serialise(reader.base(), reader.fmt).encode(), tmp_path) == "accepted", reader.name
 
 
+#: Examples per reader: the default run (a fixed budget, the same examples each run) and ``-m slow``.
+DEFAULT_EXAMPLES, SLOW_EXAMPLES = 15, 400
+
 for _reader in READERS:
-    globals()[f"test_{_reader.name}_fuzzed"] = fuzz_reader(_reader, max_examples=20)
+    globals()[f"test_{_reader.name}_fuzzed"] = fuzz_reader(_reader, max_examples=DEFAULT_EXAMPLES)
+    globals()[f"test_{_reader.name}_fuzzed_long"] = pytest.mark.slow(fuzz_reader(_reader, max_examples=SLOW_EXAMPLES, slow=True))
+
+
+# ------------------------------------------------------------------------------------ --set overrides
+def _dotted_keys(doc: dict, prefix: str = "") -> list[str]:
+    keys = []
+    for k, v in doc.items():
+        keys.append(prefix + k)
+        if isinstance(v, dict):
+            keys += _dotted_keys(v, prefix + k + ".")
+    return keys
+
+
+@st.composite
+def assignments(draw, config: dict) -> str:
+    """``KEY=VALUE`` texts: a key of the config (or a mangled one), a TOML value of any type (or
+    any text)."""
+    key = draw(st.one_of(st.sampled_from(_dotted_keys(config)), st.text(max_size=10)))
+    value = draw(st.one_of(values("toml").map(_toml_value), st.text(max_size=20),
+                           st.sampled_from(["", "[1, 2", "'abc'", '"1.5"', "nan", "-inf", "1979-05-27", "{a = 1}", "1\nb = 2"])))
+    return f"{key}={value}"
+
+
+def _toml_value(x) -> str:
+    from fuzzing import _toml_value as write
+
+    return write(x)
+
+
+def _check_overrides(path: Path, data) -> None:
+    texts = data.draw(st.lists(assignments(_load_toml(path)), min_size=1, max_size=3))
+    try:
+        config = read_study(path, quick=data.draw(st.booleans()), overrides=texts)
+    except ConfigError as exc:
+        assert_clean_refusal(exc)
+        return
+    study_config_invariants(config)
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=[p.stem for p in CONFIGS])
+@settings(max_examples=DEFAULT_EXAMPLES, **DEFAULT_RUN)
+@given(data=st.data())
+def test_set_overrides_fuzzed(path, data):
+    _check_overrides(path, data)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path", CONFIGS, ids=[p.stem for p in CONFIGS])
+@settings(max_examples=SLOW_EXAMPLES, **SLOW_RUN)
+@given(data=st.data())
+def test_set_overrides_fuzzed_long(path, data):
+    _check_overrides(path, data)
+
+
+# ------------------------------------------------------------------------------------ sweep state files
+def tiny_task(config, trial, rng):
+    """A sweep task for the state-file tests: a pure function of the trial and its generator."""
+    return {"y": 2.0 * trial["x"], "draw": float(rng.uniform()), "methods": {"m": {"status": "converged"}}}
+
+
+SWEEP_CONFIG = {"experiment": {"name": "tiny", "entry": "stereo6d.sweep:run", "seed": 5}, "sweep": {"task": "test_bad_input:tiny_task"}}
+SWEEP_TRIALS = [{"id": f"t{i}", "x": float(i)} for i in range(3)]
+
+
+def _sweep(out: Path) -> list[dict]:
+    from stereo6d.experiment import ResultsDir
+    from stereo6d.sweep import run_sweep
+
+    return run_sweep(SWEEP_CONFIG, ResultsDir(out), trials=SWEEP_TRIALS)
+
+
+def _reference_sweep() -> tuple[dict, list]:
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        records = _sweep(Path(tmp))
+        return json.loads((Path(tmp) / "trials" / "t1.json").read_text()), [(r["id"], r["result"]) for r in records]
+
+
+REFERENCE_RECORD, REFERENCE_RESULTS = _reference_sweep()
+
+
+def read_sweep_state(path: Path) -> list:
+    """The sweep resumed on a results folder whose ``trials/t1.json`` holds the file at ``path``."""
+    out = path.parent / "out"
+    (out / "trials").mkdir(parents=True, exist_ok=True)
+    _sweep(out)  # every trial finished
+    (out / "trials" / "t1.json").write_bytes(path.read_bytes())
+    return _sweep(out)
+
+
+def sweep_state_invariants(records: list) -> None:
+    """Resumed: every trial is there with the result a fresh run gives (a damaged file was rerun, an
+    intact one kept)."""
+    assert [(r["id"], r["result"]) for r in records] == REFERENCE_RESULTS
+
+
+SWEEP_READER = Reader("sweep_state", base=lambda: copy.deepcopy(REFERENCE_RECORD), fmt="json", read=read_sweep_state,
+                      check=sweep_state_invariants)
+test_sweep_state_fuzzed = fuzz_reader(SWEEP_READER, max_examples=DEFAULT_EXAMPLES)
+test_sweep_state_fuzzed_long = pytest.mark.slow(fuzz_reader(SWEEP_READER, max_examples=SLOW_EXAMPLES, slow=True))

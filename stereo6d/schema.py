@@ -245,7 +245,7 @@ def _numeric_leaves(x: Any, name: str, what: str) -> None:
     while stack:
         node, where = stack.pop()
         if isinstance(node, (list, tuple)):
-            stack.extend((v, f"{where}[{i}]") for i, v in enumerate(node))
+            stack.extend(reversed([(v, f"{where}[{i}]") for i, v in enumerate(node)]))  # the first bad entry first
         elif isinstance(node, np.ndarray) and node.dtype.kind in "biuf":
             if node.dtype.kind == "b":
                 raise ConfigError(f"{where}: expected {what}, got a boolean array")
@@ -664,7 +664,7 @@ def check_depth(data: Any, source: str, max_depth: int = MAX_DEPTH) -> Any:
         if depth >= max_depth:
             name = where if len(where) <= 80 else where[:40] + "..." + where[-37:]
             raise ConfigError(f"{name or source}: expected tables and lists nested at most {max_depth} levels deep, got deeper")
-        stack.extend((v, k, depth + 1) for k, v in items)
+        stack.extend(reversed([(v, k, depth + 1) for k, v in items]))
     return data
 
 

@@ -261,3 +261,123 @@ SWEEP_READER = Reader("sweep_state", base=lambda: copy.deepcopy(REFERENCE_RECORD
                       check=sweep_state_invariants)
 test_sweep_state_fuzzed = fuzz_reader(SWEEP_READER, max_examples=DEFAULT_EXAMPLES)
 test_sweep_state_fuzzed_long = pytest.mark.slow(fuzz_reader(SWEEP_READER, max_examples=SLOW_EXAMPLES, slow=True))
+
+
+# ------------------------------------------------------------------------------------ the command line
+def _short_trials(tmp_path: Path, doc: dict | None = None) -> Path:
+    d = mono_trial_set() if doc is None else doc
+    d["controller"]["max_steps"] = 5
+    path = tmp_path / "t.json"
+    path.write_text(json.dumps(d))
+    return path
+
+
+@pytest.mark.parametrize(
+    ("mangle", "message"),
+    [
+        (lambda d: d.update(setup=["eye_in_hand_mono"]), "setup: expected one of"),
+        (lambda d: d.update(setup={"a": 1}), "setup: expected one of"),
+        (lambda d: d["camera"].update(fx="800"), "camera.fx: expected a number > 0, got '800'"),
+        (lambda d: d.update(target_points=[["0", 0, 3]] * 4), "target_points[0][0]: expected a number"),
+        (lambda d: d["trials"][0].update(T_target_camera_initial=[[1e400] * 4] * 4), "expected a finite number"),
+    ],
+)
+def test_trials_run_refuses_bad_files_with_exit_2_and_no_results(tmp_path, capsys, mangle, message):
+    from stereo6d.cli import main
+
+    d = mono_trial_set()
+    mangle(d)
+    path = _short_trials(tmp_path, d)
+    assert main(["trials", "run", "--method", "ibvs", "--trials", str(path), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(
+    "data",
+    [
+        b"",
+        b"\xff\xfe\x00{",
+        b"\x00\x01garbage",
+        b"{" * 50000,
+        b"[" * 3000 + b"]" * 3000,
+        b'{"setup": "eye_in_hand_mono", "setup": "eye_to_hand_stereo"}',
+        b'{"seed": 1' + b"0" * 5000 + b"}",
+    ],
+    ids=["empty", "utf16-truncated", "stray-bytes", "unclosed", "deep", "duplicate-key", "long-int"],
+)
+def test_trials_run_refuses_unreadable_bytes(tmp_path, capsys, data):
+    from stereo6d.cli import main
+
+    path = tmp_path / "t.json"
+    path.write_bytes(data)
+    assert main(["trials", "run", "--method", "ibvs", "--trials", str(path), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert str(path) in err and "expected" in err and "Traceback" not in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_utf16_trial_file_with_a_bom_is_read(tmp_path, capsys):
+    from stereo6d.cli import main
+
+    d = mono_trial_set()
+    d["controller"]["max_steps"] = 5
+    path = tmp_path / "t.json"
+    path.write_bytes(json.dumps(d).encode("utf-16"))  # what a Windows shell's '>' writes
+    assert main(["trials", "run", "--method", "ibvs", "--trials", str(path), "--out", str(tmp_path / "o"), "--no-traces"]) == 0
+    assert json.loads((tmp_path / "o" / "summary.json").read_text())["n"] == 1
+
+
+def test_a_library_error_exits_2_and_an_unexpected_one_1_with_the_traceback_only_under_debug(tmp_path, capsys, monkeypatch):
+    import stereo6d.trials
+    from stereo6d.cli import main
+    from stereo6d.errors import DegenerateGeometryError
+
+    path = _short_trials(tmp_path)
+    args = ["trials", "run", "--method", "ibvs", "--trials", str(path), "--out", str(tmp_path / "o")]
+
+    def degenerate(*a, **k):
+        raise DegenerateGeometryError("points: expected points in front of the camera, got depth -1")
+
+    monkeypatch.setattr(stereo6d.trials, "run_trials", degenerate)
+    assert main(args) == 2
+    assert capsys.readouterr().err.strip() == "stereo6d trials run: points: expected points in front of the camera, got depth -1"
+
+    def bug(*a, **k):
+        raise RuntimeError("something broke\nsecond line")
+
+    monkeypatch.setattr(stereo6d.trials, "run_trials", bug)
+    assert main(args) == 1
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "RuntimeError: something broke" in err and "--debug" in err
+    for debug in (["--debug", *args], [*args, "--debug"]):
+        assert main(debug) == 1
+        err = capsys.readouterr().err
+        assert "Traceback" in err and "raise RuntimeError" in err and err.strip().endswith("RuntimeError: something broke")
+
+
+@pytest.mark.parametrize(
+    ("sets", "message"),
+    [
+        (["gains.alpha=fast"], "gains.alpha: expected a number"),
+        (["gains.alpha=[1, 2]"], "gains.alpha: expected a number"),
+        (["gains.alpha=-1"], "gains.alpha: expected a finite value > 0"),
+        (["cases.static_ff_measured_rate.gains.rate_source=5"], "cases.static_ff_measured_rate.gains.rate_source: expected one of"),
+        (["scene.duration_s=1979-05-27"], "scene.duration_s: expected a number"),
+        (["scnee.duration_s=3"], "scnee: unknown key"),
+        (["experiment.name=../elsewhere"], "experiment.name: expected a folder name"),
+        (["scene.only=" + "[" * 40 + "]" * 40], "expected tables and lists nested at most"),
+    ],
+)
+def test_run_refuses_bad_overrides_with_exit_2_and_no_results(tmp_path, capsys, sets, message):
+    from stereo6d.cli import main
+
+    config = Path(__file__).parents[1] / "experiments" / "configs" / "e5_rig_moved.toml"
+    args = ["run", str(config), "--out", str(tmp_path / "o"), "--no-progress"]
+    for s in sets:
+        args += ["--set", s]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()

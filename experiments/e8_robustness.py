@@ -30,7 +30,7 @@ import zlib
 import numpy as np
 
 from stereo6d import runner, schema, se3
-from stereo6d.control.sliding_mode import SlidingModeController, SlidingModeGains, gains_with_overrides
+from stereo6d.control.sliding_mode import GAINS_TABLE, SlidingModeController, SlidingModeGains, gains_with_overrides
 from stereo6d.detection import TARGET_COLOURS_RGB
 from stereo6d.errors import ConfigError
 from stereo6d.experiment import SWEEP, GroundTruthLog, Progress, ResultsDir, named_tables
@@ -90,8 +90,8 @@ CONFIG_SCHEMA = {
         "reset_after_gated": schema.integer(ge=1, default=5, nullable=True),
     }),
     "targets": schema.obj({"line_speed_m_s": schema.number(ge=0), "line_direction_b": schema.array((3,), checks=(_nonzero,))}),
-    "gains": schema.obj({}, extra=True, default={}),
-    "variants": schema.obj({v: schema.obj({}, extra=True) for v in VARIANTS}),
+    "gains": GAINS_TABLE,
+    "variants": schema.obj({v: GAINS_TABLE for v in VARIANTS}),
     "success": schema.obj({"position_mm": schema.number(gt=0), "rotation_deg": schema.number(gt=0),
                            "max_lost_s": schema.number(gt=0)}),
     "view": schema.obj({
@@ -116,7 +116,7 @@ def selected_motions(config: dict) -> dict:
     motions, only = config["motions"], list(config["scene"].get("only", []))
     unknown = sorted(set(only) - set(motions))
     if unknown:
-        raise ConfigError(f"scene.only: unknown motions {unknown}; defined: {sorted(motions)}")
+        raise ConfigError(f"scene.only: expected names of [motions] tables {sorted(motions)}, got unknown motions {unknown}")
     return {k: schema.validate(v, MOTION, f"motions.{k}") for k, v in motions.items() if not only or k in only}
 
 

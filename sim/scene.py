@@ -12,9 +12,9 @@ import numpy as np
 
 from stereo6d import runner, schema, se3
 from stereo6d.control.sliding_mode import (
+    GAINS_TABLE,
     SlidingModeController,
     SlidingModeVariant,
-    check_gain_names,
     from_trajectory,
     gains_with_overrides,
 )
@@ -170,7 +170,7 @@ ARM_CONTROLLER = schema.obj(
         "theta_scale": schema.number(gt=0),
         "rig_error_deg": schema.number(ge=0, le=180),
         "rig_error_axis": schema.array((3,), checks=(_nonzero_axis,)),
-        "gains": schema.obj({}, extra=True, default={}, checks=(check_gain_names,)),
+        "gains": GAINS_TABLE,
     }
 )
 

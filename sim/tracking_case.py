@@ -19,7 +19,7 @@ import math
 import numpy as np
 
 from stereo6d import runner, schema, se3
-from stereo6d.control.sliding_mode import SlidingModeController, SlidingModeGains, check_gain_names, gains_with_overrides
+from stereo6d.control.sliding_mode import GAINS_TABLE, SlidingModeController, SlidingModeGains, gains_with_overrides
 from stereo6d.errors import ConfigError
 from stereo6d.estimation import MotionModel, TargetFilterConfig
 from stereo6d.experiment import GroundTruthLog, Progress, ResultsDir, named_tables
@@ -75,7 +75,7 @@ TRACKING_SECTIONS = {
         }
     ),
     "targets": TARGET_MOTIONS,
-    "gains": schema.obj({}, extra=True, default={}, checks=(check_gain_names,)),
+    "gains": GAINS_TABLE,
     "cases": named_tables(
         schema.obj(
             {
@@ -83,7 +83,7 @@ TRACKING_SECTIONS = {
                 "feedforward": schema.boolean(),
                 "drop_probability": schema.number(ge=0, le=1, default=0.0),
                 "animate": schema.boolean(default=False),
-                "gains": schema.obj({}, extra=True, default={}, checks=(check_gain_names,)),
+                "gains": GAINS_TABLE,
             }
         )
     ),
@@ -109,13 +109,15 @@ def selected_cases(config: dict) -> dict:
     only = list(config["scene"].get("only", []))
     unknown = sorted(set(only) - set(cases))
     if unknown:
-        raise ConfigError(f"scene.only: unknown cases {unknown}; defined: {sorted(cases)}")
+        raise ConfigError(f"scene.only: expected names of [cases] tables {sorted(cases)}, got unknown cases {unknown}")
     return {k: v for k, v in cases.items() if not only or k in only}
 
 
 def validate_tracking_config(config: dict) -> None:
-    """Cross-section checks the schema cannot express: ``scene.only`` names cases, the gains build."""
-    for case in selected_cases(config).values():
+    """Cross-section checks the schema cannot express: ``scene.only`` names cases; the study's gains
+    with every case's on top build (selected or not: the whole file is valid)."""
+    selected_cases(config)
+    for case in config["cases"].values():
         case_gains(config, case)
 
 

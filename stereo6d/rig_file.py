@@ -19,7 +19,6 @@ Every problem raises :class:`~stereo6d.errors.ConfigError` naming the file and t
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import tempfile
@@ -103,10 +102,7 @@ def load_rig(path: str | Path) -> CalibratedRig:
 
 
 def _load_json(path: Path) -> CalibratedRig:
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ConfigError(f"{path}: expected a JSON rig, could not parse it ({exc})") from None
+    data = schema.load_file(path)  # names the file: undecodable bytes, syntax, nesting
     prefix = ""
     if isinstance(data, dict) and "setup" in data:  # a trial set: the rig the controller believes in
         prefix = "nominal_rig" if data.get("nominal_rig") is not None else "rig"
@@ -132,7 +128,13 @@ def _load_opencv(path: Path) -> CalibratedRig:
     if not fs.isOpened():
         raise ConfigError(f"{path}: expected an OpenCV FileStorage file (YAML or XML), could not open it")
     try:
+        if not fs.root().isMap():  # getNode asserts on a file whose top level is a sequence or scalar
+            raise ConfigError(f"{path}: expected a mapping with the keys {list(OPENCV_KEYS)}, got {_type_name(fs.root())}")
         values = {key: _node(fs, key, path) for key in OPENCV_KEYS}
+    except (cv2.error, SystemError) as exc:
+        cause = exc.__cause__ or exc
+        raise ConfigError(f"{path}: expected an OpenCV stereo calibration, could not read it "
+                          f"({str(cause).strip().splitlines()[-1]})") from None
     finally:
         fs.release()
     width, height = (_size(values[k], k, path) for k in ("image_width", "image_height"))

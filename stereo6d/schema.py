@@ -198,7 +198,7 @@ def _as_float(x: Any) -> float:
     try:
         return float(x)
     except OverflowError:
-        return math.copysign(math.inf, x)
+        return math.inf if x > 0 else -math.inf
 
 
 def _number(x: Any, s: dict, name: str) -> float:
@@ -227,9 +227,11 @@ def one_of(x: Any, choices: Sequence[str], name: str) -> str:
 
 
 def _string(x: Any, s: dict, name: str) -> str:
+    if s["choices"] is not None:
+        return one_of(x, s["choices"], name)
     if not isinstance(x, str):
         raise ConfigError(f"{name}: expected a string, got {_got(x)}")
-    return x if s["choices"] is None else one_of(x, s["choices"], name)
+    return x
 
 
 def _boolean(x: Any, s: dict, name: str) -> bool:
@@ -694,10 +696,11 @@ def load_file(path: str | Path) -> Any:
     unreadable file, undecodable bytes, a syntax error or too deep a nesting raise
     :class:`ConfigError` naming the file and what was wrong."""
     path = Path(path)
-    if path.suffix not in (".json", ".toml"):
+    suffix = path.suffix.lower()
+    if suffix not in (".json", ".toml"):
         raise ConfigError(f"{path}: expected a .json or .toml file, got suffix {path.suffix!r}")
     try:
         data = path.read_bytes()
     except (OSError, ValueError) as exc:  # ValueError: a NUL in the path
         raise ConfigError(f"{path}: expected a readable file, got {getattr(exc, 'strerror', None) or exc}") from None
-    return loads(decode(data, str(path)), path.suffix[1:], str(path))
+    return loads(decode(data, str(path)), suffix[1:], str(path))

@@ -217,7 +217,7 @@ RECORD = schema.obj(
         "result": schema.obj({}, extra=True),
         "wall_time_s": schema.number(ge=0),
         "key": schema.string(),
-        "sha256": schema.string(),
+        "sha256": schema.string(default=None, nullable=True),  # None: written before digests
     }
 )
 
@@ -236,9 +236,9 @@ def sealed(record: dict) -> dict:
 
 def read_record(path: Path, key: str, index: int) -> dict | None:
     """The finished trial stored at ``path`` if it is one of this sweep: a readable :data:`RECORD`
-    with this ``key`` and ``index`` and an intact digest. Anything else (no file, truncated or
-    corrupted bytes, another config's or trial's key, a file edited by hand) is None: the trial
-    is run again, never a crash."""
+    with this ``key`` and ``index`` and an intact digest (a file written before digests existed is
+    kept on its key). Anything else (no file, truncated or corrupted bytes, another config's or
+    trial's key, a file edited by hand) is None: the trial is run again, never a crash."""
     if not path.exists():
         return None
     try:
@@ -246,7 +246,10 @@ def read_record(path: Path, key: str, index: int) -> dict | None:
         schema.validate(record, RECORD, str(path))
     except ConfigError:
         return None
-    if record["key"] != key or record["index"] != index or record["sha256"] != _digest(record):
+    if record["key"] != key or record["index"] != index:
+        return None
+    # a file from before digests is kept on its key, as it was then: a resumed sweep reruns nothing
+    if "sha256" in record and record["sha256"] != _digest(record):
         return None
     return record
 

@@ -20,7 +20,8 @@ Adding a reader::
 
 or add it to a test module's list of readers and call ``check_file(reader, data, tmp_dir)`` from a
 ``@given(malformed_files(reader))`` test of your own. ``base`` returns a fresh document each call;
-``fmt`` is ``"json"`` or ``"toml"`` (a TOML document's root is a table; TOML has no null).
+``fmt`` is ``"json"`` or ``"toml"`` (a TOML document's root is a table; TOML has no null), or
+``"text"`` for a format without a writer here (``base`` returns the text; ``suffix`` names the file).
 """
 
 from __future__ import annotations
@@ -51,8 +52,9 @@ class Reader:
     name : str
     base : () -> document
         A fresh valid document (parsed JSON/TOML content) to mutate.
-    fmt : {"json", "toml"}
-        How documents are written to disk.
+    fmt : {"json", "toml", "text"}
+        How documents are written to disk (``"text"``: ``base`` returns the file's text, mutated as
+        text; give ``suffix``).
     read : (Path) -> Any
         Reads and validates a file, raising ConfigError for a malformed one.
     check : (Any) -> None
@@ -288,13 +290,49 @@ def byte_mutations(draw, text: str) -> bytes:
     return data
 
 
+_TOKEN = re.compile(r"-?\d+(?:\.\d*)?(?:[eE][-+]?\d+)?|[A-Za-z_][A-Za-z0-9_]*")
+_TOKENS = ["nan", ".nan", ".inf", "-.inf", "inf", "1e999", "-1", "0", "1e308", "99999999999999999999999", "abc", "",
+           "[ 1, 2 ]", "{ a: 1 }", '"800"', "true", "0x10"]
+
+
+@st.composite
+def mutated_texts(draw, text: str, max_mutations: int = 3) -> str:
+    """``text`` (a format without a tree writer here, e.g. OpenCV FileStorage YAML/XML) with 1 to
+    ``max_mutations`` edits: a number or word replaced by another token (NaN, inf, huge, negative,
+    a string, a list), a line deleted, duplicated or moved, a token nested deep."""
+    for _ in range(draw(st.integers(1, max_mutations))):
+        lines = text.split("\n")
+        op = draw(st.sampled_from(["token", "token", "token", "delete", "duplicate", "move", "deep"]))
+        tokens = list(_TOKEN.finditer(text))
+        if op in ("token", "deep") and tokens:
+            m = draw(st.sampled_from(tokens))
+            new = draw(st.sampled_from(_TOKENS)) if op == "token" else "[" * 5000 + m.group() + "]" * 5000
+            text = text[:m.start()] + new + text[m.end():]
+        elif op == "delete" and len(lines) > 1:
+            del lines[draw(st.integers(0, len(lines) - 1))]
+            text = "\n".join(lines)
+        elif op == "duplicate":
+            i = draw(st.integers(0, len(lines) - 1))
+            lines.insert(i, lines[i])
+            text = "\n".join(lines)
+        elif op == "move" and len(lines) > 1:
+            line = lines.pop(draw(st.integers(0, len(lines) - 1)))
+            lines.insert(draw(st.integers(0, len(lines))), line)
+            text = "\n".join(lines)
+    return text
+
+
 @st.composite
 def malformed_files(draw, reader: Reader) -> bytes:
     """File contents for ``reader``: its base document with tree mutations (usually), written in its
-    format, then byte mutations (sometimes)."""
+    format (``"text"``: the base is the file's text, mutated as text), then byte mutations
+    (sometimes)."""
     base = reader.base()
-    doc = draw(mutated_documents(base, reader.fmt)) if draw(st.integers(0, 4)) else base
-    text = serialise(doc, reader.fmt)
+    if reader.fmt == "text":
+        text = draw(mutated_texts(base)) if draw(st.integers(0, 4)) else base
+    else:
+        doc = draw(mutated_documents(base, reader.fmt)) if draw(st.integers(0, 4)) else base
+        text = serialise(doc, reader.fmt)
     return draw(byte_mutations(text)) if draw(st.integers(0, 2)) == 0 else text.encode()
 
 

@@ -253,8 +253,11 @@ def read_sweep_state(path: Path) -> list:
 
 def sweep_state_invariants(records: list) -> None:
     """Resumed: every trial is there with the result a fresh run gives (a damaged file was rerun, an
-    intact one kept)."""
-    assert [(r["id"], r["result"]) for r in records] == REFERENCE_RESULTS
+    intact one kept), except that a file without a digest (as written before digests) is kept on its
+    key as it is."""
+    got = [(r["id"], r["result"]) for r in records]
+    legacy = "sha256" not in records[1]
+    assert got == REFERENCE_RESULTS or (legacy and got[::2] == REFERENCE_RESULTS[::2] and records[1]["key"] == REFERENCE_RECORD["key"])
 
 
 SWEEP_READER = Reader("sweep_state", base=lambda: copy.deepcopy(REFERENCE_RECORD), fmt="json", read=read_sweep_state,
@@ -381,3 +384,69 @@ def test_run_refuses_bad_overrides_with_exit_2_and_no_results(tmp_path, capsys, 
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "o").exists()
+
+
+# ------------------------------------------------------------------------------------ rig files
+def _rig() -> "StereoRig":
+    from stereo6d.camera import PinholeCamera
+    from stereo6d.stereo import StereoRig
+
+    return StereoRig(PinholeCamera(800.0, 810.0, 320.0, 240.0, 640, 480), PinholeCamera(805.0, 805.0, 318.0, 242.0, 640, 480),
+                     se3.make_T(se3.exp_so3([0.01, -0.02, 0.005]), [0.12, 0.001, -0.002]))
+
+
+def _opencv_rig_text(suffix: str) -> str:
+    import tempfile
+
+    from stereo6d.rig_file import write_opencv_rig
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / f"rig{suffix}"
+        write_opencv_rig(path, _rig(), D_left=[0.1, -0.02, 0.001, 0.0, 0.003])
+        return path.read_text()
+
+
+def rig_invariants(calibrated) -> None:
+    """A rig file read: two pinhole cameras, a rigid ``T_cl_cr`` with a baseline, finite distortion of
+    an OpenCV length; undistorting pixels runs."""
+    from stereo6d.rig_file import DISTORTION_LENGTHS
+
+    rig = calibrated.rig
+    _camera_ok(rig.left)
+    _camera_ok(rig.right)
+    as_transform(rig.T_cl_cr, "T_cl_cr")
+    assert np.linalg.norm(rig.T_cl_cr[:3, 3]) > 0
+    if calibrated.T_b_cl is not None:
+        as_transform(calibrated.T_b_cl, "T_b_cl")
+    for D in (calibrated.D_left, calibrated.D_right):
+        assert D.size in DISTORTION_LENGTHS and np.isfinite(D).all()
+    uv = np.array([[0.0, 0.0], [320.0, 240.0], [639.0, 479.0]])
+    for camera in (0, 1):
+        assert calibrated.undistort(uv, camera).shape == (3, 2)
+
+
+def _read_rig(path: Path):
+    from stereo6d.rig_file import load_rig
+
+    return load_rig(path)
+
+
+_JSON_RIG = {"left": CAMERA, "right": {**CAMERA, "fx": 805.0}, "T_b_cl": se3.look_at([1.0, -0.8, 0.9], [0.5, 0.0, 0.4]).tolist(),
+             "T_cl_cr": se3.make_T(np.eye(3), [0.12, 0.0, 0.0]).tolist()}
+RIG_READERS = [
+    Reader("rig_json", base=lambda: copy.deepcopy(_JSON_RIG), fmt="json", read=_read_rig, check=rig_invariants),
+    Reader("rig_opencv_yaml", base=lambda: _opencv_rig_text(".yml"), fmt="text", read=_read_rig, check=rig_invariants, suffix=".yml"),
+    Reader("rig_opencv_xml", base=lambda: _opencv_rig_text(".xml"), fmt="text", read=_read_rig, check=rig_invariants, suffix=".xml"),
+]
+
+for _reader in RIG_READERS:
+    globals()[f"test_{_reader.name}_fuzzed"] = fuzz_reader(_reader, max_examples=DEFAULT_EXAMPLES)
+    globals()[f"test_{_reader.name}_fuzzed_long"] = pytest.mark.slow(fuzz_reader(_reader, max_examples=SLOW_EXAMPLES, slow=True))
+
+
+def test_the_rig_files_are_accepted(tmp_path):
+    from fuzzing import check_file, serialise
+
+    for reader in RIG_READERS:
+        text = reader.base() if reader.fmt == "text" else serialise(reader.base(), reader.fmt)
+        assert check_file(reader, text.encode(), tmp_path) == "accepted", reader.name

@@ -54,7 +54,7 @@ MALFORMED = [
     ("e3_smc", "loop.control_period_s", 0.0, r"loop\.control_period_s: expected a number > 0, got 0\.0"),
     ("e3_smc", "loop.vision_period_s", 0.001, r"loop\.vision_period_s: expected >= control_period_s"),
     ("e3_smc", "loop.features", "rendred", r"loop\.features: expected one of \['rendered', 'exact'\], got 'rendred'"),
-    ("e3_smc", "controller.gains.alpah", 3.0, r"controller\.gains\.alpah: unknown gain"),
+    ("e3_smc", "controller.gains.alpah", 3.0, r"controller\.gains\.alpah: unknown key"),
     ("e3_smc", "tracking.rms_from_s", 20.0, r"tracking\.duration_s: expected > rms_from_s"),
     ("e6_payload_chattering", "payload.mass_kg", float("nan"), r"payload\.mass_kg: expected a finite number"),
     ("e6_payload_chattering", "chattering.f_min_hz", MISSING, r"chattering\.f_min_hz: missing"),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -172,6 +173,47 @@ def test_a_signalled_sweep_resumes_where_it_stopped(tmp_path, sig, workers):
     assert json.loads((out / "summary.json").read_text())["metrics"]["n_trials"] == 8
     results = [json.loads(p.read_text())["result"] for p in (out / "trials").glob("*.json")]
     assert not any(r.get("swallowed_interrupt") for r in results)  # no interrupted trial kept as finished
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_sweep_killed_hard_resumes_with_every_finished_trial_and_reruns_damaged_files(tmp_path, workers):
+    log = tmp_path / "log.txt"
+    path = _write_config(tmp_path, n=8, log=str(log), sleep_s=0.15)
+    out, trials = tmp_path / "out", tmp_path / "out" / "trials"
+    args = [sys.executable, "-m", "stereo6d.cli", "sweep", str(path), "--workers", str(workers), "--out", str(out), "--no-progress"]
+    # its own process group: SIGKILL reaches the sweep and its workers at once, and no handler runs
+    proc = subprocess.Popen(args, env=cli_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 60
+        while len(list(trials.glob("*.json"))) < 4:
+            assert proc.poll() is None, proc.stderr.read().decode()
+            assert time.monotonic() < deadline, "the sweep did not start"
+            time.sleep(0.01)
+        os.killpg(proc.pid, signal.SIGKILL)
+        assert proc.wait(timeout=30) == -signal.SIGKILL
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    finished = {p.stem: p.read_bytes() for p in trials.glob("*.json")}
+    assert 4 <= len(finished) < 8
+    truncated, garbled, edited, *kept = sorted(finished)
+    (trials / f"{truncated}.json").write_bytes(finished[truncated][: len(finished[truncated]) // 2])
+    (trials / f"{garbled}.json").write_bytes(b"\xff\xfe" + finished[garbled][2:])
+    record = json.loads(finished[edited])
+    record["result"]["y"] += 1.0  # valid JSON, the current key, a wrong result: the digest tells
+    (trials / f"{edited}.json").write_text(json.dumps(record))
+    (trials / ".t07.json.x1y2.tmp").write_bytes(b'{"id": "t0')  # an atomic write cut short
+    log.write_text("")
+    done = subprocess.run(args, env=cli_env(), capture_output=True, timeout=120)
+    assert done.returncode == 0, done.stderr.decode()
+    rerun = set(log.read_text().split())
+    assert rerun.isdisjoint(kept) and {truncated, garbled, edited} <= rerun
+    assert rerun | set(kept) == {f"t{i:02d}" for i in range(8)}
+    assert all((trials / f"{k}.json").read_bytes() == finished[k] for k in kept)
+    assert json.loads((out / "summary.json").read_text())["metrics"]["n_trials"] == 8
+    assert not list(trials.glob(".*.tmp"))
+    fresh = _results(run_sweep(load_config(path), ResultsDir(tmp_path / "fresh")))
+    assert [(r["id"], r["result"]) for r in json.loads((out / "results.json").read_text())] == fresh
 
 
 def test_ray_gives_the_results_of_local_processes(tmp_path):

@@ -37,12 +37,11 @@ from stereo6d.control.sliding_mode.controller import (
     from_trajectory,
 )
 from stereo6d.control.sliding_mode.gains import (
+    GAINS_TABLE,
     RateSource,
     RigRotation,
     SlidingModeGains,
     SlidingModeVariant,
-    check_gain_names,
-    gain_names,
     gains_with_overrides,
 )
 from stereo6d.control.sliding_mode.joint_reference import DampedInverse, damped_inverse, joint_reference
@@ -61,6 +60,7 @@ from stereo6d.control.sliding_mode.torque import (
 from stereo6d.control.sliding_mode.velocity import VelocityLog, velocity_step
 
 __all__ = [
+    "GAINS_TABLE",
     "DampedInverse",
     "DesiredProvider",
     "RateSource",
@@ -78,10 +78,8 @@ __all__ = [
     "VelocityLog",
     "VisionFrame",
     "adaptation_gain",
-    "check_gain_names",
     "damped_inverse",
     "from_trajectory",
-    "gain_names",
     "gains_with_overrides",
     "hold_torque",
     "init_smc_state",

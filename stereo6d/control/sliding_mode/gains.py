@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any
 
 import numpy as np
 
+from stereo6d import schema
 from stereo6d.errors import ConfigError
 
 
@@ -143,14 +144,15 @@ class SlidingModeGains:
         for name in ("alpha", "kappa", "lam", "kd_scale", "s_threshold", "rate_q_px", "rate_q_rad",
                      "rate_pixel_sigma_px"):
             value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0.0):
-                raise ConfigError(f"SlidingModeGains.{name}: expected a finite value > 0, got {value}")
+            if not (_is_real(value) and math.isfinite(value) and value > 0.0):
+                raise ConfigError(f"SlidingModeGains.{name}: expected a finite value > 0, got {value!r}")
         for name in ("gamma", "gamma_rot", "gamma_theta", "k_sign", "mu_max", "rate_tau_s", "rig_tau_s"):
             value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0.0):
-                raise ConfigError(f"SlidingModeGains.{name}: expected a finite value >= 0, got {value}")
-        floor = tuple(float(f) for f in np.ravel(self.gamma_theta_floor))
-        if len(floor) != 3 or not all(math.isfinite(f) and f >= 0.0 for f in floor):
+            if not (_is_real(value) and math.isfinite(value) and value >= 0.0):
+                raise ConfigError(f"SlidingModeGains.{name}: expected a finite value >= 0, got {value!r}")
+        raw_floor = np.ravel(np.asarray(self.gamma_theta_floor, dtype=object))
+        floor = tuple(float(f) for f in raw_floor if _is_real(f))
+        if len(floor) != 3 or len(raw_floor) != 3 or not all(math.isfinite(f) and f >= 0.0 for f in floor):
             raise ConfigError(
                 f"SlidingModeGains.gamma_theta_floor: expected 3 finite values >= 0, got {self.gamma_theta_floor}"
             )
@@ -162,53 +164,39 @@ class SlidingModeGains:
             if not isinstance(value, kind):
                 try:  # study configs give the enum's value as a string
                     object.__setattr__(self, name, kind(value))
-                except ValueError:
+                except (ValueError, TypeError):  # TypeError: an unhashable value
                     raise ConfigError(f"SlidingModeGains.{name}: expected one of "
                                       f"{[r.value for r in kind]}, got {value!r}") from None
-        if not isinstance(self.anti_windup, bool):
-            raise ConfigError(f"SlidingModeGains.anti_windup: expected a bool, got {self.anti_windup!r}")
-        if not isinstance(self.filtered_pose, bool):
-            raise ConfigError(f"SlidingModeGains.filtered_pose: expected a bool, got {self.filtered_pose!r}")
+        for name in ("anti_windup", "filtered_pose", "saturate"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"SlidingModeGains.{name}: expected a bool, got {getattr(self, name)!r}")
         rows = np.array([self.gamma] * 3 + [self.gamma_rot] * 3)
         rows.flags.writeable = False
         object.__setattr__(self, "gamma_rows", rows)
 
 
-def gain_names() -> list[str]:
-    """The fields of :class:`SlidingModeGains` a config table may set (all but ``variant``)."""
-    return [f.name for f in fields(SlidingModeGains) if f.init and f.name != "variant"]
+def _is_real(x: Any) -> bool:
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, (bool, np.bool_))
 
 
-def check_gain_names(table: Mapping[str, Any], name: str) -> None:
-    """Schema check of a gains table: every key a gain (:func:`gain_names`).
-
-    Raises
-    ------
-    ConfigError
-        Naming the first unknown key as ``<name>.<key>``.
-    """
-    known = gain_names()
-    for key in table:
-        if key not in known:
-            raise ConfigError(f"{name}.{key}: unknown gain (expected one of {known})")
+#: A study's table of :class:`SlidingModeGains` overrides (``[gains]``, a case's ``gains``) as a
+#: schema spec: every field but ``variant`` , typed by its default (numbers,
+#: 3 numbers for ``gamma_theta_floor``, the enums' values as strings, booleans); validating it
+#: builds the gains, so a value the gains refuse is named by the table's key
+#: (:func:`stereo6d.schema.overrides_of`).
+GAINS_TABLE = schema.overrides_of(SlidingModeGains, exclude=("variant",), default={})
 
 
 def gains_with_overrides(table: Mapping[str, Any], name: str = "gains", **fixed: Any) -> SlidingModeGains:
-    """The default gains with a study's gains ``table`` (gain name -> value: numbers for the float
-    gains, 3 numbers for ``gamma_theta_floor``, the enums' values as strings, booleans) and then
-    ``fixed`` (e.g. ``variant``).
+    """The default gains with a study's gains ``table`` (:data:`GAINS_TABLE`) and then ``fixed``
+    (e.g. ``variant``).
 
     Raises
     ------
     ConfigError
-        An unknown gain (:func:`check_gain_names`), a value of the wrong kind, or one the gains refuse.
+        An unknown gain, a value of the wrong kind (a string for a number, a list for a flag), or one
+        the gains refuse, named ``<name>.<key>``.
     """
-    check_gain_names(table, name)
-    values: dict[str, Any] = {}
-    for key, value in table.items():
-        default = getattr(SlidingModeGains, key)
-        try:
-            values[key] = float(value) if isinstance(default, float) else tuple(value) if isinstance(default, tuple) else value
-        except (TypeError, ValueError):
-            raise ConfigError(f"{name}.{key}: expected a value like {default!r}, got {value!r}") from None
+    resolved = schema.validate(table, GAINS_TABLE, name)
+    values = {k: tuple(v.tolist()) if isinstance(v, np.ndarray) else v for k, v in resolved.items() if k in table}
     return SlidingModeGains(**values, **fixed)

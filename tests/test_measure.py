@@ -209,7 +209,7 @@ def test_rig_file_unreadable_or_bad_json(tmp_path):
     with pytest.raises(ConfigError, match="short.yml: K1: expected rows x cols = 3 x 4 entries in data, got 9"):
         load_rig(tmp_path / "short.yml")
     (tmp_path / "bad.json").write_text("{")
-    with pytest.raises(ConfigError, match="bad.json: expected a JSON rig"):
+    with pytest.raises(ConfigError, match="bad.json: expected valid JSON"):
         load_rig(tmp_path / "bad.json")
 
 

@@ -175,7 +175,7 @@ def test_a_signalled_sweep_resumes_where_it_stopped(tmp_path, sig, workers):
     assert not any(r.get("swallowed_interrupt") for r in results)  # no interrupted trial kept as finished
 
 
-@pytest.mark.parametrize("workers", [1, 2])
+@pytest.mark.parametrize("workers", [2, pytest.param(1, marks=pytest.mark.slow)])
 def test_a_sweep_killed_hard_resumes_with_every_finished_trial_and_reruns_damaged_files(tmp_path, workers):
     log = tmp_path / "log.txt"
     path = _write_config(tmp_path, n=8, log=str(log), sleep_s=0.15)

@@ -122,7 +122,7 @@ def selected_motions(config: dict) -> dict:
 
 def controller_gains(config: dict, variant: str) -> SlidingModeGains:
     """The library's gains with ``[gains]`` and then ``[variants.<variant>]`` on top."""
-    return gains_with_overrides({**config.get("gains", {}), **config["variants"][variant]}, f"variants.{variant}")
+    return gains_with_overrides({**config.get("gains", {}), **config.get("variants", {}).get(variant, {})}, f"variants.{variant}")
 
 
 def trials(config: dict, rng: np.random.Generator) -> list[dict]:

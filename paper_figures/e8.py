@@ -45,8 +45,9 @@ def map_figure(cells: list[dict], value: str, stem: Path, title: str, label: str
     targets = sorted({c["target"] for c in cells if c["motion"] == "move"}, key=("static", "line").index)
     if not variants or not targets:
         return []
-    fig, axes = plt.subplots(len(targets), len(variants), figsize=(4.6 * len(variants), 2.6 * len(targets) + 0.6),
-                             squeeze=False)
+    # constrained layout keeps the panel titles off the axis labels of the panel above
+    fig, axes = plt.subplots(len(targets), len(variants), figsize=(4.6 * len(variants), 3.0 * len(targets) + 0.6),
+                             squeeze=False, layout="constrained")
     cmap = plt.get_cmap("RdYlGn" if value == "success_rate" else "viridis_r").with_extremes(bad="0.75")
     image = None
     for i, target in enumerate(targets):

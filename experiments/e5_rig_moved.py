@@ -26,7 +26,7 @@ from sim.tracking_case import TRACKING_SECTIONS, case_gains, run_tracking_case, 
 CONFIG_SCHEMA = {
     **TRACKING_SECTIONS,
     "rig": schema.obj({**HAND_MOVE_KEYS, "recovered_px": schema.number(gt=0), "recovery_window_s": schema.number(gt=0)}),
-    "animation": schema.obj({"every": schema.integer(ge=1), "width": schema.integer(gt=0), "height": schema.integer(gt=0)}),
+    "animation": schema.obj({"every": schema.integer(ge=1), "width": schema.integer(gt=0, le=4096), "height": schema.integer(gt=0, le=4096)}),
 }
 
 

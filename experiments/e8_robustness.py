@@ -40,6 +40,8 @@ from stereo6d.sweep import run_sweep
 from stereo6d.target_tracking import TargetTracker, TrackingController, relative_pose_errors
 from stereo6d.visual_space import VisualSpace, rig_orientation_errors
 
+from sim.plant import MAX_SUPERSAMPLING
+
 KINDS = ("move", "drift", "tremor", "right_camera", "zoom")
 VARIANTS = ("assumed", "estimated")
 TARGETS = ("static", "line")
@@ -72,7 +74,7 @@ CONFIG_SCHEMA = {
     "sweep": SWEEP,
     "scene": schema.obj({
         "baseline_m": schema.number(gt=0),
-        "supersampling": schema.integer(ge=1),
+        "supersampling": schema.integer(ge=1, le=MAX_SUPERSAMPLING),
         "target_half_side_m": schema.number(gt=0),
         "control_period_s": schema.number(gt=0),
         "vision_period_s": schema.number(gt=0),

@@ -73,6 +73,11 @@ _FLOAT = np.dtype(float)
 Q_HOME = np.array([0.0, -0.2137, -0.7542, -np.pi, 0.6029, 0.0])
 
 
+#: Samples per pixel side at most: the rendered image grows with its square (at 8, a 640 x 480
+#: camera renders 5120 x 3840 pixels, 79 MB a channel set), and beyond it a typo exhausts memory.
+MAX_SUPERSAMPLING = 8
+
+
 @dataclass(frozen=True)
 class VisionSettings:
     """Rendering and detection.
@@ -106,8 +111,9 @@ class VisionSettings:
     supersampling: int = 1
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.supersampling, int) and self.supersampling >= 1):
-            raise ConfigError(f"VisionSettings.supersampling: expected an integer >= 1, got {self.supersampling!r}")
+        if not (isinstance(self.supersampling, int) and 1 <= self.supersampling <= MAX_SUPERSAMPLING):
+            raise ConfigError(f"VisionSettings.supersampling: expected an integer from 1 to {MAX_SUPERSAMPLING}, "
+                              f"got {self.supersampling!r}")
 
 
 def default_rig(f_px: float = 800.0, baseline_m: float = 0.12, width: int = 640, height: int = 480) -> StereoRig:

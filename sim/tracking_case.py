@@ -36,7 +36,7 @@ from stereo6d.target_tracking import (
 )
 from stereo6d.visual_space import VisualSpace
 
-from sim.plant import default_T_b_target
+from sim.plant import MAX_SUPERSAMPLING, default_T_b_target
 from sim.scene import TARGET_MOTIONS, TARGETS, target_motion, tracking_plant
 from sim.world import MARKERS
 
@@ -54,7 +54,7 @@ TRACKING_SECTIONS = {
             "t_motion_s": schema.number(ge=0),
             "settle_s": schema.number(ge=0),
             "baseline_m": schema.number(gt=0, default=0.12),
-            "supersampling": schema.integer(ge=1, default=1),
+            "supersampling": schema.integer(ge=1, le=MAX_SUPERSAMPLING, default=1),
             # half the side of the target's marker square [m] (sim.world.MarkerDesign's default; the
             # end-effector's marker keeps it)
             "target_half_side_m": schema.number(gt=0, default=0.04),

@@ -66,6 +66,10 @@ MALFORMED = [
     ("e7_faults", "safety.vision_timeout", 0.02, r"safety\.vision_timeout: expected > vision_period"),
     ("e7_faults", "safety.resume", "restart", r"safety\.resume: expected one of"),
     ("e7_faults", "controller.gian", 3.0, r"controller\.gian: unknown key"),
+    # sizes that would exhaust memory at render time
+    ("e5_rig_moved", "scene.supersampling", 10**9, r"scene\.supersampling: expected an integer >= 1 and <= 8, got"),
+    ("e5_rig_moved", "animation.width", 10**9, r"animation\.width: expected an integer > 0 and <= 4096, got"),
+    ("e8_robustness", "scene.supersampling", 64, r"scene\.supersampling: expected an integer >= 1 and <= 8, got"),
 ]
 
 

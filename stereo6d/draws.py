@@ -72,6 +72,13 @@ def rotation_bin(angle_deg: float, width_deg: float = 30.0, max_deg: float = 180
     return f"{lo:g}-{hi:g}"
 
 
+
+def _from_section(cls, section: Mapping, spec: dict, name: str):
+    """A settings dataclass from the keys of ``section`` that ``spec`` knows (a config table may hold
+    more), validated under the table ``name``."""
+    d = schema.validate({k: section[k] for k in section if k in spec["keys"]}, spec, name)
+    return cls(**{f.name: d[f.name] for f in fields(cls)})
+
 @dataclass(frozen=True)
 class RotationDraw:
     """Settings of the general-rotation draw (module docstring); the ``[trials]`` table of a config.
@@ -106,8 +113,7 @@ class RotationDraw:
     @classmethod
     def from_config(cls, section: Mapping) -> RotationDraw:
         """From a mapping with these keys (others ignored), validated (:data:`ROTATION_DRAW`)."""
-        d = schema.validate({k: section[k] for k in section if k in ROTATION_DRAW["keys"]}, ROTATION_DRAW, "trials")
-        return cls(**{f.name: d[f.name] for f in fields(cls)})
+        return _from_section(cls, section, ROTATION_DRAW, "trials")
 
 
 #: Schema of :class:`RotationDraw` (a config's ``[trials]`` table may hold more keys).
@@ -149,8 +155,8 @@ class CalibrationDraw:
 
     @classmethod
     def from_config(cls, section: Mapping) -> CalibrationDraw:
-        d = schema.validate({k: section[k] for k in section if k in CALIBRATION_DRAW["keys"]}, CALIBRATION_DRAW, "calibration")
-        return cls(**{f.name: d[f.name] for f in fields(cls)})
+        """From a mapping with these keys (others ignored), validated (:data:`CALIBRATION_DRAW`)."""
+        return _from_section(cls, section, CALIBRATION_DRAW, "calibration")
 
 
 CALIBRATION_DRAW = schema.obj(

@@ -102,6 +102,12 @@ def test_twist_map_inv_inverts_the_twist_map():
     rng = np.random.default_rng(4)
     R, c = se3.random_rotation(rng), rng.normal(size=3)
     np.testing.assert_allclose(twist_map_inv(R, c) @ stereo_twist_map(R, c), np.eye(6), atol=1e-12)
+    Rs = np.stack([se3.random_rotation(rng) for _ in range(5)])
+    cs = rng.normal(size=(5, 3))
+    stack = twist_map_inv(Rs, cs)
+    assert stack.shape == (5, 6, 6)
+    for k in range(5):  # the stack is the one-by-one map
+        np.testing.assert_array_equal(stack[k], twist_map_inv(Rs[k], cs[k]))
 
 
 def test_features_take_batch_axes():

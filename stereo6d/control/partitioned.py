@@ -198,21 +198,22 @@ def partitioned_twist(
 
 
 def twist_map_inv(R_c_b: np.ndarray, c_c: np.ndarray) -> np.ndarray:
-    """``M^-1`` (6, 6) of :func:`stereo6d.control.ibvs.stereo_twist_map` in closed form: the body
-    twist about the camera origin (camera frame) to the end-effector command (centroid velocity and
-    angular velocity, base frame), ``[[R^T, -R^T [c]x], [0, R^T]]``.
+    """``M^-1`` (..., 6, 6) of :func:`stereo6d.control.ibvs.stereo_twist_map` in closed form, over
+    leading batch axes: the body twist about the camera origin (camera frame) to the end-effector
+    command (centroid velocity and angular velocity, base frame), ``[[R^T, -R^T [c]x], [0, R^T]]``.
 
     Parameters
     ----------
-    R_c_b : (3, 3)
-    c_c : (3,) m
+    R_c_b : (..., 3, 3)
+    c_c : (..., 3) m
         The control point in the camera frame.
     """
-    R_b_c = np.asarray(R_c_b, float).T
-    M_inv = np.zeros((6, 6))
-    M_inv[:3, :3] = R_b_c
-    M_inv[:3, 3:] = -R_b_c @ se3.skew(c_c)
-    M_inv[3:, 3:] = R_b_c
+    R_b_c = np.swapaxes(np.asarray(R_c_b, float), -1, -2)
+    c_c = np.asarray(c_c, float)
+    M_inv = np.zeros(np.broadcast_shapes(R_b_c.shape[:-2], c_c.shape[:-1]) + (6, 6))
+    M_inv[..., :3, :3] = R_b_c
+    M_inv[..., :3, 3:] = -R_b_c @ se3.skew(c_c)
+    M_inv[..., 3:, 3:] = R_b_c
     return M_inv
 
 

@@ -24,10 +24,12 @@ the same goal, options and validation), then stepped on arrays:
   method.md §3 (kinematic form, ``J_R = I``);
 * ``ibvs``, ``ibvs-est``, ``ibvs-mean`` (:class:`IBVSBatch`): stacked ``L M`` of :func:`stereo6d.features.interaction_matrices`
   and :func:`stereo6d.control.ibvs.stereo_twist_maps`, a batched SVD pseudo-inverse;
+* ``ibvs-partitioned`` (:class:`PartitionedBatch`): the point part's ``J_x`` as ``ibvs``, the law of
+  :func:`stereo6d.control.partitioned.partitioned_twist` (the single-trial controller's);
 * ``pbvs`` (:class:`PBVSBatch`): triangulation, Kabsch through a batched SVD
   (:func:`stereo6d.control.pbvs.rigid_align_batch`), the ``lambda`` fraction of the remaining motion.
 
-Methods without a batched law (``ibvs-partitioned``, ``2.5d``, plugins) and eye-in-hand sets run
+Methods without a batched law (``2.5d``, plugins) and eye-in-hand sets run
 trial by trial (:func:`stereo6d.trials.is_batched` says which path a set takes).
 
 A trial whose law would raise :class:`~stereo6d.errors.DegenerateGeometryError` in the single-trial
@@ -51,7 +53,7 @@ from stereo6d.plants import marker_points_in_cameras
 from stereo6d.runner import LoopSettings, RunResult, Status
 
 #: Methods with a batched law (names of :data:`stereo6d.trials.METHODS`).
-BATCHED_METHODS = ("6d", "6d-smc", "ibvs", "ibvs-est", "ibvs-mean", "pbvs")
+BATCHED_METHODS = ("6d", "6d-smc", "ibvs", "ibvs-est", "ibvs-mean", "ibvs-partitioned", "pbvs")
 
 
 # ------------------------------------------------------------------------------------------ the plant
@@ -256,51 +258,102 @@ class IBVSBatch:
 
             self.rigs = RigBatch([c.nominal_rig for c in controllers])
 
-    def step(self, index: np.ndarray, uv: np.ndarray, P_c: np.ndarray, dt: float) -> LawStep:
-        from stereo6d.control.ibvs import ibvs_velocity_batch, stereo_interaction_matrix
+    def point_jacobian(self, index: np.ndarray, uv: np.ndarray, P_c: np.ndarray):
+        """``J_x`` (n, 4N, 6) of trials ``index`` at pixels ``uv`` (n, 2, N, 2) as
+        :meth:`stereo6d.control.ibvs.IBVS.interaction_at` builds it, whether it is defined (n,), the
+        mean depth of the left view (n,) [m], and the current points (n, 2, N, 3) [m] in both
+        (nominal) cameras, None for the DESIRED matrix. ``P_c`` (n, 2, N, 3) holds the true points
+        (the TRUE depths)."""
+        from stereo6d.control.ibvs import stereo_interaction_matrix
 
         n = len(index)
         ok = np.isfinite(uv).all(axis=(1, 2, 3))
-        e = uv.reshape(n, -1) - self.s_desired[index]
         if self.interaction is self.InteractionMatrix.DESIRED:
-            J = self.L_desired[index]
             depth_mean = np.full(n, float(np.mean(self.Z_desired)) if self.Z_desired is not None else np.nan)
+            return self.L_desired[index], ok, depth_mean, None
+        if self.depth is self.DepthMode.ESTIMATED:
+            P_cl, ok_t = self.rigs.triangulate(uv[:, 0], uv[:, 1], index)
+            ok &= ok_t
+            T_cr_cl = self.rigs.T_cr_cl[index]
+            P_cr = transform(T_cr_cl[:, :3, :3], T_cr_cl[:, :3, 3], P_cl)
+            P = np.stack([P_cl, P_cr], axis=1)  # (n, 2, N, 3)
+            Z = P[..., 2]
         else:
-            if self.depth is self.DepthMode.ESTIMATED:
-                P_cl, ok_t = self.rigs.triangulate(uv[:, 0], uv[:, 1], index)
-                ok &= ok_t
-                T_cr_cl = self.rigs.T_cr_cl[index]
-                P_cr = transform(T_cr_cl[:, :3, :3], T_cr_cl[:, :3, 3], P_cl)
-                P = np.stack([P_cl, P_cr], axis=1)  # (n, 2, N, 3)
-                Z = P[..., 2]
+            if self.depth is self.DepthMode.TRUE:
+                Z = P_c[..., 2].copy()
+            elif self.depth is self.DepthMode.CONSTANT:
+                Z = np.broadcast_to(self.Z_constant[index, None, None], uv.shape[:3]).copy()
             else:
-                if self.depth is self.DepthMode.TRUE:
-                    Z = P_c[..., 2].copy()
-                elif self.depth is self.DepthMode.CONSTANT:
-                    Z = np.broadcast_to(self.Z_constant[index, None, None], uv.shape[:3]).copy()
-                else:
-                    Z = self.Z_desired[index].copy()
-                with np.errstate(invalid="ignore"):
-                    ok &= (Z > MIN_DEPTH).all(axis=(1, 2))  # back_project's bound (the tighter one)
-                f = self.intrinsics[index][:, :, None, :]
-                with np.errstate(invalid="ignore"):
-                    xy = np.stack([(uv[..., 0] - f[..., 2]) / f[..., 0], (uv[..., 1] - f[..., 3]) / f[..., 1]], axis=-1)
-                P = np.concatenate([xy * Z[..., None], Z[..., None]], axis=-1)
+                Z = self.Z_desired[index].copy()
             with np.errstate(invalid="ignore"):
-                ok &= (Z > 0).all(axis=(1, 2))
-            Zs = np.where(ok[:, None, None], Z, 1.0)
-            uvs = np.where(ok[:, None, None, None], uv, 0.0)
-            Ps = np.where(ok[:, None, None, None], P, 0.0)
-            J = stereo_interaction_matrix(uvs, Zs, Ps, self.intrinsics[index], self.R_c_b[index])
-            depth_mean = Z[:, 0].mean(axis=1)
-            if self.interaction is self.InteractionMatrix.MEAN:
-                J = 0.5 * (J + self.L_desired[index])
-        e = np.where(ok[:, None], e, 0.0)
+                ok &= (Z > MIN_DEPTH).all(axis=(1, 2))  # back_project's bound (the tighter one)
+            f = self.intrinsics[index][:, :, None, :]
+            with np.errstate(invalid="ignore"):
+                xy = np.stack([(uv[..., 0] - f[..., 2]) / f[..., 0], (uv[..., 1] - f[..., 3]) / f[..., 1]], axis=-1)
+            P = np.concatenate([xy * Z[..., None], Z[..., None]], axis=-1)
+        with np.errstate(invalid="ignore"):
+            ok &= (Z > 0).all(axis=(1, 2))
+        Zs = np.where(ok[:, None, None], Z, 1.0)
+        uvs = np.where(ok[:, None, None, None], uv, 0.0)
+        Ps = np.where(ok[:, None, None, None], P, 0.0)
+        J = stereo_interaction_matrix(uvs, Zs, Ps, self.intrinsics[index], self.R_c_b[index])
+        if self.interaction is self.InteractionMatrix.MEAN:
+            J = 0.5 * (J + self.L_desired[index])
+        return J, ok, Z[:, 0].mean(axis=1), P
+
+    def step(self, index: np.ndarray, uv: np.ndarray, P_c: np.ndarray, dt: float) -> LawStep:
+        from stereo6d.control.ibvs import ibvs_velocity_batch
+
+        J, ok, depth_mean, _ = self.point_jacobian(index, uv, P_c)
+        e = np.where(ok[:, None], uv.reshape(len(index), -1) - self.s_desired[index], 0.0)
         u, cond = ibvs_velocity_batch(J, e, self.gain[index], self.solver, self.damping[index])
         return LawStep(u, ok, cond, {"cond": cond, "depth_mean_m": depth_mean})
 
     def applied(self, index: np.ndarray, command: np.ndarray) -> None:
         """IBVS keeps no state."""
+
+
+class PartitionedBatch:
+    """XY/Z-partitioned stereo IBVS (:class:`stereo6d.control.partitioned.PartitionedIBVS`) of B
+    trials: the point part's ``J_x`` by :class:`IBVSBatch`, the law by
+    :func:`stereo6d.control.partitioned.partitioned_twist`."""
+
+    def __init__(self, controllers: Sequence, plant: EndEffectorBatch):
+        self.pairs = np.array([c.pair for c in controllers])  # (B, 2): each trial's longest desired segment
+        self.points = IBVSBatch([c.point for c in controllers], plant)
+        self.R_c_b_left = self.points.R_c_b[:, 0]  # the assumed left camera orientation
+        self.theta_desired = np.array([c._theta_desired for c in controllers])
+        self.log_sigma_desired = np.array([c._log_sigma_desired for c in controllers])
+        if self.points.interaction is self.points.InteractionMatrix.DESIRED:  # the control point at the goal
+            self.c_desired = np.stack([c.point.cameras[0].back_project(c.point.uv_desired[0], c.point.Z_desired[0]).mean(axis=0)
+                                       for c in controllers])
+
+    def step(self, index: np.ndarray, uv: np.ndarray, P_c: np.ndarray, dt: float) -> LawStep:
+        from stereo6d.control.partitioned import partitioned_twist, twist_map_inv
+
+        points = self.points
+        J, ok, depth_mean, P = points.point_jacobian(index, uv, P_c)
+        c = self.c_desired[index] if P is None else np.where(ok[:, None], P[:, 0].mean(axis=1), 0.0)
+        M_inv = twist_map_inv(self.R_c_b_left[index], c)
+        J = np.matmul(J, M_inv)  # s_dot = J_x u = J_x M_l^-1 xi
+        uv_ok = np.where(ok[:, None, None, None], uv, 0.0)
+        e = np.where(ok[:, None], uv.reshape(len(index), -1) - points.s_desired[index], 0.0)
+        n = len(index)
+        xi, cond, ok_law = np.zeros((n, 6)), np.zeros(n), np.zeros(n, bool)
+        log = {"theta_z_error_rad": np.zeros(n), "log_sigma_ratio": np.zeros(n)}
+        pairs = self.pairs[index]
+        for pair in np.unique(pairs, axis=0):  # the trials of one segment together
+            rows = np.flatnonzero((pairs == pair).all(axis=1))
+            sub = index[rows]
+            xi[rows], cond[rows], sub_log, ok_law[rows] = partitioned_twist(
+                J[rows], e[rows], uv_ok[rows, 0], (int(pair[0]), int(pair[1])), self.theta_desired[sub],
+                self.log_sigma_desired[sub], points.gain[sub], points.solver, points.damping[sub])
+            for key, value in sub_log.items():
+                log[key][rows] = value
+        return LawStep(matvec(M_inv, xi), ok & ok_law, cond, {"cond": cond, "depth_mean_m": depth_mean, **log})
+
+    def applied(self, index: np.ndarray, command: np.ndarray) -> None:
+        """The partitioned law keeps no state."""
 
 
 class PBVSBatch:

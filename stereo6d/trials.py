@@ -67,7 +67,7 @@ from typing import Any
 import numpy as np
 
 from stereo6d import plugins, schema, se3
-from stereo6d.batch import BATCHED_METHODS, EndEffectorBatch, IBVSBatch, PBVSBatch, SixDBatch, _feature_errors, run_batch
+from stereo6d.batch import BATCHED_METHODS, EndEffectorBatch, IBVSBatch, PartitionedBatch, PBVSBatch, SixDBatch, _feature_errors, run_batch
 from stereo6d.camera import PinholeCamera
 from stereo6d.errors import ConfigError
 from stereo6d.linalg import norm3
@@ -585,6 +585,8 @@ def prepare_batch(items: Sequence[tuple[Any, int]], method: str, options: Mappin
         law = SixDBatch(controllers)
     elif method in ("ibvs", "ibvs-est", "ibvs-mean"):
         law = IBVSBatch(controllers, plant)
+    elif method == "ibvs-partitioned":
+        law = PartitionedBatch(controllers, plant)
     else:
         law = PBVSBatch(controllers)
     return plant, law, first.controller.loop_settings(), uv_desired, T_desired

@@ -84,6 +84,10 @@ def _assert_same(sets, method, options=None, traces=False):
     ("ibvs", {"interaction": "desired", "depth": "desired"}),
     ("ibvs-mean", None),
     ("ibvs", {"depth": "constant", "solver": "damped_least_squares", "damping": 5.0}),
+    ("ibvs-partitioned", None),
+    ("ibvs-partitioned", {"depth": "estimated"}),
+    ("ibvs-partitioned", {"interaction": "desired", "depth": "desired"}),
+    ("ibvs-partitioned", {"interaction": "mean", "solver": "damped_least_squares", "damping": 5.0}),
     ("pbvs", {}),
 ])
 def test_batched_trials_equal_single_trials(method, options):
@@ -103,6 +107,28 @@ def test_statuses_other_than_converged_and_noise_are_the_same():
     noisy, _ = _assert_same(noisy, "6d")
     statuses = {r.row["status"] for r in single + diverging + noisy}
     assert {"features_lost", "max_steps"} <= statuses and statuses & {"diverged", "singular"}, statuses
+
+
+def test_partitioned_stops_and_traces_are_the_same():
+    """Partitioned IBVS: features lost (stop), running out of steps and pixel noise, and its traces."""
+    unstable, _ = _assert_same(_trial_sets(6, seed=5, lost="stop", max_steps=150, gain=250.0, spread_m=0.5), "ibvs-partitioned")
+    noisy, batched = _assert_same(_trial_sets(3, seed=2, noise=0.3, max_steps=120), "ibvs-partitioned", traces=True)
+    assert {"features_lost", "max_steps"} <= {r.row["status"] for r in unstable + noisy}
+    for a, b in zip(noisy, batched):
+        for key in ("command", "cond", "theta_z_error_rad", "log_sigma_ratio", "depth_mean_m"):
+            np.testing.assert_allclose(b.result.trace[key], a.result.trace[key], rtol=0, atol=1e-9, err_msg=key)
+
+
+def test_partitioned_trials_with_different_segments():
+    """E2's draw: each trial its own goal, so its own longest desired segment (both diagonals occur)."""
+    from stereo6d.bench import e2_trial_sets
+    from stereo6d.control.partitioned import longest_pair
+    from stereo6d.trials import make_plant
+
+    sets = e2_trial_sets(16, {"gain": 3.0, "dt": 0.02, "max_steps": 300, "feature_tolerance_px": 0.005, "on_features_lost": "continue"})[9:]
+    pairs = {longest_pair(make_plant(ts, ts.trials[0]).features_at(ts.trials[0].T_desired).views[0].uv) for ts in sets}
+    assert len(pairs) > 1, pairs
+    _assert_same(sets, "ibvs-partitioned")
 
 
 def test_batch_of_one_equals_batch_of_many_and_traces():

@@ -57,8 +57,9 @@ import numpy as np
 
 from stereo6d import se3
 from stereo6d.checks import as_array
-from stereo6d.control.ibvs import IBVS, Solver, ibvs_velocity
+from stereo6d.control.ibvs import IBVS, Solver, ibvs_velocity_batch
 from stereo6d.errors import ConfigError, DegenerateGeometryError
+from stereo6d.linalg import matvec
 from stereo6d.plants import CommandKind, JointState, Observation, require_visible_pixels
 from stereo6d.runner import ControlOutput
 
@@ -144,57 +145,73 @@ def log_sigma_jacobian(uv: np.ndarray, L: np.ndarray) -> np.ndarray:
 def partitioned_twist(
     J: np.ndarray,
     e: np.ndarray,
-    theta_error: float,
-    log_sigma_ratio: float,
-    J_theta: np.ndarray,
-    J_log_sigma: np.ndarray,
-    gain: float,
+    uv_ref: np.ndarray,
+    pair: tuple[int, int],
+    theta_desired: np.ndarray,
+    log_sigma_desired: np.ndarray,
+    gain: np.ndarray,
     solver: Solver = Solver.PSEUDO_INVERSE,
-    damping: float = 0.0,
-) -> tuple[np.ndarray, float]:
-    """The partitioned law (module docstring) in the twist coordinates ``xi`` of ``J``.
+    damping: np.ndarray | float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray], np.ndarray]:
+    """The partitioned law (module docstring) of n trials, in the twist coordinates ``xi`` of ``J``
+    (one trial is a leading axis of 1).
 
     Parameters
     ----------
-    J : (M, 6)
-        Stacked point interaction matrix [px/m, px/rad], columns ``(vx, vy, vz, wx, wy, wz)`` of the
-        reference camera.
-    e : (M,) px
-        Point feature error ``s - s*``.
-    theta_error : float, rad
-        ``wrap(theta_z - theta_z*)``.
-    log_sigma_ratio : float
-        ``ln(sigma / sigma*)``.
-    J_theta, J_log_sigma : (6,)
-        The rows of ``theta_z`` [rad per unit twist] and ``ln sigma`` (:func:`segment_angle_jacobian`,
-        :func:`log_sigma_jacobian`).
-    gain : float, 1/s
-    solver, damping
-        How ``J_xy`` is inverted (:func:`stereo6d.control.ibvs.ibvs_velocity`).
+    J : (n, M, 6)
+        Stacked point interaction matrices [px/m, px/rad], columns ``(vx, vy, vz, wx, wy, wz)`` of the
+        reference camera; the first ``2N`` rows are the reference view's.
+    e : (n, M) px
+        Point feature errors ``s - s*``.
+    uv_ref : (n, N, 2) px
+        The reference view's pixels (the polygon, in cyclic order).
+    pair : (i, j)
+        The segment of ``theta_z``.
+    theta_desired, log_sigma_desired : (n,)
+        ``theta_z*`` [rad] and ``ln sigma*``.
+    gain : (n,) 1/s
+    solver, damping : Solver, (n,) or float
+        How ``J_xy`` is inverted (:func:`stereo6d.control.ibvs.ibvs_velocity_batch`).
 
     Returns
     -------
-    xi : (6,)
-        Twist [m/s, rad/s].
-    cond : float
-        Condition number of ``J_xy`` (M x 4).
-
-    Raises
-    ------
-    DegenerateGeometryError
-        ``|a_theta|`` or ``|a_sigma|`` below :data:`MIN_SENSITIVITY`.
+    xi : (n, 6)
+        Twists [m/s, rad/s] (zero where not ``ok``).
+    cond : (n,)
+        Condition numbers of ``J_xy`` (M x 4).
+    log : dict
+        ``theta_z_error_rad`` ``wrap(theta_z - theta_z*)`` and ``log_sigma_ratio`` ``ln(sigma/sigma*)``, (n,).
+    ok : (n,) bool
+        False where the law is undefined: a zero-area polygon, the segment's points coinciding, or
+        ``|a_theta|`` or ``|a_sigma|`` below :data:`MIN_SENSITIVITY` (the single-trial controller
+        raises :class:`~stereo6d.errors.DegenerateGeometryError` there).
     """
-    a_theta, a_sigma = float(J_theta[5]), float(J_log_sigma[2])
-    if abs(a_theta) < MIN_SENSITIVITY or abs(a_sigma) < MIN_SENSITIVITY:
-        raise DegenerateGeometryError(f"partitioned_twist: degenerate z features (a_theta {a_theta:.3g}, a_sigma {a_sigma:.3g})")
-    xi = np.zeros(6)
-    xi[2] = -gain * log_sigma_ratio / a_sigma
-    xi[5] = -gain * theta_error / a_theta
-    J_z = J[:, Z_COLUMNS]
+    n_points = uv_ref.shape[-2]
+    gain = np.asarray(gain, float)
+    A = polygon_area(uv_ref)
+    d = uv_ref[:, pair[1]] - uv_ref[:, pair[0]]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        log_sigma_ratio = 0.5 * np.log(np.abs(A)) - log_sigma_desired
+    ok = np.isfinite(log_sigma_ratio) & (np.sum(d * d, axis=-1) > 0)
+    theta_error = wrap_angle(segment_angle(uv_ref, pair) - theta_desired)
+    # the degenerate trials' rows are computed on a unit square (their results are discarded)
+    uv_safe = np.where(ok[:, None, None], uv_ref, np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])[np.arange(n_points) % 4])
+    L_ref = J[:, : 2 * n_points]
+    J_theta, J_log_sigma = segment_angle_jacobian(uv_safe, L_ref, pair), log_sigma_jacobian(uv_safe, L_ref)
+    a_theta, a_sigma = J_theta[:, 5], J_log_sigma[:, 2]
+    ok &= (np.abs(a_theta) >= MIN_SENSITIVITY) & (np.abs(a_sigma) >= MIN_SENSITIVITY)
+    xi_z = np.zeros((len(J), 2))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xi_z[:, 0] = np.where(ok, -gain * log_sigma_ratio / a_sigma, 0.0)
+        xi_z[:, 1] = np.where(ok, -gain * theta_error / a_theta, 0.0)
     # ibvs_velocity gives -gain J_xy^+ r; r = e + J_z xi_z / gain makes it J_xy^+ (-gain e - J_z xi_z)
-    xi_xy, cond = ibvs_velocity(J[:, XY_COLUMNS], e + (J_z @ xi[list(Z_COLUMNS)]) / gain, gain, solver, damping)
-    xi[list(XY_COLUMNS)] = xi_xy
-    return xi, cond
+    r = e + matvec(J[:, :, list(Z_COLUMNS)], xi_z) / gain[:, None]
+    xi_xy, cond = ibvs_velocity_batch(J[:, :, list(XY_COLUMNS)], np.where(ok[:, None], r, 0.0), gain, solver,
+                                      np.broadcast_to(np.asarray(damping, float), gain.shape))
+    xi = np.zeros((len(J), 6))
+    xi[:, list(XY_COLUMNS)] = xi_xy
+    xi[:, list(Z_COLUMNS)] = xi_z
+    return xi, cond, {"theta_z_error_rad": theta_error, "log_sigma_ratio": log_sigma_ratio}, ok
 
 
 def twist_map_inv(R_c_b: np.ndarray, c_c: np.ndarray) -> np.ndarray:
@@ -287,17 +304,15 @@ class PartitionedIBVS:
                 P_l = depths[1][0] if depths[1] is not None else p.cameras[0].back_project(uvs[0], depths[0][0])
             M_inv = twist_map_inv(p.T_b_cl_nominal[:3, :3].T, P_l.mean(axis=0))
             J = J @ M_inv  # s_dot = J_x u = J_x M_l^-1 xi
-        uv_ref, L_ref = uvs[0], J[: 2 * uvs[0].shape[0]]
-        A = float(polygon_area(uv_ref))
-        theta_error = float(wrap_angle(segment_angle(uv_ref, self.pair) - self._theta_desired))
-        log_sigma_ratio = 0.5 * float(np.log(abs(A))) - self._log_sigma_desired if A != 0 else float("nan")
-        if not np.isfinite(log_sigma_ratio):
-            raise DegenerateGeometryError("partitioned IBVS: the image polygon has zero area")
-        xi, cond = partitioned_twist(J, e, theta_error, log_sigma_ratio, segment_angle_jacobian(uv_ref, L_ref, self.pair),
-                                     log_sigma_jacobian(uv_ref, L_ref), p.gain, p.solver, p.damping)
-        u = xi if M_inv is None else M_inv @ xi
-        return ControlOutput(u, None, {"cond": cond, "depth_mean_m": depth_mean, "theta_z_error_rad": theta_error,
-                                       "log_sigma_ratio": log_sigma_ratio})
+        xi, cond, log, ok = partitioned_twist(J[None], e[None], uvs[0][None], self.pair, np.array([self._theta_desired]),
+                                              np.array([self._log_sigma_desired]), np.array([p.gain]), p.solver, p.damping)
+        if not ok[0]:
+            raise DegenerateGeometryError("partitioned IBVS: degenerate z features (a zero-area polygon, the segment's points "
+                                          "coinciding, or a vanishing sensitivity)")
+        u = xi[0] if M_inv is None else matvec(M_inv, xi[0])
+        return ControlOutput(u, None, {"cond": float(cond[0]), "depth_mean_m": depth_mean,
+                                       "theta_z_error_rad": float(log["theta_z_error_rad"][0]),
+                                       "log_sigma_ratio": float(log["log_sigma_ratio"][0])})
 
 
 def make_controller(trial_set, trial, plant, options: Mapping[str, Any]) -> PartitionedIBVS:

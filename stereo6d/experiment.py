@@ -38,6 +38,7 @@ import hashlib
 import importlib
 import json
 import signal
+import sys
 import threading
 import time
 import tomllib
@@ -493,6 +494,19 @@ def results_root(config: Mapping, out: str | Path | None = None, base: str | Pat
     return Path(out) if out is not None else Path(base) / config["experiment"]["name"]
 
 
+def peak_memory_mb() -> dict[str, float] | None:
+    """Peak resident memory [MB] so far of this process (``main``) and of the largest of its finished
+    child processes (``largest_worker``: sweep workers; 0 when none ran), from ``getrusage``; None
+    where the platform has no ``resource`` module."""
+    try:
+        import resource
+    except ImportError:
+        return None
+    scale = 1.0 / 1024.0 if sys.platform != "darwin" else 1.0 / 1024.0**2  # ru_maxrss: KiB on Linux, bytes on macOS
+    return {"main": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * scale,
+            "largest_worker": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * scale}
+
+
 def run_experiment(config: dict, out: str | Path | None = None, *, progress: bool = True) -> dict:
     """Run the study named by a resolved config (see :func:`load_config`) into its results folder.
 
@@ -510,7 +524,8 @@ def run_experiment(config: dict, out: str | Path | None = None, *, progress: boo
     dict
         The summary written to ``summary.json``: ``name``, ``status`` (``completed``,
         ``interrupted`` or ``failed``), ``metrics``, ``files``, ``seed``, ``quick``,
-        ``wall_time_s`` and whatever else the study returned.
+        ``wall_time_s``, ``peak_memory_mb`` (:func:`peak_memory_mb`) and whatever else the study
+        returned.
 
     Raises
     ------
@@ -540,9 +555,9 @@ def run_experiment(config: dict, out: str | Path | None = None, *, progress: boo
             summary = {**base, "status": Status.INTERRUPTED.value, "message": str(exc), "metrics": rd.metrics}
         except Exception as exc:
             summary = {**base, "status": FAILED, "message": f"{type(exc).__name__}: {exc}", "metrics": rd.metrics}
-            summary.update(wall_time_s=time.perf_counter() - t0, files=list(rd.files))
+            summary.update(wall_time_s=time.perf_counter() - t0, peak_memory_mb=peak_memory_mb(), files=list(rd.files))
             rd.write_json("summary.json", summary)
             raise
-    summary.update(wall_time_s=time.perf_counter() - t0, files=list(rd.files))
+    summary.update(wall_time_s=time.perf_counter() - t0, peak_memory_mb=peak_memory_mb(), files=list(rd.files))
     rd.write_json("summary.json", summary)
     return summary

@@ -183,6 +183,10 @@ def test_run_experiment_writes_a_complete_results_folder(tmp_path):
     assert trace["image_size"].tolist() == [[640, 480]]
     assert sorted(on_disk["files"]) == ["config.resolved.json", "provenance.json", "summary.json", "traces/drift.npz"]
     assert not list(root.rglob("*.tmp"))  # atomic writes leave no temporaries
+    import resource  # the peak memory is the process's own (a Python process holds tens of MB)
+
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    assert 10.0 < on_disk["peak_memory_mb"]["main"] <= own and on_disk["peak_memory_mb"]["largest_worker"] >= 0.0
 
 
 def test_failed_study_writes_a_failed_summary_and_raises(tmp_path):

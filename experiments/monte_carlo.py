@@ -72,6 +72,7 @@ from stereo6d.trials import (
     parse_trial_set,
     run_trial,
     run_trials_batched,
+    with_controller,
 )
 from stereo6d.visibility import facing_angles_deg
 from stereo6d.visual_space import conditioning_numbers, sample_marker_poses_in_view
@@ -150,11 +151,11 @@ def _controller(config: Mapping, table: Mapping) -> dict:
     return {**config["controller"], **table.get("options", {}), "gain": float(table["gain"])}
 
 
-def trial_set_dict(config: Mapping, trial: Mapping, method: str, *, calibrated: bool = False) -> dict:
+def trial_set_dict(config: Mapping, trial: Mapping, method: str, *, calibrated: bool = False, sc: Mapping | None = None) -> dict:
     """The trial-set mapping of one trial for ``methods.<method>`` (the trial's nominal rig unless
-    ``calibrated`` or the trial has none)."""
+    ``calibrated`` or the trial has none); ``sc`` the :func:`scene` when the caller has it."""
     nominal = None if calibrated else trial.get("nominal")
-    return stereo_trial_set(*_scene_args(scene(config)), trial, _controller(config, config["methods"][method]), nominal)
+    return stereo_trial_set(*_scene_args(sc or scene(config)), trial, _controller(config, config["methods"][method]), nominal)
 
 
 def dominant_axis(axis_cl) -> str:
@@ -214,8 +215,11 @@ def mc_batch(config: Mapping, trials: list[Mapping], rngs: list[np.random.Genera
     sc = scene(config)
     diagnosis = DiagnosisSettings(**config["diagnosis"])
     results: list[dict] = [{"methods": {}} for _ in trials]
+    first = next(iter(config["methods"]))
+    parsed = [parse_trial_set(trial_set_dict(config, t, first, calibrated=t.get("kind") == "canonical", sc=sc)) for t in trials]
     for name, m in config["methods"].items():
-        sets = [parse_trial_set(trial_set_dict(config, t, name, calibrated=t.get("kind") == "canonical")) for t in trials]
+        # the methods' sets differ in their controller section only
+        sets = [with_controller(ts, _controller(config, m)) for ts in parsed]
         if is_batched(sets[0], m["method"]):
             outcomes = run_trials_batched([(ts, 0) for ts in sets], m["method"], traces=True)
         else:

@@ -13,6 +13,11 @@ from stereo6d.errors import DegenerateGeometryError, ShapeError
 MIN_DEPTH = 1e-6
 
 
+#: Bound on ``fx``, ``fy``, ``|cx|``, ``|cy|`` [px]: a focal length of 1e7 px sees 0.004 deg across a
+#: 640 px image; larger values are not a camera (and overflow products of the intrinsics).
+MAX_INTRINSIC_PX = 1e7
+
+
 @dataclass(frozen=True)
 class PinholeCamera:
     """A pinhole camera: ``u = fx X/Z + cx``, ``v = fy Y/Z + cy`` for a point ``(X, Y, Z)`` in the
@@ -41,6 +46,9 @@ class PinholeCamera:
             raise ShapeError(f"PinholeCamera: expected finite parameters, got {values}")
         if self.fx <= 0 or self.fy <= 0:
             raise ShapeError(f"PinholeCamera: expected fx > 0 and fy > 0 [px], got fx={self.fx}, fy={self.fy}")
+        if max(self.fx, self.fy, abs(self.cx), abs(self.cy)) > MAX_INTRINSIC_PX:
+            raise ShapeError(f"PinholeCamera: expected fx, fy, |cx|, |cy| <= {MAX_INTRINSIC_PX:g} px, got "
+                             f"fx={self.fx}, fy={self.fy}, cx={self.cx}, cy={self.cy}")
         if self.width <= 0 or self.height <= 0 or int(self.width) != self.width or int(self.height) != self.height:
             raise ShapeError(
                 f"PinholeCamera: expected positive integer width and height [px], got {self.width}x{self.height}"

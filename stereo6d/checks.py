@@ -64,11 +64,22 @@ def as_transform(T, name: str, atol: float = 1e-6) -> np.ndarray:
     """
     a = as_array(T, name, (4, 4))
     R = a[:3, :3]
-    if not np.allclose(a[3], [0.0, 0.0, 0.0, 1.0], atol=atol):
+    if not _close(a[3], _LAST_ROW, atol):
         raise ShapeError(f"{name}: expected last row [0, 0, 0, 1], got {a[3].tolist()}")
-    if not np.allclose(R.T @ R, np.eye(3), atol=atol) or np.linalg.det(R) < 0:
-        raise ShapeError(f"{name}: expected a rotation block (orthonormal, det +1), got det {np.linalg.det(R):.6g}")
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+    det = r00 * (r11 * r22 - r12 * r21) - r01 * (r10 * r22 - r12 * r20) + r02 * (r10 * r21 - r11 * r20)
+    if not _close(R.T @ R, _EYE3, atol) or det < 0:
+        raise ShapeError(f"{name}: expected a rotation block (orthonormal, det +1), got det {det:.6g}")
     return a
+
+
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+_EYE3 = np.eye(3)
+
+
+def _close(a: np.ndarray, b: np.ndarray, atol: float) -> bool:
+    # numpy.allclose's test (rtol 1e-5) for finite arrays, without its per-call overhead
+    return bool((np.abs(a - b) <= atol + 1e-5 * np.abs(b)).all())
 
 
 def _fmt(shape: Sequence[int | None]) -> str:

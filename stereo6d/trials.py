@@ -56,6 +56,7 @@ e.g. TRUE depths: ``plant.depths()`` of the eye-in-hand plant). ``options`` are 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 from collections.abc import Mapping, Sequence
@@ -186,11 +187,7 @@ def parse_trial_set(d: Mapping[str, Any]) -> TrialSet:
     """
     r = schema.validate_trial_set(d)
     setup = Setup(r["setup"])
-    c = r["controller"]
-    controller = ControllerSettings(
-        c["gain"], c["dt"], c["max_steps"], c["feature_tolerance_px"], c["on_features_lost"],
-        {k: v for k, v in c.items() if k not in schema.TRIAL_CONTROLLER["keys"]},
-    )
+    controller = _controller_settings(r["controller"])
     key_initial, key_desired = _POSE_KEYS[setup]
     trials = tuple(Trial(t["id"], t[key_initial], t[key_desired]) for t in r["trials"])
     common = dict(setup=setup, controller=controller, trials=trials, pixel_noise_px=r["pixel_noise_px"], seed=r["seed"])
@@ -209,6 +206,23 @@ def parse_trial_set(d: Mapping[str, Any]) -> TrialSet:
         if not make_plant(trial_set, trial).features_at(trial.T_desired).all_visible:
             raise ConfigError(f"trials[{i}].{key_desired}: expected every desired feature inside every image, found some outside")
     return trial_set
+
+
+def _controller_settings(c: Mapping[str, Any]) -> ControllerSettings:
+    return ControllerSettings(c["gain"], c["dt"], c["max_steps"], c["feature_tolerance_px"], c["on_features_lost"],
+                              {k: v for k, v in c.items() if k not in schema.TRIAL_CONTROLLER["keys"]})
+
+
+def with_controller(trial_set: TrialSet, controller: Mapping[str, Any]) -> TrialSet:
+    """``trial_set`` with its ``controller`` section replaced by ``controller`` (validated as in
+    :func:`parse_trial_set`): one parsed set per trial serves several methods' gains and options.
+
+    Raises
+    ------
+    ConfigError
+        Naming the ``controller`` key at fault.
+    """
+    return dataclasses.replace(trial_set, controller=_controller_settings(schema.validate(controller, schema.TRIAL_CONTROLLER, "controller")))
 
 
 def load_trial_set(path: str | Path) -> TrialSet:

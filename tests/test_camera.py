@@ -27,6 +27,10 @@ def test_visibility_and_errors():
         CAM.project(np.array([[0, np.nan, 1.0]]))
     with pytest.raises(ShapeError):
         PinholeCamera(0.0, 800, 500, 500, 1000, 1000)
+    for bad in ((8.05e302, 800, 320, 240), (800, 800, -2e7, 240)):  # finite, but no camera (a fuzzed rig file's)
+        with pytest.raises(ShapeError, match="1e"):
+            PinholeCamera(*bad, 640, 480)
+    PinholeCamera(1e7, 1e7, 320, 240, 640, 480)
 
 
 def test_project_visible_is_project_and_inside_with_nan_behind():

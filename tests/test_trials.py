@@ -11,7 +11,7 @@ import pytest
 from stereo6d.errors import ConfigError
 from stereo6d.trials import (
     CSV_COLUMNS, corke_ibvs_example, generate_trials, load_trial_set, parse_trial_set, run_trials, save_trial_set,
-    trial_set_to_dict,
+    trial_set_to_dict, with_controller,
 )
 from test_ibvs import stereo_set
 
@@ -69,6 +69,15 @@ def test_round_trip_both_setups(tmp_path):
         save_trial_set(tmp_path / "t.json", ts)
         again = load_trial_set(tmp_path / "t.json")
         assert trial_set_to_dict(again) == trial_set_to_dict(ts)
+
+
+def test_with_controller_is_parsing_the_changed_section():
+    d = stereo_set()
+    controller = {**d["controller"], "gain": 0.7, "depth": "estimated"}
+    swapped = with_controller(parse_trial_set(d), controller)
+    assert trial_set_to_dict(swapped) == trial_set_to_dict(parse_trial_set({**d, "controller": controller}))
+    with pytest.raises(ConfigError, match="controller.dt"):
+        with_controller(swapped, {**controller, "dt": -1.0})
 
 
 def test_generate_trials_seeded_and_visible():

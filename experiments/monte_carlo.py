@@ -37,8 +37,6 @@ conditioning percentiles; ``paths``.
 
 from __future__ import annotations
 
-import dataclasses
-import functools
 import math
 from collections.abc import Mapping
 
@@ -72,6 +70,7 @@ from stereo6d.trials import (
     parse_trial_set,
     run_trial,
     run_trials_batched,
+    trial_set_to_dict,
     with_controller,
 )
 from stereo6d.visibility import facing_angles_deg
@@ -546,18 +545,14 @@ def geodesic_deviation_deg(R_b_ee: np.ndarray, R_b_initial: np.ndarray, R_b_desi
     return np.degrees(np.arccos(np.clip((trace - 1.0) / 2.0, -1.0, 1.0)))
 
 
-def _servo(ts, controller, max_steps: int | None = None) -> tuple[np.ndarray, str]:
-    """Run trial 0 of ``ts`` with ``controller`` (at most ``max_steps``, default the set's);
+def _servo(sets: list, method: str, controllers: list | None = None, max_steps: int | None = None) -> list[tuple[np.ndarray, str]]:
+    """Run trial 0 of each set in ``sets`` with ``method`` stepped together (``controllers`` built
+    by the caller, else the method's factory; at most ``max_steps``, default the sets'); per set
     ``(T_b_ee (steps + 1, 4, 4), status)``, the true poses from the initial one on."""
-    trial = ts.trials[0]
-    plant = make_plant(ts, trial)
-    settings = ts.controller.loop_settings()
     if max_steps is not None:
-        settings = dataclasses.replace(settings, max_steps=max_steps)
-    poses = [plant.true_pose().copy()]
-    result = run_loop(plant, controller, settings, desired=plant.features_at(trial.T_desired), T_desired=trial.T_desired,
-                      on_step=lambda k, record: poses.append(plant.true_pose().copy()))
-    return np.array(poses), result.status.value
+        sets = [with_controller(ts, {**trial_set_to_dict(ts)["controller"], "max_steps": int(max_steps)}) for ts in sets]
+    outcomes = run_trials_batched([(ts, 0) for ts in sets], method, traces=True, controllers=controllers)
+    return [(out.T_true, out.row["status"]) for out in outcomes]
 
 
 def _held(path: np.ndarray, n: int) -> np.ndarray:
@@ -583,14 +578,13 @@ def _final_errors(run: tuple[np.ndarray, str], T_desired: np.ndarray) -> dict:
     return {"final_position_error_m": dp, "final_rotation_error_deg": math.degrees(dr), "status": run[1]}
 
 
-def _metric_goal_errors(ts, P_model: np.ndarray, *, T_cl_ee_desired: np.ndarray, T_desired: np.ndarray, max_steps: int) -> dict:
+def _metric_goal_controller(ts, P_model: np.ndarray, T_cl_ee_desired: np.ndarray):
     """PBVS with the goal given metrically: the desired pixels are those its model ``P_model`` would
-    have at ``T_cl_ee_desired`` through its nominal rig; the final pose errors."""
+    have at ``T_cl_ee_desired`` through its nominal rig."""
     from stereo6d.control.pbvs import PBVSStereo
 
     uv_l, uv_r = ts.nominal_rig.project(se3.transform_points(T_cl_ee_desired, P_model))
-    controller = PBVSStereo(ts.nominal_rig, ts.T_b_cl_nominal, P_model, uv_l, uv_r, gain=ts.controller.gain)
-    return _final_errors(_servo(ts, controller, max_steps), T_desired)
+    return PBVSStereo(ts.nominal_rig, ts.T_b_cl_nominal, P_model, uv_l, uv_r, gain=ts.controller.gain)
 
 
 def _compare(runs: dict, T_initial: np.ndarray, T_desired: np.ndarray, c_ee: np.ndarray) -> tuple[dict, dict]:
@@ -641,44 +635,57 @@ def paths_study(config: Mapping, out: ResultsDir, trials: list[dict]) -> dict:
     c_ee = sc["P_ee"].mean(axis=0)
     arrays: dict[str, np.ndarray] = {}
     per_trial: dict[str, dict] = {}
-    for trial in path_trials(trials, int(p["n_trials"])):
-        tid = trial["id"]
-        sets = {}
+    chosen = path_trials(trials, int(p["n_trials"]))
+    sets = {}  # (trial id, calibration, method) -> trial set
+    for trial in chosen:
         for cal in PATH_CALIBRATIONS:
             for m in PATH_METHODS:
-                d = trial_set_dict(config, trial, m)
+                d = trial_set_dict(config, trial, m, sc=sc)
                 if cal == "calibrated":
                     d["nominal_rig"] = d["rig"]
-                sets[cal, m] = parse_trial_set(d)
-        T_initial, T_desired = sets["calibrated", "6d"].trials[0].T_initial, sets["calibrated", "6d"].trials[0].T_desired
+                sets[trial["id"], cal, m] = parse_trial_set(d)
+    ids = [t["id"] for t in chosen]
+    # every run of the study, stepped together by kind: (a), (b) per calibration and method, then (c)
+    runs = {}
+    for cal in PATH_CALIBRATIONS:
+        for m in PATH_METHODS:
+            for tid, run in zip(ids, _servo([sets[tid, cal, m] for tid in ids], config["methods"][m]["method"])):
+                runs[tid, cal, m] = run
+    models = marker_models(sc["P_ee"], p)
+    taught, metric = [], []  # (key, trial set, controller)
+    for tid in ids:
+        ts_mis, ts_cal = sets[tid, "miscalibrated", "pbvs"], sets[tid, "calibrated", "pbvs"]
+        T_desired = ts_cal.trials[0].T_desired
+        desired = make_plant(ts_mis, ts_mis.trials[0]).features_at(T_desired)
+        T_cl_ee_desired = se3.inv(sc["T_b_cl"]) @ T_desired
+        metric += [((tid, "true", "metric_calibrated"), ts_cal, _metric_goal_controller(ts_cal, sc["P_ee"], T_cl_ee_desired)),
+                   ((tid, "true", "metric_miscalibrated"), ts_mis, _metric_goal_controller(ts_mis, sc["P_ee"], T_cl_ee_desired))]
+        for name, P_model in models.items():
+            taught.append(((tid, name, "taught_miscalibrated"), ts_mis,
+                           PBVSStereo(ts_mis.nominal_rig, ts_mis.T_b_cl_nominal, P_model, desired.views[0].uv, desired.views[1].uv,
+                                      gain=ts_mis.controller.gain)))
+            metric.append(((tid, name, "metric_calibrated"), ts_cal, _metric_goal_controller(ts_cal, P_model, T_cl_ee_desired)))
+    for group, max_steps in ((taught, None), (metric, int(p["model_max_steps"]))):
+        for (key, ts, _), run in zip(group, _servo([ts for _, ts, _ in group], "pbvs", [c for _, _, c in group], max_steps)):
+            runs[key] = run
+    for trial in chosen:
+        tid = trial["id"]
+        T_initial, T_desired = sets[tid, "calibrated", "6d"].trials[0].T_initial, sets[tid, "calibrated", "6d"].trials[0].T_desired
         record: dict = {"axis": trial["axis"], "angle_deg": trial["angle_deg"], "translation_m": trial["translation_m"],
                         "rig_rotation_error_deg": trial["nominal"]["rig_rotation_error_deg"]}
         for cal in PATH_CALIBRATIONS:
-            runs = {}
-            for m in PATH_METHODS:
-                ts = sets[cal, m]
-                runs[m] = _servo(ts, build_controller(config["methods"][m]["method"], ts, ts.trials[0],
-                                                      make_plant(ts, ts.trials[0]), ts.controller.options))
-            record[cal], traced = _compare(runs, T_initial, T_desired, c_ee)
+            record[cal], traced = _compare({m: runs[tid, cal, m] for m in PATH_METHODS}, T_initial, T_desired, c_ee)
             arrays |= {f"{tid}.{cal}.{k}": v for k, v in traced.items()}
             arrays[f"{tid}.{cal}.t"] = float(config["controller"]["dt"]) * np.arange(len(traced["centroid_distance_m"]))
         arrays[f"{tid}.T_b_ee_desired"] = T_desired
         arrays[f"{tid}.c_b_desired"] = se3.transform_points(T_desired, c_ee[None])[0]
         # (c) the marker model
-        ts_mis, ts_cal = sets["miscalibrated", "pbvs"], sets["calibrated", "pbvs"]
-        desired = make_plant(ts_mis, ts_mis.trials[0]).features_at(T_desired)
-        T_cl_ee_desired = se3.inv(sc["T_b_cl"]) @ T_desired
-        metric_goal = functools.partial(_metric_goal_errors, T_cl_ee_desired=T_cl_ee_desired, T_desired=T_desired,
-                                        max_steps=int(p["model_max_steps"]))
         model = {"6d (no model)": {"taught_miscalibrated": record["miscalibrated"]["final"]["6d"]},
                  "true": {"taught_miscalibrated": record["miscalibrated"]["final"]["pbvs"],
-                          "metric_calibrated": metric_goal(ts_cal, sc["P_ee"]),
-                          "metric_miscalibrated": metric_goal(ts_mis, sc["P_ee"])}}
-        for name, P_model in marker_models(sc["P_ee"], p).items():
-            taught = PBVSStereo(ts_mis.nominal_rig, ts_mis.T_b_cl_nominal, P_model, desired.views[0].uv, desired.views[1].uv,
-                                gain=ts_mis.controller.gain)
-            model[name] = {"taught_miscalibrated": _final_errors(_servo(ts_mis, taught), T_desired),
-                           "metric_calibrated": metric_goal(ts_cal, P_model)}
+                          "metric_calibrated": _final_errors(runs[tid, "true", "metric_calibrated"], T_desired),
+                          "metric_miscalibrated": _final_errors(runs[tid, "true", "metric_miscalibrated"], T_desired)}}
+        for name in models:
+            model[name] = {goal: _final_errors(runs[tid, name, goal], T_desired) for goal in ("taught_miscalibrated", "metric_calibrated")}
         record["model"] = model
         per_trial[tid] = record
     out.write_npz("paths.npz", arrays)

@@ -561,9 +561,12 @@ def corke_ibvs_example() -> TrialSet:
 
 
 # ------------------------------------------------------------------------------ batched trials
-def prepare_batch(items: Sequence[tuple[Any, int]], method: str, options: Mapping[str, Any] | None = None):
+def prepare_batch(items: Sequence[tuple[Any, int]], method: str, options: Mapping[str, Any] | None = None,
+                  controllers: Sequence | None = None):
     """The batched plant, law and loop of trials ``items`` for :func:`run_batch`: ``(plant, law,
     settings, uv_desired, T_desired)`` (see :func:`run_trials_batched`, which runs them).
+    ``controllers``: one single-trial controller of ``method`` per item, built by the caller (a PBVS
+    with another marker model, say); default the method's factory with the sets' options.
 
     Raises
     ------
@@ -586,8 +589,11 @@ def prepare_batch(items: Sequence[tuple[Any, int]], method: str, options: Mappin
             raise ConfigError("marker_points, pixel_noise_px: the batched trials must share them")
     trials = [ts.trials[i] for ts, i in items]
     plants = [make_plant(ts, trial) for ts, trial in zip(sets, trials)]
-    controllers = [build_controller(method, ts, trial, plant, {**ts.controller.options, **(options or {})})
-                   for ts, trial, plant in zip(sets, trials, plants)]
+    if controllers is None:
+        controllers = [build_controller(method, ts, trial, plant, {**ts.controller.options, **(options or {})})
+                       for ts, trial, plant in zip(sets, trials, plants)]
+    elif len(controllers) != len(items):
+        raise ConfigError(f"batch: expected one controller per trial ({len(items)}), got {len(controllers)}")
     desired = [plant.features_at(trial.T_desired) for plant, trial in zip(plants, trials)]
     uv_desired = np.stack([np.stack([v.uv for v in obs.views]) for obs in desired])
     T_desired = np.stack([trial.T_desired for trial in trials])
@@ -607,8 +613,9 @@ def prepare_batch(items: Sequence[tuple[Any, int]], method: str, options: Mappin
 
 
 def run_trials_batched(items: Sequence[tuple[Any, int]], method: str, options: Mapping[str, Any] | None = None,
-                       *, traces: bool = False) -> list:
-    """Run trials ``items`` (``(trial_set, index)`` pairs) with ``method`` stepped together.
+                       *, traces: bool = False, controllers: Sequence | None = None) -> list:
+    """Run trials ``items`` (``(trial_set, index)`` pairs) with ``method`` stepped together
+    (``controllers`` as :func:`prepare_batch`'s).
 
     Returns
     -------
@@ -623,7 +630,7 @@ def run_trials_batched(items: Sequence[tuple[Any, int]], method: str, options: M
     """
     if not items:
         return []
-    plant, law, settings, uv_desired, T_desired = prepare_batch(items, method, options)
+    plant, law, settings, uv_desired, T_desired = prepare_batch(items, method, options, controllers)
     sets = [ts for ts, _ in items]
     trials = [ts.trials[i] for ts, i in items]
     result = run_batch(plant, law, settings, uv_desired, T_desired, traces=traces)

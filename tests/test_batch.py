@@ -154,6 +154,19 @@ def test_refused_batches_name_the_reason():
         run_trials_batched([(sets[0], 0), (other, 0)], "6d")
 
 
+def test_prebuilt_controllers_step_as_built_ones():
+    from stereo6d.trials import build_controller, make_plant
+
+    sets = _trial_sets(3, seed=4, max_steps=150)
+    sets = [parse_trial_set({**_as_dict(ts), "controller": {**_as_dict(ts)["controller"], "gain": 0.03}}) for ts in sets]
+    built = [build_controller("pbvs", ts, ts.trials[0], make_plant(ts, ts.trials[0]), {}) for ts in sets]
+    given = run_trials_batched([(ts, 0) for ts in sets], "pbvs", controllers=built)
+    for a, b in zip(run_trials_batched([(ts, 0) for ts in sets], "pbvs"), given):
+        assert a.row == b.row or all(a.row[k] == b.row[k] or a.row[k] != a.row[k] for k in a.row)
+    with pytest.raises(ConfigError, match="one controller per trial"):
+        run_trials_batched([(ts, 0) for ts in sets], "pbvs", controllers=built[:2])
+
+
 def _as_dict(ts) -> dict:
     from stereo6d.trials import trial_set_to_dict
 

@@ -27,10 +27,13 @@ the same goal, options and validation), then stepped on arrays:
 * ``ibvs-partitioned`` (:class:`PartitionedBatch`): the point part's ``J_x`` as ``ibvs``, the law of
   :func:`stereo6d.control.partitioned.partitioned_twist` (the single-trial controller's);
 * ``pbvs`` (:class:`PBVSBatch`): triangulation, Kabsch through a batched SVD
-  (:func:`stereo6d.control.pbvs.rigid_align_batch`), the ``lambda`` fraction of the remaining motion.
+  (:func:`stereo6d.control.pbvs.rigid_align_batch`), the ``lambda`` fraction of the remaining motion;
+* ``2.5d`` (:class:`TwoHalfDBatch`): the functions of :mod:`stereo6d.control.two_half_d` that its
+  single-trial controller runs on a batch of one (:func:`~stereo6d.control.two_half_d.measure_batch`,
+  :func:`~stereo6d.control.two_half_d.two_half_d_commands`).
 
-Methods without a batched law (``2.5d``, plugins) and eye-in-hand sets run
-trial by trial (:func:`stereo6d.trials.is_batched` says which path a set takes).
+Methods without a batched law (plugins) and eye-in-hand sets run trial by trial
+(:func:`stereo6d.trials.is_batched` says which path a set takes).
 
 A trial whose law would raise :class:`~stereo6d.errors.DegenerateGeometryError` in the single-trial
 path ends as there (``FEATURES_LOST`` when a feature is out of view, else ``SINGULAR``).
@@ -53,7 +56,7 @@ from stereo6d.plants import marker_points_in_cameras
 from stereo6d.runner import LoopSettings, RunResult, Status
 
 #: Methods with a batched law (names of :data:`stereo6d.trials.METHODS`).
-BATCHED_METHODS = ("6d", "6d-smc", "ibvs", "ibvs-est", "ibvs-mean", "ibvs-partitioned", "pbvs")
+BATCHED_METHODS = ("6d", "6d-smc", "ibvs", "ibvs-est", "ibvs-mean", "ibvs-partitioned", "pbvs", "2.5d")
 
 
 # ------------------------------------------------------------------------------------------ the plant
@@ -388,6 +391,29 @@ class PBVSBatch:
         """PBVS at every frame keeps no state."""
 
 
+class TwoHalfDBatch:
+    """Stereo eye-to-hand 2 1/2-D visual servoing (:class:`stereo6d.control.two_half_d.TwoHalfDStereo`)
+    of B trials: the controllers' functions on the batch."""
+
+    def __init__(self, controllers: Sequence):
+        from stereo6d.stereo import RigBatch
+
+        self.rigs = RigBatch([c.nominal_rig for c in controllers])
+        self.goal = tuple(np.concatenate([c._goal[k] for c in controllers]) for k in range(3))
+        self.R_b_cl = np.stack([c.T_b_cl_nominal[:3, :3] for c in controllers])
+        self.gain = np.array([c.gain for c in controllers])
+
+    def step(self, index: np.ndarray, uv: np.ndarray, P_c: np.ndarray, dt: float) -> LawStep:
+        from stereo6d.control.two_half_d import measure_batch, two_half_d_commands
+
+        xy, Z, P_cl, ok = measure_batch(self.rigs, index, uv[:, 0], uv[:, 1])
+        u, log, ok = two_half_d_commands(xy, Z, P_cl, ok, tuple(g[index] for g in self.goal), self.gain[index], self.R_b_cl[index])
+        return LawStep(u, ok, log["cond"], log)
+
+    def applied(self, index: np.ndarray, command: np.ndarray) -> None:
+        """2 1/2-D keeps no state."""
+
+
 # -------------------------------------------------------------------------------------------- the loop
 @dataclass
 class BatchResult:
@@ -415,7 +441,7 @@ def run_batch(plant: EndEffectorBatch, law, settings: LoopSettings, uv_desired: 
     Parameters
     ----------
     plant : EndEffectorBatch
-    law : SixDBatch, IBVSBatch or PBVSBatch
+    law : SixDBatch, IBVSBatch, PartitionedBatch, PBVSBatch or TwoHalfDBatch
     settings : LoopSettings
         ``vision_period`` None (or the control period) and ``latency_frames`` 0.
     uv_desired : (B, 2, N, 2) px

@@ -68,7 +68,8 @@ from typing import Any
 import numpy as np
 
 from stereo6d import plugins, schema, se3
-from stereo6d.batch import BATCHED_METHODS, EndEffectorBatch, IBVSBatch, PartitionedBatch, PBVSBatch, SixDBatch, _feature_errors, run_batch
+from stereo6d.batch import (BATCHED_METHODS, EndEffectorBatch, IBVSBatch, PartitionedBatch, PBVSBatch, SixDBatch,
+                            TwoHalfDBatch, _feature_errors, run_batch)
 from stereo6d.camera import PinholeCamera
 from stereo6d.errors import ConfigError
 from stereo6d.linalg import norm3
@@ -607,6 +608,8 @@ def prepare_batch(items: Sequence[tuple[Any, int]], method: str, options: Mappin
         law = IBVSBatch(controllers, plant)
     elif method == "ibvs-partitioned":
         law = PartitionedBatch(controllers, plant)
+    elif method == "2.5d":
+        law = TwoHalfDBatch(controllers)
     else:
         law = PBVSBatch(controllers)
     return plant, law, first.controller.loop_settings(), uv_desired, T_desired

@@ -89,6 +89,7 @@ def _assert_same(sets, method, options=None, traces=False):
     ("ibvs-partitioned", {"interaction": "desired", "depth": "desired"}),
     ("ibvs-partitioned", {"interaction": "mean", "solver": "damped_least_squares", "damping": 5.0}),
     ("pbvs", {}),
+    ("2.5d", None),
 ])
 def test_batched_trials_equal_single_trials(method, options):
     sets = _trial_sets(5, seed=11)
@@ -129,6 +130,21 @@ def test_partitioned_trials_with_different_segments():
     pairs = {longest_pair(make_plant(ts, ts.trials[0]).features_at(ts.trials[0].T_desired).views[0].uv) for ts in sets}
     assert len(pairs) > 1, pairs
     _assert_same(sets, "ibvs-partitioned")
+
+
+def test_two_half_d_with_noise_lost_features_divergence_and_traces():
+    """2.5d: pixel noise with the traces column by column; features leaving an image while the loop
+    continues (the law's degenerate geometry ends those trials); divergence."""
+    single, batched = _assert_same(_trial_sets(3, seed=2, noise=0.3, max_steps=120), "2.5d", traces=True)
+    for a, b in zip(single, batched):
+        assert a.result.trace.keys() == b.result.trace.keys()
+        for key in a.result.trace:
+            np.testing.assert_allclose(b.result.trace[key], a.result.trace[key], rtol=0, atol=1e-9, err_msg=key)
+        np.testing.assert_allclose(b.T_true, a.T_true, rtol=0, atol=1e-12)
+    lost, _ = _assert_same(_trial_sets(4, seed=5, max_steps=150, gain=250.0, spread_m=0.5), "2.5d")
+    diverging, _ = _assert_same(_trial_sets(2, seed=6, max_steps=150, gain=250.0, spread_m=0.005, max_angle_deg=1.0), "2.5d")
+    assert any(r.row["status"] == "features_lost" and r.row["steps"] > 1 for r in lost), [r.row["status"] for r in lost]
+    assert {r.row["status"] for r in single} == {"max_steps"} and {r.row["status"] for r in diverging} == {"diverged"}
 
 
 def test_batch_of_one_equals_batch_of_many_and_traces():

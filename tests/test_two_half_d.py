@@ -12,11 +12,15 @@ import pytest
 from test_partitioned import MARKER, _pose_in_view, half_turn_set
 
 from stereo6d import se3
+from stereo6d.control.pbvs import rigid_align
 from stereo6d.control.two_half_d import (
     TwoHalfDStereo,
     diagonal_intersection,
+    diagonal_intersection_batch,
     interaction_matrix,
+    measure_batch,
     rotation_rate_matrix,
+    two_half_d_commands,
     two_half_d_twist,
 )
 from stereo6d.errors import ConfigError, DegenerateGeometryError
@@ -89,3 +93,39 @@ def test_refuses_monocular_sets_and_bad_gain():
     uv = make_plant(st, st.trials[0]).features_at(st.trials[0].T_desired)
     with pytest.raises(ConfigError, match="gain"):
         TwoHalfDStereo(st.nominal_rig, st.T_b_cl_nominal, uv.views[0].uv, uv.views[1].uv, gain=0.0)
+
+
+@pytest.mark.parametrize("calibrated", [True, False])
+def test_batched_measurements_are_masked_where_the_controller_raises(calibrated):
+    """measure_batch over pairs (a good one, parallel diagonals, a lost pixel, a negative disparity)
+    is False exactly where TwoHalfDStereo.measure raises, and equal to it elsewhere; collinear points
+    are masked by two_half_d_commands where rigid_align raises."""
+    st = parse_trial_set(half_turn_set(0.3, calibrated))
+    plant = make_plant(st, st.trials[0])
+    desired = plant.features_at(st.trials[0].T_desired)
+    controller = TwoHalfDStereo(st.nominal_rig, st.T_b_cl_nominal, desired.views[0].uv, desired.views[1].uv)
+    good = plant.features_at(st.trials[0].T_initial)
+    uv_l, uv_r = np.stack([good.views[0].uv] * 4), np.stack([good.views[1].uv] * 4)
+    uv_l[1] = uv_r[1] = [[100.0, 100.0], [200.0, 100.0], [300.0, 100.0], [400.0, 100.0]]  # collinear: parallel diagonals
+    uv_l[2, 3] = np.nan
+    uv_r[3] = uv_l[3] + [60.0, 0.0]  # the rays meet behind the cameras
+    rigs = controller._rigs
+    xy, Z, P_cl, ok = measure_batch(rigs, np.zeros(4, int), uv_l, uv_r)
+    assert ok.tolist() == [True, False, False, False]
+    xy_0, Z_0, P_0 = controller.measure(uv_l[0], uv_r[0])
+    np.testing.assert_array_equal(xy[0], xy_0)
+    np.testing.assert_array_equal(P_cl[0], P_0)
+    assert Z[0] == Z_0
+    for i in (1, 2, 3):
+        with pytest.raises(DegenerateGeometryError):
+            controller.measure(uv_l[i], uv_r[i])
+    _, ok_points = diagonal_intersection_batch(uv_l)
+    assert ok_points.tolist() == [True, False, False, True]
+    # points collinear in space (not reachable through images with defined diagonals)
+    line = np.outer([0.0, 1.0, 2.0, 3.0], [0.01, 0.02, 0.0]) + [0.0, 0.0, 1.0]
+    with pytest.raises(DegenerateGeometryError):
+        rigid_align(line, controller._goal[2][0])
+    goal = tuple(np.concatenate([g, g]) for g in controller._goal)
+    u, log, ok = two_half_d_commands(np.zeros((2, 2)), np.ones(2), np.stack([P_0, line]), np.array([True, True]), goal,
+                                     np.ones(2), np.stack([st.T_b_cl_nominal[:3, :3]] * 2))
+    assert ok.tolist() == [True, False] and np.isfinite(u).all()

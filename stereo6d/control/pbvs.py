@@ -97,12 +97,20 @@ def rigid_align(P_b: np.ndarray, P_a: np.ndarray) -> np.ndarray:
     """
     P_b = as_array(P_b, "P_b", (None, 3))
     P_a = as_array(P_a, "P_a", (P_b.shape[0], 3))
-    mu_b, mu_a = P_b.mean(axis=0), P_a.mean(axis=0)
-    Q_b = P_b - mu_b
-    S = np.linalg.svd(Q_b, compute_uv=False)
-    if P_b.shape[0] < 3 or S[1] <= 1e-9 * S[0]:
+    if not non_collinear(P_b):
         raise DegenerateGeometryError("rigid_align: expected >= 3 non-collinear model points")
     return rigid_align_batch(P_b[None], P_a[None])[0]
+
+
+def non_collinear(P: np.ndarray) -> np.ndarray:
+    """Whether point sets (..., N, 3) [m] hold 3 or more non-collinear points (...,) bool, so that
+    :func:`rigid_align_batch` has one rotation: the second singular value of the centred points
+    above ``1e-9`` times the first."""
+    P = np.asarray(P, float)
+    if P.shape[-2] < 3:
+        return np.zeros(P.shape[:-2], bool)
+    S = np.linalg.svd(P - P.mean(axis=-2, keepdims=True), compute_uv=False)
+    return S[..., 1] > 1e-9 * S[..., 0]
 
 
 def rigid_align_batch(P_b: np.ndarray, P_a: np.ndarray) -> np.ndarray:

@@ -18,7 +18,7 @@ Task error (6,)::
 How the second camera enters: in the paper ``Z / Z*`` and the rotation come from the homography
 between the current and the desired image of the planar target. Here both come from triangulation
 with the NOMINAL rig: ``Z`` and ``Z*`` from the reference point triangulated in both images,
-``R_e`` from the rigid alignment (Kabsch, :func:`stereo6d.control.pbvs.rigid_align`) of the
+``R_e`` from the rigid alignment (Kabsch, :func:`stereo6d.control.pbvs.rigid_align_batch`) of the
 currently triangulated marker points onto those triangulated at the goal, which needs no marker
 model (the goal is taught by showing). Calibration errors distort both the same way at the goal, so
 they cancel at convergence.
@@ -43,7 +43,12 @@ so the rotation follows the geodesic and the reference point a straight image li
 orientation).
 
 Logged per step: ``cond`` (NaN: nothing is inverted numerically), ``log_depth_ratio``,
-``rotation_error_deg`` (``theta``, estimated).
+``est_rotation_error_deg`` (``theta``, estimated; the runner's ``rotation_error_deg`` is the true one).
+
+The maths runs on a leading batch axis and returns masks where a trial's geometry is degenerate
+(:func:`measure_batch`, :func:`two_half_d_commands`): the controller :class:`TwoHalfDStereo` runs it
+on a batch of one and raises :class:`~stereo6d.errors.DegenerateGeometryError` where the mask is
+False; :class:`stereo6d.batch.TwoHalfDBatch` runs it on the trials of a Monte Carlo.
 """
 
 from __future__ import annotations
@@ -58,31 +63,106 @@ import numpy as np
 from stereo6d import se3
 from stereo6d.checks import as_array, as_transform
 from stereo6d.control.partitioned import twist_map_inv
-from stereo6d.control.pbvs import rigid_align
+from stereo6d.control.pbvs import non_collinear, rigid_align_batch
 from stereo6d.errors import ConfigError, DegenerateGeometryError
+from stereo6d.linalg import matvec
 from stereo6d.plants import CommandKind, JointState, Observation, require_visible_pixels
 from stereo6d.runner import ControlOutput
-from stereo6d.stereo import StereoRig
+from stereo6d.stereo import RigBatch, StereoRig
+
+
+def diagonal_intersection_batch(uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The intersections (..., 2) px of the diagonals 0-2 and 1-3 of image quadrilaterals (..., 4, 2)
+    px (homogeneous lines: ``l = p0 x p2``, ``m = p1 x p3``, point ``l x m``), and whether each is
+    defined (...,) bool: False (and NaN) where the diagonals are parallel or a pixel is not measured."""
+    uv = np.asarray(uv, float)
+    h = np.concatenate([uv, np.ones(uv.shape[:-1] + (1,))], axis=-1)
+    p = np.cross(np.cross(h[..., 0, :], h[..., 2, :]), np.cross(h[..., 1, :], h[..., 3, :]))
+    scale = np.max(np.abs(p[..., :2]), axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ok = np.abs(p[..., 2]) > 1e-12 * np.maximum(scale, 1.0)
+        return np.where(ok[..., None], p[..., :2] / p[..., 2:3], np.nan), ok
 
 
 def diagonal_intersection(uv: np.ndarray) -> np.ndarray:
-    """The intersection (..., 2) px of the diagonals 0-2 and 1-3 of image quadrilaterals (..., 4, 2)
-    (homogeneous lines: ``l = p0 x p2``, ``m = p1 x p3``, point ``l x m``).
+    """:func:`diagonal_intersection_batch` raising: the intersections (..., 2) px of the diagonals of
+    image quadrilaterals (..., 4, 2) px.
 
     Raises
     ------
     DegenerateGeometryError
-        Parallel diagonals (a degenerate quadrilateral).
+        Not (..., 4, 2) pixels, or parallel diagonals (a degenerate quadrilateral).
     """
     uv = np.asarray(uv, float)
     if uv.shape[-2:] != (4, 2):
         raise DegenerateGeometryError(f"diagonal_intersection: expected (..., 4, 2) pixels, got {uv.shape}")
-    h = np.concatenate([uv, np.ones(uv.shape[:-1] + (1,))], axis=-1)
-    p = np.cross(np.cross(h[..., 0, :], h[..., 2, :]), np.cross(h[..., 1, :], h[..., 3, :]))
-    scale = np.max(np.abs(p[..., :2]), axis=-1)
-    if np.any(np.abs(p[..., 2]) <= 1e-12 * np.maximum(scale, 1.0)):
+    point, ok = diagonal_intersection_batch(uv)
+    if not ok.all():
         raise DegenerateGeometryError("diagonal_intersection: the diagonals are parallel")
-    return p[..., :2] / p[..., 2:3]
+    return point
+
+
+def measure_batch(rigs: RigBatch, index: np.ndarray, uv_l: np.ndarray, uv_r: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The 2 1/2-D measurements of n stereo image pairs with the nominal rigs ``rigs`` (rows ``index``):
+    the reference point's normalised left coordinates ``xy`` (n, 2) and depth ``Z`` (n,) [m] in the
+    left camera, the triangulated marker points ``P_cl`` (n, 4, 3) [m] (left camera frame), and
+    whether the pair is measured (n,) bool: False where a pixel is not measured, the diagonals are
+    parallel, a point does not triangulate (:meth:`stereo6d.stereo.RigBatch.triangulate`) or the
+    reference point is not in front of the camera.
+
+    Parameters
+    ----------
+    rigs : RigBatch
+    index : (n,) int
+    uv_l, uv_r : (n, 4, 2) px
+        The marker points in the left and right images, in cyclic order.
+    """
+    ref_l, ok_l = diagonal_intersection_batch(uv_l)
+    ref_r, ok_r = diagonal_intersection_batch(uv_r)
+    # the reference point triangulated with the marker points (the same arithmetic per point)
+    P, ok = rigs.triangulate(np.concatenate([uv_l, ref_l[:, None]], axis=1), np.concatenate([uv_r, ref_r[:, None]], axis=1), index)
+    Z = P[:, 4, 2]
+    with np.errstate(invalid="ignore"):
+        ok &= ok_l & ok_r & (Z > 0)
+    f = rigs.intrinsics[index]
+    xy = np.stack([(ref_l[:, 0] - f[:, 2]) / f[:, 0], (ref_l[:, 1] - f[:, 3]) / f[:, 1]], axis=-1)
+    return xy, Z, P[:, :4], ok
+
+
+def two_half_d_commands(xy: np.ndarray, Z: np.ndarray, P_cl: np.ndarray, ok: np.ndarray,
+                        goal: tuple[np.ndarray, np.ndarray, np.ndarray], gain: np.ndarray, R_b_cl: np.ndarray
+                        ) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:
+    """The 2 1/2-D step of n trials (module docstring): the command ``u = M_l^-1 xi`` (n, 6), the log
+    columns (``cond``, ``log_depth_ratio``, ``est_rotation_error_deg``, each (n,)), and whether the
+    command is defined (n,) bool: ``ok`` and 3 or more non-collinear marker points (the Kabsch
+    rotation unique); the rows where it is not hold finite values of no meaning.
+
+    Parameters
+    ----------
+    xy, Z, P_cl, ok : (n, 2), (n,) m, (n, 4, 3) m, (n,) bool
+        The measurements of :func:`measure_batch`.
+    goal : ((n, 2), (n,) m, (n, 4, 3) m)
+        ``xy*``, ``Z*`` and ``P_cl*``, measured alike in the desired images.
+    gain : (n,) 1/s
+        ``lambda``.
+    R_b_cl : (n, 3, 3)
+        The assumed left-camera orientation in the base frame.
+    """
+    xy_d, Z_d, P_cl_d = goal
+    # the trials without a measurement compute on the goal's (finite, discarded)
+    xy = np.where(ok[:, None], xy, xy_d)
+    Z = np.where(ok, Z, Z_d)
+    P_cl = np.where(ok[:, None, None], P_cl, P_cl_d)
+    ok = ok & non_collinear(P_cl)
+    R_e = rigid_align_batch(P_cl, P_cl_d)[:, :3, :3]  # maps the current points onto the desired: R* R^T
+    theta_u = se3.log_so3(R_e)
+    e = np.concatenate([xy - xy_d, np.log(Z / Z_d)[:, None], theta_u], axis=1)
+    xi = two_half_d_twist(e, xy, Z, gain[:, None])
+    u = matvec(twist_map_inv(np.swapaxes(R_b_cl, -1, -2), P_cl.mean(axis=1)), xi)
+    log = {"cond": np.full(len(e), np.nan), "log_depth_ratio": e[:, 2],
+           "est_rotation_error_deg": np.degrees(np.linalg.norm(theta_u, axis=1))}
+    return u, log, ok
 
 
 def rotation_rate_matrix(theta_u: np.ndarray) -> np.ndarray:
@@ -132,7 +212,7 @@ def two_half_d_twist(e: np.ndarray, xy: np.ndarray, Z: np.ndarray, gain: float) 
         ``(x - x*, y - y*, ln(Z/Z*), theta u)``.
     xy : (..., 2)
     Z : (...) m
-    gain : float, 1/s
+    gain : float or (..., 1) array, 1/s
     """
     e, xy, Z = np.asarray(e, float), np.asarray(xy, float), np.asarray(Z, float)
     x, y = xy[..., 0], xy[..., 1]
@@ -165,57 +245,65 @@ class TwoHalfDStereo:
     uv_desired_r: np.ndarray
     gain: float = 1.0
     command_kind: CommandKind = field(default=CommandKind.EE_TWIST, init=False)
+    _rigs: RigBatch = field(init=False, repr=False)
     _goal: tuple = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.gain) and self.gain > 0):
             raise ConfigError(f"gain: expected a positive number [1/s], got {self.gain}")
         object.__setattr__(self, "T_b_cl_nominal", as_transform(self.T_b_cl_nominal, "T_b_cl_nominal"))
+        object.__setattr__(self, "_rigs", RigBatch([self.nominal_rig]))
         uv_l = as_array(self.uv_desired_l, "uv_desired_l", (4, 2))
         uv_r = as_array(self.uv_desired_r, "uv_desired_r", (4, 2))
-        object.__setattr__(self, "_goal", self.measure(uv_l, uv_r))
+        object.__setattr__(self, "_goal", self._measure(uv_l, uv_r)[:3])
 
     def measure(self, uv_l: np.ndarray, uv_r: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
-        """``(xy (2,), Z [m], P_cl (4, 3) m)`` of a stereo image pair: the reference point's
-        normalised left coordinates and depth, and the triangulated marker points (nominal rig).
+        """``(xy (2,), Z [m], P_cl (4, 3) m)`` of a stereo image pair (4, 2) px each: the reference
+        point's normalised left coordinates and depth, and the triangulated marker points (nominal
+        rig; :func:`measure_batch`).
 
         Raises
         ------
         DegenerateGeometryError
-            Parallel diagonals, a non-positive disparity or depth.
+            A pixel not measured, parallel diagonals, a point that does not triangulate or a
+            reference point not in front of the camera.
         """
-        ref_l, ref_r = diagonal_intersection(uv_l), diagonal_intersection(uv_r)
-        P_ref = self.nominal_rig.triangulate(ref_l[None], ref_r[None])[0]
-        if not P_ref[2] > 0:
-            raise DegenerateGeometryError(f"2.5d: the reference point is not in front of the camera (Z = {P_ref[2]:.3g} m)")
-        cam = self.nominal_rig.left
-        xy = np.array([(ref_l[0] - cam.cx) / cam.fx, (ref_l[1] - cam.cy) / cam.fy])
-        return xy, float(P_ref[2]), self.nominal_rig.triangulate(uv_l, uv_r)
+        xy, Z, P_cl, _ = self._measure(uv_l, uv_r)
+        return xy[0], float(Z[0]), P_cl[0]
+
+    def _measure(self, uv_l: np.ndarray, uv_r: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:func:`measure_batch` of one pair (a batch of one), raising where it is not measured."""
+        xy, Z, P_cl, ok = measure_batch(self._rigs, np.zeros(1, int), np.asarray(uv_l, float)[None], np.asarray(uv_r, float)[None])
+        if not ok[0]:
+            raise DegenerateGeometryError("2.5d: the marker is not measured (a pixel not measured, parallel diagonals, a point "
+                                          "that does not triangulate or a reference point not in front of the camera)")
+        return xy, Z, P_cl, ok
 
     def initial_state(self, obs: Observation, joints: JointState | None) -> None:
         """2 1/2-D keeps no state."""
         return
 
     def step(self, state: None, obs: Observation, joints: JointState | None, t: float, dt: float) -> ControlOutput:
-        """One control step (module docstring).
+        """One control step (module docstring; :func:`two_half_d_commands` on a batch of one).
 
         Returns
         -------
         ControlOutput
             ``command`` (6,): centroid velocity and angular velocity, base frame [m/s, rad/s]; log
-            ``cond`` (NaN), ``log_depth_ratio``, ``rotation_error_deg``.
+            ``cond`` (NaN), ``log_depth_ratio``, ``est_rotation_error_deg``.
+
+        Raises
+        ------
+        DegenerateGeometryError
+            The pair is not measured (:meth:`measure`) or the triangulated points are collinear.
         """
         uv_l = require_visible_pixels(obs.views[0], "views[0]")
         uv_r = require_visible_pixels(obs.views[1], "views[1]")
-        xy, Z, P_cl = self.measure(uv_l, uv_r)
-        xy_d, Z_d, P_cl_d = self._goal
-        R_e = rigid_align(P_cl, P_cl_d)[:3, :3]  # maps the current points onto the desired: R* R^T
-        theta_u = se3.log_so3(R_e)
-        e = np.concatenate([xy - xy_d, [math.log(Z / Z_d)], theta_u])
-        xi = two_half_d_twist(e, xy, np.asarray(Z), self.gain)
-        u = twist_map_inv(self.T_b_cl_nominal[:3, :3].T, P_cl.mean(axis=0)) @ xi
-        return ControlOutput(u, None, {"cond": float("nan"), "log_depth_ratio": float(e[2]),
-                                       "rotation_error_deg": math.degrees(float(np.linalg.norm(theta_u)))})
+        u, log, ok = two_half_d_commands(*self._measure(uv_l, uv_r), self._goal, np.array([self.gain]),
+                                         self.T_b_cl_nominal[None, :3, :3])
+        if not ok[0]:
+            raise DegenerateGeometryError("2.5d: the triangulated marker points are collinear")
+        return ControlOutput(u[0], None, {key: float(value[0]) for key, value in log.items()})
 
 
 def make_controller(trial_set, trial, plant, options: Mapping[str, Any]) -> TwoHalfDStereo:
@@ -242,8 +330,11 @@ def make_controller(trial_set, trial, plant, options: Mapping[str, Any]) -> TwoH
 __all__ = [
     "TwoHalfDStereo",
     "diagonal_intersection",
+    "diagonal_intersection_batch",
     "interaction_matrix",
     "make_controller",
+    "measure_batch",
     "rotation_rate_matrix",
+    "two_half_d_commands",
     "two_half_d_twist",
 ]

@@ -297,9 +297,11 @@ def _run_local(jobs: list[tuple], workers: int, on_done: Callable[[int, dict], N
                 for fut in done:
                     on_done(pending.pop(fut), fut.result())
         except BaseException:
+            # the running trials are lost anyway; do not wait for them (these are our own children).
+            # Taken before shutdown, which forgets them: else the interpreter's exit waits for their tasks
+            workers_running = list((getattr(pool, "_processes", None) or {}).values())
             pool.shutdown(wait=False, cancel_futures=True)
-            # the running trials are lost anyway; do not wait for them (these are our own children)
-            for proc in list((getattr(pool, "_processes", None) or {}).values()):
+            for proc in workers_running:
                 proc.terminate()
             raise
         pool.shutdown(wait=True)

@@ -175,6 +175,20 @@ def test_a_signalled_sweep_resumes_where_it_stopped(tmp_path, sig, workers):
     assert not any(r.get("swallowed_interrupt") for r in results)  # no interrupted trial kept as finished
 
 
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_signalled_sweep_stops_its_running_workers(tmp_path, sig):
+    """Signalled while both workers run a long trial, the sweep stops them instead of waiting for their
+    trials (they would sleep 300 s; signal_cli waits 60 s for the exit)."""
+    log = tmp_path / "log.txt"
+    path = _write_config(tmp_path, n=4, log=str(log), sleep_s=300.0)
+    out = tmp_path / "out"
+    args = ["sweep", str(path), "--workers", "2", "--out", str(out), "--no-progress"]
+    code = signal_cli(args, lambda: log.exists() and len(log.read_text().split()) >= 2, sig)
+    assert code == 130
+    assert json.loads((out / "summary.json").read_text())["status"] == "interrupted"
+    assert not list((out / "trials").glob("*.json"))
+
+
 @pytest.mark.parametrize("workers", [2, pytest.param(1, marks=pytest.mark.slow)])
 def test_a_sweep_killed_hard_resumes_with_every_finished_trial_and_reruns_damaged_files(tmp_path, workers):
     log = tmp_path / "log.txt"

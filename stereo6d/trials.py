@@ -82,8 +82,8 @@ METHODS: dict[str, str] = {
     "ibvs": "stereo6d.trials:make_ibvs",
     "ibvs-est": "stereo6d.trials:make_ibvs_estimated",
     "ibvs-mean": "stereo6d.trials:make_ibvs_mean",
-    "ibvs-partitioned": "stereo6d.control.partitioned:make_controller",
-    "2.5d": "stereo6d.control.two_half_d:make_controller",
+    "ibvs-partitioned": "stereo6d.trials:make_partitioned",
+    "2.5d": "stereo6d.trials:make_two_half_d",
     "pbvs": "stereo6d.trials:make_pbvs",
     "6d": "stereo6d.control.sixd:make_controller",
     "6d-smc": "stereo6d.control.sixd:make_smc_controller",
@@ -330,6 +330,42 @@ def make_ibvs_estimated(trial_set: TrialSet, trial: Trial, plant: Plant, options
 def make_ibvs_mean(trial_set: TrialSet, trial: Trial, plant: Plant, options: Mapping[str, Any]) -> Controller:
     """Factory of ``"ibvs-mean"``: :func:`make_ibvs` with the mean of the current and the desired matrices."""
     return make_ibvs(trial_set, trial, plant, _preset(options, "interaction", "mean", "ibvs-mean"))
+
+
+def make_partitioned(trial_set: TrialSet, trial: Trial, plant: Plant, options: Mapping[str, Any]) -> Controller:
+    """Factory of the ``"ibvs-partitioned"`` method (:class:`stereo6d.control.partitioned.PartitionedIBVS`),
+    eye-in-hand or eye-to-hand stereo. Options: those of ``ibvs`` (``interaction``, ``depth``,
+    ``solver``, ``damping``, ``depth_constant_m``; defaults CURRENT matrix, TRUE depths as Corke's)
+    for the point part, and ``pair`` (two point indices, default the longest desired segment of the
+    left view)."""
+    from stereo6d.control.partitioned import PartitionedIBVS
+
+    pair = options.get("pair")
+    if pair is not None and not (isinstance(pair, (list, tuple)) and len(pair) == 2 and all(isinstance(k, int) for k in pair)):
+        raise ConfigError(f"pair: expected two point indices, found {pair!r}")
+    return PartitionedIBVS(make_ibvs(trial_set, trial, plant, options), None if pair is None else tuple(pair))
+
+
+def make_two_half_d(trial_set: TrialSet, trial: Trial, plant: Plant, options: Mapping[str, Any]) -> Controller:
+    """Factory of the ``"2.5d"`` method (:class:`stereo6d.control.two_half_d.TwoHalfDStereo`): stereo
+    eye-to-hand only (the depth ratio and the rotation come from triangulation), the trial set's
+    nominal rig and assumed ``T_b_cl``, goal taught by showing, ``lambda = controller.gain``; no
+    options.
+
+    Raises
+    ------
+    ConfigError
+        Not an eye-to-hand stereo set, or a marker of other than 4 points.
+    """
+    from stereo6d.control.two_half_d import TwoHalfDStereo
+
+    if trial_set.setup is not Setup.EYE_TO_HAND_STEREO:
+        raise ConfigError(f"setup: the 2.5d method needs 'eye_to_hand_stereo', found {trial_set.setup.value!r}")
+    if trial_set.points.shape[0] != 4:
+        raise ConfigError(f"marker_points: the 2.5d method needs 4 points (a quadrilateral), found {trial_set.points.shape[0]}")
+    desired = plant.features_at(trial.T_desired)
+    return TwoHalfDStereo(trial_set.nominal_rig, trial_set.T_b_cl_nominal, desired.views[0].uv, desired.views[1].uv,
+                          gain=trial_set.controller.gain)
 
 
 def make_pbvs(trial_set: TrialSet, trial: Trial, plant: Plant, options: Mapping[str, Any]) -> Controller:

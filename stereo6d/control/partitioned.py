@@ -49,9 +49,7 @@ Logged per step: ``cond`` (of ``J_xy``), ``depth_mean_m``, ``theta_z_error_rad``
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
@@ -315,19 +313,6 @@ class PartitionedIBVS:
                                        "log_sigma_ratio": float(log["log_sigma_ratio"][0])})
 
 
-def make_controller(trial_set, trial, plant, options: Mapping[str, Any]) -> PartitionedIBVS:
-    """Factory of the ``"ibvs-partitioned"`` method (:data:`stereo6d.trials.METHODS`), eye-in-hand or
-    eye-to-hand stereo. Options: those of ``ibvs`` (``interaction``, ``depth``, ``solver``,
-    ``damping``, ``depth_constant_m``; defaults CURRENT matrix, TRUE depths as Corke's) for the point
-    part, and ``pair`` (two point indices, default the longest desired segment of the left view)."""
-    from stereo6d.trials import make_ibvs
-
-    pair = options.get("pair")
-    if pair is not None and not (isinstance(pair, (list, tuple)) and len(pair) == 2 and all(isinstance(k, int) for k in pair)):
-        raise ConfigError(f"pair: expected two point indices, found {pair!r}")
-    return PartitionedIBVS(make_ibvs(trial_set, trial, plant, options), None if pair is None else tuple(pair))
-
-
 __all__ = [
     "MIN_SENSITIVITY",
     "XY_COLUMNS",
@@ -335,7 +320,6 @@ __all__ = [
     "PartitionedIBVS",
     "log_sigma_jacobian",
     "longest_pair",
-    "make_controller",
     "partitioned_twist",
     "polygon_area",
     "segment_angle",

@@ -54,9 +54,7 @@ False; :class:`stereo6d.batch.TwoHalfDBatch` runs it on the trials of a Monte Ca
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
@@ -306,33 +304,11 @@ class TwoHalfDStereo:
         return ControlOutput(u[0], None, {key: float(value[0]) for key, value in log.items()})
 
 
-def make_controller(trial_set, trial, plant, options: Mapping[str, Any]) -> TwoHalfDStereo:
-    """Factory of the ``"2.5d"`` method (:data:`stereo6d.trials.METHODS`): stereo eye-to-hand only
-    (the depth ratio and the rotation come from triangulation), the trial set's nominal rig and
-    assumed ``T_b_cl``, goal taught by showing, ``lambda = controller.gain``; no options.
-
-    Raises
-    ------
-    ConfigError
-        Not an eye-to-hand stereo set, or a marker of other than 4 points.
-    """
-    from stereo6d.trials import Setup
-
-    if trial_set.setup is not Setup.EYE_TO_HAND_STEREO:
-        raise ConfigError(f"setup: the 2.5d method needs 'eye_to_hand_stereo', found {trial_set.setup.value!r}")
-    if trial_set.points.shape[0] != 4:
-        raise ConfigError(f"marker_points: the 2.5d method needs 4 points (a quadrilateral), found {trial_set.points.shape[0]}")
-    desired = plant.features_at(trial.T_desired)
-    return TwoHalfDStereo(trial_set.nominal_rig, trial_set.T_b_cl_nominal, desired.views[0].uv, desired.views[1].uv,
-                          gain=trial_set.controller.gain)
-
-
 __all__ = [
     "TwoHalfDStereo",
     "diagonal_intersection",
     "diagonal_intersection_batch",
     "interaction_matrix",
-    "make_controller",
     "measure_batch",
     "rotation_rate_matrix",
     "two_half_d_commands",

@@ -48,7 +48,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, fields
+from dataclasses import MISSING, dataclass, fields
+from functools import partial
 
 import numpy as np
 
@@ -72,12 +73,19 @@ def rotation_bin(angle_deg: float, width_deg: float = 30.0, max_deg: float = 180
     return f"{lo:g}-{hi:g}"
 
 
-
 def _from_section(cls, section: Mapping, spec: dict, name: str):
     """A settings dataclass from the keys of ``section`` that ``spec`` knows (a config table may hold
     more), validated under the table ``name``."""
     d = schema.validate({k: section[k] for k in section if k in spec["keys"]}, spec, name)
     return cls(**{f.name: d[f.name] for f in fields(cls)})
+
+def _settings_schema(cls, specs: Mapping) -> dict:
+    """The schema of a settings dataclass: each field's spec from ``specs`` (its type and bounds),
+    with the field's default as the key's default (the defaults are written once, in the fields)."""
+    if set(specs) != {f.name for f in fields(cls)}:
+        raise ValueError(f"{cls.__name__}: the specs must name its fields")
+    return schema.obj({f.name: specs[f.name]() if f.default is MISSING else specs[f.name](default=f.default) for f in fields(cls)})
+
 
 @dataclass(frozen=True)
 class RotationDraw:
@@ -117,20 +125,18 @@ class RotationDraw:
 
 
 #: Schema of :class:`RotationDraw` (a config's ``[trials]`` table may hold more keys).
-ROTATION_DRAW = schema.obj(
-    {
-        "n_trials": schema.integer(ge=0),
-        "max_translation_m": schema.number(ge=0, default=0.25),
-        "goal_rotation_deg": schema.number(ge=0, lt=90, default=60.0),
-        "goal_translation_m": schema.number(ge=0, default=0.15),
-        "max_rotation_deg": schema.number(gt=0, le=180, default=180.0),
-        "bin_width_deg": schema.number(gt=0, le=180, default=30.0),
-        "facing_max_deg": schema.number(gt=0, lt=90, default=75.0),
-        "image_margin_px": schema.number(ge=0, default=10.0),
-        "half_turn_every": schema.integer(ge=0, default=10),
-        "max_attempts": schema.integer(gt=0, default=100000),
-    }
-)
+ROTATION_DRAW = _settings_schema(RotationDraw, {
+    "n_trials": partial(schema.integer, ge=0),
+    "max_translation_m": partial(schema.number, ge=0),
+    "goal_rotation_deg": partial(schema.number, ge=0, lt=90),
+    "goal_translation_m": partial(schema.number, ge=0),
+    "max_rotation_deg": partial(schema.number, gt=0, le=180),
+    "bin_width_deg": partial(schema.number, gt=0, le=180),
+    "facing_max_deg": partial(schema.number, gt=0, lt=90),
+    "image_margin_px": partial(schema.number, ge=0),
+    "half_turn_every": partial(schema.integer, ge=0),
+    "max_attempts": partial(schema.integer, gt=0),
+})
 
 
 @dataclass(frozen=True)
@@ -159,16 +165,15 @@ class CalibrationDraw:
         return _from_section(cls, section, CALIBRATION_DRAW, "calibration")
 
 
-CALIBRATION_DRAW = schema.obj(
-    {
-        "focal_rel": schema.number(ge=0, lt=1, default=0.2),
-        "principal_point_px": schema.number(ge=0, default=30.0),
-        "baseline_rel": schema.number(ge=0, lt=1, default=0.2),
-        "rig_rotation_deg": schema.number(ge=0, le=180, default=60.0),
-        "min_margin": schema.number(ge=0, default=0.2),
-        "max_attempts": schema.integer(gt=0, default=100000),
-    }
-)
+#: Schema of :class:`CalibrationDraw`.
+CALIBRATION_DRAW = _settings_schema(CalibrationDraw, {
+    "focal_rel": partial(schema.number, ge=0, lt=1),
+    "principal_point_px": partial(schema.number, ge=0),
+    "baseline_rel": partial(schema.number, ge=0, lt=1),
+    "rig_rotation_deg": partial(schema.number, ge=0, le=180),
+    "min_margin": partial(schema.number, ge=0),
+    "max_attempts": partial(schema.integer, gt=0),
+})
 
 
 def unit_vector(rng: np.random.Generator) -> np.ndarray:

@@ -179,7 +179,11 @@ def mc_trials(config: Mapping, rng: np.random.Generator) -> list[dict]:
 def _facing_deg(T_true: np.ndarray, sc: Mapping) -> np.ndarray:
     """Facing angles (2T,) [deg] of the marker to the left and the right camera over a run."""
     T_cl = np.einsum("ij,tjk->tik", se3.inv(sc["T_b_cl"]), T_true)
-    return np.concatenate([facing_angles_deg(T_cl, sc["P_ee"]), facing_angles_deg(np.einsum("ij,tjk->tik", sc["rig"].T_cr_cl, T_cl), sc["P_ee"])])
+    return facing_angles_deg(np.concatenate([T_cl, np.einsum("ij,tjk->tik", sc["rig"].T_cr_cl, T_cl)]), sc["P_ee"])
+
+
+#: The trace columns a row is made of (the failure class; the path metrics use the poses).
+TRACE_COLUMNS = ("feature_error_px", "command", "all_visible")
 
 
 def _run_row(config: Mapping, sc: Mapping, ts, out, diagnosis: DiagnosisSettings) -> dict:
@@ -220,7 +224,7 @@ def mc_batch(config: Mapping, trials: list[Mapping], rngs: list[np.random.Genera
         # the methods' sets differ in their controller section only
         sets = [with_controller(ts, _controller(config, m)) for ts in parsed]
         if is_batched(sets[0], m["method"]):
-            outcomes = run_trials_batched([(ts, 0) for ts in sets], m["method"], traces=True)
+            outcomes = run_trials_batched([(ts, 0) for ts in sets], m["method"], traces=True, trace_columns=TRACE_COLUMNS)
         else:
             outcomes = [run_trial(ts, 0, m["method"]) for ts in sets]
         for result, ts, out in zip(results, sets, outcomes):

@@ -42,7 +42,7 @@ path ends as there (``FEATURES_LOST`` when a feature is out of view, else ``SING
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -434,7 +434,7 @@ class BatchResult:
 
 
 def run_batch(plant: EndEffectorBatch, law, settings: LoopSettings, uv_desired: np.ndarray, T_desired: np.ndarray,
-              *, traces: bool = False) -> BatchResult:
+              *, traces: bool = False, trace_columns: Collection[str] | None = None) -> BatchResult:
     """Step B trials together with :func:`stereo6d.runner.run`'s stopping rules (vision every control
     step, no latency).
 
@@ -452,6 +452,9 @@ def run_batch(plant: EndEffectorBatch, law, settings: LoopSettings, uv_desired: 
         Record the per-step trace of every trial (``t``, ``feature_error_px``, ``all_visible``,
         ``fresh_frame``, ``position_error_m``, ``rotation_error_deg``, the law's log, ``command``)
         and the poses it went through.
+    trace_columns : collection of str, optional
+        Only these trace columns (``t`` and the poses always; default every column): a study that
+        reads a few columns does not pay for the rest.
     """
     if settings.latency_frames != 0 or (settings.vision_period is not None and settings.vision_period > settings.control_period):
         raise ConfigError("batch: expected vision at every control step without latency")
@@ -461,7 +464,7 @@ def run_batch(plant: EndEffectorBatch, law, settings: LoopSettings, uv_desired: 
     steps = np.zeros(B, int)
     left_image = np.zeros(B, bool)
     t_last = np.full(B, np.nan)
-    recorder = _BatchTrace(B, settings.max_steps, plant.T_b_ee) if traces else None
+    recorder = _BatchTrace(B, settings.max_steps, plant.T_b_ee, trace_columns) if traces else None
     everyone = np.arange(B)
     distance_initial = plant.distances(everyone)
     distance_max = distance_initial.copy()
@@ -523,8 +526,9 @@ def run_batch(plant: EndEffectorBatch, law, settings: LoopSettings, uv_desired: 
         if not all_visible.all():
             left_image[active] |= ~all_visible
         if recorder is not None:
-            columns = {"feature_error_px": err, "all_visible": all_visible, "fresh_frame": np.full(len(active), k > 0),
-                       "T": plant.T_b_ee[active]}
+            columns = {"feature_error_px": err, "all_visible": all_visible, "fresh_frame": np.full(len(active), k > 0)}
+            if recorder.pose_errors:
+                columns["T"] = plant.T_b_ee[active]
             if out is not None:
                 # a step that stopped before its law (or whose law raised) logs no law values (NaN)
                 rows = go[out.ok]
@@ -571,12 +575,17 @@ class _BatchTrace:
     value; a trial is active over a prefix of the steps, so its trace is the first ``steps`` rows of
     its column."""
 
-    def __init__(self, B: int, max_steps: int, T_initial: np.ndarray):
+    def __init__(self, B: int, max_steps: int, T_initial: np.ndarray, keep: Collection[str] | None = None):
         self.B, self.max_steps = B, max_steps
+        self.pose_errors = keep is None or bool({"position_error_m", "rotation_error_deg"} & set(keep))
+        # the poses always (the path); the poses of every step ("T") for the pose errors
+        self.keep = None if keep is None else set(keep) | {"_pose"} | ({"T"} if self.pose_errors else set())
         self.columns: dict[str, np.ndarray] = {}
         self.put("_pose", 0, np.arange(B), T_initial)
 
     def put(self, key: str, k: int, index: np.ndarray, values: np.ndarray) -> None:
+        if self.keep is not None and key not in self.keep:
+            return
         values = np.asarray(values)
         column = self.columns.get(key)
         if column is None or k >= len(column):
@@ -602,13 +611,15 @@ class _BatchTrace:
                 grown = np.full((rows,) + column.shape[1:], False if column.dtype == bool else np.nan, dtype=column.dtype)
                 grown[: len(column)] = column
                 self.columns[key] = grown
-        T_all, pose_all = self.columns.pop("T"), self.columns.pop("_pose")
+        T_all, pose_all = self.columns.pop("T", None), self.columns.pop("_pose")
         for i, n in enumerate(steps.tolist()):
             trace: dict[str, np.ndarray] = {"t": np.arange(n) * dt}
             for key in ("feature_error_px", "all_visible", "fresh_frame"):
-                trace[key] = self.columns[key][:n, i].copy()
-            dp, dr = se3.pose_errors(T_all[:n, i], T_desired[i]) if n else (np.zeros(0), np.zeros(0))
-            trace["position_error_m"], trace["rotation_error_deg"] = dp, np.degrees(dr)
+                if key in self.columns:
+                    trace[key] = self.columns[key][:n, i].copy()
+            if self.pose_errors:
+                dp, dr = se3.pose_errors(T_all[:n, i], T_desired[i]) if n else (np.zeros(0), np.zeros(0))
+                trace["position_error_m"], trace["rotation_error_deg"] = dp, np.degrees(dr)
             for key, column in self.columns.items():
                 if key not in trace:
                     trace[key] = column[:n, i].copy()

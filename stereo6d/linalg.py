@@ -29,3 +29,11 @@ def transform(R: np.ndarray, t: np.ndarray, P: np.ndarray) -> np.ndarray:
 def norm3(v: np.ndarray) -> np.ndarray:
     """Euclidean norms (...,) of 3-vectors (..., 3), ``sqrt((x^2 + y^2) + z^2)`` in that order."""
     return np.sqrt((v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1]) + v[..., 2] * v[..., 2])
+
+
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a x b`` (..., 3) of 3-vectors (..., 3) broadcast against each other: numpy.cross's
+    arithmetic (``a1 b2 - a2 b1``, ...) without its per-call overhead (~50 us)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)

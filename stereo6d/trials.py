@@ -652,9 +652,10 @@ def prepare_batch(items: Sequence[tuple[Any, int]], method: str, options: Mappin
 
 
 def run_trials_batched(items: Sequence[tuple[Any, int]], method: str, options: Mapping[str, Any] | None = None,
-                       *, traces: bool = False, controllers: Sequence | None = None) -> list:
+                       *, traces: bool = False, controllers: Sequence | None = None,
+                       trace_columns: Sequence[str] | None = None) -> list:
     """Run trials ``items`` (``(trial_set, index)`` pairs) with ``method`` stepped together
-    (``controllers`` as :func:`prepare_batch`'s).
+    (``controllers`` as :func:`prepare_batch`'s; ``trace_columns`` as :func:`stereo6d.batch.run_batch`'s).
 
     Returns
     -------
@@ -672,7 +673,7 @@ def run_trials_batched(items: Sequence[tuple[Any, int]], method: str, options: M
     plant, law, settings, uv_desired, T_desired = prepare_batch(items, method, options, controllers)
     sets = [ts for ts, _ in items]
     trials = [ts.trials[i] for ts, i in items]
-    result = run_batch(plant, law, settings, uv_desired, T_desired, traces=traces)
+    result = run_batch(plant, law, settings, uv_desired, T_desired, traces=traces, trace_columns=trace_columns)
     # rows as run_trial's
     everyone = np.arange(len(items))
     uv_final, _ = plant.features_at(result.T_final, everyone)

@@ -11,6 +11,7 @@ import numpy as np
 
 from stereo6d import se3
 from stereo6d.checks import as_array
+from stereo6d.linalg import cross3
 from stereo6d.stereo import StereoRig
 
 
@@ -47,7 +48,7 @@ def facing_angles_deg(T_c_ee: np.ndarray, P_ee: np.ndarray) -> np.ndarray:
     n_c = T[..., :3, :3] @ marker_normal(P)
     c_c = T[..., :3, :3] @ P.mean(axis=0) + T[..., :3, 3]
     # atan2 of |n x l| and n . l with l = -c the line of sight: accurate near 0 and 180 deg too
-    return np.degrees(np.arctan2(np.linalg.norm(np.cross(n_c, c_c), axis=-1), -np.sum(n_c * c_c, axis=-1)))
+    return np.degrees(np.arctan2(np.linalg.norm(cross3(n_c, c_c), axis=-1), -np.sum(n_c * c_c, axis=-1)))
 
 
 def in_view(rig: StereoRig, T_cl_ee: np.ndarray, P_ee: np.ndarray, margin_px: float = 0.0) -> bool:

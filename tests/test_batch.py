@@ -183,6 +183,25 @@ def test_prebuilt_controllers_step_as_built_ones():
         run_trials_batched([(ts, 0) for ts in sets], "pbvs", controllers=built[:2])
 
 
+def test_chosen_trace_columns_are_the_full_traces_columns():
+    sets = _trial_sets(3, seed=8, max_steps=120)
+    full = run_trials_batched([(ts, 0) for ts in sets], "ibvs", traces=True)
+    some = run_trials_batched([(ts, 0) for ts in sets], "ibvs", traces=True, trace_columns=("command", "all_visible"))
+    for a, b in zip(full, some):
+        assert set(b.result.trace) == {"t", "command", "all_visible"}
+        for key in b.result.trace:
+            np.testing.assert_array_equal(b.result.trace[key], a.result.trace[key])
+        np.testing.assert_array_equal(b.T_true, a.T_true)
+
+
+def test_cross3_is_numpys_cross():
+    from stereo6d.linalg import cross3
+
+    rng = np.random.default_rng(9)
+    a, b = rng.normal(size=(7, 2, 3)), rng.normal(size=(2, 3))
+    np.testing.assert_array_equal(cross3(a, b), np.cross(a, b))
+
+
 def _as_dict(ts) -> dict:
     from stereo6d.trials import trial_set_to_dict
 

@@ -48,6 +48,7 @@ from stereo6d.camera import PinholeCamera
 from stereo6d.checks import as_array, as_transform
 from stereo6d.errors import ConfigError
 from stereo6d.features import interaction_matrices, point_interaction_matrix
+from stereo6d.linalg import cross3
 from stereo6d.plants import CommandKind, JointState, Observation, require_visible_pixels
 from stereo6d.runner import ControlOutput
 from stereo6d.stereo import StereoRig
@@ -149,7 +150,7 @@ def stereo_twist_maps(R_c_b: np.ndarray, c_c: np.ndarray) -> np.ndarray:
     shape = np.broadcast_shapes(R_c_b.shape[:-2], c_c.shape[:-1])
     M = np.zeros(shape + (6, 6))
     M[..., :3, :3] = R_c_b
-    M[..., :3, 3:] = np.cross(c_c[..., :, None], R_c_b, axis=-2)  # [c]x R, column by column
+    M[..., :3, 3:] = np.swapaxes(cross3(c_c[..., None, :], np.swapaxes(R_c_b, -1, -2)), -1, -2)  # [c]x R, column by column
     M[..., 3:, 3:] = R_c_b
     return M
 

@@ -63,6 +63,7 @@ from stereo6d.checks import as_array, as_transform
 from stereo6d.control.partitioned import twist_map_inv
 from stereo6d.control.pbvs import non_collinear, rigid_align_batch
 from stereo6d.errors import ConfigError, DegenerateGeometryError
+from stereo6d.linalg import cross3
 from stereo6d.linalg import matvec
 from stereo6d.plants import CommandKind, JointState, Observation, require_visible_pixels
 from stereo6d.runner import ControlOutput
@@ -75,7 +76,7 @@ def diagonal_intersection_batch(uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     defined (...,) bool: False (and NaN) where the diagonals are parallel or a pixel is not measured."""
     uv = np.asarray(uv, float)
     h = np.concatenate([uv, np.ones(uv.shape[:-1] + (1,))], axis=-1)
-    p = np.cross(np.cross(h[..., 0, :], h[..., 2, :]), np.cross(h[..., 1, :], h[..., 3, :]))
+    p = cross3(cross3(h[..., 0, :], h[..., 2, :]), cross3(h[..., 1, :], h[..., 3, :]))
     scale = np.max(np.abs(p[..., :2]), axis=-1)
     with np.errstate(invalid="ignore", divide="ignore"):
         ok = np.abs(p[..., 2]) > 1e-12 * np.maximum(scale, 1.0)

@@ -192,8 +192,9 @@ def _run_row(config: Mapping, sc: Mapping, ts, out, diagnosis: DiagnosisSettings
     row = dict(out.row)
     tr = out.result.trace
     facing = _facing_deg(out.T_true, sc)
-    failure = classify_failure(row["status"], row["success"], feature_error_px=tr.get("feature_error_px", np.zeros(0)),
-                               command=tr.get("command", np.zeros((0, 6))), all_visible=tr.get("all_visible", np.ones(0, bool)),
+    # every run records the loop's columns; the command only once its law has stepped
+    failure = classify_failure(row["status"], row["success"], feature_error_px=tr["feature_error_px"],
+                               command=tr.get("command", np.zeros((0, 6))), all_visible=tr["all_visible"],
                                facing_deg=facing, settings=diagnosis)
     row["failure"] = "" if failure is None else failure.value
     row["max_facing_deg"] = float(np.max(facing))

@@ -17,7 +17,8 @@ final errors, distances, ...) equals :func:`stereo6d.trials.run_trial`'s (tested
 rig per trial) that share the eye-to-hand setup, the marker and the ``controller`` loop settings.
 
 The laws are built from the single-trial controllers of the method's factory (so a batched law has
-the same goal, options and validation), then stepped on arrays:
+the same goal, options and validation), or from controllers the caller built (``controllers=``: a
+PBVS with another marker model, say), then stepped on arrays:
 
 * ``6d`` / ``6d-smc`` (:class:`SixDBatch`): ``W_s`` by :class:`stereo6d.visual_space.SpaceBatch`,
   ``J_img_hat^-1`` by :func:`stereo6d.visual_space.image_jacobian_inv`, the sliding surface of
@@ -41,7 +42,6 @@ path ends as there (``FEATURES_LOST`` when a feature is out of view, else ``SING
 
 from __future__ import annotations
 
-import math
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -53,7 +53,7 @@ from stereo6d.camera import MIN_DEPTH, project_points
 from stereo6d.errors import ConfigError
 from stereo6d.linalg import matvec, norm3, transform
 from stereo6d.plants import marker_points_in_cameras
-from stereo6d.runner import LoopSettings, RunResult, Status
+from stereo6d.runner import LoopSettings, Status
 
 #: Methods with a batched law (names of :data:`stereo6d.trials.METHODS`).
 BATCHED_METHODS = ("6d", "6d-smc", "ibvs", "ibvs-est", "ibvs-mean", "ibvs-partitioned", "pbvs", "2.5d")
@@ -534,6 +534,7 @@ def run_batch(plant: EndEffectorBatch, law, settings: LoopSettings, uv_desired: 
                 rows = go[out.ok]
                 for key, value in {**out.log, "command": out.command}.items():
                     recorder.put(key, k, active[rows], value[out.ok])
+                recorder.law_keys.update(out.log, ("command",))
             recorder.put_all(columns, k, active)
         if out is not None and everyone_goes and out.ok.all() and not output_stop.any():
             rows, command = go, out.command
@@ -556,6 +557,8 @@ def run_batch(plant: EndEffectorBatch, law, settings: LoopSettings, uv_desired: 
             active = active[:0]
     final = Status.MAX_STEPS if tol is not None else Status.COMPLETED
     status = [final if s is None else s for s in status]
+    if recorder is not None:
+        recorder.check_known()
     trace_list, poses = recorder.per_trial(steps, dt, T_desired) if recorder is not None else (None, None)
     return BatchResult(status, steps, message, left_image, t_last, plant.T_b_ee.copy(), distance_initial, distance_max,
                        plant.distances(everyone), trace_list, poses)
@@ -570,6 +573,10 @@ def _feature_errors(uv: np.ndarray, uv_desired: np.ndarray) -> np.ndarray:
         return np.where(np.isnan(distances).any(axis=1), np.nan, distances.max(axis=1, initial=-np.inf))
 
 
+#: The trace columns the loop records for every trial (the law adds its log and ``command``).
+LOOP_TRACE_COLUMNS = frozenset({"t", "feature_error_px", "all_visible", "fresh_frame", "position_error_m", "rotation_error_deg"})
+
+
 class _BatchTrace:
     """The per-step values of B trials as arrays (steps, B, ...), NaN (False) where a trial has no
     value; a trial is active over a prefix of the steps, so its trace is the first ``steps`` rows of
@@ -581,7 +588,19 @@ class _BatchTrace:
         # the poses always (the path); the poses of every step ("T") for the pose errors
         self.keep = None if keep is None else set(keep) | {"_pose"} | ({"T"} if self.pose_errors else set())
         self.columns: dict[str, np.ndarray] = {}
+        self.law_keys: set[str] = set()  # the columns the law's steps logged (recorded or not)
+        self.requested = None if keep is None else set(keep)
         self.put("_pose", 0, np.arange(B), T_initial)
+
+    def check_known(self) -> None:
+        """Refuse requested columns that are neither the loop's nor the law's (a misspelt name would
+        silently give no column), once the law has stepped."""
+        if self.requested is None or not self.law_keys:
+            return
+        unknown = self.requested - LOOP_TRACE_COLUMNS - self.law_keys
+        if unknown:
+            raise ConfigError(f"trace_columns: unknown {sorted(unknown)} (the loop's {sorted(LOOP_TRACE_COLUMNS)}, "
+                              f"the law's {sorted(self.law_keys)})")
 
     def put(self, key: str, k: int, index: np.ndarray, values: np.ndarray) -> None:
         if self.keep is not None and key not in self.keep:

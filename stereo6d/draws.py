@@ -79,6 +79,7 @@ def _from_section(cls, section: Mapping, spec: dict, name: str):
     d = schema.validate({k: section[k] for k in section if k in spec["keys"]}, spec, name)
     return cls(**{f.name: d[f.name] for f in fields(cls)})
 
+
 def _settings_schema(cls, specs: Mapping) -> dict:
     """The schema of a settings dataclass: each field's spec from ``specs`` (its type and bounds),
     with the field's default as the key's default (the defaults are written once, in the fields)."""

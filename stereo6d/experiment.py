@@ -495,14 +495,15 @@ def results_root(config: Mapping, out: str | Path | None = None, base: str | Pat
 
 
 def peak_memory_mb() -> dict[str, float] | None:
-    """Peak resident memory [MB] so far of this process (``main``) and of the largest of its finished
-    child processes (``largest_worker``: sweep workers; 0 when none ran), from ``getrusage``; None
-    where the platform has no ``resource`` module."""
+    """Peak resident memory [MB, 10^6 bytes] so far of this process (``main``) and of the largest of
+    its finished child processes (``largest_worker``: the local sweep workers; 0 when none ran, and
+    Ray's workers are not children), from ``getrusage``; None where the platform has no ``resource``
+    module."""
     try:
         import resource
     except ImportError:
         return None
-    scale = 1.0 / 1024.0 if sys.platform != "darwin" else 1.0 / 1024.0**2  # ru_maxrss: KiB on Linux, bytes on macOS
+    scale = 1024.0 / 1e6 if sys.platform != "darwin" else 1.0 / 1e6  # ru_maxrss: KiB on Linux, bytes on macOS
     return {"main": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * scale,
             "largest_worker": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * scale}
 

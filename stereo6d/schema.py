@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from stereo6d.camera import MAX_INTRINSIC_PX
 from stereo6d.checks import as_array, as_transform
 from stereo6d.errors import ConfigError, ShapeError
 from stereo6d.plugins import check_method_name
@@ -417,10 +418,10 @@ METHOD = {**string(), "checks": (check_method_name(METHODS),)}
 
 CAMERA = obj(
     {
-        "fx": number(gt=0),
-        "fy": number(gt=0),
-        "cx": number(),
-        "cy": number(),
+        "fx": number(gt=0, le=MAX_INTRINSIC_PX),
+        "fy": number(gt=0, le=MAX_INTRINSIC_PX),
+        "cx": number(ge=-MAX_INTRINSIC_PX, le=MAX_INTRINSIC_PX),
+        "cy": number(ge=-MAX_INTRINSIC_PX, le=MAX_INTRINSIC_PX),
         "width": integer(gt=0),
         "height": integer(gt=0),
     }

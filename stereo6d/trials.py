@@ -629,8 +629,14 @@ def prepare_batch(items: Sequence[tuple[Any, int]], method: str, options: Mappin
     if controllers is None:
         controllers = [build_controller(method, ts, trial, plant, {**ts.controller.options, **(options or {})})
                        for ts, trial, plant in zip(sets, trials, plants)]
-    elif len(controllers) != len(items):
-        raise ConfigError(f"batch: expected one controller per trial ({len(items)}), got {len(controllers)}")
+    else:
+        if options:
+            raise ConfigError("batch: options are the factory's; prebuilt controllers carry theirs")
+        if len(controllers) != len(items):
+            raise ConfigError(f"batch: expected one controller per trial ({len(items)}), got {len(controllers)}")
+        expected = _controller_class(method)
+        if not all(isinstance(c, expected) for c in controllers):
+            raise ConfigError(f"batch: the controllers of {method!r} must be {expected.__name__} objects")
     desired = [plant.features_at(trial.T_desired) for plant, trial in zip(plants, trials)]
     uv_desired = np.stack([np.stack([v.uv for v in obs.views]) for obs in desired])
     T_desired = np.stack([trial.T_desired for trial in trials])
@@ -649,6 +655,18 @@ def prepare_batch(items: Sequence[tuple[Any, int]], method: str, options: Mappin
     else:
         law = PBVSBatch(controllers)
     return plant, law, first.controller.loop_settings(), uv_desired, T_desired
+
+
+def _controller_class(method: str) -> type:
+    """The single-trial controller class a built-in batched method's factory returns."""
+    from stereo6d.control.ibvs import IBVS
+    from stereo6d.control.partitioned import PartitionedIBVS
+    from stereo6d.control.pbvs import PBVSStereo
+    from stereo6d.control.sixd import SixDController
+    from stereo6d.control.two_half_d import TwoHalfDStereo
+
+    return {"6d": SixDController, "6d-smc": SixDController, "ibvs": IBVS, "ibvs-est": IBVS, "ibvs-mean": IBVS,
+            "ibvs-partitioned": PartitionedIBVS, "2.5d": TwoHalfDStereo, "pbvs": PBVSStereo}[method]
 
 
 def run_trials_batched(items: Sequence[tuple[Any, int]], method: str, options: Mapping[str, Any] | None = None,

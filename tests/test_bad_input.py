@@ -280,7 +280,7 @@ def _short_trials(tmp_path: Path, doc: dict | None = None) -> Path:
     [
         (lambda d: d.update(setup=["eye_in_hand_mono"]), "setup: expected one of"),
         (lambda d: d.update(setup={"a": 1}), "setup: expected one of"),
-        (lambda d: d["camera"].update(fx="800"), "camera.fx: expected a number > 0, got '800'"),
+        (lambda d: d["camera"].update(fx="800"), "camera.fx: expected a number > 0 and <= 10000000.0, got '800'"),
         (lambda d: d.update(target_points=[["0", 0, 3]] * 4), "target_points[0][0]: expected a number"),
         (lambda d: d["trials"][0].update(T_target_camera_initial=[[1e400] * 4] * 4), "expected a finite number"),
     ],

@@ -73,6 +73,7 @@ def _assert_same(sets, method, options=None, traces=False):
         assert b.row["success"] == a.row["success"]
         for key in ROW_KEYS:
             assert b.row[key] == pytest.approx(a.row[key], abs=1e-9, rel=0, nan_ok=True), (a.row["id"], key)
+        np.testing.assert_array_equal(b.T_true[-1], a.T_true[-1], err_msg=a.row["id"])  # the same arithmetic, to the bit
     return single, batched
 
 
@@ -118,6 +119,17 @@ def test_partitioned_stops_and_traces_are_the_same():
     for a, b in zip(noisy, batched):
         for key in ("command", "cond", "theta_z_error_rad", "log_sigma_ratio", "depth_mean_m"):
             np.testing.assert_allclose(b.result.trace[key], a.result.trace[key], rtol=0, atol=1e-9, err_msg=key)
+
+
+def test_partitioned_octagon_marker_with_lost_features():
+    """Eight marker points: a trial whose law is undefined (a point behind a camera) is masked out,
+    not computed on a stand-in polygon whose points coincide."""
+    k = np.arange(8) * np.pi / 4.0
+    octagon = (0.05 * np.stack([np.cos(k), np.sin(k), np.zeros(8)], axis=1)).tolist()
+    sets = [parse_trial_set({**_as_dict(ts), "marker_points": octagon})
+            for ts in _trial_sets(6, seed=5, max_steps=150, gain=250.0, spread_m=0.5)]
+    single, _ = _assert_same(sets, "ibvs-partitioned")
+    assert any(r.row["status"] == "features_lost" for r in single)
 
 
 def test_partitioned_trials_with_different_segments():
@@ -178,9 +190,16 @@ def test_prebuilt_controllers_step_as_built_ones():
     built = [build_controller("pbvs", ts, ts.trials[0], make_plant(ts, ts.trials[0]), {}) for ts in sets]
     given = run_trials_batched([(ts, 0) for ts in sets], "pbvs", controllers=built)
     for a, b in zip(run_trials_batched([(ts, 0) for ts in sets], "pbvs"), given):
-        assert a.row == b.row or all(a.row[k] == b.row[k] or a.row[k] != a.row[k] for k in a.row)
+        assert a.row.keys() == b.row.keys()
+        for key, value in a.row.items():
+            assert b.row[key] == pytest.approx(value, abs=0, rel=0, nan_ok=True) if isinstance(value, float) else b.row[key] == value, key
     with pytest.raises(ConfigError, match="one controller per trial"):
         run_trials_batched([(ts, 0) for ts in sets], "pbvs", controllers=built[:2])
+    with pytest.raises(ConfigError, match="PBVSStereo"):
+        run_trials_batched([(ts, 0) for ts in sets], "pbvs", controllers=[build_controller("6d", ts, ts.trials[0], make_plant(ts, ts.trials[0]), {})
+                                                                          for ts in sets])
+    with pytest.raises(ConfigError, match="options"):
+        run_trials_batched([(ts, 0) for ts in sets], "pbvs", {"gain": 0.1}, controllers=built)
 
 
 def test_chosen_trace_columns_are_the_full_traces_columns():
@@ -192,6 +211,8 @@ def test_chosen_trace_columns_are_the_full_traces_columns():
         for key in b.result.trace:
             np.testing.assert_array_equal(b.result.trace[key], a.result.trace[key])
         np.testing.assert_array_equal(b.T_true, a.T_true)
+    with pytest.raises(ConfigError, match="comand"):
+        run_trials_batched([(ts, 0) for ts in sets], "ibvs", traces=True, trace_columns=("comand",))
 
 
 def test_cross3_is_numpys_cross():

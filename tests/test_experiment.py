@@ -185,7 +185,7 @@ def test_run_experiment_writes_a_complete_results_folder(tmp_path):
     assert not list(root.rglob("*.tmp"))  # atomic writes leave no temporaries
     import resource  # the peak memory is the process's own (a Python process holds tens of MB)
 
-    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024.0 / 1e6
     assert 10.0 < on_disk["peak_memory_mb"]["main"] <= own and on_disk["peak_memory_mb"]["largest_worker"] >= 0.0
 
 

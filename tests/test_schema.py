@@ -81,7 +81,8 @@ _NOT_RIGID = (np.diag([2.0, 1.0, 1.0, 1.0])).tolist()
 TRIAL_CASES = [
     # (file, key, new value, expected substring of the message)
     ("mono", "camera.fx", _DELETE, "camera.fx: missing"),
-    ("mono", "camera.fx", 0.0, "camera.fx: expected a number > 0, got 0.0"),
+    ("mono", "camera.fx", 0.0, "camera.fx: expected a number > 0 and <= 10000000.0, got 0.0"),
+    ("mono", "camera.fx", 8.05e302, "camera.fx: expected a number > 0 and <= 10000000.0, got 8.05e+302"),
     ("mono", "camera.fy", -800, "camera.fy: expected a number > 0"),
     ("mono", "camera.cx", float("nan"), "camera.cx: expected a finite number"),
     ("mono", "camera.width", 640.5, "camera.width: expected an integer"),

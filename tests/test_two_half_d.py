@@ -15,7 +15,6 @@ from stereo6d import se3
 from stereo6d.control.pbvs import rigid_align
 from stereo6d.control.two_half_d import (
     TwoHalfDStereo,
-    diagonal_intersection,
     diagonal_intersection_batch,
     interaction_matrix,
     measure_batch,
@@ -71,9 +70,11 @@ def test_reference_point_is_the_projected_marker_centre():
         T = _pose_in_view(rng)
         uv = ts.rig.left.project(se3.transform_points(T, MARKER))
         oracle, _ = cv2.projectPoints(se3.transform_points(T, MARKER.mean(0)[None]), np.zeros(3), np.zeros(3), K, None)
-        np.testing.assert_allclose(diagonal_intersection(uv), oracle.reshape(2), atol=1e-9)
-    with pytest.raises(DegenerateGeometryError):
-        diagonal_intersection(np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0]]))
+        point, ok = diagonal_intersection_batch(uv)
+        assert ok
+        np.testing.assert_allclose(point, oracle.reshape(2), atol=1e-9)
+    point, ok = diagonal_intersection_batch(np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0]]))
+    assert not ok and np.isnan(point).all()
 
 
 @pytest.mark.parametrize("calibrated", [True, False])

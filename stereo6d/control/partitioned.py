@@ -192,8 +192,10 @@ def partitioned_twist(
         log_sigma_ratio = 0.5 * np.log(np.abs(A)) - log_sigma_desired
     ok = np.isfinite(log_sigma_ratio) & (np.sum(d * d, axis=-1) > 0)
     theta_error = wrap_angle(segment_angle(uv_ref, pair) - theta_desired)
-    # the degenerate trials' rows are computed on a unit square (their results are discarded)
-    uv_safe = np.where(ok[:, None, None], uv_ref, np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])[np.arange(n_points) % 4])
+    # the degenerate trials' rows are computed on a regular polygon (no two points coincide; their
+    # results are discarded)
+    k = 2.0 * np.pi * np.arange(n_points) / n_points
+    uv_safe = np.where(ok[:, None, None], uv_ref, np.stack([np.cos(k), np.sin(k)], axis=-1))
     L_ref = J[:, : 2 * n_points]
     J_theta, J_log_sigma = segment_angle_jacobian(uv_safe, L_ref, pair), log_sigma_jacobian(uv_safe, L_ref)
     a_theta, a_sigma = J_theta[:, 5], J_log_sigma[:, 2]
@@ -202,7 +204,7 @@ def partitioned_twist(
     with np.errstate(divide="ignore", invalid="ignore"):
         xi_z[:, 0] = np.where(ok, -gain * log_sigma_ratio / a_sigma, 0.0)
         xi_z[:, 1] = np.where(ok, -gain * theta_error / a_theta, 0.0)
-    # ibvs_velocity gives -gain J_xy^+ r; r = e + J_z xi_z / gain makes it J_xy^+ (-gain e - J_z xi_z)
+    # ibvs_velocity_batch gives -gain J_xy^+ r; r = e + J_z xi_z / gain makes it J_xy^+ (-gain e - J_z xi_z)
     r = e + matvec(J[:, :, list(Z_COLUMNS)], xi_z) / gain[:, None]
     xi_xy, cond = ibvs_velocity_batch(J[:, :, list(XY_COLUMNS)], np.where(ok[:, None], r, 0.0), gain, solver,
                                       np.broadcast_to(np.asarray(damping, float), gain.shape))

@@ -63,8 +63,7 @@ from stereo6d.checks import as_array, as_transform
 from stereo6d.control.partitioned import twist_map_inv
 from stereo6d.control.pbvs import non_collinear, rigid_align_batch
 from stereo6d.errors import ConfigError, DegenerateGeometryError
-from stereo6d.linalg import cross3
-from stereo6d.linalg import matvec
+from stereo6d.linalg import cross3, matvec
 from stereo6d.plants import CommandKind, JointState, Observation, require_visible_pixels
 from stereo6d.runner import ControlOutput
 from stereo6d.stereo import RigBatch, StereoRig
@@ -81,24 +80,6 @@ def diagonal_intersection_batch(uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     with np.errstate(invalid="ignore", divide="ignore"):
         ok = np.abs(p[..., 2]) > 1e-12 * np.maximum(scale, 1.0)
         return np.where(ok[..., None], p[..., :2] / p[..., 2:3], np.nan), ok
-
-
-def diagonal_intersection(uv: np.ndarray) -> np.ndarray:
-    """:func:`diagonal_intersection_batch` raising: the intersections (..., 2) px of the diagonals of
-    image quadrilaterals (..., 4, 2) px.
-
-    Raises
-    ------
-    DegenerateGeometryError
-        Not (..., 4, 2) pixels, or parallel diagonals (a degenerate quadrilateral).
-    """
-    uv = np.asarray(uv, float)
-    if uv.shape[-2:] != (4, 2):
-        raise DegenerateGeometryError(f"diagonal_intersection: expected (..., 4, 2) pixels, got {uv.shape}")
-    point, ok = diagonal_intersection_batch(uv)
-    if not ok.all():
-        raise DegenerateGeometryError("diagonal_intersection: the diagonals are parallel")
-    return point
 
 
 def measure_batch(rigs: RigBatch, index: np.ndarray, uv_l: np.ndarray, uv_r: np.ndarray
@@ -307,7 +288,6 @@ class TwoHalfDStereo:
 
 __all__ = [
     "TwoHalfDStereo",
-    "diagonal_intersection",
     "diagonal_intersection_batch",
     "interaction_matrix",
     "measure_batch",

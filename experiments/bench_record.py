@@ -9,7 +9,8 @@ timed alternately, ``--rounds`` times, so that both see the same machine load; t
     python -m experiments.bench_record --mvtb-python /tmp/venv_mvtb/bin/python --out docs/results/full/bench_monte_carlo
 
 Writes ``summary.json`` (``metrics``: ``rounds`` the figures of each round, ``median`` of each key,
-``ratio_mvtb_over_6d`` and ``ratio_mvtb_over_ibvs`` of the medians, ``e2_full_s``, ``single_trial``,
+``ratio_mvtb_over_6d`` and ``ratio_mvtb_over_ibvs`` of the medians, ``bounds`` (:func:`_bounds`),
+``e2_full_s``, ``single_trial``,
 ``e2_large``: ``n_trials``, ``wall_time_s``, ``peak_memory_mb``, ``success_rate`` per method) and
 ``provenance.json``. Without ``--mvtb-python`` the peer is not timed (its keys are absent).
 """
@@ -42,6 +43,18 @@ def _mvtb_step_us(python: str) -> float:
     return float(json.loads(done.stdout.strip().splitlines()[-1])["mvtb_ibvs_step_us"])
 
 
+def _bounds() -> dict:
+    """What bounds the batched step: the cost of a 6D step at one trial (the calls, shared by all the
+    trials of a batch), and numpy's batched SVD of 500 stacked stereo interaction matrices (16 x 6)."""
+    import numpy as np
+
+    from stereo6d.bench import mc_trial_step_us, median_us
+
+    J = np.random.default_rng(0).normal(size=(500, 16, 6))
+    return {"sixd_step_one_trial_us": mc_trial_step_us("6d", 3.0, n_trials=1),
+            "svd_500_16x6_us": median_us(lambda: np.linalg.svd(J, full_matrices=False), n=50)}
+
+
 def _large_e2(n_trials: int) -> dict:
     from experiments import config_path
     from stereo6d.experiment import load_config, parse_assignment, run_experiment
@@ -67,6 +80,7 @@ def record(mvtb_python: str | None, rounds: int, n_trials: int) -> dict:
     if mvtb_python:
         metrics["ratio_mvtb_over_6d"] = median["mvtb_ibvs_step_us"] / median["mc_6d_trial_step_us"]
         metrics["ratio_mvtb_over_ibvs"] = median["mvtb_ibvs_step_us"] / median["mc_ibvs_trial_step_us"]
+    metrics["bounds"] = _bounds()
     metrics["e2_full_s"] = run_benchmarks(["e2_full_s"])["e2_full_s"]
     metrics["single_trial"] = run_benchmarks(list(SINGLE_TRIAL_KEYS))
     if n_trials > 0:

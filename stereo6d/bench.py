@@ -190,7 +190,7 @@ def e2_trial_sets(n_trials: int, controller: dict) -> list:
     return [parse_trial_set(case["trial_set"]) for case in suite["cases"]]
 
 
-def _mc_trial_step_us(method: str, gain: float, n_trials: int = 500, n_steps: int = 200) -> float:
+def mc_trial_step_us(method: str, gain: float, n_trials: int = 500, n_steps: int = 200) -> float:
     """Wall time [us] per trial per control step of ``n_trials`` E2 trials stepped together by
     :func:`stereo6d.batch.run_batch` (vision every step, no trace), the median of 3 runs of
     ``n_steps`` steps from the start after a warm-up run; the feature tolerance is never reached,
@@ -211,11 +211,11 @@ def _mc_trial_step_us(method: str, gain: float, n_trials: int = 500, n_steps: in
 
 def mc_6d_trial_step_us() -> float:
     """Cost [us] per trial per control step of the proportional 6D law, 500 E2 trials stepping
-    together (:func:`_mc_trial_step_us`). Key ``mc_6d_trial_step_us``."""
-    return _mc_trial_step_us("6d", 3.0)
+    together (:func:`mc_trial_step_us`). Key ``mc_6d_trial_step_us``."""
+    return mc_trial_step_us("6d", 3.0)
 
 
 def mc_ibvs_trial_step_us() -> float:
     """Cost [us] per trial per control step of stacked stereo IBVS (current L, true depths), 500 E2
-    trials stepping together (:func:`_mc_trial_step_us`). Key ``mc_ibvs_trial_step_us``."""
-    return _mc_trial_step_us("ibvs", 3.0)
+    trials stepping together (:func:`mc_trial_step_us`). Key ``mc_ibvs_trial_step_us``."""
+    return mc_trial_step_us("ibvs", 3.0)

@@ -26,7 +26,7 @@ PBVS with another marker model, say), then stepped on arrays:
 * ``ibvs``, ``ibvs-est``, ``ibvs-mean`` (:class:`IBVSBatch`): stacked ``L M`` of :func:`stereo6d.features.interaction_matrices`
   and :func:`stereo6d.control.ibvs.stereo_twist_maps`, a batched SVD pseudo-inverse;
 * ``ibvs-partitioned`` (:class:`PartitionedBatch`): the point part's ``J_x`` as ``ibvs``, the law of
-  :func:`stereo6d.control.partitioned.partitioned_twist` (the single-trial controller's);
+  :func:`stereo6d.control.partitioned.stereo_partitioned_commands` (the single-trial controller's);
 * ``pbvs`` (:class:`PBVSBatch`): triangulation, Kabsch through a batched SVD
   (:func:`stereo6d.control.pbvs.rigid_align_batch`), the ``lambda`` fraction of the remaining motion;
 * ``2.5d`` (:class:`TwoHalfDBatch`): the functions of :mod:`stereo6d.control.two_half_d` that its
@@ -237,7 +237,7 @@ class SixDBatch:
 class IBVSBatch:
     """Stacked stereo eye-to-hand IBVS (:class:`stereo6d.control.ibvs.IBVS`) of B trials."""
 
-    def __init__(self, controllers: Sequence, plant: EndEffectorBatch):
+    def __init__(self, controllers: Sequence):
         from stereo6d.control.ibvs import DepthMode, InteractionMatrix
 
         first = controllers[0]
@@ -319,11 +319,11 @@ class IBVSBatch:
 class PartitionedBatch:
     """XY/Z-partitioned stereo IBVS (:class:`stereo6d.control.partitioned.PartitionedIBVS`) of B
     trials: the point part's ``J_x`` by :class:`IBVSBatch`, the law by
-    :func:`stereo6d.control.partitioned.partitioned_twist`."""
+    :func:`stereo6d.control.partitioned.stereo_partitioned_commands`."""
 
-    def __init__(self, controllers: Sequence, plant: EndEffectorBatch):
+    def __init__(self, controllers: Sequence):
         self.pairs = np.array([c.pair for c in controllers])  # (B, 2): each trial's longest desired segment
-        self.points = IBVSBatch([c.point for c in controllers], plant)
+        self.points = IBVSBatch([c.point for c in controllers])
         self.R_c_b_left = self.points.R_c_b[:, 0]  # the assumed left camera orientation
         self.theta_desired = np.array([c._theta_desired for c in controllers])
         self.log_sigma_desired = np.array([c._log_sigma_desired for c in controllers])
@@ -332,28 +332,26 @@ class PartitionedBatch:
                                        for c in controllers])
 
     def step(self, index: np.ndarray, uv: np.ndarray, P_c: np.ndarray, dt: float) -> LawStep:
-        from stereo6d.control.partitioned import partitioned_twist, twist_map_inv
+        from stereo6d.control.partitioned import stereo_partitioned_commands
 
         points = self.points
         J, ok, depth_mean, P = points.point_jacobian(index, uv, P_c)
         c = self.c_desired[index] if P is None else np.where(ok[:, None], P[:, 0].mean(axis=1), 0.0)
-        M_inv = twist_map_inv(self.R_c_b_left[index], c)
-        J = np.matmul(J, M_inv)  # s_dot = J_x u = J_x M_l^-1 xi
         uv_ok = np.where(ok[:, None, None, None], uv, 0.0)
         e = np.where(ok[:, None], uv.reshape(len(index), -1) - points.s_desired[index], 0.0)
         n = len(index)
-        xi, cond, ok_law = np.zeros((n, 6)), np.zeros(n), np.zeros(n, bool)
+        u, cond, ok_law = np.zeros((n, 6)), np.zeros(n), np.zeros(n, bool)
         log = {"theta_z_error_rad": np.zeros(n), "log_sigma_ratio": np.zeros(n)}
         pairs = self.pairs[index]
         for pair in np.unique(pairs, axis=0):  # the trials of one segment together
             rows = np.flatnonzero((pairs == pair).all(axis=1))
             sub = index[rows]
-            xi[rows], cond[rows], sub_log, ok_law[rows] = partitioned_twist(
+            u[rows], cond[rows], sub_log, ok_law[rows] = stereo_partitioned_commands(
                 J[rows], e[rows], uv_ok[rows, 0], (int(pair[0]), int(pair[1])), self.theta_desired[sub],
-                self.log_sigma_desired[sub], points.gain[sub], points.solver, points.damping[sub])
+                self.log_sigma_desired[sub], points.gain[sub], points.solver, points.damping[sub], self.R_c_b_left[sub], c[rows])
             for key, value in sub_log.items():
                 log[key][rows] = value
-        return LawStep(matvec(M_inv, xi), ok & ok_law, cond, {"cond": cond, "depth_mean_m": depth_mean, **log})
+        return LawStep(u, ok & ok_law, cond, {"cond": cond, "depth_mean_m": depth_mean, **log})
 
     def applied(self, index: np.ndarray, command: np.ndarray) -> None:
         """The partitioned law keeps no state."""

@@ -634,9 +634,6 @@ def prepare_batch(items: Sequence[tuple[Any, int]], method: str, options: Mappin
             raise ConfigError("batch: options are the factory's; prebuilt controllers carry theirs")
         if len(controllers) != len(items):
             raise ConfigError(f"batch: expected one controller per trial ({len(items)}), got {len(controllers)}")
-        expected = _controller_class(method)
-        if not all(isinstance(c, expected) for c in controllers):
-            raise ConfigError(f"batch: the controllers of {method!r} must be {expected.__name__} objects")
     desired = [plant.features_at(trial.T_desired) for plant, trial in zip(plants, trials)]
     uv_desired = np.stack([np.stack([v.uv for v in obs.views]) for obs in desired])
     T_desired = np.stack([trial.T_desired for trial in trials])
@@ -644,29 +641,25 @@ def prepare_batch(items: Sequence[tuple[Any, int]], method: str, options: Mappin
     rngs = [_trial_rng(ts, i) for ts, i in items]
     plant = EndEffectorBatch(intrinsics, size, T_c_b, first.points, np.stack([t.T_initial for t in trials]),
                              first.pixel_noise_px, rngs, p_b_cl=np.stack([ts.T_b_cl[:3, 3] for ts in sets]))
-    if method in ("6d", "6d-smc"):
-        law = SixDBatch(controllers)
-    elif method in ("ibvs", "ibvs-est", "ibvs-mean"):
-        law = IBVSBatch(controllers, plant)
-    elif method == "ibvs-partitioned":
-        law = PartitionedBatch(controllers, plant)
-    elif method == "2.5d":
-        law = TwoHalfDBatch(controllers)
-    else:
-        law = PBVSBatch(controllers)
-    return plant, law, first.controller.loop_settings(), uv_desired, T_desired
+    return plant, _batched_law(method, controllers), first.controller.loop_settings(), uv_desired, T_desired
 
 
-def _controller_class(method: str) -> type:
-    """The single-trial controller class a built-in batched method's factory returns."""
+def _batched_law(method: str, controllers: Sequence):
+    """The batched law of ``method`` over its single-trial controllers (one per trial), which must be
+    of the class the method's factory builds (prebuilt ones are checked: ConfigError)."""
     from stereo6d.control.ibvs import IBVS
     from stereo6d.control.partitioned import PartitionedIBVS
     from stereo6d.control.pbvs import PBVSStereo
     from stereo6d.control.sixd import SixDController
     from stereo6d.control.two_half_d import TwoHalfDStereo
 
-    return {"6d": SixDController, "6d-smc": SixDController, "ibvs": IBVS, "ibvs-est": IBVS, "ibvs-mean": IBVS,
-            "ibvs-partitioned": PartitionedIBVS, "2.5d": TwoHalfDStereo, "pbvs": PBVSStereo}[method]
+    law, controller = {"6d": (SixDBatch, SixDController), "6d-smc": (SixDBatch, SixDController), "ibvs": (IBVSBatch, IBVS),
+                       "ibvs-est": (IBVSBatch, IBVS), "ibvs-mean": (IBVSBatch, IBVS),
+                       "ibvs-partitioned": (PartitionedBatch, PartitionedIBVS), "2.5d": (TwoHalfDBatch, TwoHalfDStereo),
+                       "pbvs": (PBVSBatch, PBVSStereo)}[method]
+    if not all(isinstance(c, controller) for c in controllers):
+        raise ConfigError(f"batch: the controllers of {method!r} must be {controller.__name__} objects")
+    return law(controllers)
 
 
 def run_trials_batched(items: Sequence[tuple[Any, int]], method: str, options: Mapping[str, Any] | None = None,

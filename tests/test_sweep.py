@@ -106,12 +106,18 @@ def test_two_processes_give_the_results_of_one(tmp_path):
     assert len({tuple(r["result"]["draws"]) for r in serial}) == 6  # every trial has its own stream
 
 
-def test_a_rerun_skips_finished_trials_and_redoes_changed_ones(tmp_path):
+def _stopped_at_t03(tmp_path: Path):
+    """A sweep of 5 trials whose task failed on t03: (config, results folder, execution log)."""
     log = tmp_path / "log.txt"
     config = load_config(_write_config(tmp_path, n=5, log=str(log), fail_on="t03"))
     out = ResultsDir(tmp_path / "out")
     with pytest.raises(RuntimeError, match="t03"):
         run_sweep(config, out)
+    return config, out, log
+
+
+def test_a_rerun_skips_finished_trials_and_redoes_changed_ones(tmp_path):
+    config, out, log = _stopped_at_t03(tmp_path)
     assert sorted(p.stem for p in (tmp_path / "out" / "trials").glob("*.json")) == ["t00", "t01", "t02"]
     config["sweep"]["fail_on"] = ""  # what the task does changed: every key changes...
     log.write_text("")
@@ -124,11 +130,7 @@ def test_a_rerun_skips_finished_trials_and_redoes_changed_ones(tmp_path):
 
 
 def test_finished_only_reports_the_finished_trials_and_runs_none(tmp_path):
-    log = tmp_path / "log.txt"
-    config = load_config(_write_config(tmp_path, n=5, log=str(log), fail_on="t03"))
-    out = ResultsDir(tmp_path / "out")
-    with pytest.raises(RuntimeError, match="t03"):
-        run_sweep(config, out)
+    config, out, log = _stopped_at_t03(tmp_path)
     log.write_text("")
     config["sweep"]["finished_only"] = True  # an execution key: the finished trials keep their keys
     records = run_sweep(config, out)

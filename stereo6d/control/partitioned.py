@@ -214,6 +214,35 @@ def partitioned_twist(
     return xi, cond, {"theta_z_error_rad": theta_error, "log_sigma_ratio": log_sigma_ratio}, ok
 
 
+def stereo_partitioned_commands(J_x, e, uv_ref, pair, theta_desired, log_sigma_desired, gain, solver, damping,
+                                R_c_b: np.ndarray, c_c: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray], np.ndarray]:
+    """The stereo eye-to-hand form of :func:`partitioned_twist` (module docstring) for n trials: the
+    law in the left camera's twist ``xi`` of ``J = J_x M_l^-1``, then the command ``u = M_l^-1 xi``.
+
+    Parameters
+    ----------
+    J_x : (n, M, 6)
+        Stacked ``[L_l M_l; L_r M_r]`` (:func:`stereo6d.control.ibvs.stereo_interaction_matrix`).
+    e, uv_ref, pair, theta_desired, log_sigma_desired, gain, solver, damping
+        As :func:`partitioned_twist`.
+    R_c_b : (n, 3, 3)
+        The assumed orientation of the base frame in the left camera.
+    c_c : (n, 3) m
+        The control point (the marker centroid) in the left camera.
+
+    Returns
+    -------
+    u : (n, 6)
+        Centroid velocity and angular velocity, base frame [m/s, rad/s].
+    cond, log, ok
+        As :func:`partitioned_twist`.
+    """
+    M_inv = twist_map_inv(R_c_b, c_c)
+    xi, cond, log, ok = partitioned_twist(np.matmul(J_x, M_inv), e, uv_ref, pair, theta_desired, log_sigma_desired, gain,
+                                          solver, damping)
+    return matvec(M_inv, xi), cond, log, ok
+
+
 def twist_map_inv(R_c_b: np.ndarray, c_c: np.ndarray) -> np.ndarray:
     """``M^-1`` (..., 6, 6) of :func:`stereo6d.control.ibvs.stereo_twist_map` in closed form, over
     leading batch axes: the body twist about the camera origin (camera frame) to the end-effector
@@ -296,20 +325,20 @@ class PartitionedIBVS:
         uvs = [require_visible_pixels(v, f"views[{k}]") for k, v in enumerate(obs.views[: len(p.cameras)])]
         e = np.concatenate(uvs, axis=None) - self._s_desired
         J, depth_mean, depths = p.interaction_at(uvs)
-        M_inv = None
-        if p.nominal_rig is not None:
+        args = (J[None], e[None], uvs[0][None], self.pair, np.array([self._theta_desired]), np.array([self._log_sigma_desired]),
+                np.array([p.gain]), p.solver, p.damping)
+        if p.nominal_rig is None:
+            u, cond, log, ok = partitioned_twist(*args)
+        else:
             if depths is None:  # the DESIRED matrix: the control point at the goal
                 P_l = p.cameras[0].back_project(p.uv_desired[0], p.Z_desired[0])
             else:
                 P_l = depths[1][0] if depths[1] is not None else p.cameras[0].back_project(uvs[0], depths[0][0])
-            M_inv = twist_map_inv(p.T_b_cl_nominal[:3, :3].T, P_l.mean(axis=0))
-            J = J @ M_inv  # s_dot = J_x u = J_x M_l^-1 xi
-        xi, cond, log, ok = partitioned_twist(J[None], e[None], uvs[0][None], self.pair, np.array([self._theta_desired]),
-                                              np.array([self._log_sigma_desired]), np.array([p.gain]), p.solver, p.damping)
+            u, cond, log, ok = stereo_partitioned_commands(*args, p.T_b_cl_nominal[:3, :3].T[None], P_l.mean(axis=0)[None])
         if not ok[0]:
             raise DegenerateGeometryError("partitioned IBVS: degenerate z features (a zero-area polygon, the segment's points "
                                           "coinciding, or a vanishing sensitivity)")
-        u = xi[0] if M_inv is None else matvec(M_inv, xi[0])
+        u = u[0]
         return ControlOutput(u, None, {"cond": float(cond[0]), "depth_mean_m": depth_mean,
                                        "theta_z_error_rad": float(log["theta_z_error_rad"][0]),
                                        "log_sigma_ratio": float(log["log_sigma_ratio"][0])})
@@ -326,6 +355,7 @@ __all__ = [
     "polygon_area",
     "segment_angle",
     "segment_angle_jacobian",
+    "stereo_partitioned_commands",
     "twist_map_inv",
     "wrap_angle",
 ]

@@ -478,7 +478,11 @@ def run_batch(plant: EndEffectorBatch, law, settings: LoopSettings, uv_desired: 
         t = k * dt
         all_visible = visible.all(axis=(1, 2))
         err = _feature_errors(uv, uv_desired[active])
-        depth_ratio = P_c[:, 0, :, 2].mean(axis=1) / initial_depth[active]
+        # a start with the points at the camera's centre (mean depth 0) has no depth scale to diverge
+        # from (the runner's rule)
+        start_depth = initial_depth[active]
+        depth_ratio = P_c[:, 0, :, 2].mean(axis=1) / np.where(start_depth > 0, start_depth, 1.0)
+        depth_ratio[~(start_depth > 0)] = 1.0
         # the frame's stopping rules, in the runner's order
         stop = np.zeros(len(active), bool)
         codes: list[tuple[np.ndarray, Status, Any]] = []

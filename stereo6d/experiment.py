@@ -225,6 +225,7 @@ def validate(config: Mapping) -> None:
 
     Both raise :class:`ConfigError` naming the dotted key, what was expected and what was found.
     """
+    schema.check_depth(config, "<config>")  # an in-process config is not bounded by a file reader
     module = _import(config["experiment"]["entry"].partition(":")[0], "experiment.entry")
     sections = getattr(module, "CONFIG_SCHEMA", None)
     if sections is not None:

@@ -22,6 +22,7 @@ import codecs
 import json
 import math
 import re
+import reprlib
 import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -160,8 +161,14 @@ def validate(data: Any, schema: dict, path: str = "") -> Any:
     return value
 
 
+#: ``repr`` of a refused value, bounded in depth and length (a plain ``repr`` recurses once per
+#: nesting level of an in-process document).
+_GOT_REPR = reprlib.Repr()
+_GOT_REPR.maxlevel, _GOT_REPR.maxstring, _GOT_REPR.maxother = 3, 50, 50
+
+
 def _got(x: Any) -> str:
-    text = repr(x)
+    text = _GOT_REPR.repr(x)
     return text if len(text) <= 60 else text[:57] + "..."
 
 
@@ -581,6 +588,7 @@ def validate_trial_set(data: Any, path: str = "") -> dict:
     Returns the resolved dict (transforms and points as ndarrays). Raises :class:`ConfigError`.
     """
     prefix = path + "." if path else ""
+    check_depth(data, path or "<trial set>")  # an in-process document is not bounded by a file reader
     if not isinstance(data, Mapping) or "setup" not in data:
         raise ConfigError(f"{prefix}setup: missing (expected one of {list(TRIAL_SETS)})")
     one_of(data["setup"], list(TRIAL_SETS), prefix + "setup")

@@ -313,3 +313,26 @@ def test_a_sweep_of_batches_on_processes_and_ray_gives_the_single_trial_rows(tmp
             assert (b["result"]["status"], b["result"]["steps"]) == (a["result"]["status"], a["result"]["steps"])
             for key in ROW_KEYS:
                 assert b["result"][key] == pytest.approx(a["result"][key], abs=1e-9, nan_ok=True)
+
+
+def test_a_start_at_mean_depth_zero_stops_as_the_runner_does():
+    """The marker edge-on through the left camera's centre (point depths +-0.04 m, mean exactly 0:
+    a camera frame of exact entries): no depth scale to diverge from. The runner's rule (a depth
+    ratio of 1) holds in the batch too, without a 0/0."""
+    import warnings
+
+    R_b_cl = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    T_b_cl = se3.make_T(R_b_cl, [0.0, 0.0, 0.0])
+    R_edge_on = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+    d = _as_dict(_trial_sets(1, seed=3)[0])
+    d["rig"]["T_b_cl"] = d["nominal_rig"]["T_b_cl"] = T_b_cl.tolist()
+    d["trials"][0]["T_b_ee_desired"] = (T_b_cl @ se3.make_T(np.diag([1.0, -1.0, -1.0]), [0.0, 0.0, 1.0])).tolist()
+    d["trials"][0]["T_b_ee_initial"] = (T_b_cl @ se3.make_T(R_edge_on, [0.0, 0.0, 0.0])).tolist()
+    ts = parse_trial_set(d)
+    for method in ("6d", "ibvs", "2.5d"):
+        single = run_trial(ts, 0, method)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # the old batch divided 0 by 0 here
+            batched = run_trials_batched([(ts, 0)], method)[0]
+        assert single.row["status"] == batched.row["status"] == "features_lost", method
+        assert single.row["steps"] == batched.row["steps"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import sys
 
 import pytest
@@ -16,6 +17,8 @@ def test_bad_arguments_are_refused(tmp_path, capsys):
     assert not list(tmp_path.iterdir())
 
 
+@pytest.mark.skipif(importlib.util.find_spec("machinevisiontoolbox") is not None,
+                    reason="this interpreter has the Machine Vision Toolbox: the peer would be timed for real")
 def test_an_interpreter_without_the_toolbox_is_a_clear_error():
     # this interpreter has no machinevisiontoolbox: the peer's script fails, and the record says so
     with pytest.raises(SystemExit, match="bench_mvtb_ibvs.py failed: .*machinevisiontoolbox"):

@@ -183,10 +183,27 @@ def test_run_experiment_writes_a_complete_results_folder(tmp_path):
     assert trace["image_size"].tolist() == [[640, 480]]
     assert sorted(on_disk["files"]) == ["config.resolved.json", "provenance.json", "summary.json", "traces/drift.npz"]
     assert not list(root.rglob("*.tmp"))  # atomic writes leave no temporaries
-    import resource  # the peak memory is the process's own (a Python process holds tens of MB)
+    assert set(on_disk["peak_memory_mb"]) == {"main", "largest_worker"}
+    assert 10.0 < on_disk["peak_memory_mb"]["main"] and on_disk["peak_memory_mb"]["largest_worker"] >= 0.0
 
-    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024.0 / 1e6
-    assert 10.0 < on_disk["peak_memory_mb"]["main"] <= own and on_disk["peak_memory_mb"]["largest_worker"] >= 0.0
+
+def _proc_status_mb(field: str) -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return float(line.split()[1]) * 1024.0 / 1e6  # kB (KiB) -> 10^6 bytes
+    raise KeyError(field)
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="the kernel's own figures are read from /proc")
+def test_peak_memory_is_the_kernels_high_water_mark_and_the_largest_child():
+    from stereo6d.experiment import peak_memory_mb
+
+    main = peak_memory_mb()["main"]
+    # the kernel's high-water mark of this process, read independently of getrusage
+    assert _proc_status_mb("VmHWM") - 5.0 <= main <= _proc_status_mb("VmHWM") + 0.01
+    # a child that touches 300 MB: the largest finished child's peak includes it
+    subprocess.run([sys.executable, "-c", "b = b'x' * 300_000_000"], check=True)
+    assert peak_memory_mb()["largest_worker"] >= 300.0
 
 
 def test_failed_study_writes_a_failed_summary_and_raises(tmp_path):

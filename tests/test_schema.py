@@ -184,3 +184,32 @@ def test_load_file_reports_syntax_errors(tmp_path):
         schema.load_file(bad)
     with pytest.raises(ConfigError, match="expected a readable file"):
         schema.load_file(tmp_path / "missing.json")
+
+
+def _nested(depth: int):
+    node: dict = {}
+    for _ in range(depth):
+        node = {"a": node}
+    return node
+
+
+def test_in_process_documents_nested_too_deep_are_refused_not_recursed():
+    # a file reader stops at 32 levels; a dict built in Python reaches the validator directly, and
+    # formatting it in the message used to recurse once per level (RecursionError at ~1,000)
+    d = stereo_file()
+    d["seed"] = _nested(2000)
+    with pytest.raises(ConfigError, match=r"^seed\.a\.a.*: expected tables and lists nested at most 32 levels"):
+        trials.parse_trial_set(d)
+    from stereo6d.experiment import validate as validate_config
+
+    with pytest.raises(ConfigError, match="nested at most 32 levels"):
+        validate_config({"experiment": {"entry": "experiments.e1_pi_rotation:run"}, "x": _nested(2000)})
+
+
+def test_a_refused_value_is_shown_bounded():
+    d = stereo_file()
+    d["seed"] = _nested(20)  # within the depth limit: the message shows a bounded excerpt
+    with pytest.raises(ConfigError) as info:
+        trials.parse_trial_set(d)
+    text = str(info.value)
+    assert text.startswith("seed: expected an integer") and len(text) < 140 and "{'a': {'a'" in text

@@ -47,6 +47,39 @@ def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
     return np.pi - np.remainder(np.pi - a, 2.0 * np.pi)
 
 
+#: Half turns [rad]: an angle error within this of +-pi, or a rotation within it of pi, is a half
+#: turn, whose two equal ways round are told apart by :func:`angle_error` and
+#: :func:`stereo6d.se3.log_so3` by a fixed rule, so that every machine takes the same one. Rounding
+#: (1e-16 rad; a few 1e-15 through triangulation and SVD) lies far inside it; a rotation as close to
+#: a half turn as this is already equivalent to one within any measurement's resolution.
+HALF_TURN_TIE_RAD = 1e-6
+
+#: The rotation axis of a tied half turn points into this direction's half-space (any fixed
+#: direction would do; a generic one leaves no common axis on the boundary).
+HALF_TURN_AXIS_SIDE = np.array([1.0, 2.0, 3.0]) / np.sqrt(14.0)
+
+
+def angle_error(difference: np.ndarray | float) -> np.ndarray:
+    """Angle errors wrapped to [-pi, pi), the half turn decided alike on every machine.
+
+    A difference within :data:`HALF_TURN_TIE_RAD` of +-pi is taken as negative (``-|wrapped|``),
+    the end that the [-pi, pi) wrap of Corke & Hutchinson's partitioned scheme gives an exact half
+    turn: whether rounding leaves it at ``pi - 1e-16`` or ``-pi + 1e-16``, a law driving the error
+    to zero turns the same way. Elsewhere it equals :func:`wrap_angle`.
+
+    Parameters
+    ----------
+    difference : array_like, any shape, rad
+        Current minus desired angle.
+
+    Returns
+    -------
+    numpy.ndarray, same shape, rad, in [-pi, pi) and outside [pi - HALF_TURN_TIE_RAD, pi).
+    """
+    e = wrap_angle(difference)
+    return np.where(np.abs(e) > np.pi - HALF_TURN_TIE_RAD, -np.abs(e), e)
+
+
 def deg(x: np.ndarray | float) -> np.ndarray:
     """Radians to degrees, for logs and configs only."""
     return np.degrees(np.asarray(x, dtype=float))

@@ -18,6 +18,7 @@ import pinocchio as pin
 from scipy.spatial.transform import Rotation
 
 from stereo6d.checks import as_array
+from stereo6d.conventions import HALF_TURN_AXIS_SIDE, HALF_TURN_TIE_RAD
 from stereo6d.linalg import transform
 
 
@@ -116,11 +117,18 @@ def exp_so3_floats(wx: float, wy: float, wz: float) -> tuple[float, ...]:
 def log_so3(R: np.ndarray) -> np.ndarray:
     """Rotation vectors (..., 3) [rad] of rotation matrices (..., 3, 3); their norms lie in [0, pi].
     pinocchio's ``log3`` for one; for a stack the angle is ``atan2(|v|/2, (tr R - 1)/2)`` with
-    ``v = (R21 - R12, R02 - R20, R10 - R01)`` and, within 1e-3 rad of pi, the axis from the column of
-    ``R + I`` of largest norm (its sign from ``v``)."""
+    ``v = (R21 - R12, R02 - R20, R10 - R01)`` and, within 1e-3 rad of pi, where ``v`` loses its
+    digits, the axis from the largest column of ``u u^T = ((R + R^T)/2 - cos theta I) / (1 - cos
+    theta)`` (Rodrigues' formula without its antisymmetric part; its sign from ``v``).
+
+    A half turn has two logarithms, ``+-pi u``; within
+    :data:`~stereo6d.conventions.HALF_TURN_TIE_RAD` of pi, where ``v`` (of norm ``2 sin theta``)
+    is rounding, the one whose axis points into the half-space of
+    :data:`~stereo6d.conventions.HALF_TURN_AXIS_SIDE` is returned, on every machine alike."""
     R = np.asarray(R, dtype=float)
     if R.ndim == 2:
-        return pin.log3(R)
+        w = pin.log3(R)
+        return -w if _tied_half_turn(w) and w @ HALF_TURN_AXIS_SIDE < 0 else w
     v = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], axis=-1)
     s = 0.5 * np.linalg.norm(v, axis=-1)
     c = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0)
@@ -130,13 +138,21 @@ def log_so3(R: np.ndarray) -> np.ndarray:
     w = v * scale[..., None]
     near_pi = theta > np.pi - 1e-3
     if np.any(near_pi):
-        B = R[near_pi] + np.eye(3)
-        col = np.argmax(np.linalg.norm(B, axis=-2), axis=-1)
-        axis = np.take_along_axis(B, col[:, None, None], axis=-1)[..., 0]
+        Rn, cn = R[near_pi], c[near_pi, None, None]
+        uuT = (0.5 * (Rn + np.swapaxes(Rn, -1, -2)) - cn * np.eye(3)) / (1.0 - cn)
+        col = np.argmax(np.diagonal(uuT, axis1=-2, axis2=-1), axis=-1)
+        axis = np.take_along_axis(uuT, col[:, None, None], axis=-1)[..., 0]
         axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
-        sign = np.where(np.einsum("ni,ni->n", axis, v[near_pi]) < 0, -1.0, 1.0)
-        w[near_pi] = axis * (sign * theta[near_pi])[:, None]
+        side = np.where(_tied_half_turn(theta[near_pi, None] * axis), axis @ HALF_TURN_AXIS_SIDE,
+                        np.einsum("ni,ni->n", axis, v[near_pi]))
+        w[near_pi] = axis * (np.where(side < 0, -1.0, 1.0) * theta[near_pi])[:, None]
     return w
+
+
+def _tied_half_turn(w: np.ndarray) -> np.ndarray:
+    """Whether rotation vectors (..., 3) [rad] lie within the half-turn tie of pi (their sign is
+    rounding there)."""
+    return np.linalg.norm(w, axis=-1) > np.pi - HALF_TURN_TIE_RAD
 
 
 def exp_twist(xi: np.ndarray) -> np.ndarray:

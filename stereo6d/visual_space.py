@@ -49,6 +49,7 @@ import numpy as np
 from stereo6d import se3
 from stereo6d.camera import MIN_DEPTH
 from stereo6d.checks import as_array, as_transform
+from stereo6d.conventions import angle_error
 from stereo6d.errors import DegenerateGeometryError, ShapeError
 from stereo6d.features import point_interaction_matrix
 from stereo6d.linalg import transform
@@ -576,14 +577,16 @@ def _frame_of(X: np.ndarray):
 
 
 def visual_error(W_s: np.ndarray, W_sd: np.ndarray) -> np.ndarray:
-    """``dW = W_s - W_sd`` (..., 6) with the three angle rows wrapped to (-pi, pi] (method.md §3).
+    """``dW = W_s - W_sd`` (..., 6) with the three angle rows wrapped (method.md §3) by
+    :func:`stereo6d.conventions.angle_error`: to [-pi, pi), a half turn taken as ``-pi`` on every
+    machine.
 
     Parameters
     ----------
     W_s, W_sd : (..., 6) ``[x_s, y_s, z_s]`` px, ``[alpha_s, beta_s, gamma_s]`` rad.
     """
     dW = np.asarray(W_s, float) - W_sd
-    dW[..., 3:] = np.pi - np.remainder(np.pi - dW[..., 3:], 2.0 * np.pi)
+    dW[..., 3:] = angle_error(dW[..., 3:])
     return dW
 
 

@@ -8,7 +8,7 @@ import pytest
 
 from experiments import config_path
 from stereo6d.experiment import load_config, load_trace, run_experiment
-from study_reference import assert_matches_pinned
+from study_reference import assert_matches_reference
 
 pytestmark = pytest.mark.sim
 
@@ -25,9 +25,9 @@ def e6(tmp_path_factory):
     return out, run_experiment(load_config(config_path("e6_payload_chattering"), quick=True), out, progress=False)
 
 
-def test_quick_metrics_match_the_pinned_ones(e3, e6):
-    assert_matches_pinned(e3[0], "e3_smc")
-    assert_matches_pinned(e6[0], "e6_payload_chattering")
+def test_quick_metrics_stay_within_their_physical_bounds(e3, e6):
+    assert_matches_reference(e3[0], "e3_smc")
+    assert_matches_reference(e6[0], "e6_payload_chattering")
 
 
 def test_e3_quick_regulation_converges_exponentially_and_tracks(e3):

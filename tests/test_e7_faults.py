@@ -15,7 +15,7 @@ from experiments.e7_faults import case_names
 from stereo6d.experiment import load_config, load_trace, run_experiment
 from stereo6d.faults import faults_from_config
 from stereo6d.safety import SafetyStatus
-from study_reference import assert_matches_pinned
+from study_reference import assert_matches_reference
 
 #: The interventions each case must show (README fault table), in summary.json's step counts.
 EXPECTED_HOLDS = {
@@ -37,8 +37,8 @@ def results(tmp_path_factory):
     return out, config, summary
 
 
-def test_quick_metrics_match_the_pinned_ones(results):
-    assert_matches_pinned(results[0], "e7_faults")
+def test_quick_metrics_stay_within_their_physical_bounds(results):
+    assert_matches_reference(results[0], "e7_faults")
 
 
 def test_registered():

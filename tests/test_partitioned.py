@@ -17,7 +17,6 @@ from stereo6d.control.partitioned import (
     segment_angle,
     segment_angle_jacobian,
     twist_map_inv,
-    wrap_angle,
 )
 from stereo6d.errors import ConfigError
 from stereo6d.features import point_interaction_matrix
@@ -119,7 +118,6 @@ def test_features_take_batch_axes():
         batched = f(*args)
         single = np.array([[f(*(a[i, j] if isinstance(a, np.ndarray) else a for a in args)) for j in range(2)] for i in range(3)])
         np.testing.assert_allclose(batched, single, rtol=1e-12)
-    assert wrap_angle(np.pi) == pytest.approx(-np.pi) and wrap_angle(-np.pi) == pytest.approx(-np.pi)
     assert polygon_area(np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 3.0], [0.0, 3.0]])) == pytest.approx(6.0)
 
 

@@ -251,6 +251,26 @@ def test_frame_schedule_is_the_frame_index_rule(dt, vision_period):
 # ``python tests/test_runner.py``.
 REFERENCE = Path(__file__).parent / "data" / "runner_reference.npz"
 
+#: The digits the pinned traces keep: floats on a grid of 1e-9 of their column's decade. Across
+#: OpenBLAS kernels (the CPU's own, Haswell, SandyBridge) these runs differ by at most 7e-14 of the
+#: column's scale, so the file comes out the same on every machine, and a changed law, gain or
+#: schedule moves a trace by far more than one grid step.
+TRACE_DIGITS = 9
+
+
+def _grid(column: np.ndarray) -> float:
+    """The grid step of a float column: ``10^(decade of 1 + max |x|) x 10^-TRACE_DIGITS`` (a decade,
+    not the scale itself, whose last bits differ between machines)."""
+    scale = 1.0 + np.nanmax(np.abs(column), initial=0.0)
+    return 10.0 ** (math.ceil(math.log10(scale)) - TRACE_DIGITS)
+
+
+def _stored(column: np.ndarray) -> np.ndarray:
+    if column.dtype.kind != "f" or not column.size:
+        return column
+    step = _grid(column)
+    return np.round(column / step) * step
+
 
 def _eye_to_hand_trial_set(**controller):
     from stereo6d.stereo import StereoRig
@@ -386,7 +406,7 @@ def _flatten(runs: dict) -> dict:
     for name, result in runs.items():
         flat[f"{name}/status"] = np.array(result.status.value)
         flat[f"{name}/steps"] = np.array(result.steps)
-        flat.update({f"{name}/trace/{key}": column for key, column in result.trace.items()})
+        flat.update({f"{name}/trace/{key}": _stored(np.asarray(column)) for key, column in result.trace.items()})
     return flat
 
 
@@ -402,9 +422,9 @@ def test_every_controller_reproduces_its_pinned_trace():
     for key, expected in reference.items():
         assert now[key].dtype == expected.dtype and now[key].shape == expected.shape, key
         if expected.dtype.kind == "f" and expected.size:
-            # rounding differences of a rewritten computation, relative to the column's scale
-            scale = 1.0 + np.nanmax(np.abs(expected), initial=0.0)
-            np.testing.assert_allclose(_comparable(key, now[key]), _comparable(key, expected), rtol=0, atol=1e-12 * scale, err_msg=key)
+            # one grid step: a value next to a rounding boundary may land on either side of it
+            np.testing.assert_allclose(_comparable(key, now[key]), _comparable(key, expected), rtol=0,
+                                       atol=1.5 * _grid(expected), err_msg=key)
         else:
             np.testing.assert_array_equal(now[key], expected, err_msg=key)
 

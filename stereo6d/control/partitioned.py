@@ -28,8 +28,10 @@ The paper sets the gains ``gamma_wz``, ``gamma_Tz`` of ``w_z = gamma_wz (theta_z
 ``T_z = gamma_Tz ln(sigma*/sigma)`` by hand; here they are ``lambda`` over the features' own
 sensitivity (``|a_theta| = 1`` for ``fx = fy``, ``|a_sigma| ~ 1/Z``) so that both decay at the
 rate ``lambda`` of the point features, and their signs come from the sensitivities, which also
-covers the eye-to-hand sign. The angle error is wrapped to [-pi, pi): on the pi rotation about the
-optical axis the scheme turns (in either direction) instead of retreating. The paper's repulsive
+covers the eye-to-hand sign. The angle error is wrapped to [-pi, pi), the paper's interval, by
+:func:`stereo6d.conventions.angle_error`: on the pi rotation about the optical axis the scheme
+turns instead of retreating, and always the same way (the half turn's error is ``-pi`` on every
+machine, not the sign rounding leaves). The paper's repulsive
 potential that keeps features in view is not part of this law (a feature that leaves the image is
 reported by the runner).
 
@@ -55,6 +57,7 @@ import numpy as np
 
 from stereo6d import se3
 from stereo6d.checks import as_array
+from stereo6d.conventions import angle_error
 from stereo6d.control.ibvs import IBVS, Solver, ibvs_velocity_batch
 from stereo6d.errors import ConfigError, DegenerateGeometryError
 from stereo6d.linalg import matvec
@@ -68,11 +71,6 @@ Z_COLUMNS = (2, 5)
 #: Sensitivities ``|a_theta|`` [rad/rad] and ``|a_sigma|`` [1/m] below this are degenerate (the
 #: segment or the polygon seen edge-on).
 MIN_SENSITIVITY = 1e-9
-
-
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Angles (...) [rad] wrapped to [-pi, pi)."""
-    return np.mod(np.asarray(a, float) + np.pi, 2.0 * np.pi) - np.pi
 
 
 def segment_angle(uv: np.ndarray, pair: tuple[int, int]) -> np.ndarray:
@@ -178,7 +176,7 @@ def partitioned_twist(
     cond : (n,)
         Condition numbers of ``J_xy`` (M x 4).
     log : dict
-        ``theta_z_error_rad`` ``wrap(theta_z - theta_z*)`` and ``log_sigma_ratio`` ``ln(sigma/sigma*)``, (n,).
+        ``theta_z_error_rad`` ``angle_error(theta_z - theta_z*)`` and ``log_sigma_ratio`` ``ln(sigma/sigma*)``, (n,).
     ok : (n,) bool
         False where the law is undefined: a zero-area polygon, the segment's points coinciding, or
         ``|a_theta|`` or ``|a_sigma|`` below :data:`MIN_SENSITIVITY` (the single-trial controller
@@ -191,7 +189,7 @@ def partitioned_twist(
     with np.errstate(divide="ignore", invalid="ignore"):
         log_sigma_ratio = 0.5 * np.log(np.abs(A)) - log_sigma_desired
     ok = np.isfinite(log_sigma_ratio) & (np.sum(d * d, axis=-1) > 0)
-    theta_error = wrap_angle(segment_angle(uv_ref, pair) - theta_desired)
+    theta_error = angle_error(segment_angle(uv_ref, pair) - theta_desired)
     # the degenerate trials' rows are computed on a regular polygon (no two points coincide; their
     # results are discarded)
     k = 2.0 * np.pi * np.arange(n_points) / n_points
@@ -357,5 +355,4 @@ __all__ = [
     "segment_angle_jacobian",
     "stereo_partitioned_commands",
     "twist_map_inv",
-    "wrap_angle",
 ]

@@ -49,6 +49,12 @@ from stereo6d.plants import CommandKind, JointState, Observation, require_visibl
 from stereo6d.runner import ControlOutput, frame_hold_s
 from stereo6d.stereo import StereoRig
 
+#: SQPnP stops at its own tolerance, so its pose is good to about 1e-4 (relative), and which
+#: iteration it stops at depends on the last bits of its input; Levenberg-Marquardt on the
+#: reprojection error from there converges to the digits of the data.
+_REFINE_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-15)
+
+
 def estimate_pose_pnp(P_t: np.ndarray, uv: np.ndarray, camera: PinholeCamera) -> np.ndarray:
     """Pose ``T_c_t`` (4, 4) of a target in the camera frame from N >= 4 point correspondences, by
     OpenCV's ``SOLVEPNP_SQPNP`` (Terzakis & Lourakis, ECCV 2020: globally optimal, no initial guess,
@@ -75,6 +81,9 @@ def estimate_pose_pnp(P_t: np.ndarray, uv: np.ndarray, camera: PinholeCamera) ->
     ok, rvec, tvec = cv2.solvePnP(P_t, uv, camera.K, None, flags=cv2.SOLVEPNP_SQPNP)
     if not ok or not (all_finite(rvec) and all_finite(tvec)):
         raise DegenerateGeometryError("estimate_pose_pnp: cv2.solvePnP found no pose")
+    rvec, tvec = cv2.solvePnPRefineLM(P_t, uv, camera.K, None, rvec, tvec, criteria=_REFINE_CRITERIA)
+    if not (all_finite(rvec) and all_finite(tvec)):
+        raise DegenerateGeometryError("estimate_pose_pnp: cv2.solvePnPRefineLM found no pose")
     return se3.make_T(se3.exp_so3(rvec.ravel()), tvec.ravel())
 
 

@@ -27,7 +27,7 @@ import pinocchio as pin
 
 from stereo6d import se3
 from stereo6d.checks import as_array, as_transform
-from stereo6d.conventions import wrap_angle
+from stereo6d.conventions import angle_error, wrap_angle
 from stereo6d.errors import ConfigError, DegenerateGeometryError
 
 #: ``trajectory(t) -> (W, W_dot, W_ddot)``, each (6,) [px, rad and their rates].
@@ -192,7 +192,8 @@ class SmoothStart:
     """Blend from the initial visual pose ``W_start`` onto ``trajectory`` over ``duration``.
 
     With ``τ = (t − t0)/duration`` clipped to [0, 1], ``s`` the :func:`quintic_blend` and
-    ``Δ(t) = W_d(t) − W_start`` (angle part wrapped to (-pi, pi], i.e. the short way round):
+    ``Δ(t) = W_d(t) − W_start`` (angle part the short way round, ``-angle_error(W_start - W_d)``
+    of :func:`stereo6d.conventions.angle_error`, so that a half turn goes the way the laws turn it):
 
         W(t)  = W_start + s Δ(t)
         Ẇ(t)  = ṡ Δ(t) + s Ẇ_d(t)
@@ -230,7 +231,8 @@ class SmoothStart:
         s, ds, dds = quintic_blend(tau)
         W_d, W_d_dot, W_d_ddot = self.trajectory(t)
         delta = W_d - self.W_start
-        delta[3:] = wrap_angle(delta[3:])
+        # the short way round, and a half turn the way the laws take it (their error W_s - W_sd)
+        delta[3:] = -angle_error(self.W_start[3:] - W_d[3:])
         s_dot = ds / self.duration
         s_ddot = dds / self.duration**2
         W = self.W_start + s * delta

@@ -127,3 +127,17 @@ def test_an_exact_half_turn_goes_the_same_way_under_any_rounding(method, gain):
     # on every machine); the other laws converge
     expected = "features_lost" if method == "ibvs-partitioned" else "converged"
     assert first["status"] == expected, (method, first["status"], first.get("message"))
+
+
+def test_a_planned_half_turn_goes_the_way_the_laws_turn():
+    from stereo6d.trajectories import ConstantTrajectory, SmoothStart
+    from stereo6d.visual_space import visual_error
+
+    W_start = np.array([300.0, 200.0, 900.0, 0.1, -0.2, 0.3])
+    for rounding in (-1e-15, 0.0, 1e-15):
+        W_goal = W_start + [0, 0, 0, 0, 0, np.pi + rounding]
+        plan = SmoothStart(W_start, ConstantTrajectory(W_goal), duration=2.0)
+        W_mid, W_dot_mid, _ = plan(1.0)
+        law_direction = -np.sign(visual_error(W_start, W_goal)[5])  # u = -lambda dW
+        assert np.sign(W_dot_mid[5]) == law_direction == 1.0
+        assert W_mid[5] == pytest.approx(W_start[5] + np.pi / 2)

@@ -63,14 +63,15 @@ SUITE = schema.obj(
 
 
 def _rounded(x: Any) -> Any:
-    """JSON-able ``x`` with floats at 12 significant digits: the file's digits do not depend on the
-    last bits of the machine that drew it."""
+    """JSON-able ``x`` with floats on 12 decimal places and at most 12 significant digits: the
+    file's digits do not depend on the last bits of the machine that drew it (an entry that is 0
+    up to rounding, 5e-17 on one machine and 6e-17 on another, is 0)."""
     if isinstance(x, Mapping):
         return {str(k): _rounded(v) for k, v in x.items()}
     if isinstance(x, (list, tuple, np.ndarray)):
         return [_rounded(v) for v in (x.tolist() if isinstance(x, np.ndarray) else x)]
     if isinstance(x, (float, np.floating)):
-        return float(f"{float(x):.12g}")
+        return float(f"{round(float(x), 12):.12g}") + 0.0  # + 0.0: no negative zero
     if isinstance(x, np.integer):
         return int(x)
     return x

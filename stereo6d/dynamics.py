@@ -304,6 +304,14 @@ class ArmDynamics:
         pin.framesForwardKinematics(self.model, self._data, q)
         return self._data.oMf[self._marker_id].homogeneous.copy()
 
+    def joint_origin(self, q: np.ndarray, index: int) -> np.ndarray:
+        """Position (3,) [m, base frame] of joint ``index``'s origin (0: the first joint) at ``q``."""
+        if not (isinstance(index, int) and 0 <= index < self.n_joints):
+            raise ConfigError(f"joint_origin: index: expected an integer in [0, {self.n_joints}), got {index!r}")
+        (q,) = self._q_v_a(q)
+        pin.forwardKinematics(self.model, self._data, q)
+        return self._data.oMi[index + 1].translation.copy()
+
     def marker_jacobian(self, q: np.ndarray) -> np.ndarray:
         """Geometric Jacobian ``J_R(q)`` (6, n) of the marker frame: ``(v, omega) = J_R q_dot`` with
         ``v`` the velocity of the marker origin and ``omega`` the angular velocity, both in the base

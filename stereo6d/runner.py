@@ -33,6 +33,7 @@ class Status(Enum):
     SINGULAR = "singular"  # the controller's matrix lost rank (cond above cond_limit)
     INTERRUPTED = "interrupted"  # stopped by the user (SIGINT/SIGTERM); the partial trace is kept
     COMPLETED = "completed"  # a tracking run reached its duration (no convergence criterion)
+    RUNAWAY = "runaway"  # stopped: torques saturated, or the feature error growing, for runaway_s
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,13 @@ class Controller(Protocol):
     def step(self, state: Any, obs: Observation, joints: JointState | None, t: float, dt: float) -> ControlOutput: ...
 
 
+#: The runaway rule's growth (:attr:`LoopSettings.runaway_s`): the feature error above this many
+#: times its lowest value so far plus :data:`RUNAWAY_MARGIN_PX` is growing; a loop on its way (a
+#: PBVS path through the image, a turn) stays well inside it.
+RUNAWAY_GROWTH = 2.0
+RUNAWAY_MARGIN_PX = 5.0
+
+
 @dataclass(frozen=True)
 class LoopSettings:
     """Rates and stopping rules.
@@ -89,6 +97,12 @@ class LoopSettings:
         bounded while the camera escapes.
     cond_limit : float
         SINGULAR when the controller logs ``cond`` above it.
+    runaway_s : float or None, s
+        RUNAWAY (the run is stopped, the command of that step not applied) when, for this long
+        without a break, the controller's log says its torques are ``saturated``, or the measured
+        feature error stays above :data:`RUNAWAY_GROWTH` times its lowest value so far plus
+        :data:`RUNAWAY_MARGIN_PX`: a loop that has lost its way is stopped before it wanders off
+        (what a real arm's driver does on a stop). None: no such rule.
     """
 
     control_period: float
@@ -99,8 +113,11 @@ class LoopSettings:
     on_features_lost: str = "stop"
     divergence_factor: float = 20.0
     cond_limit: float = 1e8
+    runaway_s: float | None = None
 
     def __post_init__(self) -> None:
+        if self.runaway_s is not None and not (math.isfinite(self.runaway_s) and self.runaway_s > 0):
+            raise ConfigError(f"runaway_s: expected a positive number of seconds or None, got {self.runaway_s}")
         if not (math.isfinite(self.control_period) and self.control_period > 0):
             raise ConfigError(f"control_period: expected a positive number of seconds, got {self.control_period}")
         if self.vision_period is not None and not (math.isfinite(self.vision_period) and self.vision_period >= self.control_period):
@@ -293,6 +310,7 @@ def run(
     depths_of = getattr(plant, "depths", None)
     initial_depth = _mean(depths_of()) if depths_of is not None else float("nan")
     status, message, was_visible = Status.MAX_STEPS, "", True
+    runaway = _Runaway(settings.runaway_s) if settings.runaway_s is not None else None
     frame_index, next_frame, out, out_obs = 0, _next_frame_step(0, 0, dt, vision_period), None, None
     if observer is not None:
         observer.begin(plant, controller, desired, T_desired)
@@ -322,6 +340,8 @@ def run(
                     events.append({"t": t, "event": "features_recovered" if visible else "features_lost"})
                     was_visible = visible
                 stop = _frame_stop(settings, visible, err, initial_error, depth_ratio)
+                if stop is None and runaway is not None:
+                    stop = runaway.frame(t, visible, err)
             pose = pose_now() if pose_now is not None else None
             logged = plant_log() if plant_log is not None else None
             if stop is not None:
@@ -342,6 +362,8 @@ def run(
                 observer.step(t, fresh or k == 0, obs, out, logged)
             if new_output:  # a reused output passed these checks already
                 stop = _output_stop(settings, out)
+                if stop is None and runaway is not None:
+                    stop = runaway.output(t, out)
                 if stop is not None:
                     status, message = stop
                     break
@@ -432,6 +454,36 @@ def _frame_stop(settings: LoopSettings, visible: bool, err: float, initial_error
     if depth_ratio > settings.divergence_factor:
         return Status.DIVERGED, f"mean depth {depth_ratio:.3g} x initial > {settings.divergence_factor}"
     return None
+
+
+class _Runaway:
+    """The runaway rule of :attr:`LoopSettings.runaway_s`: since when the torques have been saturated
+    and the measured feature error growing, without a break."""
+
+    def __init__(self, runaway_s: float):
+        self.runaway_s, self.best, self.growing_since, self.saturated_since = runaway_s, math.inf, None, None
+
+    def frame(self, t: float, visible: bool, err: float) -> tuple[Status, str] | None:
+        if not (visible and math.isfinite(err)):  # unmeasured: neither growing nor settled
+            return None
+        self.best = min(self.best, err)
+        if err <= RUNAWAY_GROWTH * self.best + RUNAWAY_MARGIN_PX:
+            self.growing_since = None
+            return None
+        self.growing_since = t if self.growing_since is None else self.growing_since
+        if t - self.growing_since >= self.runaway_s - 1e-9:
+            return Status.RUNAWAY, (f"feature error growing for {t - self.growing_since:.3g} s "
+                                    f"({err:.3g} px against a best of {self.best:.3g} px)")
+        return None
+
+    def output(self, t: float, out: ControlOutput) -> tuple[Status, str] | None:
+        if not out.log.get("saturated", False):
+            self.saturated_since = None
+            return None
+        self.saturated_since = t if self.saturated_since is None else self.saturated_since
+        if t - self.saturated_since >= self.runaway_s - 1e-9:
+            return Status.RUNAWAY, f"torques saturated for {t - self.saturated_since:.3g} s"
+        return None
 
 
 def _output_stop(settings: LoopSettings, out: ControlOutput) -> tuple[Status, str] | None:

@@ -457,3 +457,74 @@ def test_trace_poses_of_the_float_path_match_true_pose():
     for key in ("position_error_m", "rotation_error_deg", "command", "feature_error_px"):
         np.testing.assert_array_equal(traces[0][key], traces[1][key], err_msg=key)
     assert traces[0]["position_error_m"][-1] < traces[0]["position_error_m"][0]
+
+
+# ------------------------------------------------------------- the runaway rule
+class _ConstantTwist:
+    """Commands the same twist every step (a law that has lost its way), logging ``saturated``."""
+
+    command_kind = CommandKind.EE_TWIST
+
+    def __init__(self, twist, saturated=lambda t: False):
+        self.twist, self.saturated = np.asarray(twist, float), saturated
+
+    def initial_state(self, obs, joints):
+        return None
+
+    def step(self, state, obs, joints, t, dt):
+        from stereo6d.runner import ControlOutput
+
+        return ControlOutput(self.twist, None, {"saturated": bool(self.saturated(t))})
+
+
+def _runaway_plant():
+    """The ideal eye-to-hand plant starting at its goal (the lowest feature error is 0)."""
+    from stereo6d.bench import ideal_eye_to_hand_setup
+    from stereo6d.plants import FreeFlyingEndEffector
+
+    plant, _, T_desired = ideal_eye_to_hand_setup()
+    return FreeFlyingEndEffector(plant.rig, plant.T_b_cl, plant.P_ee, T_desired), T_desired
+
+
+def test_a_growing_error_is_stopped_after_runaway_s():
+    from stereo6d.runner import RUNAWAY_GROWTH, RUNAWAY_MARGIN_PX, Status
+
+    plant, T_desired = _runaway_plant()
+    settings = LoopSettings(0.01, 500, feature_tolerance_px=None, on_features_lost="continue", runaway_s=0.3)
+    result = run(plant, _ConstantTwist([0.02, 0.0, 0.0, 0.0, 0.0, 0.0]), settings,
+                 desired=plant.features_at(T_desired), T_desired=T_desired)
+    assert result.status is Status.RUNAWAY and "growing" in result.message
+    err, t = result.trace["feature_error_px"], result.trace["t"]
+    growing = err > RUNAWAY_GROWTH * np.minimum.accumulate(err) + RUNAWAY_MARGIN_PX
+    first = t[np.argmax(growing)]
+    assert t[-1] - first == pytest.approx(0.3, abs=0.011)  # stopped 0.3 s after the growth began
+    assert growing.any() and result.steps < 500
+
+
+def test_saturated_torques_are_stopped_only_when_they_last():
+    from stereo6d.runner import Status
+
+    plant, T_desired = _runaway_plant()
+    settings = LoopSettings(0.01, 200, feature_tolerance_px=None, on_features_lost="continue", runaway_s=0.2)
+    still = [0.0] * 6
+    lasting = run(plant, _ConstantTwist(still, lambda t: t >= 0.5), settings)
+    assert lasting.status is Status.RUNAWAY and "saturated" in lasting.message
+    assert lasting.trace["t"][-1] == pytest.approx(0.7, abs=1e-9)
+    plant, _ = _runaway_plant()
+    flickering = run(plant, _ConstantTwist(still, lambda t: round(t / 0.01) % 10 != 0), settings)  # breaks every 0.1 s
+    assert flickering.status is Status.COMPLETED and flickering.steps == 200
+
+
+def test_a_converging_loop_is_not_a_runaway():
+    from stereo6d.bench import ideal_eye_to_hand_setup
+    from stereo6d.runner import Status
+
+    results = []
+    for runaway_s in (None, 0.05):
+        plant, controller, T_desired = ideal_eye_to_hand_setup()
+        settings = LoopSettings(0.004, 3000, vision_period=0.03, feature_tolerance_px=0.5, runaway_s=runaway_s)
+        results.append(run(plant, controller, settings, desired=plant.features_at(T_desired), T_desired=T_desired))
+    assert results[0].status is results[1].status is Status.CONVERGED
+    assert results[0].steps == results[1].steps
+    with pytest.raises(ConfigError, match="runaway_s"):
+        LoopSettings(0.01, 10, runaway_s=0.0)

@@ -33,8 +33,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
-from scipy.stats import chi2
 
 from stereo6d.checks import as_array
 from stereo6d.conventions import wrap_angle
@@ -201,7 +199,11 @@ class TargetFilterConfig:
     @property
     def gate_threshold(self) -> float:
         """NIS threshold: the chi-square quantile with 6 degrees of freedom (inf without a gate)."""
-        return math.inf if self.gate_probability is None else float(chi2.ppf(self.gate_probability, DIM_W))
+        if self.gate_probability is None:
+            return math.inf
+        from scipy.stats import chi2  # imported when first needed: scipy.stats costs a worker ~0.3-0.9 s
+
+        return float(chi2.ppf(self.gate_probability, DIM_W))
 
 
 @dataclass(frozen=True)
@@ -265,6 +267,10 @@ class TargetFilter:
                   _per_axis(c.initial_rate_sigma_px, c.initial_rate_sigma_rad),
                   _per_axis(c.initial_accel_sigma_px, c.initial_accel_sigma_rad)][: self._m]
         self._P0 = np.diag(np.concatenate(sigma0) ** 2)
+        # imported when first needed: filterpy's __init__ imports all of it, scipy.stats included
+        # (~0.3-0.9 s), which a process that never filters should not pay
+        from filterpy.kalman import KalmanFilter
+
         self._kf = KalmanFilter(dim_x=self._n, dim_z=DIM_W)
         self._kf.H = np.hstack([np.eye(DIM_W), np.zeros((DIM_W, self._n - DIM_W))])
         self._R_default = np.diag(_per_axis(c.sigma_px, c.sigma_rad) ** 2)

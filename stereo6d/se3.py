@@ -1,7 +1,8 @@
 """Rigid-body transforms: construction, inverse, exponential/logarithm, pose errors, interpolation.
 
 Rotations conversions (Euler angles, quaternions, random rotations) go through
-``scipy.spatial.transform.Rotation``. The exponential and logarithm maps on the closed-loop hot path
+``scipy.spatial.transform.Rotation``, imported by the functions that use it (``scipy.spatial`` costs
+an importing process about 0.15 s). The exponential and logarithm maps on the closed-loop hot path
 use pinocchio's ``exp3/log3/exp6/log6``: the same maps as scipy's ``from_rotvec/as_rotvec`` (the
 tests check it) at about 1 us a call instead of 30 us.
 
@@ -15,7 +16,6 @@ import math
 
 import numpy as np
 import pinocchio as pin
-from scipy.spatial.transform import Rotation
 
 from stereo6d.checks import as_array
 from stereo6d.linalg import transform
@@ -209,23 +209,31 @@ def euler_zyx(R: np.ndarray) -> np.ndarray:
     At ``beta = +-pi/2`` the split between alpha and gamma is not unique (scipy warns about gimbal
     lock and sets one of them to zero).
     """
+    from scipy.spatial.transform import Rotation
+
     gamma, beta, alpha = Rotation.from_matrix(R).as_euler("ZYX")
     return np.array([alpha, beta, gamma])
 
 
 def from_euler_zyx(alpha_beta_gamma: np.ndarray) -> np.ndarray:
     """Rotation matrix (3, 3) ``Rz(gamma) Ry(beta) Rx(alpha)`` from ``(alpha, beta, gamma)`` [rad]."""
+    from scipy.spatial.transform import Rotation
+
     a, b, g = alpha_beta_gamma
     return Rotation.from_euler("ZYX", [g, b, a]).as_matrix()
 
 
 def from_quaternion_xyzw(q: np.ndarray) -> np.ndarray:
     """Rotation matrix (3, 3) from a quaternion ``(x, y, z, w)``."""
+    from scipy.spatial.transform import Rotation
+
     return Rotation.from_quat(as_array(q, "q", (4,))).as_matrix()
 
 
 def to_quaternion_xyzw(R: np.ndarray) -> np.ndarray:
     """Quaternion ``(x, y, z, w)`` (4,) of a rotation matrix (3, 3)."""
+    from scipy.spatial.transform import Rotation
+
     return Rotation.from_matrix(R).as_quat()
 
 

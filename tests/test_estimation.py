@@ -343,3 +343,14 @@ def test_rate_observer_recovers_the_bias_and_the_pose():
 def test_rate_observer_refuses_a_negative_time_constant():
     with pytest.raises(ConfigError, match="tau_s"):
         VisualRateObserver(np.zeros(6), 0.0, TargetFilterConfig(), tau_s=-1.0)
+
+
+def test_importing_the_module_leaves_filterpy_and_scipy_stats_to_the_first_filter():
+    import subprocess
+    import sys
+
+    code = ("import sys, stereo6d.estimation as e; lazy = ('filterpy', 'scipy.stats');"
+            "before = [m for m in lazy if m in sys.modules]; e.TargetFilter(e.np.zeros(6));"
+            "e.TargetFilterConfig(gate_probability=0.99).gate_threshold;"
+            "sys.exit(before != [] or not all(m in sys.modules for m in lazy))")
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0

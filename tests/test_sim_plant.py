@@ -130,6 +130,17 @@ def test_rendered_loop_timing_puts_the_time_where_it_is_spent(monkeypatch):
     assert r["render_s"] <= r["render_calls_s"] and r["physics_s"] < r["wall_s"] - in_controller - in_runner
 
 
+def test_a_rendered_workers_imports_leave_out_scipy_stats_filterpy_and_scipy_spatial():
+    # what a sweep worker of the rendered studies imports; these cost it ~0.5 s and serve no run of its
+    import subprocess
+    import sys
+
+    code = ("import sys, experiments.monte_carlo, experiments.e8_robustness, sim.plant, sim.scene, "
+            "stereo6d.control.sliding_mode, stereo6d.control.pbvs, stereo6d.sweep;"
+            "sys.exit(sum(m in sys.modules for m in ('scipy.stats', 'filterpy', 'scipy.spatial')))")
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0
+
+
 def test_dls_solve_matches_the_normal_equations():
     rng = np.random.default_rng(3)
     for J in (rng.normal(size=(6, 6)), np.diag([1.0, 1.0, 1.0, 1.0, 1.0, 0.0]), rng.normal(size=(3, 6))):  # singular, wide

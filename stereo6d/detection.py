@@ -132,9 +132,10 @@ def check_palette(colours_rgb: np.ndarray, settings: DetectorSettings = Detector
 
 
 class MarkerDetector:
-    """Detector of several colour markers, set up once (palette check and a colour table of 16 MB,
-    about 0.05 s; the first detector of a process also builds a shared 32 MB table, about 0.3 s),
-    then applied to image after image.
+    """Detector of several colour markers, set up once (palette check; the first detector of a
+    palette and thresholds in a process builds its colour table of 16 MB, 0.02-0.6 s, and the first
+    of all a shared 32 MB table, about 0.3 s, both kept for the process), then applied to image
+    after image.
 
     Parameters
     ----------
@@ -157,9 +158,8 @@ class MarkerDetector:
         self.settings = settings
         self._n = palette.shape[0]
         sv_low = (int(np.ceil(255 * settings.min_saturation)), int(np.ceil(255 * settings.min_value)))
-        # label of every 8-bit colour (16 MB): one look-up per pixel instead of converting to HSV
         self._hue_lut = _hue_lut(hue_deg(palette), settings.hue_tolerance_deg)
-        self._colour_labels = np.concatenate([self._hue_lut, np.zeros(256, np.uint8)]).take(_hue_codes(*sv_low))
+        self._colour_labels = _colour_labels(self._hue_lut.tobytes(), *sv_low)
         ends = np.cumsum(self.sizes).tolist()
         self._labels = {n: range(e - s + 1, e + 1) for n, s, e in zip(self.names, self.sizes, ends)}  # point i: label i + 1
 
@@ -262,6 +262,19 @@ def _hue_codes(min_saturation: int, min_value: int) -> np.ndarray:
         background = cv2.inRange(hsv, (0, min_saturation, min_value), (255, 255, 255)) == 0
         codes[b:b + 16] = hsv[:, :, 0] | background.astype(np.uint16) << 8
     return codes.ravel()
+
+
+@functools.lru_cache(maxsize=4)
+def _colour_labels(hue_lut: bytes, min_saturation: int, min_value: int) -> np.ndarray:
+    """(2^24,) uint8, read-only: the label of every 8-bit colour ``R + 2^8 G + 2^16 B`` (16 MB), so
+    that a pixel is classified by one look-up instead of a conversion to HSV: the label
+    :func:`_hue_lut` (``hue_lut``, its 256 bytes) gives its hue code, 0 for the background of
+    :func:`_hue_codes`. Kept for the process (about 0.02-0.6 s to build, by the machine's load and
+    whether the memory is new): every detector of one palette and thresholds shares it."""
+    lut = np.concatenate([np.frombuffer(hue_lut, np.uint8), np.zeros(256, np.uint8)])
+    labels = lut.take(_hue_codes(min_saturation, min_value))
+    labels.flags.writeable = False
+    return labels
 
 
 def _hue_lut(hues_deg: np.ndarray, tol_deg: float) -> np.ndarray:

@@ -235,6 +235,21 @@ def test_colour_classification_equals_the_hsv_conversion_at_the_band_edges():
     assert 50 < hits < 250  # both sides of the edges are sampled
 
 
+def test_detectors_of_one_palette_share_their_colour_table_and_others_get_their_own():
+    """The 16 MB colour table is built once per palette and thresholds in a process (the cost of a
+    plant), read-only, and a detector of another palette or threshold classifies by its own."""
+    palette = {"ee": EE_COLOURS_RGB, "target": TARGET_COLOURS_RGB}
+    a, b = MarkerDetector(palette), MarkerDetector({k: v.copy() for k, v in palette.items()})
+    assert a._colour_labels is b._colour_labels and not a._colour_labels.flags.writeable
+    narrow = MarkerDetector(palette, DetectorSettings(hue_tolerance_deg=5.0))
+    assert narrow._colour_labels is not a._colour_labels
+    img = blank(40, 40)
+    # red turned 7 deg towards yellow: inside the default band of red, outside the 5 deg band
+    rgb = cv2.cvtColor(np.uint8([[[round(7 * 256 / 360), 255, 255]]]), cv2.COLOR_HSV2RGB_FULL)[0, 0] / 255.0
+    disc(img, (19.5, 19.5), 6, rgb)
+    assert a.detect(img)["ee"].visible[0] and not narrow.detect(img)["ee"].visible[0]
+
+
 def test_unknown_marker_name_raises():
     with pytest.raises(ConfigError):
         MarkerDetector({"ee": EE_COLOURS_RGB}).detect(blank(), names=["target"])

@@ -223,22 +223,20 @@ def simulate(config: dict, trial: dict) -> tuple[dict, dict]:
     rig, t_rig, duration = sc["rig"], sc["t_rig"], sc["duration"]
     T_b_ee_desired, T_target_ee_desired, drawn = sc["T_b_ee_desired"], sc["T_target_ee_desired"], sc["drawn"]
 
-    raw = tracking_plant(scene, sc["target"], rig_motion=sc["rig_motion"], rig=sc["pair"])
-    try:
-        plant = GroundTruthLog(raw)
-        space = VisualSpace(raw.rig)
-        desired_obs = raw.features_at(T_b_ee_desired)
-        tracker = TargetTracker.teach_by_showing(space, desired_obs, filter_config=filter_config(flt), feedforward=True,
-                                                 start_duration=float(task["start_duration_s"]),
-                                                 pixel_sigma_px=float(flt["pixel_sigma_px"]))
-        law = SlidingModeController(raw.dynamics, space, raw.T_b_cl[:3, :3], tracker, gains=controller_gains(config, trial["variant"]),
-                                    marker_points=raw.P_ee)
-        settings = LoopSettings(dt, int(round(sc["t_end"] / dt)), vision_period=float(scene["vision_period_s"]),
-                                feature_tolerance_px=None, on_features_lost="continue")
-        result = runner.run(plant, TrackingController(law, tracker), settings)
-        uv_desired = np.stack([v.uv for v in desired_obs.views])
-    finally:
-        raw.close()
+    # the process's plant of this scene, reset: a worker builds the world, models and detector once
+    raw = tracking_plant(scene, sc["target"], rig_motion=sc["rig_motion"], rig=sc["pair"], reused=True)
+    plant = GroundTruthLog(raw)
+    space = VisualSpace(raw.rig)
+    desired_obs = raw.features_at(T_b_ee_desired)
+    tracker = TargetTracker.teach_by_showing(space, desired_obs, filter_config=filter_config(flt), feedforward=True,
+                                             start_duration=float(task["start_duration_s"]),
+                                             pixel_sigma_px=float(flt["pixel_sigma_px"]))
+    law = SlidingModeController(raw.dynamics, space, raw.T_b_cl[:3, :3], tracker, gains=controller_gains(config, trial["variant"]),
+                                marker_points=raw.P_ee)
+    settings = LoopSettings(dt, int(round(sc["t_end"] / dt)), vision_period=float(scene["vision_period_s"]),
+                            feature_tolerance_px=None, on_features_lost="continue")
+    result = runner.run(plant, TrackingController(law, tracker), settings)
+    uv_desired = np.stack([v.uv for v in desired_obs.views])
     tr = result.trace
     t = tr["t"]
     dp, dr = relative_pose_errors(tr["T_b_target"], tr["T_b_ee"], T_target_ee_desired)

@@ -276,14 +276,15 @@ def rendered_trials(config: Mapping, rng: np.random.Generator) -> list[dict]:
 
 
 def rendered_trial(config: Mapping, trial: Mapping, rng: np.random.Generator) -> dict:
-    """The sweep task of the rendered subset: one trial, every method of ``rendered.methods`` on a
-    fresh PyBullet plant (rendered images, detection); ``6d-smc`` is the adaptive sliding-mode TORQUE
-    law (:class:`stereo6d.control.sliding_mode.SlidingModeController`, ``Theta_hat(0) =
+    """The sweep task of the rendered subset: one trial, every method of ``rendered.methods`` on the
+    process's PyBullet plant, reset for each run (:func:`sim.plant.reused_plant`; rendered images,
+    detection); ``6d-smc`` is the adaptive sliding-mode TORQUE law
+    (:class:`stereo6d.control.sliding_mode.SlidingModeController`, ``Theta_hat(0) =
     rendered.theta_scale Theta``), every other method its registry controller at velocity level
     (``EE_TWIST``). Goal taught by showing (the exact features at the goal); each run lasts
     ``rendered.duration_s``. Returns ``{"methods": {name: row}}`` with ``status``, ``success``,
     ``final_position_error_m``, ``final_rotation_error_deg``, ``final_feature_error_px``."""
-    from sim.plant import PyBulletPlant
+    from sim.plant import reused_plant
     from stereo6d.control.pbvs import PBVSStereo
     from stereo6d.control.sliding_mode import SlidingModeController, SlidingModeGains
     from stereo6d.plants import CommandKind
@@ -298,22 +299,23 @@ def rendered_trial(config: Mapping, trial: Mapping, rng: np.random.Generator) ->
     rows = {}
     for name, m in r["methods"].items():
         torque = m["method"] == "6d-smc"
-        with PyBulletPlant(CommandKind.JOINT_TORQUE if torque else CommandKind.EE_TWIST, q0=np.array(trial["q_initial"])) as plant:
-            controller_section = {"gain": float(m["gain"]), "dt": dt, "max_steps": settings.max_steps, **m.get("options", {})}
-            ts = parse_trial_set(stereo_trial_set(plant.rig, plant.T_b_cl, plant.P_ee, T_d, trial, controller_section, trial["nominal"]))
-            desired = plant.features_at(T_d)
-            if torque:
-                space = VisualSpace(ts.nominal_rig)
-                controller = SlidingModeController(plant.dynamics, space, ts.T_b_cl_nominal[:3, :3],
-                                                   space.pose(desired.views[0].uv, desired.views[1].uv), gains=SlidingModeGains(),
-                                                   theta_hat0=float(r["theta_scale"]) * plant.dynamics.theta)
-            elif m["method"] == "pbvs":  # built for the loop's frame period (its fraction is per frame)
-                controller = PBVSStereo(ts.nominal_rig, ts.T_b_cl_nominal, ts.points, desired.views[0].uv, desired.views[1].uv,
-                                        gain=float(m["gain"]), vision_period=settings.vision_period)
-            else:
-                controller = build_controller(m["method"], ts, ts.trials[0], plant, ts.controller.options)
-            result = run_loop(plant, controller, settings, desired=desired, T_desired=T_d)
-            dp, dr = se3.pose_error(plant.true_pose(), T_d)
+        # the process's plant, reset: a worker builds the world, models and detector once
+        plant = reused_plant(CommandKind.JOINT_TORQUE if torque else CommandKind.EE_TWIST, q0=np.array(trial["q_initial"]))
+        controller_section = {"gain": float(m["gain"]), "dt": dt, "max_steps": settings.max_steps, **m.get("options", {})}
+        ts = parse_trial_set(stereo_trial_set(plant.rig, plant.T_b_cl, plant.P_ee, T_d, trial, controller_section, trial["nominal"]))
+        desired = plant.features_at(T_d)
+        if torque:
+            space = VisualSpace(ts.nominal_rig)
+            controller = SlidingModeController(plant.dynamics, space, ts.T_b_cl_nominal[:3, :3],
+                                               space.pose(desired.views[0].uv, desired.views[1].uv), gains=SlidingModeGains(),
+                                               theta_hat0=float(r["theta_scale"]) * plant.dynamics.theta)
+        elif m["method"] == "pbvs":  # built for the loop's frame period (its fraction is per frame)
+            controller = PBVSStereo(ts.nominal_rig, ts.T_b_cl_nominal, ts.points, desired.views[0].uv, desired.views[1].uv,
+                                    gain=float(m["gain"]), vision_period=settings.vision_period)
+        else:
+            controller = build_controller(m["method"], ts, ts.trials[0], plant, ts.controller.options)
+        result = run_loop(plant, controller, settings, desired=desired, T_desired=T_d)
+        dp, dr = se3.pose_error(plant.true_pose(), T_d)
         rows[name] = {"status": result.status.value, "final_position_error_m": dp, "final_rotation_error_deg": math.degrees(dr),
                       "final_feature_error_px": result.final("feature_error_px"),
                       "success": bool(dp < float(r["success_position_m"]) and math.degrees(dr) < float(r["success_rotation_deg"]))}

@@ -29,12 +29,16 @@ plant protocol (:class:`stereo6d.plants.Plant`).
   The same computation gives the marker Jacobian of the resolved rate at that step. ``log()`` adds the
   rig pose ``T_b_cl`` and the target pose ``T_b_target`` to each trace row.
 * ``timing`` (:class:`PlantTiming`) accumulates where the plant's wall time goes, for the benchmarks.
+* :meth:`PyBulletPlant.reset` starts a new run on the same world (arm, motors, substeps, rig, target,
+  markers, caches), bit for bit the run of a new plant (tested); :func:`reused_plant` keeps one plant
+  per scene in a process, so that a sweep worker builds its world, models and detector once.
 """
 
 from __future__ import annotations
 
 import functools
 import os
+import pickle
 import time as _time
 import weakref
 from collections.abc import Callable
@@ -285,45 +289,26 @@ class PyBulletPlant:
                  rig_motion: Callable[[float], np.ndarray] | np.ndarray | None = None,
                  target_motion: Callable[[float], np.ndarray] | None = None,
                  q0: np.ndarray = Q_HOME, world: WorldSettings = WorldSettings(), vision: VisionSettings = VisionSettings()):
-        if command_kind not in (CommandKind.JOINT_TORQUE, CommandKind.JOINT_VELOCITY, CommandKind.EE_TWIST):
-            raise ConfigError(f"PyBulletPlant: expected a joint_torque, joint_velocity or ee_twist command, got {command_kind.value}")
-        self.command_kind = command_kind
-        self._pair_schedule = rig if callable(rig) else None
-        if self._pair_schedule is not None and vision.camera_processes:
-            raise ConfigError("PyBulletPlant: a rig whose cameras change (rig callable) needs "
-                              "vision.camera_processes = False (the processes keep their camera)")
-        self.rig = rig(0.0) if callable(rig) else (rig or default_rig())
-        if rig_motion is None or not callable(rig_motion):
-            rig_motion = RigSchedule(default_T_b_cl() if rig_motion is None else rig_motion)
-        self.rig_motion = rig_motion
-        self.target_motion = target_motion or StaticTarget(default_T_b_target())
         self.vision = vision
         self.world = World(world)
         self.arm = self.world.arm
-        self.arm.reset(as_array(q0, "q0", (self.arm.n_joints,)))
         #: The arm's rigid-body model (same file as the simulated arm), marker frame at ``T_flange_ee``.
         self.dynamics = load_arm(self.arm.urdf_path, world.T_flange_ee)
         self._kinematics = MarkerKinematics(self.arm.urdf_path, self.arm.flange_link, world.T_flange_ee)
-        if command_kind is not CommandKind.JOINT_TORQUE:
-            self.arm.set_velocity(np.zeros(self.arm.n_joints))
         self.P_ee = world.ee_marker.P_marker
         self.P_target = world.target_marker.P_marker
         # homogeneous rows (N, 4): camera coordinates of both cameras in one product
         self._points_h = {name: np.column_stack([P, np.ones(len(P))]) for name, P in (("ee", self.P_ee), ("target", self.P_target))}
         self.detector = make_detector(world, vision.detector)
         self._radius = {"ee": world.ee_marker.reach_m, "target": world.target_marker.reach_m}
-        self._steps = 0
-        self._pose_cache: tuple[int, np.ndarray] = (-1, np.eye(4))  # T_b_ee at a step, Jacobian ready
-        self._joint_cache: tuple[int, JointState | None] = (-1, None)
-        self._rig_cache: tuple = (None, None, None)  # T_b_cl, the pair, their frames
-        self._log_cache: tuple = (None, None, None)  # T_b_cl, T_b_target, the log of both
         self._command_shape = (self.arm.n_joints,)
         self._step_plans: dict[float, tuple[int, int]] = {}  # dt -> (physics steps, substeps per call)
-        self._projection_cache: dict[str, tuple] = {}
-        self._detection_memos: tuple[dict, dict] = ({}, {})  # per camera, see detect_in_regions
-        self.T_b_cl = self.rig_motion(0.0)
-        self.timing = PlantTiming()
         self._camera_processes: list[CameraProcess] = []
+        try:
+            self._begin(command_kind, rig, rig_motion, target_motion, q0)
+        except BaseException:
+            self.world.close()
+            raise
         if vision.camera_processes:
             self._camera_processes = [CameraProcess(world, cam, vision.detector, vision.lighting, vision.supersampling)
                                       for cam in self._cameras()]
@@ -331,6 +316,57 @@ class PyBulletPlant:
         self._stop_camera_processes = weakref.finalize(self, _close_all, list(self._camera_processes))
         for p in self._camera_processes:
             p.wait_ready()
+
+    def reset(self, command_kind: CommandKind = CommandKind.JOINT_TORQUE, rig: StereoRig | None = None, *,
+              rig_motion: Callable[[float], np.ndarray] | np.ndarray | None = None,
+              target_motion: Callable[[float], np.ndarray] | None = None, q0: np.ndarray = Q_HOME) -> None:
+        """Start a new run on this plant's world and vision settings: the plant ``PyBulletPlant(
+        command_kind, rig, rig_motion=..., target_motion=..., q0=..., world=..., vision=...)`` would be
+        (arm at rest at ``q0``, its motors, physics substeps, time 0, rig, target, markers, caches and
+        timing as new; the occluders removed), without building the world, the models and the
+        detector again. Runs from it equal those of a fresh plant bit for bit (tested). Changes made
+        to the simulated arm's dynamics (``changeDynamics``) are not undone.
+
+        Raises
+        ------
+        ConfigError
+            The plant runs camera processes (they hold scenes and cameras of their own).
+        """
+        if self._camera_processes:
+            raise ConfigError("PyBulletPlant.reset: a plant with vision.camera_processes cannot be reset "
+                              "(the processes keep their scene and cameras); make a new plant")
+        self.world.remove_occluders()
+        self._begin(command_kind, rig, rig_motion, target_motion, q0)
+
+    def _begin(self, command_kind, rig, rig_motion, target_motion, q0) -> None:
+        """The state of a run at its start (:meth:`reset`; the parameters of the class)."""
+        if command_kind not in (CommandKind.JOINT_TORQUE, CommandKind.JOINT_VELOCITY, CommandKind.EE_TWIST):
+            raise ConfigError(f"PyBulletPlant: expected a joint_torque, joint_velocity or ee_twist command, got {command_kind.value}")
+        self.command_kind = command_kind
+        self._pair_schedule = rig if callable(rig) else None
+        if self._pair_schedule is not None and self.vision.camera_processes:
+            raise ConfigError("PyBulletPlant: a rig whose cameras change (rig callable) needs "
+                              "vision.camera_processes = False (the processes keep their camera)")
+        self.rig = rig(0.0) if callable(rig) else (rig or default_rig())
+        if rig_motion is None or not callable(rig_motion):
+            rig_motion = RigSchedule(default_T_b_cl() if rig_motion is None else rig_motion)
+        self.rig_motion = rig_motion
+        self.target_motion = target_motion or StaticTarget(default_T_b_target())
+        self.world.set_substeps(1)
+        self.arm.reset(as_array(q0, "q0", (self.arm.n_joints,)))
+        if command_kind is CommandKind.JOINT_TORQUE:
+            self.arm.torque_mode()
+        else:
+            self.arm.set_velocity(np.zeros(self.arm.n_joints))
+        self._steps = 0
+        self._pose_cache: tuple[int, np.ndarray] = (-1, np.eye(4))  # T_b_ee at a step, Jacobian ready
+        self._joint_cache: tuple[int, JointState | None] = (-1, None)
+        self._rig_cache: tuple = (None, None, None)  # T_b_cl, the pair, their frames
+        self._log_cache: tuple = (None, None, None)  # T_b_cl, T_b_target, the log of both
+        self._projection_cache: dict[str, tuple] = {}
+        self._detection_memos: tuple[dict, dict] = ({}, {})  # per camera, see detect_in_regions
+        self.T_b_cl = self.rig_motion(0.0)
+        self.timing = PlantTiming()
 
     # ------------------------------------------------------------------ protocol
     @property
@@ -540,6 +576,58 @@ class PyBulletPlant:
             if u.area - a.area - b.area < ROI_CALL_COST_PX:
                 rois = [(u, na + nb)]
         return rois
+
+# ------------------------------------------------------------------------------- plants kept
+#: Plants kept by :func:`reused_plant` in this process, by their world and vision settings (oldest
+#: first); at most :data:`REUSED_PLANTS` (about 100 MB each, mostly the scene's meshes).
+_REUSED: dict[bytes, PyBulletPlant] = {}
+REUSED_PLANTS = 2
+
+
+def reused_plant(command_kind: CommandKind = CommandKind.JOINT_TORQUE, rig: StereoRig | None = None, *,
+                 rig_motion: Callable[[float], np.ndarray] | np.ndarray | None = None,
+                 target_motion: Callable[[float], np.ndarray] | None = None, q0: np.ndarray = Q_HOME,
+                 world: WorldSettings = WorldSettings(), vision: VisionSettings = VisionSettings()) -> PyBulletPlant:
+    """The plant ``PyBulletPlant(command_kind, rig, ...)`` of these arguments, made from the plant this
+    process keeps for the same ``world`` and ``vision`` settings (:meth:`PyBulletPlant.reset`) when it
+    has one, else new and then kept: a sweep worker's runs of one scene pay the world, the models and
+    the detector once. Runs equal those of a fresh plant bit for bit (tested).
+
+    The plant belongs to the process: use it for one run at a time, leave it open (a closed one is
+    replaced), and change no dynamics on it; :func:`release_plants` closes them all.
+
+    Raises
+    ------
+    ConfigError
+        ``vision.camera_processes`` (such a plant cannot be reset), or what :class:`PyBulletPlant`
+        raises.
+    """
+    if vision.camera_processes:
+        raise ConfigError("reused_plant: expected vision.camera_processes = False (a plant with camera processes "
+                          "cannot be reset)")
+    key = pickle.dumps((world, vision))
+    plant = _REUSED.pop(key, None)
+    if plant is None or plant.world.closed:
+        if len(_REUSED) >= REUSED_PLANTS:
+            _REUSED.pop(next(iter(_REUSED))).close()
+        plant = PyBulletPlant(command_kind, rig, rig_motion=rig_motion, target_motion=target_motion, q0=q0,
+                              world=world, vision=vision)
+    else:
+        try:
+            plant.vision = vision
+            plant.reset(command_kind, rig, rig_motion=rig_motion, target_motion=target_motion, q0=q0)
+        except BaseException:
+            plant.close()
+            raise
+    _REUSED[key] = plant  # the newest last
+    return plant
+
+
+def release_plants() -> None:
+    """Close the plants :func:`reused_plant` keeps."""
+    while _REUSED:
+        _REUSED.popitem()[1].close()
+
 
 # ------------------------------------------------------------------------------- benchmarks
 def _bench_frames(full: bool, n: int) -> float:

@@ -24,7 +24,7 @@ from stereo6d.plants import CommandKind, Observation
 from stereo6d.trajectories import CircleTrajectory, SmoothStart
 from stereo6d.visual_space import VisualSpace
 
-from sim.plant import PyBulletPlant, VisionSettings, default_rig, default_T_b_cl
+from sim.plant import PyBulletPlant, VisionSettings, default_rig, default_T_b_cl, reused_plant
 from sim.rig_motion import RigMove, RigSchedule
 from sim.target_motion import CircleTarget, ConstantVelocityLine, SmoothRandomTarget, StaticTarget
 from sim.world import MARKERS, MarkerDesign, scene_settings
@@ -74,14 +74,15 @@ def target_motion(kind: str, section: dict, T_b_target0: np.ndarray, t_start: fl
     raise ConfigError(f"target: expected one of {list(TARGETS)}, got {kind!r}")
 
 
-def tracking_plant(scene: dict, target_motion, rig_motion=None, rig=None) -> PyBulletPlant:
+def tracking_plant(scene: dict, target_motion, rig_motion=None, rig=None, *, reused: bool = False) -> PyBulletPlant:
     """The torque-controlled arm before the default rig (``scene.baseline_m``) and the target board
     (a marker of half side ``scene.target_half_side_m``; spheres or fiducials per ``scene.marker``)
     moving along ``target_motion``; images with ``scene.supersampling`` samples per pixel side
     (coverage-weighted centroids when > 1); the rig moved along ``rig_motion`` (a
     :class:`sim.rig_motion.RigSchedule`) when given; ``rig`` the pair instead of the default one (a
     :class:`~stereo6d.stereo.StereoRig`, or a :class:`sim.rig_motion.PairSchedule` whose cameras
-    change)."""
+    change); ``reused``: the process's plant of this scene, reset (:func:`sim.plant.reused_plant`:
+    leave it open), instead of a new one."""
     if rig is None:
         rig = default_rig(baseline_m=float(scene.get("baseline_m", 0.12)))
     samples = int(scene.get("supersampling", 1))
@@ -89,8 +90,8 @@ def tracking_plant(scene: dict, target_motion, rig_motion=None, rig=None) -> PyB
     vision = VisionSettings(supersampling=samples, detector=DetectorSettings(centroid="coverage" if samples > 1 else "moments"))
     half_side = float(scene.get("target_half_side_m", MarkerDesign.half_side_m))
     world = scene_settings(str(scene.get("marker", "spheres")), half_side)
-    return PyBulletPlant(CommandKind.JOINT_TORQUE, rig, rig_motion=rig_motion, target_motion=target_motion, vision=vision,
-                         world=world)
+    make = reused_plant if reused else PyBulletPlant
+    return make(CommandKind.JOINT_TORQUE, rig, rig_motion=rig_motion, target_motion=target_motion, vision=vision, world=world)
 
 
 #: ``[rig]`` keys of a hand move of the rig (:func:`hand_move`).

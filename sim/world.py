@@ -389,7 +389,8 @@ class World:
         if k != self._substeps:
             if k != 1 and self.substeps(k) != k:
                 raise ConfigError(f"World.set_substeps: expected 1 or a count from World.substeps, got {k!r}")
-            self.physics.setPhysicsEngineParameter(fixedTimeStep=k * self.settings.physics_dt, numSubSteps=k)
+            # back to 1: no substeps at all (numSubSteps 0), the state of a new world
+            self.physics.setPhysicsEngineParameter(fixedTimeStep=k * self.settings.physics_dt, numSubSteps=k if k > 1 else 0)
             self._substeps = k
 
     def step(self) -> None:
@@ -435,6 +436,18 @@ class World:
         self.occluders.append(body)
         self.occluder_boxes.append((T_b_box, half_extents_m, rgba))
         return body
+
+    def remove_occluders(self) -> None:
+        """Remove the bodies of :meth:`add_box` from the scene."""
+        for body in self.occluders:
+            self.client.removeBody(body)
+        self.occluders.clear()
+        self.occluder_boxes.clear()
+
+    @property
+    def closed(self) -> bool:
+        """Whether :meth:`close` was called."""
+        return self._closed
 
     def close(self) -> None:
         """Disconnect both clients (idempotent)."""

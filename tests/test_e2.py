@@ -148,6 +148,35 @@ def test_rendered_subset_runs_on_the_arm():
         assert row["status"] == "completed" and np.isfinite(row["final_position_error_m"])
 
 
+@pytest.mark.sim
+def test_rendered_trials_on_the_processs_reset_plant_equal_runs_on_fresh_plants():
+    """Every method of two rendered trials, 0.3 s each, one after the other on the process's plant
+    (reset between runs, torque and velocity mixed): each row equals, bit for bit, the run of that
+    method alone on a fresh plant."""
+    from experiments.monte_carlo import rendered_trial, rendered_trials
+    from sim.plant import release_plants
+
+    config = load_config(CONFIG, quick=True, overrides=[parse_assignment("rendered.n_trials=2"),
+                                                          parse_assignment("rendered.duration_s=0.3")])
+    trials = rendered_trials(config, np.random.default_rng(0))
+    methods = config["rendered"]["methods"]
+    try:
+        fresh = {}
+        for t in trials:
+            for name in methods:
+                release_plants()
+                alone = {**config, "rendered": {**config["rendered"], "methods": {name: methods[name]}}}
+                fresh[t["id"], name] = rendered_trial(alone, t, np.random.default_rng(0))["methods"][name]
+        release_plants()
+        for t in trials:
+            rows = rendered_trial(config, t, np.random.default_rng(0))["methods"]
+            for name in methods:
+                assert rows[name] == fresh[t["id"], name], (t["id"], name)
+    finally:
+        release_plants()
+
+
+
 def test_the_batch_task_gives_the_rows_of_the_trial_task():
     """mc_batch (batched laws stepping the chunk together) equals mc_trial trial by trial."""
     import experiments.monte_carlo as mc

@@ -366,3 +366,69 @@ def test_closed_loop_6d_velocity_controller_on_rendered_images(law):
         assert result.trace["T_b_cl"].shape == (result.steps, 4, 4)
     finally:
         p.close()
+
+
+def _servo_trace(plant, T_des_offset=(-0.05, -0.08, 0.06), steps=100):
+    """A short resolved-rate 6D run on rendered images (latency, substeps): its whole trace."""
+    T0 = plant.true_pose()
+    T_des = se3.make_T(se3.exp_so3([0.2, -0.15, 0.25]) @ T0[:3, :3], T0[:3, 3] + T_des_offset)
+    desired = plant.features_at(T_des)
+    ctrl = SixDController.teach_by_showing(VisualSpace(plant.rig), plant.T_b_cl[:3, :3], desired, gain=3.0)
+    settings = LoopSettings(control_period=0.004, vision_period=0.03, latency_frames=1, max_steps=steps,
+                            feature_tolerance_px=None)
+    return run(plant, ctrl, settings, desired=desired, T_desired=T_des).trace
+
+
+def _assert_traces_identical(a, b):
+    assert a.keys() == b.keys()
+    for k in a:
+        x, y = np.asarray(a[k]), np.asarray(b[k])
+        assert x.shape == y.shape and x.dtype == y.dtype, k
+        # bit for bit, NaN where NaN
+        assert x.tobytes() == y.tobytes(), k
+
+
+def test_a_reset_plant_runs_bit_for_bit_as_a_fresh_one():
+    """A plant that ran torques, velocity substeps and a moved rig, with an occluder, then reset: the
+    run from its reset state is the fresh plant's, every trace column bit for bit; the reset plant
+    reports the fresh one's state and timing."""
+    from sim.plant import Q_HOME
+
+    q0 = Q_HOME + np.array([0.05, -0.03, 0.04, 0.0, -0.05, 0.02])
+    with PyBulletPlant(CommandKind.EE_TWIST, q0=q0) as fresh:
+        start = fresh.joint_state(), fresh.true_pose().copy(), fresh.T_b_cl.copy()
+        want = _servo_trace(fresh)
+    moved = RigSchedule(default_T_b_cl(), [RigMove(0.0, 0.2, rotvec_b=[0.0, 0.0, 0.1], translation_b=[0.0, 0.05, 0.0])])
+    with PyBulletPlant(CommandKind.JOINT_TORQUE, rig_motion=moved) as plant:
+        plant.world.add_box(se3.make_T(np.eye(3), [0.6, 0.0, 0.3]), [0.02, 0.02, 0.02])
+        for _ in range(30):
+            plant.apply(np.full(6, 2.0), 0.004)
+        plant.observe()
+        plant.reset(CommandKind.EE_TWIST, q0=Q_HOME)
+        _servo_trace(plant, steps=40)  # velocity substeps, caches full
+        plant.reset(CommandKind.EE_TWIST, q0=q0)
+        assert plant.time == 0.0 and plant.timing == type(plant.timing)() and not plant.world.occluders
+        state = plant.joint_state()
+        assert (state.q.tobytes(), state.dq.tobytes()) == (start[0].q.tobytes(), start[0].dq.tobytes())
+        assert plant.true_pose().tobytes() == start[1].tobytes() and plant.T_b_cl.tobytes() == start[2].tobytes()
+        got = _servo_trace(plant)
+    _assert_traces_identical(got, want)
+
+
+def test_reused_plants_are_kept_per_scene_and_refuse_camera_processes():
+    from sim.plant import release_plants, reused_plant
+    from sim.world import WorldSettings
+
+    release_plants()
+    try:
+        a = reused_plant(CommandKind.EE_TWIST)
+        assert reused_plant(CommandKind.JOINT_TORQUE) is a and a.command_kind is CommandKind.JOINT_TORQUE
+        b = reused_plant(world=WorldSettings(physics_dt=5e-4))
+        assert b is not a and reused_plant() is a
+        a.close()
+        assert reused_plant() is not a  # a closed plant is replaced
+        with pytest.raises(ConfigError, match="camera_processes"):
+            reused_plant(vision=VisionSettings(camera_processes=True))
+    finally:
+        release_plants()
+    assert a.world.closed and b.world.closed

@@ -24,6 +24,7 @@ import subprocess
 import sys
 import time
 import traceback
+from collections.abc import Callable
 from multiprocessing.connection import Connection
 
 import cv2
@@ -62,7 +63,8 @@ Spans = list[tuple[float, float]]
 def detect_in_regions(client, detector: MarkerDetector, camera: PinholeCamera, T_b_c: np.ndarray | None,
                       rois: list[tuple[Roi, list[str]]], lighting: Lighting,
                       view: list[float] | None = None, memo: dict | None = None,
-                      supersampling: int = 1) -> tuple[dict[str, View], Spans, float]:
+                      supersampling: int = 1,
+                      before_render: Callable[[Roi, list[str]], None] | None = None) -> tuple[dict[str, View], Spans, float]:
     """Render the regions of one camera and detect the markers of each.
 
     Parameters
@@ -87,6 +89,8 @@ def detect_in_regions(client, detector: MarkerDetector, camera: PinholeCamera, T
         The detections' arrays are read-only (shared by the observations).
     supersampling : int
         Samples per pixel side (:func:`sim.render.render_view`).
+    before_render : callable, optional
+        ``before_render(roi, names)`` sets the scene up for each region before it is rendered.
 
     Returns
     -------
@@ -102,6 +106,8 @@ def detect_in_regions(client, detector: MarkerDetector, camera: PinholeCamera, T
         view = view_from_T_w_c(T_b_c, check=False)
     found, intervals, detect_s, seen = {}, [], 0.0, {}
     for roi, names in rois:
+        if before_render is not None:
+            before_render(roi, names)
         image = render_view(client, camera, view, roi, lighting, intervals, supersampling)
         t1 = time.perf_counter()
         key = (roi, tuple(names))

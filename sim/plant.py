@@ -58,7 +58,7 @@ from stereo6d.plants import CommandKind, JointState, Observation, View
 from stereo6d.stereo import StereoRig
 
 from sim.camera_process import CameraProcess, detect_in_regions, make_detector
-from sim.render import Lighting, Roi, render_view, roi_around, view_from_T_w_c
+from sim.render import NEAR_M, Lighting, Roi, render_view, roi_around, view_from_T_w_c
 from sim.rig_motion import RigSchedule
 from sim.target_motion import StaticTarget
 from sim.world import World, WorldSettings
@@ -92,6 +92,9 @@ class VisionSettings:
         Render regions of interest (pixel-exact) instead of full frames.
     roi_margin_px : float, px
         Added around each sphere's projected disc.
+    cull_arm_links : bool
+        Leave out of each region's rendering the arm's links that cannot change its detections
+        (:meth:`PyBulletPlant.observe`; with ``WorldSettings.low_poly_visuals`` only).
     camera_processes : bool
         Render and detect each camera in a process of its own (see the module docstring); read once,
         when the plant is made. Measured on 2 cores shared with other jobs (load average 0.6-1.3),
@@ -109,6 +112,7 @@ class VisionSettings:
 
     use_roi: bool = True
     roi_margin_px: float = 4.0
+    cull_arm_links: bool = True
     camera_processes: bool = False
     detector: DetectorSettings = field(default_factory=DetectorSettings)
     lighting: Lighting = field(default_factory=Lighting)
@@ -463,8 +467,10 @@ class PyBulletPlant:
         else:
             views = self._rig_frames()[1]
             client, detector, lighting = self.world.client, self.detector, self.vision.lighting
-            replies = [detect_in_regions(client, detector, cam, None, rois, lighting, view, memo, self.vision.supersampling)
-                       for cam, view, rois, memo in zip(self._cameras(), views, prepared, self._detection_memos)]
+            cull = self._arm_culling()
+            replies = [detect_in_regions(client, detector, cam, None, rois, lighting, view, memo, self.vision.supersampling,
+                                         None if cull is None else functools.partial(cull, i))
+                       for i, (cam, view, rois, memo) in enumerate(zip(self._cameras(), views, prepared, self._detection_memos))]
         intervals = [span for r in replies for span in r[1]]
         self.timing.frames += 1
         self.timing.render_s += union_length(intervals)
@@ -480,6 +486,7 @@ class PyBulletPlant:
         when ``full`` or when regions of interest are off), rendered with ``supersampling`` samples
         per pixel side (default: the vision settings'; 1 is much cheaper for pictures)."""
         samples = self.vision.supersampling if supersampling is None else supersampling
+        self.world.show_arm_links()
         out = []
         for cam, view, rois in zip(self._cameras(), self._rig_frames()[1], self._prepare(full)):
             out.append([(roi, render_view(self.world.client, cam, view, roi, self.vision.lighting, supersampling=samples))
@@ -564,7 +571,44 @@ class PyBulletPlant:
         self.world.place_arm(self.joint_state().q)
         self.world.place_markers(T_b_ee, T_b_target)
         cams = self._projections(T_b_ee, T_b_target)
+        self._prepared_projections = cams
         return [self._rois(cam, proj, full) for cam, proj in zip(self._cameras(), cams)]
+
+    def _arm_culling(self) -> Callable[[int, Roi, list[str]], None] | None:
+        """For the frame :meth:`_prepare` placed: ``cull(camera, roi, names)`` draws, for the rendering
+        of region ``roi`` of camera ``camera`` (0 left, 1 right) where markers ``names`` are looked
+        for, only the arm's links that can change what is detected there; None when culling is off.
+
+        A link is left out when its bounding box (:meth:`sim.world.World.arm_link_boxes`) lies wholly
+        in front of the camera and projects outside the region (grown by 2 px), where it draws no
+        pixel, or lies wholly farther from the camera than every point of those markers (their
+        points' depths plus their reach), where it hides none of their pixels: only pixels that are
+        no marker's change (arm grey to background white; neither is a marker colour)."""
+        if not (self.vision.cull_arm_links and self.world.settings.low_poly_visuals):
+            return None
+        boxes = self.world.arm_link_boxes()
+        # the 8 corners of every box, homogeneous (L * 8, 4), in both cameras (L, 8, 6)
+        corners = boxes[:, [[0, 0, 0], [0, 0, 1], [0, 1, 0], [0, 1, 1], [1, 0, 0], [1, 0, 1], [1, 1, 0], [1, 1, 1]], [0, 1, 2]]
+        P_h = np.concatenate([corners.reshape(-1, 3), np.ones((corners.shape[0] * 8, 1))], axis=1)
+        P_c = (P_h @ self._rig_frames()[0].T).reshape(len(boxes), 8, 6)
+        per_camera = []
+        for i, cam in enumerate(self._cameras()):
+            P = P_c[:, :, 3 * i:3 * i + 3]
+            Z = P[:, :, 2]
+            in_front = Z.min(axis=1) > NEAR_M
+            Zs = np.where(in_front[:, None], Z, 1.0)
+            u, v = cam.fx * P[:, :, 0] / Zs + cam.cx, cam.fy * P[:, :, 1] / Zs + cam.cy
+            far = {name: float(p[2].max()) + self._radius[name] for name, p in self._prepared_projections[i].items()}
+            per_camera.append((Z.min(axis=1), in_front, u.min(axis=1), u.max(axis=1), v.min(axis=1), v.max(axis=1), far))
+
+        def cull(camera: int, roi: Roi, names: list[str]) -> None:
+            z_near, in_front, u_lo, u_hi, v_lo, v_hi, far = per_camera[camera]
+            outside = in_front & ((u_hi < roi.u0 - 2) | (u_lo > roi.u0 + roi.width + 1)
+                                  | (v_hi < roi.v0 - 2) | (v_lo > roi.v0 + roi.height + 1))
+            behind = z_near > max(far[n] for n in names)
+            self.world.show_arm_links((~(outside | behind)).tolist())
+
+        return cull
 
     def _rois(self, camera: PinholeCamera, projections: dict[str, tuple], full: bool) -> list[tuple[Roi, list[str]]]:
         if full or not self.vision.use_roi:

@@ -379,6 +379,9 @@ class World:
         self._substeps = 1
         self._substeps_of: dict[int, int] = {}
         self._placed: dict[int, np.ndarray] = {}  # marker body -> the read-only pose it was last placed at
+        # the scene arm's visual shapes: (link, colour), and whether each is drawn (show_arm_links)
+        self._arm_visuals = [(v[1], list(v[7])) for v in c.getVisualShapeData(self.scene_arm.body)]
+        self._arm_shown = [True] * len(self._arm_visuals)
         self._step = self.physics.stepSimulation
         self._closed = False
 
@@ -412,6 +415,25 @@ class World:
     def place_arm(self, q: np.ndarray) -> None:
         """Pose the scene's copy of the arm at joint positions ``q`` (n,) [rad], before rendering."""
         self.scene_arm.reset(q)
+
+    def arm_link_boxes(self) -> np.ndarray:
+        """World-frame bounding boxes (L, 2, 3) [m] (least then greatest corner) of the scene arm's
+        links that have a visual shape, in the order of :meth:`show_arm_links`, at the pose of the
+        last :meth:`place_arm` (each box holds its link's collision mesh, which is also its visual
+        one with ``low_poly_visuals``, else a box around the collision shape only)."""
+        aabb, body = self.client.getAABB, self.scene_arm.body
+        return np.array([aabb(body, link) for link, _ in self._arm_visuals])
+
+    def show_arm_links(self, shown: list[bool] | None = None) -> None:
+        """Draw the scene arm's links where ``shown`` (L,) is True (default all) and leave the others
+        out of the rendered images (TinyRenderer skips a shape of zero opacity); only the changes
+        are sent."""
+        shown = [True] * len(self._arm_shown) if shown is None else shown
+        for k, (want, now) in enumerate(zip(shown, self._arm_shown)):
+            if want != now:
+                link, rgba = self._arm_visuals[k]
+                self.client.changeVisualShape(self.scene_arm.body, link, rgbaColor=rgba if want else [*rgba[:3], 0.0])
+                self._arm_shown[k] = want
 
     def T_b_ee(self) -> np.ndarray:
         """Pose (4, 4) of the end-effector marker frame (origin at the marker centre)."""

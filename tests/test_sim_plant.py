@@ -432,3 +432,37 @@ def test_reused_plants_are_kept_per_scene_and_refuse_camera_processes():
     finally:
         release_plants()
     assert a.world.closed and b.world.closed
+
+
+@pytest.mark.parametrize("supersampling", [1, 2])
+def test_culling_the_arm_links_keeps_every_detection(supersampling):
+    """Over arm poses about home, some with the arm's links across the markers' lines of sight: the
+    detections with the links that cannot change them left out are those of the whole scene (bit
+    for bit with one sample per pixel; with 2 x 2 samples, the edge pixels against the arm may mix
+    with white instead of grey, within 0.01 px), and links were left out."""
+    from sim.plant import Q_HOME
+    from stereo6d.detection import DetectorSettings
+
+    rng = np.random.default_rng(5)
+    vision = dict(supersampling=supersampling, detector=DetectorSettings(centroid="coverage" if supersampling > 1 else "moments"))
+    culled, whole = (PyBulletPlant(vision=VisionSettings(cull_arm_links=c, **vision)) for c in (True, False))
+    hidden = target_occluded = 0
+    try:
+        for _ in range(40):
+            q = Q_HOME + rng.uniform(-0.5, 0.5, 6)
+            for p in (culled, whole):
+                p.reset(q0=q)
+            a, b = culled.observe(), whole.observe()
+            hidden += culled.world._arm_shown.count(False)
+            # the target, static and in view, loses points only behind the arm
+            target_occluded += sum(v.visible.sum() < 4 for v in b.target_views)
+            for got, want in zip(a.views + a.target_views, b.views + b.target_views):
+                np.testing.assert_array_equal(got.visible, want.visible)
+                if supersampling == 1:
+                    assert got.uv.tobytes() == want.uv.tobytes()
+                else:
+                    np.testing.assert_allclose(got.uv, want.uv, atol=0.01)
+        assert hidden > 0 and target_occluded > 0 and not whole.world._arm_shown.count(False)
+    finally:
+        culled.close()
+        whole.close()

@@ -1,8 +1,10 @@
 """``stereo6d bench``: performance figures as one JSON object.
 
 :data:`BENCHMARKS` names each figure's function by its import path; the library's figures are the
-functions below (the simulator's live in :mod:`sim.plant`, the sweep's in
-:mod:`experiments.e1_pi_rotation`). Keys are a stable contract: add, never rename.
+functions below (the simulator's live in :mod:`sim.plant`, the rendered studies' and the sweep's in
+:mod:`experiments.bench_rendered`, the ideal sweep's in :mod:`experiments.e1_pi_rotation`). Keys are
+a stable contract: add, never rename (``sweep_speedup_2_workers`` is measured on rendered tasks
+now, the E1 figure it was is ``sweep_speedup_2_workers_ideal``).
 """
 
 from __future__ import annotations
@@ -38,7 +40,10 @@ BENCHMARKS: dict[str, str] = {
     "detect_ms": "sim.plant:bench_detect_ms",
     "rendered_loop_realtime_factor": "sim.plant:bench_rendered_loop_realtime_factor",
     "rendered_loop_realtime_factor_camera_processes": "sim.plant:bench_rendered_loop_realtime_factor_camera_processes",
-    "sweep_speedup_2_workers": "experiments.e1_pi_rotation:bench_sweep_speedup",
+    "sweep_speedup_2_workers": "experiments.bench_rendered:sweep_speedup_2_workers",
+    "sweep_speedup_2_workers_ideal": "experiments.e1_pi_rotation:bench_sweep_speedup",
+    "rendered_trial_realtime_factor": "experiments.bench_rendered:rendered_trial_realtime_factor",
+    "rendered_runs_per_hour_2_workers": "experiments.bench_rendered:rendered_runs_per_hour_2_workers",
     "mc_6d_trial_step_us": "stereo6d.bench:mc_6d_trial_step_us",
     "mc_ibvs_trial_step_us": "stereo6d.bench:mc_ibvs_trial_step_us",
     "e2_full_s": "experiments.monte_carlo:bench_full_s",

@@ -1,0 +1,262 @@
+"""The rendered studies' throughput: the ``stereo6d bench`` keys of the rendered arm and a record of
+them beside another state of the code, as a results folder.
+
+Every figure is timed in a fresh interpreter (the start-up, the imports and the plants are part of
+what a study pays), running the code of a source tree (``PYTHONPATH``; default this one):
+
+* ``rendered_trial_realtime_factor``: simulated seconds per wall second of one whole trial of E2's
+  rendered subset (every method of ``[rendered.methods]``, ``rendered.duration_s`` each; the first
+  trial of :func:`experiments.monte_carlo.rendered_trials` at the study seed), fixed costs included:
+  the wall time of an interpreter that imports the stack, runs the trial and exits, one worker.
+* ``rendered_runs_per_hour_2_workers``: E8's quick runs (``--quick``) through the sweep engine with
+  two local workers, per wall hour of the sweep;
+* ``sweep_speedup_2_workers``: the wall time of the same sweep with one worker over that with two.
+
+The record (``docs/results/full/bench_rendered``)::
+
+    python -m experiments.bench_rendered --baseline-src /tmp/main_before --baseline-label <commit> \
+        --out docs/results/full/bench_rendered
+
+times the figures of the code in ``--baseline-src`` (another state of this repository, e.g. ``git
+archive <commit> | tar -x -C /tmp/main_before``) and of this tree alternately, ``--rounds`` times,
+so that both see the same machine load, then measures in this tree the resident memory of one
+worker over ``--memory-runs`` consecutive rendered runs (E2's rendered trials shortened to
+``--memory-duration`` s a run, in one process). Writes ``summary.json`` (``metrics``: ``rounds``,
+per code ``median`` of each figure and of the trial's parts, ``ratio`` new over baseline,
+``memory``) and ``provenance.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from stereo6d.results import provenance, write_json
+
+#: This source tree.
+SOURCE = Path(__file__).resolve().parents[1]
+
+# Run by a fresh interpreter on the code of PYTHONPATH: the whole trial given on stdin, ``repeats``
+# times (the first with every fixed cost, the later ones what a worker pays per trial once warm).
+_TRIAL = """
+import json, resource, sys, time
+t0 = time.perf_counter()
+import numpy as np
+from experiments import config_path
+from experiments.monte_carlo import rendered_trial
+from stereo6d.experiment import load_config
+config = load_config(config_path("e2_monte_carlo"))
+trial, repeats = json.loads(sys.stdin.read())
+t1 = time.perf_counter()
+trials_s = []
+for _ in range(repeats):
+    ta = time.perf_counter()
+    rows = rendered_trial(config, trial, np.random.default_rng(0))["methods"]
+    trials_s.append(time.perf_counter() - ta)
+r = config["rendered"]
+print(json.dumps({"imports_s": t1 - t0, "trials_s": trials_s, "sim_s": len(r["methods"]) * float(r["duration_s"]),
+                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+                  "rows": rows}))
+"""
+
+# E8's quick runs through the sweep engine with ``workers`` local workers, into a temporary folder.
+_SWEEP = """
+import json, resource, sys, tempfile, time
+import numpy as np
+from experiments import config_path
+from experiments.e8_robustness import trials
+from stereo6d.experiment import ResultsDir, load_config
+from stereo6d.sweep import SweepSettings, run_sweep
+workers, n_runs = json.loads(sys.stdin.read())
+config = load_config(config_path("e8_robustness"), quick=True)
+planned = trials(config, np.random.default_rng(config["experiment"]["seed"]))
+planned = planned if n_runs is None else planned[:n_runs]
+with tempfile.TemporaryDirectory() as tmp:
+    t0 = time.perf_counter()
+    records = run_sweep(config, ResultsDir(tmp), trials=planned, settings=SweepSettings(workers=workers))
+    wall = time.perf_counter() - t0
+who = resource.RUSAGE_SELF if workers == 1 else resource.RUSAGE_CHILDREN
+print(json.dumps({"runs": len(records), "wall_s": wall, "sim_s": sum(r["result"]["t_end_s"] for r in records),
+                  "worker_peak_rss_mb": resource.getrusage(who).ru_maxrss / 1024.0,
+                  "results": {r["id"]: r["result"] for r in records}}))
+"""
+
+
+def _child(code: str, stdin: object, src: Path) -> tuple[dict, float]:
+    """Run ``code`` in a fresh interpreter on the source tree ``src``, ``stdin`` as JSON: its JSON
+    reply (the last line of its output) and the wall time [s] from start to exit."""
+    env = {**os.environ, "PYTHONPATH": str(src)}
+    t0 = time.perf_counter()
+    done = subprocess.run([sys.executable, "-c", code], input=json.dumps(stdin), capture_output=True, text=True,
+                          env=env, cwd=tempfile.gettempdir(), timeout=3600)
+    wall = time.perf_counter() - t0
+    if done.returncode != 0:
+        last = (done.stderr.strip().splitlines() or ["no message"])[-1]
+        raise SystemExit(f"bench_rendered: the child on {src} failed: {last}")
+    return json.loads(done.stdout.strip().splitlines()[-1]), wall
+
+
+def _e2_trial() -> dict:
+    """The first trial of E2's rendered subset at the study seed."""
+    import numpy as np
+
+    from experiments import config_path
+    from experiments.monte_carlo import rendered_trials
+    from stereo6d.experiment import load_config
+
+    config = load_config(config_path("e2_monte_carlo"))
+    return rendered_trials(config, np.random.default_rng(config["experiment"]["seed"]))[0]
+
+
+def rendered_trial_timing(src: Path = SOURCE, repeats: int = 1) -> dict:
+    """One E2 rendered trial (:func:`_e2_trial`) in a fresh interpreter on ``src``, ``repeats`` times
+    in a row: ``wall_s`` the interpreter's whole wall time [s], ``imports_s``, ``trials_s`` (each
+    trial's), ``sim_s`` the simulated time of one trial, ``realtime_factor`` ``sim_s`` over the wall
+    time of the first trial with every fixed cost (``wall_s`` less the later trials), ``warm_realtime_factor``
+    (the later trials'), ``peak_rss_mb`` and ``rows`` (the trial's results)."""
+    reply, wall = _child(_TRIAL, [_e2_trial(), int(repeats)], src)
+    first = wall - sum(reply["trials_s"][1:])
+    out = {**reply, "wall_s": wall, "realtime_factor": reply["sim_s"] / first}
+    if repeats > 1:
+        out["warm_realtime_factor"] = reply["sim_s"] / statistics.median(reply["trials_s"][1:])
+    return out
+
+
+def e8_quick_sweep(workers: int, src: Path = SOURCE, n_runs: int | None = None) -> dict:
+    """E8's quick runs (the first ``n_runs``, default all) through the sweep engine with ``workers``
+    local workers, in a fresh interpreter on ``src``: ``runs``, ``wall_s`` of the sweep, ``sim_s``,
+    ``worker_peak_rss_mb`` (the largest worker's), ``results`` by run id and ``runs_per_hour``."""
+    reply, _ = _child(_SWEEP, [int(workers), n_runs], src)
+    return {**reply, "runs_per_hour": 3600.0 * reply["runs"] / reply["wall_s"]}
+
+
+def rendered_trial_realtime_factor() -> float:
+    """Simulated seconds per wall second of one whole E2 rendered trial, fixed costs included, one
+    worker (:func:`rendered_trial_timing`). Key ``rendered_trial_realtime_factor``."""
+    return rendered_trial_timing()["realtime_factor"]
+
+
+@functools.lru_cache(maxsize=2)
+def _e8_quick_sweep(workers: int) -> dict:
+    return e8_quick_sweep(workers)
+
+
+def rendered_runs_per_hour_2_workers() -> float:
+    """E8's quick runs per wall hour through the sweep engine with 2 local workers
+    (:func:`e8_quick_sweep`). Key ``rendered_runs_per_hour_2_workers``."""
+    return _e8_quick_sweep(2)["runs_per_hour"]
+
+
+def sweep_speedup_2_workers() -> float:
+    """Wall-time speed-up of E8's quick runs through the sweep engine from 1 to 2 local workers
+    (:func:`e8_quick_sweep`): rendered tasks. Key ``sweep_speedup_2_workers``."""
+    return _e8_quick_sweep(1)["wall_s"] / _e8_quick_sweep(2)["wall_s"]
+
+
+def memory_over_runs(n_runs: int, duration_s: float) -> dict:
+    """Resident memory of one process over ``n_runs`` consecutive rendered runs on its reused
+    plant: E2's rendered trials (every method a run) shortened to ``duration_s`` [s] each, trial
+    after trial. Returns ``runs``, ``rss_mb`` after each run [MB] (``/proc/self/statm``), its first
+    and last values and ``growth_mb_per_100_runs`` (least-squares slope over the second half)."""
+    import numpy as np
+
+    from experiments import config_path
+    from experiments.monte_carlo import rendered_trial, rendered_trials
+    from stereo6d.experiment import load_config, parse_assignment
+
+    overrides = [f"rendered.duration_s={duration_s}", f"rendered.n_trials={max(1, -(-n_runs // 4))}"]
+    config = load_config(config_path("e2_monte_carlo"), overrides=[parse_assignment(o) for o in overrides])
+    trials = rendered_trials(config, np.random.default_rng(config["experiment"]["seed"]))
+    page_mb = os.sysconf("SC_PAGE_SIZE") / 2**20
+    rss = []
+    for trial in trials:
+        for name, m in config["rendered"]["methods"].items():
+            if len(rss) == n_runs:
+                break
+            one = {**config, "rendered": {**config["rendered"], "methods": {name: m}}}
+            rendered_trial(one, trial, np.random.default_rng(0))
+            with open("/proc/self/statm") as f:
+                rss.append(int(f.read().split()[1]) * page_mb)
+    half = np.arange(len(rss) // 2, len(rss))
+    slope = float(np.polyfit(half, np.array(rss)[half], 1)[0]) if len(half) > 1 else 0.0
+    return {"runs": len(rss), "duration_s": duration_s, "rss_mb": rss, "rss_first_mb": rss[0], "rss_last_mb": rss[-1],
+            "growth_mb_per_100_runs": 100.0 * slope}
+
+
+def record(baseline: Path | None, rounds: int, memory_runs: int, memory_duration_s: float, n_runs: int | None) -> dict:
+    """The metrics of ``summary.json`` (module docstring)."""
+    codes = {"new": SOURCE} if baseline is None else {"baseline": baseline, "new": SOURCE}
+    per_round = []
+    for _ in range(rounds):
+        figures = {}
+        for name, src in codes.items():
+            trial = rendered_trial_timing(src, repeats=2)
+            one, two = e8_quick_sweep(1, src, n_runs), e8_quick_sweep(2, src, n_runs)
+            figures[name] = {
+                "rendered_trial_realtime_factor": trial["realtime_factor"],
+                "rendered_trial_warm_realtime_factor": trial["warm_realtime_factor"],
+                "rendered_trial_wall_s": trial["wall_s"] - sum(trial["trials_s"][1:]),
+                "rendered_trial_imports_s": trial["imports_s"],
+                "rendered_trial_peak_rss_mb": trial["peak_rss_mb"],
+                "rendered_runs_per_hour_2_workers": two["runs_per_hour"],
+                "rendered_runs_per_hour_1_worker": one["runs_per_hour"],
+                "sweep_speedup_2_workers": one["wall_s"] / two["wall_s"],
+                "e8_quick_runs": two["runs"], "e8_quick_sim_s": two["sim_s"],
+                "e8_worker_peak_rss_mb": two["worker_peak_rss_mb"],
+                "rendered_trial_rows": trial["rows"],
+                "e8_results_equal_across_workers": one["results"] == two["results"],
+                "e8_results": two["results"],
+            }
+        per_round.append(figures)
+    keys = [k for k, v in per_round[0]["new"].items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
+    median = {name: {k: statistics.median(r[name][k] for r in per_round) for k in keys} for name in codes}
+    metrics: dict = {"rounds": [{name: {k: v for k, v in r[name].items() if k != "e8_results"} for name in codes}
+                                for r in per_round], "median": median}
+    if baseline is not None:
+        metrics["ratio"] = {k: median["new"][k] / median["baseline"][k] for k in keys if median["baseline"][k]}
+        last = per_round[-1]
+        metrics["same_results"] = {"rendered_trial": last["new"]["rendered_trial_rows"] == last["baseline"]["rendered_trial_rows"],
+                                   "e8_quick": last["new"]["e8_results"] == last["baseline"]["e8_results"]}
+    metrics["memory"] = memory_over_runs(memory_runs, memory_duration_s)
+    return metrics
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m experiments.bench_rendered", description=__doc__.splitlines()[0])
+    p.add_argument("--out", required=True, help="results folder (summary.json, provenance.json)")
+    p.add_argument("--baseline-src", type=Path, help="another source tree of this repository to time beside this one")
+    p.add_argument("--baseline-label", help="what the baseline tree is (e.g. its commit), kept in provenance.json")
+    p.add_argument("--rounds", type=int, default=2, help="alternations of the two codes (default 2)")
+    p.add_argument("--e8-runs", type=int, help="the first N of E8's quick runs (default all)")
+    p.add_argument("--memory-runs", type=int, default=200, help="consecutive runs of the memory figure (default 200)")
+    p.add_argument("--memory-duration", type=float, default=0.5, help="simulated seconds of each of them (default 0.5)")
+    args = p.parse_args(argv)
+    if args.rounds < 1 or args.memory_runs < 2 or not args.memory_duration > 0 or (args.e8_runs is not None and args.e8_runs < 1):
+        p.error("--rounds must be >= 1, --memory-runs >= 2, --memory-duration > 0 and --e8-runs >= 1")
+    if args.baseline_src is not None and not (args.baseline_src / "experiments" / "monte_carlo.py").is_file():
+        p.error(f"--baseline-src: expected a source tree of this repository, got {args.baseline_src}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    metrics = record(args.baseline_src, args.rounds, args.memory_runs, args.memory_duration, args.e8_runs)
+    info = provenance()
+    info["baseline_src"] = None if args.baseline_src is None else str(args.baseline_src)
+    info["baseline_label"] = args.baseline_label
+    info["load_1min_at_end"] = os.getloadavg()[0]
+    write_json(out / "provenance.json", info)
+    write_json(out / "summary.json", {"name": "bench_rendered", "status": "completed", "metrics": metrics,
+                                      "wall_time_s": time.perf_counter() - t0})
+    print(json.dumps({k: v for k, v in metrics.items() if k != "rounds"}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,32 @@
+"""The rendered throughput record's command line and its memory figure (the record itself is a
+measurement: docs/results/full/bench_rendered)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from experiments import bench_rendered
+
+
+@pytest.mark.parametrize("args", [["--rounds", "0"], ["--memory-runs", "1"], ["--memory-duration", "0"], ["--e8-runs", "0"],
+                                  ["--baseline-src", "/nonexistent"]])
+def test_bad_arguments_are_refused_and_nothing_is_written(tmp_path, capsys, args):
+    with pytest.raises(SystemExit) as exc:
+        bench_rendered.main(["--out", str(tmp_path / "out"), *args])
+    assert exc.value.code == 2 and args[0] in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_failing_child_is_a_clear_error(tmp_path):
+    # a tree without the package: the child cannot import the stack, and the record says so
+    with pytest.raises(SystemExit, match="bench_rendered: the child on .* failed: .*Error"):
+        bench_rendered._child("import experiments.nonexistent_module", None, Path(tmp_path))
+
+
+@pytest.mark.sim
+def test_memory_is_sampled_after_every_run_of_one_process():
+    m = bench_rendered.memory_over_runs(5, 0.02)
+    assert m["runs"] == len(m["rss_mb"]) == 5 and all(x > 50 for x in m["rss_mb"])
+    assert m["rss_first_mb"] == m["rss_mb"][0] and m["rss_last_mb"] == m["rss_mb"][-1]

@@ -44,25 +44,28 @@ from stereo6d.results import provenance, write_json
 #: This source tree.
 SOURCE = Path(__file__).resolve().parents[1]
 
-# Run by a fresh interpreter on the code of PYTHONPATH: the whole trial given on stdin, ``repeats``
-# times (the first with every fixed cost, the later ones what a worker pays per trial once warm).
+# Run by a fresh interpreter on the code of PYTHONPATH: the first E2 rendered trial at the study seed,
+# ``repeats`` times (the first with every fixed cost, the later ones what a worker pays per trial once
+# warm); drawing the trial (the study's work, not the worker's) is timed apart.
 _TRIAL = """
 import json, resource, sys, time
 t0 = time.perf_counter()
 import numpy as np
 from experiments import config_path
-from experiments.monte_carlo import rendered_trial
+from experiments.monte_carlo import rendered_trial, rendered_trials
 from stereo6d.experiment import load_config
 config = load_config(config_path("e2_monte_carlo"))
-trial, repeats = json.loads(sys.stdin.read())
+repeats = json.loads(sys.stdin.read())
 t1 = time.perf_counter()
+trial = rendered_trials(config, np.random.default_rng(config["experiment"]["seed"]))[0]
+t_draw = time.perf_counter() - t1
 trials_s = []
 for _ in range(repeats):
     ta = time.perf_counter()
     rows = rendered_trial(config, trial, np.random.default_rng(0))["methods"]
     trials_s.append(time.perf_counter() - ta)
 r = config["rendered"]
-print(json.dumps({"imports_s": t1 - t0, "trials_s": trials_s, "sim_s": len(r["methods"]) * float(r["duration_s"]),
+print(json.dumps({"imports_s": t1 - t0, "draw_s": t_draw, "trials_s": trials_s, "sim_s": len(r["methods"]) * float(r["duration_s"]),
                   "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
                   "rows": rows}))
 """
@@ -104,26 +107,15 @@ def _child(code: str, stdin: object, src: Path) -> tuple[dict, float]:
     return json.loads(done.stdout.strip().splitlines()[-1]), wall
 
 
-def _e2_trial() -> dict:
-    """The first trial of E2's rendered subset at the study seed."""
-    import numpy as np
-
-    from experiments import config_path
-    from experiments.monte_carlo import rendered_trials
-    from stereo6d.experiment import load_config
-
-    config = load_config(config_path("e2_monte_carlo"))
-    return rendered_trials(config, np.random.default_rng(config["experiment"]["seed"]))[0]
-
-
 def rendered_trial_timing(src: Path = SOURCE, repeats: int = 1) -> dict:
-    """One E2 rendered trial (:func:`_e2_trial`) in a fresh interpreter on ``src``, ``repeats`` times
-    in a row: ``wall_s`` the interpreter's whole wall time [s], ``imports_s``, ``trials_s`` (each
-    trial's), ``sim_s`` the simulated time of one trial, ``realtime_factor`` ``sim_s`` over the wall
-    time of the first trial with every fixed cost (``wall_s`` less the later trials), ``warm_realtime_factor``
-    (the later trials'), ``peak_rss_mb`` and ``rows`` (the trial's results)."""
-    reply, wall = _child(_TRIAL, [_e2_trial(), int(repeats)], src)
-    first = wall - sum(reply["trials_s"][1:])
+    """The first trial of E2's rendered subset (:func:`experiments.monte_carlo.rendered_trials` at the
+    study seed) in a fresh interpreter on ``src``, ``repeats`` times in a row: ``wall_s`` the
+    interpreter's whole wall time [s], ``imports_s``, ``draw_s``, ``trials_s`` (each trial's),
+    ``sim_s`` the simulated time of one trial, ``realtime_factor`` ``sim_s`` over the wall time of the
+    first trial with every fixed cost (``wall_s`` less the draw and the later trials),
+    ``warm_realtime_factor`` (the later trials'), ``peak_rss_mb`` and ``rows`` (the trial's results)."""
+    reply, wall = _child(_TRIAL, int(repeats), src)
+    first = wall - reply["draw_s"] - sum(reply["trials_s"][1:])
     out = {**reply, "wall_s": wall, "realtime_factor": reply["sim_s"] / first}
     if repeats > 1:
         out["warm_realtime_factor"] = reply["sim_s"] / statistics.median(reply["trials_s"][1:])
@@ -161,30 +153,38 @@ def sweep_speedup_2_workers() -> float:
     return _e8_quick_sweep(1)["wall_s"] / _e8_quick_sweep(2)["wall_s"]
 
 
-def memory_over_runs(n_runs: int, duration_s: float) -> dict:
-    """Resident memory of one process over ``n_runs`` consecutive rendered runs on its reused
-    plant: E2's rendered trials (every method a run) shortened to ``duration_s`` [s] each, trial
-    after trial. Returns ``runs``, ``rss_mb`` after each run [MB] (``/proc/self/statm``), its first
-    and last values and ``growth_mb_per_100_runs`` (least-squares slope over the second half)."""
-    import numpy as np
-
-    from experiments import config_path
-    from experiments.monte_carlo import rendered_trial, rendered_trials
-    from stereo6d.experiment import load_config, parse_assignment
-
-    overrides = [f"rendered.duration_s={duration_s}", f"rendered.n_trials={max(1, -(-n_runs // 4))}"]
-    config = load_config(config_path("e2_monte_carlo"), overrides=[parse_assignment(o) for o in overrides])
-    trials = rendered_trials(config, np.random.default_rng(config["experiment"]["seed"]))
-    page_mb = os.sysconf("SC_PAGE_SIZE") / 2**20
-    rss = []
-    for trial in trials:
-        for name, m in config["rendered"]["methods"].items():
-            if len(rss) == n_runs:
-                break
-            one = {**config, "rendered": {**config["rendered"], "methods": {name: m}}}
-            rendered_trial(one, trial, np.random.default_rng(0))
+# One interpreter, ``n_runs`` consecutive rendered runs on its reused plant: E2's rendered trials
+# shortened to ``duration_s`` each, every method a run, trial after trial; the resident set after each.
+_MEMORY = """
+import json, os, sys
+import numpy as np
+from experiments import config_path
+from experiments.monte_carlo import rendered_trial, rendered_trials
+from stereo6d.experiment import load_config, parse_assignment
+n_runs, duration_s = json.loads(sys.stdin.read())
+overrides = [f"rendered.duration_s={duration_s}", f"rendered.n_trials={max(1, -(-n_runs // 4))}"]
+config = load_config(config_path("e2_monte_carlo"), overrides=[parse_assignment(o) for o in overrides])
+page_mb = os.sysconf("SC_PAGE_SIZE") / 2**20
+rss = []
+for trial in rendered_trials(config, np.random.default_rng(config["experiment"]["seed"])):
+    for name, m in config["rendered"]["methods"].items():
+        if len(rss) < n_runs:
+            rendered_trial({**config, "rendered": {**config["rendered"], "methods": {name: m}}}, trial, np.random.default_rng(0))
             with open("/proc/self/statm") as f:
                 rss.append(int(f.read().split()[1]) * page_mb)
+print(json.dumps(rss))
+"""
+
+
+def memory_over_runs(n_runs: int, duration_s: float, src: Path = SOURCE) -> dict:
+    """Resident memory of one fresh interpreter on ``src`` over ``n_runs`` consecutive rendered runs
+    on its reused plant: E2's rendered trials (every method a run) shortened to ``duration_s`` [s]
+    each, trial after trial. Returns ``runs``, ``duration_s``, ``rss_mb`` after each run [MB]
+    (``/proc/self/statm``), its first and last values and ``growth_mb_per_100_runs`` (least-squares
+    slope over the second half)."""
+    import numpy as np
+
+    rss, _ = _child(_MEMORY, [int(n_runs), float(duration_s)], src)
     half = np.arange(len(rss) // 2, len(rss))
     slope = float(np.polyfit(half, np.array(rss)[half], 1)[0]) if len(half) > 1 else 0.0
     return {"runs": len(rss), "duration_s": duration_s, "rss_mb": rss, "rss_first_mb": rss[0], "rss_last_mb": rss[-1],

@@ -106,6 +106,11 @@ RENDERED = schema.obj(
         "vision_period_s": schema.number(gt=0),
         "success_position_m": schema.number(gt=0),
         "success_rotation_deg": schema.number(gt=0),
+        "success_feature_px": schema.number(gt=0, default=2.0),
+        "pixel_sigma_px": schema.number(gt=0, default=0.3),
+        "resolution_k": schema.number(gt=0, default=2.0),
+        "settle_s": schema.number(ge=0, default=1.5),
+        "runaway_s": schema.number(gt=0, default=0.5),
         "theta_scale": schema.number(gt=0),
         "trials": schema.obj({}, extra=True, default={}),
         "methods": named_tables(METHOD_TABLE),
@@ -264,7 +269,7 @@ def rendered_trials(config: Mapping, rng: np.random.Generator) -> list[dict]:
         except DegenerateGeometryError:
             return None
 
-    draw = RotationDraw.from_config({**config["trials"], "half_turn_every": 0, **r["trials"], "n_trials": int(r["n_trials"])})
+    draw = RotationDraw.from_config({**config["trials"], **r["trials"], "n_trials": int(r["n_trials"])})
     trials = draw_trials(draw, *_scene_args(sc), rng, id_prefix="r",
                          accept=lambda T0, Td: reach(T0) is not None and reach(Td) is not None)
     cal = CalibrationDraw.from_config(config["calibration"])
@@ -275,51 +280,113 @@ def rendered_trials(config: Mapping, rng: np.random.Generator) -> list[dict]:
     return trials
 
 
+def _rendered_section(config: Mapping) -> dict:
+    # the section with its defaults (a caller may hand over a section it did not validate: the benchmark)
+    return schema.validate(dict(config["rendered"]), RENDERED, "rendered")
+
+
+def rendered_thresholds(config: Mapping) -> tuple[float, float]:
+    """The rendered runs' ground-truth success thresholds ``(position [m], rotation [rad])`` at the
+    marker's resolution: ``rendered.resolution_k`` standard deviations of the pose that
+    ``rendered.pixel_sigma_px`` of pixel noise leaves at the scene's reference goal
+    (:func:`stereo6d.resolution.pose_resolution`), at least 1 mm and 0.5 deg."""
+    from stereo6d.resolution import pose_resolution, resolution_thresholds
+
+    r, sc = _rendered_section(config), rendered_scene()
+    resolution = pose_resolution(sc["rig"], sc["T_b_cl"], sc["P_ee"], sc["T_b_goal"], float(r["pixel_sigma_px"]))
+    return resolution_thresholds(resolution, k=float(r["resolution_k"]))
+
+
 def rendered_trial(config: Mapping, trial: Mapping, rng: np.random.Generator) -> dict:
     """The sweep task of the rendered subset: one trial, every method of ``rendered.methods`` on the
     process's PyBullet plant, reset for each run (:func:`sim.plant.reused_plant`; rendered images,
-    detection); ``6d-smc`` is the adaptive sliding-mode TORQUE law
+    detection). ``6d-smc`` is the adaptive sliding-mode TORQUE law
     (:class:`stereo6d.control.sliding_mode.SlidingModeController`, ``Theta_hat(0) =
-    rendered.theta_scale Theta``), every other method its registry controller at velocity level
-    (``EE_TWIST``). Goal taught by showing (the exact features at the goal); each run lasts
-    ``rendered.duration_s``. Returns ``{"methods": {name: row}}`` with ``status``, ``success``,
-    ``final_position_error_m``, ``final_rotation_error_deg``, ``final_feature_error_px``."""
+    rendered.theta_scale Theta``, anti-windup on: the torques are limited) tracking the planned
+    trajectory from the first measured ``W_s`` onto the taught goal
+    (:func:`stereo6d.planning.plan_to_goal`, timed by the arm's limits at the start); every other
+    method is its registry controller at velocity level (``EE_TWIST``), regulating onto the goal
+    taught by showing. Every run of a trial lasts the plan plus ``rendered.settle_s``, at least
+    ``rendered.duration_s``, under the runaway rule (``rendered.runaway_s``).
+
+    Returns ``{"methods": {name: row}, "plan_s", "duration_s"}``; a row has ``status``, ``message``,
+    ``success`` (converged in the image, final feature error below ``rendered.success_feature_px``,
+    and within :func:`rendered_thresholds`), ``success_fixed_thresholds`` (within
+    ``rendered.success_position_m`` and ``rendered.success_rotation_deg``), the initial and final
+    ground-truth errors, ``error_growth_m`` and ``error_growth_deg`` (final minus initial) and
+    ``failure`` (:mod:`stereo6d.arm_failures`, None on success)."""
     from sim.plant import reused_plant
+    from stereo6d.arm_failures import ArmDiagnosisSettings, ArmRun, classify_arm_failure, lost_cause, min_singular_values
     from stereo6d.control.pbvs import PBVSStereo
-    from stereo6d.control.sliding_mode import SlidingModeController, SlidingModeGains
+    from stereo6d.control.sliding_mode import SlidingModeController, SlidingModeGains, from_trajectory
+    from stereo6d.planning import MotionLimits, plan_to_goal
     from stereo6d.plants import CommandKind
     from stereo6d.runner import LoopSettings
     from stereo6d.visual_space import VisualSpace
 
-    r = config["rendered"]
+    r = _rendered_section(config)
     dt = float(r["control_period_s"])
-    settings = LoopSettings(control_period=dt, vision_period=float(r["vision_period_s"]), max_steps=round(float(r["duration_s"]) / dt),
-                            feature_tolerance_px=None, on_features_lost="continue")
-    T_d = np.array(trial["T_b_ee_desired"])
+    T_d, q0 = np.array(trial["T_b_ee_desired"]), np.array(trial["q_initial"])
+    position_threshold, rotation_threshold = rendered_thresholds(config)
+    diagnosis = ArmDiagnosisSettings(image_threshold_px=float(r["success_feature_px"]))
+
+    def scene(torque: bool):
+        plant = reused_plant(CommandKind.JOINT_TORQUE if torque else CommandKind.EE_TWIST, q0=q0)
+        return plant, plant.features_at(T_d)
+
+    # the plan, once per trial: what the sliding-mode law tracks, and how long every method runs
+    plant, desired = scene(True)
+    ts = parse_trial_set(stereo_trial_set(plant.rig, plant.T_b_cl, plant.P_ee, T_d, trial, {"gain": 1.0, "dt": dt, "max_steps": 1},
+                                          trial["nominal"]))
+    space = VisualSpace(ts.nominal_rig)
+    first = plant.observe()
+    try:
+        W_start = space.pose(first.views[0].uv, first.views[1].uv)
+    except DegenerateGeometryError:  # the start is not measured whole: the goal is the plan's start too
+        W_start = space.pose(desired.views[0].uv, desired.views[1].uv)
+    plan = plan_to_goal(space, W_start, space.pose(desired.views[0].uv, desired.views[1].uv),
+                        MotionLimits.of_arm(plant.dynamics, q0))
+    duration = max(float(r["duration_s"]), plan.duration + float(r["settle_s"]))
+    settings = LoopSettings(control_period=dt, vision_period=float(r["vision_period_s"]), max_steps=round(duration / dt),
+                            feature_tolerance_px=None, on_features_lost="continue", runaway_s=float(r["runaway_s"]))
     rows = {}
     for name, m in r["methods"].items():
         torque = m["method"] == "6d-smc"
-        # the process's plant, reset: a worker builds the world, models and detector once
-        plant = reused_plant(CommandKind.JOINT_TORQUE if torque else CommandKind.EE_TWIST, q0=np.array(trial["q_initial"]))
+        plant, desired = scene(torque)  # the process's plant, reset: a worker builds the world, models and detector once
         controller_section = {"gain": float(m["gain"]), "dt": dt, "max_steps": settings.max_steps, **m.get("options", {})}
         ts = parse_trial_set(stereo_trial_set(plant.rig, plant.T_b_cl, plant.P_ee, T_d, trial, controller_section, trial["nominal"]))
-        desired = plant.features_at(T_d)
         if torque:
-            space = VisualSpace(ts.nominal_rig)
-            controller = SlidingModeController(plant.dynamics, space, ts.T_b_cl_nominal[:3, :3],
-                                               space.pose(desired.views[0].uv, desired.views[1].uv), gains=SlidingModeGains(),
+            controller = SlidingModeController(plant.dynamics, space, ts.T_b_cl_nominal[:3, :3], from_trajectory(plan),
+                                               gains=SlidingModeGains(anti_windup=True),
                                                theta_hat0=float(r["theta_scale"]) * plant.dynamics.theta)
         elif m["method"] == "pbvs":  # built for the loop's frame period (its fraction is per frame)
             controller = PBVSStereo(ts.nominal_rig, ts.T_b_cl_nominal, ts.points, desired.views[0].uv, desired.views[1].uv,
                                     gain=float(m["gain"]), vision_period=settings.vision_period)
         else:
             controller = build_controller(m["method"], ts, ts.trials[0], plant, ts.controller.options)
-        result = run_loop(plant, controller, settings, desired=desired, T_desired=T_d)
+        # joints and true poses at each step's observation: the start, then after each applied step
+        q_steps, T_steps = [plant.joint_state().q], [plant.true_pose()]
+        dp0, dr0 = se3.pose_error(T_steps[0], T_d)
+        result = run_loop(plant, controller, settings, desired=desired, T_desired=T_d,
+                          on_step=lambda k, row: (q_steps.append(plant.joint_state().q), T_steps.append(plant.true_pose())))
         dp, dr = se3.pose_error(plant.true_pose(), T_d)
-        rows[name] = {"status": result.status.value, "final_position_error_m": dp, "final_rotation_error_deg": math.degrees(dr),
-                      "final_feature_error_px": result.final("feature_error_px"),
-                      "success": bool(dp < float(r["success_position_m"]) and math.degrees(dr) < float(r["success_rotation_deg"]))}
-    return {"methods": rows}
+        final_px = result.final("feature_error_px")
+        success = bool(final_px < float(r["success_feature_px"]) and dp < position_threshold and dr < rotation_threshold)
+        tr, n = result.trace, result.steps
+        lost = np.flatnonzero(~tr["all_visible"])
+        cause = lost_cause(plant.rig, se3.inv(plant.T_b_cl) @ T_steps[lost[0]], plant.P_ee) if lost.size else None
+        q = np.array(q_steps[:n])
+        failure = classify_arm_failure(ArmRun(
+            result.status.value, result.message, success, tr["t"], tr["feature_error_px"], tr["all_visible"], cause,
+            q, plant.dynamics.q_lower, plant.dynamics.q_upper, min_singular_values(plant.dynamics, q),
+            np.asarray(tr.get("saturated", np.zeros(n, bool)), bool)), diagnosis)
+        rows[name] = {"status": result.status.value, "message": result.message, "success": success,
+                      "success_fixed_thresholds": bool(dp < float(r["success_position_m"]) and math.degrees(dr) < float(r["success_rotation_deg"])),
+                      "initial_position_error_m": dp0, "initial_rotation_error_deg": math.degrees(dr0),
+                      "final_position_error_m": dp, "final_rotation_error_deg": math.degrees(dr), "final_feature_error_px": final_px,
+                      "error_growth_m": dp - dp0, "error_growth_deg": math.degrees(dr - dr0),
+                      "failure": failure.value if failure is not None else None}
+    return {"methods": rows, "plan_s": plan.duration, "duration_s": duration}
 
 
 # ----------------------------------------------------------------------------------- metrics
@@ -376,22 +443,46 @@ def _canonical_metrics(records: list[dict]) -> dict:
             for r in records}
 
 
-def _rendered_metrics(records: list[dict]) -> dict:
+def _rendered_metrics(records: list[dict], config: Mapping) -> dict:
+    """``metrics.rendered``: per method the success rate with its Wilson 95 % interval, by rotation
+    bin, under the fixed thresholds too, the failure classes on the arm, the worst error growth and
+    the final errors; the thresholds the study used."""
+    from stereo6d.arm_failures import count_arm_failures
+    from stereo6d.statistics import wilson_interval
+
     if not records:
         return {"n_trials": 0, "methods": {}}
+    position_threshold, rotation_threshold = rendered_thresholds(config)
+    r = _rendered_section(config)
     names = list(records[0]["result"]["methods"])
+    bins = list(ROTATION_BINS) + sorted({x["trial"]["rotation_bin"] for x in records} - set(ROTATION_BINS))
     out = {}
     for m in names:
-        rows = [r["result"]["methods"][m] for r in records]
-        dp = [r["final_position_error_m"] for r in rows]
-        dr = [r["final_rotation_error_deg"] for r in rows]
+        rows = [x["result"]["methods"][m] for x in records]
+        dp = [row["final_position_error_m"] for row in rows]
+        dr = [row["final_rotation_error_deg"] for row in rows]
         statuses: dict[str, int] = {}
-        for r in rows:
-            statuses[r["status"]] = statuses.get(r["status"], 0) + 1
-        out[m] = {"success_rate": _rate(rows), "median_final_position_error_m": float(np.median(dp)),
-                  "max_final_position_error_m": float(np.max(dp)), "median_final_rotation_error_deg": float(np.median(dr)),
-                  "max_final_rotation_error_deg": float(np.max(dr)), "statuses": statuses}
-    return {"n_trials": len(records), "methods": out}
+        for row in rows:
+            statuses[row["status"]] = statuses.get(row["status"], 0) + 1
+        wins, fixed = sum(row["success"] for row in rows), sum(row["success_fixed_thresholds"] for row in rows)
+        out[m] = {"success_rate": wins / len(rows), "success_ci95": list(wilson_interval(wins, len(rows))),
+                  "success_rate_fixed_thresholds": fixed / len(rows),
+                  "success_ci95_fixed_thresholds": list(wilson_interval(fixed, len(rows))),
+                  "success_rate_by_rotation_deg": {b: _rate([row for row, x in zip(rows, records) if x["trial"]["rotation_bin"] == b])
+                                                   for b in bins},
+                  "n_by_rotation_deg": {b: sum(x["trial"]["rotation_bin"] == b for x in records) for b in bins},
+                  "failures": count_arm_failures(row["failure"] for row in rows),
+                  "max_final_error_growth_m": float(max(row["error_growth_m"] for row in rows)),
+                  "max_final_error_growth_deg": float(max(row["error_growth_deg"] for row in rows)),
+                  "median_final_position_error_m": float(np.median(dp)), "max_final_position_error_m": float(np.max(dp)),
+                  "median_final_rotation_error_deg": float(np.median(dr)), "max_final_rotation_error_deg": float(np.max(dr)),
+                  "statuses": statuses}
+    return {"n_trials": len(records), "methods": out,
+            "thresholds": {"position_m": position_threshold, "rotation_deg": math.degrees(rotation_threshold),
+                           "feature_px": float(r["success_feature_px"]), "pixel_sigma_px": float(r["pixel_sigma_px"]),
+                           "resolution_k": float(r["resolution_k"]), "fixed_position_m": float(r["success_position_m"]),
+                           "fixed_rotation_deg": float(r["success_rotation_deg"])},
+            "median_duration_s": float(np.median([x["result"]["duration_s"] for x in records]))}
 
 
 # ------------------------------------------------------------------------------------- study
@@ -474,10 +565,14 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
     rendered = rendered_trials(config, rng)
     r_records = run_sweep(config, out, trials=rendered, task="experiments.monte_carlo:rendered_trial", progress=progress,
                           subdir="rendered") if rendered else []
-    out.metrics["rendered"] = _rendered_metrics(r_records)
+    out.metrics["rendered"] = _rendered_metrics(r_records, config)
     if r_records:
-        out.write_csv("rendered.csv", [{"id": r["id"], "method": m, **row} for r in r_records for m, row in r["result"]["methods"].items()],
-                      ["id", "method", "status", "success", "final_position_error_m", "final_rotation_error_deg", "final_feature_error_px"])
+        out.write_csv("rendered.csv", [{"id": r["id"], "method": m, "angle_deg": r["trial"]["angle_deg"], "rotation_bin": r["trial"]["rotation_bin"],
+                                        "kind": r["trial"]["kind"], "duration_s": r["result"]["duration_s"], **row}
+                                       for r in r_records for m, row in r["result"]["methods"].items()],
+                      ["id", "method", "status", "success", "final_position_error_m", "final_rotation_error_deg", "final_feature_error_px",
+                       "success_fixed_thresholds", "failure", "angle_deg", "rotation_bin", "kind", "initial_position_error_m",
+                       "initial_rotation_error_deg", "error_growth_m", "error_growth_deg", "duration_s", "message"])
     out.metrics["local_minimum_example"] = local_minimum_example(config, out, ordered, rows_by_method)
     out.metrics["paths"] = paths_study(config, out, ordered)
     if config["experiment"].get("quick"):

@@ -30,7 +30,10 @@ from enum import Enum
 import numpy as np
 
 from stereo6d.checks import as_array
+from stereo6d.dynamics import ArmDynamics
 from stereo6d.errors import ConfigError
+from stereo6d.stereo import StereoRig
+from stereo6d.visibility import facing_angles_deg, in_view
 
 
 class ArmFailure(Enum):
@@ -161,6 +164,25 @@ def classify_arm_failure(run: ArmRun, settings: ArmDiagnosisSettings = ArmDiagno
     return ArmFailure.NOT_FINISHED
 
 
+def lost_cause(rig: StereoRig, T_cl_ee: np.ndarray, P_ee: np.ndarray) -> ArmFailure:
+    """Why the marker ``P_ee`` (N, 3) [m] at the true pose ``T_cl_ee`` (4, 4) in the left camera of
+    the true ``rig`` is not measured whole: a point outside an image or behind a camera
+    (``LEFT_VIEW``), the marker seen from behind by a camera (``TURNED_AWAY``), else ``OCCLUDED``."""
+    if not in_view(rig, T_cl_ee, P_ee):
+        return ArmFailure.LEFT_VIEW
+    T_cr_ee = rig.T_cr_cl @ np.asarray(T_cl_ee, float)
+    if np.max(facing_angles_deg(np.stack([T_cl_ee, T_cr_ee]), P_ee)) > 90.0:
+        return ArmFailure.TURNED_AWAY
+    return ArmFailure.OCCLUDED
+
+
+def min_singular_values(dynamics: ArmDynamics, q: np.ndarray) -> np.ndarray:
+    """Smallest singular value (T,) of the marker Jacobian ``J_R`` at each joint configuration of
+    ``q`` (T, n) [rad]."""
+    q = as_array(q, "q", (None, dynamics.n_joints))
+    return np.array([np.linalg.svd(dynamics.marker_jacobian(qk), compute_uv=False)[-1] for qk in q])
+
+
 def count_arm_failures(classes: Iterable[ArmFailure | str | None]) -> dict[str, int]:
     """Counts per class, every key of :data:`ARM_FAILURE_CLASSES` present (None, a success, is not
     counted)."""
@@ -172,4 +194,4 @@ def count_arm_failures(classes: Iterable[ArmFailure | str | None]) -> dict[str, 
 
 
 __all__ = ["ARM_FAILURE_CLASSES", "ArmDiagnosisSettings", "ArmFailure", "ArmRun", "LOST_CAUSES", "classify_arm_failure",
-           "count_arm_failures"]
+           "count_arm_failures", "lost_cause", "min_singular_values"]

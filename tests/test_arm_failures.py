@@ -53,3 +53,23 @@ def test_a_lost_run_needs_its_cause_and_counts_cover_every_class():
         classify_arm_failure(_run(all_visible=lost))
     counts = count_arm_failures([None, "occluded", ArmFailure.OCCLUDED, "not_finished"])
     assert list(counts) == list(ARM_FAILURE_CLASSES) and counts["occluded"] == 2 and sum(counts.values()) == 3
+
+
+def test_the_cause_of_a_lost_marker_from_the_ground_truth():
+    from stereo6d import se3
+    from stereo6d.arm_failures import lost_cause, min_singular_values
+    from stereo6d.camera import PinholeCamera
+    from stereo6d.dynamics import default_xarm6_urdf, load_arm
+    from stereo6d.stereo import StereoRig
+
+    rig = StereoRig.rectified(PinholeCamera(800.0, 800.0, 320.0, 240.0, 640, 480), 0.12)
+    P_ee = 0.04 * np.array([[1.0, 1.0, 0.0], [-1.0, 1.0, 0.0], [-1.0, -1.0, 0.0], [1.0, -1.0, 0.0]])
+    facing = se3.make_T(se3.exp_so3([np.pi, 0.0, 0.0]), [0.0, 0.0, 1.0])  # the normal towards the cameras
+    assert lost_cause(rig, facing, P_ee) is ArmFailure.OCCLUDED  # in view and facing: something hid it
+    assert lost_cause(rig, se3.make_T(np.eye(3), [0.0, 0.0, 1.0]), P_ee) is ArmFailure.TURNED_AWAY
+    assert lost_cause(rig, facing @ se3.make_T(np.eye(3), [1.0, 0.0, 0.0]), P_ee) is ArmFailure.LEFT_VIEW
+    arm = load_arm(default_xarm6_urdf(), np.eye(4))
+    q = np.array([[0.1, -0.4, -0.9, 0.2, 1.1, -0.3], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
+    s = min_singular_values(arm, q)
+    assert s[0] == pytest.approx(np.linalg.svd(arm.marker_jacobian(q[0]), compute_uv=False).min())
+    assert s[1] < 1e-6 < s[0]  # the stretched-out arm: wrist axes aligned

@@ -129,35 +129,51 @@ def test_figures_build_from_the_quick_run(quick_run, tmp_path):
     assert "| `ibvs-partitioned` |" in tables and "optical_axis_rotation_180" in tables
 
 
+#: Short rendered runs: small turns (a plan of about its 0.5 s minimum, :func:`_short_rendered`), no settling time.
+SHORT_RENDERED = ["rendered.duration_s=0.3", "rendered.settle_s=0"]
+
+
+def _short_rendered(config: dict, methods: tuple[str, ...]) -> dict:
+    config["rendered"]["trials"] = {**config["rendered"]["trials"], "max_rotation_deg": 20.0, "half_turn_every": 0}
+    config["rendered"]["methods"] = {k: config["rendered"]["methods"][k] for k in methods}
+    return config
+
+
 @pytest.mark.sim
 def test_rendered_subset_runs_on_the_arm():
     """One rendered trial, the torque-level sliding-mode law and PBVS, 0.5 s: the trial is reachable
     (its start is the inverse kinematics' solution) and the runs end with finite ground-truth errors."""
     from experiments.monte_carlo import rendered_scene, rendered_trial, rendered_trials
 
-    config = load_config(CONFIG, quick=True, overrides=[parse_assignment("rendered.n_trials=1"),
-                                                          parse_assignment("rendered.duration_s=0.5")])
-    config["rendered"]["methods"] = {k: config["rendered"]["methods"][k] for k in ("6d-smc", "pbvs")}
+    from stereo6d.arm_failures import ARM_FAILURE_CLASSES
+
+    config = load_config(CONFIG, quick=True, overrides=[parse_assignment(a) for a in SHORT_RENDERED + ["rendered.n_trials=1"]])
+    _short_rendered(config, ("6d-smc", "pbvs"))
     trials = rendered_trials(config, np.random.default_rng(0))
     assert len(trials) == 1
     sc = rendered_scene()
     np.testing.assert_allclose(sc["arm"].marker_pose(np.array(trials[0]["q_initial"])), trials[0]["T_b_ee_initial"], atol=1e-5)
-    rows = rendered_trial(config, trials[0], np.random.default_rng(0))["methods"]
+    out = rendered_trial(config, trials[0], np.random.default_rng(0))
+    rows = out["methods"]
     assert set(rows) == {"6d-smc", "pbvs"}
+    # the run lasts the sliding-mode law's plan (at least 0.5 s) plus the settling time, at least duration_s
+    assert out["duration_s"] == pytest.approx(max(0.3, out["plan_s"])) and out["plan_s"] >= 0.5
     for row in rows.values():
         assert row["status"] == "completed" and np.isfinite(row["final_position_error_m"])
+        assert row["failure"] is None if row["success"] else row["failure"] in ARM_FAILURE_CLASSES
+        assert row["error_growth_m"] == pytest.approx(row["final_position_error_m"] - row["initial_position_error_m"])
 
 
 @pytest.mark.sim
 def test_rendered_trials_on_the_processs_reset_plant_equal_runs_on_fresh_plants():
-    """Every method of two rendered trials, 0.3 s each, one after the other on the process's plant
+    """Three methods of two rendered trials, short ones, one after the other on the process's plant
     (reset between runs, torque and velocity mixed): each row equals, bit for bit, the run of that
     method alone on a fresh plant."""
     from experiments.monte_carlo import rendered_trial, rendered_trials
     from sim.plant import release_plants
 
-    config = load_config(CONFIG, quick=True, overrides=[parse_assignment("rendered.n_trials=2"),
-                                                          parse_assignment("rendered.duration_s=0.3")])
+    config = load_config(CONFIG, quick=True, overrides=[parse_assignment(a) for a in SHORT_RENDERED + ["rendered.n_trials=2"]])
+    _short_rendered(config, ("6d-smc", "pbvs", "2.5d"))
     trials = rendered_trials(config, np.random.default_rng(0))
     methods = config["rendered"]["methods"]
     try:

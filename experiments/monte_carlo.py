@@ -111,6 +111,8 @@ RENDERED = schema.obj(
         "resolution_k": schema.number(gt=0, default=2.0),
         "settle_s": schema.number(ge=0, default=1.5),
         "runaway_s": schema.number(gt=0, default=0.5),
+        "max_error_growth_m": schema.number(gt=0, default=0.08),
+        "max_error_growth_deg": schema.number(gt=0, default=25.0),
         "theta_scale": schema.number(gt=0),
         "trials": schema.obj({}, extra=True, default={}),
         "methods": named_tables(METHOD_TABLE),
@@ -307,7 +309,8 @@ def rendered_trial(config: Mapping, trial: Mapping, rng: np.random.Generator) ->
     (:func:`stereo6d.planning.plan_to_goal`, timed by the arm's limits at the start); every other
     method is its registry controller at velocity level (``EE_TWIST``), regulating onto the goal
     taught by showing. Every run of a trial lasts the plan plus ``rendered.settle_s``, at least
-    ``rendered.duration_s``, under the runaway rule (``rendered.runaway_s``).
+    ``rendered.duration_s``, under the runaway rules (``rendered.runaway_s``; a run is stopped when its
+    errors grow by ``rendered.max_error_growth_m`` or ``_deg``, so none wanders off).
 
     Returns ``{"methods": {name: row}, "plan_s", "duration_s"}``; a row has ``status``, ``message``,
     ``success`` (converged in the image, final feature error below ``rendered.success_feature_px``,
@@ -348,7 +351,8 @@ def rendered_trial(config: Mapping, trial: Mapping, rng: np.random.Generator) ->
                         MotionLimits.of_arm(plant.dynamics, q0))
     duration = max(float(r["duration_s"]), plan.duration + float(r["settle_s"]))
     settings = LoopSettings(control_period=dt, vision_period=float(r["vision_period_s"]), max_steps=round(duration / dt),
-                            feature_tolerance_px=None, on_features_lost="continue", runaway_s=float(r["runaway_s"]))
+                            feature_tolerance_px=None, on_features_lost="continue", runaway_s=float(r["runaway_s"]),
+                            max_error_growth_m=float(r["max_error_growth_m"]), max_error_growth_deg=float(r["max_error_growth_deg"]))
     rows = {}
     for name, m in r["methods"].items():
         torque = m["method"] == "6d-smc"

@@ -52,6 +52,66 @@ def make_figures(results_dir: Path, out_dir: Path) -> list[Path]:
         written += _outcomes(rows, out_dir)
     if (results_dir / "paths.npz").exists() and "paths" in metrics:
         written += _paths(results_dir / "paths.npz", metrics["paths"], out_dir)
+    if (results_dir / "rendered.csv").exists() and (metrics.get("rendered") or {}).get("n_trials"):
+        written += _rendered(_read_csv(results_dir / "rendered.csv"), metrics["rendered"], out_dir)
+    return written
+
+
+# ------------------------------------------------------------------------------ rendered subset
+def _rendered(rows: list[dict], rendered: dict, out_dir: Path) -> list[Path]:
+    """The rendered subset: each method's success with its 95 % interval (resolution and fixed
+    thresholds), and 6D against PBVS trial by trial (final position and rotation errors, log
+    scales, the thresholds drawn, failures marked)."""
+    plt = pyplot()
+    methods = list(rendered["methods"])
+    fig, ax = plt.subplots(figsize=(7.0, 3.6), layout="constrained")
+    x = np.arange(len(methods))
+    for offset, key, label in ((-0.17, "", "resolution thresholds"), (0.17, "_fixed_thresholds", "fixed 5 mm / 1 deg")):
+        rates = np.array([100.0 * rendered["methods"][m][f"success_rate{key}"] for m in methods])
+        ci = np.array([[100.0 * c for c in rendered["methods"][m][f"success_ci95{key}"]] for m in methods])
+        ax.bar(x + offset, rates, 0.32, label=label, color=[COLORS[k % len(COLORS)] for k in range(len(methods))],
+               alpha=1.0 if not key else 0.45, edgecolor="k", linewidth=0.5)
+        ax.errorbar(x + offset, rates, yerr=[rates - ci[:, 0], ci[:, 1] - rates], fmt="none", ecolor="k", capsize=3, lw=0.8)
+    ax.set_xticks(x, methods)
+    ax.set_ylim(0, 105)
+    ax.set_ylabel("success [%] (95 % Wilson interval)")
+    ax.set_title(f"Rendered arm, {rendered['n_trials']} trials: success (solid: at the marker's resolution, "
+                 f"{1e3 * rendered['thresholds']['position_m']:.1f} mm / {rendered['thresholds']['rotation_deg']:.2f} deg)", fontsize=9)
+    from matplotlib.patches import Patch
+
+    ax.legend(handles=[Patch(facecolor="0.35", edgecolor="k", label="at the marker's resolution"),
+                       Patch(facecolor="0.35", alpha=0.45, edgecolor="k", label="fixed 5 mm / 1 deg")],
+              loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=8)
+    written = save(fig, out_dir / "rendered_success")
+    plt.close(fig)
+
+    by = {(r["id"], r["method"]): r for r in rows}
+    ids = sorted({r["id"] for r in rows})
+    if not all((i, m) in by for i in ids for m in ("6d", "pbvs")):
+        return written
+    fig, axes = plt.subplots(1, 2, figsize=(9.0, 4.2), layout="constrained")
+    th = rendered["thresholds"]
+    for ax, key, scale, limit, unit in ((axes[0], "final_position_error_m", 1e3, 1e3 * th["position_m"], "mm"),
+                                        (axes[1], "final_rotation_error_deg", 1.0, th["rotation_deg"], "deg")):
+        a = np.array([scale * by[i, "6d"][key] for i in ids])
+        b = np.array([scale * by[i, "pbvs"][key] for i in ids])
+        angle = np.array([by[i, "6d"]["angle_deg"] for i in ids])
+        floor = 1e-3 * limit
+        sc = ax.scatter(np.maximum(a, floor), np.maximum(b, floor), c=angle, cmap="viridis", vmin=0, vmax=180, s=14)
+        lo, hi = floor, max(np.nanmax(a), np.nanmax(b), limit) * 2
+        ax.plot([lo, hi], [lo, hi], color="0.6", lw=0.8)
+        ax.axvline(limit, color="r", lw=0.8, ls="--")
+        ax.axhline(limit, color="r", lw=0.8, ls="--")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel(f"6d: final error [{unit}]")
+        ax.set_ylabel(f"pbvs: final error [{unit}]")
+        n_6d_only = int(np.sum((a < limit) & (b >= limit)))
+        n_pbvs_only = int(np.sum((b < limit) & (a >= limit)))
+        ax.set_title(f"{key.split('_')[1]}: below threshold 6d only {n_6d_only}, pbvs only {n_pbvs_only}", fontsize=9)
+    fig.colorbar(sc, ax=axes, label="start rotation [deg]")
+    written += save(fig, out_dir / "rendered_6d_vs_pbvs")
+    plt.close(fig)
     return written
 
 
@@ -226,13 +286,30 @@ def readme_tables(summary: dict) -> str:
             lines.append(f"| {task} | " + " | ".join(cells) + " |")
     rendered = m.get("rendered") or {}
     if rendered.get("n_trials"):
-        lines += ["", (f"Rendered subset on the xArm6 ({rendered['n_trials']} trials, rendered images and detection): success [%], "
-                       "median / largest final position error [mm] and rotation error [deg]:"), "",
-                  "| method | success | position error | rotation error |", "|---|---|---|---|"]
+        th = rendered.get("thresholds")
+        which = (f"converged in the image (< {th['feature_px']:g} px) and within {1e3 * th['position_m']:.1f} mm and "
+                 f"{th['rotation_deg']:.2f} deg (the marker's resolution), and within the fixed {1e3 * th['fixed_position_m']:g} mm "
+                 f"and {th['fixed_rotation_deg']:g} deg") if th else "the final errors within the study's thresholds"
+        lines += ["", (f"Rendered subset on the xArm6 ({rendered['n_trials']} trials, rendered images and detection): success [%] "
+                       f"with its 95 % interval ({which}), median / largest final position error [mm] and rotation error [deg]:"), "",
+                  "| method | success | success, fixed thresholds | position error | rotation error |", "|---|---|---|---|---|"]
         for n, r in rendered["methods"].items():
-            lines.append(f"| `{n}` | {_pct(r['success_rate'])} | {1e3 * r['median_final_position_error_m']:.2f} / "
+            ci = r.get("success_ci95")
+            fixed = r.get("success_rate_fixed_thresholds")
+            cell = _pct(r["success_rate"]) + (f" ({_pct(ci[0])}–{_pct(ci[1])})" if ci else "")
+            fixed_cell = (_pct(fixed) + f" ({_pct(r['success_ci95_fixed_thresholds'][0])}–{_pct(r['success_ci95_fixed_thresholds'][1])})"
+                          if fixed is not None else "—")
+            lines.append(f"| `{n}` | {cell} | {fixed_cell} | {1e3 * r['median_final_position_error_m']:.2f} / "
                          f"{1e3 * r['max_final_position_error_m']:.2f} | {r['median_final_rotation_error_deg']:.2f} / "
                          f"{r['max_final_rotation_error_deg']:.2f} |")
+        if all("failures" in r for r in rendered["methods"].values()):
+            classes = [c for c in next(iter(rendered["methods"].values()))["failures"]
+                       if any(r["failures"][c] for r in rendered["methods"].values())]
+            lines += ["", "Failure classes on the arm (trials):", "", "| method | " + " | ".join(c.replace("_", " ") for c in classes)
+                      + " | largest error growth [mm] |", "|---|" + "---|" * (len(classes) + 1)]
+            for n, r in rendered["methods"].items():
+                lines.append(f"| `{n}` | " + " | ".join(str(r["failures"][c]) for c in classes)
+                             + f" | {1e3 * r['max_final_error_growth_m']:.1f} |")
     return "\n".join(lines) + "\n"
 
 

@@ -103,6 +103,11 @@ class LoopSettings:
         feature error stays above :data:`RUNAWAY_GROWTH` times its lowest value so far plus
         :data:`RUNAWAY_MARGIN_PX`: a loop that has lost its way is stopped before it wanders off
         (what a real arm's driver does on a stop). None: no such rule.
+    max_error_growth_m, max_error_growth_deg : float or None, m and deg
+        RUNAWAY as soon as the marker's position error against ``T_desired`` (the arm's kinematics,
+        or the simulator's pose) exceeds its initial value by ``max_error_growth_m``, or its
+        rotation error by ``max_error_growth_deg``: a run never ends much further from its goal
+        than it started. None: no such bound.
     """
 
     control_period: float
@@ -114,8 +119,14 @@ class LoopSettings:
     divergence_factor: float = 20.0
     cond_limit: float = 1e8
     runaway_s: float | None = None
+    max_error_growth_m: float | None = None
+    max_error_growth_deg: float | None = None
 
     def __post_init__(self) -> None:
+        for name in ("max_error_growth_m", "max_error_growth_deg"):
+            value = getattr(self, name)
+            if value is not None and not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"{name}: expected a positive number or None, got {value}")
         if self.runaway_s is not None and not (math.isfinite(self.runaway_s) and self.runaway_s > 0):
             raise ConfigError(f"runaway_s: expected a positive number of seconds or None, got {self.runaway_s}")
         if not (math.isfinite(self.control_period) and self.control_period > 0):
@@ -311,6 +322,11 @@ def run(
     initial_depth = _mean(depths_of()) if depths_of is not None else float("nan")
     status, message, was_visible = Status.MAX_STEPS, "", True
     runaway = _Runaway(settings.runaway_s) if settings.runaway_s is not None else None
+    growth = None
+    if settings.max_error_growth_m is not None or settings.max_error_growth_deg is not None:
+        if T_desired is None:
+            raise ConfigError("max_error_growth_m/_deg: expected a run with T_desired (the goal the errors are measured to)")
+        growth = _ErrorGrowth(T_desired, settings.max_error_growth_m, settings.max_error_growth_deg)
     frame_index, next_frame, out, out_obs = 0, _next_frame_step(0, 0, dt, vision_period), None, None
     if observer is not None:
         observer.begin(plant, controller, desired, T_desired)
@@ -344,6 +360,8 @@ def run(
                     stop = runaway.frame(t, visible, err)
             pose = pose_now() if pose_now is not None else None
             logged = plant_log() if plant_log is not None else None
+            if stop is None and growth is not None:
+                stop = growth.check(pose)
             if stop is not None:
                 status, message = stop
                 record(t, err, visible, fresh, pose, logged, None)
@@ -483,6 +501,25 @@ class _Runaway:
         self.saturated_since = t if self.saturated_since is None else self.saturated_since
         if t - self.saturated_since >= self.runaway_s - 1e-9:
             return Status.RUNAWAY, f"torques saturated for {t - self.saturated_since:.3g} s"
+        return None
+
+
+class _ErrorGrowth:
+    """The bound of :attr:`LoopSettings.max_error_growth_m` and ``_deg`` on the growth of the pose
+    errors against the goal since the first step."""
+
+    def __init__(self, T_desired: np.ndarray, max_m: float | None, max_deg: float | None):
+        self.T_desired, self.max_m, self.max_deg, self.initial = np.asarray(T_desired, float), max_m, max_deg, None
+
+    def check(self, pose_row: list) -> tuple[Status, str] | None:
+        dp, dr = se3.pose_error(np.reshape(pose_row, (4, 4)), self.T_desired)
+        dr = math.degrees(dr)
+        if self.initial is None:
+            self.initial = (dp, dr)
+        if self.max_m is not None and dp > self.initial[0] + self.max_m:
+            return Status.RUNAWAY, f"position error {dp:.3g} m grew by more than {self.max_m:g} m"
+        if self.max_deg is not None and dr > self.initial[1] + self.max_deg:
+            return Status.RUNAWAY, f"rotation error {dr:.3g} deg grew by more than {self.max_deg:g} deg"
         return None
 
 

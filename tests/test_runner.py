@@ -528,3 +528,25 @@ def test_a_converging_loop_is_not_a_runaway():
     assert results[0].steps == results[1].steps
     with pytest.raises(ConfigError, match="runaway_s"):
         LoopSettings(0.01, 10, runaway_s=0.0)
+
+
+def test_a_run_never_ends_much_further_from_its_goal_than_it_started():
+    from stereo6d.runner import Status
+
+    plant, T_desired = _runaway_plant()
+    start = se3.make_T(np.eye(3), [0.02, 0.0, 0.0]) @ T_desired
+    from stereo6d.plants import FreeFlyingEndEffector
+
+    for twist, bound, what in (([0.05, 0.0, 0.0, 0.0, 0.0, 0.0], {"max_error_growth_m": 0.03}, "position error"),
+                               ([0.0] * 5 + [0.5], {"max_error_growth_deg": 10.0}, "rotation error")):
+        plant = FreeFlyingEndEffector(plant.rig, plant.T_b_cl, plant.P_ee, start)
+        settings = LoopSettings(0.01, 500, feature_tolerance_px=None, on_features_lost="continue", **bound)
+        result = run(plant, _ConstantTwist(twist), settings, T_desired=T_desired)
+        assert result.status is Status.RUNAWAY and what in result.message
+        dp, dr = result.trace["position_error_m"], result.trace["rotation_error_deg"]
+        growth = dp - dp[0] if "m" in next(iter(bound)).split("_")[-1] else dr - dr[0]
+        limit = next(iter(bound.values()))
+        # stopped at the first step beyond the bound: the step before was inside it
+        assert growth[-1] > limit >= growth[-2]
+    with pytest.raises(ConfigError, match="T_desired"):
+        run(plant, _ConstantTwist([0.0] * 6), LoopSettings(0.01, 5, max_error_growth_m=0.1))

@@ -94,13 +94,13 @@ def _cmd_measure(args: argparse.Namespace) -> int:
     from stereo6d.fiducial import FiducialSpec
     from stereo6d.measure import StereoMeasurer, csv_text
     from stereo6d.results import write_text
-    from stereo6d.rig_file import load_rig
+    from stereo6d.rig_file import BASELINE_RANGE_M, load_rig
     from stereo6d.sources import StereoSource, open_source
 
     source = recording = None
     try:
         spec = FiducialSpec.parse(args.marker)
-        measurer = StereoMeasurer(load_rig(args.rig), spec)
+        measurer = StereoMeasurer(load_rig(args.rig, baseline_range_m=None if args.any_baseline else BASELINE_RANGE_M), spec)
         if args.record:
             from stereo6d.recording import Recording
 
@@ -270,6 +270,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "frame, visible, x_s, y_s, z_s, alpha_s, beta_s, gamma_s, cos_beta_s")
     p.add_argument("--record", metavar="FILE.rrd", help="also write a rerun recording (needs the [viz] extra): both images, "
                    "the detected corners, W_s, the rig and marker frames")
+    p.add_argument("--any-baseline", action="store_true", help="accept a rig file whose baseline |T| lies outside "
+                   "1 cm - 5 m (refused by default: T is in metres)")
     p.set_defaults(func=_cmd_measure)
     p = sub.add_parser("benchmark", help="run a method on the versioned trial suites beside the built-in methods; "
                                          "write the comparison table (Markdown, CSV) and figures")

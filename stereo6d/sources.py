@@ -3,14 +3,15 @@ so that the same code measures recorded and live stereo frames.
 
 A :class:`FrameSource` yields RGB frames (``(H, W, 3)`` uint8, row 0 at the top) in order and says
 how many it holds when it knows (``None`` for a live camera). :func:`open_source` picks the kind from
-its argument: an existing folder (its image files in sorted file-name order), an existing file (a
+its argument: an existing folder (its image files in natural file-name order: ``frame_2`` before
+``frame_10``, :func:`natural_key`), an existing file (a
 video, read with ``cv2.VideoCapture``), or ``device:<index>`` / ``device:<path>`` (a camera, e.g.
 ``device:0`` or ``device:/dev/video2``). :class:`StereoSource` pairs a left and a right source by
 index.
 
 Live cameras. Two USB cameras are two devices (``device:0``, ``device:2`` on Linux, where each
 camera usually also registers a metadata node; ``v4l2-ctl --list-devices`` lists them). A device
-source fixes the frame size and turns auto exposure, auto focus and auto white balance off where the
+source asks for the rig file's frame size and refuses a camera that delivers another, and turns auto exposure, auto focus and auto white balance off where the
 driver allows (changing intrinsics or timing mid-run would void the calibration); it keeps one frame
 in the driver's buffer so that a read returns the newest frame. The two cameras are not triggered
 together: :class:`StereoSource` grabs both before decoding either (``grab`` then ``retrieve``), which
@@ -22,6 +23,7 @@ a device that gives no frame raise :class:`~stereo6d.errors.ConfigError` naming 
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Protocol
@@ -68,8 +70,17 @@ def _rgb(bgr: np.ndarray | None, name: str) -> np.ndarray:
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB if bgr.shape[2] == 3 else cv2.COLOR_BGRA2RGB)
 
 
+def natural_key(name: str) -> tuple:
+    """Sort key of a file name that orders its runs of digits by value (``frame_2`` before
+    ``frame_10``), then by the name itself (``frame_02`` before ``frame_2``)."""
+    # re.split with a group alternates text and digits, so the parts of two keys compare like with like
+    parts = re.split(r"(\d+)", name)
+    return tuple(int(p) if k % 2 else p for k, p in enumerate(parts)), name
+
+
 class FolderSource:
-    """The image files of a folder (suffixes :data:`IMAGE_SUFFIXES`), in sorted file-name order.
+    """The image files of a folder (suffixes :data:`IMAGE_SUFFIXES`), in natural file-name order
+    (:func:`natural_key`).
 
     Raises
     ------
@@ -81,7 +92,8 @@ class FolderSource:
         folder = Path(folder)
         if not folder.is_dir():
             raise ConfigError(f"{folder}: expected a folder of images")
-        self.files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+        self.files = sorted((p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES),
+                            key=lambda p: natural_key(p.name))
         if not self.files:
             raise ConfigError(f"{folder}: expected image files ({', '.join(IMAGE_SUFFIXES)}), found none")
         self.name = str(folder)
@@ -117,7 +129,8 @@ class CaptureSource:
     Raises
     ------
     ConfigError
-        The capture cannot be opened.
+        The capture cannot be opened; a device that reports another frame size than the one asked
+        for (both named).
     """
 
     def __init__(self, target: str | int, live: bool = False, width: int | None = None, height: int | None = None):
@@ -129,6 +142,12 @@ class CaptureSource:
             for prop, value in ((cv2.CAP_PROP_FRAME_WIDTH, width), (cv2.CAP_PROP_FRAME_HEIGHT, height)):
                 if value is not None:
                     self._cap.set(prop, value)
+            if width is not None and height is not None:
+                got = (int(self._cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(self._cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+                if got != (width, height):
+                    self._cap.release()
+                    raise ConfigError(f"{self.name}: asked the camera for {width}x{height} px (the rig file's image size), "
+                                      f"it delivers {got[0]}x{got[1]} px; calibrate at a size the camera gives")
             # drivers ignore what they do not support; a calibrated camera keeps its settings
             for prop, value in ((cv2.CAP_PROP_BUFFERSIZE, 1), (cv2.CAP_PROP_AUTOFOCUS, 0),
                                 (cv2.CAP_PROP_AUTO_EXPOSURE, 1), (cv2.CAP_PROP_AUTO_WB, 0)):
@@ -149,19 +168,21 @@ class CaptureSource:
         self._cap.release()
 
 
-def open_source(spec: str | Path) -> FrameSource:
+def open_source(spec: str | Path, size: tuple[int, int] | None = None) -> FrameSource:
     """A source from a folder path, a video file path, or ``device:<index or path>`` (module
-    docstring).
+    docstring); ``size`` (width, height) [px] is the frame size a device is asked for (the rig
+    file's; recorded frames are checked when measured).
 
     Raises
     ------
     ConfigError
-        Nothing of that name, or it cannot be opened.
+        Nothing of that name, it cannot be opened, or a device cannot deliver ``size``.
     """
     text = str(spec)
     if text.startswith("device:"):
         target = text[len("device:"):]
-        return CaptureSource(int(target) if target.isdigit() else target, live=True)
+        width, height = size if size is not None else (None, None)
+        return CaptureSource(int(target) if target.isdigit() else target, live=True, width=width, height=height)
     path = Path(text)
     if path.is_dir():
         return FolderSource(path)

@@ -260,6 +260,7 @@ def _measure_args(tmp_path, left, right, rig, marker=str(SPEC)):
     ("dictionary", "dictionary: expected one of .* got 'DICT_3X3_50'"),
     ("spec", "--marker: expected aruco:<DICTIONARY>:<id>:<side_m>"),
     ("rig_key", "rig.yml: D2: missing"),
+    ("baseline_mm", "rig.yml: T: expected a baseline \\|T\\| of 0.01 to 5 m \\(T in metres\\), got 120 m"),
 ])
 def test_measure_bad_input_names_it_and_writes_nothing(tmp_path, capsys, case, match):
     left, right = _write_pair(tmp_path, _poses(3))
@@ -279,8 +280,109 @@ def test_measure_bad_input_names_it_and_writes_nothing(tmp_path, capsys, case, m
         marker = "aruco:DICT_4X4_50:0.08"
     elif case == "rig_key":
         rig.write_text(_opencv_text(drop="D2"))
+    elif case == "baseline_mm":
+        rig.write_text(_opencv_text(T=np.array([[-120.0], [0.0], [0.0]])))
     assert main(_measure_args(tmp_path, left, right, rig, marker)) == 2
     err = capsys.readouterr().err
     assert err.startswith("stereo6d measure: ") and "Traceback" not in err
     assert __import__("re").search(match, err), err
     assert not (tmp_path / "out.csv").exists()
+
+
+def _wide_rig_file(tmp_path, D, model="plumb_bob"):
+    """A 1280x720 rig, fx = 900, with lens distortion ``D`` of ``model`` on the left camera."""
+    cam = PinholeCamera(900.0, 900.0, 640.0, 360.0, 1280, 720)
+    write_opencv_rig(tmp_path / f"{model}.yml", StereoRig(cam, cam, T_CL_CR), D_left=D, distortion_model=model)
+    return load_rig(tmp_path / f"{model}.yml"), cam
+
+
+def _edge_pixels():
+    u, v = np.meshgrid(np.linspace(0.0, 1279.0, 33), np.linspace(0.0, 719.0, 19))
+    return np.stack([u.ravel(), v.ravel()], axis=1)
+
+
+def test_undistort_converges_at_the_image_edges(tmp_path):
+    """OpenCV's default of 5 iterations leaves up to 0.09 px at the corners of this lens (0.055 px
+    once re-distorted); iterated to convergence, re-distorting the undistorted pixels
+    (cv2.projectPoints) gives back the measured ones."""
+    D = np.array([-0.4, 0.2, 0.0, 0.0, 0.0])
+    c, cam = _wide_rig_file(tmp_path, D)
+    uv = _edge_pixels()
+    rays = np.c_[(c.undistort(uv, 0) - [cam.cx, cam.cy]) / cam.fx, np.ones(len(uv))]
+    back = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), cam.K, D)[0].reshape(-1, 2)
+    assert np.abs(back - uv).max() < 1e-6
+
+
+def test_fisheye_rig_files_undistort_with_the_fisheye_model(tmp_path):
+    D = np.array([0.05, -0.02, 0.01, -0.003])
+    c, cam = _wide_rig_file(tmp_path, D, model="fisheye")
+    assert c.distortion_model == "fisheye" and np.array_equal(c.D_left, D)
+    uv = _edge_pixels()
+    rays = np.c_[(c.undistort(uv, 0) - [cam.cx, cam.cy]) / cam.fx, np.ones(len(uv))]
+    back = cv2.fisheye.projectPoints(rays[:, None, :], np.zeros(3), np.zeros(3), cam.K, D)[0].reshape(-1, 2)
+    assert np.abs(back - uv).max() < 1e-6
+    # the same coefficients read as plumb_bob's k1 k2 p1 p2 would move these pixels by pixels
+    plumb = load_rig(tmp_path / "fisheye.yml")
+    object.__setattr__(plumb, "distortion_model", "plumb_bob")
+    assert np.abs(plumb.undistort(uv, 0) - c.undistort(uv, 0)).max() > 5.0
+
+
+@pytest.mark.parametrize("replace, match", [
+    ({"D1": np.array([[0.05, -0.02, 0.01, -0.003]])}, "D1: 4 distortion coefficients are plumb_bob's .* expected the key "
+                                                      "distortion_model: plumb_bob or fisheye"),
+    ({"distortion_model": "rational"}, "distortion_model: expected one of \\['plumb_bob', 'fisheye'\\], got 'rational'"),
+    ({"distortion_model": "fisheye"}, "D1: expected 4 finite distortion coefficients \\(fisheye\\), got 5"),
+    ({"T": np.array([[-120.0], [0.0], [0.0]])}, "T: expected a baseline \\|T\\| of 0.01 to 5 m \\(T in metres\\), got 120 m"),
+    ({"T": np.array([[-0.004], [0.0], [0.0]])}, "T: expected a baseline \\|T\\| of 0.01 to 5 m \\(T in metres\\), got 0.004 m"),
+])
+def test_rig_file_distortion_model_and_baseline_refused(tmp_path, replace, match):
+    path = tmp_path / "rig.yml"
+    path.write_text(_opencv_text(**replace))
+    with pytest.raises(ConfigError, match=match):
+        load_rig(path)
+
+
+def test_rig_file_baseline_check_can_be_widened(tmp_path):
+    path = tmp_path / "rig.yml"
+    path.write_text(_opencv_text(T=np.array([[-120.0], [0.0], [0.0]])))
+    assert np.linalg.norm(load_rig(path, baseline_range_m=None).rig.T_cl_cr[:3, 3]) == pytest.approx(120.0)
+    path.write_text(_opencv_text(T=np.array([[-4.0], [0.0], [0.0]])))
+    assert load_rig(path).rig.T_cl_cr[0, 3] == pytest.approx(4.0)
+    rig = {"left": CAM.to_dict(), "right": CAM.to_dict(), "T_b_cl": np.eye(4).tolist(),
+           "T_cl_cr": se3.make_T(np.eye(3), [120.0, 0.0, 0.0]).tolist()}
+    (tmp_path / "rig.json").write_text(json.dumps(rig))
+    with pytest.raises(ConfigError, match="rig.json: T_cl_cr: expected a baseline \\|T\\| of 0.01 to 5 m"):
+        load_rig(tmp_path / "rig.json")
+
+
+def test_rig_file_reads_opencv5_nd_matrices(tmp_path):
+    """OpenCV 5 writes a 1-D array as ``!!opencv-nd-matrix`` (sizes, dt, data), YAML and XML."""
+    D = np.array([-0.3, 0.12, 0.001, -0.0005, 0.01])
+    yml = _opencv_text().replace(
+        "D1: !!opencv-matrix\n   rows: 1\n   cols: 5\n   dt: d\n   data: [ 0.0, 0.0, 0.0, 0.0, 0.0 ]",
+        "D1: !!opencv-nd-matrix\n   sizes: [ 5 ]\n   dt: d\n   data: [ " + ", ".join(repr(float(x)) for x in D) + " ]")
+    assert "opencv-nd-matrix" in yml
+    (tmp_path / "rig.yml").write_text(yml)
+    assert np.array_equal(load_rig(tmp_path / "rig.yml").D_left, D)
+    # as cv2.FileStorage writes a 1-D array (XML)
+    fs = cv2.FileStorage(str(tmp_path / "rig.xml"), cv2.FILE_STORAGE_WRITE)
+    for key, value in (("K1", CAM.K), ("D1", D), ("K2", CAM.K), ("D2", np.zeros(5)), ("R", np.eye(3)),
+                       ("T", np.array([-0.12, 0.0, 0.0])), ("image_width", 640), ("image_height", 480)):
+        fs.write(key, value)
+    fs.release()
+    c = load_rig(tmp_path / "rig.xml")
+    assert np.array_equal(c.D_left, D) and c.rig.T_cl_cr[0, 3] == pytest.approx(0.12)
+    bad = yml.replace("sizes: [ 5 ]", "sizes: [ 6 ]")
+    (tmp_path / "bad.yml").write_text(bad)
+    with pytest.raises(ConfigError, match="bad.yml: D1: expected sizes = 6 entries in data, got 5"):
+        load_rig(tmp_path / "bad.yml")
+
+
+def test_folder_sources_sort_frame_numbers_naturally(tmp_path):
+    img = np.full((4, 6, 3), 255, np.uint8)
+    names = [f"frame_{k}.png" for k in (0, 1, 2, 9, 10, 11, 100)] + ["frame_02.png"]
+    for name in names:
+        cv2.imwrite(str(tmp_path / name), img)
+    order = [p.name for p in FolderSource(tmp_path).files]
+    assert order == ["frame_0.png", "frame_1.png", "frame_02.png", "frame_2.png", "frame_9.png", "frame_10.png",
+                     "frame_11.png", "frame_100.png"]

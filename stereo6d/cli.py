@@ -90,14 +90,17 @@ def _cmd_figures(args: argparse.Namespace) -> int:
 
 
 def _cmd_measure(args: argparse.Namespace) -> int:
-    from stereo6d.errors import ConfigError
     from stereo6d.fiducial import FiducialSpec
-    from stereo6d.measure import StereoMeasurer, csv_text
-    from stereo6d.results import write_text
+    from stereo6d.measure import StereoMeasurer, csv_header, csv_line
+    from stereo6d.results import LineFile
     from stereo6d.rig_file import BASELINE_RANGE_M, load_rig
     from stereo6d.sources import StereoSource, open_source
 
+    # each row written (flushed) as measured: Ctrl-C keeps the finished rows and closes the recording;
+    # refused input (any error) removes what was written
     source = recording = None
+    out = LineFile(args.out, csv_header())
+    visible, interrupted = 0, False
     try:
         spec = FiducialSpec.parse(args.marker)
         measurer = StereoMeasurer(load_rig(args.rig, baseline_range_m=None if args.any_baseline else BASELINE_RANGE_M), spec)
@@ -105,29 +108,30 @@ def _cmd_measure(args: argparse.Namespace) -> int:
             from stereo6d.recording import Recording
 
             recording = Recording(args.record)
-        source = StereoSource(open_source(args.left), open_source(args.right))
-        space, T_b_cl = measurer.space, measurer.calibration.T_b_cl
-        rows = measurer.measure(source, None if recording is None else lambda f: recording.measured_frame(f, space, T_b_cl))
-    except ConfigError as exc:
-        print(f"stereo6d measure: {exc}", file=sys.stderr)
+        rig, T_b_cl = measurer.calibration.rig, measurer.calibration.T_b_cl
+        source = StereoSource(*(open_source(s, (c.width, c.height)) for s, c in ((args.left, rig.left), (args.right, rig.right))))
+        try:
+            for frame in measurer.frames(source, args.frames, args.duration):
+                if recording is not None:
+                    recording.measured_frame(frame, measurer.space, T_b_cl)
+                out.write(csv_line(frame.row()))
+                visible += frame.measurement is not None
+        except KeyboardInterrupt:
+            interrupted = True
+    except BaseException:
+        out.close(keep=False)
         if recording is not None:
             recording.close(keep=False)
-        return 2
+        raise
     finally:
         if source is not None:
             source.close()
-    text = csv_text(rows)
-    # only once every frame is measured: an error leaves nothing behind
-    if args.out:
-        write_text(args.out, text)
-    else:
-        sys.stdout.write(text)
+    out.close(keep=out.lines > 0)
     if recording is not None:
-        recording.close()
-    print(f"stereo6d measure: {len(rows)} frame pairs, marker visible in {sum(r['visible'] for r in rows)}", file=sys.stderr)
-    return 0
-
-
+        recording.close(keep=out.lines > 0)
+    print(f"stereo6d measure: {out.lines} frame pairs, marker visible in {visible}"
+          + (" (interrupted; the finished rows are kept)" if interrupted else ""), file=sys.stderr)
+    return 130 if interrupted else 0
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
@@ -260,16 +264,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a method option, e.g. --option damping=0.05 (repeatable; overrides the file's)")
     p.add_argument("--no-traces", action="store_true", help="do not write DIR/traces/<id>.npz")
     p.set_defaults(func=_cmd_trials_run)
-    p = sub.add_parser("measure", help="the 6D visual pose of every frame pair of recorded stereo images (CSV)")
+    p = sub.add_parser("measure", help="the 6D visual pose of every frame pair of recorded or live stereo images (CSV)")
     p.add_argument("--rig", required=True, help="stereo calibration: OpenCV FileStorage (YAML/XML: K1 D1 K2 D2 R T "
                    "image_width image_height) or the project's JSON rig")
-    p.add_argument("--left", required=True, help="left images: a folder (sorted file names), a video file, or device:<index>")
+    p.add_argument("--left", required=True, help="left images: a folder (file names in natural order), a video file, or "
+                   "device:<index> (opened at the rig file's image size)")
     p.add_argument("--right", required=True, help="right images, paired with the left ones by index")
     p.add_argument("--marker", required=True, metavar="SPEC", help="aruco:<DICTIONARY>:<id>:<side_m>, e.g. aruco:DICT_4X4_50:7:0.08")
-    p.add_argument("--out", metavar="CSV", help="CSV file (default: standard output); columns "
+    p.add_argument("--out", metavar="CSV", help="CSV file, each row written as measured (default: standard output); columns "
                    "frame, visible, x_s, y_s, z_s, alpha_s, beta_s, gamma_s, cos_beta_s")
     p.add_argument("--record", metavar="FILE.rrd", help="also write a rerun recording (needs the [viz] extra): both images, "
                    "the detected corners, W_s, the rig and marker frames")
+    p.add_argument("--frames", type=int, metavar="N", help="stop after N frame pairs (default: the end of the sources)")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (a live camera; Ctrl-C also stops, "
+                   "keeping every finished row)")
     p.add_argument("--any-baseline", action="store_true", help="accept a rig file whose baseline |T| lies outside "
                    "1 cm - 5 m (refused by default: T is in metres)")
     p.set_defaults(func=_cmd_measure)

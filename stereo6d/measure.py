@@ -10,7 +10,11 @@ marker is whole in both images), ``W_s`` [px, rad] and ``cos_beta_s``. Where the
 in both images, or its corners do not triangulate in front of both cameras, ``visible`` is 0 and
 the values are NaN.
 
-Refused before anything is written (:class:`~stereo6d.errors.ConfigError` naming it): a frame of
+A run ends with the source, after ``max_frames`` pairs or after ``duration_s`` seconds
+(:meth:`StereoMeasurer.frames`), whichever comes first; ``stereo6d measure`` writes each row as it is
+measured (:class:`stereo6d.results.LineFile`), so Ctrl-C keeps every finished row.
+
+Refused, and nothing written (:class:`~stereo6d.errors.ConfigError` naming it): a frame of
 another size than the rig file's cameras, an unreadable image, left and right sequences of
 different lengths.
 """
@@ -18,7 +22,8 @@ different lengths.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -121,32 +126,45 @@ class StereoMeasurer:
         return Observation(t, tuple(View(self.calibration.undistort(v.uv, k), v.visible.copy()) if whole else
                                     View(np.full((4, 2), np.nan), np.zeros(4, bool)) for k, v in enumerate(views)))
 
-    def measure(self, source: StereoSource, on_frame: Callable[[FrameMeasurement], None] | None = None
-                ) -> list[dict[str, float]]:
-        """Every pair of ``source``, in order: the CSV rows (:data:`COLUMNS`); ``on_frame`` gets each
-        :class:`FrameMeasurement` (a recording, a live display).
+    def frames(self, source: StereoSource, max_frames: int | None = None, duration_s: float | None = None,
+               clock: Callable[[], float] = time.monotonic) -> Iterator[FrameMeasurement]:
+        """The pairs of ``source`` (recorded or live), in order, measured: until the source ends,
+        ``max_frames`` pairs are measured, or ``duration_s`` [s] of ``clock`` have passed since the
+        first read (checked before each read; the first pair is always read).
 
         Raises
         ------
         ConfigError
-            See :meth:`measure_pair` and :class:`stereo6d.sources.StereoSource`.
+            ``max_frames`` not a positive integer, ``duration_s`` not positive and finite, a source
+            without a single frame; see :meth:`measure_pair` and
+            :class:`stereo6d.sources.StereoSource`.
         """
-        rows = []
+        if max_frames is not None and not (isinstance(max_frames, int) and max_frames >= 1):
+            raise ConfigError(f"max_frames (--frames): expected a positive integer, got {max_frames!r}")
+        if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
+            raise ConfigError(f"duration_s (--duration): expected a positive number of seconds, got {duration_s!r}")
         names = (source.left.name, source.right.name)
-        for k, (left, right) in enumerate(source):
-            m = self.measure_pair(k, left, right, names)
-            if on_frame is not None:
-                on_frame(m)
-            rows.append(m.row())
-        if not rows:
+        t0 = clock()
+        k = 0
+        while max_frames is None or k < max_frames:
+            if k and duration_s is not None and clock() - t0 >= duration_s:
+                return
+            pair = source.read()
+            if pair is None:
+                break
+            yield self.measure_pair(k, *pair, names)
+            k += 1
+        if k == 0:
             raise ConfigError(f"{names[0]}, {names[1]}: no frames")
-        return rows
 
 
-def csv_text(rows: list[dict[str, float]]) -> str:
-    """The rows as CSV text with a header (:data:`COLUMNS`); NaN written as ``nan``, floats with
-    full precision (``repr``)."""
-    lines = [",".join(COLUMNS)]
-    for r in rows:
-        lines.append(",".join(str(int(r[c])) if c in ("frame", "visible") else repr(float(r[c])) for c in COLUMNS))
-    return "\n".join(lines) + "\n"
+def csv_header() -> str:
+    """The CSV header line (:data:`COLUMNS`), with its newline."""
+    return ",".join(COLUMNS) + "\n"
+
+
+def csv_line(row: dict[str, float]) -> str:
+    """One row as a CSV line with its newline; NaN written as ``nan``, floats with full precision
+    (``repr``)."""
+    return ",".join(str(int(row[c])) if c in ("frame", "visible") else repr(float(row[c])) for c in COLUMNS) + "\n"
+

@@ -1,4 +1,5 @@
-"""Results on disk: atomic writes of JSON, CSV and NumPy traces, and the provenance of a run."""
+"""Results on disk: atomic writes of JSON, CSV and NumPy traces, line-by-line files of live
+measurements, and the provenance of a run."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import json
 import os
 import platform
 import subprocess
+import sys
 import tempfile
 from collections.abc import Iterable, Mapping
 from importlib import metadata
@@ -36,6 +38,51 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
 def write_text(path: Path, text: str) -> None:
     """Write ``text`` (UTF-8) atomically (temp file + rename)."""
     _atomic_write_bytes(Path(path), text.encode())
+
+
+class LineFile:
+    """A text file written line by line as results come in, each line flushed when written, so that
+    an interrupted run keeps every finished line (the file is its final name from the first line on,
+    e.g. for ``tail -f``); the alternative to an atomic write for a run of unknown length.
+
+    Parameters
+    ----------
+    path : str or Path, or None
+        The file; None writes to standard output.
+    header : str
+        Written before the first line. The file is created only then, so a run refused before its
+        first result leaves an existing file untouched.
+    """
+
+    def __init__(self, path: str | Path | None, header: str = ""):
+        self.path = None if path is None else Path(path)
+        self.header = header
+        self.lines = 0
+        self._f = None
+
+    def write(self, line: str) -> None:
+        """Append ``line`` (with its newline) and flush it."""
+        if self._f is None:
+            if self.path is None:
+                self._f = sys.stdout
+            else:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                self._f = open(self.path, "w", encoding="utf-8")
+            self._f.write(self.header)
+        self._f.write(line)
+        self._f.flush()
+        self.lines += 1
+
+    def close(self, keep: bool = True) -> None:
+        """Finish the file (synced to disk), or remove it when not ``keep`` (a refused run)."""
+        f, self._f = self._f, None
+        if f is None or f is sys.stdout:
+            return
+        if keep:
+            os.fsync(f.fileno())
+        f.close()
+        if not keep:
+            self.path.unlink(missing_ok=True)
 
 
 def _jsonable(x: Any) -> Any:

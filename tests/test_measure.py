@@ -386,3 +386,88 @@ def test_folder_sources_sort_frame_numbers_naturally(tmp_path):
     order = [p.name for p in FolderSource(tmp_path).files]
     assert order == ["frame_0.png", "frame_1.png", "frame_02.png", "frame_2.png", "frame_9.png", "frame_10.png",
                      "frame_11.png", "frame_100.png"]
+
+
+def test_frames_end_after_max_frames_or_duration(tmp_path):
+    from stereo6d.measure import StereoMeasurer
+
+    left, right = _write_pair(tmp_path, _poses(6))
+    write_opencv_rig(tmp_path / "rig.yml", RIG)
+    measurer = StereoMeasurer(load_rig(tmp_path / "rig.yml"), SPEC)
+
+    def source():
+        return StereoSource(open_source(left), open_source(right))
+
+    assert [m.frame for m in measurer.frames(source(), max_frames=4)] == [0, 1, 2, 3]
+    assert len(list(measurer.frames(source()))) == 6
+    ticks = iter(range(100))  # a clock that advances 1 s per reading
+    assert [m.frame for m in measurer.frames(source(), duration_s=2.5, clock=lambda: float(next(ticks)))] == [0, 1, 2]
+    for kwargs, match in (({"max_frames": 0}, "max_frames \\(--frames\\): expected a positive integer, got 0"),
+                          ({"duration_s": math.nan}, "duration_s \\(--duration\\): expected a positive number")):
+        with pytest.raises(ConfigError, match=match):
+            next(measurer.frames(source(), **kwargs))
+    out = tmp_path / "w.csv"
+    assert main(["measure", "--rig", str(tmp_path / "rig.yml"), "--left", str(left), "--right", str(right),
+                 "--marker", str(SPEC), "--out", str(out), "--frames", "2"]) == 0
+    assert [r["frame"] for r in _read_csv(out)[1]] == [0.0, 1.0]
+
+
+class _FakeCamera:
+    """A stand-in for ``cv2.VideoCapture`` on a device (no camera on a test machine): it delivers
+    the frame sizes in ``sizes`` (the first by default) and the rendered ``images`` of the marker
+    over and over, as a camera would."""
+
+    sizes: tuple = ()
+    images: dict = {}
+
+    def __init__(self, target, *args):
+        self.target, self.size, self.k = target, self.sizes[0], 0
+
+    def isOpened(self):
+        return True
+
+    def set(self, prop, value):
+        if prop == cv2.CAP_PROP_FRAME_WIDTH:
+            self._width = int(value)
+        elif prop == cv2.CAP_PROP_FRAME_HEIGHT and (self._width, int(value)) in self.sizes:
+            self.size = (self._width, int(value))
+        return True
+
+    def get(self, prop):
+        return {cv2.CAP_PROP_FRAME_WIDTH: self.size[0], cv2.CAP_PROP_FRAME_HEIGHT: self.size[1]}.get(prop, 0.0)
+
+    def grab(self):
+        self.k += 1
+        return True
+
+    def retrieve(self):
+        frames = self.images[self.target]
+        return True, cv2.resize(frames[(self.k - 1) % len(frames)], self.size)
+
+    def release(self):
+        pass
+
+
+def test_device_sources_open_at_the_rig_files_size(tmp_path, monkeypatch, capsys):
+    poses = _poses(3)
+    images = {0: [cv2.cvtColor(render_marker(RIG.left, T, SPEC), cv2.COLOR_RGB2BGR) for T in poses],
+              1: [cv2.cvtColor(render_marker(RIG.right, RIG.T_cr_cl @ T, SPEC), cv2.COLOR_RGB2BGR) for T in poses]}
+    monkeypatch.setattr(_FakeCamera, "images", images)
+    monkeypatch.setattr(cv2, "VideoCapture", _FakeCamera)
+    write_opencv_rig(tmp_path / "rig.yml", RIG)
+    out = tmp_path / "w.csv"
+    args = ["measure", "--rig", str(tmp_path / "rig.yml"), "--left", "device:0", "--right", "device:1",
+            "--marker", str(SPEC), "--out", str(out), "--frames", "5"]
+    # a camera whose default is 1280x720 but that can deliver the rig's 640x480
+    monkeypatch.setattr(_FakeCamera, "sizes", ((1280, 720), (640, 480)))
+    assert main(args) == 0
+    _, rows = _read_csv(out)
+    assert len(rows) == 5
+    _check_W(rows, poses + poses[:2])
+    out.unlink()
+    # one that cannot: refused with both sizes named, nothing written
+    monkeypatch.setattr(_FakeCamera, "sizes", ((1280, 720), (320, 240)))
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "device:0: asked the camera for 640x480 px (the rig file's image size), it delivers 1280x720 px" in err
+    assert not out.exists()

@@ -140,3 +140,42 @@ def test_record_without_rerun_or_with_bad_input_writes_nothing(tmp_path, monkeyp
     with pytest.raises(ConfigError, match="ending in .rrd"):
         Recording(tmp_path / "x.txt")
     assert not list(tmp_path.glob("*.rrd"))
+
+
+def test_measure_interrupted_keeps_every_finished_row_and_the_recording(tmp_path):
+    """Ctrl-C (a real SIGINT to a real ``stereo6d measure`` process) on sources of 2000 frame pairs:
+    exit code 130, every row measured before it in the CSV, the recording closed with those frames."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    left, right = _write_pair(tmp_path, _poses(2), hide=(1,))
+    for folder in (left, right):  # a long sequence: hard links to the two frames
+        for k in range(2, 2000):
+            os.link(folder / f"frame_{k % 2:04d}.png", folder / f"frame_{k:04d}.png")
+    write_opencv_rig(tmp_path / "rig.yml", RIG)
+    out, rrd = tmp_path / "w.csv", tmp_path / "w.rrd"
+    proc = subprocess.Popen([sys.executable, "-m", "stereo6d.cli", "measure", "--rig", str(tmp_path / "rig.yml"),
+                             "--left", str(left), "--right", str(right), "--marker", str(SPEC), "--out", str(out),
+                             "--record", str(rrd)], stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120.0
+        while not (out.exists() and out.read_text().count("\n") >= 4) and proc.poll() is None:  # the header, 3 rows
+            assert time.monotonic() < deadline, "no rows written"
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted; the finished rows are kept" in err and "Traceback" not in err
+    lines = out.read_text().splitlines()
+    assert lines[0].startswith("frame,visible,") and 3 <= len(lines) - 1 < 2000
+    rows = [line.split(",") for line in lines[1:]]
+    assert all(len(r) == 9 for r in rows) and [int(r[0]) for r in rows] == list(range(len(rows)))
+    assert [int(r[1]) for r in rows] == [1 - k % 2 for k in range(len(rows))]
+    assert not list(tmp_path.glob(".w.rrd*"))
+    for _, _, frame in _read(rrd):
+        assert len(rows) <= len(frame("/W_s", "frame")) <= len(rows) + 1

@@ -134,6 +134,24 @@ def _cmd_measure(args: argparse.Namespace) -> int:
     return 130 if interrupted else 0
 
 
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from stereo6d.calibration import CharucoBoardSpec, calibrate_stereo
+    from stereo6d.sources import StereoSource, open_source
+
+    board = CharucoBoardSpec.parse(args.board)
+    source = StereoSource(open_source(args.left), open_source(args.right))
+    files = getattr(source.left, "files", None)  # a folder's: the views named by their left image
+    try:
+        calibration = calibrate_stereo(((files[k].name if files else f"frame {k}", left, right)
+                                        for k, (left, right) in enumerate(source)), board)
+    finally:
+        source.close()
+    calibration.write(args.out)  # only now: a refused set leaves nothing
+    print(calibration.report(), file=sys.stderr)
+    print(f"stereo6d calibrate: wrote {args.out}", file=sys.stderr)
+    return 0
+
+
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
@@ -281,6 +299,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--any-baseline", action="store_true", help="accept a rig file whose baseline |T| lies outside "
                    "1 cm - 5 m (refused by default: T is in metres)")
     p.set_defaults(func=_cmd_measure)
+    p = sub.add_parser("calibrate", help="a stereo rig file (for --rig) from image pairs of a ChArUco board")
+    p.add_argument("--left", required=True, help="left images: a folder (file names in natural order) or a video file")
+    p.add_argument("--right", required=True, help="right images, paired with the left ones by index")
+    p.add_argument("--board", required=True, metavar="SPEC", help="charuco:<DICTIONARY>:<squares_x>:<squares_y>:<square_m>:"
+                   "<marker_m>, e.g. charuco:DICT_5X5_100:9:6:0.03:0.022 (sides as printed, in metres)")
+    p.add_argument("--out", required=True, metavar="RIG.yml", help="the rig file (OpenCV FileStorage, YAML or XML by the "
+                   "suffix), with the RMS error per view, the rejected views and the baseline")
+    p.set_defaults(func=_cmd_calibrate)
     p = sub.add_parser("benchmark", help="run a method on the versioned trial suites beside the built-in methods; "
                                          "write the comparison table (Markdown, CSV) and figures")
     p.add_argument("--method", help=METHOD_HELP)

@@ -22,13 +22,15 @@ from sim.plant import PyBulletPlant, VisionSettings
 from sim.render import roi_around
 from sim.world import WorldSettings, fiducial_settings
 
-SCENES = ("spheres", "fiducial")
+SCENES = ("spheres", "fiducial", "fiducial_ecc")
 
 
 def scene_plant(scene: str, supersampling: int) -> PyBulletPlant:
-    """The default plant of ``scene`` (``"spheres"`` or ``"fiducial"``) rendering ``supersampling``
-    samples per pixel side (the spheres' centroids coverage-weighted when supersampled)."""
-    world = fiducial_settings() if scene == "fiducial" else WorldSettings()
+    """The default plant of ``scene`` (one of :data:`SCENES`: ``"fiducial_ecc"`` is ``"fiducial"``
+    with its corners fitted whole, :func:`stereo6d.fiducial.refine_by_ecc`) rendering
+    ``supersampling`` samples per pixel side (the spheres' centroids coverage-weighted when
+    supersampled)."""
+    world = WorldSettings() if scene == "spheres" else fiducial_settings(refinement="ecc" if scene == "fiducial_ecc" else "subpix")
     detector = DetectorSettings(centroid="coverage" if supersampling > 1 else "moments")
     return PyBulletPlant(world=world, vision=VisionSettings(supersampling=supersampling, detector=detector))
 
@@ -117,9 +119,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--poses", type=int, default=100, help="random poses for the corner errors (default 100)")
     p.add_argument("--frames", type=int, default=50, help="frames for the jitter at rest (default 50)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--scenes", nargs="+", choices=SCENES, default=list(SCENES), help="default: all")
     args = p.parse_args(argv)
     out = {}
-    for scene in SCENES:
+    for scene in args.scenes:
         for s in (1, 4):
             out[f"{scene}.supersampling_{s}.points"] = corner_errors(scene, args.poses, s, np.random.default_rng(args.seed))
             out[f"{scene}.supersampling_{s}.W_s_jitter"] = rest_jitter(scene, args.frames, s, np.random.default_rng(args.seed))

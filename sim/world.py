@@ -16,7 +16,9 @@ collision shape). The background is white, hence unsaturated.
 
 Fiducial design (:class:`FiducialDesign`): a printed ArUco / AprilTag marker, a textured square
 (TinyRenderer samples the texture of a two-triangle mesh with texture coordinates) of the marker
-with a white margin of ``margin_cells`` cells, detected with :class:`stereo6d.fiducial.FiducialDetector`.
+with a white margin of ``margin_cells`` cells, detected with :class:`stereo6d.fiducial.FiducialDetector`
+(its corners refined by ``refinement``: the scene ``"fiducial"`` takes OpenCV's sub-pixel corners,
+``"fiducial_ecc"`` the same printed markers fitted whole, :func:`stereo6d.fiducial.refine_by_ecc`).
 Its corners in OpenCV's order are the marker's points. With ``frame = "visual"`` the frame carrying
 it is the visual frame its corners define (method.md §2: its z into the printed face, which looks
 along -z), as for the spheres; :func:`fiducial_settings` puts such a marker on the flange (the frame
@@ -66,7 +68,7 @@ from stereo6d import se3
 from stereo6d.checks import as_array, as_transform
 from stereo6d.detection import EE_COLOURS_RGB, TARGET_COLOURS_RGB, check_palette
 from stereo6d.errors import ConfigError
-from stereo6d.fiducial import DICTIONARIES, FiducialSpec, fiducial_points, marker_image
+from stereo6d.fiducial import DICTIONARIES, REFINEMENTS, FiducialSpec, fiducial_points, marker_image
 
 from sim.robot import Arm
 
@@ -140,6 +142,8 @@ class FiducialDesign:
         frame (the face looks along +z).
     texture_px_per_cell : int
         Texture resolution.
+    refinement : str
+        How its detected corners are refined (:data:`stereo6d.fiducial.REFINEMENTS`).
     """
 
     dictionary: str = "DICT_4X4_50"
@@ -148,9 +152,12 @@ class FiducialDesign:
     margin_cells: int = 1
     frame: str = "visual"
     texture_px_per_cell: int = 32
+    refinement: str = "subpix"
 
     def __post_init__(self) -> None:
         FiducialSpec(self.dictionary, self.marker_id, self.side_m)
+        if self.refinement not in REFINEMENTS:
+            raise ConfigError(f"FiducialDesign.refinement: expected one of {list(REFINEMENTS)}, got {self.refinement!r}")
         if self.frame not in FIDUCIAL_FRAMES:
             raise ConfigError(f"FiducialDesign.frame: expected one of {list(FIDUCIAL_FRAMES)}, got {self.frame!r}")
         if not (isinstance(self.margin_cells, int) and self.margin_cells >= 1):
@@ -227,29 +234,32 @@ def create_fiducial_body(client, design: FiducialDesign) -> int:
     return body
 
 
-def fiducial_settings(ee: FiducialDesign | None = None, target: FiducialDesign | None = None, **kw) -> WorldSettings:
+def fiducial_settings(ee: FiducialDesign | None = None, target: FiducialDesign | None = None, refinement: str = "subpix",
+                      **kw) -> WorldSettings:
     """The fiducial scene (module docstring): ``ee`` on the flange (default ``DICT_4X4_50`` id 7,
     8 cm, ``frame = "visual"``), ``target`` on the target (default id 11, 8 cm, ``frame = "aruco"``),
-    the end-effector marker frame 35 mm off the flange turned by pi about y; ``kw``: the other
-    :class:`WorldSettings` fields."""
-    ee = ee or FiducialDesign(marker_id=7, frame="visual")
-    target = target or FiducialDesign(marker_id=11, frame="aruco")
+    the default markers' corners refined by ``refinement``, the end-effector marker frame 35 mm off
+    the flange turned by pi about y; ``kw``: the other :class:`WorldSettings` fields."""
+    ee = ee or FiducialDesign(marker_id=7, frame="visual", refinement=refinement)
+    target = target or FiducialDesign(marker_id=11, frame="aruco", refinement=refinement)
     T_flange_ee = kw.pop("T_flange_ee", se3.make_T(R_ARUCO_VISUAL, [0.0, 0.0, 0.035]))
     return WorldSettings(ee_marker=ee, target_marker=target, T_flange_ee=T_flange_ee, **kw)
 
 
 #: The scenes' marker kinds (the config key ``scene.marker``; :func:`scene_settings`).
-MARKERS = ("spheres", "fiducial")
+MARKERS = ("spheres", "fiducial", "fiducial_ecc")
 
 
 def scene_settings(marker: str = "spheres", target_half_side_m: float = 0.04) -> WorldSettings:
     """The studies' world with ``marker`` (one of :data:`MARKERS`) markers: the colour spheres, or the
-    fiducials of :func:`fiducial_settings`; the target's square of half side ``target_half_side_m``
+    fiducials of :func:`fiducial_settings` (``"fiducial_ecc"``: their corners fitted whole); the target's square of half side ``target_half_side_m``
     [m] (the spheres' centres, or half the fiducial's side); the end-effector's the default."""
     if marker == "spheres":
         return WorldSettings(target_marker=MarkerDesign(TARGET_COLOURS_RGB, half_side_m=target_half_side_m))
-    if marker == "fiducial":
-        return fiducial_settings(target=FiducialDesign(marker_id=11, side_m=2.0 * target_half_side_m, frame="aruco"))
+    if marker in ("fiducial", "fiducial_ecc"):
+        refinement = "ecc" if marker == "fiducial_ecc" else "subpix"
+        return fiducial_settings(target=FiducialDesign(marker_id=11, side_m=2.0 * target_half_side_m, frame="aruco",
+                                                       refinement=refinement), refinement=refinement)
     raise ConfigError(f"scene.marker: expected one of {list(MARKERS)}, got {marker!r}")
 
 

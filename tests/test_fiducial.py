@@ -36,6 +36,37 @@ def test_corners_match_the_analytic_projection_over_random_poses():
     assert np.sqrt(np.mean(e**2)) < 0.3 and e.max() < 0.6
 
 
+def test_whole_marker_fit_is_twenty_times_closer_than_the_corners():
+    """``refinement="ecc"`` on noisy renderings (2 grey levels) against the analytic projection; measured
+    over these 40 poses: RMS 0.009 px, max 0.03 px against 0.20 / 0.39 px with ``"subpix"``."""
+    rng = np.random.default_rng(0)
+    detectors = {r: FiducialDetector(SPEC.dictionary, {"m": SPEC.marker_id}, refinement=r) for r in ("subpix", "ecc")}
+    errors = {r: [] for r in detectors}
+    for _ in range(40):
+        T_c_m = random_marker_pose(rng, (0.5, 1.0))
+        grey = cv2.cvtColor(render_marker(CAM, T_c_m, SPEC), cv2.COLOR_RGB2GRAY) + rng.normal(0.0, 2.0, (480, 640))
+        grey = np.clip(np.rint(grey), 0, 255).astype(np.uint8)
+        exact = CAM.project(se3.transform_points(T_c_m, SPEC.P_marker))
+        for r, detector in detectors.items():
+            view = detector.detect(grey)["m"]
+            assert view.all_visible
+            errors[r].append(np.linalg.norm(view.uv - exact, axis=1))
+    rms = {r: float(np.sqrt(np.mean(np.concatenate(e) ** 2))) for r, e in errors.items()}
+    assert rms["ecc"] < 0.03 and np.concatenate(errors["ecc"]).max() < 0.1 and rms["ecc"] < rms["subpix"] / 5
+
+
+def test_whole_marker_fit_keeps_the_corners_when_it_cannot_fit():
+    from stereo6d.fiducial import marker_template, refine_by_ecc
+
+    grey = cv2.cvtColor(render_marker(CAM, FACING, SPEC), cv2.COLOR_RGB2GRAY)
+    uv = _detect(grey).uv
+    flat = np.full_like(grey, 200)  # nothing to correlate with
+    assert np.array_equal(refine_by_ecc(flat, uv, marker_template(SPEC.dictionary, SPEC.marker_id)), uv)
+    # another marker's template: the fit, if it converges, lands elsewhere or nowhere; never far
+    other = refine_by_ecc(grey, uv, marker_template(SPEC.dictionary, 3))
+    assert np.abs(other - uv).max() <= 1.5
+
+
 def test_corner_order_is_opencvs_and_the_visual_frame_points_into_the_face():
     view = _detect(render_marker(CAM, FACING, SPEC))
     uv = view.uv

@@ -17,16 +17,19 @@ from stereo6d.visual_space import VisualSpace, visual_orientation
 pytestmark = pytest.mark.sim
 
 
-def _plant(command_kind=CommandKind.JOINT_TORQUE, supersampling=1):
+def _plant(command_kind=CommandKind.JOINT_TORQUE, supersampling=1, refinement="subpix"):
     from sim.plant import PyBulletPlant, VisionSettings
     from sim.world import fiducial_settings
 
-    return PyBulletPlant(command_kind, world=fiducial_settings(), vision=VisionSettings(supersampling=supersampling))
+    return PyBulletPlant(command_kind, world=fiducial_settings(refinement=refinement), vision=VisionSettings(supersampling=supersampling))
 
 
-@pytest.mark.parametrize("supersampling, tol_px", [(1, 1.0), (2, 0.5)])
-def test_detected_corners_match_the_projection_of_the_model(supersampling, tol_px):
-    with _plant(supersampling=supersampling) as plant:
+# measured (python -m sim.marker_accuracy, 100 poses): RMS / max 0.46 / 1.34 px (subpix, 1 sample),
+# 0.22 / 0.40 (subpix, 4 x 4), 0.09 / 0.47 (ecc, 1), 0.03 / 0.09 (ecc, 4 x 4)
+@pytest.mark.parametrize("supersampling, refinement, tol_px", [(1, "subpix", 1.0), (2, "subpix", 0.5), (1, "ecc", 0.6),
+                                                               (4, "ecc", 0.15)])
+def test_detected_corners_match_the_projection_of_the_model(supersampling, refinement, tol_px):
+    with _plant(supersampling=supersampling, refinement=refinement) as plant:
         obs, exact = plant.observe(), plant.features_at(plant.true_pose())
         for views, exact_views in ((obs.views, exact.views), (obs.target_views, exact.target_views)):
             for v, e in zip(views, exact_views):
@@ -89,6 +92,9 @@ def test_scene_settings_choose_the_marker():
     from sim.world import FiducialDesign, MarkerDesign, scene_settings
 
     spheres, fiducial = scene_settings("spheres", 0.08), scene_settings("fiducial", 0.08)
+    fitted = scene_settings("fiducial_ecc", 0.08)
+    assert fitted.ee_marker.refinement == fitted.target_marker.refinement == "ecc" and fiducial.ee_marker.refinement == "subpix"
+    assert fitted.ee_marker.P_marker.tolist() == fiducial.ee_marker.P_marker.tolist()
     assert isinstance(spheres.ee_marker, MarkerDesign) and spheres.target_marker.half_side_m == 0.08
     assert isinstance(fiducial.ee_marker, FiducialDesign) and fiducial.target_marker.side_m == 0.16
     # the same geometry: the fiducial's corners where the spheres' centres are, in both markers' frames

@@ -103,7 +103,8 @@ def _cmd_measure(args: argparse.Namespace) -> int:
     visible, interrupted = 0, False
     try:
         spec = FiducialSpec.parse(args.marker)
-        measurer = StereoMeasurer(load_rig(args.rig, baseline_range_m=None if args.any_baseline else BASELINE_RANGE_M), spec)
+        measurer = StereoMeasurer(load_rig(args.rig, baseline_range_m=None if args.any_baseline else BASELINE_RANGE_M), spec,
+                                  refinement=args.corners)
         if args.record:
             from stereo6d.recording import Recording
 
@@ -296,6 +297,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, metavar="N", help="stop after N frame pairs (default: the end of the sources)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (a live camera; Ctrl-C also stops, "
                    "keeping every finished row)")
+    p.add_argument("--corners", default="subpix", metavar="REFINEMENT", help="corner refinement (stereo6d.fiducial.REFINEMENTS): "
+                   "subpix (default), ecc (the whole marker fitted: 10-20 times closer on synthetic images), contour, apriltag, none")
     p.add_argument("--any-baseline", action="store_true", help="accept a rig file whose baseline |T| lies outside "
                    "1 cm - 5 m (refused by default: T is in metres)")
     p.set_defaults(func=_cmd_measure)

@@ -112,6 +112,34 @@ class CalibratedRig:
         return out
 
 
+    def distort(self, uv: np.ndarray, camera: int) -> np.ndarray:
+        """The inverse of :meth:`undistort`: the measured pixels (N, 2) of camera ``camera`` of
+        pixels ``uv`` (N, 2) [px] of its distortion-free pinhole camera (``cv2.projectPoints`` or
+        ``cv2.fisheye.projectPoints`` of their rays). NaN rows stay NaN."""
+        uv = np.asarray(uv, float).reshape(-1, 2)
+        D = (self.D_left, self.D_right)[camera]
+        if not np.any(D):
+            return uv.copy()
+        cam = (self.rig.left, self.rig.right)[camera]
+        out = np.full_like(uv, np.nan)
+        ok = np.isfinite(uv).all(axis=1)
+        if ok.any():
+            rays = np.c_[(uv[ok, 0] - cam.cx) / cam.fx, (uv[ok, 1] - cam.cy) / cam.fy, np.ones(int(ok.sum()))]
+            project = cv2.fisheye.projectPoints if self.distortion_model == "fisheye" else cv2.projectPoints
+            out[ok] = project(rays[:, None, :], np.zeros(3), np.zeros(3), cam.K, D)[0].reshape(-1, 2)
+        return out
+
+    def undistortion_maps(self, camera: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """``cv2.remap`` maps (H, W) float32 that turn an image of camera ``camera`` into the image
+        of its distortion-free pinhole camera (same ``K`` and size); None without distortion."""
+        D = (self.D_left, self.D_right)[camera]
+        if not np.any(D):
+            return None
+        cam = (self.rig.left, self.rig.right)[camera]
+        init = cv2.fisheye.initUndistortRectifyMap if self.distortion_model == "fisheye" else cv2.initUndistortRectifyMap
+        return init(cam.K, D, np.eye(3), cam.K, (cam.width, cam.height), cv2.CV_32FC1)
+
+
 def load_rig(path: str | Path, baseline_range_m: tuple[float, float] | None = BASELINE_RANGE_M) -> CalibratedRig:
     """Read a stereo calibration file (module docstring): ``.json`` as the project's rig, anything
     else as OpenCV FileStorage (YAML or XML).

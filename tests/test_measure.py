@@ -94,6 +94,28 @@ def test_measure_png_sequences_with_distortion_and_an_opencv_rig_file(tmp_path):
     assert np.mean(z_err[1]) > 4 * np.mean(z_err[0])
 
 
+@pytest.mark.parametrize("D_left", [None, D_LEFT])
+def test_measure_with_the_whole_marker_fit(tmp_path, capsys, D_left):
+    """``--corners ecc``: measured mean |z_s| error 0.019 px against 0.85 px with the sub-pixel
+    corners, and with the left lens distorted 0.056 px against 1.16 px (fitted in the undistorted
+    images; 0.93 px when it was fitted in the measured ones)."""
+    poses = _poses(6, seed=2)
+    left, right = _write_pair(tmp_path, poses, D_left=D_left)
+    write_opencv_rig(tmp_path / "rig.yml", RIG, D_left=D_left)
+    z_err = {}
+    for corners in ("subpix", "ecc"):
+        out = tmp_path / f"{corners}.csv"
+        assert main(["measure", "--rig", str(tmp_path / "rig.yml"), "--left", str(left), "--right", str(right),
+                     "--marker", str(SPEC), "--out", str(out), "--corners", corners]) == 0
+        rows = _read_csv(out)[1]
+        _check_W(rows, poses)
+        z_err[corners] = np.mean([abs(r["z_s"] - _exact_W(T)[2]) for r, T in zip(rows, poses)])
+    assert z_err["ecc"] < z_err["subpix"] / 3, z_err
+    assert main(["measure", "--rig", str(tmp_path / "rig.yml"), "--left", str(left), "--right", str(right),
+                 "--marker", str(SPEC), "--corners", "sharp"]) == 2
+    assert "corner refinement: expected one of" in capsys.readouterr().err
+
+
 def test_measure_video_files_and_a_json_rig(tmp_path):
     poses = _poses(5, seed=1)
     left, right = _write_pair(tmp_path / "png", poses)

@@ -16,10 +16,16 @@ reason (the board not found in an image, too few corners in both) and counted. T
    seeded sets of 14 views rendered as in ``tests/test_calibration.py`` (tilted 20-50 deg, RMS
    reprojection error 0.07 px) the relative rotation came out 0.016-0.087 deg off refined,
    0.032-0.173 deg with fixed intrinsics; the baseline within 0.03 mm either way.
+3. while the worst pair's stereo reprojection RMS stands out (:data:`OUTLIER_FACTOR`,
+   :data:`OUTLIER_MIN_PX`; a board that moved between the two exposures fits each camera alone but
+   not the rig, and pulls every pair's RMS up with it) it is rejected with its RMS, and (1) and (2)
+   run again without it. Refused when that would leave fewer than :data:`MIN_VIEWS` pairs or reject
+   a third of them.
 
 Refused (:class:`~stereo6d.errors.ConfigError`, or :class:`~stereo6d.errors.DegenerateGeometryError`
 for a degenerate set; nothing written): images of different sizes (the rig file holds one), fewer
-than :data:`MIN_VIEWS` usable pairs, and a set where every view of a camera shows the board within
+than :data:`MIN_VIEWS` usable pairs, pairs that do not fit one rig (step 3), and a set where every
+view of a camera shows the board within
 :data:`MIN_TILT_DEG` of fronto-parallel (the focal length then trades off against the distance:
 the board has to be tilted in depth).
 
@@ -56,6 +62,12 @@ MIN_CORNERS = 8
 
 #: Below this tilt of the board [deg] a view is fronto-parallel; a set of only such views is refused.
 MIN_TILT_DEG = 5.0
+
+#: A used pair whose stereo reprojection RMS [px] (the worse camera's) exceeds both this factor
+#: times the median view's RMS of one camera calibrated alone and :data:`OUTLIER_MIN_PX` does not
+#: fit the rig (module docstring, step 3).
+OUTLIER_FACTOR = 3.0
+OUTLIER_MIN_PX = 0.5
 
 #: Largest square side [m] of a board (a printed board's squares are centimetres).
 MAX_SQUARE_M = 0.5
@@ -263,13 +275,41 @@ def calibrate_stereo(pairs: Iterable[tuple[str, np.ndarray, np.ndarray]], board:
         why = "; ".join(f"{n}: {r}" for n, r in rejected[:5]) + (" ..." if len(rejected) > 5 else "")
         raise ConfigError(f"too few usable views: {len(names)} of {n_pairs} pairs show the board in both images "
                           f"(at least {MIN_VIEWS}, 10-20 tilted ones recommended)" + (f"; rejected {why}" if rejected else ""))
-    K, D, tilts = [], [], []
+    n_used = len(names)
+    while True:  # the worst pair out while it stands out (module docstring, step 3)
+        fit = _fit(corners, P_board, size)
+        stereo_rms, mono_rms = fit[-2].max(axis=1), fit[-1]
+        limit = max(OUTLIER_FACTOR * float(np.median(mono_rms)), OUTLIER_MIN_PX)
+        worst = int(np.argmax(stereo_rms))
+        if stereo_rms[worst] <= limit:
+            break
+        if len(names) - 1 < MIN_VIEWS or n_used - len(names) >= n_used // 3:
+            raise DegenerateGeometryError(
+                f"the pairs do not fit one rig: {names[worst]} reprojects at {stereo_rms[worst]:.2f} px, above {limit:.2f} px "
+                f"({OUTLIER_FACTOR:g} times the median view's in one camera alone), with {n_used - len(names)} of {n_used} "
+                "pairs rejected already; hold the board still while both cameras expose (or synchronise them)")
+        rejected.append((names[worst], f"reprojection RMS {stereo_rms[worst]:.2f} px, above {limit:.2f} px "
+                                       f"({OUTLIER_FACTOR:g} times the median view's in one camera alone)"))
+        del names[worst], corners[worst]
+    tilts, rms, K1, D1, K2, D2, R, T, view_rms, _ = fit
+    cameras = [PinholeCamera(float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]), *size) for k in (K1, K2)]
+    rig = StereoRig(cameras[0], cameras[1], se3.inv(se3.make_T(R, T.ravel())))
+    return StereoCalibration(rig, D1.ravel().copy(), D2.ravel().copy(), float(rms), tuple(names), view_rms, tilts,
+                             tuple(rejected), board)
+
+
+def _fit(corners: list[tuple[dict, dict]], P_board: np.ndarray, size: tuple[int, int]) -> tuple:
+    """Steps 1 and 2 of the module docstring on the corners (per pair, per camera: id -> uv [px]):
+    the tilts (n, 2) [deg], the stereo RMS [px], ``K1, D1, K2, D2, R, T``, the per-view stereo RMS
+    (n, 2) [px] and the per-view RMS of each camera alone (2n,) [px]."""
+    K, D, tilts, mono = [], [], [], []
     try:
         for side, k in (("left", 0), ("right", 1)):
             ids = [sorted(c[k]) for c in corners]
-            _, K_k, D_k, rvecs, *_ = cv2.calibrateCameraExtended(
+            _, K_k, D_k, rvecs, *_, mono_k = cv2.calibrateCameraExtended(
                 [P_board[i] for i in ids], [np.array([c[k][j] for j in i], np.float32) for c, i in zip(corners, ids)],
                 size, None, None)
+            mono.append(np.asarray(mono_k, float).ravel())
             tilt = _tilts_deg(rvecs)
             if tilt.max() < MIN_TILT_DEG:
                 raise DegenerateGeometryError(
@@ -286,7 +326,6 @@ def calibrate_stereo(pairs: Iterable[tuple[str, np.ndarray, np.ndarray]], board:
     except cv2.error as exc:
         raise DegenerateGeometryError(f"calibration failed on these views ({str(exc).strip().splitlines()[-1]}); "
                                       "show the board whole, sharp and tilted in depth in more pairs") from None
-    cameras = [PinholeCamera(float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]), *size) for k in (K1, K2)]
-    rig = StereoRig(cameras[0], cameras[1], se3.inv(se3.make_T(R, T.ravel())))
-    return StereoCalibration(rig, D1.ravel().copy(), D2.ravel().copy(), float(rms), tuple(names),
-                             np.asarray(view_rms, float).reshape(-1, 2), np.stack(tilts, axis=1), tuple(rejected), board)
+    return (np.stack(tilts, axis=1), float(rms), K1, D1, K2, D2, R, T, np.asarray(view_rms, float).reshape(-1, 2),
+            np.concatenate(mono))
+

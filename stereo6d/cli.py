@@ -137,9 +137,12 @@ def _cmd_measure(args: argparse.Namespace) -> int:
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     from stereo6d.calibration import CharucoBoardSpec, calibrate_stereo
+    from stereo6d.errors import ConfigError
     from stereo6d.sources import StereoSource, open_source
 
     board = CharucoBoardSpec.parse(args.board)
+    if any(str(spec).startswith("device:") for spec in (args.left, args.right)):
+        raise ConfigError("calibrate: expected recorded pairs (--left, --right: folders or video files), got a live camera")
     source = StereoSource(open_source(args.left), open_source(args.right))
     files = getattr(source.left, "files", None)  # a folder's: the views named by their left image
     try:

@@ -139,10 +139,40 @@ def _copy(views, tmp_path, keep):
     return left, right
 
 
+def test_calibrate_rejects_a_pair_that_does_not_fit(views, tmp_path, capsys):
+    """view_5's right image is view_6's (the board moved between the exposures): its reprojection
+    RMS stands out (it pulls every pair's up: measured on a set like this one, 35 px, the median
+    pair's 8.6 px, against 0.07 px of each camera alone), it is rejected with it, and the rest give
+    the rendering rig."""
+    left, right = _copy(views, tmp_path, range(N_VIEWS))
+    shutil.copy(views[1] / "view_6.png", right / "view_5.png")
+    out = tmp_path / "stereo.yml"
+    assert _calibrate(left, right, out) == 0
+    assert "rejected view_5.png: reprojection RMS" in capsys.readouterr().err
+    fs = cv2.FileStorage(str(out), cv2.FILE_STORAGE_READ)
+    rejected = [fs.getNode("rejected_views").at(i).string() for i in range(fs.getNode("rejected_views").size())]
+    fs.release()
+    assert len(rejected) == 1 and rejected[0].startswith("view_5.png: reprojection RMS")
+    T = load_rig(out).rig.T_cl_cr
+    assert abs(np.linalg.norm(T[:3, 3]) - 0.12) < 1e-3
+    assert math.degrees(np.linalg.norm(se3.log_so3(T_CL_CR[:3, :3].T @ T[:3, :3]))) < 0.1
+
+
+def test_calibrate_refuses_pairs_that_do_not_fit_one_rig(views, tmp_path, capsys):
+    left, right = _copy(views, tmp_path, range(8))
+    for k in range(4):  # half the right images from other poses
+        shutil.copy(views[1] / f"view_{k + 8}.png", right / f"view_{k}.png")
+    _refused(tmp_path, capsys, left, right, "the pairs do not fit one rig: .* with 2 of 8 pairs rejected already")
+
+
 def test_calibrate_refuses_too_few_views(views, tmp_path, capsys):
     left, right = _copy(views, tmp_path, list(range(MIN_VIEWS - 1)) + [N_VIEWS])
     _refused(tmp_path, capsys, left, right, f"too few usable views: {MIN_VIEWS - 1} of {MIN_VIEWS} pairs show the "
              f"board in both images \\(at least {MIN_VIEWS}.*rejected view_{N_VIEWS}.png: board not found in the right image")
+
+
+def test_calibrate_refuses_a_live_camera(views, tmp_path, capsys):
+    _refused(tmp_path, capsys, views[0], "device:0", "calibrate: expected recorded pairs .* got a live camera")
 
 
 def test_calibrate_refuses_images_of_different_sizes(views, tmp_path, capsys):

@@ -110,7 +110,7 @@ class CharucoBoardSpec:
                               f"markers, {self.dictionary} has {n}")
 
     @classmethod
-    def parse(cls, text: str) -> "CharucoBoardSpec":
+    def parse(cls, text: str) -> CharucoBoardSpec:
         """A spec from ``charuco:<DICTIONARY>:<squares_x>:<squares_y>:<square_m>:<marker_m>``.
 
         Raises
@@ -178,8 +178,7 @@ class StereoCalibration:
     def report(self) -> str:
         """The calibration in lines of text: every pair used (RMS, tilt) or rejected (why), the
         overall RMS, the baseline and the intrinsics."""
-        lines = [f"{len(self.view_names)} of {len(self.view_names) + len(self.rejected)} pairs used, "
-                 f"{len(self.rejected)} rejected"]
+        lines = [f"{len(self.view_names)} of {len(self.view_names) + len(self.rejected)} pairs used, {len(self.rejected)} rejected"]
         for name, rms, tilt in zip(self.view_names, self.view_rms_px, self.view_tilt_deg):
             lines.append(f"  used     {name}: RMS {rms[0]:.3f} / {rms[1]:.3f} px, tilt {tilt[0]:.0f} / {tilt[1]:.0f} deg "
                          "(left / right)")
@@ -288,8 +287,8 @@ def calibrate_stereo(pairs: Iterable[tuple[str, np.ndarray, np.ndarray]], board:
                 f"the pairs do not fit one rig: {names[worst]} reprojects at {stereo_rms[worst]:.2f} px, above {limit:.2f} px "
                 f"({OUTLIER_FACTOR:g} times the median view's in one camera alone), with {n_used - len(names)} of {n_used} "
                 "pairs rejected already; hold the board still while both cameras expose (or synchronise them)")
-        rejected.append((names[worst], f"reprojection RMS {stereo_rms[worst]:.2f} px, above {limit:.2f} px "
-                                       f"({OUTLIER_FACTOR:g} times the median view's in one camera alone)"))
+        why = f"reprojection RMS {stereo_rms[worst]:.2f} px, above {limit:.2f} px ({OUTLIER_FACTOR:g} times the median view's in one camera alone)"
+        rejected.append((names[worst], why))
         del names[worst], corners[worst]
     tilts, rms, K1, D1, K2, D2, R, T, view_rms, _ = fit
     cameras = [PinholeCamera(float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]), *size) for k in (K1, K2)]

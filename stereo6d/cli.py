@@ -301,7 +301,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (a live camera; Ctrl-C also stops, "
                    "keeping every finished row)")
     p.add_argument("--corners", default="subpix", metavar="REFINEMENT", help="corner refinement (stereo6d.fiducial.REFINEMENTS): "
-                   "subpix (default), ecc (the whole marker fitted: 10-20 times closer on synthetic images), contour, apriltag, none")
+                   "subpix (default), ecc (the whole marker fitted: corners about 20 times closer on synthetic images), contour, "
+                   "apriltag, none")
     p.add_argument("--any-baseline", action="store_true", help="accept a rig file whose baseline |T| lies outside "
                    "1 cm - 5 m (refused by default: T is in metres)")
     p.set_defaults(func=_cmd_measure)

@@ -7,8 +7,8 @@ its corners undistorted with the nominal lens distortion (``cv2.undistortPoints`
 With the whole-marker fit (``refinement="ecc"``) a distorted image is undistorted first
 (``cv2.remap``) and the marker detected in the pinhole image, since a homography holds there only:
 on the distorted test images of tests/test_measure.py (k1 = -0.3 at 640x480, f = 800 px) the mean
-``z_s`` error was 0.056 px so, 0.93 px fitted in the measured images, 1.16 px with the sub-pixel
-corners.
+``z_s`` error was 0.056 px this way, 0.93 px fitted in the measured images and 1.16 px with the
+sub-pixel corners.
 
 One row per frame pair, columns :data:`COLUMNS`: ``frame`` (0-based index), ``visible`` (1 when the
 marker is whole in both images), ``W_s`` [px, rad] and ``cos_beta_s``. Where the marker is not whole
@@ -19,9 +19,9 @@ A run ends with the source, after ``max_frames`` pairs or after ``duration_s`` s
 (:meth:`StereoMeasurer.frames`), whichever comes first; ``stereo6d measure`` writes each row as it is
 measured (:class:`stereo6d.results.LineFile`), so Ctrl-C keeps every finished row.
 
-Refused, and nothing written (:class:`~stereo6d.errors.ConfigError` naming it): a frame of
-another size than the rig file's cameras, an unreadable image, left and right sequences of
-different lengths.
+Refused, and nothing written (:class:`~stereo6d.errors.ConfigError` naming it; rows already
+written are removed): a frame of another size than the rig file's cameras, an unreadable image,
+left and right sequences of different lengths.
 """
 
 from __future__ import annotations
@@ -126,7 +126,7 @@ class StereoMeasurer:
             except DegenerateGeometryError:
                 measurement = None  # behind a camera or at infinity under the nominal rig: not a pose
         else:
-            pinhole = [View(np.full((4, 2), np.nan), np.zeros(4, bool))] * 2
+            pinhole = [View(np.full((4, 2), np.nan), np.zeros(4, bool)) for _ in range(2)]
         return FrameMeasurement(frame, (left, right), tuple(views), measurement, tuple(pinhole))
 
     def observation(self, source: StereoSource, t: float) -> Observation | None:

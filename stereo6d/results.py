@@ -67,7 +67,7 @@ class LineFile:
                 self._f = sys.stdout
             else:
                 self.path.parent.mkdir(parents=True, exist_ok=True)
-                self._f = open(self.path, "w", encoding="utf-8")
+                self._f = open(self.path, "w", encoding="utf-8")  # noqa: SIM115 (held open across writes, closed by close)
             self._f.write(self.header)
         self._f.write(line)
         self._f.flush()

@@ -350,8 +350,8 @@ def test_fisheye_rig_files_undistort_with_the_fisheye_model(tmp_path):
 
 
 @pytest.mark.parametrize("replace, match", [
-    ({"D1": np.array([[0.05, -0.02, 0.01, -0.003]])}, "D1: 4 distortion coefficients are plumb_bob's .* expected the key "
-                                                      "distortion_model: plumb_bob or fisheye"),
+    ({"D1": np.array([[0.05, -0.02, 0.01, -0.003]])},
+     "D1: 4 distortion coefficients are plumb_bob's .* expected the key distortion_model: plumb_bob or fisheye"),
     ({"distortion_model": "rational"}, "distortion_model: expected one of \\['plumb_bob', 'fisheye'\\], got 'rational'"),
     ({"distortion_model": "fisheye"}, "D1: expected 4 finite distortion coefficients \\(fisheye\\), got 5"),
     ({"T": np.array([[-120.0], [0.0], [0.0]])}, "T: expected a baseline \\|T\\| of 0.01 to 5 m \\(T in metres\\), got 120 m"),
@@ -440,7 +440,7 @@ class _FakeCamera:
     over and over, as a camera would."""
 
     sizes: tuple = ()
-    images: dict = {}
+    images: tuple = ()  # per device index: the frames (BGR)
 
     def __init__(self, target, *args):
         self.target, self.size, self.k = target, self.sizes[0], 0
@@ -472,8 +472,8 @@ class _FakeCamera:
 
 def test_device_sources_open_at_the_rig_files_size(tmp_path, monkeypatch, capsys):
     poses = _poses(3)
-    images = {0: [cv2.cvtColor(render_marker(RIG.left, T, SPEC), cv2.COLOR_RGB2BGR) for T in poses],
-              1: [cv2.cvtColor(render_marker(RIG.right, RIG.T_cr_cl @ T, SPEC), cv2.COLOR_RGB2BGR) for T in poses]}
+    images = ([cv2.cvtColor(render_marker(RIG.left, T, SPEC), cv2.COLOR_RGB2BGR) for T in poses],
+              [cv2.cvtColor(render_marker(RIG.right, RIG.T_cr_cl @ T, SPEC), cv2.COLOR_RGB2BGR) for T in poses])
     monkeypatch.setattr(_FakeCamera, "images", images)
     monkeypatch.setattr(cv2, "VideoCapture", _FakeCamera)
     write_opencv_rig(tmp_path / "rig.yml", RIG)

@@ -343,6 +343,9 @@ class WorldSettings:
         if isinstance(ee, FiducialDesign) and (ee.dictionary != target.dictionary or ee.marker_id == target.marker_id):
             raise ConfigError(f"WorldSettings: expected fiducials of one dictionary with different ids, got "
                               f"{ee.dictionary}:{ee.marker_id} and {target.dictionary}:{target.marker_id}")
+        if isinstance(ee, FiducialDesign) and ee.refinement != target.refinement:  # one detector finds both
+            raise ConfigError(f"WorldSettings: expected fiducials of one corner refinement, got {ee.refinement!r} and "
+                              f"{target.refinement!r}")
 
 
 class World:

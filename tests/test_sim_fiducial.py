@@ -89,7 +89,7 @@ def test_simulated_recordings_measure_as_the_exact_projections(tmp_path):
 
 def test_scene_settings_choose_the_marker():
     from stereo6d.errors import ConfigError
-    from sim.world import FiducialDesign, MarkerDesign, scene_settings
+    from sim.world import FiducialDesign, MarkerDesign, fiducial_settings, scene_settings
 
     spheres, fiducial = scene_settings("spheres", 0.08), scene_settings("fiducial", 0.08)
     fitted = scene_settings("fiducial_ecc", 0.08)
@@ -102,6 +102,10 @@ def test_scene_settings_choose_the_marker():
     assert np.allclose(np.abs(fiducial.target_marker.P_marker), np.abs(spheres.target_marker.P_marker))
     with pytest.raises(ConfigError, match="scene.marker: expected one of"):
         scene_settings("checkerboard")
+    with pytest.raises(ConfigError, match="expected fiducials of one corner refinement, got 'ecc' and 'subpix'"):
+        fiducial_settings(ee=FiducialDesign(marker_id=7, refinement="ecc"))
+    with pytest.raises(ConfigError, match="FiducialDesign.refinement: expected one of"):
+        FiducialDesign(refinement="sharp")
 
 
 def test_studies_run_with_the_fiducial(tmp_path):

@@ -98,7 +98,8 @@ def _success_rates(metrics: dict, out_dir: Path) -> list[Path]:
 
 # ----------------------------------------------------------------------- by rotation, failures
 #: Failure classes (stereo6d.diagnosis.FAILURE_CLASSES) and their colours in the stacked bars.
-FAILURE_COLORS = {"local_minimum": "tab:red", "features_lost": "tab:orange", "diverged": "tab:purple", "max_steps": "tab:gray"}
+FAILURE_COLORS = {"local_minimum": "tab:red", "features_lost": "tab:orange", "diverged": "tab:purple", "max_steps": "tab:gray",
+                  "invalid_command": "black"}
 
 
 def _by_rotation(metrics: dict, out_dir: Path) -> list[Path]:
@@ -121,7 +122,7 @@ def _by_rotation(metrics: dict, out_dir: Path) -> list[Path]:
     a.legend(fontsize=7, ncol=4, loc="upper center")
     bottom = np.zeros(len(methods))
     for cls, color in FAILURE_COLORS.items():
-        counts = np.array([v["failures"][cls] for v in methods.values()], float)
+        counts = np.array([v["failures"].get(cls, 0) for v in methods.values()], float)  # results from before a class existed
         b.bar(range(len(methods)), counts, bottom=bottom, color=color, label=cls.replace("_", " "))
         bottom += counts
     b.set_xticks(range(len(methods)), list(methods), rotation=25, ha="right", fontsize=8)

@@ -53,7 +53,7 @@ from stereo6d.camera import MIN_DEPTH, project_points
 from stereo6d.errors import ConfigError
 from stereo6d.linalg import matvec, norm3, transform
 from stereo6d.plants import marker_points_in_cameras
-from stereo6d.runner import LoopSettings, Status
+from stereo6d.runner import MAX_COMMAND, LoopSettings, Status, command_fault
 
 #: Methods with a batched law (names of :data:`stereo6d.trials.METHODS`).
 BATCHED_METHODS = ("6d", "6d-smc", "ibvs", "ibvs-est", "ibvs-mean", "ibvs-partitioned", "pbvs", "2.5d")
@@ -508,14 +508,14 @@ def run_batch(plant: EndEffectorBatch, law, settings: LoopSettings, uv_desired: 
                 for i in go[~out.ok].tolist():
                     status[active[i]] = Status.FEATURES_LOST if not all_visible[i] else Status.SINGULAR
                     message[active[i]] = "degenerate geometry (a point not measured, behind a camera, or a degenerate marker image)"
-            finite = np.isfinite(out.command).all(axis=1)
+            valid = np.isfinite(out.command).all(axis=1) & (np.abs(out.command) <= MAX_COMMAND).all(axis=1)
             with np.errstate(invalid="ignore"):
                 singular = out.cond > settings.cond_limit
-            bad = out.ok & (~finite | singular)
+            bad = out.ok & (~valid | singular)
             for j in np.flatnonzero(bad).tolist():
                 i = go[j]
-                if not finite[j]:
-                    status[active[i]], message[active[i]], output_stop[i] = Status.DIVERGED, "non-finite command (not applied)", True
+                if not valid[j]:
+                    status[active[i]], message[active[i]], output_stop[i] = Status.INVALID_COMMAND, command_fault(out.command[j].tolist()), True
                 else:
                     status[active[i]], message[active[i]], output_stop[i] = Status.SINGULAR, f"cond {out.cond[j]:.3g} > {settings.cond_limit:.3g}", True
         # every active trial records this step

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 import re
+import traceback
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -35,7 +36,7 @@ from stereo6d import plugins, schema, se3
 from stereo6d.canonical import path_metrics
 from stereo6d.diagnosis import FAILURE_CLASSES, DiagnosisSettings, classify_failure
 from stereo6d.draws import ROTATION_BINS
-from stereo6d.errors import ConfigError
+from stereo6d.errors import ConfigError, MethodError, Stereo6dError
 from stereo6d.experiment import SWEEP, Progress, ResultsDir, named_tables
 from stereo6d.sweep import run_sweep
 from stereo6d.trial_suites import SUITES_DIR, load_suite, selected_cases
@@ -46,6 +47,7 @@ from stereo6d.trials import (
     build_controller,
     is_batched,
     make_plant,
+    method_failures,
     parse_trial_set,
     run_trial,
     run_trials_batched,
@@ -56,7 +58,8 @@ from stereo6d.visibility import facing_angles_deg
 CONFIG = SUITES_DIR / "benchmark.toml"
 
 #: Failure classes of an unsuccessful trial, in table order: those of :mod:`stereo6d.diagnosis`
-#: (:func:`failure_class`), and ``error``: an external method raised while it ran.
+#: (:func:`failure_class`), and ``error``: an external method's factory or step raised, or it broke
+#: the controller contract, on that case (the run then fails naming the cases, :func:`failed_cases_error`).
 FAILURES = (*FAILURE_CLASSES, "error")
 
 #: Path metrics of a run (:func:`stereo6d.canonical.path_metrics`) in the per-trial rows.
@@ -117,7 +120,10 @@ def failure_class(ts, outcome, settings: DiagnosisSettings) -> str:
 
 
 def _error_row(case_id: str, exc: BaseException) -> dict:
-    return {"id": case_id, "status": "error", "success": False, "failure": "error", "message": f"{type(exc).__name__}: {exc}"}
+    """The row of a case on which an external method failed (:class:`~stereo6d.errors.MethodError`
+    or a refusal of its factory): its message, and the traceback text for ``--debug``."""
+    return {"id": case_id, "status": "error", "success": False, "failure": "error", "message": str(exc),
+            "traceback": "".join(traceback.format_exception(exc))}
 
 
 def _row(ts, outcome, settings: DiagnosisSettings) -> dict:
@@ -145,11 +151,30 @@ def _method_rows(cases: Sequence[Mapping[str, Any]], entry: Mapping[str, Any], s
     for case, ts in zip(cases, sets):
         try:
             rows.append(_row(ts, run_trial(ts, 0, entry["method"]), settings))
-        except Exception as exc:  # the user's code: whatever it raises is that trial's outcome
+        except Stereo6dError as exc:  # the user's code failed on this case (run_trial names it)
             if entry["method"] in METHODS:
                 raise
             rows.append(_error_row(case["id"], exc))
     return rows
+
+
+def failed_cases_error(metrics_rows: Mapping[str, Sequence[Mapping[str, Any]]]) -> MethodError | None:
+    """One error for every case on which an external method failed (the ``error`` rows of
+    ``metrics_rows``: ``"<suite>/<method>"`` -> rows), or None: the methods, how many cases each,
+    the first few case ids and the first message; ``detail`` is that case's traceback text."""
+    failed = {key: [r for r in rows if r.get("failure") == "error"] for key, rows in metrics_rows.items()}
+    failed = {key: rows for key, rows in failed.items() if rows}
+    if not failed:
+        return None
+    parts = []
+    for key, rows in failed.items():
+        suite, method = key.split("/", 1)
+        ids = ", ".join(f"{suite}.{r['id']}" for r in rows[:5]) + (", ..." if len(rows) > 5 else "")
+        parts.append(f"method {method!r} on {len(rows)} of {len(metrics_rows[key])} cases of {suite} ({ids})")
+    first = next(iter(failed.values()))[0]
+    error = MethodError(f"{'; '.join(parts)} failed; the first: {first['message']}")
+    error.detail = first.get("traceback")
+    return error
 
 
 def run_cases(config: Mapping, trials: Sequence[Mapping], rngs: Sequence[np.random.Generator]) -> list[dict]:
@@ -311,7 +336,9 @@ def markdown_table(metrics: Mapping[str, Any], highlight: str | None = None) -> 
             out.append("| " + " | ".join(cells) + " |")
         out.append("")
     out.append("Success: final true pose within the trial set's tolerance of the goal (stereo6d.trials.SUCCESS_TOLERANCE). "
-               "Failure classes: stereo6d.diagnosis (`error`: the method raised). Times, excursions and path ratios: "
+               "Failure classes: stereo6d.diagnosis (`invalid_command`: a non-finite command or an entry beyond "
+               "stereo6d.runner.MAX_COMMAND, a bug rather than a control failure; `error`: the method raised or broke "
+               "the controller contract, and the run fails naming the cases). Times, excursions and path ratios: "
                "over the successful trials (feature excursion from the principal point, path deviation of the marker "
                "centroid from the straight line, path length over the straight line's). `runs`: batched (the "
                "trials of a chunk stepped together, stereo6d.batch; the same rows as the single-trial runner) or per "
@@ -345,8 +372,9 @@ def run_rendered_case(config: Mapping, trial: Mapping, rng: np.random.Generator)
     rows = {}
     for name, entry in rendered_methods(config).items():
         try:
-            rows.update(task(_e2_config(config, {name: entry}), trial, rng)["methods"])
-        except Exception as exc:  # the user's code: whatever it raises is that trial's outcome
+            with method_failures(entry["method"], trial["id"]):
+                rows.update(task(_e2_config(config, {name: entry}), trial, rng)["methods"])
+        except Stereo6dError as exc:  # the user's code failed on this trial (named by method_failures)
             if entry["method"] in METHODS:
                 raise
             rows[name] = _error_row(trial["id"], exc)
@@ -438,12 +466,14 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
     trials = [{"id": f"{name}.{c['id']}", "suite": name, "case": c["id"]} for name, cases in selected.items() for c in cases]
     records = {r["id"]: r for r in run_sweep(config, out, trials=trials, progress=progress)}
     metrics: dict[str, Any] = {"suites": {}}
+    all_rows: dict[str, list[dict]] = {}
     for name, cases in selected.items():
         suite = load_suite(config["suites"][name]["file"])
         groups = [c["group"] for c in cases]
         methods = {}
         for mname, entry in config["methods"].items():
             rows = [{**c["tags"], "group": c["group"], **records[f"{name}.{c['id']}"]["result"]["methods"][mname]} for c in cases]
+            all_rows[f"{name}/{mname}"] = rows
             out.write_csv(trials_csv_name(name, mname), rows,
                           CSV_COLUMNS + EXTRA_COLUMNS + ["depth_excursion_m", "failure", *PATH_COLUMNS, "group", *cases[0]["tags"]])
             methods[mname] = {"factory": entry["method"], "kind": method_kind(entry["method"]), "runs": runs(cases[0], entry),
@@ -458,6 +488,10 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
     out.write_csv("benchmark.csv", rows, columns)
     mine = config["benchmark"]["method"]
     out.write_text("benchmark.md", markdown_table(metrics, mine) + (rendered_table(metrics["rendered"], mine) if "rendered" in metrics else ""))
+    # the table shows the failed cases; the run itself fails, naming them
+    error = failed_cases_error(all_rows)
+    if error is not None:
+        raise error
     headline = [f"suites.{s}.methods.{m}.success_rate" for s, v in metrics["suites"].items() for m in v["methods"]]
     return {"metrics": out.metrics, "headline": headline}
 

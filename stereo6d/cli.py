@@ -199,7 +199,7 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from stereo6d.benchmark import benchmark_config
-    from stereo6d.errors import ConfigError, Stereo6dError
+    from stereo6d.errors import ConfigError
     from stereo6d.experiment import parse_assignment, run_experiment
 
     if args.write_suites is not None:
@@ -220,15 +220,12 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     if args.method is None:
         print("stereo6d benchmark: expected --method NAME (or --list, --write-suites)", file=sys.stderr)
         return 2
-    try:
-        config = benchmark_config(args.method, gain=args.gain, options=_method_options(args.option) if args.option else None,
-                                  baselines=args.baselines, suites=args.suites, rendered=args.rendered, quick=args.quick, overrides=[parse_assignment(s) for s in args.set])
-        config["sweep"].update(workers=args.workers)
-        out = Path(args.out or f"results/benchmark_{args.method.replace(':', '_')}")
-        summary = run_experiment(config, out, progress=not args.no_progress)
-    except Stereo6dError as exc:
-        print(f"stereo6d benchmark: {exc}", file=sys.stderr)
-        return 2
+    # a refusal or a method that failed on some cases: main prints it (the traceback with --debug), exit 2
+    config = benchmark_config(args.method, gain=args.gain, options=_method_options(args.option) if args.option else None,
+                              baselines=args.baselines, suites=args.suites, rendered=args.rendered, quick=args.quick, overrides=[parse_assignment(s) for s in args.set])
+    config["sweep"].update(workers=args.workers)
+    out = Path(args.out or f"results/benchmark_{args.method.replace(':', '_')}")
+    summary = run_experiment(config, out, progress=not args.no_progress)
     if summary["status"] != "completed":
         print(f"benchmark: {summary['status']} after {summary['wall_time_s']:.1f} s; the finished trials are kept in {out} "
               "and the same command resumes", file=sys.stderr)
@@ -337,6 +334,9 @@ def _add_debug_option(parser: argparse.ArgumentParser, top: bool = True) -> None
 def _fail(args: argparse.Namespace, message: str) -> None:
     if args.debug:
         traceback.print_exc()
+        detail = getattr(sys.exc_info()[1], "detail", None)  # the traceback of a failure in a worker
+        if detail:
+            print(f"The failure, where it happened:\n{detail}", end="", file=sys.stderr)
     print(message, file=sys.stderr)
 
 

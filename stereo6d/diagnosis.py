@@ -2,12 +2,15 @@
 
 Classes (:class:`FailureClass`), tested in this order (the first that applies):
 
+0. ``invalid_command``: the runner stopped on a command no control law gives (non-finite, or an
+   entry beyond :data:`stereo6d.runner.MAX_COMMAND`; not applied): a bug in the controller, not a
+   control failure.
 1. ``features_lost``: the runner stopped on lost features, or at some step a point was outside an
    image or behind a camera (``all_visible`` False), or the marker turned its back to a camera (its
    facing angle above ``facing_lost_deg``, :func:`stereo6d.visibility.facing_angles_deg`). The ideal
    plants keep projecting such points, so the run may go on; a real camera would have lost them.
-2. ``diverged``: the runner stopped on divergence (error or depth growing past its bound, a
-   non-finite command) or on a singular matrix (``cond`` above the runner's limit).
+2. ``diverged``: the runner stopped on divergence (error or depth growing past its bound) or on
+   a singular matrix (``cond`` above the runner's limit).
 3. ``local_minimum``: the run came to rest away from the goal: at its last step the command norm is
    below ``command_ratio`` times the largest command norm of the run (norms of the 6-vector in
    m/s and rad/s: the ratio compares the run with itself) while the feature error is at least
@@ -36,6 +39,7 @@ class FailureClass(Enum):
     FEATURES_LOST = "features_lost"
     DIVERGED = "diverged"
     MAX_STEPS = "max_steps"
+    INVALID_COMMAND = "invalid_command"
 
 
 #: The failure class names, the keys of :func:`count_failures` (a summary contract).
@@ -98,6 +102,8 @@ def classify_failure(
     """
     if success:
         return None
+    if status == "invalid_command":
+        return FailureClass.INVALID_COMMAND
     # NaN where no point was measured (behind a camera): a lost run, not bad input
     err = np.asarray(feature_error_px, float).reshape(-1)
     visible = np.asarray(all_visible, bool)

@@ -34,3 +34,18 @@ class DegenerateGeometryError(Stereo6dError, ValueError):
 class ConfigError(Stereo6dError, ValueError):
     """A configuration or trial file is malformed. The message names the key, what was expected
     and what was found."""
+
+
+class MethodError(Stereo6dError):
+    """A controller method's own code failed on a trial: its factory or its ``step`` raised, or it
+    broke the controller contract (:class:`ContractError`). The message names the method, the case
+    and what went wrong; ``detail`` (str or None) keeps the original traceback text when the failure
+    happened in another process."""
+
+    detail: str | None = None
+
+
+class ContractError(MethodError):
+    """A controller broke the step contract of :class:`stereo6d.runner.Controller`: ``step`` cannot
+    take ``(state, obs, joints, t, dt)``, or returned something other than a ``ControlOutput`` whose
+    ``command`` is 6 numbers and whose ``log`` is a mapping."""

@@ -8,9 +8,10 @@ hold and optional latency in frames).
 from __future__ import annotations
 
 import contextvars
+import inspect
 import math
 import struct
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from enum import Enum
@@ -19,7 +20,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from stereo6d import se3
-from stereo6d.errors import ConfigError, DegenerateGeometryError, ShapeError
+from stereo6d.errors import ConfigError, ContractError, DegenerateGeometryError, ShapeError
 from stereo6d.plants import CommandKind, JointState, Observation, Plant, _pose_row_source
 
 
@@ -28,11 +29,25 @@ class Status(Enum):
 
     CONVERGED = "converged"  # feature error below tolerance
     MAX_STEPS = "max_steps"  # ran out of steps without converging
-    DIVERGED = "diverged"  # non-finite command, or the error grew past the divergence bound
+    DIVERGED = "diverged"  # the error or the depth grew past the divergence bound
     FEATURES_LOST = "features_lost"  # a feature left an image / went behind a camera (on_features_lost="stop")
     SINGULAR = "singular"  # the controller's matrix lost rank (cond above cond_limit)
     INTERRUPTED = "interrupted"  # stopped by the user (SIGINT/SIGTERM); the partial trace is kept
     COMPLETED = "completed"  # a tracking run reached its duration (no convergence criterion)
+    INVALID_COMMAND = "invalid_command"  # a non-finite command, or one beyond MAX_COMMAND (not applied)
+
+
+#: The largest absolute value of a command's entry a controller may give, in the units of its
+#: :class:`~stereo6d.plants.CommandKind`: m/s and rad/s for the twists (``CAMERA_TWIST``,
+#: ``EE_TWIST``), rad/s for ``JOINT_VELOCITY``, N m for ``JOINT_TORQUE``. Beyond it the command is a
+#: bug, not a control law: the run stops as :attr:`Status.INVALID_COMMAND` without applying it. Ten
+#: times the largest any built-in law gives on the shipped suites (9.2e3 m/s, ``2.5d`` on a
+#: diverging ``rig_error_v1`` case, which its divergence bound stops a step later).
+MAX_COMMAND = 1e5
+
+#: The step contract, as the contract errors quote it.
+STEP_CONTRACT = ("step(state, obs, joints, t, dt) -> ControlOutput(command, state, log) with command 6 finite numbers "
+                 "and log a mapping (stereo6d.runner.Controller)")
 
 
 @dataclass(frozen=True)
@@ -279,6 +294,7 @@ def run(
     if (dt if declared is None else declared) != vision_period:
         raise ConfigError(f"vision_period: the controller was built for a frame every {declared or dt} s, "
                           f"the loop delivers one every {vision_period} s")
+    _check_step_signature(controller)
     reuse_on_held_frames = getattr(controller, "constant_between_frames", False)
     observer = _OBSERVER.get()
     trace = TraceRecorder(T_desired)
@@ -337,14 +353,15 @@ def run(
                     message = str(exc)
                     record(t, err, visible, fresh, pose, logged, None)
                     break
+            # checked before anything sees it: an output that breaks the contract raises here
+            output_stop = _output_stop(settings, out) if new_output else None  # a reused output passed already
             record(t, err, visible, fresh, pose, logged, out)
             if observer is not None:
                 observer.step(t, fresh or k == 0, obs, out, logged)
-            if new_output:  # a reused output passed these checks already
-                stop = _output_stop(settings, out)
-                if stop is not None:
-                    status, message = stop
-                    break
+            if output_stop is not None:
+                status, message = output_stop
+                break
+            if new_output:
                 state = out.state
             apply(out.command, dt)
             if on_step is not None:
@@ -434,11 +451,58 @@ def _frame_stop(settings: LoopSettings, visible: bool, err: float, initial_error
     return None
 
 
+def _check_step_signature(controller: Controller) -> None:
+    """Raise :class:`ContractError` when ``controller.step`` cannot take ``(state, obs, joints, t, dt)``."""
+    try:
+        inspect.signature(controller.step).bind(None, None, None, 0.0, 0.0)
+    except TypeError as exc:
+        raise ContractError(f"{STEP_CONTRACT}: step{_signature(controller.step)} cannot take them ({exc})") from None
+    except ValueError:  # no signature to read (a builtin): the call itself will tell
+        pass
+
+
+def _signature(f: Callable) -> str:
+    try:
+        return str(inspect.signature(f))
+    except (TypeError, ValueError):
+        return "(...)"
+
+
+def _command_values(out: Any) -> list[float]:
+    """The command of a step's output as 6 floats; :class:`ContractError` when the output breaks the
+    step contract (not a :class:`ControlOutput`, a command that is not 6 numbers, a log that is not a
+    mapping)."""
+    if not isinstance(out, ControlOutput):
+        raise ContractError(f"{STEP_CONTRACT}: step returned a {type(out).__name__}")
+    if not isinstance(out.log, Mapping):
+        raise ContractError(f"{STEP_CONTRACT}: step returned a log of type {type(out.log).__name__}")
+    try:
+        command = np.asarray(out.command, float)
+    except (TypeError, ValueError) as exc:
+        raise ContractError(f"{STEP_CONTRACT}: step returned a command that is not numbers ({exc})") from None
+    if command.shape != (6,):
+        raise ContractError(f"{STEP_CONTRACT}: step returned a command of shape {command.shape}")
+    return command.tolist()
+
+
+def command_fault(values: Sequence[float]) -> str | None:
+    """Why a command (6 floats) is invalid (:attr:`Status.INVALID_COMMAND`): a non-finite entry, or
+    one beyond :data:`MAX_COMMAND`; None for a valid command."""
+    if not all(map(math.isfinite, values)):
+        return "non-finite command (not applied)"
+    largest = max(map(abs, values))
+    if largest > MAX_COMMAND:
+        return f"command entry {largest:.3g} beyond stereo6d.runner.MAX_COMMAND = {MAX_COMMAND:.3g} (not applied)"
+    return None
+
+
 def _output_stop(settings: LoopSettings, out: ControlOutput) -> tuple[Status, str] | None:
     """The stopping rule a controller output triggers (status, message), or None; the command of a
-    stopping output is not applied."""
-    if not all(map(math.isfinite, np.asarray(out.command, float).tolist())):
-        return Status.DIVERGED, "non-finite command (not applied)"
+    stopping output is not applied. Raises :class:`ContractError` for an output that breaks the
+    step contract."""
+    fault = command_fault(_command_values(out))
+    if fault is not None:
+        return Status.INVALID_COMMAND, fault
     if out.log.get("cond", 0.0) > settings.cond_limit:
         return Status.SINGULAR, f"cond {out.log['cond']:.3g} > {settings.cond_limit:.3g}"
     return None

@@ -59,7 +59,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from enum import Enum
 from pathlib import Path
@@ -71,7 +72,7 @@ from stereo6d import plugins, schema, se3
 from stereo6d.batch import (BATCHED_METHODS, EndEffectorBatch, IBVSBatch, PartitionedBatch, PBVSBatch, SixDBatch,
                             TwoHalfDBatch, _feature_errors, run_batch)
 from stereo6d.camera import PinholeCamera
-from stereo6d.errors import ConfigError
+from stereo6d.errors import ConfigError, ContractError, MethodError, Stereo6dError
 from stereo6d.linalg import norm3
 from stereo6d.plants import FreeFlyingCamera, FreeFlyingEndEffector, Plant
 from stereo6d.results import provenance, write_csv, write_json, write_npz
@@ -416,18 +417,47 @@ def _distance(trial_set: TrialSet, T: np.ndarray) -> float:
     return float(norm3(se3.transform_points(T, c[None])[0] - trial_set.T_b_cl[:3, 3]))
 
 
+@contextmanager
+def method_failures(method: str, trial_id: str) -> Iterator[None]:
+    """Errors of the block as errors of ``method`` on trial ``trial_id``: a refusal
+    (:class:`~stereo6d.errors.Stereo6dError`) keeps its type and gains the trial's id; an external
+    method's code that raises anything else becomes a :class:`~stereo6d.errors.MethodError`
+    naming the method, the trial and the original exception (chained, for ``--debug``); a built-in
+    method's exception stays a bug and propagates unchanged."""
+    try:
+        yield
+    except ContractError as exc:
+        raise ContractError(f"method {method!r} broke the controller contract on trial {trial_id}: {exc}") from exc
+    except Stereo6dError as exc:
+        raise type(exc)(f"trial {trial_id}: {exc}") from exc
+    except Exception as exc:
+        if method in METHODS:
+            raise
+        raise MethodError(f"method {method!r} raised on trial {trial_id}: {type(exc).__name__}: {exc}") from exc
+
+
 def run_trial(trial_set: TrialSet, index: int, method: str, options: Mapping[str, Any] | None = None) -> TrialOutcome:
-    """Run trial ``index`` of a set with ``method``; options override the file's controller options."""
+    """Run trial ``index`` of a set with ``method``; options override the file's controller options.
+
+    Raises
+    ------
+    ConfigError
+        The method or an option is refused (the message names the trial).
+    MethodError
+        An external method's factory or step raised, or the controller broke the step contract
+        (:class:`~stereo6d.errors.ContractError`), on this trial (:func:`method_failures`).
+    """
     trial = trial_set.trials[index]
     options = {**trial_set.controller.options, **(options or {})}
     plant = make_plant(trial_set, trial, _trial_rng(trial_set, index))
-    controller = build_controller(method, trial_set, trial, plant, options)
-    desired = plant.features_at(trial.T_desired)
-    poses = [plant.true_pose().copy()]
-    result = run(
-        plant, controller, trial_set.controller.loop_settings(), desired=desired, T_desired=trial.T_desired,
-        on_step=lambda k, record: poses.append(plant.true_pose().copy()),
-    )
+    with method_failures(method, trial.id):
+        controller = build_controller(method, trial_set, trial, plant, options)
+        desired = plant.features_at(trial.T_desired)
+        poses = [plant.true_pose().copy()]
+        result = run(
+            plant, controller, trial_set.controller.loop_settings(), desired=desired, T_desired=trial.T_desired,
+            on_step=lambda k, record: poses.append(plant.true_pose().copy()),
+        )
     T_final = plant.true_pose()
     dp, dr = se3.pose_error(T_final, trial.T_desired)
     tol_p, tol_r = SUCCESS_TOLERANCE[trial_set.setup]
@@ -494,7 +524,8 @@ def run_trials(
     out_dir = Path(out_dir)
     merged = {**trial_set.controller.options, **(options or {})}
     for trial in trial_set.trials:
-        build_controller(method, trial_set, trial, make_plant(trial_set, trial), merged)
+        with method_failures(method, trial.id):
+            build_controller(method, trial_set, trial, make_plant(trial_set, trial), merged)
     rows = []
     n_trials = len(trial_set.trials)
     batched = is_batched(trial_set, method)

@@ -47,15 +47,43 @@ def laws(monkeypatch, tmp_path):
             law = Law(np.zeros(6))
             law.command_kind = CommandKind.CAMERA_TWIST
             return law
+
+        class Broken(Law):
+            def step(self, k, obs, joints, t, dt):
+                c = np.zeros(6)
+                return {"tuple": (c, k, {}), "array": c, "short": ControlOutput(c[:3], k, {}),
+                        "log": ControlOutput(c, k, None)}[self.how]
+
+        class TwoArguments(Law):
+            def step(self, k, obs):
+                return ControlOutput(np.zeros(6), k, {})
+
+        def broken(trial_set, trial, plant, options):
+            if options["how"] == "signature":
+                return TwoArguments(np.zeros(6))
+            law = Broken(np.zeros(6))
+            law.how = options["how"]
+            return law
+
+        def nan(trial_set, trial, plant, options):
+            return Law([np.nan, 0.0, 0.0, 0.0, 0.0, 0.0])
+
+        def huge(trial_set, trial, plant, options):
+            return Law([1e6, 0.0, 0.0, 0.0, 0.0, 0.0])
+
+        def late(trial_set, trial, plant, options):
+            if trial.id == "g35_001":  # a later case than the first, which the config check builds
+                raise RuntimeError("cannot build for this case")
+            return Law(np.zeros(6))
     """))
     monkeypatch.syspath_prepend(str(tmp_path))
 
 
-def test_failure_classes_and_error_rows(laws, suite_file, tmp_path):
+def test_failure_classes(laws, suite_file, tmp_path):
     from stereo6d.experiment import run_experiment
 
     rows = {}
-    for method in ("bad_laws:still", "bad_laws:away", "bad_laws:crash"):
+    for method in ("bad_laws:still", "bad_laws:away", "bad_laws:nan", "bad_laws:huge"):
         config = benchmark.benchmark_config(method, baselines=[], suites=[str(suite_file)])
         out = tmp_path / method.replace(":", "_")
         summary = run_experiment(config, out, progress=False)
@@ -64,9 +92,54 @@ def test_failure_classes_and_error_rows(laws, suite_file, tmp_path):
         rows[method] = summary["metrics"]["suites"]["small_v1"]["methods"][method]
     assert rows["bad_laws:still"]["failures"]["local_minimum"] == 4 and rows["bad_laws:still"]["success_rate"] == 0.0
     assert rows["bad_laws:away"]["failures"]["diverged"] + rows["bad_laws:away"]["failures"]["features_lost"] == 4
-    assert rows["bad_laws:crash"]["failures"]["error"] == 4
-    crash_rows = list(csv.DictReader((tmp_path / "bad_laws_crash" / "trials_small_v1_bad_laws_crash.csv").open()))
-    assert crash_rows[0]["message"] == "RuntimeError: numerical trouble" and crash_rows[0]["status"] == "error"
+    assert rows["bad_laws:nan"]["failures"]["invalid_command"] == 4 and rows["bad_laws:huge"]["failures"]["invalid_command"] == 4
+    assert rows["bad_laws:nan"]["failures"]["diverged"] == 0 and rows["bad_laws:huge"]["failures"]["features_lost"] == 0
+
+
+def test_a_method_that_raises_fails_the_run_after_writing_its_error_rows(laws, suite_file, tmp_path):
+    from stereo6d.errors import MethodError
+    from stereo6d.experiment import run_experiment
+
+    config = benchmark.benchmark_config("bad_laws:crash", baselines=[], suites=[str(suite_file)])
+    with pytest.raises(MethodError, match=r"method 'bad_laws:crash' on 4 of 4 cases of small_v1 \(small_v1.g5_000, .*\) failed; "
+                                          r"the first: method 'bad_laws:crash' raised on trial g5_000: RuntimeError: numerical trouble"):
+        run_experiment(config, tmp_path / "crash", progress=False)
+    crash_rows = list(csv.DictReader((tmp_path / "crash" / "trials_small_v1_bad_laws_crash.csv").open()))
+    assert crash_rows[0]["message"] == "method 'bad_laws:crash' raised on trial g5_000: RuntimeError: numerical trouble"
+    assert crash_rows[0]["status"] == "error" and crash_rows[0]["failure"] == "error"
+    assert json.loads((tmp_path / "crash" / "summary.json").read_text())["status"] == "failed"
+
+
+@pytest.mark.parametrize("how, found", [("tuple", "step returned a tuple"), ("array", "step returned a ndarray"),
+                                        ("short", "a command of shape (3,)"), ("log", "a log of type NoneType"),
+                                        ("signature", "step(k, obs) cannot take them")])
+def test_a_broken_step_contract_fails_benchmark_and_trials_run_alike(laws, suite_file, tmp_path, capsys, how, found):
+    args = ["benchmark", "--method", "bad_laws:broken", "--option", f"how={how!r}", "--baselines", "6d",
+            "--suites", str(suite_file), "--no-progress"]
+    assert main([*args, "--out", str(tmp_path / "b")]) == 2
+    err = capsys.readouterr().err
+    assert "stereo6d benchmark: method 'bad_laws:broken' on 4 of 4 cases of small_v1 (small_v1.g5_000, small_v1.g5_001" in err
+    assert "broke the controller contract on trial g5_000: step(state, obs, joints, t, dt) -> ControlOutput" in err
+    assert found in err and "Traceback" not in err, err
+    assert main([*args, "--out", str(tmp_path / "d"), "--debug"]) == 2
+    err = capsys.readouterr().err
+    assert "The failure, where it happened:\nTraceback" in err and "in run_trial" in err  # the traceback from the case
+    # trials run stops on the first trial with the same contract message
+    case = trial_suites.load_suite(suite_file)["cases"][0]
+    (tmp_path / "case.json").write_text(json.dumps(case["trial_set"]))
+    assert main(["trials", "run", "--method", "bad_laws:broken", "--option", f"how={how!r}", "--trials", str(tmp_path / "case.json"),
+                 "--out", str(tmp_path / "t"), "--no-traces"]) == 2
+    err = capsys.readouterr().err
+    assert "stereo6d trials run: method 'bad_laws:broken' broke the controller contract on trial g5_000" in err and found in err, err
+
+
+def test_a_factory_that_raises_on_a_later_case_fails_the_run_like_on_the_first(laws, suite_file, tmp_path, capsys):
+    out = tmp_path / "late"
+    assert main(["benchmark", "--method", "bad_laws:late", "--baselines", "6d", "--suites", str(suite_file), "--out", str(out),
+                 "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "method 'bad_laws:late' on 1 of 4 cases of small_v1 (small_v1.g35_001) failed; the first: trial g35_001: " \
+           "method 'bad_laws:late': the factory raised RuntimeError: cannot build for this case" in err, err
 
 
 def test_benchmark_quick_on_the_example_plugin(monkeypatch, tmp_path):

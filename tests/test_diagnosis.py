@@ -50,9 +50,43 @@ def test_classes_in_order():
     assert classify_failure("max_steps", False, **t) is FailureClass.FEATURES_LOST
 
 
+def test_an_invalid_command_is_a_bug_not_a_control_failure():
+    # even with the features lost on the way: the run stopped on a command no law gives
+    assert classify_failure("invalid_command", False, **_trace(visible=False)) is FailureClass.INVALID_COMMAND
+    assert classify_failure("diverged", False, **_trace()) is FailureClass.DIVERGED
+
+
+def test_a_run_with_a_nan_command_is_invalid_command():
+    from test_ibvs import stereo_set
+
+    from stereo6d.plants import CommandKind
+    from stereo6d.runner import ControlOutput
+
+    class NaNLaw:
+        command_kind = CommandKind.EE_TWIST
+
+        def initial_state(self, obs, joints):
+            return None
+
+        def step(self, state, obs, joints, t, dt):
+            return ControlOutput(np.full(6, np.nan), None, {})
+
+    import sys
+    import types
+
+    module = types.ModuleType("nan_law_for_diagnosis")
+    module.make = lambda ts, trial, plant, options: NaNLaw()
+    sys.modules[module.__name__] = module
+    try:
+        outcome = run_trial(parse_trial_set(stereo_set()), 0, "nan_law_for_diagnosis:make")
+    finally:
+        del sys.modules[module.__name__]
+    assert outcome.row["status"] == "invalid_command" and outcome.row["message"] == "non-finite command (not applied)"
+
+
 def test_counts_and_settings():
     assert count_failures([None, "local_minimum", FailureClass.DIVERGED, "local_minimum"]) == {
-        "local_minimum": 2, "features_lost": 0, "diverged": 1, "max_steps": 0}
+        "local_minimum": 2, "features_lost": 0, "diverged": 1, "max_steps": 0, "invalid_command": 0}
     assert tuple(count_failures([])) == FAILURE_CLASSES
     with pytest.raises(ConfigError, match="command_ratio"):
         DiagnosisSettings(command_ratio=2.0)

@@ -10,9 +10,9 @@ import pytest
 from stereo6d import se3
 from stereo6d.camera import PinholeCamera
 from stereo6d.control.ibvs import IBVS
-from stereo6d.errors import ConfigError
+from stereo6d.errors import ConfigError, ContractError
 from stereo6d.plants import CommandKind, FreeFlyingCamera
-from stereo6d.runner import ControlOutput, LoopSettings, Status, run
+from stereo6d.runner import MAX_COMMAND, STEP_CONTRACT, ControlOutput, LoopSettings, Status, run
 
 CAM = PinholeCamera(800, 800, 500, 500, 1000, 1000)
 SQUARE = np.array([[-0.25, -0.25, 0.0], [0.25, -0.25, 0.0], [0.25, 0.25, 0.0], [-0.25, 0.25, 0.0]])
@@ -77,12 +77,54 @@ def test_features_lost_stop_and_continue():
     assert [e["event"] for e in kept.events][:1] == ["features_lost"]
 
 
-def test_non_finite_command_is_diverged_and_not_applied():
+@pytest.mark.parametrize("twist, message", [((np.nan, 0, 0, 0, 0, 0), "non-finite"), ((0, 0, 0, 0, 0, np.inf), "non-finite"),
+                                             ((1e6, 0, 0, 0, 0, 0), "beyond stereo6d.runner.MAX_COMMAND")])
+def test_invalid_command_is_its_own_status_and_not_applied(twist, message):
     plant = _plant()
     T0 = plant.true_pose().copy()
-    result = run(plant, ConstantTwist((np.nan, 0, 0, 0, 0, 0)), LoopSettings(control_period=1.0, max_steps=10))
-    assert result.status is Status.DIVERGED and "non-finite" in result.message
+    result = run(plant, ConstantTwist(twist), LoopSettings(control_period=1.0, max_steps=10))
+    assert result.status is Status.INVALID_COMMAND and message in result.message, result.message
     assert np.array_equal(plant.true_pose(), T0)
+
+
+def test_a_command_at_the_limit_is_applied():
+    plant = _plant()
+    result = run(plant, ConstantTwist((0, 0, 0, 0, 0, MAX_COMMAND * 1e-9)), LoopSettings(control_period=1.0, max_steps=2,
+                                                                                       feature_tolerance_px=None))
+    assert result.status is Status.COMPLETED
+
+
+class BrokenStep(ConstantTwist):
+    """Breaks the step contract one way (``how``)."""
+
+    def __init__(self, how):
+        super().__init__((0, 0, 0, 0, 0, 0))
+        self.how = how
+
+    def step(self, state, obs, joints, t, dt):
+        command = np.zeros(6)
+        return {"tuple": lambda: (command, state, {}), "array": lambda: command,
+                "short": lambda: ControlOutput(np.zeros(3), state, {}), "log": lambda: ControlOutput(command, state, None),
+                "words": lambda: ControlOutput(["a"] * 6, state, {})}[self.how]()
+
+
+class TwoArgumentStep(ConstantTwist):
+    def step(self, state, obs):
+        return ControlOutput(np.zeros(6), state, {})
+
+
+@pytest.mark.parametrize("controller, found", [
+    (BrokenStep("tuple"), "step returned a tuple"), (BrokenStep("array"), "step returned a ndarray"),
+    (BrokenStep("short"), "a command of shape (3,)"), (BrokenStep("log"), "a log of type NoneType"),
+    (BrokenStep("words"), "a command that is not numbers"),
+    (TwoArgumentStep((0, 0, 0, 0, 0, 0)), "step(state, obs) cannot take them")])
+def test_a_broken_step_contract_raises_naming_the_contract(controller, found):
+    plant = _plant()
+    T0 = plant.true_pose().copy()
+    with pytest.raises(ContractError) as info:
+        run(plant, controller, LoopSettings(control_period=1.0, max_steps=10))
+    assert str(info.value).startswith(STEP_CONTRACT) and found in str(info.value), str(info.value)
+    assert np.array_equal(plant.true_pose(), T0)  # nothing was applied
 
 
 def test_error_growth_is_diverged():

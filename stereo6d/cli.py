@@ -177,7 +177,7 @@ def _method_options(texts: list[str]) -> dict:
 
     options: dict = {}
     for text in texts:
-        options.update(parse_assignment(text))
+        options.update(parse_assignment(text, "--option"))
     return options
 
 

@@ -81,19 +81,20 @@ def _short(text: str) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
-def parse_assignment(text: str) -> dict:
+def parse_assignment(text: str, flag: str = "--set") -> dict:
     """``"a.b.c=VALUE"`` as the nested override ``{"a": {"b": {"c": VALUE}}}``; VALUE is read as a TOML
-    value (``3``, ``0.5``, ``true``, ``[1, 2]``, ``"s"``), bare words as strings."""
+    value (``3``, ``0.5``, ``true``, ``[1, 2]``, ``"s"``), bare words as strings. ``flag`` is the
+    command-line option the text came from, which the error messages name."""
     key, sep, raw = text.partition("=")
     if not sep or not key.strip():
-        raise ConfigError(f"--set {_short(text)!r}: expected KEY=VALUE with a dotted KEY")
+        raise ConfigError(f"{flag} {_short(text)!r}: expected KEY=VALUE with a dotted KEY")
     try:
         parsed = tomllib.loads(f"v = {raw.strip()}")
     except (tomllib.TOMLDecodeError, RecursionError):
         parsed = {"v": raw.strip()}
-    schema.check_depth(parsed, f"--set {_short(key.strip())}")
+    schema.check_depth(parsed, f"{flag} {_short(key.strip())}")
     if set(parsed) != {"v"}:  # a newline in VALUE would smuggle in a second assignment
-        raise ConfigError(f"--set {_short(key.strip())}: expected one TOML value, got {_short(raw.strip())!r}")
+        raise ConfigError(f"{flag} {_short(key.strip())}: expected one TOML value, got {_short(raw.strip())!r}")
     value = parsed["v"]
     out: dict = {}
     node = out

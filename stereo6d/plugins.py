@@ -3,7 +3,8 @@
 A method name is one of three things, tried in this order:
 
 1. a built-in name, a key of :data:`stereo6d.trials.METHODS` (``ibvs``, ``pbvs``, ``6d``, ...);
-2. ``package.module:function``, any importable factory (the module is imported on first use);
+2. ``package.module:function``, any importable factory (the module is imported on first use; a
+   module in the current folder is found as ``python -m`` would find it);
 3. the name of an entry point of the group :data:`ENTRY_POINT_GROUP` (``stereo6d.methods``)
    that an installed package declares, e.g. in its ``pyproject.toml``::
 
@@ -23,9 +24,12 @@ went wrong.
 
 from __future__ import annotations
 
+import difflib
 import importlib
 import importlib.metadata
+import sys
 from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 from stereo6d.errors import ConfigError, Stereo6dError
@@ -54,12 +58,50 @@ def method_kind(name: str, builtin: Mapping[str, str]) -> str:
     raise _unknown(name, builtin)
 
 
+def _did_you_mean(name: str, candidates: Sequence[str]) -> str:
+    """`` (did you mean 'x'?)`` for the candidates closest to ``name`` (case aside), else ``""``."""
+    by_lower = {c.lower(): c for c in candidates}
+    if name.lower() in by_lower:
+        close = [by_lower[name.lower()]]
+    else:
+        close = [by_lower[c] for c in difflib.get_close_matches(name.lower(), list(by_lower), n=2, cutoff=0.6)]
+    return f" (did you mean {' or '.join(map(repr, close))}?)" if close else ""
+
+
 def _unknown(name: str, builtin: Mapping[str, str]) -> ConfigError:
     installed = sorted(installed_methods())
+    if "." in name and ":" not in name:  # 'my_servo.make_controller': the module and the function split by ':'
+        module, _, function = name.rpartition(".")
+        hint = f" (did you mean {module + ':' + function!r}? a factory is named 'package.module:function')"
+    else:
+        hint = _did_you_mean(name, [*builtin, *installed])
     return ConfigError(
-        f"method {name!r} is unknown: expected a built-in method {sorted(builtin)}, an installed {ENTRY_POINT_GROUP!r} entry point "
-        f"{installed} or 'package.module:function'"
+        f"method {name!r} is unknown{hint}: expected a built-in method {sorted(builtin)}, an installed {ENTRY_POINT_GROUP!r} "
+        f"entry point {installed} or 'package.module:function'"
     )
+
+
+def _import_module(module_name: str, method: str) -> Any:
+    """Import the module of a ``module:function`` method. A module that is not on the Python path but
+    in the current folder is imported from there, as ``python -m`` would (the folder is appended to
+    :data:`sys.path`, so worker processes find it too); otherwise the message says how to make it
+    importable."""
+    try:
+        return importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        # the module itself, or something it imports
+        missing = exc.name or ""
+        if not (module_name == missing or module_name.startswith(missing + ".")):
+            raise ConfigError(f"method {method!r}: importing {module_name!r} failed: {exc}") from None
+    cwd = str(Path.cwd())
+    top = module_name.split(".")[0]
+    if cwd not in sys.path and ((Path(cwd) / f"{top}.py").is_file() or (Path(cwd) / top).is_dir()):
+        sys.path.append(cwd)
+        importlib.invalidate_caches()
+        return _import_module(module_name, method)
+    raise ConfigError(f"method {method!r}: module {module_name!r} not found, neither on the Python path nor in the current "
+                      f"folder {cwd}: run from the folder that holds it, or add that folder to PYTHONPATH "
+                      f"(PYTHONPATH=/path/to/folder stereo6d ...), or pip install its package")
 
 
 def _import_target(target: str, method: str) -> Any:
@@ -67,19 +109,16 @@ def _import_target(target: str, method: str) -> Any:
     if not (sep and module_name and attr) or ":" in attr:
         raise ConfigError(f"method {method!r}: expected 'package.module:function', found {target!r}")
     try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as exc:
-        # the module itself, or something it imports
-        missing = exc.name or ""
-        itself = module_name == missing or module_name.startswith(missing + ".")
-        what = f"module {module_name!r} not found" if itself else f"importing {module_name!r} failed: {exc}"
-        raise ConfigError(f"method {method!r}: {what}") from None
+        module = _import_module(module_name, method)
+    except ConfigError:
+        raise
     except Exception as exc:  # the user's module: any error while importing it is a bad method
         raise ConfigError(f"method {method!r}: importing {module_name!r} raised {type(exc).__name__}: {exc}") from None
     obj: Any = module
     for part in attr.split("."):
         if not hasattr(obj, part):
-            raise ConfigError(f"method {method!r}: module {module_name!r} has no attribute {attr!r}")
+            names = [n for n in dir(obj) if not n.startswith("_") and callable(getattr(obj, n, None))]
+            raise ConfigError(f"method {method!r}: module {module_name!r} has no attribute {attr!r}{_did_you_mean(part, names)}")
         obj = getattr(obj, part)
     return obj
 

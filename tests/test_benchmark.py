@@ -189,7 +189,7 @@ def test_benchmark_command_refuses_bad_methods_cleanly(laws, tmp_path, capsys, s
         (["--method", "6d", "--baselines", "7d"], "baselines: expected keys of the built-in table"),
         (["--method", "6d", "--suites", "e3"], "or .json suite files, found 'e3'"),
         (["--method", "6d", "--suites", "absent.json"], "absent.json to exist"),
-        (["--method", "bad_laws:still", "--option", "x"], "--set 'x': expected KEY=VALUE"),
+        (["--method", "bad_laws:still", "--option", "x"], "--option 'x': expected KEY=VALUE"),
         ([], "expected --method NAME"),
     ):
         out = tmp_path / "o"

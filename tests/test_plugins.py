@@ -195,3 +195,40 @@ def test_readme_factory_runs_by_module_function(monkeypatch, tmp_path):
     d["controller"].update(gain=3.0, dt=0.01, feature_tolerance_px=0.005, max_steps=2000)
     outcome = run_trial(parse_trial_set(d), 0, "readme_factory:make_controller")
     assert outcome.row["status"] == "converged" and outcome.row["success"], outcome.row
+
+
+def test_a_module_in_the_current_folder_is_found_as_python_m_would(monkeypatch, tmp_path):
+    import sys
+
+    folder = tmp_path / "here"
+    folder.mkdir()
+    (folder / "cwdmod.py").write_text("from stereo6d.trials import make_pbvs as make_controller\n")
+    monkeypatch.setattr(sys, "path", list(sys.path))
+    monkeypatch.chdir(folder)
+    assert plugins.load_factory("cwdmod:make_controller", METHODS).__name__ == "make_pbvs"
+    assert str(folder) in sys.path  # so that spawned workers find it too
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ConfigError, match=r"module 'elsewhere' not found, neither on the Python path nor in the current folder "
+                                          r".*add that folder to PYTHONPATH"):
+        plugins.load_factory("elsewhere:make_controller", METHODS)
+
+
+@pytest.mark.parametrize("method, hint", [
+    ("pbv", "did you mean 'pbvs'?"), ("PBVS", "did you mean 'pbvs'?"), ("6D", "did you mean '6d'"),
+    ("my_servo.make_controller", "did you mean 'my_servo:make_controller'? a factory is named 'package.module:function'"),
+    ("my_methods:pbvs_agian", "no attribute 'pbvs_agian' (did you mean 'pbvs_again'?)"),
+])
+def test_near_misses_get_a_suggestion(user_module, method, hint):
+    with pytest.raises(ConfigError) as info:
+        plugins.load_factory(method, METHODS)
+    assert hint in str(info.value), str(info.value)
+
+
+def test_an_option_without_a_value_names_the_option_flag(tmp_path, capsys):
+    from stereo6d.cli import main
+
+    save_trial_set(tmp_path / "t.json", corke_ibvs_example())
+    for argv in (["benchmark", "--method", "6d", "--quick"], ["trials", "run", "--method", "ibvs", "--trials", str(tmp_path / "t.json")]):
+        assert main([*argv, "--option", "rot_gain", "--out", str(tmp_path / "o")]) == 2
+        err = capsys.readouterr().err
+        assert "--option 'rot_gain': expected KEY=VALUE" in err and "--set" not in err, err

@@ -75,7 +75,8 @@ CONFIG_SCHEMA = {
     "diagnosis": schema.obj({"command_ratio": schema.number(gt=0, lt=1), "min_residual_px": schema.number(ge=0),
                              "facing_lost_deg": schema.number(gt=0, le=180)}),
     # the method under test: its [methods] key (the table shows it first, in bold)
-    "benchmark": schema.obj({"method": schema.string(default="")}),
+    # identity: [methods] key -> plugins.method_identity, part of the finished cases' key (:func:`identities`)
+    "benchmark": schema.obj({"method": schema.string(default=""), "identity": schema.obj({}, extra=True, default={})}),
     "rendered": schema.obj(
         {
             "enabled": schema.boolean(),
@@ -460,8 +461,65 @@ def validate_config(config: Mapping) -> None:
                 raise ConfigError(f"methods.{mname} on suite {name!r} (case {case['id']}): {exc}") from None
 
 
+def identities(config: Mapping) -> dict:
+    """``[methods]`` key -> :func:`stereo6d.plugins.method_identity` of its method, for every method
+    of ``[methods]`` and of the rendered subset. Kept as ``benchmark.identity`` in the config, it is
+    part of the key of every finished case (:func:`stereo6d.sweep.trial_key`), with the gains and
+    options: a rerun into the same folder reuses a case only when nothing that produced it changed."""
+    methods = {**config["methods"], **(rendered_methods(config) if config["rendered"]["enabled"] else {})}
+    return {name: plugins.method_identity(entry["method"], METHODS) for name, entry in methods.items()}
+
+
+def rerun_reasons(folder: str | Path, config: Mapping) -> list[str]:
+    """Why the finished cases in ``folder`` (a benchmark results folder, per its
+    ``config.resolved.json``) will not be reused by ``config``: one line per method whose identity,
+    gain or options changed, or one for any other change of the config; ``[]`` when they will be
+    (or when ``folder`` holds no earlier run)."""
+    import json
+
+    path = Path(folder) / "config.resolved.json"
+    if not path.exists():
+        return []
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return ["the earlier run's config.resolved.json is unreadable"]
+    before, after = old.get("methods", {}), config["methods"]
+    identity_before = old.get("benchmark", {}).get("identity", {})
+    reasons = []
+    for name, entry in after.items():
+        if name not in before:
+            continue
+        was, now = identity_before.get(name, {}), config["benchmark"]["identity"].get(name, {})
+        changes = [f"{key} {was.get(key)} -> {now.get(key)}" for key in ("factory", "source_sha256", "distribution")
+                   if was.get(key) != now.get(key)]
+        changes += [f"{key} {before[name].get(key)} -> {entry.get(key)}" for key in ("gain", "options")
+                    if before[name].get(key) != entry.get(key)]
+        if changes:
+            reasons.append(f"method {name!r}: {', '.join(changes)}")
+    from stereo6d.experiment import config_hash
+
+    without = ("methods", "benchmark.identity", "sweep.workers", "sweep.backend", "sweep.address", "sweep.batch_size")
+    if not reasons and config_hash(old, without) != config_hash(config, without):
+        reasons.append("the methods compared, the suites or the settings changed")
+    return reasons
+
+
+def forget_finished(folder: str | Path) -> int:
+    """Delete the finished-case records of a benchmark results folder (``trials/*.json``,
+    ``rendered/*.json``) so that the next run reruns every case; returns how many were deleted."""
+    n = 0
+    for sub in ("trials", "rendered"):
+        for path in (Path(folder) / sub).glob("*.json"):
+            path.unlink()
+            n += 1
+    return n
+
+
 def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progress) -> dict:
     """The benchmark study (module docstring); returns the metrics and the headline."""
+    if not config["benchmark"]["identity"]:  # a config run as a study (stereo6d run): keyed here
+        config = {**config, "benchmark": {**config["benchmark"], "identity": identities(config)}}
     selected = {name: selected_cases(load_suite(s["file"]), int(s["cases_per_group"])) for name, s in config["suites"].items()}
     trials = [{"id": f"{name}.{c['id']}", "suite": name, "case": c["id"]} for name, cases in selected.items() for c in cases]
     records = {r["id"]: r for r in run_sweep(config, out, trials=trials, progress=progress)}
@@ -572,4 +630,5 @@ def benchmark_config(method: str, *, gain: float | None = None, options: Mapping
             else:
                 raise ConfigError(f"suites: expected keys of [suites] {sorted(config['suites'])} or .json suite files, found {name!r}")
         config["suites"] = chosen
+    config["benchmark"]["identity"] = identities(config)
     return config

@@ -198,7 +198,7 @@ METHOD_HELP = ("a built-in method (ibvs, ibvs-est, ibvs-mean, ibvs-partitioned, 
 def _cmd_benchmark(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from stereo6d.benchmark import benchmark_config
+    from stereo6d.benchmark import benchmark_config, forget_finished, rerun_reasons
     from stereo6d.errors import ConfigError
     from stereo6d.experiment import parse_assignment, run_experiment
 
@@ -225,6 +225,14 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
                               baselines=args.baselines, suites=args.suites, rendered=args.rendered, quick=args.quick, overrides=[parse_assignment(s) for s in args.set])
     config["sweep"].update(workers=args.workers)
     out = Path(args.out or f"results/benchmark_{args.method.replace(':', '_')}")
+    if args.fresh:
+        n = forget_finished(out)
+        if n:
+            print(f"benchmark: --fresh: {n} finished cases in {out} forgotten, every case runs", file=sys.stderr)
+    else:
+        reasons = rerun_reasons(out, config)
+        if reasons:
+            print(f"benchmark: the finished cases in {out} are not reused, they run again: {'; '.join(reasons)}", file=sys.stderr)
     summary = run_experiment(config, out, progress=not args.no_progress)
     if summary["status"] != "completed":
         print(f"benchmark: {summary['status']} after {summary['wall_time_s']:.1f} s; the finished trials are kept in {out} "
@@ -283,6 +291,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a value of stereo6d/suites/benchmark.toml, e.g. --set suites.e2.cases_per_group=5")
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--fresh", action="store_true", help="rerun every case, even those finished in --out by the same "
+                                                       "method, code, gain and options (which are otherwise reused)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--list", action="store_true", help="print the methods (built-in and installed entry points) and the "
                                                       "suites as JSON and exit")

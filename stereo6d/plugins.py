@@ -25,8 +25,10 @@ went wrong.
 from __future__ import annotations
 
 import difflib
+import hashlib
 import importlib
 import importlib.metadata
+import inspect
 import sys
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -148,6 +150,36 @@ def load_factory(name: str, builtin: Mapping[str, str]) -> Callable[..., Any]:
     if not callable(factory):
         raise ConfigError(f"method {name!r}: expected {target!r} to be a callable factory, found a {type(factory).__name__}")
     return factory
+
+
+def method_identity(name: str, builtin: Mapping[str, str]) -> dict:
+    """What a method's results depend on, beyond its gain and options: ``kind``, ``factory``
+    (``"module:function"``), ``source_sha256`` (SHA-256 of the source files of the factory's module
+    and of the module that defines the factory, if another: an edit there changes it; an edit in a
+    further module they import does not) and, for an installed entry point, ``distribution``
+    (``"name version"`` of the package that registers it).
+
+    Raises
+    ------
+    ConfigError
+        The name does not resolve (:func:`load_factory`)."""
+    kind = method_kind(name, builtin)
+    factory = load_factory(name, builtin)
+    target = {"built-in": lambda: builtin[name], "module:function": lambda: name,
+              "entry point": lambda: installed_methods()[name]}[kind]()
+    files = {getattr(sys.modules.get(target.partition(":")[0]), "__file__", None)}
+    try:
+        files.add(inspect.getsourcefile(factory))
+    except TypeError:  # a callable without source (a builtin, a functools.partial): its module's file counts
+        pass
+    digest = hashlib.sha256()
+    for path in sorted(f for f in files if f):
+        digest.update(Path(path).read_bytes())
+    identity = {"kind": kind, "factory": target, "source_sha256": digest.hexdigest()[:16]}
+    if kind == "entry point":
+        ep = next(ep for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP) if ep.name == name)
+        identity["distribution"] = f"{ep.dist.name} {ep.dist.version}" if ep.dist is not None else ""
+    return identity
 
 
 def call_factory(name: str, factory: Callable[..., Any], args: Sequence[Any], command_kind: Any, *, external: bool) -> Any:

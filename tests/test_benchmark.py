@@ -254,3 +254,74 @@ def test_batched_rows_equal_the_single_trial_rows(suite_file):
                     "feature_excursion_px", "path_deviation_m", "path_length_m"):
             assert row[key] == pytest.approx(single[key], rel=1e-9, abs=1e-12), key
     assert np.isfinite([r["path_length_m"] for r in batched]).all()
+
+
+SCALED = """
+from stereo6d.control.sixd import make_controller as make_6d
+from stereo6d.runner import ControlOutput
+
+SCALE = {scale}
+
+
+class Scaled:
+    def __init__(self, inner):
+        self.inner, self.command_kind = inner, inner.command_kind
+
+    def initial_state(self, obs, joints):
+        return self.inner.initial_state(obs, joints)
+
+    def step(self, state, obs, joints, t, dt):
+        out = self.inner.step(state, obs, joints, t, dt)
+        return ControlOutput(SCALE * out.command, out.state, out.log)
+
+
+def make(trial_set, trial, plant, options):
+    return Scaled(make_6d(trial_set, trial, plant, options))
+"""
+
+
+def test_a_rerun_after_a_code_edit_reruns_and_says_so(monkeypatch, tmp_path, capsys, suite_file):
+    import sys
+
+    monkeypatch.syspath_prepend(str(tmp_path))
+    out = tmp_path / "out"
+    argv = ["benchmark", "--method", "scaled_law:make", "--baselines", "6d", "--suites", str(suite_file), "--out", str(out),
+            "--no-progress"]
+
+    def bench(*extra, scale=None):
+        if scale is not None:
+            (tmp_path / "scaled_law.py").write_text(SCALED.format(scale=scale))
+        sys.modules.pop("scaled_law", None)  # each command is a new process
+        assert main([*argv, *extra]) == 0
+        summary = json.loads((out / "summary.json").read_text())
+        return summary["metrics"]["suites"]["small_v1"]["methods"]["scaled_law:make"], capsys.readouterr().err
+
+    first, err = bench(scale=1.0)
+    assert "not reused" not in err
+
+    def written():
+        return {p.name: p.stat().st_mtime_ns for p in (out / "trials").glob("*.json")}
+
+    before = written()
+    again, err = bench()
+    # nothing changed: the finished cases are reused, not rewritten
+    assert again == first and "not reused" not in err and written() == before
+    slow, err = bench(scale=0.2)
+    assert "the finished cases in" in err and "are not reused, they run again: method 'scaled_law:make': source_sha256" in err, err
+    assert slow["median_time_to_converge_s"] > 3 * first["median_time_to_converge_s"]
+    _, err = bench("--gain", "1.5")
+    assert "method 'scaled_law:make': gain 3.0 -> 1.5" in err, err
+    _, err = bench("--gain", "1.5", "--fresh")
+    assert "--fresh: 4 finished cases" in err and "not reused" not in err
+
+
+def test_identity_of_an_entry_point_names_its_distribution(monkeypatch, tmp_path):
+    from test_plugins import register_example
+
+    from stereo6d import plugins
+    from stereo6d.trials import METHODS
+
+    register_example(monkeypatch, tmp_path)
+    identity = plugins.method_identity("points-dls", METHODS)
+    assert identity["kind"] == "entry point" and identity["distribution"].startswith("stereo6d-points-dls ")
+    assert identity["factory"] == "stereo6d_points_dls:make_controller" and len(identity["source_sha256"]) == 16

@@ -570,6 +570,61 @@ def catalogue() -> dict:
     return {"methods": methods, "suites": suites}
 
 
+def case_trial_set(suite: str, case_id: str, method: str, *, gain: float | None = None,
+                   options: Mapping[str, Any] | None = None):
+    """One suite case's trial set as the benchmark runs it for ``method`` (``stereo6d trials run
+    --suite SUITE --case ID``): a key of the built-in table (``[methods]`` of :data:`CONFIG`) with
+    its gain and options (PBVS's fraction per step among them), any other method with the case's
+    own gain; ``gain`` and ``options`` override them.
+
+    Parameters
+    ----------
+    suite : str
+        A ``[suites]`` key (``e2``), a shipped suite file's stem (``e2_v1``) or a ``.json`` suite file.
+    case_id : str
+        The case's ``id``.
+    method : str
+        A method name (:mod:`stereo6d.plugins`).
+    gain : float, optional
+    options : mapping, optional
+
+    Returns
+    -------
+    (TrialSet, str)
+        The trial set and the method name to run it with (the table entry's ``method``).
+
+    Raises
+    ------
+    ConfigError
+        An unknown suite or case id (with the nearest names).
+    """
+    from stereo6d.experiment import load_config
+
+    config = load_config(CONFIG)
+    stems = sorted(p.stem for p in SUITES_DIR.glob("*_v*.json"))
+    if suite in config["suites"]:
+        file = config["suites"][suite]["file"]
+    elif suite.endswith(".json"):
+        file = str(Path(suite).resolve())
+    elif suite in stems:
+        file = f"{suite}.json"
+    else:
+        raise ConfigError(f"suite: expected a benchmark suite {sorted(config['suites'])}, a shipped suite {stems} or a .json "
+                          f"suite file, found {suite!r}{plugins.did_you_mean(suite, [*config['suites'], *stems])}")
+    cases = {c["id"]: c for c in load_suite(file)["cases"]}
+    if case_id not in cases:
+        ids = list(cases)
+        raise ConfigError(f"case: expected a case id of {Path(file).name} ({len(ids)} cases, {ids[0]} ... {ids[-1]}), "
+                          f"found {case_id!r}{plugins.did_you_mean(case_id, ids)}")
+    case = cases[case_id]
+    table = config["methods"]
+    entry = dict(table[method]) if method in table else {"method": method, "gain": case["trial_set"]["controller"]["gain"]}
+    entry["options"] = {**entry.get("options", {}), **(options or {})}
+    if gain is not None:
+        entry["gain"] = gain
+    return method_trial_set(case, entry), entry["method"]
+
+
 def benchmark_config(method: str, *, gain: float | None = None, options: Mapping[str, Any] | None = None,
                      baselines: Sequence[str] | None = None, suites: Sequence[str] | None = None, rendered: bool = False,
                      quick: bool = False, overrides: Sequence[Mapping] = ()) -> dict:

@@ -178,15 +178,31 @@ def _method_options(texts: list[str]) -> dict:
     options: dict = {}
     for text in texts:
         options.update(parse_assignment(text, "--option"))
+    if "gain" in options:
+        from stereo6d.errors import ConfigError
+
+        raise ConfigError("--option gain: the gain is not a method option but controller.gain: set it with --gain")
     return options
 
 
 def _cmd_trials_run(args: argparse.Namespace) -> int:
-    from stereo6d.trials import load_trial_set, run_trials
+    from stereo6d.errors import ConfigError
+    from stereo6d.trials import load_trial_set, run_trials, trial_set_to_dict, with_controller
 
     options = {**_method_options(args.option),
                **{k: v for k, v in (("interaction", args.interaction), ("depth", args.depth)) if v is not None}}
-    summary = run_trials(load_trial_set(args.trials), args.method, args.out, options, save_traces=not args.no_traces)
+    if (args.trials is None) == (args.suite is None) or (args.suite is None) != (args.case is None):
+        raise ConfigError("expected either --trials FILE or --suite SUITE --case ID")
+    method = args.method
+    if args.suite is not None:
+        from stereo6d.benchmark import case_trial_set
+
+        trial_set, method = case_trial_set(args.suite, args.case, args.method, gain=args.gain, options=options)
+    else:
+        trial_set = load_trial_set(args.trials)
+        if args.gain is not None:
+            trial_set = with_controller(trial_set, {**trial_set_to_dict(trial_set)["controller"], "gain": args.gain})
+    summary = run_trials(trial_set, method, args.out, options, save_traces=not args.no_traces)
     print(json.dumps({k: summary[k] for k in ("method", "n", "converged", "success_rate")}))
     return 0
 
@@ -255,12 +271,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_bench)
     p = sub.add_parser("trials", help="replay trial sets")
     trials_sub = p.add_subparsers(dest="trials_command", required=True)
-    p = trials_sub.add_parser("run", help="run a trial file; write DIR/trials.csv, DIR/summary.json, DIR/traces/")
+    p = trials_sub.add_parser(
+        "run", help="run a trial file, or one case of a benchmark suite; write DIR/trials.csv, DIR/summary.json, DIR/traces/",
+        description="Run every trial of a trial file (or one case of a benchmark suite) with one method and write "
+                    "DIR/trials.csv (one row per trial), DIR/summary.json and DIR/traces/<id>.npz.",
+        epilog="example: stereo6d trials run --suite e2_v1 --case mc0007 --method pbvs --out results/replay "
+               "(the case with the benchmark's gain for pbvs, its fraction per step)")
     p.add_argument("--method", required=True, help=METHOD_HELP)
-    p.add_argument("--trials", required=True, help="trial file (JSON)")
+    p.add_argument("--trials", help="trial file (JSON)")
+    p.add_argument("--suite", help="instead of --trials: a benchmark suite (e2, e2_v1 or a .json suite file), with --case")
+    p.add_argument("--case", metavar="ID", help="the suite case to replay, run with the benchmark's gain and options for a "
+                                                "built-in method (the case's gain for any other)")
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--interaction", choices=["current", "desired", "mean"], help="IBVS interaction matrix (default: current)")
-    p.add_argument("--depth", choices=["true", "constant", "desired", "estimated"], help="IBVS depths (default: true)")
+    p.add_argument("--gain", type=float, help="the method's controller.gain (default: the file's, or the benchmark's with --suite)")
+    p.add_argument("--interaction", choices=["current", "desired", "mean"],
+                   help="IBVS methods only: the interaction matrix (default: current)")
+    p.add_argument("--depth", choices=["true", "constant", "desired", "estimated"], help="IBVS methods only: the depths "
+                                                                                         "(default: true)")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="a method option, e.g. --option damping=0.05 (repeatable; overrides the file's)")
     p.add_argument("--no-traces", action="store_true", help="do not write DIR/traces/<id>.npz")

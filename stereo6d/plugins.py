@@ -60,8 +60,9 @@ def method_kind(name: str, builtin: Mapping[str, str]) -> str:
     raise _unknown(name, builtin)
 
 
-def _did_you_mean(name: str, candidates: Sequence[str]) -> str:
-    """`` (did you mean 'x'?)`` for the candidates closest to ``name`` (case aside), else ``""``."""
+def did_you_mean(name: str, candidates: Sequence[str]) -> str:
+    """`` (did you mean 'x'?)`` for the candidates closest to ``name`` (:func:`difflib.get_close_matches`,
+    case aside), else ``""``: the tail of an error message refusing a near-miss name."""
     by_lower = {c.lower(): c for c in candidates}
     if name.lower() in by_lower:
         close = [by_lower[name.lower()]]
@@ -76,7 +77,7 @@ def _unknown(name: str, builtin: Mapping[str, str]) -> ConfigError:
         module, _, function = name.rpartition(".")
         hint = f" (did you mean {module + ':' + function!r}? a factory is named 'package.module:function')"
     else:
-        hint = _did_you_mean(name, [*builtin, *installed])
+        hint = did_you_mean(name, [*builtin, *installed])
     return ConfigError(
         f"method {name!r} is unknown{hint}: expected a built-in method {sorted(builtin)}, an installed {ENTRY_POINT_GROUP!r} "
         f"entry point {installed} or 'package.module:function'"
@@ -120,7 +121,7 @@ def _import_target(target: str, method: str) -> Any:
     for part in attr.split("."):
         if not hasattr(obj, part):
             names = [n for n in dir(obj) if not n.startswith("_") and callable(getattr(obj, n, None))]
-            raise ConfigError(f"method {method!r}: module {module_name!r} has no attribute {attr!r}{_did_you_mean(part, names)}")
+            raise ConfigError(f"method {method!r}: module {module_name!r} has no attribute {attr!r}{did_you_mean(part, names)}")
         obj = getattr(obj, part)
     return obj
 

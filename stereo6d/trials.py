@@ -229,8 +229,12 @@ def with_controller(trial_set: TrialSet, controller: Mapping[str, Any]) -> Trial
 
 def load_trial_set(path: str | Path) -> TrialSet:
     """Read and validate a trial file (JSON). Raises :class:`ConfigError` for an unreadable or
-    malformed file."""
-    return parse_trial_set(schema.load_file(path))
+    malformed file, or a suite file (:mod:`stereo6d.trial_suites`), whose cases are trial sets."""
+    d = schema.load_file(path)
+    if isinstance(d, Mapping) and "cases" in d and "setup" not in d:
+        raise ConfigError(f"{path}: expected a trial file, found a suite file (its 'cases' are trial sets): "
+                          "replay one case with stereo6d trials run --suite FILE --case ID")
+    return parse_trial_set(d)
 
 
 def trial_set_to_dict(trial_set: TrialSet) -> dict:

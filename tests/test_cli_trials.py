@@ -49,3 +49,48 @@ def test_trials_run_every_method_on_an_eye_to_hand_stereo_set(tmp_path, capsys):
         # eye-to-hand success: within 1 mm and 0.1 deg
         assert float(row["final_position_error_m"]) < 1e-3 and float(row["final_rotation_error_deg"]) < 0.1, (method, row)
         assert json.loads((out / "summary.json").read_text())["success_rate"] == 1.0
+
+
+def test_every_builtin_method_replays_a_suite_case_as_the_benchmark_ran_it(tmp_path, capsys):
+    import math
+
+    from stereo6d import benchmark
+    from stereo6d.trials import METHODS
+
+    config = benchmark.benchmark_config("6d", suites=["e2"])
+    rows = benchmark.run_case(config, {"id": "e2.mc0003", "suite": "e2", "case": "mc0003"}, None)["methods"]
+    assert set(rows) == set(METHODS)
+    for method, row in rows.items():
+        out = tmp_path / method
+        assert main(["trials", "run", "--suite", "e2_v1", "--case", "mc0003", "--method", method, "--out", str(out),
+                     "--no-traces"]) == 0, capsys.readouterr().err
+        replayed = next(csv.DictReader((out / "trials.csv").open()))
+        assert (replayed["status"], int(replayed["steps"])) == (row["status"], row["steps"]), method
+        assert math.isclose(float(replayed["final_position_error_m"]), row["final_position_error_m"], rel_tol=1e-6, abs_tol=1e-12)
+    # PBVS with the benchmark's fraction per step, not the case's gain 3 (1/s)
+    assert json.loads((tmp_path / "pbvs" / "trial_set.json").read_text())["controller"]["gain"] == 0.03
+
+
+def test_a_suite_file_given_as_trials_and_unknown_cases_are_refused_with_the_way_out(tmp_path, capsys):
+    from stereo6d.trial_suites import SUITES_DIR
+
+    out = ["--out", str(tmp_path / "o")]
+    for argv, message in (
+        (["--trials", str(SUITES_DIR / "e2_v1.json")], "found a suite file (its 'cases' are trial sets): replay one case with "
+                                                       "stereo6d trials run --suite FILE --case ID"),
+        (["--suite", "e2", "--case", "mc999"], "case: expected a case id of e2_v1.json (120 cases, mc0000 ... mc0119), found 'mc999'"),
+        (["--suite", "e2v1", "--case", "mc0000"], "(did you mean 'e2_v1' or 'e2'?)"),
+        (["--suite", "e2"], "expected either --trials FILE or --suite SUITE --case ID"),
+        (["--suite", "e2", "--case", "mc0000", "--option", "gain=0.03"], "--option gain: the gain is not a method option"),
+    ):
+        assert main(["trials", "run", "--method", "pbvs", *argv, *out]) == 2
+        err = capsys.readouterr().err
+        assert message in err, err
+    assert not (tmp_path / "o").exists()
+
+
+def test_gain_sets_the_trial_files_controller_gain(tmp_path, capsys):
+    save_trial_set(tmp_path / "t.json", corke_ibvs_example())
+    assert main(["trials", "run", "--method", "pbvs", "--trials", str(tmp_path / "t.json"), "--gain", "0.5", "--out",
+                 str(tmp_path / "o"), "--no-traces"]) == 0
+    assert json.loads((tmp_path / "o" / "trial_set.json").read_text())["controller"]["gain"] == 0.5

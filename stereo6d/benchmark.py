@@ -218,6 +218,28 @@ def _median(values: Sequence[float]) -> float | None:
     return float(np.median(finite)) if finite else None
 
 
+def path_summary(ok: Sequence[Mapping[str, Any]]) -> dict:
+    """The path metrics of a set of successful trials' rows: ``median_time_to_converge_s``,
+    ``max_depth_excursion_m``, ``median_depth_excursion_m``, ``max_feature_excursion_px`` (from the
+    principal point), ``max_path_deviation_m`` (of the marker centroid from the straight line) and
+    ``median_path_length_ratio`` (path length over the straight line's, trials moving the centroid at
+    least 1 mm); None for a metric without any value."""
+    excursions = [r["depth_excursion_m"] for r in ok]
+
+    def largest(key: str) -> float | None:
+        values = [r[key] for r in ok if r.get(key) is not None and math.isfinite(r[key])]
+        return float(max(values)) if values else None
+
+    return {
+        "median_time_to_converge_s": _median([r.get("time_to_converge_s") for r in ok]),
+        "max_depth_excursion_m": float(max(excursions)) if excursions else None,
+        "median_depth_excursion_m": _median(excursions),
+        "max_feature_excursion_px": largest("feature_excursion_px"),
+        "max_path_deviation_m": largest("path_deviation_m"),
+        "median_path_length_ratio": _median([r.get("path_length_ratio") for r in ok]),
+    }
+
+
 def method_metrics(rows: Sequence[Mapping[str, Any]], groups: Sequence[str], group_key: str,
                    order: Sequence[str] | None = None) -> dict:
     """One method's metrics on one suite.
@@ -226,37 +248,37 @@ def method_metrics(rows: Sequence[Mapping[str, Any]], groups: Sequence[str], gro
     -------
     dict
         ``n``, ``success_rate``, ``success_rate_by_<group_key>`` (group -> rate, the groups present
-        in the order of ``order``, default first seen), ``failures`` (class -> count, every class of :data:`FAILURES`),
-        ``median_time_to_converge_s``, ``max_depth_excursion_m``, ``median_depth_excursion_m``,
-        ``max_feature_excursion_px`` (from the principal point), ``max_path_deviation_m`` (of the
-        marker centroid from the straight line) and ``median_path_length_ratio`` (path length over
-        the straight line's, trials moving the centroid at least 1 mm), all over the successful
-        trials (a failed run's excursion is its failure; None without any), and
-        ``trials_features_left_image`` (over all).
+        in the order of ``order``, default first seen), ``failures`` (class -> count, every class of
+        :data:`FAILURES`), the :func:`path_summary` of its successful trials (a failed run's
+        excursion is its failure), and ``trials_features_left_image`` (over all).
     """
     by_group: dict[str, list[bool]] = {g: [] for g in (order or ()) if g in groups}
     for r, g in zip(rows, groups):
         by_group.setdefault(g, []).append(bool(r["success"]))
-    ok = [r for r in rows if r["success"]]
-    excursions = [r["depth_excursion_m"] for r in ok]
-
-    def largest(key: str) -> float | None:
-        values = [r[key] for r in ok if r.get(key) is not None and math.isfinite(r[key])]
-        return float(max(values)) if values else None
-
+    summary = path_summary([r for r in rows if r["success"]])
     return {
         "n": len(rows),
         "success_rate": float(np.mean([bool(r["success"]) for r in rows])),
         f"success_rate_by_{group_key}": {g: float(np.mean(v)) for g, v in by_group.items()},
         "failures": {f: sum(r.get("failure") == f for r in rows) for f in FAILURES},
-        "median_time_to_converge_s": _median([r.get("time_to_converge_s") for r in rows if r["success"]]),
-        "max_depth_excursion_m": float(max(excursions)) if excursions else None,
-        "median_depth_excursion_m": _median(excursions),
+        "median_time_to_converge_s": summary["median_time_to_converge_s"],
+        "max_depth_excursion_m": summary["max_depth_excursion_m"],
+        "median_depth_excursion_m": summary["median_depth_excursion_m"],
         "trials_features_left_image": int(sum(bool(r.get("features_left_image")) for r in rows)),
-        "max_feature_excursion_px": largest("feature_excursion_px"),
-        "max_path_deviation_m": largest("path_deviation_m"),
-        "median_path_length_ratio": _median([r.get("path_length_ratio") for r in ok]),
+        "max_feature_excursion_px": summary["max_feature_excursion_px"],
+        "max_path_deviation_m": summary["max_path_deviation_m"],
+        "median_path_length_ratio": summary["median_path_length_ratio"],
     }
+
+
+def common_successes(rows_by_method: Mapping[str, Sequence[Mapping[str, Any]]]) -> tuple[list[str], dict[str, dict]]:
+    """The trials every method solved (their ids, in row order) and each method's
+    :func:`path_summary` over exactly those: medians that compare like with like (each method's
+    own successes are different trials)."""
+    solved = [{r["id"] for r in rows if r["success"]} for rows in rows_by_method.values()]
+    common = set.intersection(*solved) if solved else set()
+    ids = [r["id"] for r in next(iter(rows_by_method.values()), []) if r["id"] in common]
+    return ids, {m: path_summary([r for r in rows if r["id"] in common]) for m, rows in rows_by_method.items()}
 
 
 def method_kind(method: str) -> str:
@@ -272,16 +294,38 @@ def trials_csv_name(suite: str, method: str) -> str:
 
 # -------------------------------------------------------------------------------------- tables
 #: Columns of ``benchmark.csv`` before the per-group and per-failure ones: ``success_<group>`` per
-#: group of the suite, then ``failures_<class>`` per :data:`FAILURES`, then the timing and excursions.
+#: group of the suite, then ``failures_<class>`` per :data:`FAILURES`, then the timing and excursions
+#: (:data:`TABLE_TAIL`), then what the row ran (:data:`TABLE_RUN`) and the path metrics over the
+#: trials every method solved (``common_<metric>``, :data:`COMMON_COLUMNS`).
 TABLE_COLUMNS = ["suite", "method", "factory", "kind", "runs", "n", "success_rate"]
 TABLE_TAIL = ["median_time_to_converge_s", "max_depth_excursion_m", "median_depth_excursion_m", "max_feature_excursion_px",
               "max_path_deviation_m", "median_path_length_ratio", "trials_features_left_image"]
+#: What a row ran: the method's gain and options (JSON), a quick or full run, the suite's version.
+TABLE_RUN = ["gain", "options", "quick", "suite_version"]
+#: :func:`path_summary` over the trials every method of the suite solved (``common_n`` of them).
+COMMON_COLUMNS = ["common_n", *(f"common_{k}" for k in ("median_time_to_converge_s", "max_depth_excursion_m",
+                                                          "median_depth_excursion_m", "max_feature_excursion_px",
+                                                          "max_path_deviation_m", "median_path_length_ratio"))]
+
+#: Decimals of ``benchmark.csv``'s numbers by what they are: rates to 0.01 %, times to 1 ms (the
+#: suites step at 10 ms), distances to 1 um, pixels to 0.01 px, ratios to 1e-4.
+DECIMALS = {"_rate": 4, "success_": 4, "_s": 3, "_m": 6, "_px": 2, "_ratio": 4, "_deg": 3}
+
+
+def _rounded(column: str, value: Any) -> Any:
+    if not isinstance(value, float) or not math.isfinite(value):
+        return value
+    digits = next((d for suffix, d in DECIMALS.items() if column.endswith(suffix) or column.startswith(suffix)), None)
+    return value if digits is None else round(value, digits)
 
 
 def table_rows(metrics: Mapping[str, Any]) -> tuple[list[dict], list[str]]:
     """The rows of ``benchmark.csv`` (one per suite and method, then the rendered subset's with its
-    median final errors) and their columns."""
+    median final errors) and their columns, numbers rounded to what they mean (:data:`DECIMALS`)."""
+    import json
+
     rows, columns = [], list(TABLE_COLUMNS)
+    quick = metrics.get("quick")
     for suite, s in metrics["suites"].items():
         key = f"success_rate_by_{s['group_key']}"
         for name, m in s["methods"].items():
@@ -293,55 +337,86 @@ def table_rows(metrics: Mapping[str, Any]) -> tuple[list[dict], list[str]]:
                     columns.append(f"success_{g}")
             row.update({f"failures_{f}": m["failures"][f] for f in FAILURES})
             row.update({k: m[k] for k in TABLE_TAIL})
+            row.update(gain=m.get("gain"), options=json.dumps(m.get("options", {}), sort_keys=True), quick=quick,
+                       suite_version=s["version"], common_n=s.get("n_common_successes"))
+            row.update({f"common_{k}": v for k, v in m.get("common_successes", {}).items()})
             rows.append(row)
-    columns += [f"failures_{f}" for f in FAILURES] + TABLE_TAIL
+    columns += [f"failures_{f}" for f in FAILURES] + TABLE_TAIL + TABLE_RUN + COMMON_COLUMNS
     if "rendered" in metrics:
         for name, m in metrics["rendered"]["methods"].items():
             row = {"suite": "rendered", "method": name, "factory": m["factory"], "kind": m["kind"], "runs": "per trial",
                    "n": m["n"], "success_rate": m["success_rate"],
                    **{f"success_{g}": v for g, v in m["success_rate_by_rotation_deg"].items()},
                    "median_final_position_error_m": m["median_final_position_error_m"],
-                   "median_final_rotation_error_deg": m["median_final_rotation_error_deg"]}
+                   "median_final_rotation_error_deg": m["median_final_rotation_error_deg"], "quick": quick}
             columns += [c for c in row if c not in columns]
             rows.append(row)
-    return rows, columns
+    return [{k: _rounded(k, v) for k, v in row.items()} for row in rows], columns
 
 
 def _cell(x: Any, fmt: str) -> str:
     return "—" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, fmt)
 
 
+def _options_text(options: Mapping[str, Any]) -> str:
+    return ", ".join(f"{k}={v}" for k, v in sorted(options.items())) or "—"
+
+
+def _path_cells(p: Mapping[str, Any]) -> list[str]:
+    mm = {k: None if p[k] is None else 1e3 * p[k] for k in ("max_depth_excursion_m", "max_path_deviation_m")}
+    return [_cell(p["median_time_to_converge_s"], ".2f"), _cell(mm["max_depth_excursion_m"], ".1f"),
+            _cell(p["max_feature_excursion_px"], ".0f"), _cell(mm["max_path_deviation_m"], ".1f"),
+            _cell(p["median_path_length_ratio"], ".2f")]
+
+
 def markdown_table(metrics: Mapping[str, Any], highlight: str | None = None) -> str:
-    """The comparison as Markdown: one table per suite, one row per method (``highlight`` in bold),
-    success overall and by group, failure counts, median time to converge, depth excursions."""
+    """The comparison as Markdown, per suite two tables, one row per method (``highlight`` in bold):
+    what ran (kind, how, gain, options), success overall and by group and the failures; then the
+    path metrics (time to converge, depth, feature and path excursions, path ratio) over each
+    method's own successes and over the trials every method solved."""
+    quick = metrics.get("quick")
+    run = {True: ", quick run", False: ", full run", None: ""}[quick]
     out = []
     for suite, s in metrics["suites"].items():
         key = f"success_rate_by_{s['group_key']}"
         groups = list(next(iter(s["methods"].values()))[key])
-        out.append(f"### {suite} (v{s['version']}, {s['n_cases']} cases)\n")
+        out.append(f"### {suite} (suite version {s['version']}, {s['n_cases']} cases{run})\n")
         out.append(f"{s['description']}\n")
-        head = ["method", "kind", "runs", "success"] + [f"{s['group_key']} {g}" for g in groups] + list(FAILURES)
-        # over the successful trials
-        head += ["median t_conv [s]", "max depth exc. [mm]", "max feature exc. [px]", "max path dev. [mm]", "median path ratio"]
+        per_group = s.get("cases_per_group", 0)
+        if per_group:
+            out.append("The first case of each group, so each group's rate is that of one case.\n" if per_group == 1
+                       else f"The first {per_group} cases of each group.\n")
+        out.append(f"Success overall and by {s['group_key']}, and the failure classes of the other trials:\n")
+        head = ["method", "kind", "runs", "gain", "options", "success", *groups, "failures"]
         out.append("| " + " | ".join(head) + " |")
         out.append("|" + "---|" * len(head))
         for name, m in s["methods"].items():
-            label = f"**{name}**" if name == highlight else name
-            cells = [label, m["kind"], m["runs"], _cell(m["success_rate"], ".0%")]
-            cells += [_cell(m[key].get(g), ".0%") for g in groups]
-            cells += [str(m["failures"][f]) for f in FAILURES]
-            mm = {k: None if m[k] is None else 1e3 * m[k] for k in ("max_depth_excursion_m", "max_path_deviation_m")}
-            cells += [_cell(m["median_time_to_converge_s"], ".2f"), _cell(mm["max_depth_excursion_m"], ".1f"),
-                      _cell(m["max_feature_excursion_px"], ".0f"), _cell(mm["max_path_deviation_m"], ".1f"),
-                      _cell(m["median_path_length_ratio"], ".2f")]
+            failures = ", ".join(f"{f} {m['failures'][f]}" for f in FAILURES if m["failures"][f]) or "—"
+            cells = [f"**{name}**" if name == highlight else name, m["kind"], m["runs"], _cell(m.get("gain"), "g"),
+                     _options_text(m.get("options", {})), _cell(m["success_rate"], ".0%"),
+                     *(_cell(m[key].get(g), ".0%") for g in groups), failures]
             out.append("| " + " | ".join(cells) + " |")
+        n_common = s.get("n_common_successes")
+        out.append("")
+        out.append(f"Paths: each cell over the method's own successful trials / over the {n_common} trials every method "
+                   "above solved (the same trials for all):\n")
+        head = ["method", "median t_conv [s]", "max depth exc. [mm]", "max feature exc. [px]", "max path dev. [mm]",
+                "median path ratio"]
+        out.append("| " + " | ".join(head) + " |")
+        out.append("|" + "---|" * len(head))
+        for name, m in s["methods"].items():
+            own = _path_cells(m)
+            common = _path_cells(m["common_successes"]) if "common_successes" in m else ["—"] * len(own)
+            out.append("| " + " | ".join([f"**{name}**" if name == highlight else name,
+                                          *(f"{a} / {b}" for a, b in zip(own, common))]) + " |")
         out.append("")
     out.append("Success: final true pose within the trial set's tolerance of the goal (stereo6d.trials.SUCCESS_TOLERANCE). "
+               "Gain: controller.gain, lambda [1/s] of the velocity laws (alpha for 6d-smc, the fraction per step for pbvs). "
                "Failure classes: stereo6d.diagnosis (`invalid_command`: a non-finite command or an entry beyond "
                "stereo6d.runner.MAX_COMMAND, a bug rather than a control failure; `error`: the method raised or broke "
-               "the controller contract, and the run fails naming the cases). Times, excursions and path ratios: "
-               "over the successful trials (feature excursion from the principal point, path deviation of the marker "
-               "centroid from the straight line, path length over the straight line's). `runs`: batched (the "
+               "the controller contract, and the run fails naming the cases). Paths: feature excursion from the "
+               "principal point, depth excursion beyond the larger of the start and goal distances, path deviation of the "
+               "marker centroid from the straight line, path length over the straight line's. `runs`: batched (the "
                "trials of a chunk stepped together, stereo6d.batch; the same rows as the single-trial runner) or per "
                "trial (the single-trial runner: a method without a batched law, e.g. any external one).")
     return "\n".join(out) + "\n"
@@ -523,7 +598,7 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
     selected = {name: selected_cases(load_suite(s["file"]), int(s["cases_per_group"])) for name, s in config["suites"].items()}
     trials = [{"id": f"{name}.{c['id']}", "suite": name, "case": c["id"]} for name, cases in selected.items() for c in cases]
     records = {r["id"]: r for r in run_sweep(config, out, trials=trials, progress=progress)}
-    metrics: dict[str, Any] = {"suites": {}}
+    metrics: dict[str, Any] = {"quick": bool(config["experiment"]["quick"]), "suites": {}}
     all_rows: dict[str, list[dict]] = {}
     for name, cases in selected.items():
         suite = load_suite(config["suites"][name]["file"])
@@ -535,10 +610,15 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
             out.write_csv(trials_csv_name(name, mname), rows,
                           CSV_COLUMNS + EXTRA_COLUMNS + ["depth_excursion_m", "failure", *PATH_COLUMNS, "group", *cases[0]["tags"]])
             methods[mname] = {"factory": entry["method"], "kind": method_kind(entry["method"]), "runs": runs(cases[0], entry),
+                              "gain": float(entry["gain"]), "options": dict(entry.get("options", {})),
                               **method_metrics(rows, groups, suite["group_key"], suite["groups"])}
+        common_ids, common = common_successes({m: all_rows[f"{name}/{m}"] for m in config["methods"]})
+        for mname, m in methods.items():
+            m["common_successes"] = common[mname]
         metrics["suites"][name] = {"version": suite["version"], "file": config["suites"][name]["file"],
                                    "description": suite["description"], "group_key": suite["group_key"],
-                                   "n_cases": len(cases), "methods": methods}
+                                   "n_cases": len(cases), "cases_per_group": int(config["suites"][name]["cases_per_group"]),
+                                   "n_common_successes": len(common_ids), "methods": methods}
     if config["rendered"]["enabled"] and int(config["rendered"]["n_trials"]) > 0:
         metrics["rendered"] = _rendered(config, out, rng, progress)
     out.metrics.update(metrics)

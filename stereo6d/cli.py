@@ -263,20 +263,58 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     return _study_exit_code(summary)
 
 
+DESCRIPTION = ("Uncalibrated stereo 6D visual servoing: run the studies, sweeps and the benchmark, replay trial sets, "
+               "measure recorded stereo images, draw figures. 'stereo6d COMMAND --help' describes a command.")
+
+#: Per command: what it does, in plain words, and one example (``stereo6d COMMAND --help``).
+USAGE = {
+    "bench": ("Time the library's hot paths and print the figures as one JSON object.",
+              "stereo6d bench ibvs_step_us sixd_step_us"),
+    "trials": ("Replay trial sets: JSON files that pin down exact trials.",
+               "stereo6d trials run --trials my_trials.json --method 6d --out results/my_trials"),
+    "trials run": ("Run every trial of a trial file, or one case of a benchmark suite, with one method; write DIR/trials.csv "
+                   "(one row per trial), DIR/summary.json and DIR/traces/<id>.npz. A suite case runs with the benchmark's "
+                   "gain and options for a built-in method (PBVS's fraction per step among them).",
+                   "stereo6d trials run --suite e2_v1 --case mc0007 --method pbvs --out results/replay"),
+    "measure": ("Measure the 6D visual pose of the marker in every frame pair of recorded stereo images and write it as CSV.",
+                "stereo6d measure --rig rig.yaml --left left/ --right right/ --marker aruco:DICT_4X4_50:7:0.08 --out poses.csv"),
+    "benchmark": ("Run a controller method on the versioned trial suites beside the built-in methods and write the "
+                  "comparison: DIR/benchmark.md (also printed), DIR/benchmark.csv, one CSV per suite and method, figures. "
+                  "Finished cases in DIR are reused only when the method, its code, gain and options are those that "
+                  "produced them; a method that fails on any case fails the run, naming the cases.",
+                  "stereo6d benchmark --method my_servo:make_controller --quick"),
+    "run": ("Run one study from its config (TOML) into its results folder.",
+            "stereo6d run experiments/configs/e1_pi_rotation.toml --quick"),
+    "sweep": ("Run a study's trials over worker processes or a Ray cluster; rerunning the same command resumes it.",
+              "stereo6d sweep experiments/configs/e2_monte_carlo.toml --workers 2"),
+    "reproduce": ("Run every study, then draw every figure.", "stereo6d reproduce --quick"),
+    "figures": ("Draw the figures of saved results (PNG and PDF).", "stereo6d figures results/e2_monte_carlo"),
+}
+
+
+def _describe(parser: argparse.ArgumentParser, name: str = "") -> None:
+    """Set the description and the example of every (sub)command of :data:`USAGE`."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for command, sub in action.choices.items():
+                full = f"{name} {command}".strip()
+                if full in USAGE:
+                    sub.description, example = USAGE[full]
+                    sub.epilog = f"example: {example}"
+                _describe(sub, full)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="stereo6d", description=__doc__)
+    parser = argparse.ArgumentParser(prog="stereo6d", description=DESCRIPTION,
+                                     epilog="examples: stereo6d benchmark --method 6d --quick; stereo6d reproduce --quick")
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("bench", help="print performance figures as one JSON object")
     p.add_argument("keys", nargs="*", help="benchmark keys (default: all)")
     p.set_defaults(func=_cmd_bench)
     p = sub.add_parser("trials", help="replay trial sets")
     trials_sub = p.add_subparsers(dest="trials_command", required=True)
-    p = trials_sub.add_parser(
-        "run", help="run a trial file, or one case of a benchmark suite; write DIR/trials.csv, DIR/summary.json, DIR/traces/",
-        description="Run every trial of a trial file (or one case of a benchmark suite) with one method and write "
-                    "DIR/trials.csv (one row per trial), DIR/summary.json and DIR/traces/<id>.npz.",
-        epilog="example: stereo6d trials run --suite e2_v1 --case mc0007 --method pbvs --out results/replay "
-               "(the case with the benchmark's gain for pbvs, its fraction per step)")
+    p = trials_sub.add_parser("run", help="run a trial file, or one case of a benchmark suite; write DIR/trials.csv, "
+                                           "DIR/summary.json, DIR/traces/")
     p.add_argument("--method", required=True, help=METHOD_HELP)
     p.add_argument("--trials", help="trial file (JSON)")
     p.add_argument("--suite", help="instead of --trials: a benchmark suite (e2, e2_v1 or a .json suite file), with --case")
@@ -354,6 +392,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="figure root (default: <results>/figures)")
     p.set_defaults(func=_cmd_figures)
     _add_debug_option(parser)
+    _describe(parser)
     return parser
 
 

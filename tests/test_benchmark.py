@@ -172,7 +172,9 @@ def test_benchmark_quick_on_the_example_plugin(monkeypatch, tmp_path):
         assert sum(mine["failures"].values()) == round(mine["n"] * (1 - mine["success_rate"]))
         assert (out / benchmark.trials_csv_name(name, "points-dls")).exists()
     table = (out / "benchmark.md").read_text()
-    assert proc.stdout == table and "| **points-dls** | entry point | per trial |" in table
+    assert proc.stdout == table and "| **points-dls** | entry point | per trial | 3 | — |" in table
+    assert "### e2 (suite version 1, 6 cases, quick run)" in table
+    assert "The first case of each group, so each group's rate is that of one case." in table
     rows = list(csv.DictReader((out / "benchmark.csv").open()))
     assert [r["method"] for r in rows][:2] == ["points-dls", "6d"]
     for stem in ("success_by_group", "failures", "time_to_converge"):
@@ -325,3 +327,36 @@ def test_identity_of_an_entry_point_names_its_distribution(monkeypatch, tmp_path
     identity = plugins.method_identity("points-dls", METHODS)
     assert identity["kind"] == "entry point" and identity["distribution"].startswith("stereo6d-points-dls ")
     assert identity["factory"] == "stereo6d_points_dls:make_controller" and len(identity["source_sha256"]) == 16
+
+
+def test_path_metrics_over_the_trials_every_method_solved():
+    def row(i, ok, t):
+        return {"id": f"c{i}", "success": ok, "time_to_converge_s": t, "depth_excursion_m": 0.001 * t}
+
+    rows = {"a": [row(1, True, 1.0), row(2, True, 2.0), row(3, False, float("nan"))],
+            "b": [row(1, False, float("nan")), row(2, True, 4.0), row(3, True, 9.0)]}
+    ids, common = benchmark.common_successes(rows)
+    assert ids == ["c2"]
+    assert common["a"]["median_time_to_converge_s"] == 2.0 and common["b"]["median_time_to_converge_s"] == 4.0
+    # over its own successes each method's median is over other trials
+    assert benchmark.path_summary([r for r in rows["b"] if r["success"]])["median_time_to_converge_s"] == 6.5
+
+
+def test_the_table_says_what_it_compares(laws, suite_file, tmp_path, capsys):
+    out = tmp_path / "t"
+    assert main(["benchmark", "--method", "bad_laws:still", "--option", "damping=0.1", "--gain", "2", "--baselines", "6d", "pbvs",
+                 "--suites", str(suite_file), "--quick", "--out", str(out), "--no-progress"]) == 0
+    md = (out / "benchmark.md").read_text()
+    # a suite file runs every case, quick or not
+    assert "### small_v1 (suite version 1, 4 cases, quick run)" in md and "of each group" not in md
+    assert "| method | kind | runs | gain | options | success | 0-30 | 30-60 | failures |" in md
+    assert "| **bad_laws:still** | module:function | per trial | 2 | damping=0.1 | 0% | 0% | 0% | local_minimum 4 |" in md
+    assert "| pbvs | built-in | batched | 0.03 | — | 100% |" in md
+    assert "over the 0 trials every method above solved" in md  # the method under test solved none
+    rows = {r["method"]: r for r in csv.DictReader((out / "benchmark.csv").open())}
+    assert (rows["bad_laws:still"]["gain"], rows["bad_laws:still"]["options"], rows["pbvs"]["gain"]) == ("2.0", '{"damping": 0.1}', "0.03")
+    assert rows["6d"]["quick"] == "True" and rows["6d"]["suite_version"] == "1" and rows["6d"]["common_n"] == "0"
+    t = rows["6d"]["median_time_to_converge_s"]
+    assert float(t) > 0 and len(t.partition(".")[2]) <= 3, t  # seconds to the millisecond, no float noise
+    for r in rows.values():
+        assert all(len(r[k].partition(".")[2]) <= 4 for k in r if k.startswith("success") and r[k]), r

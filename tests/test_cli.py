@@ -93,3 +93,30 @@ def test_reproduce_runs_studies_draws_figures_and_updates_the_readme(tmp_path, m
     section = readme.read_text()
     assert "### e1_pi_rotation" in section and "`success_rate.sixd`" in section
     assert "](results/e1_pi_rotation/figures/pi_rotation_180_images.png)" in section
+
+
+def test_every_command_says_what_it_does_with_an_example_that_parses(capsys):
+    import argparse
+    import shlex
+
+    from stereo6d.cli import build_parser
+
+    parser = build_parser()
+    assert "``" not in parser.format_help() and "Uncalibrated stereo 6D visual servoing" in parser.format_help()
+
+    def commands(p, name=""):
+        for action in p._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for command, sub in action.choices.items():
+                    yield f"{name} {command}".strip(), sub
+                    yield from commands(sub, f"{name} {command}".strip())
+
+    seen = dict(commands(parser))
+    assert {"bench", "trials run", "measure", "benchmark", "run", "sweep", "reproduce", "figures"} <= set(seen)
+    for name, sub in seen.items():
+        text = sub.format_help()
+        assert sub.description and "``" not in text, name
+        example = sub.epilog.removeprefix("example: ")
+        assert sub.epilog.startswith("example: stereo6d ") and example.split()[1:1 + len(name.split())] == name.split(), name
+        if name != "trials":  # a group: its example is its subcommand's
+            build_parser().parse_args(shlex.split(example)[1:])  # the example is a valid command line

@@ -162,3 +162,34 @@ def test_every_safety_status_has_a_colour_in_the_fault_figure():
     from stereo6d.safety import SafetyStatus
 
     assert set(STATUS_COLORS) == set(SafetyStatus)
+
+
+def test_benchmark_figures_are_readable(monkeypatch, tmp_path):
+    """A suite of six groups and nine methods (the method under test among them): figures at most a
+    screen wide, legends beside the axes, the method under test in a colour of its own, whole
+    trial counts on the failure axis."""
+    from paper_figures import benchmark as figures
+    from stereo6d.benchmark import FAILURES
+
+    groups = ["0-30", "30-60", "60-90", "90-120", "120-150", "150-180"]
+    names = ["mine", "6d", "6d-smc", "ibvs", "ibvs-est", "ibvs-mean", "ibvs-partitioned", "2.5d", "pbvs"]
+    methods = {n: {"success_rate": 1.0 - 0.1 * i, "success_rate_by_rotation_deg": dict.fromkeys(groups, 1.0),
+                   "failures": {f: (i + j) % 3 for j, f in enumerate(FAILURES)}} for i, n in enumerate(names)}
+    (tmp_path / "summary.json").write_text(json.dumps({"metrics": {"suites": {"e2": {
+        "version": 1, "group_key": "rotation_deg", "n_cases": 5, "methods": methods}}}}))
+    (tmp_path / "config.resolved.json").write_text(json.dumps({"benchmark": {"method": "mine"}}))
+    figs = {}
+    monkeypatch.setattr(figures, "save", lambda fig, stem: figs.setdefault(stem.name, fig) and [])
+    figures.make_figures(tmp_path, tmp_path / "figures")
+    for name, fig in figs.items():
+        fig.canvas.draw()
+        assert fig.get_size_inches()[0] <= figures.MAX_WIDTH_IN, name
+        ax = fig.axes[0]
+        legend = ax.get_legend()
+        if legend is not None:  # beside the axes, never over the bars
+            assert legend.get_window_extent().x0 >= ax.get_window_extent().x1, name
+    bars = figs["e2_success_by_group"].axes[0].containers
+    colours = [tuple(c.patches[0].get_facecolor()) for c in bars]
+    assert colours.count(colours[0]) == 1  # the method under test's colour is no other's
+    ticks = figs["e2_failures"].axes[0].get_yticks()
+    assert np.allclose(ticks, np.round(ticks)), ticks

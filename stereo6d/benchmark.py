@@ -319,6 +319,12 @@ def _rounded(column: str, value: Any) -> Any:
     return value if digits is None else round(value, digits)
 
 
+def _significant(row: Mapping[str, Any]) -> dict:
+    """A per-trial row with its floats to 10 significant digits: a time of 585 steps of 10 ms reads
+    5.85, not 5.8500000000000005, and a final error of 1e-10 m keeps its value."""
+    return {k: float(f"{v:.10g}") if isinstance(v, float) and math.isfinite(v) else v for k, v in row.items()}
+
+
 def table_rows(metrics: Mapping[str, Any]) -> tuple[list[dict], list[str]]:
     """The rows of ``benchmark.csv`` (one per suite and method, then the rendered subset's with its
     median final errors) and their columns, numbers rounded to what they mean (:data:`DECIMALS`)."""
@@ -607,7 +613,7 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
         for mname, entry in config["methods"].items():
             rows = [{**c["tags"], "group": c["group"], **records[f"{name}.{c['id']}"]["result"]["methods"][mname]} for c in cases]
             all_rows[f"{name}/{mname}"] = rows
-            out.write_csv(trials_csv_name(name, mname), rows,
+            out.write_csv(trials_csv_name(name, mname), [_significant(r) for r in rows],
                           CSV_COLUMNS + EXTRA_COLUMNS + ["depth_excursion_m", "failure", *PATH_COLUMNS, "group", *cases[0]["tags"]])
             methods[mname] = {"factory": entry["method"], "kind": method_kind(entry["method"]), "runs": runs(cases[0], entry),
                               "gain": float(entry["gain"]), "options": dict(entry.get("options", {})),

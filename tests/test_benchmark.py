@@ -360,3 +360,5 @@ def test_the_table_says_what_it_compares(laws, suite_file, tmp_path, capsys):
     assert float(t) > 0 and len(t.partition(".")[2]) <= 3, t  # seconds to the millisecond, no float noise
     for r in rows.values():
         assert all(len(r[k].partition(".")[2]) <= 4 for k in r if k.startswith("success") and r[k]), r
+    for r in csv.DictReader((out / "trials_small_v1_6d.csv").open()):  # no float noise in the per-trial rows
+        assert float(r["time_to_converge_s"]) > 0 and len(r["time_to_converge_s"].partition(".")[2]) <= 2, r

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -58,19 +59,54 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from stereo6d.experiment import results_root, run_experiment
 
     config = _load_study(args)
+    ray_session = None
     if args.command == "sweep":
         if not isinstance(config.get("sweep"), dict):
             raise ConfigError(f"sweep: expected a [sweep] table, {args.config} has no [sweep] table")
-        config["sweep"].update(workers=args.workers, backend=args.backend, address=args.address or "")
-        if args.finished_only:
-            config["sweep"]["finished_only"] = True
-        if args.batch_size is not None:
-            config["sweep"]["batch_size"] = args.batch_size
+        ray_session = _sweep_arguments(config["sweep"], args)
     out = results_root(config, args.out)
-    with _recorded(getattr(args, "record", None)):
-        summary = run_experiment(config, out, progress=not args.no_progress)
+    try:
+        with _recorded(getattr(args, "record", None)):
+            summary = run_experiment(config, out, progress=not args.no_progress)
+    finally:
+        if ray_session is not None and ray_session["started"]:
+            import ray
+
+            ray.shutdown()
     _print_summary(out)
+    if summary["status"] == "interrupted" and args.command == "sweep":
+        print(f"stereo6d sweep: interrupted; the finished trials are kept in {out}: rerun the same command to resume",
+              file=sys.stderr)
     return _study_exit_code(summary)
+
+
+def _sweep_arguments(sweep: dict, args: argparse.Namespace) -> dict | None:
+    """Apply ``stereo6d sweep``'s options to the config's ``[sweep]`` (those given; the others keep
+    the config's values) and, on Ray, connect before any work (a bad address is refused here);
+    returns the Ray session (:func:`stereo6d.sweep.connect_ray`) or None."""
+    from stereo6d.errors import ConfigError
+    from stereo6d.sweep import SweepSettings, connect_ray
+
+    if args.address is not None:
+        if args.backend == "process":
+            raise ConfigError("--address: a Ray cluster's address, for --backend ray (given --backend process)")
+        sweep.update(backend="ray", address=args.address)  # an address implies Ray
+    elif args.backend is not None:
+        sweep["backend"] = args.backend
+    if args.workers is not None:
+        sweep["workers"] = args.workers
+    if args.finished_only:
+        sweep["finished_only"] = True
+    if args.batch_size is not None:
+        sweep["batch_size"] = args.batch_size
+    if sweep.get("backend") != "ray" or sweep.get("finished_only"):
+        return None
+    session = connect_ray(SweepSettings.from_config({"sweep": sweep}))
+    if args.workers is None and session["existing"]:  # a cluster: as many tasks in flight as it has CPUs
+        sweep["workers"] = max(1, session["cpus"])
+    print(f"stereo6d sweep: Ray: {session['where']} ({session['cpus']} CPUs), {sweep['workers']} tasks in flight",
+          file=sys.stderr)
+    return session
 
 
 def _cmd_figures(args: argparse.Namespace) -> int:
@@ -373,9 +409,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_run)
     p = sub.add_parser("sweep", help="run a study's trials over worker processes or a Ray cluster (resumes)")
     _add_study_arguments(p)
-    p.add_argument("--workers", type=int, default=1, help="worker processes / Ray tasks in flight (default 1)")
-    p.add_argument("--backend", choices=("process", "ray"), default="process", help="default: process")
-    p.add_argument("--address", help="Ray cluster address (default: start a local Ray instance)")
+    p.add_argument("--workers", type=int, help="worker processes / Ray tasks in flight (default: the config's "
+                                                 "sweep.workers; on a Ray cluster given by --address, its CPUs)")
+    p.add_argument("--backend", choices=("process", "ray"), help="default: the config's sweep.backend (process), ray "
+                                                                 "with --address")
+    p.add_argument("--address", help="Ray cluster address, implies --backend ray: HEAD_IP:6379 on a node of the cluster, "
+                                     "auto (the head running on this machine), ray://HEAD_IP:10001 (needs ray[client]); "
+                                     "default: a Ray instance already running on this machine, else a new local one")
     p.add_argument("--finished-only", action="store_true",
                    help="run no trial: the study reports the trials already finished in its results folder")
     p.add_argument("--batch-size", type=int, help="trials per task of a sweep with a batch_task (default: sweep.batch_size)")
@@ -433,7 +473,7 @@ def main(argv: list[str] | None = None) -> int:
         _fail(args, f"stereo6d {command}: interrupted")
         return 130
     except Exception as exc:
-        text = str(exc).strip().splitlines()
+        text = re.sub(r"\x1b\[[0-9;]*[A-Za-z]", "", str(exc)).strip().splitlines()  # Ray colours its messages
         first = text[0][:300] if text else ""
         _fail(args, f"stereo6d {command}: unexpected {type(exc).__name__}: {first}"
                     + ("" if args.debug else " (run with --debug for the traceback)"))

@@ -24,7 +24,8 @@ Results folder::
     config.resolved.json   the config that ran (defaults + overrides), with experiment.quick
     provenance.json        seed, git commit, package versions, platform
     summary.json           name, status ("running" while it runs, then completed / interrupted /
-                           failed), metrics, files, wall time
+                           failed), metrics, files, wall time (wall_time_s: this run;
+                           wall_time_total_s: with the stopped runs it resumed)
     traces/<name>.npz      per-run traces (:meth:`ResultsDir.save_run`)
 
 A run stopped by SIGINT or SIGTERM ends with status ``interrupted``, its partial trace saved and the
@@ -37,6 +38,7 @@ import copy
 import hashlib
 import importlib
 import json
+import math
 import signal
 import sys
 import threading
@@ -446,10 +448,11 @@ class Progress:
     def __init__(self, enabled: bool = True):
         self.enabled = bool(enabled)
 
-    def bar(self, total: int | None, desc: str):
+    def bar(self, total: int | None, desc: str, initial: int = 0):
+        """A bar over ``total`` items, ``initial`` of them already done (a resumed run)."""
         from tqdm import tqdm
 
-        return tqdm(total=total, desc=desc, disable=not self.enabled, leave=False, dynamic_ncols=True)
+        return tqdm(total=total, desc=desc, initial=initial, disable=not self.enabled, leave=False, dynamic_ncols=True)
 
     @staticmethod
     def runner_callback(bar) -> Callable[[int, Mapping[str, Any]], None]:
@@ -526,7 +529,8 @@ def run_experiment(config: dict, out: str | Path | None = None, *, progress: boo
     dict
         The summary written to ``summary.json``: ``name``, ``status`` (``completed``,
         ``interrupted`` or ``failed``), ``metrics``, ``files``, ``seed``, ``quick``,
-        ``wall_time_s``, ``peak_memory_mb`` (:func:`peak_memory_mb`) and whatever else the study
+        ``wall_time_s`` (this run), ``wall_time_total_s`` (with the interrupted or failed runs
+        before it in the folder, which this one resumed), ``peak_memory_mb`` (:func:`peak_memory_mb`) and whatever else the study
         returned.
 
     Raises
@@ -539,6 +543,7 @@ def run_experiment(config: dict, out: str | Path | None = None, *, progress: boo
     entry = resolve(exp["entry"])
     validate(config)
     rd = ResultsDir(results_root(config, out))
+    earlier = _resumed_wall_time(rd.path("summary.json"), config)
     seed = int(exp["seed"])
     rd.write_json("config.resolved.json", config)
     rd.write_json("provenance.json", results.provenance(seed))
@@ -557,9 +562,26 @@ def run_experiment(config: dict, out: str | Path | None = None, *, progress: boo
             summary = {**base, "status": Status.INTERRUPTED.value, "message": str(exc), "metrics": rd.metrics}
         except Exception as exc:
             summary = {**base, "status": FAILED, "message": f"{type(exc).__name__}: {exc}", "metrics": rd.metrics}
-            summary.update(wall_time_s=time.perf_counter() - t0, peak_memory_mb=peak_memory_mb(), files=list(rd.files))
+            wall = time.perf_counter() - t0
+            summary.update(wall_time_s=wall, wall_time_total_s=earlier + wall, peak_memory_mb=peak_memory_mb(),
+                           files=list(rd.files))
             rd.write_json("summary.json", summary)
             raise
-    summary.update(wall_time_s=time.perf_counter() - t0, peak_memory_mb=peak_memory_mb(), files=list(rd.files))
+    wall = time.perf_counter() - t0
+    summary.update(wall_time_s=wall, wall_time_total_s=earlier + wall, peak_memory_mb=peak_memory_mb(), files=list(rd.files))
     rd.write_json("summary.json", summary)
     return summary
+
+
+def _resumed_wall_time(path: Path, config: Mapping) -> float:
+    """The wall time [s] the runs before this one spent on the same study in its folder, when the
+    last of them was stopped (``interrupted`` or ``failed``: this run resumes it); 0 otherwise."""
+    try:
+        before = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return 0.0
+    if not isinstance(before, dict) or before.get("status") not in (Status.INTERRUPTED.value, FAILED) \
+            or before.get("name") != config["experiment"]["name"]:
+        return 0.0
+    value = before.get("wall_time_total_s", before.get("wall_time_s"))
+    return float(value) if isinstance(value, (int, float)) and math.isfinite(value) else 0.0

@@ -23,7 +23,8 @@ Config (a ``[sweep]`` table next to ``[experiment]``)::
     task = "module:function"              # (config, trial, rng) -> dict
     batch_task = "module:function"        # optional: (config, trials, rngs) -> list of dicts, one per
                                           # trial, equal to task's (one task then runs a batch)
-    batch_size = 100                      # trials per batch task (with batch_task)
+    batch_size = 100                      # trials per batch task at most (with batch_task; fewer when
+                                          # that would leave workers idle)
     aggregate = "module:function"         # optional: (config, results) -> metrics dict
     workers = 1                           # processes (or Ray tasks in flight)
     backend = "process"                   # "process" | "ray"
@@ -307,21 +308,91 @@ def _run_local(jobs: list[tuple], workers: int, on_done: Callable[[int, dict], N
         pool.shutdown(wait=True)
 
 
-def _run_ray(jobs: list[tuple], settings: SweepSettings, on_done: Callable[[int, dict], None]) -> None:
+_ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
+
+
+def strip_ansi(text: str) -> str:
+    """``text`` without terminal colour codes (Ray colours its task names)."""
+    return _ANSI.sub("", text)
+
+
+def connect_ray(settings: SweepSettings) -> dict:
+    """Connect this process to Ray as ``settings`` say, once (a later call reuses the connection):
+    ``address`` None starts a local instance of ``workers`` CPUs, or joins the head already running
+    on this machine (as ``--address auto`` would); an address joins that cluster (``HOST:PORT`` on
+    one of its nodes, ``auto``, or ``ray://HOST:10001`` through the Ray Client, ``pip install
+    "ray[client]"``). Workers get one BLAS thread each and, on this machine, the driver's Python path.
+
+    Returns
+    -------
+    dict
+        ``started`` (this call connected: the caller shuts Ray down), ``existing`` (it joined a
+        running cluster rather than starting an instance), ``where`` (what it joined) and ``cpus``
+        (the cluster's CPUs).
+
+    Raises
+    ------
+    ConfigError
+        Ray is not installed, or the connection failed (the message says what to do).
+    """
     try:
         import ray
     except ImportError as exc:
         raise ConfigError("sweep.backend = 'ray' needs the optional extra: pip install 'stereo6d[ray]'") from exc
-    started = not ray.is_initialized()
-    if started:
-        env = dict(WORKER_ENV)
+    if ray.is_initialized():
+        return {"started": False, "existing": True, "where": "the connected Ray cluster",
+                "cpus": int(ray.cluster_resources().get("CPU", 0))}
+    env = dict(WORKER_ENV)
+    where, existing = settings.address, True
+    try:
         if settings.address is None:
-            # a local instance: workers resolve "module:function" on the driver's path
+            # on this machine: workers resolve "module:function" on the driver's path
             env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)
-            ray.init(num_cpus=settings.workers, include_dashboard=False, log_to_driver=False,
-                     runtime_env={"env_vars": env})
+            try:
+                ray.init(num_cpus=settings.workers, include_dashboard=False, log_to_driver=False, runtime_env={"env_vars": env})
+                where, existing = f"a local Ray instance of {settings.workers} CPUs", False
+            except ValueError as exc:
+                if "existing cluster" not in str(exc):
+                    raise
+                ray.init(address="auto", log_to_driver=False, runtime_env={"env_vars": env})
+                where = "the Ray head already running on this machine (--address auto)"
         else:
+            _require_listening(settings.address)
             ray.init(address=settings.address, runtime_env={"env_vars": env}, log_to_driver=False)
+    except ConfigError:
+        raise
+    except Exception as exc:  # Ray's own errors: ConnectionError, RuntimeError, ValueError, ...
+        text = strip_ansi(str(exc)).strip().splitlines()
+        why = text[0] if text else type(exc).__name__
+        if "ray[client]" in why or "ray[client]" in str(exc):
+            how = (f"a ray:// address needs the Ray Client: pip install 'ray[client]=={ray.__version__}', or run on a node of "
+                   "the cluster with --address HEAD_IP:6379 (or auto)")
+        else:
+            how = ("start the head with 'ray start --head --port 6379' and pass its address: HEAD_IP:6379 from a node of the "
+                   "cluster, auto for the head on this machine, ray://HEAD_IP:10001 with ray[client]")
+        raise ConfigError(f"sweep.address {settings.address or ''!r}: cannot connect to Ray ({why}); {how}") from None
+    return {"started": True, "existing": existing, "where": where, "cpus": int(ray.cluster_resources().get("CPU", 0))}
+
+
+def _require_listening(address: str, timeout_s: float = 5.0) -> None:
+    """Refuse a ``HOST:PORT`` address nothing listens at within ``timeout_s`` (Ray itself retries
+    for minutes before it gives up); ``auto`` and ``ray://`` addresses are left to Ray."""
+    import socket
+
+    host, sep, port = address.rpartition(":")
+    if address == "auto" or "://" in address or not sep or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as exc:
+        raise ConfigError(f"sweep.address {address!r}: nothing answers there ({exc}); start the head with "
+                          f"'ray start --head --port {port}' and pass the head's IP address") from None
+
+
+def _run_ray(jobs: list[tuple], settings: SweepSettings, on_done: Callable[[int, dict], None]) -> None:
+    import ray
+
+    started = connect_ray(settings)["started"]
     remote = ray.remote(num_cpus=1)(_execute)
     try:
         queue = list(jobs)
@@ -332,7 +403,13 @@ def _run_ray(jobs: list[tuple], settings: SweepSettings, on_done: Callable[[int,
                 pending[remote.remote(job)] = job[-1]
             done, _ = ray.wait(list(pending), num_returns=1)
             for ref in done:
-                on_done(pending.pop(ref), ray.get(ref))
+                index = pending.pop(ref)
+                try:
+                    outcome = ray.get(ref)
+                except ray.exceptions.RayTaskError as exc:  # the task's own exception, as the process backend raises it
+                    cause = getattr(exc, "cause", None)
+                    raise (cause if isinstance(cause, BaseException) else RuntimeError(strip_ansi(str(exc)))) from None
+                on_done(index, outcome)
     except BaseException:
         for ref in pending:
             ray.cancel(ref, force=True)
@@ -409,14 +486,14 @@ def run_sweep(
             continue
         jobs.append((execute_trial, task, config, trial, seed, index))
     if batch_task:
-        n = settings.batch_size
+        # chunks of batch_size, smaller when that would leave workers idle (the results are the same)
+        n = max(1, min(settings.batch_size, -(-len(jobs) // settings.workers)))
         jobs = [(execute_batch, batch_task, config, [job[3] for job in chunk], seed, [job[-1] for job in chunk])
                 for chunk in (jobs[i:i + n] for i in range(0, len(jobs), n))]
     if settings.finished_only:
         return [done[k] for k in sorted(done)]
 
-    bar = progress.bar(len(trials), f"{config['experiment']['name']} trials")
-    bar.update(len(done))
+    bar = progress.bar(len(trials), f"{config['experiment']['name']} trials", initial=len(done))
 
     def on_done(index: int | list[int], outcome: dict | list[dict]) -> None:
         if received:

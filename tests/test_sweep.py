@@ -242,6 +242,11 @@ def test_ray_gives_the_results_of_local_processes(tmp_path):
     config["sweep"]["batch_task"] = "test_sweep:square_batch_task"
     batches = run_sweep(config, ResultsDir(tmp_path / "ray_batches"), settings=SweepSettings(workers=2, backend="ray", batch_size=3))
     assert _results(batches) == _results(local)
+    # a task that raises: its own exception, as on local processes, not Ray's coloured wrapper
+    config["sweep"]["fail_on"] = "t01"
+    with pytest.raises(RuntimeError) as info:
+        run_sweep(config, ResultsDir(tmp_path / "ray_fails"), settings=SweepSettings(workers=2, backend="ray"))
+    assert str(info.value) == "trial t01 failed" and type(info.value) is RuntimeError
 
 
 def square_batch_task(config, trials, rngs):
@@ -261,3 +266,75 @@ def test_batch_tasks_give_the_results_of_trial_tasks(tmp_path, workers):
     assert sorted(log.read_text().split()) == [f"t{i:02d}" for i in range(7)]
     with pytest.raises(ConfigError, match="batch_size"):
         SweepSettings(batch_size=0)
+
+
+def test_an_interrupted_sweep_says_how_to_resume_and_the_resumed_one_counts_on(tmp_path):
+    import re
+
+    log = tmp_path / "log.txt"
+    path = _write_config(tmp_path, n=8, log=str(log), sleep_s=0.2)
+    out = tmp_path / "out"
+    args = [sys.executable, "-m", "stereo6d.cli", "sweep", str(path), "--workers", "1", "--out", str(out)]
+    proc = subprocess.Popen(args, env=cli_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 60
+        while len(list((out / "trials").glob("*.json"))) < 3:
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read().decode()
+            time.sleep(0.02)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130
+    assert "interrupted; the finished trials are kept in" in err.decode() and "rerun the same command to resume" in err.decode()
+    first = json.loads((out / "summary.json").read_text())
+    finished = len(list((out / "trials").glob("*.json")))
+    done = subprocess.run(args, env=cli_env(), capture_output=True, timeout=120)
+    assert done.returncode == 0, done.stderr.decode()
+    counts = [int(c) for c in re.findall(r"(\d+)/8", done.stderr.decode())]
+    assert counts[0] == finished and counts[-1] == 8, counts  # the bar starts at the trials already finished
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["wall_time_total_s"] >= first["wall_time_s"] + summary["wall_time_s"] - 1e-9
+
+
+def test_sweep_options_keep_the_configs_values_and_refuse_a_stray_address(tmp_path, capsys):
+    from stereo6d.cli import _sweep_arguments, build_parser
+
+    def applied(*argv, **sweep):
+        s = {"workers": 2, "backend": "process", "address": "", "batch_size": 50, **sweep}
+        _sweep_arguments(s, build_parser().parse_args(["sweep", "c.toml", *argv]))
+        return s
+
+    assert applied()["workers"] == 2 and applied("--workers", "3")["workers"] == 3  # the config's workers unless given
+    assert applied()["backend"] == "process" and applied(backend="ray", finished_only=True)["backend"] == "ray"
+    with pytest.raises(ConfigError, match="--address: a Ray cluster's address, for --backend ray"):
+        applied("--backend", "process", "--address", "127.0.0.1:6379")
+    # an address implies Ray, and nothing listening there is refused before any work
+    with pytest.raises(ConfigError, match=r"sweep.address '127.0.0.1:1': nothing answers there"):
+        applied("--address", "127.0.0.1:1")
+
+
+def test_a_ray_client_address_without_the_client_says_what_to_install(tmp_path):
+    ray = pytest.importorskip("ray")
+    from stereo6d.sweep import connect_ray
+
+    try:
+        import ray.util.client  # noqa: F401
+        import grpc  # noqa: F401
+        pytest.skip("ray[client] is installed")
+    except ImportError:
+        pass
+    with pytest.raises(ConfigError, match=rf"needs the Ray Client: pip install 'ray\[client\]=={ray.__version__}'"):
+        connect_ray(SweepSettings(backend="ray", address="ray://127.0.0.1:10001"))
+
+
+def test_a_small_batched_sweep_gives_every_worker_a_chunk(tmp_path, monkeypatch):
+    from stereo6d import sweep
+
+    config = load_config(_write_config(tmp_path, n=6))
+    config["sweep"]["batch_task"] = "test_sweep:square_batch_task"
+    chunks = []
+    monkeypatch.setattr(sweep, "_run_local", lambda jobs, workers, on_done: chunks.extend(len(j[3]) for j in jobs))
+    run_sweep(config, ResultsDir(tmp_path / "o"), settings=SweepSettings(workers=2, batch_size=50))
+    assert chunks == [3, 3]

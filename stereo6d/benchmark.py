@@ -483,7 +483,9 @@ def rendered_metrics(rows: Sequence[Mapping[str, Any]], trials: Sequence[Mapping
     }
 
 
-def _rendered(config: Mapping, out: ResultsDir, rng: np.random.Generator, progress: Progress) -> dict:
+def _rendered(config: Mapping, out: ResultsDir, rng: np.random.Generator, progress: Progress,
+              all_rows: dict[str, list[dict]]) -> dict:
+    """The rendered subset's metrics; its rows go into ``all_rows`` as ``"rendered/<method>"``."""
     from stereo6d.experiment import resolve
 
     methods = rendered_methods(config)
@@ -495,6 +497,7 @@ def _rendered(config: Mapping, out: ResultsDir, rng: np.random.Generator, progre
     for name, entry in methods.items():
         rows = [{"rotation_bin": t["rotation_bin"], "angle_deg": t["angle_deg"], **r["result"]["methods"][name]}
                 for r, t in zip(records, ordered)]
+        all_rows[f"rendered/{name}"] = rows
         out.write_csv(trials_csv_name("rendered", name), rows, ["id", "rotation_bin", "angle_deg", "status", "success",
                       "final_position_error_m", "final_rotation_error_deg", "final_feature_error_px", "message"])
         result["methods"][name] = {"factory": entry["method"], "kind": method_kind(entry["method"]),
@@ -626,7 +629,7 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
                                    "n_cases": len(cases), "cases_per_group": int(config["suites"][name]["cases_per_group"]),
                                    "n_common_successes": len(common_ids), "methods": methods}
     if config["rendered"]["enabled"] and int(config["rendered"]["n_trials"]) > 0:
-        metrics["rendered"] = _rendered(config, out, rng, progress)
+        metrics["rendered"] = _rendered(config, out, rng, progress, all_rows)
     out.metrics.update(metrics)
     rows, columns = table_rows(metrics)
     out.write_csv("benchmark.csv", rows, columns)

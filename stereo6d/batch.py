@@ -456,6 +456,9 @@ def run_batch(plant: EndEffectorBatch, law, settings: LoopSettings, uv_desired: 
     """
     if settings.latency_frames != 0 or (settings.vision_period is not None and settings.vision_period > settings.control_period):
         raise ConfigError("batch: expected vision at every control step without latency")
+    if (settings.runaway_s, settings.max_error_growth_m, settings.max_error_growth_deg) != (None, None, None):
+        raise ConfigError("batch: expected no runaway rules (runaway_s, max_error_growth_m/_deg), which the batched loop "
+                          "does not apply")
     B, dt, factor, tol = plant.n, settings.control_period, settings.divergence_factor, settings.feature_tolerance_px
     status: list[Status | None] = [None] * B
     message = [""] * B
@@ -478,7 +481,11 @@ def run_batch(plant: EndEffectorBatch, law, settings: LoopSettings, uv_desired: 
         t = k * dt
         all_visible = visible.all(axis=(1, 2))
         err = _feature_errors(uv, uv_desired[active])
-        depth_ratio = P_c[:, 0, :, 2].mean(axis=1) / initial_depth[active]
+        # a start with the points at the camera's centre (mean depth 0) has no depth scale to diverge
+        # from (the runner's rule)
+        start_depth = initial_depth[active]
+        depth_ratio = P_c[:, 0, :, 2].mean(axis=1) / np.where(start_depth > 0, start_depth, 1.0)
+        depth_ratio[~(start_depth > 0)] = 1.0
         # the frame's stopping rules, in the runner's order
         stop = np.zeros(len(active), bool)
         codes: list[tuple[np.ndarray, Status, Any]] = []

@@ -35,6 +35,7 @@ class Status(Enum):
     INTERRUPTED = "interrupted"  # stopped by the user (SIGINT/SIGTERM); the partial trace is kept
     COMPLETED = "completed"  # a tracking run reached its duration (no convergence criterion)
     INVALID_COMMAND = "invalid_command"  # a non-finite command, or one beyond MAX_COMMAND (not applied)
+    RUNAWAY = "runaway"  # stopped: torques saturated, or the feature error growing, for runaway_s
 
 
 #: The largest absolute value of a command's entry a controller may give, in the units of its
@@ -81,6 +82,13 @@ class Controller(Protocol):
     def step(self, state: Any, obs: Observation, joints: JointState | None, t: float, dt: float) -> ControlOutput: ...
 
 
+#: The runaway rule's growth (:attr:`LoopSettings.runaway_s`): the feature error above this many
+#: times its lowest value so far plus :data:`RUNAWAY_MARGIN_PX` is growing; a loop on its way (a
+#: PBVS path through the image, a turn) stays well inside it.
+RUNAWAY_GROWTH = 2.0
+RUNAWAY_MARGIN_PX = 5.0
+
+
 @dataclass(frozen=True)
 class LoopSettings:
     """Rates and stopping rules.
@@ -104,6 +112,17 @@ class LoopSettings:
         bounded while the camera escapes.
     cond_limit : float
         SINGULAR when the controller logs ``cond`` above it.
+    runaway_s : float or None, s
+        RUNAWAY (the run is stopped, the command of that step not applied) when, for this long
+        without a break, the controller's log says its torques are ``saturated``, or the measured
+        feature error stays above :data:`RUNAWAY_GROWTH` times its lowest value so far plus
+        :data:`RUNAWAY_MARGIN_PX`: a loop that has lost its way is stopped before it wanders off
+        (what a real arm's driver does on a stop). None: no such rule.
+    max_error_growth_m, max_error_growth_deg : float or None, m and deg
+        RUNAWAY as soon as the marker's position error against ``T_desired`` (the arm's kinematics,
+        or the simulator's pose) exceeds its initial value by ``max_error_growth_m``, or its
+        rotation error by ``max_error_growth_deg``: a run never ends much further from its goal
+        than it started. None: no such bound.
     """
 
     control_period: float
@@ -114,8 +133,17 @@ class LoopSettings:
     on_features_lost: str = "stop"
     divergence_factor: float = 20.0
     cond_limit: float = 1e8
+    runaway_s: float | None = None
+    max_error_growth_m: float | None = None
+    max_error_growth_deg: float | None = None
 
     def __post_init__(self) -> None:
+        for name in ("max_error_growth_m", "max_error_growth_deg"):
+            value = getattr(self, name)
+            if value is not None and not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"{name}: expected a positive number or None, got {value}")
+        if self.runaway_s is not None and not (math.isfinite(self.runaway_s) and self.runaway_s > 0):
+            raise ConfigError(f"runaway_s: expected a positive number of seconds or None, got {self.runaway_s}")
         if not (math.isfinite(self.control_period) and self.control_period > 0):
             raise ConfigError(f"control_period: expected a positive number of seconds, got {self.control_period}")
         if self.vision_period is not None and not (math.isfinite(self.vision_period) and self.vision_period >= self.control_period):
@@ -309,6 +337,12 @@ def run(
     depths_of = getattr(plant, "depths", None)
     initial_depth = _mean(depths_of()) if depths_of is not None else float("nan")
     status, message, was_visible = Status.MAX_STEPS, "", True
+    runaway = _Runaway(settings.runaway_s) if settings.runaway_s is not None else None
+    growth = None
+    if settings.max_error_growth_m is not None or settings.max_error_growth_deg is not None:
+        if T_desired is None:
+            raise ConfigError("max_error_growth_m/_deg: expected a run with T_desired (the goal the errors are measured to)")
+        growth = _ErrorGrowth(T_desired, settings.max_error_growth_m, settings.max_error_growth_deg)
     frame_index, next_frame, out, out_obs = 0, _next_frame_step(0, 0, dt, vision_period), None, None
     if observer is not None:
         observer.begin(plant, controller, desired, T_desired)
@@ -338,8 +372,12 @@ def run(
                     events.append({"t": t, "event": "features_recovered" if visible else "features_lost"})
                     was_visible = visible
                 stop = _frame_stop(settings, visible, err, initial_error, depth_ratio)
+                if stop is None and runaway is not None:
+                    stop = runaway.frame(t, visible, err)
             pose = pose_now() if pose_now is not None else None
             logged = plant_log() if plant_log is not None else None
+            if stop is None and growth is not None:
+                stop = growth.check(pose)
             if stop is not None:
                 status, message = stop
                 record(t, err, visible, fresh, pose, logged, None)
@@ -358,6 +396,8 @@ def run(
             record(t, err, visible, fresh, pose, logged, out)
             if observer is not None:
                 observer.step(t, fresh or k == 0, obs, out, logged)
+            if output_stop is None and new_output and runaway is not None:
+                output_stop = runaway.output(t, out)
             if output_stop is not None:
                 status, message = output_stop
                 break
@@ -494,6 +534,55 @@ def command_fault(values: Sequence[float]) -> str | None:
     if largest > MAX_COMMAND:
         return f"command entry {largest:.3g} beyond stereo6d.runner.MAX_COMMAND = {MAX_COMMAND:.3g} (not applied)"
     return None
+
+
+class _Runaway:
+    """The runaway rule of :attr:`LoopSettings.runaway_s`: since when the torques have been saturated
+    and the measured feature error growing, without a break."""
+
+    def __init__(self, runaway_s: float):
+        self.runaway_s, self.best, self.growing_since, self.saturated_since = runaway_s, math.inf, None, None
+
+    def frame(self, t: float, visible: bool, err: float) -> tuple[Status, str] | None:
+        if not (visible and math.isfinite(err)):  # unmeasured: neither growing nor settled
+            return None
+        self.best = min(self.best, err)
+        if err <= RUNAWAY_GROWTH * self.best + RUNAWAY_MARGIN_PX:
+            self.growing_since = None
+            return None
+        self.growing_since = t if self.growing_since is None else self.growing_since
+        if t - self.growing_since >= self.runaway_s - 1e-9:
+            return Status.RUNAWAY, (f"feature error growing for {t - self.growing_since:.3g} s "
+                                    f"({err:.3g} px against a best of {self.best:.3g} px)")
+        return None
+
+    def output(self, t: float, out: ControlOutput) -> tuple[Status, str] | None:
+        if not out.log.get("saturated", False):
+            self.saturated_since = None
+            return None
+        self.saturated_since = t if self.saturated_since is None else self.saturated_since
+        if t - self.saturated_since >= self.runaway_s - 1e-9:
+            return Status.RUNAWAY, f"torques saturated for {t - self.saturated_since:.3g} s"
+        return None
+
+
+class _ErrorGrowth:
+    """The bound of :attr:`LoopSettings.max_error_growth_m` and ``_deg`` on the growth of the pose
+    errors against the goal since the first step."""
+
+    def __init__(self, T_desired: np.ndarray, max_m: float | None, max_deg: float | None):
+        self.T_desired, self.max_m, self.max_deg, self.initial = np.asarray(T_desired, float), max_m, max_deg, None
+
+    def check(self, pose_row: list) -> tuple[Status, str] | None:
+        dp, dr = se3.pose_error(np.reshape(pose_row, (4, 4)), self.T_desired)
+        dr = math.degrees(dr)
+        if self.initial is None:
+            self.initial = (dp, dr)
+        if self.max_m is not None and dp > self.initial[0] + self.max_m:
+            return Status.RUNAWAY, f"position error {dp:.3g} m grew by more than {self.max_m:g} m"
+        if self.max_deg is not None and dr > self.initial[1] + self.max_deg:
+            return Status.RUNAWAY, f"rotation error {dr:.3g} deg grew by more than {self.max_deg:g} deg"
+        return None
 
 
 def _output_stop(settings: LoopSettings, out: ControlOutput) -> tuple[Status, str] | None:

@@ -293,6 +293,26 @@ def test_frame_schedule_is_the_frame_index_rule(dt, vision_period):
 # ``python tests/test_runner.py``.
 REFERENCE = Path(__file__).parent / "data" / "runner_reference.npz"
 
+#: The digits the pinned traces keep: floats on a grid of 1e-9 of their column's decade. Across
+#: OpenBLAS kernels (the CPU's own, Haswell, SandyBridge) these runs differ by at most 7e-14 of the
+#: column's scale, so the file comes out the same on every machine, and a changed law, gain or
+#: schedule moves a trace by far more than one grid step.
+TRACE_DIGITS = 9
+
+
+def _grid(column: np.ndarray) -> float:
+    """The grid step of a float column: ``10^(decade of 1 + max |x|) x 10^-TRACE_DIGITS`` (a decade,
+    not the scale itself, whose last bits differ between machines)."""
+    scale = 1.0 + np.nanmax(np.abs(column), initial=0.0)
+    return 10.0 ** (math.ceil(math.log10(scale)) - TRACE_DIGITS)
+
+
+def _stored(column: np.ndarray) -> np.ndarray:
+    if column.dtype.kind != "f" or not column.size:
+        return column
+    step = _grid(column)
+    return np.round(column / step) * step
+
 
 def _eye_to_hand_trial_set(**controller):
     from stereo6d.stereo import StereoRig
@@ -428,7 +448,7 @@ def _flatten(runs: dict) -> dict:
     for name, result in runs.items():
         flat[f"{name}/status"] = np.array(result.status.value)
         flat[f"{name}/steps"] = np.array(result.steps)
-        flat.update({f"{name}/trace/{key}": column for key, column in result.trace.items()})
+        flat.update({f"{name}/trace/{key}": _stored(np.asarray(column)) for key, column in result.trace.items()})
     return flat
 
 
@@ -444,9 +464,9 @@ def test_every_controller_reproduces_its_pinned_trace():
     for key, expected in reference.items():
         assert now[key].dtype == expected.dtype and now[key].shape == expected.shape, key
         if expected.dtype.kind == "f" and expected.size:
-            # rounding differences of a rewritten computation, relative to the column's scale
-            scale = 1.0 + np.nanmax(np.abs(expected), initial=0.0)
-            np.testing.assert_allclose(_comparable(key, now[key]), _comparable(key, expected), rtol=0, atol=1e-12 * scale, err_msg=key)
+            # one grid step: a value next to a rounding boundary may land on either side of it
+            np.testing.assert_allclose(_comparable(key, now[key]), _comparable(key, expected), rtol=0,
+                                       atol=1.5 * _grid(expected), err_msg=key)
         else:
             np.testing.assert_array_equal(now[key], expected, err_msg=key)
 
@@ -479,3 +499,96 @@ def test_trace_poses_of_the_float_path_match_true_pose():
     for key in ("position_error_m", "rotation_error_deg", "command", "feature_error_px"):
         np.testing.assert_array_equal(traces[0][key], traces[1][key], err_msg=key)
     assert traces[0]["position_error_m"][-1] < traces[0]["position_error_m"][0]
+
+
+# ------------------------------------------------------------- the runaway rule
+class _ConstantTwist:
+    """Commands the same twist every step (a law that has lost its way), logging ``saturated``."""
+
+    command_kind = CommandKind.EE_TWIST
+
+    def __init__(self, twist, saturated=lambda t: False):
+        self.twist, self.saturated = np.asarray(twist, float), saturated
+
+    def initial_state(self, obs, joints):
+        return None
+
+    def step(self, state, obs, joints, t, dt):
+        from stereo6d.runner import ControlOutput
+
+        return ControlOutput(self.twist, None, {"saturated": bool(self.saturated(t))})
+
+
+def _runaway_plant():
+    """The ideal eye-to-hand plant starting at its goal (the lowest feature error is 0)."""
+    from stereo6d.bench import ideal_eye_to_hand_setup
+    from stereo6d.plants import FreeFlyingEndEffector
+
+    plant, _, T_desired = ideal_eye_to_hand_setup()
+    return FreeFlyingEndEffector(plant.rig, plant.T_b_cl, plant.P_ee, T_desired), T_desired
+
+
+def test_a_growing_error_is_stopped_after_runaway_s():
+    from stereo6d.runner import RUNAWAY_GROWTH, RUNAWAY_MARGIN_PX, Status
+
+    plant, T_desired = _runaway_plant()
+    settings = LoopSettings(0.01, 500, feature_tolerance_px=None, on_features_lost="continue", runaway_s=0.3)
+    result = run(plant, _ConstantTwist([0.02, 0.0, 0.0, 0.0, 0.0, 0.0]), settings,
+                 desired=plant.features_at(T_desired), T_desired=T_desired)
+    assert result.status is Status.RUNAWAY and "growing" in result.message
+    err, t = result.trace["feature_error_px"], result.trace["t"]
+    growing = err > RUNAWAY_GROWTH * np.minimum.accumulate(err) + RUNAWAY_MARGIN_PX
+    first = t[np.argmax(growing)]
+    assert t[-1] - first == pytest.approx(0.3, abs=0.011)  # stopped 0.3 s after the growth began
+    assert growing.any() and result.steps < 500
+
+
+def test_saturated_torques_are_stopped_only_when_they_last():
+    from stereo6d.runner import Status
+
+    plant, T_desired = _runaway_plant()
+    settings = LoopSettings(0.01, 200, feature_tolerance_px=None, on_features_lost="continue", runaway_s=0.2)
+    still = [0.0] * 6
+    lasting = run(plant, _ConstantTwist(still, lambda t: t >= 0.5), settings)
+    assert lasting.status is Status.RUNAWAY and "saturated" in lasting.message
+    assert lasting.trace["t"][-1] == pytest.approx(0.7, abs=1e-9)
+    plant, _ = _runaway_plant()
+    flickering = run(plant, _ConstantTwist(still, lambda t: round(t / 0.01) % 10 != 0), settings)  # breaks every 0.1 s
+    assert flickering.status is Status.COMPLETED and flickering.steps == 200
+
+
+def test_a_converging_loop_is_not_a_runaway():
+    from stereo6d.bench import ideal_eye_to_hand_setup
+    from stereo6d.runner import Status
+
+    results = []
+    for runaway_s in (None, 0.05):
+        plant, controller, T_desired = ideal_eye_to_hand_setup()
+        settings = LoopSettings(0.004, 3000, vision_period=0.03, feature_tolerance_px=0.5, runaway_s=runaway_s)
+        results.append(run(plant, controller, settings, desired=plant.features_at(T_desired), T_desired=T_desired))
+    assert results[0].status is results[1].status is Status.CONVERGED
+    assert results[0].steps == results[1].steps
+    with pytest.raises(ConfigError, match="runaway_s"):
+        LoopSettings(0.01, 10, runaway_s=0.0)
+
+
+def test_a_run_never_ends_much_further_from_its_goal_than_it_started():
+    from stereo6d.runner import Status
+
+    plant, T_desired = _runaway_plant()
+    start = se3.make_T(np.eye(3), [0.02, 0.0, 0.0]) @ T_desired
+    from stereo6d.plants import FreeFlyingEndEffector
+
+    for twist, bound, what in (([0.05, 0.0, 0.0, 0.0, 0.0, 0.0], {"max_error_growth_m": 0.03}, "position error"),
+                               ([0.0] * 5 + [0.5], {"max_error_growth_deg": 10.0}, "rotation error")):
+        plant = FreeFlyingEndEffector(plant.rig, plant.T_b_cl, plant.P_ee, start)
+        settings = LoopSettings(0.01, 500, feature_tolerance_px=None, on_features_lost="continue", **bound)
+        result = run(plant, _ConstantTwist(twist), settings, T_desired=T_desired)
+        assert result.status is Status.RUNAWAY and what in result.message
+        dp, dr = result.trace["position_error_m"], result.trace["rotation_error_deg"]
+        growth = dp - dp[0] if "m" in next(iter(bound)).split("_")[-1] else dr - dr[0]
+        limit = next(iter(bound.values()))
+        # stopped at the first step beyond the bound: the step before was inside it
+        assert growth[-1] > limit >= growth[-2]
+    with pytest.raises(ConfigError, match="T_desired"):
+        run(plant, _ConstantTwist([0.0] * 6), LoopSettings(0.01, 5, max_error_growth_m=0.1))

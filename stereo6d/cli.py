@@ -250,7 +250,7 @@ METHOD_HELP = ("a built-in method (ibvs, ibvs-est, ibvs-mean, ibvs-partitioned, 
 def _cmd_benchmark(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from stereo6d.benchmark import benchmark_config, forget_finished, rerun_reasons
+    from stereo6d.benchmark import benchmark_config, forget_finished, rerun_reasons, trials_csv_name
     from stereo6d.errors import ConfigError
     from stereo6d.experiment import parse_assignment, run_experiment
 
@@ -296,6 +296,12 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     print((out / "benchmark.md").read_text(), end="")
     print(f"benchmark: {summary['status']} in {summary['wall_time_s']:.1f} s; table {out / 'benchmark.md'}, "
           f"{out / 'benchmark.csv'}; {len(files)} figure files in {out / 'figures'}", file=sys.stderr)
+    for suite, s in summary["metrics"]["suites"].items():  # a bug rather than a control failure: said aloud
+        n = s["methods"][args.method]["failures"].get("invalid_command", 0)
+        if n:
+            print(f"benchmark: {args.method} gave an invalid command (non-finite, or beyond stereo6d.runner.MAX_COMMAND) on "
+                  f"{n} of {s['n_cases']} cases of {suite}: see the message column of "
+                  f"{out / trials_csv_name(suite, args.method)}", file=sys.stderr)
     return _study_exit_code(summary)
 
 

@@ -96,6 +96,13 @@ def test_failure_classes(laws, suite_file, tmp_path):
     assert rows["bad_laws:nan"]["failures"]["diverged"] == 0 and rows["bad_laws:huge"]["failures"]["features_lost"] == 0
 
 
+def test_invalid_commands_of_the_method_under_test_are_said_aloud(laws, suite_file, tmp_path, capsys):
+    assert main(["benchmark", "--method", "bad_laws:huge", "--baselines", "6d", "--suites", str(suite_file), "--out",
+                 str(tmp_path / "h"), "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert "bad_laws:huge gave an invalid command (non-finite, or beyond stereo6d.runner.MAX_COMMAND) on 4 of 4 cases of small_v1" in err
+
+
 def test_a_method_that_raises_fails_the_run_after_writing_its_error_rows(laws, suite_file, tmp_path):
     from stereo6d.errors import MethodError
     from stereo6d.experiment import run_experiment

@@ -685,7 +685,8 @@ def case_trial_set(suite: str, case_id: str, method: str, *, gain: float | None 
     Raises
     ------
     ConfigError
-        An unknown suite or case id (with the nearest names).
+        An unknown suite or case id (with the nearest names), named by the command line's flags
+        ``--suite`` and ``--case``.
     """
     from stereo6d.experiment import load_config
 
@@ -698,12 +699,12 @@ def case_trial_set(suite: str, case_id: str, method: str, *, gain: float | None 
     elif suite in stems:
         file = f"{suite}.json"
     else:
-        raise ConfigError(f"suite: expected a benchmark suite {sorted(config['suites'])}, a shipped suite {stems} or a .json "
+        raise ConfigError(f"--suite: expected a benchmark suite {sorted(config['suites'])}, a shipped suite {stems} or a .json "
                           f"suite file, found {suite!r}{plugins.did_you_mean(suite, [*config['suites'], *stems])}")
     cases = {c["id"]: c for c in load_suite(file)["cases"]}
     if case_id not in cases:
         ids = list(cases)
-        raise ConfigError(f"case: expected a case id of {Path(file).name} ({len(ids)} cases, {ids[0]} ... {ids[-1]}), "
+        raise ConfigError(f"--case: expected a case id of {Path(file).name} ({len(ids)} cases, {ids[0]} ... {ids[-1]}), "
                           f"found {case_id!r}{plugins.did_you_mean(case_id, ids)}")
     case = cases[case_id]
     table = config["methods"]

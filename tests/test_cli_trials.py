@@ -78,8 +78,9 @@ def test_a_suite_file_given_as_trials_and_unknown_cases_are_refused_with_the_way
     for argv, message in (
         (["--trials", str(SUITES_DIR / "e2_v1.json")], "found a suite file (its 'cases' are trial sets): replay one case with "
                                                        "stereo6d trials run --suite FILE --case ID"),
-        (["--suite", "e2", "--case", "mc999"], "case: expected a case id of e2_v1.json (120 cases, mc0000 ... mc0119), found 'mc999'"),
-        (["--suite", "e2v1", "--case", "mc0000"], "(did you mean 'e2_v1' or 'e2'?)"),
+        (["--suite", "e2", "--case", "mc999"], "--case: expected a case id of e2_v1.json (120 cases, mc0000 ... mc0119), found 'mc999'"),
+        (["--suite", "e2v1", "--case", "mc0000"], "--suite: expected a benchmark suite"),
+        (["--suite", "e2v1", "--case", "mc0000"], "found 'e2v1' (did you mean 'e2_v1' or 'e2'?)"),
         (["--suite", "e2"], "expected either --trials FILE or --suite SUITE --case ID"),
         (["--suite", "e2", "--case", "mc0000", "--option", "gain=0.03"], "--option gain: the gain is not a method option"),
     ):

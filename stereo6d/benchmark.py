@@ -756,7 +756,7 @@ def benchmark_config(method: str, *, gain: float | None = None, options: Mapping
     table = config["methods"]
     unknown = [b for b in (baselines or ()) if b not in table]
     if unknown:
-        raise ConfigError(f"baselines: expected keys of the built-in table {sorted(table)}, found {unknown}")
+        raise ConfigError(f"--baselines: expected keys of the built-in table {sorted(table)}, found {unknown}")
     kept = {k: v for k, v in table.items() if baselines is None or k in baselines}
     if baselines is not None:
         config["rendered"]["methods"] = {k: v for k, v in config["rendered"]["methods"].items() if k in baselines}
@@ -773,7 +773,7 @@ def benchmark_config(method: str, *, gain: float | None = None, options: Mapping
             elif name.endswith(".json"):
                 chosen[Path(name).stem] = {"file": str(Path(name).resolve()), "cases_per_group": 0}
             else:
-                raise ConfigError(f"suites: expected keys of [suites] {sorted(config['suites'])} or .json suite files, found {name!r}")
+                raise ConfigError(f"--suites: expected keys of [suites] {sorted(config['suites'])} or .json suite files, found {name!r}")
         config["suites"] = chosen
     config["benchmark"]["identity"] = identities(config)
     return config

@@ -195,7 +195,7 @@ def test_benchmark_command_refuses_bad_methods_cleanly(laws, tmp_path, capsys, s
         (["--method", "bad_laws:absent"], "has no attribute 'absent'"),
         (["--method", "bad_laws:camera"], "methods.bad_laws:camera on suite 'small_v1' (case g5_000): method 'bad_laws:camera': "
                                           "expected command_kind 'ee_twist' (what the plant takes), found 'camera_twist'"),
-        (["--method", "6d", "--baselines", "7d"], "baselines: expected keys of the built-in table"),
+        (["--method", "6d", "--baselines", "7d"], "--baselines: expected keys of the built-in table"),
         (["--method", "6d", "--suites", "e3"], "or .json suite files, found 'e3'"),
         (["--method", "6d", "--suites", "absent.json"], "absent.json to exist"),
         (["--method", "bad_laws:still", "--option", "x"], "--option 'x': expected KEY=VALUE"),

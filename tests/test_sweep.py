@@ -232,8 +232,19 @@ def test_a_sweep_killed_hard_resumes_with_every_finished_trial_and_reruns_damage
     assert [(r["id"], r["result"]) for r in json.loads((out / "results.json").read_text())] == fresh
 
 
-def test_ray_gives_the_results_of_local_processes(tmp_path):
-    pytest.importorskip("ray")
+@pytest.fixture
+def ray_session():
+    """One local Ray instance for a test's sweeps (each would otherwise start and stop its own)."""
+    ray = pytest.importorskip("ray")
+    from stereo6d.sweep import connect_ray
+
+    session = connect_ray(SweepSettings(workers=2, backend="ray"))
+    yield session
+    if session["started"]:
+        ray.shutdown()
+
+
+def test_ray_gives_the_results_of_local_processes(tmp_path, ray_session):
     config = load_config(_write_config(tmp_path, n=4))
     local = run_sweep(config, ResultsDir(tmp_path / "local"), settings=SweepSettings(workers=2))
     on_ray = run_sweep(config, ResultsDir(tmp_path / "ray"), settings=SweepSettings(workers=2, backend="ray"))

@@ -113,6 +113,7 @@ RENDERED = schema.obj(
         "runaway_s": schema.number(gt=0, default=0.5),
         "max_error_growth_m": schema.number(gt=0, default=0.08),
         "max_error_growth_deg": schema.number(gt=0, default=25.0),
+        "max_joint_speed_scale": schema.number(gt=0, default=1.2),
         "theta_scale": schema.number(gt=0),
         "trials": schema.obj({}, extra=True, default={}),
         "methods": named_tables(METHOD_TABLE),
@@ -310,7 +311,8 @@ def rendered_trial(config: Mapping, trial: Mapping, rng: np.random.Generator) ->
     method is its registry controller at velocity level (``EE_TWIST``), regulating onto the goal
     taught by showing. Every run of a trial lasts the plan plus ``rendered.settle_s``, at least
     ``rendered.duration_s``, under the runaway rules (``rendered.runaway_s``; a run is stopped when its
-    errors grow by ``rendered.max_error_growth_m`` or ``_deg``, so none wanders off).
+    errors grow by ``rendered.max_error_growth_m`` or ``_deg``, so none wanders off, or a joint moves
+    faster than ``rendered.max_joint_speed_scale`` times its velocity limit).
 
     Returns ``{"methods": {name: row}, "plan_s", "duration_s"}``; a row has ``status``, ``message``,
     ``success`` (converged in the image, final feature error below ``rendered.success_feature_px``,
@@ -352,7 +354,8 @@ def rendered_trial(config: Mapping, trial: Mapping, rng: np.random.Generator) ->
     duration = max(float(r["duration_s"]), plan.duration + float(r["settle_s"]))
     settings = LoopSettings(control_period=dt, vision_period=float(r["vision_period_s"]), max_steps=round(duration / dt),
                             feature_tolerance_px=None, on_features_lost="continue", runaway_s=float(r["runaway_s"]),
-                            max_error_growth_m=float(r["max_error_growth_m"]), max_error_growth_deg=float(r["max_error_growth_deg"]))
+                            max_error_growth_m=float(r["max_error_growth_m"]), max_error_growth_deg=float(r["max_error_growth_deg"]),
+                            max_joint_speed=float(r["max_joint_speed_scale"]) * plant.dynamics.v_max)
     rows = {}
     for name, m in r["methods"].items():
         torque = m["method"] == "6d-smc"

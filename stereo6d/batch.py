@@ -456,7 +456,8 @@ def run_batch(plant: EndEffectorBatch, law, settings: LoopSettings, uv_desired: 
     """
     if settings.latency_frames != 0 or (settings.vision_period is not None and settings.vision_period > settings.control_period):
         raise ConfigError("batch: expected vision at every control step without latency")
-    if (settings.runaway_s, settings.max_error_growth_m, settings.max_error_growth_deg) != (None, None, None):
+    if (settings.runaway_s, settings.max_error_growth_m, settings.max_error_growth_deg) != (None, None, None) or (
+            settings.max_joint_speed is not None):
         raise ConfigError("batch: expected no runaway rules (runaway_s, max_error_growth_m/_deg), which the batched loop "
                           "does not apply")
     B, dt, factor, tol = plant.n, settings.control_period, settings.divergence_factor, settings.feature_tolerance_px

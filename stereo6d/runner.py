@@ -123,6 +123,10 @@ class LoopSettings:
         or the simulator's pose) exceeds its initial value by ``max_error_growth_m``, or its
         rotation error by ``max_error_growth_deg``: a run never ends much further from its goal
         than it started. None: no such bound.
+    max_joint_speed : float or (n,) or None, rad/s
+        RUNAWAY as soon as a joint of the plant (one with joints) moves faster than this, as an
+        arm's own overspeed stop does; checked every step, so that a light wrist that a saturated
+        torque spins up is caught within a step. None: no such bound.
     """
 
     control_period: float
@@ -136,6 +140,7 @@ class LoopSettings:
     runaway_s: float | None = None
     max_error_growth_m: float | None = None
     max_error_growth_deg: float | None = None
+    max_joint_speed: float | np.ndarray | None = None
 
     def __post_init__(self) -> None:
         for name in ("max_error_growth_m", "max_error_growth_deg"):
@@ -338,6 +343,9 @@ def run(
     initial_depth = _mean(depths_of()) if depths_of is not None else float("nan")
     status, message, was_visible = Status.MAX_STEPS, "", True
     runaway = _Runaway(settings.runaway_s) if settings.runaway_s is not None else None
+    speed_limit = None if settings.max_joint_speed is None else np.asarray(settings.max_joint_speed, float)
+    if speed_limit is not None and joints is None:
+        raise ConfigError("max_joint_speed: expected a plant with joints")
     growth = None
     if settings.max_error_growth_m is not None or settings.max_error_growth_deg is not None:
         if T_desired is None:
@@ -378,6 +386,8 @@ def run(
             logged = plant_log() if plant_log is not None else None
             if stop is None and growth is not None:
                 stop = growth.check(pose)
+            if stop is None and speed_limit is not None:
+                stop = _overspeed(joint_state(), speed_limit)
             if stop is not None:
                 status, message = stop
                 record(t, err, visible, fresh, pose, logged, None)
@@ -564,6 +574,15 @@ class _Runaway:
         if t - self.saturated_since >= self.runaway_s - 1e-9:
             return Status.RUNAWAY, f"torques saturated for {t - self.saturated_since:.3g} s"
         return None
+
+
+def _overspeed(joints: JointState, limit: np.ndarray) -> tuple[Status, str] | None:
+    """RUNAWAY when a joint moves faster than its limit (:attr:`LoopSettings.max_joint_speed`)."""
+    over = np.abs(joints.dq) > limit
+    if not np.any(over):
+        return None
+    i = int(np.argmax(np.abs(joints.dq) - limit))
+    return Status.RUNAWAY, f"joint {i} at {abs(joints.dq[i]):.3g} rad/s beyond its speed limit {np.broadcast_to(limit, over.shape)[i]:.3g} rad/s"
 
 
 class _ErrorGrowth:

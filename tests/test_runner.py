@@ -592,3 +592,36 @@ def test_a_run_never_ends_much_further_from_its_goal_than_it_started():
         assert growth[-1] > limit >= growth[-2]
     with pytest.raises(ConfigError, match="T_desired"):
         run(plant, _ConstantTwist([0.0] * 6), LoopSettings(0.01, 5, max_error_growth_m=0.1))
+
+
+def test_a_joint_beyond_its_speed_limit_is_stopped_within_a_step():
+    from stereo6d.dynamics import default_xarm6_urdf, load_arm
+    from stereo6d.plants import FreeFlyingEndEffector
+    from stereo6d.stereo import StereoRig
+
+    class WristTorque:  # a saturated torque on the light wrist: it spins up within milliseconds
+        command_kind = CommandKind.JOINT_TORQUE
+
+        def initial_state(self, obs, joints):
+            return None
+
+        def step(self, state, obs, joints, t, dt):
+            return ControlOutput(np.r_[arm.gravity(joints.q)[:5], 0.02], None, {})
+
+    q0 = np.array([0.2, -0.5, -1.3, 0.3, 1.2, 0.2])
+    arm = load_arm(default_xarm6_urdf(), np.eye(4))
+    rig = StereoRig.rectified(PinholeCamera(800.0, 800.0, 319.5, 239.5, 640, 480), 0.12)
+    P_ee = 0.04 * np.array([[1.0, 1.0, 0.0], [-1.0, 1.0, 0.0], [-1.0, -1.0, 0.0], [1.0, -1.0, 0.0]])
+    T_b_cl = se3.look_at([1.2, -0.3, 0.6], [0.35, 0.0, 0.5])
+    limit = 3.0
+    for max_joint_speed in (limit, None):
+        plant = _TorqueArm(arm, q0, FreeFlyingEndEffector(rig, T_b_cl, P_ee, arm.marker_pose(q0)))
+        settings = LoopSettings(0.004, 100, feature_tolerance_px=None, on_features_lost="continue", max_joint_speed=max_joint_speed)
+        result = run(plant, WristTorque(), settings)
+        if max_joint_speed is None:
+            assert result.status is Status.COMPLETED and abs(plant.dq[5]) > 10 * limit
+        else:
+            assert result.status is Status.RUNAWAY and "joint 5" in result.message and "speed limit" in result.message
+            # caught at the first step beyond the limit: one 4 ms step of this acceleration (about
+            # 250 rad/s^2, 1 rad/s a step) past it at most
+            assert limit < abs(plant.dq[5]) < limit + 1.5 and result.steps < 100

@@ -1,25 +1,32 @@
-"""E8: a robustness map of the rig motions the 6D sliding-mode torque law survives, with the rig
-orientation assumed at the start or estimated online from the end-effector marker
-(``SlidingModeGains.rig_rotation``), on the rendered PyBullet arm (E5's scene).
+"""E8: a robustness map of the rig motions the 6D sliding-mode torque law survives, on the rendered
+PyBullet arm (E5's scene), in three variants (:data:`VARIANTS`, gains in ``[variants]``):
+``assumed``, the paper's law (the model rate in the surface, ``J_img_hat`` on the nominal rig
+orientation: the law the 90 deg bound ``Q + Q^T > 0`` is about); ``assumed-measured``, the
+measured-rate surface (:class:`stereo6d.estimation.VisualRateObserver`) on the nominal rig
+orientation; ``estimated``, the rig orientation estimated online from the end-effector marker
+(``SlidingModeGains.rig_rotation``).
 
 Each run (one sweep trial, :func:`run_trial`): the task of E5 (the end-effector's pose relative to
 the target, taught by showing) with a static or moving target, and one rig motion of a family of
 ``[motions]`` (:mod:`sim.rig_motion`): a hand move of the whole rig (rotation about a random axis
 through the pivot, translation in a random direction, both drawn so that the workspace stays in
 view), a constant-rate drift, a tremor, the right camera turned alone, or a zoom of the left camera.
-Its outcome (:func:`stereo6d.robustness.run_outcome`, ground truth): success (position and rotation
-errors below ``success`` at the end, the markers never lost longer than ``success.max_lost_s``),
+What a seed changes is that draw (``draw_seed``: the move's rotation axis and translation
+direction, the tremor's direction, the right camera's turn axis); the rendering and the plant are
+deterministic, and a zoom draws nothing. Its outcome (:func:`stereo6d.robustness.run_outcome`,
+ground truth): success (the run completed, position and rotation errors below ``success`` over the
+whole final ``success.window_s``, the markers never lost longer than ``success.max_lost_s``),
 recovery time (from the end of the motion; for drifts and tremors, which last to the end, from its
 start), peak errors from the start of the motion.
 
 Metrics: ``cells`` (:func:`stereo6d.robustness.cells` over ``CELL_KEYS``: ``variant``, ``motion``,
 ``kind``, ``rig_rotation_deg``, ``rig_translation_m``, ``duration_s``, ``zoom_factor``, ``target``,
-then ``n``, ``success_rate``, ``median_recovery_s``, ``peak_error_mm``, ``median_peak_error_mm``,
-``n_lost``), ``bound`` (per variant, success rates of the ``move`` runs below and above 90 deg),
-``n_runs`` (fewer than ``n_runs_planned`` when reported with ``sweep.finished_only``),
-``trial_wall_time_s`` and ``runs_per_hour_per_worker``, and ``worst`` (per variant, the
-run with the largest peak position error, re-run to save its image trajectories in
-``traces/worst_<variant>.npz``).
+then ``n``, ``success_rate``, ``success_ci95`` (Wilson), ``median_recovery_s``, ``peak_error_mm``,
+``median_peak_error_mm``, ``n_lost``), ``bound`` (per variant, success rates and their Wilson
+intervals of the plain ``[motions.move]`` runs below and above 90 deg), ``n_runs`` (fewer than
+``n_runs_planned`` when reported with ``sweep.finished_only``), ``trial_wall_time_s`` and
+``runs_per_hour_per_worker``, and ``worst`` (per variant, the run with the largest peak position
+error, re-run to save its image trajectories in ``traces/worst_<variant>.npz``).
 """
 
 from __future__ import annotations
@@ -34,7 +41,7 @@ from stereo6d.control.sliding_mode import GAINS_TABLE, SlidingModeController, Sl
 from stereo6d.detection import TARGET_COLOURS_RGB
 from stereo6d.errors import ConfigError
 from stereo6d.experiment import SWEEP, GroundTruthLog, Progress, ResultsDir, named_tables
-from stereo6d.robustness import SuccessCriteria, cells, run_outcome
+from stereo6d.robustness import SuccessCriteria, cells, run_outcome, wilson_interval
 from stereo6d.runner import LoopSettings
 from stereo6d.sweep import run_sweep
 from stereo6d.target_tracking import TargetTracker, TrackingController, relative_pose_errors
@@ -43,7 +50,10 @@ from stereo6d.visual_space import VisualSpace, rig_orientation_errors
 from sim.plant import MAX_SUPERSAMPLING
 
 KINDS = ("move", "drift", "tremor", "right_camera", "zoom")
-VARIANTS = ("assumed", "estimated")
+#: ``assumed``: the paper's law (model rate, the nominal rig orientation), which the 90 deg bound is
+#: about; ``assumed-measured``: the measured-rate surface on the nominal rig orientation;
+#: ``estimated``: the rig orientation estimated online (each variant's gains in ``[variants]``).
+VARIANTS = ("assumed", "assumed-measured", "estimated")
 TARGETS = ("static", "line")
 
 #: The trial fields a cell is made of (the summary's ``cells`` carry them).
@@ -95,7 +105,7 @@ CONFIG_SCHEMA = {
     "gains": GAINS_TABLE,
     "variants": schema.obj({v: GAINS_TABLE for v in VARIANTS}),
     "success": schema.obj({"position_mm": schema.number(gt=0), "rotation_deg": schema.number(gt=0),
-                           "max_lost_s": schema.number(gt=0)}),
+                           "max_lost_s": schema.number(gt=0), "window_s": schema.number(gt=0, default=0.5)}),
     "view": schema.obj({
         "margin_px": schema.number(ge=0),
         "depth_m": schema.array((2,)),
@@ -107,8 +117,13 @@ CONFIG_SCHEMA = {
 
 
 def validate_config(config: dict) -> None:
-    """``scene.only`` names motions; the gains of both variants exist."""
-    selected_motions(config)
+    """``scene.only`` names motions; the gains of every variant exist; the final window of the
+    success criteria lies after the end of every motion that ends (``settle_s``)."""
+    window = float(config["success"].get("window_s", 0.5))
+    for name, m in selected_motions(config).items():
+        if m["kind"] not in ("drift", "tremor") and window > float(m["settle_s"]):
+            raise ConfigError(f"success.window_s: expected at most motions.{name}.settle_s = {m['settle_s']} s "
+                              f"(the window would reach into the motion), got {window} s")
     for variant in VARIANTS:
         controller_gains(config, variant)
 
@@ -131,7 +146,9 @@ def trials(config: dict, rng: np.random.Generator) -> list[dict]:
     """One trial per motion table, combination of its lists, target, seed and variant, seed by seed
     (every cell's first seed before any cell's second: a sweep stopped early has covered every cell).
     The random draws of a motion (``draw_seed``) depend on the study seed and the motion's parameters
-    only, so both variants and both targets meet the same draw where the view allows it."""
+    only, so all variants and both targets meet the same draw where the view allows it. A cell
+    whose motion draws nothing (a zoom, or neither rotation nor translation) runs its first seed
+    only: the others would repeat it exactly."""
     seed = int(config["experiment"]["seed"])
     motions = selected_motions(config)
     out = []
@@ -140,6 +157,8 @@ def trials(config: dict, rng: np.random.Generator) -> list[dict]:
             if k >= int(m["seeds"]):
                 continue
             for rot, tr, dur, zoom in itertools.product(m["rig_rotation_deg"], m["rig_translation_m"], m["duration_s"], m["zoom_factor"]):
+                if k > 0 and (m["kind"] == "zoom" or rot == 0 and tr == 0):
+                    continue
                 group = f"{name}-r{rot:g}-t{tr:g}-d{dur:g}-z{zoom:g}-s{k}"
                 draw_seed = int(np.random.SeedSequence([seed, zlib.crc32(group.encode())]).generate_state(1)[0])
                 for target, variant in itertools.product(m["targets"], VARIANTS):
@@ -245,8 +264,9 @@ def simulate(config: dict, trial: dict) -> tuple[dict, dict]:
     # every point of both markers in both views (the detections are NaN where not visible)
     measured = np.asarray(tr["all_visible"], bool) & np.isfinite(tr["uv_target"]).all(axis=(1, 2, 3))
     continuous = trial["kind"] in ("drift", "tremor")
-    criteria = SuccessCriteria(1e-3 * float(config["success"]["position_mm"]), np.radians(float(config["success"]["rotation_deg"])),
-                               float(config["success"]["max_lost_s"]))
+    ok = config["success"]
+    criteria = SuccessCriteria(1e-3 * float(ok["position_mm"]), np.radians(float(ok["rotation_deg"])), float(ok["max_lost_s"]),
+                               float(ok.get("window_s", 0.5)))
     outcome = run_outcome(t, dp, dr, measured, t_rig, criteria, t_recovered_from=t_rig if continuous else t_rig + duration,
                           completed=result.steps == settings.max_steps)
     T0, T1 = tr["T_b_cl"][0], tr["T_b_cl"][-1]
@@ -270,6 +290,22 @@ def run_trial(config: dict, trial: dict, rng: np.random.Generator) -> dict:
     return simulate(config, trial)[0]
 
 
+def bound_rates(runs: list[dict]) -> dict:
+    """Per variant, the success rates of the plain moves (``motion == "move"``: the
+    ``[motions.move]`` grid, not its other durations) below and above 90 deg of rig rotation, their
+    numbers of runs and Wilson 95 % intervals (None where no run)."""
+    bound = {}
+    for variant in VARIANTS:
+        moves = [r for r in runs if r["variant"] == variant and r["motion"] == "move"]
+        sides = {"below": [bool(r["success"]) for r in moves if r["rig_rotation_deg"] < 90.0],
+                 "above": [bool(r["success"]) for r in moves if r["rig_rotation_deg"] > 90.0]}
+        bound[variant] = {}
+        for side, ok in sides.items():
+            bound[variant].update({f"success_rate_{side}_90_deg": sum(ok) / len(ok) if ok else None, f"n_{side}": len(ok),
+                                   f"success_ci95_{side}_90_deg": list(wilson_interval(sum(ok), len(ok))) if ok else None})
+    return bound
+
+
 def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progress) -> dict:
     planned = trials(config, rng)
     records = run_sweep(config, out, trials=planned, progress=progress)
@@ -279,15 +315,7 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
     wall = float(sum(r["wall_time_s"] for r in records))
     metrics = {"cells": cells(runs, CELL_KEYS), "n_runs": len(runs), "n_runs_planned": len(planned), "trial_wall_time_s": wall,
                "runs_per_hour_per_worker": 3600.0 * len(runs) / wall if wall > 0 else None}
-    bound = {}
-    for variant in VARIANTS:
-        moves = [r for r in runs if r["variant"] == variant and r["kind"] == "move"]
-        below = [r["success"] for r in moves if r["rig_rotation_deg"] < 90.0]
-        above = [r["success"] for r in moves if r["rig_rotation_deg"] > 90.0]
-        bound[variant] = {"success_rate_below_90_deg": float(np.mean(below)) if below else None,
-                          "success_rate_above_90_deg": float(np.mean(above)) if above else None,
-                          "n_below": len(below), "n_above": len(above)}
-    metrics["bound"] = bound
+    metrics["bound"] = bound = bound_rates(runs)
     out.metrics.update(metrics)
     worst = {}
     for variant in VARIANTS:

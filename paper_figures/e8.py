@@ -1,6 +1,7 @@
-"""E8 figures from saved results: success maps (rig rotation x translation) per variant and target with
-the 90 deg bound of the assumed rig orientation drawn, the median recovery time on the same grid, the
-success rates of the other rig motions, and the worst run's image trajectories per variant."""
+"""E8 figures from saved results: success maps (rig rotation x translation) per variant and target, each
+cell with its Wilson 95 % interval and number of runs, the 90 deg bound drawn on the variant it is
+about (``assumed``: the paper's law), the median recovery time on the same grid, the success rates of
+the other rig motions with their intervals, and the worst run's image trajectories per variant."""
 
 from __future__ import annotations
 
@@ -12,21 +13,46 @@ import numpy as np
 from paper_figures.common import COLORS, VIEW_NAMES, plot_image_trajectories, pyplot, save
 from stereo6d.experiment import load_trace
 
-#: The assumed rig orientation's bound [deg]: beyond it the law's ``J_img_hat`` turns the error away.
+#: The model-rate law's bound [deg] on the nominal rig orientation: beyond it ``Q + Q^T`` is not
+#: positive definite and ``J_img_hat`` turns the error away.
 BOUND_DEG = 90.0
+#: The variant the bound is about (the paper's law), and the order the variants are drawn in.
+BOUND_VARIANT = "assumed"
+VARIANT_ORDER = ("assumed", "assumed-measured", "estimated")
+
+
+def _variants(cells: list[dict]) -> list[str]:
+    names = {c["variant"] for c in cells}
+    return sorted(names, key=lambda v: (VARIANT_ORDER.index(v) if v in VARIANT_ORDER else len(VARIANT_ORDER), v))
 
 
 def _grid(cells: list[dict], variant: str, target: str, value: str):
-    """``(rotations, translations, values (n_translations, n_rotations))`` of the ``move`` family's
-    cells of one variant and target (NaN where no cell)."""
+    """``(rotations, translations, values (n_translations, n_rotations), cells)`` of the ``move``
+    family's cells of one variant and target (NaN, None where no cell)."""
     mine = [c for c in cells if c["motion"] == "move" and c["variant"] == variant and c["target"] == target]
     rot = sorted({c["rig_rotation_deg"] for c in mine})
     tr = sorted({c["rig_translation_m"] for c in mine})
     out = np.full((len(tr), len(rot)), np.nan)
+    where = np.full(out.shape, None, dtype=object)
     for c in mine:
         v = c[value]
-        out[tr.index(c["rig_translation_m"]), rot.index(c["rig_rotation_deg"])] = np.inf if v is None else v
-    return rot, tr, out
+        ij = tr.index(c["rig_translation_m"]), rot.index(c["rig_rotation_deg"])
+        out[ij] = np.inf if v is None else v
+        where[ij] = c
+    return rot, tr, out, where
+
+
+def cell_text(cell: dict | None, value: str, fmt: str) -> str:
+    """A map cell's label: the value (a dash when infinite), for success rates with the Wilson
+    interval, and the number of runs."""
+    if cell is None:
+        return ""
+    v = cell[value]
+    text = "-" if v is None or np.isinf(v) else fmt.format(v)
+    if value == "success_rate" and cell.get("success_ci95") is not None:
+        low, high = cell["success_ci95"]
+        text += f"\n[{low:.2f}, {high:.2f}]"
+    return text + f"\nn={cell['n']}"
 
 
 def _bound_x(rotations: list[float]) -> float | None:
@@ -38,10 +64,11 @@ def _bound_x(rotations: list[float]) -> float | None:
 
 def map_figure(cells: list[dict], value: str, stem: Path, title: str, label: str, vmax: float | None = None,
                fmt: str = "{:.2f}") -> list[Path]:
-    """One heat map per variant (columns) and target (rows) of a cell value over the ``move`` grid;
-    infinite values (never recovered) in grey, marked with a dash."""
+    """One heat map per variant (columns) and target (rows) of a cell value over the ``move`` grid,
+    each cell labelled by :func:`cell_text`; infinite values (never recovered) in grey, marked with
+    a dash; the 90 deg bound on :data:`BOUND_VARIANT`'s maps only."""
     plt = pyplot()
-    variants = sorted({c["variant"] for c in cells})
+    variants = _variants(cells)
     targets = sorted({c["target"] for c in cells if c["motion"] == "move"}, key=("static", "line").index)
     if not variants or not targets:
         return []
@@ -53,14 +80,13 @@ def map_figure(cells: list[dict], value: str, stem: Path, title: str, label: str
     for i, target in enumerate(targets):
         for j, variant in enumerate(variants):
             ax = axes[i, j]
-            rot, tr, grid = _grid(cells, variant, target, value)
+            rot, tr, grid, where = _grid(cells, variant, target, value)
             shown = np.ma.masked_invalid(grid)
             image = ax.imshow(shown, origin="lower", aspect="auto", cmap=cmap, vmin=0.0,
                               vmax=vmax if vmax is not None else np.nanmax(np.where(np.isfinite(grid), grid, np.nan), initial=1.0))
-            for (r, c), v in np.ndenumerate(grid):
-                text = "-" if np.isinf(v) else ("" if np.isnan(v) else fmt.format(v))
-                ax.text(c, r, text, ha="center", va="center", fontsize=7)
-            x = _bound_x(rot)
+            for (r, c), cell in np.ndenumerate(where):
+                ax.text(c, r, cell_text(cell, value, fmt), ha="center", va="center", fontsize=6)
+            x = _bound_x(rot) if variant == BOUND_VARIANT else None
             if x is not None:
                 ax.axvline(x, color="k", lw=1.5, ls="--")
                 ax.text(x, -0.45, " 90 deg", fontsize=7, va="bottom")
@@ -68,14 +94,15 @@ def map_figure(cells: list[dict], value: str, stem: Path, title: str, label: str
             ax.set_yticks(range(len(tr)), [f"{t:g}" for t in tr])
             ax.set_xlabel("rig rotation [deg]")
             ax.set_ylabel("rig translation [m]")
-            ax.set_title(f"rig {variant}, {target} target", fontsize=9)
+            ax.set_title(f"{variant}, {target} target", fontsize=9)
     fig.colorbar(image, ax=axes, label=label, shrink=0.8)
     fig.suptitle(title)
     return save(fig, stem)
 
 
 def other_motions_figure(cells: list[dict], stem: Path) -> list[Path]:
-    """Success rate of every cell outside the ``move`` grid, per variant."""
+    """Success rate of every cell outside the ``move`` grid, per variant, with its Wilson interval and
+    number of runs."""
     others = [c for c in cells if c["motion"] != "move"]
     if not others:
         return []
@@ -88,17 +115,23 @@ def other_motions_figure(cells: list[dict], stem: Path) -> list[Path]:
         return f"{c['motion']} {size} {c['duration_s']:g} s, {c['target']}"
 
     names = list(dict.fromkeys(label(c) for c in others))
-    variants = sorted({c["variant"] for c in others})
-    fig, ax = plt.subplots(figsize=(7.5, 0.28 * len(names) + 1.2))
+    variants = _variants(others)
+    fig, ax = plt.subplots(figsize=(7.5, 0.28 * len(variants) / 2 * len(names) + 1.2))
     height = 0.8 / len(variants)
     for j, variant in enumerate(variants):
-        rates = {label(c): c["success_rate"] for c in others if c["variant"] == variant}
+        mine = {label(c): c for c in others if c["variant"] == variant}
         y = np.arange(len(names)) + (j - (len(variants) - 1) / 2) * height
-        ax.barh(y, [rates.get(n, np.nan) for n in names], height=height, color=COLORS[j % len(COLORS)], label=f"rig {variant}")
+        rates = np.array([mine[n]["success_rate"] if n in mine else np.nan for n in names])
+        ci = np.array([mine[n].get("success_ci95") or [np.nan, np.nan] if n in mine else [np.nan, np.nan] for n in names])
+        ax.barh(y, rates, height=height, color=COLORS[j % len(COLORS)], label=variant,
+                xerr=np.abs(np.stack([rates - ci[:, 0], ci[:, 1] - rates])), error_kw={"lw": 0.6, "capsize": 1.5})
+        for yi, n in zip(y, names):
+            if n in mine:
+                ax.text(1.01, yi, f"n={mine[n]['n']}", va="center", fontsize=5, transform=ax.get_yaxis_transform())
     ax.set_yticks(range(len(names)), names, fontsize=7)
     ax.invert_yaxis()
     ax.set_xlim(0, 1)
-    ax.set_xlabel("success rate")
+    ax.set_xlabel("success rate (bars: Wilson 95 % interval)")
     ax.legend(fontsize=7, loc="lower right")
     ax.set_title("E8: durations, drift, tremor, one camera moved, zoom")
     fig.tight_layout()
@@ -128,7 +161,7 @@ def worst_figure(tr: dict, info: dict, variant: str, stem: Path) -> list[Path]:
     ax.set_ylabel("ground-truth task error")
     ax.legend(fontsize=7)
     outcome = "success" if info.get("success") else f"failed ({info.get('failure')})"
-    fig.suptitle(f"E8 worst run, rig {variant}: {info.get('id')} (peak {info.get('peak_error_mm', float('nan')):.0f} mm, {outcome})")
+    fig.suptitle(f"E8 worst run, {variant}: {info.get('id')} (peak {info.get('peak_error_mm', float('nan')):.0f} mm, {outcome})")
     fig.tight_layout()
     return save(fig, stem)
 
@@ -138,7 +171,7 @@ def make_figures(results_dir: Path, out_dir: Path) -> list[Path]:
     metrics = json.loads((results_dir / "summary.json").read_text())["metrics"]
     cells = metrics.get("cells", [])
     files = map_figure(cells, "success_rate", out_dir / "e8_success_maps",
-                       "E8: success rate of rig moves (dashed: the 90 deg bound of an assumed rig orientation)",
+                       "E8: success rate of rig moves [Wilson 95 %], n runs (dashed: the 90 deg bound of the paper's law)",
                        "success rate", vmax=1.0)
     files += map_figure(cells, "median_recovery_s", out_dir / "e8_recovery_maps",
                         "E8: median recovery time after the move (grey, -: half the runs or more never recovered)",

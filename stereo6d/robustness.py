@@ -1,11 +1,13 @@
 """Robustness maps: the outcome of one closed-loop run under a disturbance (success, recovery time,
 peak error, longest loss of the markers) and the cells that gather many such runs.
 
-A run succeeds when, at its last sample, the ground-truth task errors are below the criteria's
-position and rotation thresholds and the markers were never unmeasured for longer than
-``max_lost_s``. Its recovery time is the time after the disturbance from which both errors stay
-below their thresholds to the end (:func:`stereo6d.target_tracking.recovery_time` of the larger of
-the two normalised errors).
+A run succeeds when it lasted to its planned end, the ground-truth task errors stayed below the
+criteria's position and rotation thresholds at every sample of its final ``window_s`` (a ringing
+run is not judged by the phase of its last sample), and the markers were never unmeasured for
+longer than ``max_lost_s``. Its recovery time is the time after the disturbance from which both
+errors stay below their thresholds to the end (:func:`stereo6d.target_tracking.recovery_time` of
+the larger of the two normalised errors), infinite unless they stay below over the whole final
+window. Cells give each success rate with its Wilson score interval (:func:`wilson_interval`).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from stereo6d.errors import ConfigError, ShapeError
 from stereo6d.target_tracking import recovery_time
 
 #: Why a run failed: stopped before its end (the loop's verdict), the markers unmeasured too long, or
-#: the task error above a threshold at the end.
+#: the task error above a threshold in the final window.
 STOPPED, LOST, ERROR = "stopped", "lost", "error"
 
 
@@ -35,14 +37,17 @@ class SuccessCriteria:
     rotation_rad : float, rad
     max_lost_s : float, s
         Longest time the markers may go unmeasured.
+    window_s : float, s
+        The final window over which both errors must stay below their thresholds.
     """
 
     position_m: float = 0.002
     rotation_rad: float = math.radians(1.0)
     max_lost_s: float = 0.5
+    window_s: float = 0.5
 
     def __post_init__(self) -> None:
-        for name in ("position_m", "rotation_rad", "max_lost_s"):
+        for name in ("position_m", "rotation_rad", "max_lost_s", "window_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ConfigError(f"SuccessCriteria.{name}: expected a finite value > 0, got {value}")
@@ -93,8 +98,14 @@ def run_outcome(t: np.ndarray, position_error_m: np.ndarray, rotation_error_rad:
     -------
     dict
         ``success`` (bool), ``failure`` (None, :data:`STOPPED`, :data:`LOST` or :data:`ERROR`), ``recovery_s`` [s] (inf
-        when the errors end above a threshold), ``peak_error_mm``, ``peak_error_deg`` (from
-        ``t_from`` on), ``final_error_mm``, ``final_error_deg``, ``longest_lost_s`` [s].
+        when the errors do not stay below the thresholds over the whole final window, or the run
+        stopped), ``peak_error_mm``, ``peak_error_deg`` (from ``t_from`` on), ``final_error_mm``,
+        ``final_error_deg``, ``longest_lost_s`` [s].
+
+    Raises
+    ------
+    ConfigError
+        ``t_from`` after the last sample, or the record shorter than the final window.
     """
     t = as_array(t, "t", (None,))
     dp = as_array(position_error_m, "position_error_m", t.shape)
@@ -102,26 +113,73 @@ def run_outcome(t: np.ndarray, position_error_m: np.ndarray, rotation_error_rad:
     after = t >= t_from
     if not np.any(after):
         raise ConfigError(f"run_outcome: t_from = {t_from} s is after the last sample ({t[-1]} s)")
+    t_window = t[-1] - criteria.window_s
+    if t_window < t[0]:
+        raise ConfigError(f"run_outcome: the record ({t[-1] - t[0]} s) is shorter than the final window "
+                          f"window_s = {criteria.window_s} s")
     lost = longest_span(t, ~np.asarray(measured, bool))
     normalised = np.maximum(dp / criteria.position_m, dr / criteria.rotation_rad)
+    inside = bool(np.all(normalised[t >= t_window] < 1.0))  # NaN counts as outside
     failure = None
     if not completed:
         failure = STOPPED
     elif lost > criteria.max_lost_s:
         failure = LOST
-    elif not normalised[-1] < 1.0:
+    elif not inside:
         failure = ERROR
+    recovery = math.inf
+    if completed and inside:
+        recovery = recovery_time(t, normalised, t_from if t_recovered_from is None else t_recovered_from, 1.0)
     return {
         "success": failure is None,
         "failure": failure,
-        "recovery_s": recovery_time(t, normalised, t_from if t_recovered_from is None else t_recovered_from, 1.0)
-        if completed else math.inf,
+        "recovery_s": recovery,
         "peak_error_mm": float(1e3 * np.max(dp[after])),
         "peak_error_deg": float(np.degrees(np.max(dr[after]))),
         "final_error_mm": float(1e3 * dp[-1]),
         "final_error_deg": float(np.degrees(dr[-1])),
         "longest_lost_s": lost,
     }
+
+
+#: The two-sided 95 % normal quantile, Phi^-1(0.975).
+Z95 = 1.959963984540054
+
+
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval of a success probability from ``successes`` of ``n`` Bernoulli trials
+    (without continuity correction): the ``p`` with ``|k/n - p| <= z sqrt(p (1 - p) / n)``.
+
+    Unlike the normal (Wald) interval it stays inside [0, 1] and is not empty at 0 or n successes,
+    which small cells (3 seeds) hit most of the time: 3 of 3 gives [0.44, 1].
+
+    Parameters
+    ----------
+    successes : int, 0 <= successes <= n
+    n : int >= 1
+    z : float > 0
+        Normal quantile of the confidence (default :data:`Z95`, 95 %).
+
+    Returns
+    -------
+    (low, high) : floats in [0, 1]
+
+    Raises
+    ------
+    ConfigError
+        ``n < 1``, ``successes`` outside [0, n], or ``z`` not a finite value > 0.
+    """
+    if not (isinstance(n, (int, np.integer)) and n >= 1):
+        raise ConfigError(f"wilson_interval: n: expected an integer >= 1, got {n!r}")
+    if not (isinstance(successes, (int, np.integer)) and 0 <= successes <= n):
+        raise ConfigError(f"wilson_interval: successes: expected an integer in [0, {n}], got {successes!r}")
+    if not (math.isfinite(z) and z > 0):
+        raise ConfigError(f"wilson_interval: z: expected a finite value > 0, got {z!r}")
+    p, z2 = successes / n, z * z
+    centre = (p + z2 / (2 * n)) / (1 + z2 / n)
+    half = z / (1 + z2 / n) * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n))
+    # clipped: at 0 or n successes the bound is 0 or 1 exactly, up to rounding
+    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def cells(runs: Sequence[Mapping], keys: Sequence[str]) -> list[dict]:
@@ -137,7 +195,8 @@ def cells(runs: Sequence[Mapping], keys: Sequence[str]) -> list[dict]:
     Returns
     -------
     list of dict
-        Per cell: the ``keys``, ``n``, ``success_rate``, ``median_recovery_s`` (the median over the
+        Per cell: the ``keys``, ``n``, ``success_rate``, ``success_ci95`` ([low, high], the
+        Wilson 95 % interval of the success rate, :func:`wilson_interval`), ``median_recovery_s`` (the median over the
         cell's runs, a run that never recovered counting as infinite: inf when half of them or more
         never did), ``peak_error_mm`` (the largest over the runs), ``median_peak_error_mm``,
         ``n_lost`` (runs failed by a loss of the markers).
@@ -152,10 +211,12 @@ def cells(runs: Sequence[Mapping], keys: Sequence[str]) -> list[dict]:
     for values, members in groups.items():
         recovery = np.array([np.inf if r["recovery_s"] is None else float(r["recovery_s"]) for r in members])
         peaks = np.array([float(r["peak_error_mm"]) for r in members])
+        successes = sum(bool(r["success"]) for r in members)
         out.append({
             **dict(zip(keys, values)),
             "n": len(members),
-            "success_rate": float(np.mean([bool(r["success"]) for r in members])),
+            "success_rate": successes / len(members),
+            "success_ci95": list(wilson_interval(successes, len(members))),
             "median_recovery_s": float(np.median(recovery)),  # inf when a middle value is
             "peak_error_mm": float(np.max(peaks)),
             "median_peak_error_mm": float(np.median(peaks)),

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from stereo6d.errors import ConfigError, ShapeError
-from stereo6d.robustness import ERROR, LOST, STOPPED, SuccessCriteria, cells, longest_span, run_outcome
+from stereo6d.robustness import ERROR, LOST, STOPPED, SuccessCriteria, cells, longest_span, run_outcome, wilson_interval
 
 T = np.arange(0.0, 5.0, 0.01)
 
@@ -78,8 +78,54 @@ def test_cells_group_runs_and_take_medians_with_unrecovered_runs_as_infinite():
             {"variant": "b", "rot": 30, "success": False, "recovery_s": None, "peak_error_mm": 5.0, "failure": ERROR},
             {"variant": "b", "rot": 30, "success": True, "recovery_s": 0.5, "peak_error_mm": 7.0, "failure": None}]
     a, b = cells(runs, ("variant", "rot"))
-    assert a == {"variant": "a", "rot": 30, "n": 3, "success_rate": pytest.approx(2 / 3), "median_recovery_s": 2.0,
+    assert a == {"variant": "a", "rot": 30, "n": 3, "success_rate": pytest.approx(2 / 3),
+                 "success_ci95": pytest.approx(list(wilson_interval(2, 3))), "median_recovery_s": 2.0,
                  "peak_error_mm": 40.0, "median_peak_error_mm": 20.0, "n_lost": 1}
     assert b["n"] == 2 and b["median_recovery_s"] == math.inf and b["n_lost"] == 0  # half never recovered
     with pytest.raises(ConfigError, match="lacks"):
         cells(runs, ("variant", "target"))
+
+
+def ringing(t_inside_from):
+    """A decaying 2.5 Hz oscillation about zero, with the position error inside 2 mm only from
+    ``t_inside_from`` on, and (by the phase) at the last sample."""
+    envelope = np.where(T < t_inside_from, 0.004, 0.001)
+    dp = np.abs(envelope * np.cos(2.0 * np.pi * 2.5 * (T - T[-1])))  # at its crest at the last sample ...
+    dp[-1] = 1e-4  # ... but the one sample a last-sample rule looks at is inside
+    return dp, np.full(T.size, 1e-4)
+
+
+def test_a_ringing_run_whose_last_sample_is_inside_fails_unless_its_whole_final_window_is():
+    # inside from 4.7 s: the final 0.5 s window (from 4.49 s) still holds crests of 4 mm
+    dp, dr = ringing(4.7)
+    assert dp[-1] < 0.002 and dp[T >= T[-1] - 0.5].max() > 0.002
+    out = run_outcome(T, dp, dr, np.ones(T.size, bool), 1.0, t_recovered_from=1.5)
+    assert not out["success"] and out["failure"] == ERROR and out["recovery_s"] == math.inf
+    # inside from 4.3 s, i.e. over the whole final window: succeeds; recovered since the last 4 mm
+    # crest (4.19 s) fell below 2 mm, |cos| = 1/2 at 4.19 + 1/15 s
+    dp, dr = ringing(4.3)
+    out = run_outcome(T, dp, dr, np.ones(T.size, bool), 1.0, t_recovered_from=1.5)
+    assert out["success"] and out["recovery_s"] == pytest.approx(4.19 + 1.0 / 15.0 - 1.5, abs=0.011)
+    # a shorter window takes the first ringing run in; a window longer than the record is refused
+    dp, dr = ringing(4.7)
+    assert run_outcome(T, dp, dr, np.ones(T.size, bool), 1.0, SuccessCriteria(window_s=0.2))["success"]
+    with pytest.raises(ConfigError, match="window_s"):
+        run_outcome(T, dp, dr, np.ones(T.size, bool), 1.0, SuccessCriteria(window_s=6.0))
+    with pytest.raises(ConfigError, match="window_s"):
+        SuccessCriteria(window_s=-0.5)
+
+
+@pytest.mark.parametrize("k, n", [(0, 1), (1, 1), (0, 3), (1, 3), (2, 3), (3, 3), (7, 12), (0, 40), (40, 40), (13, 97)])
+def test_wilson_interval_against_scipy(k, n):
+    from scipy.stats import binomtest
+
+    ci = binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
+    low, high = wilson_interval(k, n)
+    assert low == pytest.approx(ci.low, abs=1e-12) and high == pytest.approx(ci.high, abs=1e-12)
+    assert 0.0 <= low <= k / n <= high <= 1.0
+
+
+def test_wilson_interval_refuses_impossible_counts():
+    for k, n in ((4, 3), (-1, 3), (0, 0), (1.5, 3)):
+        with pytest.raises(ConfigError):
+            wilson_interval(k, n)

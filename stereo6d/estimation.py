@@ -448,6 +448,50 @@ class VisualRateObserver:
     ``J = dW_s/duv`` (:meth:`stereo6d.visual_space.VisualSpace.measurement_jacobian`). A frame with
     a latency is compared with ``W_model(t_k) = W_model(t) - (t - t_k) u``.
 
+    **Stability of the loop it closes** (the law's reference asks the model for ``Wr_dot - b_hat``,
+    so ``u = Wr_dot - b_hat`` and the true rate is ``Q u``): ``b_hat <- H (Q - I)(Wr_dot - b_hat)``
+    with ``H`` the observer from ``d_dot`` to ``b_hat`` (the frame period's sampling and hold, the
+    Kalman filter's rate estimate, the low-pass ``1 / (1 + tau s)``). For a rig rotation error ``Q``
+    of angle ``phi`` about any axis, ``Q`` (and the angle block ``T^-1 Q T``) has the eigenvalues
+    ``mu = 1`` (along the axis: no loop) and ``mu = exp(+-i phi)``, so along the other two
+    directions the loop gain ``mu - 1`` has modulus ``2 sin(phi / 2)`` (0.68 at 40 deg) and phase
+    ``+-(90 + phi / 2)`` deg: the axis sets the directions, the angle the gain. With the surface's
+    ``Wr_dot = -alpha dW`` and ``H`` the low-pass alone (no lag), per ``mu``::
+
+        tau s^2 + mu (1 + alpha tau) s + alpha mu = 0        (the model-rate law: s = -alpha mu)
+
+    whose roots leave the left half-plane near 80 deg for any ``tau`` (``tau`` = 0.03 s: a pair near
+    ``-mu / tau``, 3.4 Hz at 40 deg with damping ``cos phi``), and the frame period and the filter's
+    lag pull the margin lower. Measured (regulation, exact features, 30 ms frames,
+    tests/test_sliding_mode.py), ``tau`` = 0.03 s: on the ideal (velocity-controlled) arm decays at
+    30 deg, rings at 45 deg, diverges from 60 deg, where the model-rate law decays to 70 deg about
+    every axis (and diverges at 80 deg: its own margin under the 30 ms frames); on the torque arm it
+    diverges at 40 deg about each of x, y, z and (1, 1, 0) (E8's ringing). A slower low-pass alone
+    does not cure it (``tau`` = 0.3 s still diverges at 60 deg on the ideal arm).
+
+    The redesign (``residual=True``, :attr:`SlidingModeGains.rate_rig_scaled`) puts ``b_hat``'s own
+    feedback through the same lag and scales the loop by the rig error the marker implies: the
+    model integrates the law's whole rate estimate, ``W_model = int (u + b_hat) dt``, so the filter
+    estimates the residual rate ``r = W_s_dot - u - b_hat = (Q - I) Wr_dot - Q b_hat`` (+ the rig's
+    own motion), and ``tau b_hat_dot = M r_hat`` integrates it, with ``M = Q_hat^-1`` (``loop_gain``,
+    per frame: the caller's ``J_img_hat J_img(R_est)^-1`` for the rig orientation ``R_est`` the
+    end-effector marker implies). The fixed point is the plain form's (``r = 0``:
+    ``b = (I - Q^-1) Wr_dot``, whatever ``M``), the loop on ``b_hat`` alone is
+    ``tau s + M H Q``, for ``M = Q^-1`` similar to ``tau s + H`` whatever ``phi``, and lag-free with
+    the surface, per ``mu``, ``tau s^2 + (m mu + alpha mu tau) s + alpha m mu = 0`` (``m`` the
+    eigenvalue of ``M``) is stable to 89 deg with ``M`` off by 20 deg either way. Measured with
+    ``tau`` = 0.3 s and the raw pose in ``dW`` (the same regulation): on the ideal arm it decays to 70
+    deg about x, y and z (not at 80 deg); on the torque arm to 50 deg about x, y, z and (1, 1, 0),
+    and at 60 deg it diverges about z where the model-rate law (which holds to 60 deg on every
+    axis there, not 70) still decays. **Its margin: 70 deg on the ideal arm, 50-60 deg on the torque
+    arm, each about 10 deg short of the model-rate law's**: the lags the lag-free analysis leaves out
+    (frames, filter, the arm's inner loop) still couple the surface's ``alpha`` loop and this one.
+    ``tau`` = 0.03 s is too fast for this form (it diverges on the ideal arm even at 0 deg: the
+    integrator's crossover ``1 / tau`` lies beyond the filter's bandwidth). The filtered pose
+    (``W_model + d_hat`` in ``dW``) closes a loop through the same ``Q - I`` and cost the model-rate
+    law 10 deg on the ideal arm (70 instead of 80 deg), the scaled observer its recovery on the
+    rendered arm (E8): the scaled observer runs with the raw pose.
+
     Mutable (one instance per run, carried in the controller's state,
     :class:`stereo6d.control.sliding_mode.SmcControllerState`).
 
@@ -463,6 +507,10 @@ class VisualRateObserver:
         Time constant of the low-pass from the filter's rate of ``d`` to ``b_hat`` (0: none).
     b0 : (6,) px/s, rad/s, optional
         Initial bias (e.g. the previous estimate when restarting after lost features); zero by default.
+    residual : bool
+        The residual form (above) instead of the plain low-pass of the rate of ``d``.
+    loop_gain : (6, 6), optional
+        The residual form's ``M`` until the next :meth:`update` gives one (default: the identity).
 
     Raises
     ------
@@ -471,37 +519,51 @@ class VisualRateObserver:
     """
 
     def __init__(self, W_s0: np.ndarray, t0: float, config: TargetFilterConfig, tau_s: float,
-                 b0: np.ndarray | None = None):
+                 b0: np.ndarray | None = None, residual: bool = False, loop_gain: np.ndarray | None = None):
         if not (math.isfinite(tau_s) and tau_s >= 0.0):
             raise ConfigError(f"VisualRateObserver.tau_s: expected a finite value >= 0, got {tau_s}")
         W_s0 = as_array(W_s0, "W_s0", (6,))
         b = np.zeros(6) if b0 is None else as_array(b0, "b0", (6,)).copy()
+        self.residual = bool(residual)
+        self.loop_gain = None if loop_gain is None else as_array(loop_gain, "loop_gain", (6, 6))
         self.tau = tau_s
         self._dt_gain = (math.nan, 1.0)  # (dt, 1 - exp(-dt / tau)) of the last control period
-        self.filter = TargetFilter(np.zeros(6), config, W_dot0=b)
+        # the plain form's d drifts at b; the residual form's model already has b in it
+        self.filter = TargetFilter(np.zeros(6), config, W_dot0=np.zeros(6) if self.residual else b)
         self._W_model = W_s0.copy()
         self._u = np.zeros(6)
         self._t = self.t_frame = float(t0)
         self.bias = b
-        self._d_dot = b
+        self._d_dot = np.zeros(6) if self.residual else b
         self.W_s = W_s0.copy()
 
     def advance(self, W_s_dot_model: np.ndarray, dt: float) -> None:
         """Integrate the model rate ``u`` (6,) [px/s, rad/s] over one control period ``dt`` [s] and
-        move ``b_hat`` towards the last frame's rate of ``d`` (first-order low-pass, continuous)."""
-        self._W_model += dt * W_s_dot_model
-        self._u = W_s_dot_model
+        move ``b_hat``: towards the last frame's rate of ``d`` (plain form: a first-order low-pass,
+        continuous), or by ``loop_gain`` times its residual rate (residual form: ``u + b_hat`` is
+        integrated)."""
+        self._u = W_s_dot_model + self.bias if self.residual else W_s_dot_model
+        self._W_model += dt * self._u
         self._t += dt
         if dt != self._dt_gain[0]:
             self._dt_gain = (dt, 1.0 if self.tau == 0.0 else -math.expm1(-dt / self.tau))
-        self.bias = self.bias + self._dt_gain[1] * (self._d_dot - self.bias)
+        if not self.residual:
+            self.bias = self.bias + self._dt_gain[1] * (self._d_dot - self.bias)
+        elif self.loop_gain is None:
+            self.bias = self.bias + self._dt_gain[1] * self._d_dot
+        else:
+            self.bias = self.bias + self._dt_gain[1] * (self.loop_gain @ self._d_dot)
 
-    def update(self, t_frame: float, W_s_meas: np.ndarray | None, R: np.ndarray | None = None) -> None:
+    def update(self, t_frame: float, W_s_meas: np.ndarray | None, R: np.ndarray | None = None,
+               loop_gain: np.ndarray | None = None) -> None:
         """Correct with the frame captured at ``t_frame`` [s]: ``W_s_meas`` (6,) [px, rad] with
-        covariance ``R`` (6, 6), or None (not measured: prediction only)."""
+        covariance ``R`` (6, 6), or None (not measured: prediction only); ``loop_gain`` (6, 6), the
+        ``M = Q_hat^-1`` of this frame (class notes), replaces the one held (None: keep it)."""
         dt = t_frame - self.t_frame
         if not dt > 0.0:
             return
+        if loop_gain is not None:
+            self.loop_gain = loop_gain
         self.filter.predict(dt)
         self.t_frame = t_frame
         W_model = self._W_model - (self._t - t_frame) * self._u

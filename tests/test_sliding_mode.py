@@ -628,3 +628,112 @@ def test_estimated_rig_rotation_low_pass_and_errors():
     with pytest.raises(ConfigError):
         SlidingModeGains(rig_tau_s=-0.1)
     assert SlidingModeGains().rig_rotation is RigRotation.ASSUMED
+
+
+# ------------------------------------------------------- the measured-rate observer's loop vs the rig error
+#: The regulation of the sweep below: from the start pose to OFFSET away (26.9 px, about 0.9 deg).
+OFFSET = np.r_[20.0, -15.0, 10.0, 0.01, -0.01, 0.015]
+AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0), "xy": (1.0, 1.0, 0.0)}
+#: E8's former measured-rate variant (E5's plain observer with its filtered pose), its
+#: assumed-measured variant (the scaled residual observer, raw pose) and the paper's law.
+PLAIN = dict(rate_source="measured", rate_tau_s=0.03, filtered_pose=True)
+SCALED = dict(rate_source="measured", rate_tau_s=0.3, rate_rig_scaled=True)
+MODEL = dict(rate_source="model")
+
+
+def _regulate(phi_deg, axis, command_kind, gains, T_end=4.0):
+    """Regulation to OFFSET with the rig assumed ``phi_deg`` off about the base ``axis``, exact
+    features at 30 ms: the largest position error [px] in each second of the run."""
+    from stereo6d import runner
+    from stereo6d.control.sliding_mode import SlidingModeController
+    from stereo6d.visual_space import VisualSpace
+
+    plant = PinocchioStereoArm(command_kind)
+    space = VisualSpace(plant.rig)
+    W0 = space.pose(*(view.uv for view in plant.observe().views))
+    R_error = se3.exp_so3(np.radians(phi_deg) * np.asarray(AXES[axis]) / np.linalg.norm(AXES[axis]))
+    controller = SlidingModeController(ARM, space, R_error @ plant.T_b_cl[:3, :3], W0 + OFFSET, gains=SlidingModeGains(**gains),
+                                       theta_hat0=ARM.theta, command_kind=command_kind)
+    settings = runner.LoopSettings(control_period=DT_CONTROL, vision_period=0.03, max_steps=round(T_end / DT_CONTROL),
+                                   feature_tolerance_px=None, on_features_lost="continue")
+    try:
+        tr = runner.run(plant, controller, settings).trace
+    except ShapeError:  # the arm ran off to non-finite joint states: diverged
+        return np.full(round(T_end), np.inf)
+    e = np.linalg.norm(tr["dW"][:, :3], axis=1)
+    e = np.where(np.isfinite(e), e, np.inf)  # the markers left the views
+    t = tr["t"]
+    return np.array([e[(t >= k) & (t < k + 1)].max() if np.any((t >= k) & (t < k + 1)) else np.inf for k in range(round(T_end))])
+
+
+def decays(w):
+    """Below half the initial error all through the last two seconds (slow ringing allowed)."""
+    return max(w[-2:]) < 0.5 * w[0]
+
+
+def diverges(w):
+    return w[-1] > w[0]
+
+
+def test_the_plain_observer_loop_diverges_far_inside_the_bound_where_the_model_rate_law_holds():
+    # ideal arm (velocity-controlled): the model-rate law decays at 70 deg about every axis (measured
+    # 26.9 px -> 0.02, 0.04, 0.03 px in the 4th second about z, x, y), the plain observer diverges at 60 deg
+    from stereo6d.plants import CommandKind
+
+    for axis in ("x", "y", "z"):
+        assert decays(_regulate(70.0, axis, CommandKind.JOINT_VELOCITY, MODEL)), axis
+    assert decays(_regulate(30.0, "xy", CommandKind.JOINT_VELOCITY, PLAIN))
+    assert diverges(_regulate(60.0, "xy", CommandKind.JOINT_VELOCITY, PLAIN))
+
+
+def test_the_scaled_observer_loop_holds_to_its_stated_margin_on_the_ideal_arm():
+    # the margin stated in VisualRateObserver's notes: 70 deg about every axis (measured 4th-second
+    # errors 0.88, 0.38, 0.49 px about z, x, y), not 80 deg (about z: 24.7 px)
+    from stereo6d.plants import CommandKind
+
+    for axis in ("x", "y", "z"):
+        w = _regulate(70.0, axis, CommandKind.JOINT_VELOCITY, SCALED)
+        assert decays(w) and w[-1] < 0.05 * w[0], (axis, w)
+    assert not decays(_regulate(80.0, "z", CommandKind.JOINT_VELOCITY, SCALED))
+
+
+def test_on_the_torque_arm_the_plain_observer_diverges_at_40_deg_and_the_scaled_one_holds_to_50_deg():
+    # E8's ringing after a 40 deg rig move, reproduced without rendering: the pinocchio torque arm,
+    # regulation (measured: plain 24 -> 82 px from the 1st to the 4th second at 40 deg about (1, 1, 0);
+    # scaled 0.06-0.09 px in the 4th second at 50 deg about each axis). Its stated margin: 60 deg about z
+    # diverges (76 px), where the model-rate law still decays (0.06 px)
+    from stereo6d.plants import CommandKind
+
+    assert diverges(_regulate(40.0, "xy", CommandKind.JOINT_TORQUE, PLAIN))
+    for axis in ("x", "y", "z", "xy"):
+        w = _regulate(50.0, axis, CommandKind.JOINT_TORQUE, SCALED)
+        assert decays(w) and w[-1] < 0.01 * w[0], (axis, w)
+    assert diverges(_regulate(60.0, "z", CommandKind.JOINT_TORQUE, SCALED))
+    assert decays(_regulate(60.0, "z", CommandKind.JOINT_TORQUE, MODEL))
+
+
+def test_the_scaled_observer_still_removes_the_residual_of_a_wrong_rig_rotation():
+    # its fixed point is the plain observer's: b = (I - Q^-1) Wr_dot, whatever its loop gain
+    _, _, model = _track_constant_rate_task(SlidingModeGains(rate_source="model"))
+    _, _, scaled = _track_constant_rate_task(SlidingModeGains(**SCALED))
+    assert _steady_error_px(scaled) < 0.01 * _steady_error_px(model)
+
+
+def test_the_scaled_loop_gain_is_the_inverse_of_the_rig_error_the_marker_implies():
+    from stereo6d.control.sliding_mode import SlidingModeController
+    from stereo6d.plants import CommandKind
+    from stereo6d.visual_space import VisualSpace, image_jacobian
+
+    plant = PinocchioStereoArm(CommandKind.JOINT_TORQUE)
+    space = VisualSpace(plant.rig)
+    obs = plant.observe()
+    W = space.pose(*(view.uv for view in obs.views))
+    R_true = space.frame.R_V_cl @ plant.T_b_cl[:3, :3].T
+    for gains, scaled in ((SCALED, True), (PLAIN, False), ({**SCALED, "rig_rotation": "estimated"}, False)):
+        controller = SlidingModeController(ARM, space, R_RIG_ERROR @ plant.T_b_cl[:3, :3], W, gains=SlidingModeGains(**gains))
+        frame = controller.frame(obs, Q0)
+        if scaled:
+            Q = image_jacobian(W[3:], R_true, space.rho) @ frame.J_img_hat_inv
+            np.testing.assert_allclose(frame.rate_loop_gain @ Q, np.eye(6), atol=1e-9)
+        else:
+            assert frame.rate_loop_gain is None

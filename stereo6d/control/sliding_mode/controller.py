@@ -48,7 +48,9 @@ Decisions [D] (method.md leaves them open):
   the estimate uses only its images and its own kinematic model. It makes ``Q -> I`` once the rig
   stops, which the measured rate alone does not: with ``Q != I`` the observer's loop
   ``b_hat = H (Q - I)(Wr_dot - b_hat)`` has a gain of ``2 sin(phi / 2)`` (0.6 at 35 deg) at a
-  phase of ``90 + phi / 2`` deg, which with the observer's lag rings at 1-3 Hz. It does not see the
+  phase of ``90 + phi / 2`` deg, which with the observer's lag rings at 1-3 Hz (its analysis and
+  the residual form scaled by the marker's rig estimate, :attr:`SlidingModeGains.rate_rig_scaled`,
+  in :class:`stereo6d.estimation.VisualRateObserver`). It does not see the
   rig's *motion* (a moving rig shifts ``W_s`` with the arm still), so during a hand move the
   measured rate is still needed. Measured (tests/test_sliding_mode.py, pinocchio arm, exact
   features, 35 deg wrong, task at (120, -80, 60) px/s): steady error 8.15 px (ASSUMED) vs 0.03 px
@@ -118,6 +120,10 @@ class VisionFrame(NamedTuple):
     R_V_b : (3, 3) or None
         The rig orientation ``J_img_hat`` uses (:attr:`SlidingModeGains.rig_rotation`); None before
         the first measured frame.
+    rate_loop_gain : (6, 6) or None
+        With :attr:`SlidingModeGains.rate_rig_scaled`, ``Q_hat^-1 = J_img_hat J_img(R_est)^-1``
+        for the rig orientation ``R_est`` this frame's marker implies (the observer's loop gain);
+        None otherwise.
     """
 
     obs: Observation
@@ -126,6 +132,7 @@ class VisionFrame(NamedTuple):
     J_img_hat_inv: np.ndarray | None
     cond: float
     R_V_b: np.ndarray | None = None
+    rate_loop_gain: np.ndarray | None = None
 
 
 class SmcControllerState(NamedTuple):
@@ -242,6 +249,9 @@ class SlidingModeController:
         n = dynamics.n_joints
         self._nan_n = np.full(n, np.nan)
         self._observe = gains.rate_source is RateSource.MEASURED or gains.filtered_pose
+        # the estimated rig needs no scaling: its J_img_hat already makes Q_hat = I
+        self._rig_scaled = (gains.rate_rig_scaled and gains.rate_source is RateSource.MEASURED
+                            and gains.rig_rotation is RigRotation.ASSUMED)
         self._rate_filter = TargetFilterConfig(q_px=gains.rate_q_px, q_rad=gains.rate_q_rad)
 
     # -- per frame
@@ -277,17 +287,22 @@ class SlidingModeController:
         theta = m.W_s[3:]
         rho = self.space.rho
         R_V_b = self.R_hat_V_b
-        if self.gains.rig_rotation is RigRotation.ESTIMATED:
+        if self.gains.rig_rotation is RigRotation.ESTIMATED or self._rig_scaled:
             if q is None:
-                raise ConfigError("SlidingModeController.frame: rig_rotation 'estimated' needs the joint positions q")
-            R_V_b = rig_orientation_from_marker(theta, self.dynamics.marker_pose(q)[:3, :3])
+                raise ConfigError("SlidingModeController.frame: the rig orientation the marker implies needs the joint positions q")
+            R_est = rig_orientation_from_marker(theta, self.dynamics.marker_pose(q)[:3, :3])
+        if self.gains.rig_rotation is RigRotation.ESTIMATED:
+            R_V_b = R_est
             if R_before is not None:
                 # first-order low-pass on SO(3): a fraction 1 - exp(-dt / tau) of the way to the new estimate
                 tau = self.gains.rig_tau_s
                 k = 1.0 - math.exp(-(obs.t - previous.obs.t) / tau) if tau > 0.0 else 1.0
                 R_V_b = R_before @ se3.exp_so3(k * se3.log_so3(R_before.T @ R_V_b))
-        return VisionFrame(obs, m, image_jacobian(theta, R_V_b, rho), image_jacobian_inv(theta, R_V_b, rho),
-                           image_jacobian_cond(m.W_s[4]), R_V_b)
+        J_hat = image_jacobian(theta, R_V_b, rho)
+        # the observer's loop gain Q_hat^-1 = J_img_hat J_img(R_est)^-1 (rho cancels)
+        loop_gain = J_hat @ image_jacobian_inv(theta, R_est, rho) if self._rig_scaled else None
+        return VisionFrame(obs, m, J_hat, image_jacobian_inv(theta, R_V_b, rho), image_jacobian_cond(m.W_s[4]), R_V_b,
+                           loop_gain)
 
     # -- protocol
     def initial_state(self, obs: Observation, joints: JointState | None) -> SmcControllerState:
@@ -369,9 +384,10 @@ class SlidingModeController:
                 # first frame, or back from lost features (the arm moved unobserved): restart at this
                 # frame, keeping the bias (the rig error did not change)
                 observer = VisualRateObserver(m.W_s, obs.t, self._rate_filter, self.gains.rate_tau_s,
-                                              None if observer is None else observer.bias)
+                                              None if observer is None else observer.bias, self._rig_scaled,
+                                              frame.rate_loop_gain)
             elif new_frame:
-                observer.update(obs.t, m.W_s, self._covariance(obs))
+                observer.update(obs.t, m.W_s, self._covariance(obs), frame.rate_loop_gain)
         W_s = observer.W_s if self.gains.filtered_pose else m.W_s
         bias = observer.bias if self.gains.rate_source is RateSource.MEASURED else _ZERO6
         if self.command_kind is CommandKind.JOINT_TORQUE:

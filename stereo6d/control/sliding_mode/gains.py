@@ -108,6 +108,14 @@ class SlidingModeGains:
     rate_tau_s : float >= 0, s
         Time constant of the first-order low-pass applied, per frame, to the filter's rate of
         ``d`` to give ``b_hat`` (0: none).
+    rate_rig_scaled : bool
+        With ``MEASURED`` and ``ASSUMED``: the observer in its residual form, its loop scaled by
+        ``Q_hat^-1``, the inverse of the rig error each frame's end-effector marker implies
+        (:func:`stereo6d.visual_space.rig_orientation_from_marker`; ``J_img_hat`` keeps the
+        assumed orientation). Off by default (the plain form). Measured with ``rate_tau_s = 0.3``
+        and the raw pose (:class:`stereo6d.estimation.VisualRateObserver`): stable to 50 deg on
+        the torque arm, where the plain form with 0.03 s diverges at 40 deg; its margin is about
+        10 deg short of the model-rate law's.
     rig_rotation : RigRotation or str
         ``ASSUMED`` (default): ``J_img_hat`` from the rig orientation given to the controller;
         ``ESTIMATED``: from the rig orientation each frame's end-effector marker implies
@@ -136,6 +144,7 @@ class SlidingModeGains:
     rate_q_rad: float = 0.3
     rate_pixel_sigma_px: float = 0.3
     rate_tau_s: float = 0.1
+    rate_rig_scaled: bool = False
     rig_rotation: RigRotation = RigRotation.ASSUMED
     rig_tau_s: float = 0.1
     gamma_rows: np.ndarray = field(init=False, repr=False, compare=False)
@@ -167,7 +176,7 @@ class SlidingModeGains:
                 except (ValueError, TypeError):  # TypeError: an unhashable value
                     raise ConfigError(f"SlidingModeGains.{name}: expected one of "
                                       f"{[r.value for r in kind]}, got {value!r}") from None
-        for name in ("anti_windup", "filtered_pose", "saturate"):
+        for name in ("anti_windup", "filtered_pose", "rate_rig_scaled", "saturate"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"SlidingModeGains.{name}: expected a bool, got {getattr(self, name)!r}")
         rows = np.array([self.gamma] * 3 + [self.gamma_rot] * 3)

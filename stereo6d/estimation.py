@@ -460,10 +460,11 @@ class VisualRateObserver:
 
         tau s^2 + mu (1 + alpha tau) s + alpha mu = 0        (the model-rate law: s = -alpha mu)
 
-    whose roots leave the left half-plane near 80 deg for any ``tau`` (``tau`` = 0.03 s: a pair near
-    ``-mu / tau``, 3.4 Hz at 40 deg with damping ``cos phi``), and the frame period and the filter's
-    lag pull the margin lower. Measured (regulation, exact features, 30 ms frames,
-    tests/test_sliding_mode.py), ``tau`` = 0.03 s: on the ideal (velocity-controlled) arm decays at
+    (the other eigenvalue, ``conj(mu)``, the mirror image) whose roots leave the left half-plane
+    between 76 deg (``tau`` = 0.1 s) and 85 deg (``tau`` = 0.01 or 1 s), never at 90 deg
+    (``tau`` = 0.03 s: 80 deg; at 40 deg a root at -24.6 +- 29.3i /s, 4.7 Hz with damping 0.64),
+    and the frame period and the filter's lag pull the margin lower. Measured (regulation, exact
+    features, 30 ms frames, tests/test_sliding_mode.py), ``tau`` = 0.03 s: on the ideal (velocity-controlled) arm decays at
     30 deg, rings at 45 deg, diverges from 60 deg, where the model-rate law decays to 70 deg about
     every axis (and diverges at 80 deg: its own margin under the 30 ms frames); on the torque arm it
     diverges at 40 deg about each of x, y, z and (1, 1, 0) (E8's ringing). A slower low-pass alone

@@ -320,14 +320,24 @@ def test_an_abrupt_start_resets_the_filter_with_the_new_rate():
 
 
 # ------------------------------------------------------------------------ measured visual rate
-def test_rate_observer_recovers_the_bias_and_the_pose():
+def _rotation_block(deg):
+    R = np.eye(6)
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    R[:2, :2] = R[3:5, 3:5] = [[c, -s], [s, c]]
+    return R
+
+
+@pytest.mark.parametrize("form", ["plain", "residual", "residual-scaled"])
+def test_rate_observer_recovers_the_bias_and_the_pose(form):
     from stereo6d.control.sliding_mode import visual_error
 
-    # true rate = model rate u + b, frames every 30 ms, control every 4 ms
+    # true rate = model rate u + b, frames every 30 ms, control every 4 ms; the residual form's
+    # fixed point is b whatever its loop gain (here a 30 deg turn of the x-y rows)
     rng = np.random.default_rng(3)
     b, u = np.r_[40.0, -25.0, 10.0, 0.02, -0.01, 0.03], np.r_[100.0, 50.0, -30.0, 0.1, 0.0, -0.05]
     W0 = np.r_[10.0, 20.0, 5000.0, 0.3, -0.2, np.pi - 0.05]  # gamma_s crosses +-pi
-    obs = VisualRateObserver(W0, 0.0, TargetFilterConfig(q_px=1e3, q_rad=1e-3), tau_s=0.1)
+    obs = VisualRateObserver(W0, 0.0, TargetFilterConfig(q_px=1e3, q_rad=1e-3), tau_s=0.1 if form == "plain" else 0.3,
+                             residual=form != "plain", loop_gain=_rotation_block(30.0) if form == "residual-scaled" else None)
     W_true, t = W0.copy(), 0.0
     for k in range(1, 745):  # ends on a frame: W_s is the pose at the last capture time
         obs.advance(u, DT_CONTROL)

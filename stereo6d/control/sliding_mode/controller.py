@@ -289,7 +289,7 @@ class SlidingModeController:
         R_V_b = self.R_hat_V_b
         if self.gains.rig_rotation is RigRotation.ESTIMATED or self._rig_scaled:
             if q is None:
-                raise ConfigError("SlidingModeController.frame: the rig orientation the marker implies needs the joint positions q")
+                raise ConfigError("SlidingModeController.frame: the marker's rig orientation needs the joint positions q")
             R_est = rig_orientation_from_marker(theta, self.dynamics.marker_pose(q)[:3, :3])
         if self.gains.rig_rotation is RigRotation.ESTIMATED:
             R_V_b = R_est

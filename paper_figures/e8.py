@@ -132,7 +132,7 @@ def other_motions_figure(cells: list[dict], stem: Path) -> list[Path]:
     ax.invert_yaxis()
     ax.set_xlim(0, 1)
     ax.set_xlabel("success rate (bars: Wilson 95 % interval)")
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.06, 1.0))  # outside: bars at 1 ran under it
     ax.set_title("E8: durations, drift, tremor, one camera moved, zoom")
     fig.tight_layout()
     return save(fig, stem)

@@ -480,18 +480,21 @@ class VisualRateObserver:
     ``b = (I - Q^-1) Wr_dot``, whatever ``M``), the loop on ``b_hat`` alone is
     ``tau s + M H Q``, for ``M = Q^-1`` similar to ``tau s + H`` whatever ``phi``, and lag-free with
     the surface, per ``mu``, ``tau s^2 + (m mu + alpha mu tau) s + alpha m mu = 0`` (``m`` the
-    eigenvalue of ``M``) is stable to 89 deg with ``M`` off by 20 deg either way. Measured with
-    ``tau`` = 0.3 s and the raw pose in ``dW`` (the same regulation): on the ideal arm it decays to 70
-    deg about x, y and z (not at 80 deg); on the torque arm to 50 deg about x, y, z and (1, 1, 0),
-    and at 60 deg it diverges about z where the model-rate law (which holds to 60 deg on every
-    axis there, not 70) still decays. **Its margin: 70 deg on the ideal arm, 50-60 deg on the torque
-    arm, each about 10 deg short of the model-rate law's**: the lags the lag-free analysis leaves out
-    (frames, filter, the arm's inner loop) still couple the surface's ``alpha`` loop and this one.
-    ``tau`` = 0.03 s is too fast for this form (it diverges on the ideal arm even at 0 deg: the
-    integrator's crossover ``1 / tau`` lies beyond the filter's bandwidth). The filtered pose
-    (``W_model + d_hat`` in ``dW``) closes a loop through the same ``Q - I`` and cost the model-rate
-    law 10 deg on the ideal arm (70 instead of 80 deg), the scaled observer its recovery on the
-    rendered arm (E8): the scaled observer runs with the raw pose.
+    eigenvalue of ``M``) is stable to 89 deg with ``M`` off by 20 deg either way. The filter's lag
+    is inside this loop, so the filter should be fast. Measured (the same regulation, the raw pose
+    in ``dW``) with ``tau`` = 0.3 s and the filter's ``q`` = 1e7 px^2/s^3, 30 rad^2/s^3: on the ideal
+    arm it decays to 85 deg about x, y and z, where the model-rate law diverges at 85 deg; on the
+    torque arm to 50 deg about x, y, z and (1, 1, 0), at 60 deg about x, y and (1, 1, 0) but not
+    about z (it stays at 16 px of 27), where the model-rate law decays to 60 deg about every axis and
+    fails at 70 deg. With the default filter (1e5, 0.3) it held only to 70 deg (ideal) and 50 deg
+    (torque). **Its margin: beyond the model-rate law's on the ideal arm, 50-60 deg on the torque
+    arm, a little short of the model-rate law's there** (the arm's inner loop adds a lag the
+    lag-free analysis leaves out); neither reaches the 90 deg bound under 30 ms frames. ``tau`` =
+    0.03 s is too fast for this form (with the default filter it diverges on the ideal arm even at 0
+    deg: the integrator's crossover ``1 / tau`` lies beyond the filter's bandwidth). The filtered
+    pose (``W_model + d_hat`` in ``dW``) closes a loop through the same ``Q - I`` and cost the
+    model-rate law 10 deg on the ideal arm (70 instead of 80 deg), the scaled observer its recovery
+    on the rendered arm (E8): the scaled observer runs with the raw pose.
 
     Mutable (one instance per run, carried in the controller's state,
     :class:`stereo6d.control.sliding_mode.SmcControllerState`).

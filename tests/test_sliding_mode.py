@@ -637,7 +637,7 @@ AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0), "xy": 
 #: E8's former measured-rate variant (E5's plain observer with its filtered pose), its
 #: assumed-measured variant (the scaled residual observer, raw pose) and the paper's law.
 PLAIN = dict(rate_source="measured", rate_tau_s=0.03, filtered_pose=True)
-SCALED = dict(rate_source="measured", rate_tau_s=0.3, rate_rig_scaled=True)
+SCALED = dict(rate_source="measured", rate_tau_s=0.3, rate_rig_scaled=True, rate_q_px=1e7, rate_q_rad=30.0)
 MODEL = dict(rate_source="model")
 
 
@@ -687,29 +687,32 @@ def test_the_plain_observer_loop_diverges_far_inside_the_bound_where_the_model_r
 
 
 def test_the_scaled_observer_loop_holds_to_its_stated_margin_on_the_ideal_arm():
-    # the margin stated in VisualRateObserver's notes: 70 deg about every axis (measured 4th-second
-    # errors 0.88, 0.38, 0.49 px about z, x, y), not 80 deg (about z: 24.7 px)
+    # the margin stated in VisualRateObserver's notes: 80 deg about every axis (measured 4th-second
+    # errors 1.06, 0.79, 0.59 px about z, x, y), and at 85 deg about z it still decays (5.2 px) where
+    # the model-rate law diverges (188 px)
     from stereo6d.plants import CommandKind
 
     for axis in ("x", "y", "z"):
-        w = _regulate(70.0, axis, CommandKind.JOINT_VELOCITY, SCALED)
+        w = _regulate(80.0, axis, CommandKind.JOINT_VELOCITY, SCALED)
         assert decays(w) and w[-1] < 0.05 * w[0], (axis, w)
-    assert not decays(_regulate(80.0, "z", CommandKind.JOINT_VELOCITY, SCALED))
+    assert decays(_regulate(85.0, "z", CommandKind.JOINT_VELOCITY, SCALED))
+    assert diverges(_regulate(85.0, "z", CommandKind.JOINT_VELOCITY, MODEL))
 
 
 def test_on_the_torque_arm_the_plain_observer_diverges_at_40_deg_and_the_scaled_one_holds_to_50_deg():
     # E8's ringing after a 40 deg rig move, reproduced without rendering: the pinocchio torque arm,
     # regulation (measured: plain 24 -> 82 px from the 1st to the 4th second at 40 deg about (1, 1, 0);
-    # scaled 0.06-0.09 px in the 4th second at 50 deg about each axis). Its stated margin: 60 deg about z
-    # diverges (76 px), where the model-rate law still decays (0.06 px)
+    # scaled 0.06 px in the 4th second at 50 deg about each axis). Its stated margin: at 60 deg about z
+    # it stays at 16 px, where the model-rate law decays (0.06 px); about x, y and (1, 1, 0) it decays
     from stereo6d.plants import CommandKind
 
     assert diverges(_regulate(40.0, "xy", CommandKind.JOINT_TORQUE, PLAIN))
     for axis in ("x", "y", "z", "xy"):
         w = _regulate(50.0, axis, CommandKind.JOINT_TORQUE, SCALED)
         assert decays(w) and w[-1] < 0.01 * w[0], (axis, w)
-    assert diverges(_regulate(60.0, "z", CommandKind.JOINT_TORQUE, SCALED))
+    assert not decays(_regulate(60.0, "z", CommandKind.JOINT_TORQUE, SCALED))
     assert decays(_regulate(60.0, "z", CommandKind.JOINT_TORQUE, MODEL))
+    assert decays(_regulate(60.0, "xy", CommandKind.JOINT_TORQUE, SCALED))
 
 
 def test_the_scaled_observer_still_removes_the_residual_of_a_wrong_rig_rotation():

@@ -112,10 +112,10 @@ class SlidingModeGains:
         With ``MEASURED`` and ``ASSUMED``: the observer in its residual form, its loop scaled by
         ``Q_hat^-1``, the inverse of the rig error each frame's end-effector marker implies
         (:func:`stereo6d.visual_space.rig_orientation_from_marker`; ``J_img_hat`` keeps the
-        assumed orientation). Off by default (the plain form). Measured with ``rate_tau_s = 0.3``
-        and the raw pose (:class:`stereo6d.estimation.VisualRateObserver`): stable to 50 deg on
-        the torque arm, where the plain form with 0.03 s diverges at 40 deg; its margin is about
-        10 deg short of the model-rate law's.
+        assumed orientation). Off by default (the plain form). Measured with ``rate_tau_s = 0.3``,
+        ``rate_q_px = 1e7``, ``rate_q_rad = 30`` and the raw pose
+        (:class:`stereo6d.estimation.VisualRateObserver`): stable to 50-60 deg on the torque arm,
+        where the plain form with 0.03 s diverges at 40 deg, and to 85 deg on the ideal arm.
     rig_rotation : RigRotation or str
         ``ASSUMED`` (default): ``J_img_hat`` from the rig orientation given to the controller;
         ``ESTIMATED``: from the rig orientation each frame's end-effector marker implies

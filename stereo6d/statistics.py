@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from stereo6d.errors import ConfigError
 
 #: The normal quantile of a two-sided 95 % interval.
@@ -20,7 +22,7 @@ Z_95 = 1.959963984540054
 def wilson_interval(successes: int, n: int, z: float = Z_95) -> tuple[float, float]:
     """The Wilson score interval ``(low, high)`` (fractions in [0, 1]) of ``successes`` out of ``n``
     trials; ``(0.0, 1.0)`` for ``n = 0`` (no information)."""
-    if not (isinstance(successes, int) and isinstance(n, int) and 0 <= successes <= n):
+    if not (isinstance(successes, (int, np.integer)) and isinstance(n, (int, np.integer)) and 0 <= successes <= n):
         raise ConfigError(f"wilson_interval: expected integers 0 <= successes <= n, got {successes!r} of {n!r}")
     if n == 0:
         return 0.0, 1.0

@@ -65,7 +65,8 @@ for _ in range(repeats):
     rows = rendered_trial(config, trial, np.random.default_rng(0))["methods"]
     trials_s.append(time.perf_counter() - ta)
 r = config["rendered"]
-print(json.dumps({"imports_s": t1 - t0, "draw_s": t_draw, "trials_s": trials_s, "sim_s": len(r["methods"]) * float(r["duration_s"]),
+usage = resource.getrusage(resource.RUSAGE_SELF)
+print(json.dumps({"imports_s": t1 - t0, "draw_s": t_draw, "trials_s": trials_s, "cpu_s": usage.ru_utime + usage.ru_stime, "sim_s": len(r["methods"]) * float(r["duration_s"]),
                   "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
                   "rows": rows}))
 """
@@ -86,9 +87,9 @@ with tempfile.TemporaryDirectory() as tmp:
     t0 = time.perf_counter()
     records = run_sweep(config, ResultsDir(tmp), trials=planned, settings=SweepSettings(workers=workers))
     wall = time.perf_counter() - t0
-who = resource.RUSAGE_SELF if workers == 1 else resource.RUSAGE_CHILDREN
+usage = resource.getrusage(resource.RUSAGE_SELF if workers == 1 else resource.RUSAGE_CHILDREN)
 print(json.dumps({"runs": len(records), "wall_s": wall, "sim_s": sum(r["result"]["t_end_s"] for r in records),
-                  "worker_peak_rss_mb": resource.getrusage(who).ru_maxrss / 1024.0,
+                  "worker_peak_rss_mb": usage.ru_maxrss / 1024.0, "cpu_s": usage.ru_utime + usage.ru_stime,
                   "results": {r["id"]: r["result"] for r in records}}))
 """
 

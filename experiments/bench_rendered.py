@@ -66,7 +66,8 @@ for _ in range(repeats):
     trials_s.append(time.perf_counter() - ta)
 r = config["rendered"]
 usage = resource.getrusage(resource.RUSAGE_SELF)
-print(json.dumps({"imports_s": t1 - t0, "draw_s": t_draw, "trials_s": trials_s, "cpu_s": usage.ru_utime + usage.ru_stime, "sim_s": len(r["methods"]) * float(r["duration_s"]),
+print(json.dumps({"imports_s": t1 - t0, "draw_s": t_draw, "trials_s": trials_s, "cpu_s": usage.ru_utime + usage.ru_stime,
+                  "sim_s": len(r["methods"]) * float(r["duration_s"]),
                   "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
                   "rows": rows}))
 """
@@ -114,7 +115,8 @@ def rendered_trial_timing(src: Path = SOURCE, repeats: int = 1) -> dict:
     interpreter's whole wall time [s], ``imports_s``, ``draw_s``, ``trials_s`` (each trial's),
     ``sim_s`` the simulated time of one trial, ``realtime_factor`` ``sim_s`` over the wall time of the
     first trial with every fixed cost (``wall_s`` less the draw and the later trials),
-    ``warm_realtime_factor`` (the later trials'), ``peak_rss_mb`` and ``rows`` (the trial's results)."""
+    ``warm_realtime_factor`` (the later trials'), ``cpu_s`` (the interpreter's, less disturbed by other
+    jobs than the wall time), ``peak_rss_mb`` and ``rows`` (the trial's results)."""
     reply, wall = _child(_TRIAL, int(repeats), src)
     first = wall - reply["draw_s"] - sum(reply["trials_s"][1:])
     out = {**reply, "wall_s": wall, "realtime_factor": reply["sim_s"] / first}
@@ -126,7 +128,8 @@ def rendered_trial_timing(src: Path = SOURCE, repeats: int = 1) -> dict:
 def e8_quick_sweep(workers: int, src: Path = SOURCE, n_runs: int | None = None) -> dict:
     """E8's quick runs (the first ``n_runs``, default all) through the sweep engine with ``workers``
     local workers, in a fresh interpreter on ``src``: ``runs``, ``wall_s`` of the sweep, ``sim_s``,
-    ``worker_peak_rss_mb`` (the largest worker's), ``results`` by run id and ``runs_per_hour``."""
+    ``worker_peak_rss_mb`` (the largest worker's), ``cpu_s`` (the workers'), ``results`` by run id and
+    ``runs_per_hour``."""
     reply, _ = _child(_SWEEP, [int(workers), n_runs], src)
     return {**reply, "runs_per_hour": 3600.0 * reply["runs"] / reply["wall_s"]}
 
@@ -207,6 +210,8 @@ def record(baseline: Path | None, rounds: int, memory_runs: int, memory_duration
                 "rendered_trial_wall_s": trial["wall_s"] - sum(trial["trials_s"][1:]),
                 "rendered_trial_imports_s": trial["imports_s"],
                 "rendered_trial_peak_rss_mb": trial["peak_rss_mb"],
+                "rendered_trial_cpu_s": trial["cpu_s"],
+                "e8_quick_cpu_s_1_worker": one["cpu_s"],
                 "rendered_runs_per_hour_2_workers": two["runs_per_hour"],
                 "rendered_runs_per_hour_1_worker": one["runs_per_hour"],
                 "sweep_speedup_2_workers": one["wall_s"] / two["wall_s"],

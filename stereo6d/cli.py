@@ -346,6 +346,10 @@ USAGE = {
                    "stereo6d trials run --suite e2_v1 --case mc0007 --method pbvs --out results/replay"),
     "measure": ("Measure the 6D visual pose of the marker in every frame pair of recorded stereo images and write it as CSV.",
                 "stereo6d measure --rig rig.yaml --left left/ --right right/ --marker aruco:DICT_4X4_50:7:0.08 --out poses.csv"),
+    "calibrate": ("Calibrate a stereo pair from image pairs of a printed ChArUco board and write the rig file that "
+                  "--rig reads (OpenCV FileStorage), with the RMS reprojection error overall and per view, the rejected "
+                  "views and why, and the baseline.",
+                  "stereo6d calibrate --left left/ --right right/ --board charuco:DICT_5X5_100:9:6:0.03:0.022 --out stereo.yml"),
     "benchmark": ("Run a controller method on the versioned trial suites beside the built-in methods and write the "
                   "comparison: DIR/benchmark.md (also printed), DIR/benchmark.csv, one CSV per suite and method, figures. "
                   "Finished cases in DIR are reused only when the method, its code, gain and options are those that "

@@ -33,7 +33,6 @@ plant protocol (:class:`stereo6d.plants.Plant`).
 
 from __future__ import annotations
 
-import functools
 import os
 import time as _time
 import weakref
@@ -50,6 +49,7 @@ from stereo6d.checks import all_finite, as_array
 from stereo6d.detection import DetectorSettings
 from stereo6d.dynamics import load_arm
 from stereo6d.errors import ConfigError
+from stereo6d.linalg import dls_solve
 from stereo6d.plants import CommandKind, JointState, Observation, View
 from stereo6d.stereo import StereoRig
 
@@ -131,29 +131,6 @@ def default_T_b_cl() -> np.ndarray:
 def default_T_b_target() -> np.ndarray:
     """The target board beside the home marker pose, facing the rig (+x)."""
     return se3.make_T(np.column_stack([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]]), [0.42, 0.22, 0.25])
-
-
-def dls_solve(J: np.ndarray, u: np.ndarray, damping: float) -> np.ndarray:
-    """Damped least squares ``x = J^T (J J^T + damping^2 I)^-1 u`` for ``J`` (m, n), ``u`` (m,): the
-    minimiser of ``|J x - u|^2 + damping^2 |x|^2``, i.e. the least-squares solution of the stacked
-    system ``[J; damping I] x = [u; 0]``, which is solved here (QR; full column rank for
-    ``damping > 0``)."""
-    if not damping > 0:
-        raise ConfigError(f"dls_solve: expected damping > 0, got {damping}")
-    # one QR solve through OpenCV: in the control loop a sixth cheaper than forming J J^T + damping^2 I
-    # and its Cholesky solve, and half the cost of numpy's; no squared condition number either
-    J = np.asarray(J, dtype=float)
-    D, zeros = _dls_padding(J.shape[1], damping)
-    _, x = cv2.solve(np.concatenate([J, D]), np.concatenate([np.asarray(u, dtype=float), zeros])[:, None], flags=cv2.DECOMP_QR)
-    return x[:, 0]
-
-
-@functools.lru_cache(maxsize=8)
-def _dls_padding(n: int, damping: float) -> tuple[np.ndarray, np.ndarray]:
-    """``damping I`` (n, n) and zeros (n,), the rows :func:`dls_solve` stacks under ``J`` and ``u``."""
-    D, zeros = damping * np.eye(n), np.zeros(n)
-    D.flags.writeable = zeros.flags.writeable = False
-    return D, zeros
 
 
 class MarkerKinematics:

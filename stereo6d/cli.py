@@ -242,6 +242,24 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     return _study_exit_code(summary)
 
 
+def _cmd_teach(args: argparse.Namespace) -> int:
+    from stereo6d.servo_cli import cmd_teach
+
+    return cmd_teach(args)
+
+
+def _hil_cameras(driver, calibration, spec, T_flange_marker):
+    from sim.hil_cameras import arm_cameras  # PyBullet, at the edge
+
+    return arm_cameras(driver, calibration, spec, T_flange_marker)
+
+
+def _cmd_servo(args: argparse.Namespace) -> int:
+    from stereo6d.servo_cli import cmd_servo
+
+    return cmd_servo(args, drivers={"sim": "sim.robot_driver:connect"}, hil_cameras=_hil_cameras)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stereo6d", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -271,6 +289,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--record", metavar="FILE.rrd", help="also write a rerun recording (needs the [viz] extra): both images, "
                    "the detected corners, W_s, the rig and marker frames")
     p.set_defaults(func=_cmd_measure)
+    from stereo6d.servo_cli import add_servo_arguments, add_teach_arguments
+
+    p = sub.add_parser("teach", help="record a goal: the marker's corners and W_s averaged over frame pairs (JSON)")
+    add_teach_arguments(p)
+    p.set_defaults(func=_cmd_teach)
+    p = sub.add_parser("servo", help="servo a real arm to a taught goal: a method at velocity level behind the safety "
+                                     "envelope, in a real-time loop; writes a session folder")
+    add_servo_arguments(p, METHOD_HELP)
+    p.set_defaults(func=_cmd_servo)
     p = sub.add_parser("benchmark", help="run a method on the versioned trial suites beside the built-in methods; "
                                          "write the comparison table (Markdown, CSV) and figures")
     p.add_argument("--method", help=METHOD_HELP)

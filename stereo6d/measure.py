@@ -116,7 +116,12 @@ class StereoMeasurer:
         pair = source.read()
         if pair is None:
             return None
-        views = self.measure_pair(source.index - 1, *pair, (source.left.name, source.right.name)).views
+        return self.observation_of(self.measure_pair(source.index - 1, *pair, (source.left.name, source.right.name)), t)
+
+    def observation_of(self, frame: FrameMeasurement, t: float) -> Observation:
+        """The :class:`~stereo6d.plants.Observation` at time ``t`` [s] of a measured pair (see
+        :meth:`observation`)."""
+        views = frame.views
         whole = all(v.all_visible for v in views)
         return Observation(t, tuple(View(self.calibration.undistort(v.uv, k), v.visible.copy()) if whole else
                                     View(np.full((4, 2), np.nan), np.zeros(4, bool)) for k, v in enumerate(views)))

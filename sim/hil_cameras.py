@@ -223,7 +223,10 @@ def arm_cameras(driver, calibration: CalibratedRig, spec: FiducialSpec, T_flange
                 fps: float | None = 30.0, **kwargs) -> StereoSource:
     """The rendered rig of ``driver``'s arm as a live stereo source (frame count unknown), at most
     ``fps`` pairs a second (None: as fast as they render), rendered in a :class:`RenderProcess`;
-    ``kwargs`` go to :class:`ArmCameras`."""
+    ``kwargs`` go to :class:`ArmCameras`. A driver that names its own URDF to render (``render_urdf``
+    and ``render_flange``: :mod:`sim.robot_driver`) is rendered with it, any other as the FR3."""
+    if hasattr(driver, "render_urdf"):
+        kwargs = {"urdf": driver.render_urdf, "flange_link": driver.render_flange, **kwargs}
     pair = _Pair(RenderProcess((calibration, spec, np.asarray(T_flange_marker, float)), kwargs), driver.joint_state, fps)
     return StereoSource(_View(pair, 0), _View(pair, 1))
 

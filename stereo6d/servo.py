@@ -2,7 +2,8 @@
 and a robot driver, in a real-time loop with its own clock, a watchdog and a stop on every way out.
 
 Per tick of the loop (period ``1 / rate_hz`` on ``time.monotonic``, the next tick scheduled from the
-loop's start, not from the previous tick's end, so delays do not accumulate):
+loop's start, not from the previous tick's end, so delays do not accumulate; the loop starts with
+the first frame, or after ``hold_timeout_s`` without one):
 
 1. the newest measured frame pair (:class:`FrameFeed`: a thread reads the cameras and measures the
    marker, so a slow or stalled camera never blocks the loop) and the arm's joint state;
@@ -28,10 +29,11 @@ overran), ``late_frames`` (frames older than half the vision timeout when the lo
 them: half the watchdog's budget spent before the frame acts), frame age p50/p99 (at every tick)
 and the camera's frame rate.
 
-Per-step columns (:data:`STEP_COLUMNS`, then ``q_i``, ``dq_i``, ``cmd_i`` per joint): ``t`` [s from
-the start], ``interval_s``, ``late_s`` (start after its schedule), ``frame_age_s``, ``fresh`` (a new
-frame this tick), ``safety_status``, ``safety_flags``, ``safety_scale`` (:mod:`stereo6d.safety`), ``W_s`` and ``dW`` (6 each; NaN without a
-whole marker).
+Per-step columns (:data:`STEP_COLUMNS`, then ``q_i``, ``dq_i``, ``cmd_i`` per joint): ``t`` [s on the
+clock the frames are stamped with; the loop starts at summary.json's ``loop_start_s``],
+``interval_s``, ``late_s`` (start after its schedule), ``frame_age_s``, ``fresh`` (a new frame this
+tick), ``safety_status``, ``safety_flags``, ``safety_scale`` (:mod:`stereo6d.safety`), ``W_s`` and
+``dW`` (6 each; NaN without a whole marker).
 """
 
 from __future__ import annotations
@@ -372,12 +374,18 @@ def servo(driver: RobotDriver, feed: FrameFeed, envelope: SafetyEnvelope, goal: 
     skipped = late_frames = 0
     status, error = None, None
     state, last_seq, last_start = None, 0, None
-    hold_since, within_since = 0.0, None
     W_s = dW = np.full(6, np.nan)
-    k = 0
+    k, t0 = 0, clock()
     try:
+        # the schedule starts with the first frame (the cameras' start-up is no tick late), or after
+        # the hold timeout without one (then held-too-long at once)
+        t_wait = clock() + settings.hold_timeout_s
+        while feed.latest() is None and feed.error is None and not feed.ended and not stop.is_set() and clock() < t_wait:
+            time.sleep(0.005)
+        t0 = clock()
+        hold_since, within_since = t0, None
         while status is None:
-            scheduled = k * period
+            scheduled = t0 + k * period
             now = clock()
             if now < scheduled:
                 time.sleep(scheduled - now)
@@ -386,12 +394,12 @@ def servo(driver: RobotDriver, feed: FrameFeed, envelope: SafetyEnvelope, goal: 
             if behind > 0:  # the loop overran: those ticks' commands are never sent
                 skipped += behind
                 k += behind
-                scheduled = k * period
+                scheduled = t0 + k * period
             k += 1
             if stop.is_set():
                 status = ServoStatus.STOPPED
                 break
-            if settings.duration_s is not None and now >= settings.duration_s:
+            if settings.duration_s is not None and now - t0 >= settings.duration_s:
                 status = ServoStatus.COMPLETED
                 break
             if feed.error is not None:
@@ -455,7 +463,8 @@ def servo(driver: RobotDriver, feed: FrameFeed, envelope: SafetyEnvelope, goal: 
     trace = {key: np.array([r[key] for r in rows], float) for key in ("t", "safety_status", "safety_flags")}
     jitter = np.abs(np.asarray(intervals) - period)
     summary = {
-        "status": status, "error": error, "steps": len(rows), "duration_s": rows[-1]["t"] if rows else 0.0,
+        "status": status, "error": error, "steps": len(rows), "duration_s": rows[-1]["t"] - t0 if rows else 0.0,
+        "loop_start_s": t0,
         "rate_hz": settings.rate_hz,
         "final_dW": dW, "final_W_s": W_s, "goal_W_s": goal.W_s,
         "rest_speed_rad_s": rest_speed,

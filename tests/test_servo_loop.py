@@ -159,9 +159,11 @@ def _run(tmp_path, rig, goal, T_b_cl, *extra):
 def test_servo_converges_on_a_kinematic_arm(tmp_path):
     FAIL_AFTER[0] = None
     rig, goal, T_b_cl, T_b_goal, arm = _scene(tmp_path)
-    assert _run(tmp_path, rig, goal, T_b_cl, "--duration", "20") == 0
+    record = tmp_path / "servo.rrd"
+    assert _run(tmp_path, rig, goal, T_b_cl, "--duration", "20", "--record", str(record)) == 0
     summary = json.loads((tmp_path / "session" / "summary.json").read_text())
     assert summary["status"] == "converged" and summary["rest_speed_rad_s"] == 0.0
+    assert record.stat().st_size > 100_000 and not list(tmp_path.glob(".servo.rrd.*"))  # the images of every frame
     T = arm.marker_pose(ARMS[-1].q)
     # the goal 3 cm and 8 deg away; tolerance 3 px of z_s (rho = 6.7e3 px/m: 0.5 mm) and 1 deg
     assert np.linalg.norm(T[:3, 3] - T_b_goal[:3, 3]) < 2e-3

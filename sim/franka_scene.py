@@ -63,9 +63,23 @@ class FrankySimUnavailable(RuntimeError):
     """franky, franky-sim or MuJoCo is missing, or the server did not start (the message says which)."""
 
 
+@dataclass(frozen=True)
+class FrankySim:
+    """A running franky-sim: the address to connect to and its process (the leader of its group)."""
+
+    address: str
+    process: subprocess.Popen
+
+    def kill(self) -> None:
+        """SIGKILL the server's process group (the robot's side of the connection dies at once)."""
+        if self.process.poll() is None:
+            os.killpg(self.process.pid, signal.SIGKILL)
+            self.process.wait(5.0)
+
+
 @contextmanager
-def franky_sim_server() -> Iterator[str]:
-    """Start franky-sim, yield its address, then stop it (module docstring).
+def franky_sim_server() -> Iterator[FrankySim]:
+    """Start franky-sim, yield it (:class:`FrankySim`), then stop it (module docstring).
 
     Raises
     ------
@@ -94,7 +108,7 @@ def franky_sim_server() -> Iterator[str]:
             if proc.poll() is not None or time.monotonic() > t_end:
                 tail = " | ".join(x.strip() for x in lines[-5:])
                 raise FrankySimUnavailable(f"franky-sim did not start (exit {proc.poll()}): {tail}")
-        yield re.search(r"using '([^']+)'", "".join(lines)).group(1)
+        yield FrankySim(re.search(r"using '([^']+)'", "".join(lines)).group(1), proc)
     finally:
         for sig in (signal.SIGINT, signal.SIGKILL):
             if proc.poll() is not None:

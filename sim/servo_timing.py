@@ -44,11 +44,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--runs", type=int, default=3)
     args = parser.parse_args(argv)
     runs = []
-    with franky_sim_server() as address, tempfile.TemporaryDirectory() as tmp:
+    with franky_sim_server() as server, tempfile.TemporaryDirectory() as tmp:
         for k in range(args.runs):
             folder = Path(tmp) / f"run_{k}"
             folder.mkdir()
-            runs.append(run_once(address, folder))
+            runs.append(run_once(server.address, folder))
             print(json.dumps(runs[-1]), flush=True)
 
     def span(get):

@@ -256,6 +256,8 @@ def cmd_servo(args: argparse.Namespace, drivers: Mapping[str, str], hil_cameras:
             f"period jitter p50 {timing['period_jitter_ms']['p50'] or 0:.2f} ms, p99 {timing['period_jitter_ms']['p99'] or 0:.2f} ms, "
             f"{timing['late_frames']} late frames, {timing['skipped_commands']} skipped commands; session {out}")
     if result.error:
-        line = f"stereo6d servo: {result.error} (arm stopped; session {out})"
+        rest = result.summary["rest_speed_rad_s"]
+        at_rest = "arm stopped" if rest == rest else "the arm's rest could not be confirmed: check it"  # NaN: the stop failed
+        line = f"stereo6d servo: {result.error} ({at_rest}; session {out})"
     print(line, file=sys.stderr)
     return EXIT_CODES[status]

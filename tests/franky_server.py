@@ -10,16 +10,17 @@ import pytest
 
 
 @contextmanager
-def franky_sim_server() -> Iterator[str]:
-    """The server's address for the block; the test skips when it cannot run here."""
+def franky_sim_server() -> Iterator:
+    """The server (:class:`sim.franka_scene.FrankySim`) for the block; the test skips when it cannot
+    run here."""
     from sim.franka_scene import FrankySimUnavailable, franky_sim_server as server
 
     try:
         context = server()
-        address = context.__enter__()
+        running = context.__enter__()
     except FrankySimUnavailable as exc:
         pytest.skip(str(exc))
     try:
-        yield address
+        yield running
     finally:
         context.__exit__(None, None, None)

@@ -34,8 +34,8 @@ def test_the_spec_splits_at_the_first_colon():
 
 @pytest.fixture(scope="module")
 def franky_address():
-    with franky_sim_server() as address:
-        yield address
+    with franky_sim_server() as server:
+        yield server.address
 
 
 def test_a_refused_connection_is_a_robot_error():

@@ -37,9 +37,14 @@ ROTATION_TOLERANCE_DEG = 1.5
 
 
 @pytest.fixture
-def franky_address():
-    with franky_sim_server() as address:
-        yield address
+def franky():
+    with franky_sim_server() as server:
+        yield server
+
+
+@pytest.fixture
+def franky_address(franky):
+    return franky.address
 
 
 @pytest.fixture
@@ -78,24 +83,29 @@ def test_servo_converges_to_a_taught_goal_through_franky(tmp_path, franky_addres
     assert "stereo6d servo: converged" in capsys.readouterr().err
 
 
-def test_sigint_mid_run_leaves_the_arm_at_rest(tmp_path, franky_address, scene):
-    scene, goal = scene
-    out = tmp_path / "session"
+def _servo_then(args, action, wait_s=0.7):
+    """``stereo6d servo ARGS`` in a subprocess; ``action()`` ``wait_s`` after it starts servoing (on
+    the way: the scene converges in 9-16 s); its exit code and standard error."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([os.getcwd(), os.environ.get("PYTHONPATH", "")])}
-    proc = subprocess.Popen([sys.executable, "-m", "stereo6d.cli", *servo_args(scene, goal, franky_address, out)],
-                            stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen([sys.executable, "-m", "stereo6d.cli", *args], stderr=subprocess.PIPE, text=True, env=env)
     try:
         lines = [proc.stderr.readline()]
         while lines[-1] and "servoing with 6d" not in lines[-1]:  # pybullet's import prints a line first
             lines.append(proc.stderr.readline())
         assert lines[-1], "".join(lines)
-        time.sleep(0.7)  # on the way: it converges in 5-11 s
-        proc.send_signal(signal.SIGINT)
-        err = proc.communicate(timeout=20)[1]
+        time.sleep(wait_s)
+        action(proc)
+        return proc.wait(20), proc.stderr.read()
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_sigint_mid_run_leaves_the_arm_at_rest(tmp_path, franky_address, scene):
+    scene, goal = scene
+    out = tmp_path / "session"
+    code, err = _servo_then(servo_args(scene, goal, franky_address, out), lambda proc: proc.send_signal(signal.SIGINT))
     rest = _read_back(franky_address)
     time.sleep(0.2)
     later = _read_back(franky_address)
@@ -103,12 +113,26 @@ def test_sigint_mid_run_leaves_the_arm_at_rest(tmp_path, franky_address, scene):
         rows = list(csv.DictReader(f))
     moving = max(abs(float(rows[-1][f"dq_{j}"])) for j in range(1, 8))  # the last step before the signal
     assert moving > 0.05
-    assert proc.returncode == 130, err
+    assert code == 130, err
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "stopped" and summary["rest_speed_rad_s"] < REST_SPEED_RAD_S
     assert np.max(np.abs(rest.dq)) < REST_SPEED_RAD_S and np.max(np.abs(later.dq)) < REST_SPEED_RAD_S
     assert np.max(np.abs(later.q - rest.q)) < 2e-3  # and it stays there
     assert pose_error(scene.arm, rest.q, scene.T_b_goal)[0] > 0.015  # stopped on the way (from 5.2 cm), not at the goal
+
+
+def test_a_lost_connection_mid_run_is_a_robot_error_in_one_line(tmp_path, franky, scene):
+    scene, goal = scene
+    out = tmp_path / "session"
+    code, err = _servo_then(servo_args(scene, goal, franky.address, out), lambda proc: franky.kill())
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"stereo6d servo: franka:{franky.address}: "), err
+    # the server is gone: the stop cannot read the arm back, and says so
+    assert "(the arm's rest could not be confirmed: check it; session" in lines[0]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "robot-error" and summary["error"] in lines[0] and summary["rest_speed_rad_s"] is None
+    assert sorted(p.name for p in out.iterdir()) == ["provenance.json", "steps.csv", "summary.json"]
 
 
 def test_the_watchdog_holds_when_the_cameras_stall_then_stops(tmp_path, franky_address, scene, monkeypatch):

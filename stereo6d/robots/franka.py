@@ -11,16 +11,20 @@ network protocol; ``franky-sim -s mujoco`` serves the same protocol on a loopbac
 * Stop: zero joint velocity commanded for the whole wait (franky ramps down jerk-limited), and the
   joint state polled until at rest. A robot in a reflex error has already braked: the stop then
   only waits.
+* State: ``Robot.state`` (``q``, ``dq`` and the robot's time stamp); a stamp that stops advancing
+  for :data:`STATE_TIMEOUT_S` raises (a lost connection is not reported at once).
 * Model: the URDF the robot reports (``Robot.model_urdf``), flange ``link8``; the joint position
   limits from it, the speed limits from ``Robot.joint_velocity_limit``.
 
-Every ``franky`` exception becomes a :class:`~stereo6d.robots.driver.RobotError`.
+Every ``franky`` exception (and the ``RuntimeError`` it raises for a lost connection) becomes a
+:class:`~stereo6d.robots.driver.RobotError`.
 """
 
 from __future__ import annotations
 
 import os
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +35,11 @@ from stereo6d.robots.driver import JointLimits, RobotError, check_command, sdk_m
 
 #: The flange link of franky's URDF.
 FLANGE = "link8"
+
+#: A robot state whose time stamp has not advanced for this long [s] is stale: franky keeps
+#: reporting the last state for about 1.5 s after the robot's side of the connection dies (measured
+#: against a killed franky-sim), and would keep taking commands meanwhile.
+STATE_TIMEOUT_S = 0.5
 
 
 def _one_line(exc: BaseException) -> str:
@@ -67,16 +76,23 @@ class FrankaDriver:
         v_max = np.asarray(self._call("reading the velocity limits", lambda: robot.joint_velocity_limit.get()), float)
         self.limits = JointLimits(self.arm.q_lower, self.arm.q_upper, v_max)
         self.n_joints = self.arm.n_joints
+        self._robot_ms, self._fresh_at = None, time.monotonic()
 
     def _call(self, what: str, fn):
         try:
             return fn()
-        except self._franky.Exception as exc:
+        except (self._franky.Exception, RuntimeError) as exc:  # franky raises RuntimeError("Net Exception") too
             raise RobotError(f"{self.name}: {what} failed: {_one_line(exc)}") from None
 
     def joint_state(self) -> JointState:
-        s = self._call("reading the joint state", lambda: self.robot.current_joint_state)
-        return JointState(np.array(s.position, float), np.array(s.velocity, float))
+        s = self._call("reading the robot state", lambda: self.robot.state)
+        now, robot_ms = time.monotonic(), s.time.to_msec()
+        if robot_ms != self._robot_ms:
+            self._robot_ms, self._fresh_at = robot_ms, now
+        elif now - self._fresh_at > STATE_TIMEOUT_S:
+            raise RobotError(f"{self.name}: the robot's state has not changed for {now - self._fresh_at:.2f} s "
+                             "(connection lost?)")
+        return JointState(np.array(s.q, float), np.array(s.dq, float))
 
     def command_velocity(self, dq: np.ndarray, deadline_s: float) -> None:
         dq = check_command(dq, self.n_joints, self.name)
@@ -89,8 +105,8 @@ class FrankaDriver:
         try:
             self.robot.move(f.JointVelocityMotion(np.zeros(self.n_joints), f.Duration(round(1000.0 * timeout_s))),
                             asynchronous=True)
-        except f.Exception:
-            pass  # a motion ended in an error: the robot's reflex has braked it; wait for rest below
+        except (f.Exception, RuntimeError):
+            pass  # a motion ended in an error (the robot's reflex has braked it) or the connection is lost: the wait says
         return wait_until_at_rest(self.joint_state, timeout_s, self.name)
 
     def close(self) -> None:

@@ -54,7 +54,7 @@ from stereo6d.linalg import dls_solve
 from stereo6d.measure import FrameMeasurement, StereoMeasurer
 from stereo6d.plants import CommandKind, JointState, Observation
 from stereo6d.robots.driver import RobotDriver, RobotError
-from stereo6d.runner import ControlOutput, Controller
+from stereo6d.runner import Controller, ControlOutput
 from stereo6d.safety import SafetyEnvelope, SafetyLimits, SafetyStatus, safety_summary
 from stereo6d.sources import StereoSource
 from stereo6d.teach import Goal
@@ -489,5 +489,17 @@ def step_columns(n_joints: int) -> list[str]:
     return [*STEP_COLUMNS, *(f"{p}_{j + 1}" for p in ("q", "dq", "cmd") for j in range(n_joints))]
 
 
-__all__ = ["FrameFeed", "HOLDS", "ResolvedRate", "STEP_COLUMNS", "ServoResult", "ServoSettings", "ServoStatus",
-           "build_controller", "envelope_for", "joint_velocity_controller", "servo", "step_columns"]
+__all__ = [
+    "HOLDS",
+    "STEP_COLUMNS",
+    "FrameFeed",
+    "ResolvedRate",
+    "ServoResult",
+    "ServoSettings",
+    "ServoStatus",
+    "build_controller",
+    "envelope_for",
+    "joint_velocity_controller",
+    "servo",
+    "step_columns",
+]

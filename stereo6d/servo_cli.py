@@ -14,6 +14,7 @@ ended, 2 a refused input or a robot error, 130 stopped by SIGINT/SIGTERM.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import shutil
 import signal
@@ -84,7 +85,7 @@ def _floats(text: str, n: tuple[int, ...], key: str) -> list[float]:
         values = [float(x) for x in text.split(",")]
     except ValueError:
         values = []
-    if len(values) not in n or not all(v == v and abs(v) != float("inf") for v in values):
+    if len(values) not in n or not all(math.isfinite(v) for v in values):
         raise ConfigError(f"{key}: expected {' or '.join(map(str, n))} comma-separated numbers, got {text!r}")
     return values
 
@@ -141,8 +142,15 @@ def cmd_servo(args: argparse.Namespace, drivers: Mapping[str, str], hil_cameras:
     from stereo6d.rig_file import load_rig
     from stereo6d.robots import connect, parse_robot_spec
     from stereo6d.robots.driver import DRIVERS, RobotError
-    from stereo6d.servo import (FrameFeed, ServoSettings, build_controller, envelope_for, joint_velocity_controller, servo,
-                                step_columns)
+    from stereo6d.servo import (
+        FrameFeed,
+        ServoSettings,
+        build_controller,
+        envelope_for,
+        joint_velocity_controller,
+        servo,
+        step_columns,
+    )
     from stereo6d.sources import StereoSource, open_source
     from stereo6d.teach import load_goal
     from stereo6d.trials import METHODS
@@ -257,7 +265,7 @@ def cmd_servo(args: argparse.Namespace, drivers: Mapping[str, str], hil_cameras:
             f"{timing['late_frames']} late frames, {timing['skipped_commands']} skipped commands; session {out}")
     if result.error:
         rest = result.summary["rest_speed_rad_s"]
-        at_rest = "arm stopped" if rest == rest else "the arm's rest could not be confirmed: check it"  # NaN: the stop failed
+        at_rest = "arm stopped" if math.isfinite(rest) else "the arm's rest could not be confirmed: check it"  # the stop failed
         line = f"stereo6d servo: {result.error} ({at_rest}; session {out})"
     print(line, file=sys.stderr)
     return EXIT_CODES[status]

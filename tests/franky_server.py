@@ -13,7 +13,8 @@ import pytest
 def franky_sim_server() -> Iterator:
     """The server (:class:`sim.franka_scene.FrankySim`) for the block; the test skips when it cannot
     run here."""
-    from sim.franka_scene import FrankySimUnavailable, franky_sim_server as server
+    from sim.franka_scene import FrankySimUnavailable
+    from sim.franka_scene import franky_sim_server as server
 
     try:
         context = server()

@@ -379,11 +379,12 @@ def servo(driver: RobotDriver, feed: FrameFeed, envelope: SafetyEnvelope, goal: 
     try:
         # the schedule starts with the first frame (the cameras' start-up is no tick late), or after
         # the hold timeout without one (then held-too-long at once)
-        t_wait = clock() + settings.hold_timeout_s
-        while feed.latest() is None and feed.error is None and not feed.ended and not stop.is_set() and clock() < t_wait:
+        t_begin = clock()
+        while (feed.latest() is None and feed.error is None and not feed.ended and not stop.is_set()
+               and clock() < t_begin + settings.hold_timeout_s):
             time.sleep(0.005)
         t0 = clock()
-        hold_since, within_since = t0, None
+        hold_since, within_since = t_begin, None  # waiting for the first frame counts as holding
         while status is None:
             scheduled = t0 + k * period
             now = clock()

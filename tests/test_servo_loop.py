@@ -188,6 +188,43 @@ def test_a_robot_error_mid_run_stops_the_arm_and_writes_the_whole_session(tmp_pa
     assert ARMS[-1].stops == 1 and np.all(ARMS[-1].joint_state().dq == 0.0)
 
 
+def test_sigterm_stops_the_run_and_the_arm(tmp_path):
+    import os
+    import signal
+
+    FAIL_AFTER[0] = None
+    rig, goal, T_b_cl, _, _ = _scene(tmp_path)
+    timer = threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGTERM))
+    timer.start()
+    try:
+        code = _run(tmp_path, rig, goal, T_b_cl, "--duration", "20")
+    finally:
+        timer.cancel()
+    assert code == 130
+    summary = json.loads((tmp_path / "session" / "summary.json").read_text())
+    assert summary["status"] == "stopped" and summary["duration_s"] < 2.0
+    assert ARMS[-1].stops == 1 and np.all(ARMS[-1].joint_state().dq == 0.0)
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is put back
+
+
+def test_no_frame_at_all_is_held_too_long(tmp_path):
+    FAIL_AFTER[0] = None
+    rig, goal, T_b_cl, _, _ = _scene(tmp_path)
+    T_away = T_b_cl @ se3.make_T(se3.exp_so3([0.0, np.pi, 0.0]), np.zeros(3))  # the cameras turned away: no frame shows it
+    args = build_parser().parse_args(["servo", "--rig", str(rig), "--left", "hil", "--right", "hil", "--marker", str(SPEC),
+                                      "--goal", str(goal), "--robot", "kinematic:arm", "--hold-timeout", "0.5",
+                                      "--out", str(tmp_path / "session")])
+
+    def cameras(driver, calibration, spec, T_flange_marker):
+        pair = _DrawnPair(driver, T_away)
+        return StereoSource(_View(pair, 0), _View(pair, 1))
+
+    assert cmd_servo(args, drivers={"kinematic": "test_servo_loop:connect"}, hil_cameras=cameras) == 1
+    summary = json.loads((tmp_path / "session" / "summary.json").read_text())
+    assert summary["status"] == "held-too-long" and summary["safety"]["steps"] == {"HOLD_FEATURES_LOST": summary["steps"]}
+    assert ARMS[-1].commands == summary["steps"] and np.all(ARMS[-1].joint_state().dq == 0.0)
+
+
 def test_resolved_rate_solves_the_twist_and_keeps_locked_joints_still():
     arm = load_arm(default_xarm6_urdf(), T_FLANGE_MARKER)
 

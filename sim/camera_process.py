@@ -149,6 +149,8 @@ class CameraProcess:
     def __init__(self, settings: WorldSettings, camera: PinholeCamera, detector: DetectorSettings, lighting: Lighting,
                  supersampling: int = 1):
         ours, theirs = socket.socketpair()
+        for end in (ours, theirs):  # blocking whatever socket.setdefaulttimeout says (Connection reads the raw fd)
+            end.setblocking(True)
         self.conn = Connection(ours.detach())
         fd = theirs.detach()
         package_root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -145,6 +145,8 @@ class RenderProcess:
 
     def __init__(self, args: tuple, kwargs: dict):
         ours, theirs = socket.socketpair()
+        for end in (ours, theirs):  # blocking whatever socket.setdefaulttimeout says (Connection reads the raw fd)
+            end.setblocking(True)
         self.conn = Connection(ours.detach())
         fd = theirs.detach()
         package_root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -134,6 +134,14 @@ def test_an_arm_that_refuses_mode_4_is_disconnected(monkeypatch):
 
 
 def test_a_refused_connection_through_the_real_sdk():
+    import socket
+
     # the real XArmAPI: nothing listens on this loopback address, its socket connection is refused at once
     with pytest.raises(RobotError, match=r"^xarm:127\.254\.254\.254: could not connect"):
         connect("xarm:127.254.254.254")
+    # the SDK's socket.setdefaulttimeout(1) is undone: later sockets stay blocking (the render and
+    # camera processes' socket pairs failed after it)
+    assert socket.getdefaulttimeout() is None
+    a, b = socket.socketpair()
+    assert a.getblocking() and a.gettimeout() is None
+    a.close(), b.close()

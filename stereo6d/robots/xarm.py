@@ -19,6 +19,8 @@ recording fake (tests/test_robot_xarm.py), not against an arm.
 
 from __future__ import annotations
 
+import socket
+
 import numpy as np
 
 from stereo6d.dynamics import default_xarm6_urdf, load_arm
@@ -98,10 +100,15 @@ def connect(address: str, T_flange_marker: np.ndarray, urdf: str | None = None) 
         from xarm.wrapper import XArmAPI
     except ImportError:
         raise sdk_missing("xarm", "xarm-python-sdk", "xarm") from None
+    # the SDK sets the process's default socket timeout (socket.setdefaulttimeout(1)) while it
+    # connects, which leaves every socket made afterwards non-blocking underneath: put it back
+    default_timeout = socket.getdefaulttimeout()
     try:
         api = XArmAPI(address, is_radian=True)
     except Exception as exc:  # the SDK raises a bare Exception ("connect socket failed")
         raise RobotError(f"xarm:{address}: could not connect: {exc}") from None
+    finally:
+        socket.setdefaulttimeout(default_timeout)
     if not api.connected:
         raise RobotError(f"xarm:{address}: could not connect")
     try:

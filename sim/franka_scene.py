@@ -218,10 +218,12 @@ def teach_goal(scene: FrankaScene, q: np.ndarray, folder: Path, name: str = "goa
 
 def servo_args(scene: FrankaScene, goal: Path, address: str, out: Path, *extra: str) -> list[str]:
     """``stereo6d servo``'s arguments for the scene: the 6D method at gain 1.5 /s, joint 7 locked,
-    converged within 3 px and 1 deg (the rendered fiducial's W_s angles jitter by ~0.3-1 deg)."""
+    converged within 3 px and 1 deg (the rendered fiducial's W_s angles jitter by ~0.3-1 deg), a
+    vision timeout of 0.5 s (rendered frames are 160-270 ms old when used on an idle-ish machine,
+    past 0.25 s at a load average of 10 on 2 cores)."""
     return ["servo", "--rig", str(scene.rig), "--left", "hil", "--right", "hil", "--marker", str(SPEC), "--goal", str(goal),
             "--robot", f"franka:{address}", "--method", "6d", "--gain", "1.5", "--flange-marker", scene.flange_marker,
-            "--lock-joint", "7", "--tolerance-deg", "1.0", "--out", str(out), *extra]
+            "--lock-joint", "7", "--tolerance-deg", "1.0", "--vision-timeout", "0.5", "--out", str(out), *extra]
 
 
 def pose_error(arm: ArmDynamics, q: np.ndarray, T_goal: np.ndarray) -> tuple[float, float]:

@@ -23,7 +23,7 @@ def run_once(address: str, folder: Path) -> dict:
     """One run in ``folder``: the scene, the goal, ``stereo6d servo``; its figures."""
     scene = build_scene(address, folder)
     goal = teach_goal(scene, scene.q_goal, folder)
-    code = stereo6d_main(servo_args(scene, goal, address, folder / "session", "--duration", "30"))
+    code = stereo6d_main(servo_args(scene, goal, address, folder / "session", "--duration", "60"))
     summary = json.loads((folder / "session" / "summary.json").read_text())
     driver = connect(f"franka:{address}")
     try:

@@ -66,7 +66,7 @@ def test_servo_converges_to_a_taught_goal_through_franky(tmp_path, franky_addres
     start_error = pose_error(scene.arm, scene.q0, scene.T_b_goal)
     assert start_error[0] == pytest.approx(0.052, abs=0.001) and start_error[1] == pytest.approx(20.0, abs=0.01)
     out = tmp_path / "session"
-    assert main(servo_args(scene, goal, franky_address, out, "--duration", "30")) == 0
+    assert main(servo_args(scene, goal, franky_address, out, "--duration", "60")) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "converged"
     state = _read_back(franky_address)
@@ -155,11 +155,12 @@ def test_the_watchdog_holds_when_the_cameras_stall_then_stops(tmp_path, franky_a
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "held-too-long"
     assert summary["safety"]["steps"]["HOLD_VISION_TIMEOUT"] >= 25  # the 1 s hold timeout at 30 Hz
+    assert summary["settings"]["vision_timeout_s"] == 0.5 and summary["settings"]["hold_timeout_s"] == 1.0
     with open(out / "steps.csv") as f:
         rows = list(csv.DictReader(f))
     held = [r for r in rows if int(r["safety_status"]) == 7]
     assert all(float(r[f"cmd_{j}"]) == 0.0 for r in held for j in range(1, 8))
-    assert float(held[-1]["frame_age_s"]) > 1.0
+    assert float(held[-1]["frame_age_s"]) > 1.5  # the vision timeout, then the hold timeout
     assert summary["rest_speed_rad_s"] < REST_SPEED_RAD_S
 
 

@@ -160,7 +160,8 @@ def test_the_watchdog_holds_when_the_cameras_stall_then_stops(tmp_path, franky_a
         rows = list(csv.DictReader(f))
     held = [r for r in rows if int(r["safety_status"]) == 7]
     assert all(float(r[f"cmd_{j}"]) == 0.0 for r in held for j in range(1, 8))
-    assert float(held[-1]["frame_age_s"]) > 1.5  # the vision timeout, then the hold timeout
+    # the vision timeout, then the hold timeout (counted from the last tick not held, up to 2 ticks earlier)
+    assert float(held[-1]["frame_age_s"]) > 1.5 - 2 / 30
     assert summary["rest_speed_rad_s"] < REST_SPEED_RAD_S
 
 

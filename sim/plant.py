@@ -29,11 +29,15 @@ plant protocol (:class:`stereo6d.plants.Plant`).
   The same computation gives the marker Jacobian of the resolved rate at that step. ``log()`` adds the
   rig pose ``T_b_cl`` and the target pose ``T_b_target`` to each trace row.
 * ``timing`` (:class:`PlantTiming`) accumulates where the plant's wall time goes, for the benchmarks.
+* :meth:`PyBulletPlant.reset` starts a new run on the same world (arm, motors, substeps, rig, target,
+  markers, caches), bit for bit the run of a new plant (tested); :func:`reused_plant` keeps one plant
+  per scene in a process, so that a sweep worker builds its world, models and detector once.
 """
 
 from __future__ import annotations
 
 import os
+import pickle
 import time as _time
 import weakref
 from collections.abc import Callable
@@ -54,7 +58,7 @@ from stereo6d.plants import CommandKind, JointState, Observation, View
 from stereo6d.stereo import StereoRig
 
 from sim.camera_process import CameraProcess, detect_in_regions, make_detector
-from sim.render import Lighting, Roi, render_view, roi_around, view_from_T_w_c
+from sim.render import NEAR_M, Lighting, Roi, render_view, roi_around, view_from_T_w_c
 from sim.rig_motion import RigSchedule
 from sim.target_motion import StaticTarget
 from sim.world import World, WorldSettings
@@ -88,6 +92,9 @@ class VisionSettings:
         Render regions of interest (pixel-exact) instead of full frames.
     roi_margin_px : float, px
         Added around each sphere's projected disc.
+    cull_arm_links : bool
+        Leave out of each region's rendering the arm's links that cannot change its detections
+        (:meth:`PyBulletPlant.observe`; with ``WorldSettings.low_poly_visuals`` only).
     camera_processes : bool
         Render and detect each camera in a process of its own (see the module docstring); read once,
         when the plant is made. Measured on 2 cores shared with other jobs (load average 0.6-1.3),
@@ -105,6 +112,7 @@ class VisionSettings:
 
     use_roi: bool = True
     roi_margin_px: float = 4.0
+    cull_arm_links: bool = True
     camera_processes: bool = False
     detector: DetectorSettings = field(default_factory=DetectorSettings)
     lighting: Lighting = field(default_factory=Lighting)
@@ -262,45 +270,26 @@ class PyBulletPlant:
                  rig_motion: Callable[[float], np.ndarray] | np.ndarray | None = None,
                  target_motion: Callable[[float], np.ndarray] | None = None,
                  q0: np.ndarray = Q_HOME, world: WorldSettings = WorldSettings(), vision: VisionSettings = VisionSettings()):
-        if command_kind not in (CommandKind.JOINT_TORQUE, CommandKind.JOINT_VELOCITY, CommandKind.EE_TWIST):
-            raise ConfigError(f"PyBulletPlant: expected a joint_torque, joint_velocity or ee_twist command, got {command_kind.value}")
-        self.command_kind = command_kind
-        self._pair_schedule = rig if callable(rig) else None
-        if self._pair_schedule is not None and vision.camera_processes:
-            raise ConfigError("PyBulletPlant: a rig whose cameras change (rig callable) needs "
-                              "vision.camera_processes = False (the processes keep their camera)")
-        self.rig = rig(0.0) if callable(rig) else (rig or default_rig())
-        if rig_motion is None or not callable(rig_motion):
-            rig_motion = RigSchedule(default_T_b_cl() if rig_motion is None else rig_motion)
-        self.rig_motion = rig_motion
-        self.target_motion = target_motion or StaticTarget(default_T_b_target())
         self.vision = vision
         self.world = World(world)
         self.arm = self.world.arm
-        self.arm.reset(as_array(q0, "q0", (self.arm.n_joints,)))
         #: The arm's rigid-body model (same file as the simulated arm), marker frame at ``T_flange_ee``.
         self.dynamics = load_arm(self.arm.urdf_path, world.T_flange_ee)
         self._kinematics = MarkerKinematics(self.arm.urdf_path, self.arm.flange_link, world.T_flange_ee)
-        if command_kind is not CommandKind.JOINT_TORQUE:
-            self.arm.set_velocity(np.zeros(self.arm.n_joints))
         self.P_ee = world.ee_marker.P_marker
         self.P_target = world.target_marker.P_marker
         # homogeneous rows (N, 4): camera coordinates of both cameras in one product
         self._points_h = {name: np.column_stack([P, np.ones(len(P))]) for name, P in (("ee", self.P_ee), ("target", self.P_target))}
         self.detector = make_detector(world, vision.detector)
         self._radius = {"ee": world.ee_marker.reach_m, "target": world.target_marker.reach_m}
-        self._steps = 0
-        self._pose_cache: tuple[int, np.ndarray] = (-1, np.eye(4))  # T_b_ee at a step, Jacobian ready
-        self._joint_cache: tuple[int, JointState | None] = (-1, None)
-        self._rig_cache: tuple = (None, None, None)  # T_b_cl, the pair, their frames
-        self._log_cache: tuple = (None, None, None)  # T_b_cl, T_b_target, the log of both
         self._command_shape = (self.arm.n_joints,)
         self._step_plans: dict[float, tuple[int, int]] = {}  # dt -> (physics steps, substeps per call)
-        self._projection_cache: dict[str, tuple] = {}
-        self._detection_memos: tuple[dict, dict] = ({}, {})  # per camera, see detect_in_regions
-        self.T_b_cl = self.rig_motion(0.0)
-        self.timing = PlantTiming()
         self._camera_processes: list[CameraProcess] = []
+        try:
+            self._begin(command_kind, rig, rig_motion, target_motion, q0)
+        except BaseException:
+            self.world.close()
+            raise
         if vision.camera_processes:
             self._camera_processes = [CameraProcess(world, cam, vision.detector, vision.lighting, vision.supersampling)
                                       for cam in self._cameras()]
@@ -308,6 +297,57 @@ class PyBulletPlant:
         self._stop_camera_processes = weakref.finalize(self, _close_all, list(self._camera_processes))
         for p in self._camera_processes:
             p.wait_ready()
+
+    def reset(self, command_kind: CommandKind = CommandKind.JOINT_TORQUE, rig: StereoRig | None = None, *,
+              rig_motion: Callable[[float], np.ndarray] | np.ndarray | None = None,
+              target_motion: Callable[[float], np.ndarray] | None = None, q0: np.ndarray = Q_HOME) -> None:
+        """Start a new run on this plant's world and vision settings: the plant ``PyBulletPlant(
+        command_kind, rig, rig_motion=..., target_motion=..., q0=..., world=..., vision=...)`` would be
+        (arm at rest at ``q0``, its motors, physics substeps, time 0, rig, target, markers, caches and
+        timing as new; the occluders removed), without building the world, the models and the
+        detector again. Runs from it equal those of a fresh plant bit for bit (tested). Changes made
+        to the simulated arm's dynamics (``changeDynamics``) are not undone.
+
+        Raises
+        ------
+        ConfigError
+            The plant runs camera processes (they hold scenes and cameras of their own).
+        """
+        if self._camera_processes:
+            raise ConfigError("PyBulletPlant.reset: a plant with vision.camera_processes cannot be reset "
+                              "(the processes keep their scene and cameras); make a new plant")
+        self.world.remove_occluders()
+        self._begin(command_kind, rig, rig_motion, target_motion, q0)
+
+    def _begin(self, command_kind, rig, rig_motion, target_motion, q0) -> None:
+        """The state of a run at its start (:meth:`reset`; the parameters of the class)."""
+        if command_kind not in (CommandKind.JOINT_TORQUE, CommandKind.JOINT_VELOCITY, CommandKind.EE_TWIST):
+            raise ConfigError(f"PyBulletPlant: expected a joint_torque, joint_velocity or ee_twist command, got {command_kind.value}")
+        self.command_kind = command_kind
+        self._pair_schedule = rig if callable(rig) else None
+        if self._pair_schedule is not None and self.vision.camera_processes:
+            raise ConfigError("PyBulletPlant: a rig whose cameras change (rig callable) needs "
+                              "vision.camera_processes = False (the processes keep their camera)")
+        self.rig = rig(0.0) if callable(rig) else (rig or default_rig())
+        if rig_motion is None or not callable(rig_motion):
+            rig_motion = RigSchedule(default_T_b_cl() if rig_motion is None else rig_motion)
+        self.rig_motion = rig_motion
+        self.target_motion = target_motion or StaticTarget(default_T_b_target())
+        self.world.set_substeps(1)
+        self.arm.reset(as_array(q0, "q0", (self.arm.n_joints,)))
+        if command_kind is CommandKind.JOINT_TORQUE:
+            self.arm.torque_mode()
+        else:
+            self.arm.set_velocity(np.zeros(self.arm.n_joints))
+        self._steps = 0
+        self._pose_cache: tuple[int, np.ndarray] = (-1, np.eye(4))  # T_b_ee at a step, Jacobian ready
+        self._joint_cache: tuple[int, JointState | None] = (-1, None)
+        self._rig_cache: tuple = (None, None, None)  # T_b_cl, the pair, their frames
+        self._log_cache: tuple = (None, None, None)  # T_b_cl, T_b_target, the log of both
+        self._projection_cache: dict[str, tuple] = {}
+        self._detection_memos: tuple[dict, dict] = ({}, {})  # per camera, see detect_in_regions
+        self.T_b_cl = self.rig_motion(0.0)
+        self.timing = PlantTiming()
 
     # ------------------------------------------------------------------ protocol
     @property
@@ -404,8 +444,10 @@ class PyBulletPlant:
         else:
             views = self._rig_frames()[1]
             client, detector, lighting = self.world.client, self.detector, self.vision.lighting
-            replies = [detect_in_regions(client, detector, cam, None, rois, lighting, view, memo, self.vision.supersampling)
-                       for cam, view, rois, memo in zip(self._cameras(), views, prepared, self._detection_memos)]
+            cull = self._arm_culling()
+            replies = [detect_in_regions(client, detector, cam, None, rois, lighting, view, memo, self.vision.supersampling,
+                                         None if cull is None else functools.partial(cull, i))
+                       for i, (cam, view, rois, memo) in enumerate(zip(self._cameras(), views, prepared, self._detection_memos))]
         intervals = [span for r in replies for span in r[1]]
         self.timing.frames += 1
         self.timing.render_s += union_length(intervals)
@@ -421,6 +463,7 @@ class PyBulletPlant:
         when ``full`` or when regions of interest are off), rendered with ``supersampling`` samples
         per pixel side (default: the vision settings'; 1 is much cheaper for pictures)."""
         samples = self.vision.supersampling if supersampling is None else supersampling
+        self.world.show_arm_links()
         out = []
         for cam, view, rois in zip(self._cameras(), self._rig_frames()[1], self._prepare(full)):
             out.append([(roi, render_view(self.world.client, cam, view, roi, self.vision.lighting, supersampling=samples))
@@ -505,7 +548,44 @@ class PyBulletPlant:
         self.world.place_arm(self.joint_state().q)
         self.world.place_markers(T_b_ee, T_b_target)
         cams = self._projections(T_b_ee, T_b_target)
+        self._prepared_projections = cams
         return [self._rois(cam, proj, full) for cam, proj in zip(self._cameras(), cams)]
+
+    def _arm_culling(self) -> Callable[[int, Roi, list[str]], None] | None:
+        """For the frame :meth:`_prepare` placed: ``cull(camera, roi, names)`` draws, for the rendering
+        of region ``roi`` of camera ``camera`` (0 left, 1 right) where markers ``names`` are looked
+        for, only the arm's links that can change what is detected there; None when culling is off.
+
+        A link is left out when its bounding box (:meth:`sim.world.World.arm_link_boxes`) lies wholly
+        in front of the camera and projects outside the region (grown by 2 px), where it draws no
+        pixel, or lies wholly farther from the camera than every point of those markers (their
+        points' depths plus their reach), where it hides none of their pixels: only pixels that are
+        no marker's change (arm grey to background white; neither is a marker colour)."""
+        if not (self.vision.cull_arm_links and self.world.settings.low_poly_visuals):
+            return None
+        boxes = self.world.arm_link_boxes()
+        # the 8 corners of every box, homogeneous (L * 8, 4), in both cameras (L, 8, 6)
+        corners = boxes[:, [[0, 0, 0], [0, 0, 1], [0, 1, 0], [0, 1, 1], [1, 0, 0], [1, 0, 1], [1, 1, 0], [1, 1, 1]], [0, 1, 2]]
+        P_h = np.concatenate([corners.reshape(-1, 3), np.ones((corners.shape[0] * 8, 1))], axis=1)
+        P_c = (P_h @ self._rig_frames()[0].T).reshape(len(boxes), 8, 6)
+        per_camera = []
+        for i, cam in enumerate(self._cameras()):
+            P = P_c[:, :, 3 * i:3 * i + 3]
+            Z = P[:, :, 2]
+            in_front = Z.min(axis=1) > NEAR_M
+            Zs = np.where(in_front[:, None], Z, 1.0)
+            u, v = cam.fx * P[:, :, 0] / Zs + cam.cx, cam.fy * P[:, :, 1] / Zs + cam.cy
+            far = {name: float(p[2].max()) + self._radius[name] for name, p in self._prepared_projections[i].items()}
+            per_camera.append((Z.min(axis=1), in_front, u.min(axis=1), u.max(axis=1), v.min(axis=1), v.max(axis=1), far))
+
+        def cull(camera: int, roi: Roi, names: list[str]) -> None:
+            z_near, in_front, u_lo, u_hi, v_lo, v_hi, far = per_camera[camera]
+            outside = in_front & ((u_hi < roi.u0 - 2) | (u_lo > roi.u0 + roi.width + 1)
+                                  | (v_hi < roi.v0 - 2) | (v_lo > roi.v0 + roi.height + 1))
+            behind = z_near > max(far[n] for n in names)
+            self.world.show_arm_links((~(outside | behind)).tolist())
+
+        return cull
 
     def _rois(self, camera: PinholeCamera, projections: dict[str, tuple], full: bool) -> list[tuple[Roi, list[str]]]:
         if full or not self.vision.use_roi:
@@ -517,6 +597,58 @@ class PyBulletPlant:
             if u.area - a.area - b.area < ROI_CALL_COST_PX:
                 rois = [(u, na + nb)]
         return rois
+
+# ------------------------------------------------------------------------------- plants kept
+#: Plants kept by :func:`reused_plant` in this process, by their world and vision settings (oldest
+#: first); at most :data:`REUSED_PLANTS` (about 100 MB each, mostly the scene's meshes).
+_REUSED: dict[bytes, PyBulletPlant] = {}
+REUSED_PLANTS = 2
+
+
+def reused_plant(command_kind: CommandKind = CommandKind.JOINT_TORQUE, rig: StereoRig | None = None, *,
+                 rig_motion: Callable[[float], np.ndarray] | np.ndarray | None = None,
+                 target_motion: Callable[[float], np.ndarray] | None = None, q0: np.ndarray = Q_HOME,
+                 world: WorldSettings = WorldSettings(), vision: VisionSettings = VisionSettings()) -> PyBulletPlant:
+    """The plant ``PyBulletPlant(command_kind, rig, ...)`` of these arguments, made from the plant this
+    process keeps for the same ``world`` and ``vision`` settings (:meth:`PyBulletPlant.reset`) when it
+    has one, else new and then kept: a sweep worker's runs of one scene pay the world, the models and
+    the detector once. Runs equal those of a fresh plant bit for bit (tested).
+
+    The plant belongs to the process: use it for one run at a time, leave it open (a closed one is
+    replaced), and change no dynamics on it; :func:`release_plants` closes them all.
+
+    Raises
+    ------
+    ConfigError
+        ``vision.camera_processes`` (such a plant cannot be reset), or what :class:`PyBulletPlant`
+        raises.
+    """
+    if vision.camera_processes:
+        raise ConfigError("reused_plant: expected vision.camera_processes = False (a plant with camera processes "
+                          "cannot be reset)")
+    key = pickle.dumps((world, vision))
+    plant = _REUSED.pop(key, None)
+    if plant is None or plant.world.closed:
+        if len(_REUSED) >= REUSED_PLANTS:
+            _REUSED.pop(next(iter(_REUSED))).close()
+        plant = PyBulletPlant(command_kind, rig, rig_motion=rig_motion, target_motion=target_motion, q0=q0,
+                              world=world, vision=vision)
+    else:
+        try:
+            plant.vision = vision
+            plant.reset(command_kind, rig, rig_motion=rig_motion, target_motion=target_motion, q0=q0)
+        except BaseException:
+            plant.close()
+            raise
+    _REUSED[key] = plant  # the newest last
+    return plant
+
+
+def release_plants() -> None:
+    """Close the plants :func:`reused_plant` keeps."""
+    while _REUSED:
+        _REUSED.popitem()[1].close()
+
 
 # ------------------------------------------------------------------------------- benchmarks
 def _bench_frames(full: bool, n: int) -> float:

@@ -16,7 +16,9 @@ collision shape). The background is white, hence unsaturated.
 
 Fiducial design (:class:`FiducialDesign`): a printed ArUco / AprilTag marker, a textured square
 (TinyRenderer samples the texture of a two-triangle mesh with texture coordinates) of the marker
-with a white margin of ``margin_cells`` cells, detected with :class:`stereo6d.fiducial.FiducialDetector`.
+with a white margin of ``margin_cells`` cells, detected with :class:`stereo6d.fiducial.FiducialDetector`
+(its corners refined by ``refinement``: the scene ``"fiducial"`` takes OpenCV's sub-pixel corners,
+``"fiducial_ecc"`` the same printed markers fitted whole, :func:`stereo6d.fiducial.refine_by_ecc`).
 Its corners in OpenCV's order are the marker's points. With ``frame = "visual"`` the frame carrying
 it is the visual frame its corners define (method.md §2: its z into the printed face, which looks
 along -z), as for the spheres; :func:`fiducial_settings` puts such a marker on the flange (the frame
@@ -66,7 +68,7 @@ from stereo6d import se3
 from stereo6d.checks import as_array, as_transform
 from stereo6d.detection import EE_COLOURS_RGB, TARGET_COLOURS_RGB, check_palette
 from stereo6d.errors import ConfigError
-from stereo6d.fiducial import DICTIONARIES, FiducialSpec, fiducial_points, marker_image
+from stereo6d.fiducial import DICTIONARIES, REFINEMENTS, FiducialSpec, fiducial_points, marker_image
 
 from sim.robot import Arm
 
@@ -140,6 +142,8 @@ class FiducialDesign:
         frame (the face looks along +z).
     texture_px_per_cell : int
         Texture resolution.
+    refinement : str
+        How its detected corners are refined (:data:`stereo6d.fiducial.REFINEMENTS`).
     """
 
     dictionary: str = "DICT_4X4_50"
@@ -148,9 +152,12 @@ class FiducialDesign:
     margin_cells: int = 1
     frame: str = "visual"
     texture_px_per_cell: int = 32
+    refinement: str = "subpix"
 
     def __post_init__(self) -> None:
         FiducialSpec(self.dictionary, self.marker_id, self.side_m)
+        if self.refinement not in REFINEMENTS:
+            raise ConfigError(f"FiducialDesign.refinement: expected one of {list(REFINEMENTS)}, got {self.refinement!r}")
         if self.frame not in FIDUCIAL_FRAMES:
             raise ConfigError(f"FiducialDesign.frame: expected one of {list(FIDUCIAL_FRAMES)}, got {self.frame!r}")
         if not (isinstance(self.margin_cells, int) and self.margin_cells >= 1):
@@ -227,29 +234,32 @@ def create_fiducial_body(client, design: FiducialDesign) -> int:
     return body
 
 
-def fiducial_settings(ee: FiducialDesign | None = None, target: FiducialDesign | None = None, **kw) -> WorldSettings:
+def fiducial_settings(ee: FiducialDesign | None = None, target: FiducialDesign | None = None, refinement: str = "subpix",
+                      **kw) -> WorldSettings:
     """The fiducial scene (module docstring): ``ee`` on the flange (default ``DICT_4X4_50`` id 7,
     8 cm, ``frame = "visual"``), ``target`` on the target (default id 11, 8 cm, ``frame = "aruco"``),
-    the end-effector marker frame 35 mm off the flange turned by pi about y; ``kw``: the other
-    :class:`WorldSettings` fields."""
-    ee = ee or FiducialDesign(marker_id=7, frame="visual")
-    target = target or FiducialDesign(marker_id=11, frame="aruco")
+    the default markers' corners refined by ``refinement``, the end-effector marker frame 35 mm off
+    the flange turned by pi about y; ``kw``: the other :class:`WorldSettings` fields."""
+    ee = ee or FiducialDesign(marker_id=7, frame="visual", refinement=refinement)
+    target = target or FiducialDesign(marker_id=11, frame="aruco", refinement=refinement)
     T_flange_ee = kw.pop("T_flange_ee", se3.make_T(R_ARUCO_VISUAL, [0.0, 0.0, 0.035]))
     return WorldSettings(ee_marker=ee, target_marker=target, T_flange_ee=T_flange_ee, **kw)
 
 
 #: The scenes' marker kinds (the config key ``scene.marker``; :func:`scene_settings`).
-MARKERS = ("spheres", "fiducial")
+MARKERS = ("spheres", "fiducial", "fiducial_ecc")
 
 
 def scene_settings(marker: str = "spheres", target_half_side_m: float = 0.04) -> WorldSettings:
     """The studies' world with ``marker`` (one of :data:`MARKERS`) markers: the colour spheres, or the
-    fiducials of :func:`fiducial_settings`; the target's square of half side ``target_half_side_m``
+    fiducials of :func:`fiducial_settings` (``"fiducial_ecc"``: their corners fitted whole); the target's square of half side ``target_half_side_m``
     [m] (the spheres' centres, or half the fiducial's side); the end-effector's the default."""
     if marker == "spheres":
         return WorldSettings(target_marker=MarkerDesign(TARGET_COLOURS_RGB, half_side_m=target_half_side_m))
-    if marker == "fiducial":
-        return fiducial_settings(target=FiducialDesign(marker_id=11, side_m=2.0 * target_half_side_m, frame="aruco"))
+    if marker in ("fiducial", "fiducial_ecc"):
+        refinement = "ecc" if marker == "fiducial_ecc" else "subpix"
+        return fiducial_settings(target=FiducialDesign(marker_id=11, side_m=2.0 * target_half_side_m, frame="aruco",
+                                                       refinement=refinement), refinement=refinement)
     raise ConfigError(f"scene.marker: expected one of {list(MARKERS)}, got {marker!r}")
 
 
@@ -333,6 +343,9 @@ class WorldSettings:
         if isinstance(ee, FiducialDesign) and (ee.dictionary != target.dictionary or ee.marker_id == target.marker_id):
             raise ConfigError(f"WorldSettings: expected fiducials of one dictionary with different ids, got "
                               f"{ee.dictionary}:{ee.marker_id} and {target.dictionary}:{target.marker_id}")
+        if isinstance(ee, FiducialDesign) and ee.refinement != target.refinement:  # one detector finds both
+            raise ConfigError(f"WorldSettings: expected fiducials of one corner refinement, got {ee.refinement!r} and "
+                              f"{target.refinement!r}")
 
 
 class World:
@@ -379,6 +392,9 @@ class World:
         self._substeps = 1
         self._substeps_of: dict[int, int] = {}
         self._placed: dict[int, np.ndarray] = {}  # marker body -> the read-only pose it was last placed at
+        # the scene arm's visual shapes: (link, colour), and whether each is drawn (show_arm_links)
+        self._arm_visuals = [(v[1], list(v[7])) for v in c.getVisualShapeData(self.scene_arm.body)]
+        self._arm_shown = [True] * len(self._arm_visuals)
         self._step = self.physics.stepSimulation
         self._closed = False
 
@@ -389,7 +405,8 @@ class World:
         if k != self._substeps:
             if k != 1 and self.substeps(k) != k:
                 raise ConfigError(f"World.set_substeps: expected 1 or a count from World.substeps, got {k!r}")
-            self.physics.setPhysicsEngineParameter(fixedTimeStep=k * self.settings.physics_dt, numSubSteps=k)
+            # back to 1: no substeps at all (numSubSteps 0), the state of a new world
+            self.physics.setPhysicsEngineParameter(fixedTimeStep=k * self.settings.physics_dt, numSubSteps=k if k > 1 else 0)
             self._substeps = k
 
     def step(self) -> None:
@@ -411,6 +428,25 @@ class World:
     def place_arm(self, q: np.ndarray) -> None:
         """Pose the scene's copy of the arm at joint positions ``q`` (n,) [rad], before rendering."""
         self.scene_arm.reset(q)
+
+    def arm_link_boxes(self) -> np.ndarray:
+        """World-frame bounding boxes (L, 2, 3) [m] (least then greatest corner) of the scene arm's
+        links that have a visual shape, in the order of :meth:`show_arm_links`, at the pose of the
+        last :meth:`place_arm` (each box holds its link's collision mesh, which is also its visual
+        one with ``low_poly_visuals``, else a box around the collision shape only)."""
+        aabb, body = self.client.getAABB, self.scene_arm.body
+        return np.array([aabb(body, link) for link, _ in self._arm_visuals])
+
+    def show_arm_links(self, shown: list[bool] | None = None) -> None:
+        """Draw the scene arm's links where ``shown`` (L,) is True (default all) and leave the others
+        out of the rendered images (TinyRenderer skips a shape of zero opacity); only the changes
+        are sent."""
+        shown = [True] * len(self._arm_shown) if shown is None else shown
+        for k, (want, now) in enumerate(zip(shown, self._arm_shown)):
+            if want != now:
+                link, rgba = self._arm_visuals[k]
+                self.client.changeVisualShape(self.scene_arm.body, link, rgbaColor=rgba if want else [*rgba[:3], 0.0])
+                self._arm_shown[k] = want
 
     def T_b_ee(self) -> np.ndarray:
         """Pose (4, 4) of the end-effector marker frame (origin at the marker centre)."""
@@ -435,6 +471,18 @@ class World:
         self.occluders.append(body)
         self.occluder_boxes.append((T_b_box, half_extents_m, rgba))
         return body
+
+    def remove_occluders(self) -> None:
+        """Remove the bodies of :meth:`add_box` from the scene."""
+        for body in self.occluders:
+            self.client.removeBody(body)
+        self.occluders.clear()
+        self.occluder_boxes.clear()
+
+    @property
+    def closed(self) -> bool:
+        """Whether :meth:`close` was called."""
+        return self._closed
 
     def close(self) -> None:
         """Disconnect both clients (idempotent)."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -58,19 +59,54 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from stereo6d.experiment import results_root, run_experiment
 
     config = _load_study(args)
+    ray_session = None
     if args.command == "sweep":
         if not isinstance(config.get("sweep"), dict):
             raise ConfigError(f"sweep: expected a [sweep] table, {args.config} has no [sweep] table")
-        config["sweep"].update(workers=args.workers, backend=args.backend, address=args.address or "")
-        if args.finished_only:
-            config["sweep"]["finished_only"] = True
-        if args.batch_size is not None:
-            config["sweep"]["batch_size"] = args.batch_size
+        ray_session = _sweep_arguments(config["sweep"], args)
     out = results_root(config, args.out)
-    with _recorded(getattr(args, "record", None)):
-        summary = run_experiment(config, out, progress=not args.no_progress)
+    try:
+        with _recorded(getattr(args, "record", None)):
+            summary = run_experiment(config, out, progress=not args.no_progress)
+    finally:
+        if ray_session is not None and ray_session["started"]:
+            import ray
+
+            ray.shutdown()
     _print_summary(out)
+    if summary["status"] == "interrupted" and args.command == "sweep":
+        print(f"stereo6d sweep: interrupted; the finished trials are kept in {out}: rerun the same command to resume",
+              file=sys.stderr)
     return _study_exit_code(summary)
+
+
+def _sweep_arguments(sweep: dict, args: argparse.Namespace) -> dict | None:
+    """Apply ``stereo6d sweep``'s options to the config's ``[sweep]`` (those given; the others keep
+    the config's values) and, on Ray, connect before any work (a bad address is refused here);
+    returns the Ray session (:func:`stereo6d.sweep.connect_ray`) or None."""
+    from stereo6d.errors import ConfigError
+    from stereo6d.sweep import SweepSettings, connect_ray
+
+    if args.address is not None:
+        if args.backend == "process":
+            raise ConfigError("--address: a Ray cluster's address, for --backend ray (given --backend process)")
+        sweep.update(backend="ray", address=args.address)  # an address implies Ray
+    elif args.backend is not None:
+        sweep["backend"] = args.backend
+    if args.workers is not None:
+        sweep["workers"] = args.workers
+    if args.finished_only:
+        sweep["finished_only"] = True
+    if args.batch_size is not None:
+        sweep["batch_size"] = args.batch_size
+    if sweep.get("backend") != "ray" or sweep.get("finished_only"):
+        return None
+    session = connect_ray(SweepSettings.from_config({"sweep": sweep}))
+    if args.workers is None and session["existing"]:  # a cluster: as many tasks in flight as it has CPUs
+        sweep["workers"] = max(1, session["cpus"])
+    print(f"stereo6d sweep: Ray: {session['where']} ({session['cpus']} CPUs), {sweep['workers']} tasks in flight",
+          file=sys.stderr)
+    return session
 
 
 def _cmd_figures(args: argparse.Namespace) -> int:
@@ -90,44 +126,70 @@ def _cmd_figures(args: argparse.Namespace) -> int:
 
 
 def _cmd_measure(args: argparse.Namespace) -> int:
-    from stereo6d.errors import ConfigError
     from stereo6d.fiducial import FiducialSpec
-    from stereo6d.measure import StereoMeasurer, csv_text
-    from stereo6d.results import write_text
-    from stereo6d.rig_file import load_rig
+    from stereo6d.measure import StereoMeasurer, csv_header, csv_line
+    from stereo6d.results import LineFile
+    from stereo6d.rig_file import BASELINE_RANGE_M, load_rig
     from stereo6d.sources import StereoSource, open_source
 
+    # each row written (flushed) as measured: Ctrl-C keeps the finished rows and closes the recording;
+    # refused input (any error) removes what was written
     source = recording = None
+    out = LineFile(args.out, csv_header())
+    visible, interrupted = 0, False
     try:
         spec = FiducialSpec.parse(args.marker)
-        measurer = StereoMeasurer(load_rig(args.rig), spec)
+        measurer = StereoMeasurer(load_rig(args.rig, baseline_range_m=None if args.any_baseline else BASELINE_RANGE_M), spec,
+                                  refinement=args.corners)
         if args.record:
             from stereo6d.recording import Recording
 
             recording = Recording(args.record)
-        source = StereoSource(open_source(args.left), open_source(args.right))
-        space, T_b_cl = measurer.space, measurer.calibration.T_b_cl
-        rows = measurer.measure(source, None if recording is None else lambda f: recording.measured_frame(f, space, T_b_cl))
-    except ConfigError as exc:
-        print(f"stereo6d measure: {exc}", file=sys.stderr)
+        rig, T_b_cl = measurer.calibration.rig, measurer.calibration.T_b_cl
+        source = StereoSource(*(open_source(s, (c.width, c.height)) for s, c in ((args.left, rig.left), (args.right, rig.right))))
+        try:
+            for frame in measurer.frames(source, args.frames, args.duration):
+                if recording is not None:
+                    recording.measured_frame(frame, measurer.space, T_b_cl)
+                out.write(csv_line(frame.row()))
+                visible += frame.measurement is not None
+        except KeyboardInterrupt:
+            interrupted = True
+    except BaseException:
+        out.close(keep=False)
         if recording is not None:
             recording.close(keep=False)
-        return 2
+        raise
     finally:
         if source is not None:
             source.close()
-    text = csv_text(rows)
-    # only once every frame is measured: an error leaves nothing behind
-    if args.out:
-        write_text(args.out, text)
-    else:
-        sys.stdout.write(text)
+    out.close(keep=out.lines > 0)
     if recording is not None:
-        recording.close()
-    print(f"stereo6d measure: {len(rows)} frame pairs, marker visible in {sum(r['visible'] for r in rows)}", file=sys.stderr)
+        recording.close(keep=out.lines > 0)
+    print(f"stereo6d measure: {out.lines} frame pairs, marker visible in {visible}"
+          + (" (interrupted; the finished rows are kept)" if interrupted else ""), file=sys.stderr)
+    return 130 if interrupted else 0
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from stereo6d.calibration import CharucoBoardSpec, calibrate_stereo
+    from stereo6d.errors import ConfigError
+    from stereo6d.sources import StereoSource, open_source
+
+    board = CharucoBoardSpec.parse(args.board)
+    if any(str(spec).startswith("device:") for spec in (args.left, args.right)):
+        raise ConfigError("calibrate: expected recorded pairs (--left, --right: folders or video files), got a live camera")
+    source = StereoSource(open_source(args.left), open_source(args.right))
+    files = getattr(source.left, "files", None)  # a folder's: the views named by their left image
+    try:
+        calibration = calibrate_stereo(((files[k].name if files else f"frame {k}", left, right)
+                                        for k, (left, right) in enumerate(source)), board)
+    finally:
+        source.close()
+    calibration.write(args.out)  # only now: a refused set leaves nothing
+    print(calibration.report(), file=sys.stderr)
+    print(f"stereo6d calibrate: wrote {args.out}", file=sys.stderr)
     return 0
-
-
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
@@ -177,16 +239,32 @@ def _method_options(texts: list[str]) -> dict:
 
     options: dict = {}
     for text in texts:
-        options.update(parse_assignment(text))
+        options.update(parse_assignment(text, "--option"))
+    if "gain" in options:
+        from stereo6d.errors import ConfigError
+
+        raise ConfigError("--option gain: the gain is not a method option but controller.gain: set it with --gain")
     return options
 
 
 def _cmd_trials_run(args: argparse.Namespace) -> int:
-    from stereo6d.trials import load_trial_set, run_trials
+    from stereo6d.errors import ConfigError
+    from stereo6d.trials import load_trial_set, run_trials, trial_set_to_dict, with_controller
 
     options = {**_method_options(args.option),
                **{k: v for k, v in (("interaction", args.interaction), ("depth", args.depth)) if v is not None}}
-    summary = run_trials(load_trial_set(args.trials), args.method, args.out, options, save_traces=not args.no_traces)
+    if (args.trials is None) == (args.suite is None) or (args.suite is None) != (args.case is None):
+        raise ConfigError("expected either --trials FILE or --suite SUITE --case ID")
+    method = args.method
+    if args.suite is not None:
+        from stereo6d.benchmark import case_trial_set
+
+        trial_set, method = case_trial_set(args.suite, args.case, args.method, gain=args.gain, options=options)
+    else:
+        trial_set = load_trial_set(args.trials)
+        if args.gain is not None:
+            trial_set = with_controller(trial_set, {**trial_set_to_dict(trial_set)["controller"], "gain": args.gain})
+    summary = run_trials(trial_set, method, args.out, options, save_traces=not args.no_traces)
     print(json.dumps({k: summary[k] for k in ("method", "n", "converged", "success_rate")}))
     return 0
 
@@ -198,8 +276,8 @@ METHOD_HELP = ("a built-in method (ibvs, ibvs-est, ibvs-mean, ibvs-partitioned, 
 def _cmd_benchmark(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from stereo6d.benchmark import benchmark_config
-    from stereo6d.errors import ConfigError, Stereo6dError
+    from stereo6d.benchmark import benchmark_config, forget_finished, rerun_reasons, trials_csv_name
+    from stereo6d.errors import ConfigError
     from stereo6d.experiment import parse_assignment, run_experiment
 
     if args.write_suites is not None:
@@ -220,15 +298,20 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     if args.method is None:
         print("stereo6d benchmark: expected --method NAME (or --list, --write-suites)", file=sys.stderr)
         return 2
-    try:
-        config = benchmark_config(args.method, gain=args.gain, options=_method_options(args.option) if args.option else None,
-                                  baselines=args.baselines, suites=args.suites, rendered=args.rendered, quick=args.quick, overrides=[parse_assignment(s) for s in args.set])
-        config["sweep"].update(workers=args.workers)
-        out = Path(args.out or f"results/benchmark_{args.method.replace(':', '_')}")
-        summary = run_experiment(config, out, progress=not args.no_progress)
-    except Stereo6dError as exc:
-        print(f"stereo6d benchmark: {exc}", file=sys.stderr)
-        return 2
+    # a refusal or a method that failed on some cases: main prints it (the traceback with --debug), exit 2
+    config = benchmark_config(args.method, gain=args.gain, options=_method_options(args.option) if args.option else None,
+                              baselines=args.baselines, suites=args.suites, rendered=args.rendered, quick=args.quick, overrides=[parse_assignment(s) for s in args.set])
+    config["sweep"].update(workers=args.workers)
+    out = Path(args.out or f"results/benchmark_{args.method.replace(':', '_')}")
+    if args.fresh:
+        n = forget_finished(out)
+        if n:
+            print(f"benchmark: --fresh: {n} finished cases in {out} forgotten, every case runs", file=sys.stderr)
+    else:
+        reasons = rerun_reasons(out, config)
+        if reasons:
+            print(f"benchmark: the finished cases in {out} are not reused, they run again: {'; '.join(reasons)}", file=sys.stderr)
+    summary = run_experiment(config, out, progress=not args.no_progress)
     if summary["status"] != "completed":
         print(f"benchmark: {summary['status']} after {summary['wall_time_s']:.1f} s; the finished trials are kept in {out} "
               "and the same command resumes", file=sys.stderr)
@@ -239,7 +322,64 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     print((out / "benchmark.md").read_text(), end="")
     print(f"benchmark: {summary['status']} in {summary['wall_time_s']:.1f} s; table {out / 'benchmark.md'}, "
           f"{out / 'benchmark.csv'}; {len(files)} figure files in {out / 'figures'}", file=sys.stderr)
+    for suite, s in summary["metrics"]["suites"].items():  # a bug rather than a control failure: said aloud
+        n = s["methods"][args.method]["failures"].get("invalid_command", 0)
+        if n:
+            print(f"benchmark: {args.method} gave an invalid command (non-finite, or beyond stereo6d.runner.MAX_COMMAND) on "
+                  f"{n} of {s['n_cases']} cases of {suite}: see the message column of "
+                  f"{out / trials_csv_name(suite, args.method)}", file=sys.stderr)
     return _study_exit_code(summary)
+
+
+DESCRIPTION = ("Uncalibrated stereo 6D visual servoing: run the studies, sweeps and the benchmark, replay trial sets, "
+               "measure recorded stereo images, draw figures. 'stereo6d COMMAND --help' describes a command.")
+
+#: Per command: what it does, in plain words, and one example (``stereo6d COMMAND --help``).
+USAGE = {
+    "bench": ("Time the library's hot paths and print the figures as one JSON object.",
+              "stereo6d bench ibvs_step_us sixd_step_us"),
+    "trials": ("Replay trial sets: JSON files that pin down exact trials.",
+               "stereo6d trials run --trials my_trials.json --method 6d --out results/my_trials"),
+    "trials run": ("Run every trial of a trial file, or one case of a benchmark suite, with one method; write DIR/trials.csv "
+                   "(one row per trial), DIR/summary.json and DIR/traces/<id>.npz. A suite case runs with the benchmark's "
+                   "gain and options for a built-in method (PBVS's fraction per step among them).",
+                   "stereo6d trials run --suite e2_v1 --case mc0007 --method pbvs --out results/replay"),
+    "measure": ("Measure the 6D visual pose of the marker in every frame pair of recorded stereo images and write it as CSV.",
+                "stereo6d measure --rig rig.yaml --left left/ --right right/ --marker aruco:DICT_4X4_50:7:0.08 --out poses.csv"),
+    "benchmark": ("Run a controller method on the versioned trial suites beside the built-in methods and write the "
+                  "comparison: DIR/benchmark.md (also printed), DIR/benchmark.csv, one CSV per suite and method, figures. "
+                  "Finished cases in DIR are reused only when the method, its code, gain and options are those that "
+                  "produced them; a method that fails on any case fails the run, naming the cases.",
+                  "stereo6d benchmark --method my_servo:make_controller --quick"),
+    "run": ("Run one study from its config (TOML) into its results folder.",
+            "stereo6d run experiments/configs/e1_pi_rotation.toml --quick"),
+    "sweep": ("Run a study's trials over worker processes or a Ray cluster; rerunning the same command resumes it.",
+              "stereo6d sweep experiments/configs/e2_monte_carlo.toml --workers 2"),
+    "reproduce": ("Run every study, then draw every figure.", "stereo6d reproduce --quick"),
+    "figures": ("Draw the figures of saved results (PNG and PDF).", "stereo6d figures results/e2_monte_carlo"),
+    "calibrate": ("Calibrate a stereo rig from image pairs of a ChArUco board and write the rig file that --rig reads.",
+                  "stereo6d calibrate --left left/ --right right/ --board charuco:DICT_5X5_100:9:6:0.03:0.022 --out rig.yml"),
+    "teach": ("Record a goal for servo: the marker's corners and W_s averaged over frame pairs of the rig, refused when "
+              "they vary too much (the marker or the rig moved).",
+              "stereo6d teach --rig rig.json --left device:0 --right device:2 --marker aruco:DICT_4X4_50:7:0.08 --out goal.json"),
+    "servo": ("Servo a real arm (Franka, xArm) or the simulated xArm6 to a taught goal: a method at velocity level behind "
+              "the safety envelope, in a real-time loop that stops the arm on every way out; writes a session folder "
+              "(steps.csv, summary.json).",
+              "stereo6d servo --rig rig.json --left device:0 --right device:2 --marker aruco:DICT_4X4_50:7:0.08 "
+              "--goal goal.json --robot franka:172.16.0.2 --method 6d"),
+}
+
+
+def _describe(parser: argparse.ArgumentParser, name: str = "") -> None:
+    """Set the description and the example of every (sub)command of :data:`USAGE`."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for command, sub in action.choices.items():
+                full = f"{name} {command}".strip()
+                if full in USAGE:
+                    sub.description, example = USAGE[full]
+                    sub.epilog = f"example: {example}"
+                _describe(sub, full)
 
 
 def _cmd_teach(args: argparse.Namespace) -> int:
@@ -261,34 +401,59 @@ def _cmd_servo(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="stereo6d", description=__doc__)
+    parser = argparse.ArgumentParser(prog="stereo6d", description=DESCRIPTION,
+                                     epilog="examples: stereo6d benchmark --method 6d --quick; stereo6d reproduce --quick")
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("bench", help="print performance figures as one JSON object")
     p.add_argument("keys", nargs="*", help="benchmark keys (default: all)")
     p.set_defaults(func=_cmd_bench)
     p = sub.add_parser("trials", help="replay trial sets")
     trials_sub = p.add_subparsers(dest="trials_command", required=True)
-    p = trials_sub.add_parser("run", help="run a trial file; write DIR/trials.csv, DIR/summary.json, DIR/traces/")
+    p = trials_sub.add_parser("run", help="run a trial file, or one case of a benchmark suite; write DIR/trials.csv, "
+                                           "DIR/summary.json, DIR/traces/")
     p.add_argument("--method", required=True, help=METHOD_HELP)
-    p.add_argument("--trials", required=True, help="trial file (JSON)")
+    p.add_argument("--trials", help="trial file (JSON)")
+    p.add_argument("--suite", help="instead of --trials: a benchmark suite (e2, e2_v1 or a .json suite file), with --case")
+    p.add_argument("--case", metavar="ID", help="the suite case to replay, run with the benchmark's gain and options for a "
+                                                "built-in method (the case's gain for any other)")
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--interaction", choices=["current", "desired", "mean"], help="IBVS interaction matrix (default: current)")
-    p.add_argument("--depth", choices=["true", "constant", "desired", "estimated"], help="IBVS depths (default: true)")
+    p.add_argument("--gain", type=float, help="the method's controller.gain (default: the file's, or the benchmark's with --suite)")
+    p.add_argument("--interaction", choices=["current", "desired", "mean"],
+                   help="IBVS methods only: the interaction matrix (default: current)")
+    p.add_argument("--depth", choices=["true", "constant", "desired", "estimated"], help="IBVS methods only: the depths "
+                                                                                         "(default: true)")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="a method option, e.g. --option damping=0.05 (repeatable; overrides the file's)")
     p.add_argument("--no-traces", action="store_true", help="do not write DIR/traces/<id>.npz")
     p.set_defaults(func=_cmd_trials_run)
-    p = sub.add_parser("measure", help="the 6D visual pose of every frame pair of recorded stereo images (CSV)")
+    p = sub.add_parser("measure", help="the 6D visual pose of every frame pair of recorded or live stereo images (CSV)")
     p.add_argument("--rig", required=True, help="stereo calibration: OpenCV FileStorage (YAML/XML: K1 D1 K2 D2 R T "
                    "image_width image_height) or the project's JSON rig")
-    p.add_argument("--left", required=True, help="left images: a folder (sorted file names), a video file, or device:<index>")
+    p.add_argument("--left", required=True, help="left images: a folder (file names in natural order), a video file, or "
+                   "device:<index> (opened at the rig file's image size)")
     p.add_argument("--right", required=True, help="right images, paired with the left ones by index")
     p.add_argument("--marker", required=True, metavar="SPEC", help="aruco:<DICTIONARY>:<id>:<side_m>, e.g. aruco:DICT_4X4_50:7:0.08")
-    p.add_argument("--out", metavar="CSV", help="CSV file (default: standard output); columns "
+    p.add_argument("--out", metavar="CSV", help="CSV file, each row written as measured (default: standard output); columns "
                    "frame, visible, x_s, y_s, z_s, alpha_s, beta_s, gamma_s, cos_beta_s")
     p.add_argument("--record", metavar="FILE.rrd", help="also write a rerun recording (needs the [viz] extra): both images, "
                    "the detected corners, W_s, the rig and marker frames")
+    p.add_argument("--frames", type=int, metavar="N", help="stop after N frame pairs (default: the end of the sources)")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (a live camera; Ctrl-C also stops, "
+                   "keeping every finished row)")
+    p.add_argument("--corners", default="subpix", metavar="REFINEMENT", help="corner refinement (stereo6d.fiducial.REFINEMENTS): "
+                   "subpix (default), ecc (the whole marker fitted: corners about 20 times closer on synthetic images), contour, "
+                   "apriltag, none")
+    p.add_argument("--any-baseline", action="store_true", help="accept a rig file whose baseline |T| lies outside "
+                   "1 cm - 5 m (refused by default: T is in metres)")
     p.set_defaults(func=_cmd_measure)
+    p = sub.add_parser("calibrate", help="a stereo rig file (for --rig) from image pairs of a ChArUco board")
+    p.add_argument("--left", required=True, help="left images: a folder (file names in natural order) or a video file")
+    p.add_argument("--right", required=True, help="right images, paired with the left ones by index")
+    p.add_argument("--board", required=True, metavar="SPEC", help="charuco:<DICTIONARY>:<squares_x>:<squares_y>:<square_m>:"
+                   "<marker_m>, e.g. charuco:DICT_5X5_100:9:6:0.03:0.022 (sides as printed, in metres)")
+    p.add_argument("--out", required=True, metavar="RIG.yml", help="the rig file (OpenCV FileStorage, YAML or XML by the "
+                   "suffix), with the RMS error per view, the rejected views and the baseline")
+    p.set_defaults(func=_cmd_calibrate)
     from stereo6d.servo_cli import add_servo_arguments, add_teach_arguments
 
     p = sub.add_parser("teach", help="record a goal: the marker's corners and W_s averaged over frame pairs (JSON)")
@@ -313,6 +478,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a value of stereo6d/suites/benchmark.toml, e.g. --set suites.e2.cases_per_group=5")
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--fresh", action="store_true", help="rerun every case, even those finished in --out by the same "
+                                                       "method, code, gain and options (which are otherwise reused)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--list", action="store_true", help="print the methods (built-in and installed entry points) and the "
                                                       "suites as JSON and exit")
@@ -328,9 +495,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_run)
     p = sub.add_parser("sweep", help="run a study's trials over worker processes or a Ray cluster (resumes)")
     _add_study_arguments(p)
-    p.add_argument("--workers", type=int, default=1, help="worker processes / Ray tasks in flight (default 1)")
-    p.add_argument("--backend", choices=("process", "ray"), default="process", help="default: process")
-    p.add_argument("--address", help="Ray cluster address (default: start a local Ray instance)")
+    p.add_argument("--workers", type=int, help="worker processes / Ray tasks in flight (default: the config's "
+                                                 "sweep.workers; on a Ray cluster given by --address, its CPUs)")
+    p.add_argument("--backend", choices=("process", "ray"), help="default: the config's sweep.backend (process), ray "
+                                                                 "with --address")
+    p.add_argument("--address", help="Ray cluster address, implies --backend ray: HEAD_IP:6379 on a node of the cluster, "
+                                     "auto (the head running on this machine), ray://HEAD_IP:10001 (needs ray[client]); "
+                                     "default: a Ray instance already running on this machine, else a new local one")
     p.add_argument("--finished-only", action="store_true",
                    help="run no trial: the study reports the trials already finished in its results folder")
     p.add_argument("--batch-size", type=int, help="trials per task of a sweep with a batch_task (default: sweep.batch_size)")
@@ -347,6 +518,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="figure root (default: <results>/figures)")
     p.set_defaults(func=_cmd_figures)
     _add_debug_option(parser)
+    _describe(parser)
     return parser
 
 
@@ -364,6 +536,9 @@ def _add_debug_option(parser: argparse.ArgumentParser, top: bool = True) -> None
 def _fail(args: argparse.Namespace, message: str) -> None:
     if args.debug:
         traceback.print_exc()
+        detail = getattr(sys.exc_info()[1], "detail", None)  # the traceback of a failure in a worker
+        if detail:
+            print(f"The failure, where it happened:\n{detail}", end="", file=sys.stderr)
     print(message, file=sys.stderr)
 
 
@@ -384,7 +559,7 @@ def main(argv: list[str] | None = None) -> int:
         _fail(args, f"stereo6d {command}: interrupted")
         return 130
     except Exception as exc:
-        text = str(exc).strip().splitlines()
+        text = re.sub(r"\x1b\[[0-9;]*[A-Za-z]", "", str(exc)).strip().splitlines()  # Ray colours its messages
         first = text[0][:300] if text else ""
         _fail(args, f"stereo6d {command}: unexpected {type(exc).__name__}: {first}"
                     + ("" if args.debug else " (run with --debug for the traceback)"))

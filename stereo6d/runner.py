@@ -8,9 +8,10 @@ hold and optional latency in frames).
 from __future__ import annotations
 
 import contextvars
+import inspect
 import math
 import struct
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from enum import Enum
@@ -19,7 +20,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from stereo6d import se3
-from stereo6d.errors import ConfigError, DegenerateGeometryError, ShapeError
+from stereo6d.errors import ConfigError, ContractError, DegenerateGeometryError, ShapeError
 from stereo6d.plants import CommandKind, JointState, Observation, Plant, _pose_row_source
 
 
@@ -28,11 +29,26 @@ class Status(Enum):
 
     CONVERGED = "converged"  # feature error below tolerance
     MAX_STEPS = "max_steps"  # ran out of steps without converging
-    DIVERGED = "diverged"  # non-finite command, or the error grew past the divergence bound
+    DIVERGED = "diverged"  # the error or the depth grew past the divergence bound
     FEATURES_LOST = "features_lost"  # a feature left an image / went behind a camera (on_features_lost="stop")
     SINGULAR = "singular"  # the controller's matrix lost rank (cond above cond_limit)
     INTERRUPTED = "interrupted"  # stopped by the user (SIGINT/SIGTERM); the partial trace is kept
     COMPLETED = "completed"  # a tracking run reached its duration (no convergence criterion)
+    INVALID_COMMAND = "invalid_command"  # a non-finite command, or one beyond MAX_COMMAND (not applied)
+    RUNAWAY = "runaway"  # stopped: torques saturated, or the feature error growing, for runaway_s
+
+
+#: The largest absolute value of a command's entry a controller may give, in the units of its
+#: :class:`~stereo6d.plants.CommandKind`: m/s and rad/s for the twists (``CAMERA_TWIST``,
+#: ``EE_TWIST``), rad/s for ``JOINT_VELOCITY``, N m for ``JOINT_TORQUE``. Beyond it the command is a
+#: bug, not a control law: the run stops as :attr:`Status.INVALID_COMMAND` without applying it. Ten
+#: times the largest any built-in law gives on the shipped suites (9.2e3 m/s, ``2.5d`` on a
+#: diverging ``rig_error_v1`` case, which its divergence bound stops a step later).
+MAX_COMMAND = 1e5
+
+#: The step contract, as the contract errors quote it.
+STEP_CONTRACT = ("step(state, obs, joints, t, dt) -> ControlOutput(command, state, log) with command 6 finite numbers "
+                 "and log a mapping (stereo6d.runner.Controller)")
 
 
 @dataclass(frozen=True)
@@ -66,6 +82,13 @@ class Controller(Protocol):
     def step(self, state: Any, obs: Observation, joints: JointState | None, t: float, dt: float) -> ControlOutput: ...
 
 
+#: The runaway rule's growth (:attr:`LoopSettings.runaway_s`): the feature error above this many
+#: times its lowest value so far plus :data:`RUNAWAY_MARGIN_PX` is growing; a loop on its way (a
+#: PBVS path through the image, a turn) stays well inside it.
+RUNAWAY_GROWTH = 2.0
+RUNAWAY_MARGIN_PX = 5.0
+
+
 @dataclass(frozen=True)
 class LoopSettings:
     """Rates and stopping rules.
@@ -89,6 +112,17 @@ class LoopSettings:
         bounded while the camera escapes.
     cond_limit : float
         SINGULAR when the controller logs ``cond`` above it.
+    runaway_s : float or None, s
+        RUNAWAY (the run is stopped, the command of that step not applied) when, for this long
+        without a break, the controller's log says its torques are ``saturated``, or the measured
+        feature error stays above :data:`RUNAWAY_GROWTH` times its lowest value so far plus
+        :data:`RUNAWAY_MARGIN_PX`: a loop that has lost its way is stopped before it wanders off
+        (what a real arm's driver does on a stop). None: no such rule.
+    max_error_growth_m, max_error_growth_deg : float or None, m and deg
+        RUNAWAY as soon as the marker's position error against ``T_desired`` (the arm's kinematics,
+        or the simulator's pose) exceeds its initial value by ``max_error_growth_m``, or its
+        rotation error by ``max_error_growth_deg``: a run never ends much further from its goal
+        than it started. None: no such bound.
     """
 
     control_period: float
@@ -99,8 +133,17 @@ class LoopSettings:
     on_features_lost: str = "stop"
     divergence_factor: float = 20.0
     cond_limit: float = 1e8
+    runaway_s: float | None = None
+    max_error_growth_m: float | None = None
+    max_error_growth_deg: float | None = None
 
     def __post_init__(self) -> None:
+        for name in ("max_error_growth_m", "max_error_growth_deg"):
+            value = getattr(self, name)
+            if value is not None and not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"{name}: expected a positive number or None, got {value}")
+        if self.runaway_s is not None and not (math.isfinite(self.runaway_s) and self.runaway_s > 0):
+            raise ConfigError(f"runaway_s: expected a positive number of seconds or None, got {self.runaway_s}")
         if not (math.isfinite(self.control_period) and self.control_period > 0):
             raise ConfigError(f"control_period: expected a positive number of seconds, got {self.control_period}")
         if self.vision_period is not None and not (math.isfinite(self.vision_period) and self.vision_period >= self.control_period):
@@ -279,6 +322,7 @@ def run(
     if (dt if declared is None else declared) != vision_period:
         raise ConfigError(f"vision_period: the controller was built for a frame every {declared or dt} s, "
                           f"the loop delivers one every {vision_period} s")
+    _check_step_signature(controller)
     reuse_on_held_frames = getattr(controller, "constant_between_frames", False)
     observer = _OBSERVER.get()
     trace = TraceRecorder(T_desired)
@@ -293,6 +337,12 @@ def run(
     depths_of = getattr(plant, "depths", None)
     initial_depth = _mean(depths_of()) if depths_of is not None else float("nan")
     status, message, was_visible = Status.MAX_STEPS, "", True
+    runaway = _Runaway(settings.runaway_s) if settings.runaway_s is not None else None
+    growth = None
+    if settings.max_error_growth_m is not None or settings.max_error_growth_deg is not None:
+        if T_desired is None:
+            raise ConfigError("max_error_growth_m/_deg: expected a run with T_desired (the goal the errors are measured to)")
+        growth = _ErrorGrowth(T_desired, settings.max_error_growth_m, settings.max_error_growth_deg)
     frame_index, next_frame, out, out_obs = 0, _next_frame_step(0, 0, dt, vision_period), None, None
     if observer is not None:
         observer.begin(plant, controller, desired, T_desired)
@@ -322,8 +372,12 @@ def run(
                     events.append({"t": t, "event": "features_recovered" if visible else "features_lost"})
                     was_visible = visible
                 stop = _frame_stop(settings, visible, err, initial_error, depth_ratio)
+                if stop is None and runaway is not None:
+                    stop = runaway.frame(t, visible, err)
             pose = pose_now() if pose_now is not None else None
             logged = plant_log() if plant_log is not None else None
+            if stop is None and growth is not None:
+                stop = growth.check(pose)
             if stop is not None:
                 status, message = stop
                 record(t, err, visible, fresh, pose, logged, None)
@@ -337,14 +391,17 @@ def run(
                     message = str(exc)
                     record(t, err, visible, fresh, pose, logged, None)
                     break
+            # checked before anything sees it: an output that breaks the contract raises here
+            output_stop = _output_stop(settings, out) if new_output else None  # a reused output passed already
             record(t, err, visible, fresh, pose, logged, out)
             if observer is not None:
                 observer.step(t, fresh or k == 0, obs, out, logged)
-            if new_output:  # a reused output passed these checks already
-                stop = _output_stop(settings, out)
-                if stop is not None:
-                    status, message = stop
-                    break
+            if output_stop is None and new_output and runaway is not None:
+                output_stop = runaway.output(t, out)
+            if output_stop is not None:
+                status, message = output_stop
+                break
+            if new_output:
                 state = out.state
             apply(out.command, dt)
             if on_step is not None:
@@ -434,11 +491,107 @@ def _frame_stop(settings: LoopSettings, visible: bool, err: float, initial_error
     return None
 
 
+def _check_step_signature(controller: Controller) -> None:
+    """Raise :class:`ContractError` when ``controller.step`` cannot take ``(state, obs, joints, t, dt)``."""
+    try:
+        inspect.signature(controller.step).bind(None, None, None, 0.0, 0.0)
+    except TypeError as exc:
+        raise ContractError(f"{STEP_CONTRACT}: step{_signature(controller.step)} cannot take them ({exc})") from None
+    except ValueError:  # no signature to read (a builtin): the call itself will tell
+        pass
+
+
+def _signature(f: Callable) -> str:
+    try:
+        return str(inspect.signature(f))
+    except (TypeError, ValueError):
+        return "(...)"
+
+
+def _command_values(out: Any) -> list[float]:
+    """The command of a step's output as 6 floats; :class:`ContractError` when the output breaks the
+    step contract (not a :class:`ControlOutput`, a command that is not 6 numbers, a log that is not a
+    mapping)."""
+    if not isinstance(out, ControlOutput):
+        raise ContractError(f"{STEP_CONTRACT}: step returned a {type(out).__name__}")
+    if not isinstance(out.log, Mapping):
+        raise ContractError(f"{STEP_CONTRACT}: step returned a log of type {type(out.log).__name__}")
+    try:
+        command = np.asarray(out.command, float)
+    except (TypeError, ValueError) as exc:
+        raise ContractError(f"{STEP_CONTRACT}: step returned a command that is not numbers ({exc})") from None
+    if command.shape != (6,):
+        raise ContractError(f"{STEP_CONTRACT}: step returned a command of shape {command.shape}")
+    return command.tolist()
+
+
+def command_fault(values: Sequence[float]) -> str | None:
+    """Why a command (6 floats) is invalid (:attr:`Status.INVALID_COMMAND`): a non-finite entry, or
+    one beyond :data:`MAX_COMMAND`; None for a valid command."""
+    if not all(map(math.isfinite, values)):
+        return "non-finite command (not applied)"
+    largest = max(map(abs, values))
+    if largest > MAX_COMMAND:
+        return f"command entry {largest:.3g} beyond stereo6d.runner.MAX_COMMAND = {MAX_COMMAND:.3g} (not applied)"
+    return None
+
+
+class _Runaway:
+    """The runaway rule of :attr:`LoopSettings.runaway_s`: since when the torques have been saturated
+    and the measured feature error growing, without a break."""
+
+    def __init__(self, runaway_s: float):
+        self.runaway_s, self.best, self.growing_since, self.saturated_since = runaway_s, math.inf, None, None
+
+    def frame(self, t: float, visible: bool, err: float) -> tuple[Status, str] | None:
+        if not (visible and math.isfinite(err)):  # unmeasured: neither growing nor settled
+            return None
+        self.best = min(self.best, err)
+        if err <= RUNAWAY_GROWTH * self.best + RUNAWAY_MARGIN_PX:
+            self.growing_since = None
+            return None
+        self.growing_since = t if self.growing_since is None else self.growing_since
+        if t - self.growing_since >= self.runaway_s - 1e-9:
+            return Status.RUNAWAY, (f"feature error growing for {t - self.growing_since:.3g} s "
+                                    f"({err:.3g} px against a best of {self.best:.3g} px)")
+        return None
+
+    def output(self, t: float, out: ControlOutput) -> tuple[Status, str] | None:
+        if not out.log.get("saturated", False):
+            self.saturated_since = None
+            return None
+        self.saturated_since = t if self.saturated_since is None else self.saturated_since
+        if t - self.saturated_since >= self.runaway_s - 1e-9:
+            return Status.RUNAWAY, f"torques saturated for {t - self.saturated_since:.3g} s"
+        return None
+
+
+class _ErrorGrowth:
+    """The bound of :attr:`LoopSettings.max_error_growth_m` and ``_deg`` on the growth of the pose
+    errors against the goal since the first step."""
+
+    def __init__(self, T_desired: np.ndarray, max_m: float | None, max_deg: float | None):
+        self.T_desired, self.max_m, self.max_deg, self.initial = np.asarray(T_desired, float), max_m, max_deg, None
+
+    def check(self, pose_row: list) -> tuple[Status, str] | None:
+        dp, dr = se3.pose_error(np.reshape(pose_row, (4, 4)), self.T_desired)
+        dr = math.degrees(dr)
+        if self.initial is None:
+            self.initial = (dp, dr)
+        if self.max_m is not None and dp > self.initial[0] + self.max_m:
+            return Status.RUNAWAY, f"position error {dp:.3g} m grew by more than {self.max_m:g} m"
+        if self.max_deg is not None and dr > self.initial[1] + self.max_deg:
+            return Status.RUNAWAY, f"rotation error {dr:.3g} deg grew by more than {self.max_deg:g} deg"
+        return None
+
+
 def _output_stop(settings: LoopSettings, out: ControlOutput) -> tuple[Status, str] | None:
     """The stopping rule a controller output triggers (status, message), or None; the command of a
-    stopping output is not applied."""
-    if not all(map(math.isfinite, np.asarray(out.command, float).tolist())):
-        return Status.DIVERGED, "non-finite command (not applied)"
+    stopping output is not applied. Raises :class:`ContractError` for an output that breaks the
+    step contract."""
+    fault = command_fault(_command_values(out))
+    if fault is not None:
+        return Status.INVALID_COMMAND, fault
     if out.log.get("cond", 0.0) > settings.cond_limit:
         return Status.SINGULAR, f"cond {out.log['cond']:.3g} > {settings.cond_limit:.3g}"
     return None

@@ -302,7 +302,7 @@ class FrameFeed:
                 m = self.measurer.measure_pair(self.frames, *pair, names)
                 if self.on_frame is not None:
                     self.on_frame(m)
-                obs = self.measurer.observation_of(m, t)
+                obs = Observation(t, m.pinhole)
                 with self._lock:
                     self.frames += 1
                     self._latest = (self.frames, obs)

@@ -123,7 +123,7 @@ def teach(measurer: StereoMeasurer, source: StereoSource, n_frames: int = 30, *,
         read += 1
         if m.measurement is None:
             continue
-        uv.append([measurer.calibration.undistort(v.uv, k) for k, v in enumerate(m.views)])
+        uv.append([v.uv for v in m.pinhole])  # undistorted
         W.append(m.measurement.W_s)
     if len(uv) < n_frames:
         raise ConfigError(f"{names[0]}, {names[1]}: the marker was whole in both images in {len(uv)} of {read} frame pairs, "

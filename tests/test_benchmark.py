@@ -47,15 +47,43 @@ def laws(monkeypatch, tmp_path):
             law = Law(np.zeros(6))
             law.command_kind = CommandKind.CAMERA_TWIST
             return law
+
+        class Broken(Law):
+            def step(self, k, obs, joints, t, dt):
+                c = np.zeros(6)
+                return {"tuple": (c, k, {}), "array": c, "short": ControlOutput(c[:3], k, {}),
+                        "log": ControlOutput(c, k, None)}[self.how]
+
+        class TwoArguments(Law):
+            def step(self, k, obs):
+                return ControlOutput(np.zeros(6), k, {})
+
+        def broken(trial_set, trial, plant, options):
+            if options["how"] == "signature":
+                return TwoArguments(np.zeros(6))
+            law = Broken(np.zeros(6))
+            law.how = options["how"]
+            return law
+
+        def nan(trial_set, trial, plant, options):
+            return Law([np.nan, 0.0, 0.0, 0.0, 0.0, 0.0])
+
+        def huge(trial_set, trial, plant, options):
+            return Law([1e6, 0.0, 0.0, 0.0, 0.0, 0.0])
+
+        def late(trial_set, trial, plant, options):
+            if trial.id == "g35_001":  # a later case than the first, which the config check builds
+                raise RuntimeError("cannot build for this case")
+            return Law(np.zeros(6))
     """))
     monkeypatch.syspath_prepend(str(tmp_path))
 
 
-def test_failure_classes_and_error_rows(laws, suite_file, tmp_path):
+def test_failure_classes(laws, suite_file, tmp_path):
     from stereo6d.experiment import run_experiment
 
     rows = {}
-    for method in ("bad_laws:still", "bad_laws:away", "bad_laws:crash"):
+    for method in ("bad_laws:still", "bad_laws:away", "bad_laws:nan", "bad_laws:huge"):
         config = benchmark.benchmark_config(method, baselines=[], suites=[str(suite_file)])
         out = tmp_path / method.replace(":", "_")
         summary = run_experiment(config, out, progress=False)
@@ -64,9 +92,61 @@ def test_failure_classes_and_error_rows(laws, suite_file, tmp_path):
         rows[method] = summary["metrics"]["suites"]["small_v1"]["methods"][method]
     assert rows["bad_laws:still"]["failures"]["local_minimum"] == 4 and rows["bad_laws:still"]["success_rate"] == 0.0
     assert rows["bad_laws:away"]["failures"]["diverged"] + rows["bad_laws:away"]["failures"]["features_lost"] == 4
-    assert rows["bad_laws:crash"]["failures"]["error"] == 4
-    crash_rows = list(csv.DictReader((tmp_path / "bad_laws_crash" / "trials_small_v1_bad_laws_crash.csv").open()))
-    assert crash_rows[0]["message"] == "RuntimeError: numerical trouble" and crash_rows[0]["status"] == "error"
+    assert rows["bad_laws:nan"]["failures"]["invalid_command"] == 4 and rows["bad_laws:huge"]["failures"]["invalid_command"] == 4
+    assert rows["bad_laws:nan"]["failures"]["diverged"] == 0 and rows["bad_laws:huge"]["failures"]["features_lost"] == 0
+
+
+def test_invalid_commands_of_the_method_under_test_are_said_aloud(laws, suite_file, tmp_path, capsys):
+    assert main(["benchmark", "--method", "bad_laws:huge", "--baselines", "6d", "--suites", str(suite_file), "--out",
+                 str(tmp_path / "h"), "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert "bad_laws:huge gave an invalid command (non-finite, or beyond stereo6d.runner.MAX_COMMAND) on 4 of 4 cases of small_v1" in err
+
+
+def test_a_method_that_raises_fails_the_run_after_writing_its_error_rows(laws, suite_file, tmp_path):
+    from stereo6d.errors import MethodError
+    from stereo6d.experiment import run_experiment
+
+    config = benchmark.benchmark_config("bad_laws:crash", baselines=[], suites=[str(suite_file)])
+    with pytest.raises(MethodError, match=r"method 'bad_laws:crash' on 4 of 4 cases of small_v1 \(small_v1.g5_000, .*\) failed; "
+                                          r"the first: method 'bad_laws:crash' raised on trial g5_000: RuntimeError: numerical trouble"):
+        run_experiment(config, tmp_path / "crash", progress=False)
+    crash_rows = list(csv.DictReader((tmp_path / "crash" / "trials_small_v1_bad_laws_crash.csv").open()))
+    assert crash_rows[0]["message"] == "method 'bad_laws:crash' raised on trial g5_000: RuntimeError: numerical trouble"
+    assert crash_rows[0]["status"] == "error" and crash_rows[0]["failure"] == "error"
+    assert json.loads((tmp_path / "crash" / "summary.json").read_text())["status"] == "failed"
+
+
+@pytest.mark.parametrize("how, found", [("tuple", "step returned a tuple"), ("array", "step returned a ndarray"),
+                                        ("short", "a command of shape (3,)"), ("log", "a log of type NoneType"),
+                                        ("signature", "step(k, obs) cannot take them")])
+def test_a_broken_step_contract_fails_benchmark_and_trials_run_alike(laws, suite_file, tmp_path, capsys, how, found):
+    args = ["benchmark", "--method", "bad_laws:broken", "--option", f"how={how!r}", "--baselines", "6d",
+            "--suites", str(suite_file), "--no-progress"]
+    assert main([*args, "--out", str(tmp_path / "b")]) == 2
+    err = capsys.readouterr().err
+    assert "stereo6d benchmark: method 'bad_laws:broken' on 4 of 4 cases of small_v1 (small_v1.g5_000, small_v1.g5_001" in err
+    assert "broke the controller contract on trial g5_000: step(state, obs, joints, t, dt) -> ControlOutput" in err
+    assert found in err and "Traceback" not in err, err
+    assert main([*args, "--out", str(tmp_path / "d"), "--debug"]) == 2
+    err = capsys.readouterr().err
+    assert "The failure, where it happened:\nTraceback" in err and "in run_trial" in err  # the traceback from the case
+    # trials run stops on the first trial with the same contract message
+    case = trial_suites.load_suite(suite_file)["cases"][0]
+    (tmp_path / "case.json").write_text(json.dumps(case["trial_set"]))
+    assert main(["trials", "run", "--method", "bad_laws:broken", "--option", f"how={how!r}", "--trials", str(tmp_path / "case.json"),
+                 "--out", str(tmp_path / "t"), "--no-traces"]) == 2
+    err = capsys.readouterr().err
+    assert "stereo6d trials run: method 'bad_laws:broken' broke the controller contract on trial g5_000" in err and found in err, err
+
+
+def test_a_factory_that_raises_on_a_later_case_fails_the_run_like_on_the_first(laws, suite_file, tmp_path, capsys):
+    out = tmp_path / "late"
+    assert main(["benchmark", "--method", "bad_laws:late", "--baselines", "6d", "--suites", str(suite_file), "--out", str(out),
+                 "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "method 'bad_laws:late' on 1 of 4 cases of small_v1 (small_v1.g35_001) failed; the first: trial g35_001: " \
+           "method 'bad_laws:late': the factory raised RuntimeError: cannot build for this case" in err, err
 
 
 def test_benchmark_quick_on_the_example_plugin(monkeypatch, tmp_path):
@@ -99,7 +179,9 @@ def test_benchmark_quick_on_the_example_plugin(monkeypatch, tmp_path):
         assert sum(mine["failures"].values()) == round(mine["n"] * (1 - mine["success_rate"]))
         assert (out / benchmark.trials_csv_name(name, "points-dls")).exists()
     table = (out / "benchmark.md").read_text()
-    assert proc.stdout == table and "| **points-dls** | entry point | per trial |" in table
+    assert proc.stdout == table and "| **points-dls** | entry point | per trial | 3 | — |" in table
+    assert "### e2 (suite version 1, 6 cases, quick run)" in table
+    assert "The first case of each group, so each group's rate is that of one case." in table
     rows = list(csv.DictReader((out / "benchmark.csv").open()))
     assert [r["method"] for r in rows][:2] == ["points-dls", "6d"]
     for stem in ("success_by_group", "failures", "time_to_converge"):
@@ -113,10 +195,10 @@ def test_benchmark_command_refuses_bad_methods_cleanly(laws, tmp_path, capsys, s
         (["--method", "bad_laws:absent"], "has no attribute 'absent'"),
         (["--method", "bad_laws:camera"], "methods.bad_laws:camera on suite 'small_v1' (case g5_000): method 'bad_laws:camera': "
                                           "expected command_kind 'ee_twist' (what the plant takes), found 'camera_twist'"),
-        (["--method", "6d", "--baselines", "7d"], "baselines: expected keys of the built-in table"),
+        (["--method", "6d", "--baselines", "7d"], "--baselines: expected keys of the built-in table"),
         (["--method", "6d", "--suites", "e3"], "or .json suite files, found 'e3'"),
         (["--method", "6d", "--suites", "absent.json"], "absent.json to exist"),
-        (["--method", "bad_laws:still", "--option", "x"], "--set 'x': expected KEY=VALUE"),
+        (["--method", "bad_laws:still", "--option", "x"], "--option 'x': expected KEY=VALUE"),
         ([], "expected --method NAME"),
     ):
         out = tmp_path / "o"
@@ -181,3 +263,109 @@ def test_batched_rows_equal_the_single_trial_rows(suite_file):
                     "feature_excursion_px", "path_deviation_m", "path_length_m"):
             assert row[key] == pytest.approx(single[key], rel=1e-9, abs=1e-12), key
     assert np.isfinite([r["path_length_m"] for r in batched]).all()
+
+
+SCALED = """
+from stereo6d.control.sixd import make_controller as make_6d
+from stereo6d.runner import ControlOutput
+
+SCALE = {scale}
+
+
+class Scaled:
+    def __init__(self, inner):
+        self.inner, self.command_kind = inner, inner.command_kind
+
+    def initial_state(self, obs, joints):
+        return self.inner.initial_state(obs, joints)
+
+    def step(self, state, obs, joints, t, dt):
+        out = self.inner.step(state, obs, joints, t, dt)
+        return ControlOutput(SCALE * out.command, out.state, out.log)
+
+
+def make(trial_set, trial, plant, options):
+    return Scaled(make_6d(trial_set, trial, plant, options))
+"""
+
+
+def test_a_rerun_after_a_code_edit_reruns_and_says_so(monkeypatch, tmp_path, capsys, suite_file):
+    import sys
+
+    monkeypatch.syspath_prepend(str(tmp_path))
+    out = tmp_path / "out"
+    argv = ["benchmark", "--method", "scaled_law:make", "--baselines", "6d", "--suites", str(suite_file), "--out", str(out),
+            "--no-progress"]
+
+    def bench(*extra, scale=None):
+        if scale is not None:
+            (tmp_path / "scaled_law.py").write_text(SCALED.format(scale=scale))
+        sys.modules.pop("scaled_law", None)  # each command is a new process
+        assert main([*argv, *extra]) == 0
+        summary = json.loads((out / "summary.json").read_text())
+        return summary["metrics"]["suites"]["small_v1"]["methods"]["scaled_law:make"], capsys.readouterr().err
+
+    first, err = bench(scale=1.0)
+    assert "not reused" not in err
+
+    def written():
+        return {p.name: p.stat().st_mtime_ns for p in (out / "trials").glob("*.json")}
+
+    before = written()
+    again, err = bench()
+    # nothing changed: the finished cases are reused, not rewritten
+    assert again == first and "not reused" not in err and written() == before
+    slow, err = bench(scale=0.2)
+    assert "the finished cases in" in err and "are not reused, they run again: method 'scaled_law:make': source_sha256" in err, err
+    assert slow["median_time_to_converge_s"] > 3 * first["median_time_to_converge_s"]
+    _, err = bench("--gain", "1.5")
+    assert "method 'scaled_law:make': gain 3.0 -> 1.5" in err, err
+    _, err = bench("--gain", "1.5", "--fresh")
+    assert "--fresh: 4 finished cases" in err and "not reused" not in err
+
+
+def test_identity_of_an_entry_point_names_its_distribution(monkeypatch, tmp_path):
+    from test_plugins import register_example
+
+    from stereo6d import plugins
+    from stereo6d.trials import METHODS
+
+    register_example(monkeypatch, tmp_path)
+    identity = plugins.method_identity("points-dls", METHODS)
+    assert identity["kind"] == "entry point" and identity["distribution"].startswith("stereo6d-points-dls ")
+    assert identity["factory"] == "stereo6d_points_dls:make_controller" and len(identity["source_sha256"]) == 16
+
+
+def test_path_metrics_over_the_trials_every_method_solved():
+    def row(i, ok, t):
+        return {"id": f"c{i}", "success": ok, "time_to_converge_s": t, "depth_excursion_m": 0.001 * t}
+
+    rows = {"a": [row(1, True, 1.0), row(2, True, 2.0), row(3, False, float("nan"))],
+            "b": [row(1, False, float("nan")), row(2, True, 4.0), row(3, True, 9.0)]}
+    ids, common = benchmark.common_successes(rows)
+    assert ids == ["c2"]
+    assert common["a"]["median_time_to_converge_s"] == 2.0 and common["b"]["median_time_to_converge_s"] == 4.0
+    # over its own successes each method's median is over other trials
+    assert benchmark.path_summary([r for r in rows["b"] if r["success"]])["median_time_to_converge_s"] == 6.5
+
+
+def test_the_table_says_what_it_compares(laws, suite_file, tmp_path, capsys):
+    out = tmp_path / "t"
+    assert main(["benchmark", "--method", "bad_laws:still", "--option", "damping=0.1", "--gain", "2", "--baselines", "6d", "pbvs",
+                 "--suites", str(suite_file), "--quick", "--out", str(out), "--no-progress"]) == 0
+    md = (out / "benchmark.md").read_text()
+    # a suite file runs every case, quick or not
+    assert "### small_v1 (suite version 1, 4 cases, quick run)" in md and "of each group" not in md
+    assert "| method | kind | runs | gain | options | success | 0-30 | 30-60 | failures |" in md
+    assert "| **bad_laws:still** | module:function | per trial | 2 | damping=0.1 | 0% | 0% | 0% | local_minimum 4 |" in md
+    assert "| pbvs | built-in | batched | 0.03 | — | 100% |" in md
+    assert "over the 0 trials every method above solved" in md  # the method under test solved none
+    rows = {r["method"]: r for r in csv.DictReader((out / "benchmark.csv").open())}
+    assert (rows["bad_laws:still"]["gain"], rows["bad_laws:still"]["options"], rows["pbvs"]["gain"]) == ("2.0", '{"damping": 0.1}', "0.03")
+    assert rows["6d"]["quick"] == "True" and rows["6d"]["suite_version"] == "1" and rows["6d"]["common_n"] == "0"
+    t = rows["6d"]["median_time_to_converge_s"]
+    assert float(t) > 0 and len(t.partition(".")[2]) <= 3, t  # seconds to the millisecond, no float noise
+    for r in rows.values():
+        assert all(len(r[k].partition(".")[2]) <= 4 for k in r if k.startswith("success") and r[k]), r
+    for r in csv.DictReader((out / "trials_small_v1_6d.csv").open()):  # no float noise in the per-trial rows
+        assert float(r["time_to_converge_s"]) > 0 and len(r["time_to_converge_s"].partition(".")[2]) <= 2, r

@@ -10,9 +10,9 @@ import pytest
 from stereo6d import se3
 from stereo6d.camera import PinholeCamera
 from stereo6d.control.ibvs import IBVS
-from stereo6d.errors import ConfigError
+from stereo6d.errors import ConfigError, ContractError
 from stereo6d.plants import CommandKind, FreeFlyingCamera
-from stereo6d.runner import ControlOutput, LoopSettings, Status, run
+from stereo6d.runner import MAX_COMMAND, STEP_CONTRACT, ControlOutput, LoopSettings, Status, run
 
 CAM = PinholeCamera(800, 800, 500, 500, 1000, 1000)
 SQUARE = np.array([[-0.25, -0.25, 0.0], [0.25, -0.25, 0.0], [0.25, 0.25, 0.0], [-0.25, 0.25, 0.0]])
@@ -77,12 +77,54 @@ def test_features_lost_stop_and_continue():
     assert [e["event"] for e in kept.events][:1] == ["features_lost"]
 
 
-def test_non_finite_command_is_diverged_and_not_applied():
+@pytest.mark.parametrize("twist, message", [((np.nan, 0, 0, 0, 0, 0), "non-finite"), ((0, 0, 0, 0, 0, np.inf), "non-finite"),
+                                             ((1e6, 0, 0, 0, 0, 0), "beyond stereo6d.runner.MAX_COMMAND")])
+def test_invalid_command_is_its_own_status_and_not_applied(twist, message):
     plant = _plant()
     T0 = plant.true_pose().copy()
-    result = run(plant, ConstantTwist((np.nan, 0, 0, 0, 0, 0)), LoopSettings(control_period=1.0, max_steps=10))
-    assert result.status is Status.DIVERGED and "non-finite" in result.message
+    result = run(plant, ConstantTwist(twist), LoopSettings(control_period=1.0, max_steps=10))
+    assert result.status is Status.INVALID_COMMAND and message in result.message, result.message
     assert np.array_equal(plant.true_pose(), T0)
+
+
+def test_a_command_at_the_limit_is_applied():
+    plant = _plant()
+    result = run(plant, ConstantTwist((0, 0, 0, 0, 0, MAX_COMMAND * 1e-9)), LoopSettings(control_period=1.0, max_steps=2,
+                                                                                       feature_tolerance_px=None))
+    assert result.status is Status.COMPLETED
+
+
+class BrokenStep(ConstantTwist):
+    """Breaks the step contract one way (``how``)."""
+
+    def __init__(self, how):
+        super().__init__((0, 0, 0, 0, 0, 0))
+        self.how = how
+
+    def step(self, state, obs, joints, t, dt):
+        command = np.zeros(6)
+        return {"tuple": lambda: (command, state, {}), "array": lambda: command,
+                "short": lambda: ControlOutput(np.zeros(3), state, {}), "log": lambda: ControlOutput(command, state, None),
+                "words": lambda: ControlOutput(["a"] * 6, state, {})}[self.how]()
+
+
+class TwoArgumentStep(ConstantTwist):
+    def step(self, state, obs):
+        return ControlOutput(np.zeros(6), state, {})
+
+
+@pytest.mark.parametrize("controller, found", [
+    (BrokenStep("tuple"), "step returned a tuple"), (BrokenStep("array"), "step returned a ndarray"),
+    (BrokenStep("short"), "a command of shape (3,)"), (BrokenStep("log"), "a log of type NoneType"),
+    (BrokenStep("words"), "a command that is not numbers"),
+    (TwoArgumentStep((0, 0, 0, 0, 0, 0)), "step(state, obs) cannot take them")])
+def test_a_broken_step_contract_raises_naming_the_contract(controller, found):
+    plant = _plant()
+    T0 = plant.true_pose().copy()
+    with pytest.raises(ContractError) as info:
+        run(plant, controller, LoopSettings(control_period=1.0, max_steps=10))
+    assert str(info.value).startswith(STEP_CONTRACT) and found in str(info.value), str(info.value)
+    assert np.array_equal(plant.true_pose(), T0)  # nothing was applied
 
 
 def test_error_growth_is_diverged():
@@ -457,3 +499,96 @@ def test_trace_poses_of_the_float_path_match_true_pose():
     for key in ("position_error_m", "rotation_error_deg", "command", "feature_error_px"):
         np.testing.assert_array_equal(traces[0][key], traces[1][key], err_msg=key)
     assert traces[0]["position_error_m"][-1] < traces[0]["position_error_m"][0]
+
+
+# ------------------------------------------------------------- the runaway rule
+class _ConstantTwist:
+    """Commands the same twist every step (a law that has lost its way), logging ``saturated``."""
+
+    command_kind = CommandKind.EE_TWIST
+
+    def __init__(self, twist, saturated=lambda t: False):
+        self.twist, self.saturated = np.asarray(twist, float), saturated
+
+    def initial_state(self, obs, joints):
+        return None
+
+    def step(self, state, obs, joints, t, dt):
+        from stereo6d.runner import ControlOutput
+
+        return ControlOutput(self.twist, None, {"saturated": bool(self.saturated(t))})
+
+
+def _runaway_plant():
+    """The ideal eye-to-hand plant starting at its goal (the lowest feature error is 0)."""
+    from stereo6d.bench import ideal_eye_to_hand_setup
+    from stereo6d.plants import FreeFlyingEndEffector
+
+    plant, _, T_desired = ideal_eye_to_hand_setup()
+    return FreeFlyingEndEffector(plant.rig, plant.T_b_cl, plant.P_ee, T_desired), T_desired
+
+
+def test_a_growing_error_is_stopped_after_runaway_s():
+    from stereo6d.runner import RUNAWAY_GROWTH, RUNAWAY_MARGIN_PX, Status
+
+    plant, T_desired = _runaway_plant()
+    settings = LoopSettings(0.01, 500, feature_tolerance_px=None, on_features_lost="continue", runaway_s=0.3)
+    result = run(plant, _ConstantTwist([0.02, 0.0, 0.0, 0.0, 0.0, 0.0]), settings,
+                 desired=plant.features_at(T_desired), T_desired=T_desired)
+    assert result.status is Status.RUNAWAY and "growing" in result.message
+    err, t = result.trace["feature_error_px"], result.trace["t"]
+    growing = err > RUNAWAY_GROWTH * np.minimum.accumulate(err) + RUNAWAY_MARGIN_PX
+    first = t[np.argmax(growing)]
+    assert t[-1] - first == pytest.approx(0.3, abs=0.011)  # stopped 0.3 s after the growth began
+    assert growing.any() and result.steps < 500
+
+
+def test_saturated_torques_are_stopped_only_when_they_last():
+    from stereo6d.runner import Status
+
+    plant, T_desired = _runaway_plant()
+    settings = LoopSettings(0.01, 200, feature_tolerance_px=None, on_features_lost="continue", runaway_s=0.2)
+    still = [0.0] * 6
+    lasting = run(plant, _ConstantTwist(still, lambda t: t >= 0.5), settings)
+    assert lasting.status is Status.RUNAWAY and "saturated" in lasting.message
+    assert lasting.trace["t"][-1] == pytest.approx(0.7, abs=1e-9)
+    plant, _ = _runaway_plant()
+    flickering = run(plant, _ConstantTwist(still, lambda t: round(t / 0.01) % 10 != 0), settings)  # breaks every 0.1 s
+    assert flickering.status is Status.COMPLETED and flickering.steps == 200
+
+
+def test_a_converging_loop_is_not_a_runaway():
+    from stereo6d.bench import ideal_eye_to_hand_setup
+    from stereo6d.runner import Status
+
+    results = []
+    for runaway_s in (None, 0.05):
+        plant, controller, T_desired = ideal_eye_to_hand_setup()
+        settings = LoopSettings(0.004, 3000, vision_period=0.03, feature_tolerance_px=0.5, runaway_s=runaway_s)
+        results.append(run(plant, controller, settings, desired=plant.features_at(T_desired), T_desired=T_desired))
+    assert results[0].status is results[1].status is Status.CONVERGED
+    assert results[0].steps == results[1].steps
+    with pytest.raises(ConfigError, match="runaway_s"):
+        LoopSettings(0.01, 10, runaway_s=0.0)
+
+
+def test_a_run_never_ends_much_further_from_its_goal_than_it_started():
+    from stereo6d.runner import Status
+
+    plant, T_desired = _runaway_plant()
+    start = se3.make_T(np.eye(3), [0.02, 0.0, 0.0]) @ T_desired
+    from stereo6d.plants import FreeFlyingEndEffector
+
+    for twist, bound, what in (([0.05, 0.0, 0.0, 0.0, 0.0, 0.0], {"max_error_growth_m": 0.03}, "position error"),
+                               ([0.0] * 5 + [0.5], {"max_error_growth_deg": 10.0}, "rotation error")):
+        plant = FreeFlyingEndEffector(plant.rig, plant.T_b_cl, plant.P_ee, start)
+        settings = LoopSettings(0.01, 500, feature_tolerance_px=None, on_features_lost="continue", **bound)
+        result = run(plant, _ConstantTwist(twist), settings, T_desired=T_desired)
+        assert result.status is Status.RUNAWAY and what in result.message
+        dp, dr = result.trace["position_error_m"], result.trace["rotation_error_deg"]
+        growth = dp - dp[0] if "m" in next(iter(bound)).split("_")[-1] else dr - dr[0]
+        limit = next(iter(bound.values()))
+        # stopped at the first step beyond the bound: the step before was inside it
+        assert growth[-1] > limit >= growth[-2]
+    with pytest.raises(ConfigError, match="T_desired"):
+        run(plant, _ConstantTwist([0.0] * 6), LoopSettings(0.01, 5, max_error_growth_m=0.1))

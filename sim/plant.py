@@ -36,6 +36,7 @@ plant protocol (:class:`stereo6d.plants.Plant`).
 
 from __future__ import annotations
 
+import functools
 import os
 import pickle
 import time as _time

@@ -14,6 +14,7 @@ ended, 2 a refused input or a robot error, 130 stopped by SIGINT/SIGTERM.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 import shutil
@@ -30,8 +31,8 @@ EXIT_CODES = {"converged": 0, "completed": 0, "held-too-long": 1, "source-ended"
 
 
 def _source_args(p: argparse.ArgumentParser, hil: bool) -> None:
-    p.add_argument("--rig", required=True, help="stereo calibration file (as for measure); servo needs the JSON rig's T_b_cl, "
-                   "the left camera's pose in the robot base")
+    p.add_argument("--rig", required=True, help="stereo calibration file (as for measure); servo also needs the left "
+                   "camera's pose in the robot base: the JSON rig's T_b_cl or --camera-pose")
     extra = "; 'hil': rendered from the arm's measured joints (the simulator's hardware-in-the-loop cameras)" if hil else ""
     p.add_argument("--left", required=True, help=f"left images: a folder, a video file or device:<index>{extra}")
     p.add_argument("--right", required=True, help=f"right images, paired with the left ones{extra}")
@@ -71,6 +72,8 @@ def add_servo_arguments(p: argparse.ArgumentParser, method_help: str) -> None:
     p.add_argument("--settle", type=float, default=0.5, help="for this long [s] (default 0.5)")
     p.add_argument("--flange-marker", metavar="X,Y,Z,RX,RY,RZ", help="the marker frame in the flange frame: position [m], "
                    "rotation vector [rad] (default: at the flange)")
+    p.add_argument("--camera-pose", metavar="X,Y,Z,RX,RY,RZ", help="the left camera's pose in the robot base: position [m], "
+                   "rotation vector [rad] (default: the rig file's T_b_cl; an OpenCV calibration file has none)")
     p.add_argument("--lock-joint", type=int, action="append", default=[], metavar="J",
                    help="keep joint J (1-based) still: the twist is resolved on the others (repeatable)")
     p.add_argument("--arm-urdf", help="the arm's URDF (default: the driver's: the Franka's own, the xArm6 of pybullet_data)")
@@ -88,6 +91,14 @@ def _floats(text: str, n: tuple[int, ...], key: str) -> list[float]:
     if len(values) not in n or not all(math.isfinite(v) for v in values):
         raise ConfigError(f"{key}: expected {' or '.join(map(str, n))} comma-separated numbers, got {text!r}")
     return values
+
+
+def _pose(text: str, key: str):
+    """``X,Y,Z,RX,RY,RZ`` (position [m], rotation vector [rad]) as a transform (4, 4)."""
+    from stereo6d import se3
+
+    x = _floats(text, (6,), key)
+    return se3.make_T(se3.exp_so3(x[3:]), x[:3])
 
 
 def cmd_teach(args: argparse.Namespace) -> int:
@@ -133,7 +144,6 @@ def cmd_servo(args: argparse.Namespace, drivers: Mapping[str, str], hil_cameras:
 
     import numpy as np
 
-    from stereo6d import se3
     from stereo6d.errors import ConfigError
     from stereo6d.fiducial import FiducialSpec
     from stereo6d.measure import StereoMeasurer
@@ -160,9 +170,11 @@ def cmd_servo(args: argparse.Namespace, drivers: Mapping[str, str], hil_cameras:
                              duration_s=args.duration, tolerance_px=args.tolerance_px, tolerance_deg=args.tolerance_deg,
                              settle_s=args.settle, max_joint_speed=args.max_joint_speed)
     calibration = load_rig(args.rig)
+    if args.camera_pose:
+        calibration = dataclasses.replace(calibration, T_b_cl=_pose(args.camera_pose, "--camera-pose"))
     if calibration.T_b_cl is None:
-        raise ConfigError(f"--rig {args.rig}: servo needs the left camera's pose in the robot base (T_b_cl, a key of the "
-                          "JSON rig); an OpenCV calibration file has none")
+        raise ConfigError(f"--rig {args.rig}: servo needs the left camera's pose in the robot base: --camera-pose, or T_b_cl "
+                          "in a JSON rig (an OpenCV calibration file has none)")
     spec = FiducialSpec.parse(args.marker)
     goal = load_goal(args.goal)
     if goal.marker != str(spec):
@@ -176,10 +188,7 @@ def cmd_servo(args: argparse.Namespace, drivers: Mapping[str, str], hil_cameras:
         raise ConfigError("--left/--right: 'hil' is for both cameras together")
     method_kind(args.method, METHODS)
     options = _method_options(args)
-    T_flange_marker = np.eye(4)
-    if args.flange_marker:
-        x = _floats(args.flange_marker, (6,), "--flange-marker")
-        T_flange_marker = se3.make_T(se3.exp_so3(x[3:]), x[:3])
+    T_flange_marker = _pose(args.flange_marker, "--flange-marker") if args.flange_marker else np.eye(4)
     parse_robot_spec(args.robot, {**DRIVERS, **drivers})
     out = Path(args.out or Path("results") / "servo" / datetime.datetime.now(datetime.UTC).strftime("%Y%m%d-%H%M%S"))
     if out.exists():

@@ -172,10 +172,20 @@ def test_servo_converges_on_a_kinematic_arm(tmp_path):
 
 
 def test_a_robot_error_mid_run_stops_the_arm_and_writes_the_whole_session(tmp_path, capsys):
+    from stereo6d.rig_file import write_opencv_rig
+
     FAIL_AFTER[0] = 20
+    arms_before = list(ARMS)
     try:
-        rig, goal, T_b_cl, _, _ = _scene(tmp_path)
-        assert _run(tmp_path, rig, goal, T_b_cl, "--duration", "20") == 2
+        _, goal, T_b_cl, _, _ = _scene(tmp_path)
+        # an OpenCV calibration file, the camera's pose given on the command line
+        rig = tmp_path / "rig.yml"
+        write_opencv_rig(rig, RIG)
+        with pytest.raises(ConfigError, match="--camera-pose, or T_b_cl in a JSON rig"):  # main() says it in one line, exit 2
+            _run(tmp_path, rig, goal, T_b_cl, "--duration", "20")
+        assert not (tmp_path / "session").exists() and ARMS == arms_before  # refused before the arm was connected
+        pose = ",".join(str(v) for v in [*T_b_cl[:3, 3], *se3.log_so3(T_b_cl[:3, :3])])
+        assert _run(tmp_path, rig, goal, T_b_cl, "--duration", "20", "--camera-pose", pose) == 2
     finally:
         FAIL_AFTER[0] = None
     err = capsys.readouterr().err.strip().splitlines()

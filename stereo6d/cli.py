@@ -361,6 +361,14 @@ USAGE = {
               "stereo6d sweep experiments/configs/e2_monte_carlo.toml --workers 2"),
     "reproduce": ("Run every study, then draw every figure.", "stereo6d reproduce --quick"),
     "figures": ("Draw the figures of saved results (PNG and PDF).", "stereo6d figures results/e2_monte_carlo"),
+    "teach": ("Record a goal for servo: the marker's corners and W_s averaged over frame pairs of the rig, refused when "
+              "they vary too much (the marker or the rig moved).",
+              "stereo6d teach --rig rig.json --left device:0 --right device:2 --marker aruco:DICT_4X4_50:7:0.08 --out goal.json"),
+    "servo": ("Servo a real arm (Franka, xArm) or the simulated xArm6 to a taught goal: a method at velocity level behind "
+              "the safety envelope, in a real-time loop that stops the arm on every way out; writes a session folder "
+              "(steps.csv, summary.json).",
+              "stereo6d servo --rig rig.json --left device:0 --right device:2 --marker aruco:DICT_4X4_50:7:0.08 "
+              "--goal goal.json --robot franka:172.16.0.2 --method 6d"),
 }
 
 
@@ -374,6 +382,24 @@ def _describe(parser: argparse.ArgumentParser, name: str = "") -> None:
                     sub.description, example = USAGE[full]
                     sub.epilog = f"example: {example}"
                 _describe(sub, full)
+
+
+def _cmd_teach(args: argparse.Namespace) -> int:
+    from stereo6d.servo_cli import cmd_teach
+
+    return cmd_teach(args)
+
+
+def _hil_cameras(driver, calibration, spec, T_flange_marker):
+    from sim.hil_cameras import arm_cameras  # PyBullet, at the edge
+
+    return arm_cameras(driver, calibration, spec, T_flange_marker)
+
+
+def _cmd_servo(args: argparse.Namespace) -> int:
+    from stereo6d.servo_cli import cmd_servo
+
+    return cmd_servo(args, drivers={"sim": "sim.robot_driver:connect"}, hil_cameras=_hil_cameras)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -430,6 +456,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="RIG.yml", help="the rig file (OpenCV FileStorage, YAML or XML by the "
                    "suffix), with the RMS error per view, the rejected views and the baseline")
     p.set_defaults(func=_cmd_calibrate)
+    from stereo6d.servo_cli import add_servo_arguments, add_teach_arguments
+
+    p = sub.add_parser("teach", help="record a goal: the marker's corners and W_s averaged over frame pairs (JSON)")
+    add_teach_arguments(p)
+    p.set_defaults(func=_cmd_teach)
+    p = sub.add_parser("servo", help="servo a real arm to a taught goal: a method at velocity level behind the safety "
+                                     "envelope, in a real-time loop; writes a session folder")
+    add_servo_arguments(p, METHOD_HELP)
+    p.set_defaults(func=_cmd_servo)
     p = sub.add_parser("benchmark", help="run a method on the versioned trial suites beside the built-in methods; "
                                          "write the comparison table (Markdown, CSV) and figures")
     p.add_argument("--method", help=METHOD_HELP)

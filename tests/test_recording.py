@@ -158,7 +158,9 @@ def test_measure_interrupted_keeps_every_finished_row_and_the_recording(tmp_path
     out, rrd = tmp_path / "w.csv", tmp_path / "w.rrd"
     proc = subprocess.Popen([sys.executable, "-m", "stereo6d.cli", "measure", "--rig", str(tmp_path / "rig.yml"),
                              "--left", str(left), "--right", str(right), "--marker", str(SPEC), "--out", str(out),
-                             "--record", str(rrd)], stderr=subprocess.PIPE, text=True)
+                             "--record", str(rrd)], stderr=subprocess.PIPE, text=True,
+                            # a shell's background job ignores SIGINT, and a child inherits that: restore it
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 120.0
         while not (out.exists() and out.read_text().count("\n") >= 4) and proc.poll() is None:  # the header, 3 rows

@@ -116,6 +116,11 @@ class SlidingModeGains:
         ``rate_q_px = 1e7``, ``rate_q_rad = 30`` and the raw pose
         (:class:`stereo6d.estimation.VisualRateObserver`): stable to 50-60 deg on the torque arm,
         where the plain form with 0.03 s diverges at 40 deg, and to 85 deg on the ideal arm.
+    joint_speed_fraction : float in (0, 1] or None
+        Torque law: the joint reference ``(q_dot_r, q_ddot_r)`` is scaled down, direction kept,
+        wherever a joint's ``q_dot_r`` would exceed this fraction of its velocity limit (the arm
+        model's), so that the law asks for no joint speed the arm may not reach; with
+        ``anti_windup`` such a step does not integrate ``sigma``. None (default): no scaling.
     rig_rotation : RigRotation or str
         ``ASSUMED`` (default): ``J_img_hat`` from the rig orientation given to the controller;
         ``ESTIMATED``: from the rig orientation each frame's end-effector marker implies
@@ -145,6 +150,7 @@ class SlidingModeGains:
     rate_pixel_sigma_px: float = 0.3
     rate_tau_s: float = 0.1
     rate_rig_scaled: bool = False
+    joint_speed_fraction: float | None = None
     rig_rotation: RigRotation = RigRotation.ASSUMED
     rig_tau_s: float = 0.1
     gamma_rows: np.ndarray = field(init=False, repr=False, compare=False)
@@ -176,6 +182,10 @@ class SlidingModeGains:
                 except (ValueError, TypeError):  # TypeError: an unhashable value
                     raise ConfigError(f"SlidingModeGains.{name}: expected one of "
                                       f"{[r.value for r in kind]}, got {value!r}") from None
+        if self.joint_speed_fraction is not None and not (
+                _is_real(self.joint_speed_fraction) and 0.0 < self.joint_speed_fraction <= 1.0):
+            raise ConfigError(f"SlidingModeGains.joint_speed_fraction: expected a fraction in (0, 1] or None, "
+                              f"got {self.joint_speed_fraction!r}")
         for name in ("anti_windup", "filtered_pose", "rate_rig_scaled", "saturate"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"SlidingModeGains.{name}: expected a bool, got {getattr(self, name)!r}")

@@ -70,6 +70,9 @@ class SmcParams:
     tau_max : (n,) N m
     K_s : (n,) N m
         Switching gain of the first-order law.
+    q_dot_r_max : (n,) rad/s or None
+        Largest joint reference speed (:attr:`SlidingModeGains.joint_speed_fraction` of the arm's
+        velocity limits); None: unbounded.
     """
 
     gains: SlidingModeGains
@@ -77,6 +80,7 @@ class SmcParams:
     Gamma: np.ndarray
     tau_max: np.ndarray
     K_s: np.ndarray
+    q_dot_r_max: np.ndarray | None = None
     _neg_tau_max: np.ndarray = field(init=False, repr=False, compare=False)
     _dt_Gamma: tuple[float, np.ndarray] = field(init=False, repr=False, compare=False)
 
@@ -134,8 +138,9 @@ def make_smc_params(
     H0 = dyn.mass_matrix_of(q0, theta_hat0)
     if np.linalg.eigvalsh(H0).min() <= 0.0:
         raise ConfigError("make_smc_params: expected theta_hat0 to give a positive definite H(q0), it does not")
+    q_dot_r_max = None if gains.joint_speed_fraction is None else gains.joint_speed_fraction * dyn.v_max
     return SmcParams(gains, gains.kd_scale * H0, adaptation_gain(theta_hat0, gains), dyn.tau_max.copy(),
-                     gains.k_sign * np.diag(H0).copy())
+                     gains.k_sign * np.diag(H0).copy(), q_dot_r_max)
 
 
 class SmcState(NamedTuple):
@@ -280,6 +285,11 @@ def smc_torque_step(
         # Wr_dot is the wanted true rate; J_img_hat J_R q_dot has to supply all but b_hat of it
         Wr_dot = Wr_dot - inputs.W_s_dot_bias
     q_dot_r, q_ddot_r = joint_reference(inverse.J_inv, inputs.J_img_hat_inv, Wr_dot, Wr_ddot, J_R_dot)
+    speed_limited = False
+    if params.q_dot_r_max is not None:
+        excess = float(np.max(np.abs(q_dot_r) / params.q_dot_r_max))
+        if excess > 1.0:  # a reference the arm may not follow: slowed down, direction kept
+            q_dot_r, q_ddot_r, speed_limited = q_dot_r / excess, q_ddot_r / excess, True
     S_q = q_dot - q_dot_r
     half_S_q = 0.5 * S_q
     Y_r = dyn._slotine_li_regressor_halves(q, q_dot - half_S_q, half_S_q, q_ddot_r)
@@ -293,6 +303,8 @@ def smc_torque_step(
     if gains.variant is SlidingModeVariant.FIRST_ORDER_SIGN:
         tau -= params.K_s * np.sign(S_q)
     saturated = np.abs(tau) > params.tau_max
+    if gains.anti_windup and speed_limited:
+        sigma = state.surface.sigma  # the arm is held below the surface's rate: no wind-up of sigma
     if gains.anti_windup and gains.saturate and saturated.any():
         # the arm cannot follow q_dot_r under clipped torques: S_q measures the limit, not a
         # parameter or surface error, so this step integrates neither

@@ -305,6 +305,28 @@ def test_anti_windup_freezes_the_integrators_on_a_clipped_step():
         assert np.all(np.abs(tau) <= params.tau_max)
 
 
+def test_the_joint_reference_is_kept_within_its_speed_limit_direction_kept():
+    theta_hat0 = ARM.theta.copy()
+    W0, W_goal = visual_pose(ARM.marker_pose(Q0)), visual_pose(ARM.marker_pose(Q_GOAL))
+    q_dot = np.full(6, 0.3)
+    inputs = SmcInputs.checked(Q0, q_dot, W0, j_img(W0, R_V_B, RHO), W_goal, np.zeros(6), np.zeros(6))
+    state = init_smc_state(theta_hat0)._replace(surface=SurfaceState(np.zeros(6), 0.1, np.full(6, 0.01)))
+    references = {}
+    for fraction, aw in ((None, True), (1e-3, False), (1e-3, True)):
+        params = make_smc_params(ARM, Q0, theta_hat0, SlidingModeGains(anti_windup=aw, joint_speed_fraction=fraction))
+        _, new, log = smc_torque_step(state, inputs, ARM, params, DT_CONTROL)
+        references[fraction, aw] = q_dot - log.S_q  # S_q = q_dot - q_dot_r
+        if fraction is not None:
+            assert np.max(np.abs(references[fraction, aw]) / (fraction * ARM.v_max)) == pytest.approx(1.0)
+            assert np.array_equal(new.surface.sigma, state.surface.sigma) == aw  # anti-windup: sigma held
+    free = references[None, True]
+    assert np.max(np.abs(free) / (1e-3 * ARM.v_max)) > 1.0  # the unscaled reference is beyond it
+    scaled = references[1e-3, True]
+    np.testing.assert_allclose(scaled / np.linalg.norm(scaled), free / np.linalg.norm(free), atol=1e-12)
+    with pytest.raises(ConfigError, match="joint_speed_fraction"):
+        SlidingModeGains(joint_speed_fraction=1.5)
+
+
 @pytest.mark.slow
 def test_first_order_sign_law_chatters():
     # same exact model for both, so both converge and only the switching differs

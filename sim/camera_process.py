@@ -226,24 +226,34 @@ def main(fd: int) -> None:
     detector = make_detector(settings, detector_settings)
     memo: dict = {}
     conn.send(time.process_time())
+
+    def frame(request):
+        q, T_b_ee, T_b_target, T_b_c, rois, new_occluders = request
+        world.place_arm(q)
+        world.place_markers(T_b_ee, T_b_target)
+        for box in new_occluders:
+            world.add_box(*box)
+        found = detect_in_regions(world.client, detector, camera, T_b_c, rois, lighting, memo=memo,
+                                  supersampling=supersampling)
+        return (*found, time.process_time())
+
+    serve(conn, frame, world.close)
+
+
+def serve(conn: Connection, handle, close) -> None:
+    """A child process's loop: answer every request on ``conn`` with ``handle(request)`` (its
+    traceback as text when it raises) until the parent sends None or goes away, then ``close()``."""
     try:
-        while (frame := conn.recv()) is not None:
+        while (request := conn.recv()) is not None:
             try:
-                q, T_b_ee, T_b_target, T_b_c, rois, new_occluders = frame
-                world.place_arm(q)
-                world.place_markers(T_b_ee, T_b_target)
-                for box in new_occluders:
-                    world.add_box(*box)
-                found = detect_in_regions(world.client, detector, camera, T_b_c, rois, lighting, memo=memo,
-                                          supersampling=supersampling)
-                reply = (*found, time.process_time())
+                reply = handle(request)
             except Exception:
                 reply = traceback.format_exc()
             conn.send(reply)
     except (EOFError, OSError):
         pass  # the parent went away
     finally:
-        world.close()
+        close()
 
 
 if __name__ == "__main__":

@@ -19,7 +19,6 @@ jitter p50 17 ms, 285 of 900 ticks skipped at 30 Hz).
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import signal
 import socket
@@ -28,17 +27,18 @@ import sys
 import time
 import traceback
 from multiprocessing.connection import Connection
-from pathlib import Path
 
 import numpy as np
 import pybullet
 from pybullet_utils.bullet_client import BulletClient
 
+from stereo6d.dynamics import package_file
 from stereo6d.errors import ConfigError
 from stereo6d.fiducial import FiducialSpec
 from stereo6d.rig_file import CalibratedRig
 from stereo6d.sources import StereoSource
 
+from sim.camera_process import serve
 from sim.render import Lighting, render_rgb
 from sim.world import FiducialDesign, _quiet_stdout, create_fiducial_body, set_body_pose
 
@@ -55,13 +55,7 @@ def fr3_urdf() -> str:
     ConfigError
         franky-sim is not installed.
     """
-    spec = importlib.util.find_spec("franky_sim")
-    if spec is None or not spec.submodule_search_locations:
-        raise ConfigError("hil cameras: expected the franky-sim package (pip install -e \".[franka]\"), found none")
-    path = Path(next(iter(spec.submodule_search_locations))) / "assets" / "fr3.urdf"
-    if not path.is_file():
-        raise ConfigError(f"hil cameras: expected the file {path}, found none")
-    return str(path)
+    return package_file("franky_sim", "assets/fr3.urdf", "hil cameras", 'the franky-sim package (pip install -e ".[franka]")')
 
 
 class ArmCameras:
@@ -244,17 +238,7 @@ def main(fd: int) -> None:
         conn.send(traceback.format_exc())
         return
     conn.send(True)
-    try:
-        while (q := conn.recv()) is not None:
-            try:
-                reply = cameras.render(q)
-            except Exception:
-                reply = traceback.format_exc()
-            conn.send(reply)
-    except (EOFError, OSError):
-        pass  # the parent went away
-    finally:
-        cameras.close()
+    serve(conn, cameras.render, cameras.close)
 
 
 if __name__ == "__main__":

@@ -55,12 +55,19 @@ def default_xarm6_urdf() -> str:
     ConfigError
         ``pybullet_data`` is not installed or holds no xArm6 URDF.
     """
-    spec = importlib.util.find_spec("pybullet_data")
+    return package_file("pybullet_data", "xarm/xarm6_robot.urdf", "default_xarm6_urdf", "the pybullet_data package")
+
+
+def package_file(package: str, relative: str, who: str, what: str) -> str:
+    """Absolute path of the file ``relative`` inside the installed ``package``, found without
+    importing it; :class:`ConfigError` naming ``who`` when ``what`` (the package, as the message
+    names it) or the file is not there."""
+    spec = importlib.util.find_spec(package)
     if spec is None or not spec.submodule_search_locations:
-        raise ConfigError("default_xarm6_urdf: expected the pybullet_data package to be installed, found none")
-    path = Path(next(iter(spec.submodule_search_locations))) / "xarm" / "xarm6_robot.urdf"
+        raise ConfigError(f"{who}: expected {what} to be installed, found none")
+    path = Path(next(iter(spec.submodule_search_locations))) / relative
     if not path.is_file():
-        raise ConfigError(f"default_xarm6_urdf: expected the file {path}, found none")
+        raise ConfigError(f"{who}: expected the file {path}, found none")
     return str(path)
 
 

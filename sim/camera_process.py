@@ -154,18 +154,7 @@ class CameraProcess:
 
     def __init__(self, settings: WorldSettings, camera: PinholeCamera, detector: DetectorSettings, lighting: Lighting,
                  supersampling: int = 1):
-        ours, theirs = socket.socketpair()
-        for end in (ours, theirs):  # blocking whatever socket.setdefaulttimeout says (Connection reads the raw fd)
-            end.setblocking(True)
-        self.conn = Connection(ours.detach())
-        fd = theirs.detach()
-        package_root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-        env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")])))
-        try:
-            self.process = subprocess.Popen([sys.executable, "-m", "sim.camera_process", str(fd)],
-                                            pass_fds=(fd,), env=env)
-        finally:
-            os.close(fd)
+        self.conn, self.process = spawn("sim.camera_process")
         self.conn.send((settings, camera, detector, lighting, supersampling))
         self.occluders_sent = 0
         self.cpu_s = 0.0
@@ -206,14 +195,37 @@ class CameraProcess:
 
     def close(self) -> None:
         """Stop the process (idempotent)."""
-        if self.alive:
-            try:
-                self.conn.send(None)
-                self.process.wait(STOP_TIMEOUT_S)
-            except (OSError, subprocess.TimeoutExpired):
-                self.process.kill()
-                self.process.wait()
-        self.conn.close()
+        stop(self.conn, self.process, STOP_TIMEOUT_S)
+
+
+def spawn(module: str) -> tuple[Connection, subprocess.Popen]:
+    """``python -m MODULE FD`` over a socket pair: the parent's end of the connection and the
+    process (which finds this package whatever the working folder)."""
+    ours, theirs = socket.socketpair()
+    for end in (ours, theirs):  # blocking whatever socket.setdefaulttimeout says (Connection reads the raw fd)
+        end.setblocking(True)
+    conn = Connection(ours.detach())
+    fd = theirs.detach()
+    package_root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")])))
+    try:
+        process = subprocess.Popen([sys.executable, "-m", module, str(fd)], pass_fds=(fd,), env=env)
+    finally:
+        os.close(fd)
+    return conn, process
+
+
+def stop(conn: Connection, process: subprocess.Popen, timeout_s: float) -> None:
+    """Ask a :func:`spawn`-ed process to end (None), kill it after ``timeout_s`` [s], close the
+    connection (idempotent)."""
+    if process.poll() is None:
+        try:
+            conn.send(None)
+            process.wait(timeout_s)
+        except (OSError, subprocess.TimeoutExpired):
+            process.kill()
+            process.wait()
+    conn.close()
 
 
 def main(fd: int) -> None:

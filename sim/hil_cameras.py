@@ -19,10 +19,7 @@ jitter p50 17 ms, 285 of 900 ticks skipped at 30 Hz).
 
 from __future__ import annotations
 
-import os
 import signal
-import socket
-import subprocess
 import sys
 import time
 import traceback
@@ -38,7 +35,7 @@ from stereo6d.fiducial import FiducialSpec
 from stereo6d.rig_file import CalibratedRig
 from stereo6d.sources import StereoSource
 
-from sim.camera_process import serve
+from sim.camera_process import serve, spawn, stop
 from sim.render import Lighting, render_rgb
 from sim.world import FiducialDesign, _quiet_stdout, create_fiducial_body, set_body_pose
 
@@ -138,17 +135,7 @@ class RenderProcess:
     """
 
     def __init__(self, args: tuple, kwargs: dict):
-        ours, theirs = socket.socketpair()
-        for end in (ours, theirs):  # blocking whatever socket.setdefaulttimeout says (Connection reads the raw fd)
-            end.setblocking(True)
-        self.conn = Connection(ours.detach())
-        fd = theirs.detach()
-        package_root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-        env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")])))
-        try:
-            self.process = subprocess.Popen([sys.executable, "-m", "sim.hil_cameras", str(fd)], pass_fds=(fd,), env=env)
-        finally:
-            os.close(fd)
+        self.conn, self.process = spawn("sim.hil_cameras")
         self.conn.send((args, kwargs))
         self._receive()  # ready (or its error)
 
@@ -168,14 +155,7 @@ class RenderProcess:
 
     def close(self) -> None:
         """Stop the process (idempotent)."""
-        if self.process.poll() is None:
-            try:
-                self.conn.send(None)
-                self.process.wait(5.0)
-            except (OSError, subprocess.TimeoutExpired):
-                self.process.kill()
-                self.process.wait()
-        self.conn.close()
+        stop(self.conn, self.process, 5.0)
 
 
 class _View:

@@ -115,6 +115,8 @@ RENDERED = schema.obj(
         "max_error_growth_deg": schema.number(gt=0, default=25.0),
         "max_joint_speed_scale": schema.number(gt=0, default=1.2),
         "joint_speed_fraction": schema.number(gt=0, le=1, default=0.6),
+        "kd_scale": schema.number(gt=0, default=25.0),
+        "joint_limit_influence_rad": schema.number(gt=0, default=None, nullable=True),
         "theta_scale": schema.number(gt=0),
         "trials": schema.obj({}, extra=True, default={}),
         "methods": named_tables(METHOD_TABLE),
@@ -306,8 +308,10 @@ def rendered_trial(config: Mapping, trial: Mapping, rng: np.random.Generator) ->
     process's PyBullet plant, reset for each run (:func:`sim.plant.reused_plant`; rendered images,
     detection). ``6d-smc`` is the adaptive sliding-mode TORQUE law
     (:class:`stereo6d.control.sliding_mode.SlidingModeController`, ``Theta_hat(0) =
-    rendered.theta_scale Theta``, anti-windup on: the torques are limited, and its joint reference
-    within ``rendered.joint_speed_fraction`` of the arm's speed limits) tracking the planned
+    rendered.theta_scale Theta``, anti-windup on: the torques are limited, ``K_d =
+    rendered.kd_scale H(q0)``, its joint reference within ``rendered.joint_speed_fraction`` of the
+    arm's speed limits and slowed near the position limits by the velocity damper of
+    ``rendered.joint_limit_influence_rad``) tracking the planned
     trajectory from the first measured ``W_s`` onto the taught goal
     (:func:`stereo6d.planning.plan_to_goal`, timed by the arm's limits at the start); every other
     method is its registry controller at velocity level (``EE_TWIST``), regulating onto the goal
@@ -366,8 +370,9 @@ def rendered_trial(config: Mapping, trial: Mapping, rng: np.random.Generator) ->
         ts = parse_trial_set(stereo_trial_set(plant.rig, plant.T_b_cl, plant.P_ee, T_d, trial, controller_section, trial["nominal"]))
         if torque:
             controller = SlidingModeController(plant.dynamics, space, ts.T_b_cl_nominal[:3, :3], from_trajectory(plan),
-                                               gains=SlidingModeGains(anti_windup=True,
-                                                                      joint_speed_fraction=float(r["joint_speed_fraction"])),
+                                               gains=SlidingModeGains(anti_windup=True, kd_scale=float(r["kd_scale"]),
+                                                                      joint_speed_fraction=float(r["joint_speed_fraction"]),
+                                                                      joint_limit_influence_rad=r["joint_limit_influence_rad"]),
                                                theta_hat0=float(r["theta_scale"]) * plant.dynamics.theta)
         elif m["method"] == "pbvs":  # built for the loop's frame period (its fraction is per frame)
             controller = PBVSStereo(ts.nominal_rig, ts.T_b_cl_nominal, ts.points, desired.views[0].uv, desired.views[1].uv,

@@ -327,6 +327,53 @@ def test_the_joint_reference_is_kept_within_its_speed_limit_direction_kept():
         SlidingModeGains(joint_speed_fraction=1.5)
 
 
+def test_the_joint_limit_damper_slows_the_reference_towards_a_near_limit_and_stops_it_inside_the_margin():
+    theta_hat0 = ARM.theta.copy()
+    W0, W_goal = visual_pose(ARM.marker_pose(Q0)), visual_pose(ARM.marker_pose(Q_GOAL))
+    q_dot = np.full(6, 0.3)
+    inputs = SmcInputs.checked(Q0, q_dot, W0, j_img(W0, R_V_B, RHO), W_goal, np.zeros(6), np.zeros(6))
+    state = init_smc_state(theta_hat0)._replace(surface=SurfaceState(np.zeros(6), 0.1, np.full(6, 0.01)))
+    gains = SlidingModeGains(anti_windup=True, joint_limit_influence_rad=0.5, joint_limit_margin_rad=0.05)
+    params = make_smc_params(ARM, Q0, theta_hat0, gains)
+    q_lo, q_hi, k = params.limit_damper
+    np.testing.assert_allclose(q_lo, ARM.q_lower + 0.05)
+    np.testing.assert_allclose(q_hi, ARM.q_upper - 0.05)
+    np.testing.assert_allclose(k, ARM.v_max / 0.45)
+
+    def reference(damper):
+        _, new, log = smc_torque_step(state, inputs, ARM, replace(params, limit_damper=damper), DT_CONTROL)
+        return q_dot - log.S_q, new
+
+    free, _ = reference(None)
+    # Q0 is far from the arm's limits: the damper leaves the reference as it is
+    np.testing.assert_array_equal(reference(params.limit_damper)[0], free)
+    j = int(np.argmax(np.abs(free)))
+    toward = np.sign(free[j])
+    for distance in (0.3, 0.1, 0.06):  # from the limit's margin, within the influence distance
+        lo, hi = np.full(6, -np.inf), np.full(6, np.inf)
+        if toward > 0:
+            hi[j] = Q0[j] + distance
+        else:
+            lo[j] = Q0[j] - distance
+        bound = k[j] * distance
+        assert abs(free[j]) > bound  # the free reference would run into the limit
+        damped, new = reference((lo, hi, k))
+        assert abs(damped[j]) == pytest.approx(bound)  # at the damper's speed towards the limit
+        np.testing.assert_allclose(damped / np.linalg.norm(damped), free / np.linalg.norm(free), atol=1e-12)
+        assert np.array_equal(new.surface.sigma, state.surface.sigma)  # held: no wind-up
+    # inside the margin and pushed on: the whole reference stops
+    lo, hi = np.full(6, -np.inf), np.full(6, np.inf)
+    (hi if toward > 0 else lo)[j] = Q0[j] - 0.01 * toward
+    damped, _ = reference((lo, hi, k))
+    np.testing.assert_array_equal(damped, np.zeros(6))
+    # moving away from the limit is never slowed
+    lo, hi = np.full(6, -np.inf), np.full(6, np.inf)
+    (lo if toward > 0 else hi)[j] = Q0[j] - 0.01 * toward
+    np.testing.assert_array_equal(reference((lo, hi, k))[0], free)
+    with pytest.raises(ConfigError, match="joint_limit_influence_rad"):
+        SlidingModeGains(joint_limit_influence_rad=0.04)
+
+
 @pytest.mark.slow
 def test_first_order_sign_law_chatters():
     # same exact model for both, so both converge and only the switching differs

@@ -121,6 +121,16 @@ class SlidingModeGains:
         wherever a joint's ``q_dot_r`` would exceed this fraction of its velocity limit (the arm
         model's), so that the law asks for no joint speed the arm may not reach; with
         ``anti_windup`` such a step does not integrate ``sigma``. None (default): no scaling.
+    joint_limit_influence_rad : float > 0 or None, rad
+        Torque law: within this distance of a joint's position limit, the joint reference's speed
+        towards that limit is bounded by ``v_max (d - d_s) / (d_i - d_s)`` (the velocity damper of
+        Faverjon and Tournassoud, 1987; ``d`` the distance, ``d_i`` this influence distance,
+        ``d_s`` :attr:`joint_limit_margin_rad`), zero inside ``d_s``, applied as the speed bound
+        is (the whole reference scaled, direction kept). Without it the arm meets its limit stops
+        at speed: the stop takes the wrist's momentum in one step and spins the light last joint
+        past its speed limit. None (default): no damper.
+    joint_limit_margin_rad : float >= 0, rad
+        The damper's security distance ``d_s``.
     rig_rotation : RigRotation or str
         ``ASSUMED`` (default): ``J_img_hat`` from the rig orientation given to the controller;
         ``ESTIMATED``: from the rig orientation each frame's end-effector marker implies
@@ -151,6 +161,8 @@ class SlidingModeGains:
     rate_tau_s: float = 0.1
     rate_rig_scaled: bool = False
     joint_speed_fraction: float | None = None
+    joint_limit_influence_rad: float | None = None
+    joint_limit_margin_rad: float = 0.05
     rig_rotation: RigRotation = RigRotation.ASSUMED
     rig_tau_s: float = 0.1
     gamma_rows: np.ndarray = field(init=False, repr=False, compare=False)
@@ -161,7 +173,8 @@ class SlidingModeGains:
             value = getattr(self, name)
             if not (_is_real(value) and math.isfinite(value) and value > 0.0):
                 raise ConfigError(f"SlidingModeGains.{name}: expected a finite value > 0, got {value!r}")
-        for name in ("gamma", "gamma_rot", "gamma_theta", "k_sign", "mu_max", "rate_tau_s", "rig_tau_s"):
+        for name in ("gamma", "gamma_rot", "gamma_theta", "k_sign", "mu_max", "rate_tau_s", "rig_tau_s",
+                     "joint_limit_margin_rad"):
             value = getattr(self, name)
             if not (_is_real(value) and math.isfinite(value) and value >= 0.0):
                 raise ConfigError(f"SlidingModeGains.{name}: expected a finite value >= 0, got {value!r}")
@@ -186,6 +199,10 @@ class SlidingModeGains:
                 _is_real(self.joint_speed_fraction) and 0.0 < self.joint_speed_fraction <= 1.0):
             raise ConfigError(f"SlidingModeGains.joint_speed_fraction: expected a fraction in (0, 1] or None, "
                               f"got {self.joint_speed_fraction!r}")
+        d_i = self.joint_limit_influence_rad
+        if d_i is not None and not (_is_real(d_i) and math.isfinite(d_i) and d_i > self.joint_limit_margin_rad):
+            raise ConfigError(f"SlidingModeGains.joint_limit_influence_rad: expected a distance [rad] above "
+                              f"joint_limit_margin_rad ({self.joint_limit_margin_rad!r}) or None, got {d_i!r}")
         for name in ("anti_windup", "filtered_pose", "rate_rig_scaled", "saturate"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"SlidingModeGains.{name}: expected a bool, got {getattr(self, name)!r}")

@@ -73,6 +73,11 @@ class SmcParams:
     q_dot_r_max : (n,) rad/s or None
         Largest joint reference speed (:attr:`SlidingModeGains.joint_speed_fraction` of the arm's
         velocity limits); None: unbounded.
+    limit_damper : ((n,) rad, (n,) rad, (n,) 1/s) or None
+        The joint-limit velocity damper (:attr:`SlidingModeGains.joint_limit_influence_rad`):
+        ``(q_lower + d_s, q_upper - d_s, v_max / (d_i - d_s))``, so that the reference's speed
+        towards the upper limit is bounded by ``k (q_upper - d_s - q)`` and towards the lower one
+        by ``k (q - q_lower - d_s)``; None: no damper.
     """
 
     gains: SlidingModeGains
@@ -81,6 +86,7 @@ class SmcParams:
     tau_max: np.ndarray
     K_s: np.ndarray
     q_dot_r_max: np.ndarray | None = None
+    limit_damper: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
     _neg_tau_max: np.ndarray = field(init=False, repr=False, compare=False)
     _dt_Gamma: tuple[float, np.ndarray] = field(init=False, repr=False, compare=False)
 
@@ -139,8 +145,10 @@ def make_smc_params(
     if np.linalg.eigvalsh(H0).min() <= 0.0:
         raise ConfigError("make_smc_params: expected theta_hat0 to give a positive definite H(q0), it does not")
     q_dot_r_max = None if gains.joint_speed_fraction is None else gains.joint_speed_fraction * dyn.v_max
+    d_i, d_s = gains.joint_limit_influence_rad, gains.joint_limit_margin_rad
+    damper = None if d_i is None else (dyn.q_lower + d_s, dyn.q_upper - d_s, dyn.v_max / (d_i - d_s))
     return SmcParams(gains, gains.kd_scale * H0, adaptation_gain(theta_hat0, gains), dyn.tau_max.copy(),
-                     gains.k_sign * np.diag(H0).copy(), q_dot_r_max)
+                     gains.k_sign * np.diag(H0).copy(), q_dot_r_max, damper)
 
 
 class SmcState(NamedTuple):
@@ -286,10 +294,14 @@ def smc_torque_step(
         Wr_dot = Wr_dot - inputs.W_s_dot_bias
     q_dot_r, q_ddot_r = joint_reference(inverse.J_inv, inputs.J_img_hat_inv, Wr_dot, Wr_ddot, J_R_dot)
     speed_limited = False
-    if params.q_dot_r_max is not None:
-        excess = float(np.max(np.abs(q_dot_r) / params.q_dot_r_max))
+    if params.q_dot_r_max is not None or params.limit_damper is not None:
+        excess = _reference_excess(q, q_dot_r, params)
         if excess > 1.0:  # a reference the arm may not follow: slowed down, direction kept
-            q_dot_r, q_ddot_r, speed_limited = q_dot_r / excess, q_ddot_r / excess, True
+            if math.isinf(excess):  # a joint at its limit's margin, pushed on: the whole reference stops
+                q_dot_r, q_ddot_r = np.zeros_like(q_dot_r), np.zeros_like(q_ddot_r)
+            else:
+                q_dot_r, q_ddot_r = q_dot_r / excess, q_ddot_r / excess
+            speed_limited = True
     S_q = q_dot - q_dot_r
     half_S_q = 0.5 * S_q
     Y_r = dyn._slotine_li_regressor_halves(q, q_dot - half_S_q, half_S_q, q_ddot_r)
@@ -319,6 +331,23 @@ def smc_torque_step(
         dW, S, S_d, S_s, sigma, S_q, tau, saturated, _norm(theta_hat), inverse.cond, inverse.mu, W_s_dot_model,
     )
     return tau, SmcState(_advanced(state.surface, S, sigma, dt, gains), theta_hat), log
+
+
+def _reference_excess(q: np.ndarray, q_dot_r: np.ndarray, params: SmcParams) -> float:
+    """The largest ratio of a joint's reference speed to what it may have: its speed bound
+    (``q_dot_r_max``) and, towards a near position limit, the damper's (``limit_damper``); inf
+    where a joint inside its margin is pushed towards the limit."""
+    hi = np.full_like(q_dot_r, np.inf) if params.q_dot_r_max is None else params.q_dot_r_max
+    lo = -hi
+    if params.limit_damper is not None:
+        q_lo, q_hi, k = params.limit_damper
+        hi = np.minimum(hi, np.maximum(k * (q_hi - q), 0.0))
+        lo = np.maximum(lo, -np.maximum(k * (q - q_lo), 0.0))
+    bound = np.where(q_dot_r > 0.0, hi, -lo)
+    speed = np.abs(q_dot_r)
+    if np.any((bound == 0.0) & (speed > 0.0)):
+        return math.inf
+    return float(np.max(speed / np.where(bound == 0.0, 1.0, bound)))
 
 
 def hold_torque(

@@ -380,10 +380,16 @@ def rendered_trial(config: Mapping, trial: Mapping, rng: np.random.Generator) ->
         else:
             controller = build_controller(m["method"], ts, ts.trials[0], plant, ts.controller.options)
         # joints and true poses at each step's observation: the start, then after each applied step
-        q_steps, T_steps = [plant.joint_state().q], [plant.true_pose()]
+        q_steps, T_steps, speed_ratio = [plant.joint_state().q], [plant.true_pose()], [0.0]
+
+        def on_step(k, row):
+            state = plant.joint_state()
+            q_steps.append(state.q)
+            T_steps.append(plant.true_pose())
+            speed_ratio.append(float(np.max(np.abs(state.dq) / plant.dynamics.v_max)))
+
         dp0, dr0 = se3.pose_error(T_steps[0], T_d)
-        result = run_loop(plant, controller, settings, desired=desired, T_desired=T_d,
-                          on_step=lambda k, row: (q_steps.append(plant.joint_state().q), T_steps.append(plant.true_pose())))
+        result = run_loop(plant, controller, settings, desired=desired, T_desired=T_d, on_step=on_step)
         dp, dr = se3.pose_error(plant.true_pose(), T_d)
         final_px = result.final("feature_error_px")
         success = bool(final_px < float(r["success_feature_px"]) and dp < position_threshold and dr < rotation_threshold)
@@ -400,8 +406,19 @@ def rendered_trial(config: Mapping, trial: Mapping, rng: np.random.Generator) ->
                       "initial_position_error_m": dp0, "initial_rotation_error_deg": math.degrees(dr0),
                       "final_position_error_m": dp, "final_rotation_error_deg": math.degrees(dr), "final_feature_error_px": final_px,
                       "error_growth_m": dp - dp0, "error_growth_deg": math.degrees(dr - dr0),
-                      "failure": failure.value if failure is not None else None}
+                      "failure": failure.value if failure is not None else None,
+                      "max_joint_speed_ratio": max(speed_ratio),
+                      "min_abs_cos_beta_s": _min_abs(tr.get("cos_beta_s"))}
     return {"methods": rows, "plan_s": plan.duration, "duration_s": duration}
+
+
+def _min_abs(values) -> float | None:
+    """The least finite ``|value|`` of a trace column, None without one (a method that does not log it)."""
+    if values is None:
+        return None
+    a = np.abs(np.asarray(values, float))
+    a = a[np.isfinite(a)]
+    return float(a.min()) if a.size else None
 
 
 # ----------------------------------------------------------------------------------- metrics
@@ -461,7 +478,9 @@ def _canonical_metrics(records: list[dict]) -> dict:
 def _rendered_metrics(records: list[dict], config: Mapping) -> dict:
     """``metrics.rendered``: per method the success rate with its Wilson 95 % interval, by rotation
     bin, under the fixed thresholds too, the failure classes on the arm, the worst error growth and
-    the final errors; the thresholds the study used."""
+    the final errors, the largest joint speed over its limit (``max_joint_speed_ratio``) and the
+    number of runs above a limit (``n_over_speed_limit``), for the 6D laws the least
+    ``|cos beta_s|`` of any run; the thresholds the study used."""
     from stereo6d.arm_failures import count_arm_failures
     from stereo6d.statistics import wilson_interval
 
@@ -491,7 +510,12 @@ def _rendered_metrics(records: list[dict], config: Mapping) -> dict:
                   "max_final_error_growth_deg": float(max(row["error_growth_deg"] for row in rows)),
                   "median_final_position_error_m": float(np.median(dp)), "max_final_position_error_m": float(np.max(dp)),
                   "median_final_rotation_error_deg": float(np.median(dr)), "max_final_rotation_error_deg": float(np.max(dr)),
-                  "statuses": statuses}
+                  "statuses": statuses,
+                  "max_joint_speed_ratio": float(max(row["max_joint_speed_ratio"] for row in rows)),
+                  "n_over_speed_limit": sum(row["max_joint_speed_ratio"] > 1.0 for row in rows)}
+        cos_beta = [row["min_abs_cos_beta_s"] for row in rows if row["min_abs_cos_beta_s"] is not None]
+        if cos_beta:
+            out[m]["min_abs_cos_beta_s"] = float(min(cos_beta))
     return {"n_trials": len(records), "methods": out,
             "thresholds": {"position_m": position_threshold, "rotation_deg": math.degrees(rotation_threshold),
                            "feature_px": float(r["success_feature_px"]), "pixel_sigma_px": float(r["pixel_sigma_px"]),
@@ -587,7 +611,8 @@ def run(config: dict, out: ResultsDir, rng: np.random.Generator, progress: Progr
                                        for r in r_records for m, row in r["result"]["methods"].items()],
                       ["id", "method", "status", "success", "final_position_error_m", "final_rotation_error_deg", "final_feature_error_px",
                        "success_fixed_thresholds", "failure", "angle_deg", "rotation_bin", "kind", "initial_position_error_m",
-                       "initial_rotation_error_deg", "error_growth_m", "error_growth_deg", "duration_s", "message"])
+                       "initial_rotation_error_deg", "error_growth_m", "error_growth_deg", "duration_s", "message",
+                       "max_joint_speed_ratio", "min_abs_cos_beta_s"])
     out.metrics["local_minimum_example"] = local_minimum_example(config, out, ordered, rows_by_method)
     out.metrics["paths"] = paths_study(config, out, ordered)
     if config["experiment"].get("quick"):

@@ -162,6 +162,9 @@ def test_rendered_subset_runs_on_the_arm():
         assert row["status"] == "completed" and np.isfinite(row["final_position_error_m"])
         assert row["failure"] is None if row["success"] else row["failure"] in ARM_FAILURE_CLASSES
         assert row["error_growth_m"] == pytest.approx(row["final_position_error_m"] - row["initial_position_error_m"])
+        # a small turn: every joint well inside its speed limit, the 6D law far from beta_s = 90 deg
+        assert 0.0 < row["max_joint_speed_ratio"] < 1.0
+    assert 0.5 < rows["6d-smc"]["min_abs_cos_beta_s"] <= 1.0 and rows["pbvs"]["min_abs_cos_beta_s"] is None
 
 
 @pytest.mark.sim
@@ -214,3 +217,21 @@ def test_the_batch_task_gives_the_rows_of_the_trial_task():
             assert (row["status"], row["steps"], row["failure"]) == (single["status"], single["steps"], single["failure"]), name
             for key in ("final_position_error_m", "final_rotation_error_deg", "max_distance_m", "path_length_m"):
                 assert row[key] == pytest.approx(single[key], abs=1e-9, nan_ok=True), (name, key)
+
+
+def test_rendered_metrics_count_the_runs_over_a_speed_limit_and_the_closest_approach_to_the_euler_singularity():
+    from experiments.monte_carlo import _rendered_metrics
+
+    config = load_config(CONFIG)
+
+    def row(success, speed, cos_beta):
+        return {"status": "completed", "success": success, "success_fixed_thresholds": success, "failure": None if success else "diverged",
+                "final_position_error_m": 0.001, "final_rotation_error_deg": 0.5, "error_growth_m": -0.05, "error_growth_deg": -30.0,
+                "max_joint_speed_ratio": speed, "min_abs_cos_beta_s": cos_beta}
+
+    records = [{"trial": {"rotation_bin": "0-30"}, "result": {"duration_s": 3.0, "methods": {"6d": row(True, s, c), "pbvs": row(ok, s, None)}}}
+               for s, c, ok in ((0.4, 0.9, True), (1.3, 0.2, False), (0.99, 0.6, True))]
+    m = _rendered_metrics(records, config)["methods"]
+    assert m["6d"]["n_over_speed_limit"] == 1 and m["6d"]["max_joint_speed_ratio"] == 1.3
+    assert m["6d"]["min_abs_cos_beta_s"] == 0.2 and "min_abs_cos_beta_s" not in m["pbvs"]
+    assert m["pbvs"]["success_rate"] == pytest.approx(2 / 3) and m["6d"]["failures"]["diverged"] == 0

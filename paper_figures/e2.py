@@ -307,10 +307,16 @@ def readme_tables(summary: dict) -> str:
             classes = [c for c in next(iter(rendered["methods"].values()))["failures"]
                        if any(r["failures"][c] for r in rendered["methods"].values())]
             lines += ["", "Failure classes on the arm (trials):", "", "| method | " + " | ".join(c.replace("_", " ") for c in classes)
-                      + " | largest error growth [mm] |", "|---|" + "---|" * (len(classes) + 1)]
+                      + " | largest error growth [mm] | fastest joint [x its limit] | runs over a speed limit | least abs(cos beta_s) |",
+                      "|---|" + "---|" * (len(classes) + 4)]
+
+            def cell(r, key, fmt):
+                return "—" if r.get(key) is None else format(r[key], fmt)
+
             for n, r in rendered["methods"].items():
                 lines.append(f"| `{n}` | " + " | ".join(str(r["failures"][c]) for c in classes)
-                             + f" | {1e3 * r['max_final_error_growth_m']:.1f} |")
+                             + f" | {1e3 * r['max_final_error_growth_m']:.1f} | {cell(r, 'max_joint_speed_ratio', '.2f')} | "
+                               f"{cell(r, 'n_over_speed_limit', 'd')} | {cell(r, 'min_abs_cos_beta_s', '.2f')} |")
     return "\n".join(lines) + "\n"
 
 

@@ -53,7 +53,7 @@ from stereo6d.camera import MIN_DEPTH, project_points
 from stereo6d.errors import ConfigError
 from stereo6d.linalg import matvec, norm3, transform
 from stereo6d.plants import marker_points_in_cameras
-from stereo6d.runner import MAX_COMMAND, LoopSettings, Status, command_fault
+from stereo6d.runner import MAX_COMMAND, LoopSettings, Status, command_fault, logged_cond
 
 #: Methods with a batched law (names of :data:`stereo6d.trials.METHODS`).
 BATCHED_METHODS = ("6d", "6d-smc", "ibvs", "ibvs-est", "ibvs-mean", "ibvs-partitioned", "pbvs", "2.5d")
@@ -149,11 +149,12 @@ class EndEffectorBatch:
 @dataclass
 class LawStep:
     """One batched law step for n trials: ``command`` (n, 6), ``ok`` (n,) (False where the
-    single-trial law raises DegenerateGeometryError), ``cond`` (n,) and per-step log columns."""
+    single-trial law raises DegenerateGeometryError), ``cond`` (n,) (None: the law inverts no
+    matrix; the single-trial law then logs none) and per-step log columns."""
 
     command: np.ndarray
     ok: np.ndarray
-    cond: np.ndarray
+    cond: np.ndarray | None
     log: dict[str, np.ndarray]
 
 
@@ -375,15 +376,14 @@ class PBVSBatch:
     def step(self, index: np.ndarray, uv: np.ndarray, P_c: np.ndarray, dt: float) -> LawStep:
         from stereo6d.control.pbvs import rigid_align_batch, stereo_pbvs_commands
 
-        n = len(index)
         P_cl, ok = self.rigs.triangulate(uv[:, 0], uv[:, 1], index)
         P_cl = np.where(ok[:, None, None], P_cl, self.P_ee[index])
         T_cl_ee = rigid_align_batch(self.P_ee[index], P_cl)
         command, T_delta = stereo_pbvs_commands(T_cl_ee, self.T_cl_ee_desired[index], self.gain[index],
                                                 self.P_ee[index].mean(axis=1), self.R_b_cl[index])
         dp, dr = se3.pose_errors(T_delta, np.eye(4))
-        log = {"cond": np.full(n, np.nan), "est_position_error_m": dp, "est_rotation_error_deg": np.degrees(dr)}
-        return LawStep(command / dt, ok, log["cond"], log)  # the hold of a frame at every step
+        log = {"est_position_error_m": dp, "est_rotation_error_deg": np.degrees(dr)}
+        return LawStep(command / dt, ok, None, log)  # the hold of a frame at every step
 
     def applied(self, index: np.ndarray, command: np.ndarray) -> None:
         """PBVS at every frame keeps no state."""
@@ -406,7 +406,7 @@ class TwoHalfDBatch:
 
         xy, Z, P_cl, ok = measure_batch(self.rigs, index, uv[:, 0], uv[:, 1])
         u, log, ok = two_half_d_commands(xy, Z, P_cl, ok, tuple(g[index] for g in self.goal), self.gain[index], self.R_b_cl[index])
-        return LawStep(u, ok, log["cond"], log)
+        return LawStep(u, ok, None, log)
 
     def applied(self, index: np.ndarray, command: np.ndarray) -> None:
         """2 1/2-D keeps no state."""
@@ -517,8 +517,15 @@ def run_batch(plant: EndEffectorBatch, law, settings: LoopSettings, uv_desired: 
                     status[active[i]] = Status.FEATURES_LOST if not all_visible[i] else Status.SINGULAR
                     message[active[i]] = "degenerate geometry (a point not measured, behind a camera, or a degenerate marker image)"
             valid = np.isfinite(out.command).all(axis=1) & (np.abs(out.command) <= MAX_COMMAND).all(axis=1)
-            with np.errstate(invalid="ignore"):
-                singular = out.cond > settings.cond_limit
+            singular = np.zeros(len(go), bool)
+            if out.cond is not None:
+                # the runner's contract on a logged cond (stereo6d.runner.logged_cond), on the rows it judges
+                judged = out.ok & valid
+                with np.errstate(invalid="ignore"):
+                    refused = judged & ~(out.cond >= 0.0)
+                    singular = judged & (out.cond > settings.cond_limit)
+                if refused.any():
+                    logged_cond({"cond": out.cond[np.flatnonzero(refused)[0]]})
             bad = out.ok & (~valid | singular)
             for j in np.flatnonzero(bad).tolist():
                 i = go[j]

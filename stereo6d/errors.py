@@ -48,4 +48,5 @@ class MethodError(Stereo6dError):
 class ContractError(MethodError):
     """A controller broke the step contract of :class:`stereo6d.runner.Controller`: ``step`` cannot
     take ``(state, obs, joints, t, dt)``, or returned something other than a ``ControlOutput`` whose
-    ``command`` is 6 numbers and whose ``log`` is a mapping."""
+    ``command`` is 6 numbers and whose ``log`` is a mapping of numbers, with a ``cond`` that is not
+    NaN and a boolean ``saturated`` where given (the message names the key)."""

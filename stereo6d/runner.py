@@ -48,13 +48,25 @@ MAX_COMMAND = 1e5
 
 #: The step contract, as the contract errors quote it.
 STEP_CONTRACT = ("step(state, obs, joints, t, dt) -> ControlOutput(command, state, log) with command 6 finite numbers "
-                 "and log a mapping (stereo6d.runner.Controller)")
+                 "and log a mapping of numbers or arrays of them (stereo6d.runner.Controller)")
 
 
 @dataclass(frozen=True)
 class ControlOutput:
-    """One controller step: the command (6,), the controller's new state, and a per-step log record
-    (floats or small arrays; ``cond`` is the condition number of the matrix it inverted)."""
+    """One controller step: the command (6,), the controller's new state, and a per-step log record.
+
+    The log maps names to numbers, booleans or small arrays of them, each key of one shape at every
+    step; the trace writes NaN (False) where a step lacks a key, and a NaN in a log value means the
+    same: no value at this step. Two keys are read by the runner, and a value of theirs that says
+    nothing is a bug (:class:`~stereo6d.errors.ContractError` naming the key):
+
+    - ``cond``: the condition number of the matrix the step inverted (SINGULAR above
+      :attr:`LoopSettings.cond_limit`; ``inf``, a singular matrix, stops the run so). NaN or a
+      negative value is refused: it would pass the singularity check unjudged. A step that inverts
+      no matrix leaves ``cond`` out.
+    - ``saturated``: whether the torques are at their limits (:attr:`LoopSettings.runaway_s`), a
+      boolean.
+    """
 
     command: np.ndarray
     state: Any
@@ -73,6 +85,14 @@ class Controller(Protocol):
     fraction ``lambda``) declares the ``vision_period`` it was built for (s; None: a frame every
     control step) and takes the hold from :func:`frame_hold_s`; the runner refuses it in a loop with
     another vision period.
+
+    The step contract (:data:`STEP_CONTRACT`), checked at every step before anything is applied:
+    ``step`` takes ``(state, obs, joints, t, dt)`` and returns a :class:`ControlOutput` whose
+    ``command`` is 6 numbers and whose ``log`` is a mapping of numbers, booleans or arrays of them
+    with a finite, non-negative ``cond`` (or ``inf``) and a boolean ``saturated`` where given (the
+    log rules of :class:`ControlOutput`); else :class:`~stereo6d.errors.ContractError`. A command
+    with a non-finite entry or one beyond :data:`MAX_COMMAND` ends the run as
+    :attr:`Status.INVALID_COMMAND`, unapplied.
     """
 
     command_kind: CommandKind
@@ -238,7 +258,11 @@ class TraceRecorder:
         for key, example in examples.items():
             boolean = example.dtype == bool
             fill = False if boolean else np.full(example.shape, np.nan)
-            values = np.array([mapping.get(key, fill) for mapping in extras], dtype=bool if boolean else float)
+            try:
+                values = np.array([mapping.get(key, fill) for mapping in extras], dtype=bool if boolean else float)
+            except (TypeError, ValueError) as exc:  # the plant's keys are the package's: a controller's log
+                raise ContractError(f"{STEP_CONTRACT}: log[{key!r}] is not numbers of one shape at every step "
+                                    f"(first {example.dtype} of shape {example.shape}; {exc})") from None
             columns[key] = values[run_of_step]
         return columns
 
@@ -604,13 +628,35 @@ class _ErrorGrowth:
         return None
 
 
+def logged_cond(log: Mapping[str, Any]) -> float | None:
+    """The ``cond`` of a step's log as a float, None when the step logs none; :class:`ContractError`
+    naming the key for a value that is not a number, NaN or negative (:class:`ControlOutput`)."""
+    if "cond" not in log:
+        return None
+    value = log["cond"]
+    try:
+        cond = float(value)
+    except (TypeError, ValueError):
+        raise ContractError(f"{STEP_CONTRACT}: log['cond'] is a {type(value).__name__}, expected the condition number "
+                            "of the matrix the step inverted") from None
+    if not cond >= 0.0:  # NaN, -inf or negative: the singularity check would pass it unjudged
+        raise ContractError(f"{STEP_CONTRACT}: log['cond'] = {cond}, expected the condition number of the matrix the "
+                            "step inverted (inf when singular; leave cond out of a step that inverts none)")
+    return cond
+
+
 def _output_stop(settings: LoopSettings, out: ControlOutput) -> tuple[Status, str] | None:
     """The stopping rule a controller output triggers (status, message), or None; the command of a
     stopping output is not applied. Raises :class:`ContractError` for an output that breaks the
-    step contract."""
+    step contract (:class:`ControlOutput`)."""
     fault = command_fault(_command_values(out))
     if fault is not None:
         return Status.INVALID_COMMAND, fault
-    if out.log.get("cond", 0.0) > settings.cond_limit:
-        return Status.SINGULAR, f"cond {out.log['cond']:.3g} > {settings.cond_limit:.3g}"
+    saturated = out.log.get("saturated", False)
+    if not isinstance(saturated, (bool, np.bool_)):
+        raise ContractError(f"{STEP_CONTRACT}: log['saturated'] is a {type(saturated).__name__} ({saturated!r}), "
+                            "expected a boolean")
+    cond = logged_cond(out.log)
+    if cond is not None and cond > settings.cond_limit:
+        return Status.SINGULAR, f"cond {cond:.3g} > {settings.cond_limit:.3g}"
     return None

@@ -127,6 +127,42 @@ def test_a_broken_step_contract_raises_naming_the_contract(controller, found):
     assert np.array_equal(plant.true_pose(), T0)  # nothing was applied
 
 
+class Logging(ConstantTwist):
+    """Stands still and logs one given mapping every step."""
+
+    def __init__(self, log):
+        super().__init__((0, 0, 0, 0, 0, 0))
+        object.__setattr__(self, "log", log)
+
+    def step(self, state, obs, joints, t, dt):
+        return ControlOutput(np.zeros(6), state, self.log)
+
+
+@pytest.mark.parametrize("log, found", [
+    ({"cond": math.nan}, "log['cond'] = nan"), ({"cond": np.float64("nan")}, "log['cond'] = nan"),
+    ({"cond": -math.inf}, "log['cond'] = -inf"), ({"cond": -2.0}, "log['cond'] = -2.0"),
+    ({"cond": "big"}, "log['cond'] is a str"), ({"saturated": math.nan}, "log['saturated'] is a float"),
+    ({"residual": "small"}, "log['residual'] is not numbers")])
+def test_a_log_entry_that_says_nothing_where_the_runner_reads_it_is_a_contract_error(log, found):
+    plant = _plant()
+    T0 = plant.true_pose().copy()
+    with pytest.raises(ContractError) as info:
+        run(plant, Logging(log), LoopSettings(control_period=1.0, max_steps=3, feature_tolerance_px=None))
+    assert str(info.value).startswith(STEP_CONTRACT) and found in str(info.value), str(info.value)
+    if "cond" in log or "saturated" in log:  # refused at the step, before its command is applied
+        assert np.array_equal(plant.true_pose(), T0)
+
+
+def test_the_log_rules_that_hold():
+    settings = LoopSettings(control_period=1.0, max_steps=3, feature_tolerance_px=None)
+    # a singular matrix's cond is inf: the run stops as singular
+    assert run(_plant(), Logging({"cond": math.inf}), settings).status is Status.SINGULAR
+    # NaN elsewhere is a value the step does not have, as where a step leaves a key out
+    result = run(_plant(), Logging({"residual": np.array([1.0, math.nan]), "saturated": np.bool_(False)}), settings)
+    assert result.status is Status.COMPLETED and np.isnan(result.trace["residual"][:, 1]).all()
+    assert "cond" not in run(_plant(), Logging({}), settings).trace
+
+
 def test_error_growth_is_diverged():
     plant = _plant()
     _, desired = _ibvs(plant)

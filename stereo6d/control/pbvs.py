@@ -213,9 +213,9 @@ class PBVSEyeInHand:
         Returns
         -------
         ControlOutput
-            ``command`` (6,) camera twist [m/s, rad/s] (``log(T_step)/T_hold``); log ``cond`` (NaN: no
-            interaction matrix is inverted), ``est_position_error_m`` and ``est_rotation_error_deg``
-            (the estimated remaining motion).
+            ``command`` (6,) camera twist [m/s, rad/s] (``log(T_step)/T_hold``); log
+            ``est_position_error_m`` and ``est_rotation_error_deg`` (the estimated remaining motion;
+            no ``cond``: no interaction matrix is inverted).
         """
         held = _held(state, obs)
         if held is not None:
@@ -321,4 +321,4 @@ def stereo_pbvs_commands(T_cl_ee: np.ndarray, T_cl_ee_desired: np.ndarray, gain:
 
 def _log(T_delta: np.ndarray) -> dict:
     dp, dr = se3.pose_error(np.eye(4), T_delta)
-    return {"cond": float("nan"), "est_position_error_m": dp, "est_rotation_error_deg": float(np.degrees(dr))}
+    return {"est_position_error_m": dp, "est_rotation_error_deg": float(np.degrees(dr))}

@@ -42,8 +42,8 @@ so the rotation follows the geodesic and the reference point a straight image li
 :func:`stereo6d.control.partitioned.twist_map_inv`, the centroid triangulated, the assumed rig
 orientation).
 
-Logged per step: ``cond`` (NaN: nothing is inverted numerically), ``log_depth_ratio``,
-``est_rotation_error_deg`` (``theta``, estimated; the runner's ``rotation_error_deg`` is the true one).
+Logged per step: ``log_depth_ratio``, ``est_rotation_error_deg`` (``theta``, estimated; the runner's
+``rotation_error_deg`` is the true one); no ``cond``: nothing is inverted numerically.
 
 The maths runs on a leading batch axis and returns masks where a trial's geometry is degenerate
 (:func:`measure_batch`, :func:`two_half_d_commands`): the controller :class:`TwoHalfDStereo` runs it
@@ -114,7 +114,7 @@ def two_half_d_commands(xy: np.ndarray, Z: np.ndarray, P_cl: np.ndarray, ok: np.
                         goal: tuple[np.ndarray, np.ndarray, np.ndarray], gain: np.ndarray, R_b_cl: np.ndarray
                         ) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:
     """The 2 1/2-D step of n trials (module docstring): the command ``u = M_l^-1 xi`` (n, 6), the log
-    columns (``cond``, ``log_depth_ratio``, ``est_rotation_error_deg``, each (n,)), and whether the
+    columns (``log_depth_ratio``, ``est_rotation_error_deg``, each (n,)), and whether the
     command is defined (n,) bool: ``ok`` and 3 or more non-collinear marker points (the Kabsch
     rotation unique); the rows where it is not hold finite values of no meaning.
 
@@ -140,7 +140,7 @@ def two_half_d_commands(xy: np.ndarray, Z: np.ndarray, P_cl: np.ndarray, ok: np.
     e = np.concatenate([xy - xy_d, np.log(Z / Z_d)[:, None], theta_u], axis=1)
     xi = two_half_d_twist(e, xy, Z, gain[:, None])
     u = matvec(twist_map_inv(np.swapaxes(R_b_cl, -1, -2), P_cl.mean(axis=1)), xi)
-    log = {"cond": np.full(len(e), np.nan), "log_depth_ratio": e[:, 2],
+    log = {"log_depth_ratio": e[:, 2],
            "est_rotation_error_deg": np.degrees(np.linalg.norm(theta_u, axis=1))}
     return u, log, ok
 
@@ -270,7 +270,7 @@ class TwoHalfDStereo:
         -------
         ControlOutput
             ``command`` (6,): centroid velocity and angular velocity, base frame [m/s, rad/s]; log
-            ``cond`` (NaN), ``log_depth_ratio``, ``est_rotation_error_deg``.
+            ``log_depth_ratio``, ``est_rotation_error_deg``.
 
         Raises
         ------

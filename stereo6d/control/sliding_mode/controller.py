@@ -204,7 +204,9 @@ class SlidingModeController:
     (n,) [rad/s] (NaN at velocity level), ``tau`` (n,) [N m] (NaN at velocity level),
     ``saturated`` (bool, any joint at its torque limit), ``theta_hat_norm``, ``cos_beta_s``,
     ``cond_J_R`` (Frobenius condition number of ``J_R``), ``mu_J_R`` (its damping), ``cond``
-    (unit-free condition number of ``J_img_hat``, the runner's SINGULAR test), ``holding``, and
+    (unit-free condition number of ``J_img_hat``, the runner's SINGULAR test; left out while
+    holding, when no ``J_img_hat`` is inverted), ``holding`` (features lost: the measured values NaN,
+    the joints held), and
     the :class:`VisualRateObserver`'s ``W_s_dot_bias`` (``b_hat``, (6,) px/s, rad/s) and
     ``W_s_filtered`` ((6,) px, rad, at the frame's capture time), NaN without an observer; with
     :attr:`RigRotation.ESTIMATED` also ``R_V_b_hat`` (3, 3), the rig orientation ``J_img_hat`` used.
@@ -419,10 +421,12 @@ class SlidingModeController:
             "tau": tau if torque else self._nan_n,
             "saturated": bool(torque and (np.abs(tau) >= params.tau_max).any()),
             "theta_hat_norm": theta_hat_norm, "cos_beta_s": cos_beta,
-            "cond_J_R": cond_J_R, "mu_J_R": mu, "cond": cond, "holding": holding,
+            "cond_J_R": cond_J_R, "mu_J_R": mu, "holding": holding,
             "W_s_dot_bias": _NAN6 if observer is None else observer.bias,
             "W_s_filtered": _NAN6 if observer is None else observer.W_s,
         }
+        if not holding:  # the runner's SINGULAR test; a hold inverts no J_img_hat (stereo6d.runner.ControlOutput)
+            log["cond"] = cond
         if self.gains.rig_rotation is RigRotation.ESTIMATED:
             log["R_V_b_hat"] = _NAN33 if frame.R_V_b is None else frame.R_V_b
         return log

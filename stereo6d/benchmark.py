@@ -575,8 +575,17 @@ def rerun_reasons(folder: str | Path, config: Mapping) -> list[str]:
         if name not in before:
             continue
         was, now = identity_before.get(name, {}), config["benchmark"]["identity"].get(name, {})
-        changes = [f"{key} {was.get(key)} -> {now.get(key)}" for key in ("factory", "source_sha256", "distribution")
+        changes = [f"{key} {was.get(key)} -> {now.get(key)}" for key in ("kind", "factory", "source_sha256", "distribution")
                    if was.get(key) != now.get(key)]
+        modules_was, modules_now = was.get("modules", {}), now.get("modules", {})
+        edited = [f"{what} {', '.join(names)}" for what, names in (
+            ("edited", [m for m in modules_now if m in modules_was and modules_was[m] != modules_now[m]]),
+            ("now imported", [m for m in modules_now if m not in modules_was]),
+            ("no longer imported", [m for m in modules_was if m not in modules_now])) if names]
+        if edited and "modules" in was:
+            changes.append(f"modules {'; '.join(edited)}")
+        if was != now and not changes:
+            changes.append("its identity was recorded in another form (by an earlier version of stereo6d)")
         changes += [f"{key} {before[name].get(key)} -> {entry.get(key)}" for key in ("gain", "options")
                     if before[name].get(key) != entry.get(key)]
         if changes:

@@ -69,10 +69,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         with _recorded(getattr(args, "record", None)):
             summary = run_experiment(config, out, progress=not args.no_progress)
     finally:
-        if ray_session is not None and ray_session["started"]:
-            import ray
-
-            ray.shutdown()
+        _end_ray(ray_session)
     _print_summary(out)
     if summary["status"] == "interrupted" and args.command == "sweep":
         print(f"stereo6d sweep: interrupted; the finished trials are kept in {out}: rerun the same command to resume",
@@ -85,7 +82,6 @@ def _sweep_arguments(sweep: dict, args: argparse.Namespace) -> dict | None:
     the config's values) and, on Ray, connect before any work (a bad address is refused here);
     returns the Ray session (:func:`stereo6d.sweep.connect_ray`) or None."""
     from stereo6d.errors import ConfigError
-    from stereo6d.sweep import SweepSettings, connect_ray
 
     if args.address is not None:
         if args.backend == "process":
@@ -99,14 +95,31 @@ def _sweep_arguments(sweep: dict, args: argparse.Namespace) -> dict | None:
         sweep["finished_only"] = True
     if args.batch_size is not None:
         sweep["batch_size"] = args.batch_size
+    return _ray_session(sweep, args.workers is not None, "sweep")
+
+
+def _ray_session(sweep: dict, workers_given: bool, command: str) -> dict | None:
+    """On Ray (``sweep.backend = "ray"``, not ``finished_only``), connect before any work (a bad
+    address is refused here) and, unless ``--workers`` was given, keep as many tasks in flight as
+    the cluster joined has CPUs; returns the Ray session (:func:`stereo6d.sweep.connect_ray`) or None."""
+    from stereo6d.sweep import SweepSettings, connect_ray
+
     if sweep.get("backend") != "ray" or sweep.get("finished_only"):
         return None
     session = connect_ray(SweepSettings.from_config({"sweep": sweep}))
-    if args.workers is None and session["existing"]:  # a cluster: as many tasks in flight as it has CPUs
+    if not workers_given and session["existing"]:  # a cluster: as many tasks in flight as it has CPUs
         sweep["workers"] = max(1, session["cpus"])
-    print(f"stereo6d sweep: Ray: {session['where']} ({session['cpus']} CPUs), {sweep['workers']} tasks in flight",
+    print(f"stereo6d {command}: Ray: {session['where']} ({session['cpus']} CPUs), {sweep.get('workers', 1)} tasks in flight",
           file=sys.stderr)
     return session
+
+
+def _end_ray(session: dict | None) -> None:
+    """Shut down the Ray connection a command made (:func:`_ray_session`)."""
+    if session is not None and session["started"]:
+        import ray
+
+        ray.shutdown()
 
 
 def _cmd_figures(args: argparse.Namespace) -> int:
@@ -233,6 +246,17 @@ def _add_study_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
+def _positive_int(text: str) -> int:
+    """An argparse type: a whole number >= 1 (else argparse names the flag, exit 2)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive whole number, found {text!r}")
+    return value
+
+
 def _method_options(texts: list[str]) -> dict:
     """``--option KEY=VALUE`` arguments as a method's options (VALUE read as TOML, bare words as strings)."""
     from stereo6d.experiment import parse_assignment
@@ -276,9 +300,10 @@ METHOD_HELP = ("a built-in method (ibvs, ibvs-est, ibvs-mean, ibvs-partitioned, 
 def _cmd_benchmark(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from stereo6d.benchmark import benchmark_config, forget_finished, rerun_reasons, trials_csv_name
+    from stereo6d.benchmark import benchmark_config, trials_csv_name
     from stereo6d.errors import ConfigError
-    from stereo6d.experiment import parse_assignment, run_experiment
+    from stereo6d.experiment import parse_assignment, validate
+    from stereo6d.sweep import machine_cpus
 
     if args.write_suites is not None:
         from stereo6d.trial_suites import SUITES_DIR, write_suites
@@ -301,17 +326,22 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     # a refusal or a method that failed on some cases: main prints it (the traceback with --debug), exit 2
     config = benchmark_config(args.method, gain=args.gain, options=_method_options(args.option) if args.option else None,
                               baselines=args.baselines, suites=args.suites, rendered=args.rendered, quick=args.quick, overrides=[parse_assignment(s) for s in args.set])
-    config["sweep"].update(workers=args.workers)
+    sweep = config["sweep"]
+    if args.workers is not None:
+        sweep["workers"] = args.workers
+    elif "workers" not in sweep:  # a config of its own may say; the benchmark's: a worker per CPU
+        sweep["workers"] = machine_cpus()
+        if sweep.get("backend") != "ray":
+            print(f"benchmark: {sweep['workers']} worker processes (this machine's CPUs; --workers N to choose)",
+                  file=sys.stderr)
+    # everything is checked before anything is touched (--fresh forgets the finished cases only then)
+    validate(config)
     out = Path(args.out or f"results/benchmark_{args.method.replace(':', '_')}")
-    if args.fresh:
-        n = forget_finished(out)
-        if n:
-            print(f"benchmark: --fresh: {n} finished cases in {out} forgotten, every case runs", file=sys.stderr)
-    else:
-        reasons = rerun_reasons(out, config)
-        if reasons:
-            print(f"benchmark: the finished cases in {out} are not reused, they run again: {'; '.join(reasons)}", file=sys.stderr)
-    summary = run_experiment(config, out, progress=not args.no_progress)
+    ray_session = _ray_session(sweep, args.workers is not None, "benchmark")
+    try:
+        summary = _run_benchmark(args, config, out)
+    finally:
+        _end_ray(ray_session)
     if summary["status"] != "completed":
         print(f"benchmark: {summary['status']} after {summary['wall_time_s']:.1f} s; the finished trials are kept in {out} "
               "and the same command resumes", file=sys.stderr)
@@ -329,6 +359,22 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
                   f"{n} of {s['n_cases']} cases of {suite}: see the message column of "
                   f"{out / trials_csv_name(suite, args.method)}", file=sys.stderr)
     return _study_exit_code(summary)
+
+
+def _run_benchmark(args: argparse.Namespace, config: dict, out) -> dict:
+    """Forget the finished cases (``--fresh``) or say why they are not reused, then run the benchmark."""
+    from stereo6d.benchmark import forget_finished, rerun_reasons
+    from stereo6d.experiment import run_experiment
+
+    if args.fresh:
+        n = forget_finished(out)
+        if n:
+            print(f"benchmark: --fresh: {n} finished cases in {out} forgotten, every case runs", file=sys.stderr)
+    else:
+        reasons = rerun_reasons(out, config)
+        if reasons:
+            print(f"benchmark: the finished cases in {out} are not reused, they run again: {'; '.join(reasons)}", file=sys.stderr)
+    return run_experiment(config, out, progress=not args.no_progress)
 
 
 DESCRIPTION = ("Uncalibrated stereo 6D visual servoing: run the studies, sweeps and the benchmark, replay trial sets, "
@@ -479,7 +525,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="suites to run: names of the config's [suites] or suite files (.json) (default: every [suites] entry)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a value of stereo6d/suites/benchmark.toml, e.g. --set suites.e2.cases_per_group=5")
-    p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--workers", type=_positive_int, metavar="N", help="worker processes (default: one per CPU of this "
+                   "machine); on Ray (--set sweep.backend=ray) tasks in flight (default: one per CPU of the cluster)")
     p.add_argument("--fresh", action="store_true", help="rerun every case, even those finished in --out by the same "
                                                        "method, code, gain and options (which are otherwise reused)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -497,7 +544,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_run)
     p = sub.add_parser("sweep", help="run a study's trials over worker processes or a Ray cluster (resumes)")
     _add_study_arguments(p)
-    p.add_argument("--workers", type=int, help="worker processes / Ray tasks in flight (default: the config's "
+    p.add_argument("--workers", type=_positive_int, metavar="N", help="worker processes / Ray tasks in flight (default: the config's "
                                                  "sweep.workers; on a Ray cluster given by --address, its CPUs)")
     p.add_argument("--backend", choices=("process", "ray"), help="default: the config's sweep.backend (process), ray "
                                                                  "with --address")

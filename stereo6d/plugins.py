@@ -25,10 +25,10 @@ went wrong.
 from __future__ import annotations
 
 import difflib
+import functools
 import hashlib
 import importlib
 import importlib.metadata
-import inspect
 import sys
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -154,11 +154,16 @@ def load_factory(name: str, builtin: Mapping[str, str]) -> Callable[..., Any]:
 
 
 def method_identity(name: str, builtin: Mapping[str, str]) -> dict:
-    """What a method's results depend on, beyond its gain and options: ``kind``, ``factory``
-    (``"module:function"``), ``source_sha256`` (SHA-256 of the source files of the factory's module
-    and of the module that defines the factory, if another: an edit there changes it; an edit in a
-    further module they import does not) and, for an installed entry point, ``distribution``
-    (``"name version"`` of the package that registers it).
+    """What a method's results depend on, beyond its gain and options.
+
+    Returns
+    -------
+    dict
+        ``kind``, ``factory`` (``"module:function"``), ``modules`` (module name -> the first 16 hex
+        digits of the SHA-256 of its file, for every module of :func:`own_modules` of the factory's
+        module and of the module that defines the factory, if another), ``source_sha256`` (one
+        SHA-256 of those files: an edit in any of them changes it) and, for an installed entry
+        point, ``distribution`` (``"name version"`` of the package that registers it).
 
     Raises
     ------
@@ -168,19 +173,129 @@ def method_identity(name: str, builtin: Mapping[str, str]) -> dict:
     factory = load_factory(name, builtin)
     target = {"built-in": lambda: builtin[name], "module:function": lambda: name,
               "entry point": lambda: installed_methods()[name]}[kind]()
-    files = {getattr(sys.modules.get(target.partition(":")[0]), "__file__", None)}
-    try:
-        files.add(inspect.getsourcefile(factory))
-    except TypeError:  # a callable without source (a builtin, a functools.partial): its module's file counts
-        pass
+    modules = own_modules([target.partition(":")[0], getattr(factory, "__module__", None) or ""])
     digest = hashlib.sha256()
-    for path in sorted(f for f in files if f):
-        digest.update(Path(path).read_bytes())
-    identity = {"kind": kind, "factory": target, "source_sha256": digest.hexdigest()[:16]}
+    for path in sorted(set(modules.values())):
+        digest.update(path.read_bytes())
+    identity = {"kind": kind, "factory": target, "source_sha256": digest.hexdigest()[:16],
+                "modules": {m: hashlib.sha256(path.read_bytes()).hexdigest()[:16] for m, path in sorted(modules.items())}}
     if kind == "entry point":
         ep = next(ep for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP) if ep.name == name)
         identity["distribution"] = f"{ep.dist.name} {ep.dist.version}" if ep.dist is not None else ""
     return identity
+
+
+def own_modules(roots: Sequence[str]) -> dict[str, Path]:
+    """The files a method's code is made of: module name -> file, for the modules ``roots`` (and
+    their parent packages) and every module they import, transitively, that is the researcher's own.
+
+    Imports are read from the source (every ``import`` and ``from ... import`` statement, those
+    inside functions too; relative ones resolved), found on :data:`sys.path` without importing
+    anything. A module is the researcher's own unless it is built in, in the standard library, in
+    an installation directory (``site-packages``: an installed distribution, whose version stands
+    for its files) or part of the stereo6d distribution (the platform every method runs on); a
+    package installed in editable mode (``pip install -e``) lives in its source tree and is
+    followed. The roots themselves are always kept. Not seen: modules imported by a computed name
+    (``importlib.import_module(name)``) and files read as data.
+    """
+    kept = {root for root in roots if root}
+    found: dict[str, Path] = {}
+    todo = [name for root in kept for name in _with_parents(root)]
+    seen: set[str] = set()
+    while todo:
+        name = todo.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        spec = _find_spec(name)
+        path = Path(spec.origin) if spec is not None and spec.has_location and spec.origin else None
+        if path is None or not path.is_file() or not (name in kept or _is_own(name, path)):
+            continue
+        found[name] = path
+        if path.suffix == ".py":
+            package = name if spec.submodule_search_locations is not None else name.rpartition(".")[0]
+            todo += [n for n in _imported_names(path, package) if n not in seen]
+    return found
+
+
+def _with_parents(name: str) -> list[str]:
+    """``a.b.c`` -> ``a``, ``a.b``, ``a.b.c``: importing a module runs its packages' ``__init__``."""
+    parts = name.split(".")
+    return [".".join(parts[:k]) for k in range(1, len(parts) + 1)]
+
+
+def _find_spec(name: str) -> Any:
+    """The spec of module ``name`` (None when there is none), without importing it or its packages."""
+    module = sys.modules.get(name)
+    if module is not None:
+        return getattr(module, "__spec__", None)
+    from importlib.machinery import PathFinder
+
+    spec, parts = None, name.split(".")
+    for k in range(len(parts)):
+        locations = None if k == 0 else spec.submodule_search_locations
+        if k and locations is None:  # an attribute of a module, not a submodule
+            return None
+        spec = PathFinder.find_spec(".".join(parts[: k + 1]), None if locations is None else list(locations))
+        if spec is None:
+            return None
+    return spec
+
+
+def _imported_names(path: Path, package: str) -> list[str]:
+    """The modules a source file may import (module docstring of :func:`own_modules`): every name of
+    its import statements with the packages above it, and ``pkg.name`` for ``from pkg import name``
+    (a submodule, or else nothing to find)."""
+    import ast
+
+    try:
+        tree = ast.parse(path.read_bytes(), str(path))
+    except (SyntaxError, ValueError):  # not this check's to judge: the import itself reports it
+        return []
+    names: list[str] = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names += [n for alias in node.names for n in _with_parents(alias.name)]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parts = package.split(".") if package else []
+                up = parts[: len(parts) - (node.level - 1)] if node.level > 1 else parts
+                base = ".".join([*up, *([node.module] if node.module else [])])
+            if base:
+                names += _with_parents(base) + [f"{base}.{alias.name}" for alias in node.names if alias.name != "*"]
+    return names
+
+
+def _is_own(name: str, path: Path) -> bool:
+    """Whether module ``name`` at ``path`` is the researcher's own (:func:`own_modules`)."""
+    if name.partition(".")[0] in _platform_packages():
+        return False
+    resolved = path.resolve()
+    return not any(resolved.is_relative_to(d) for d in _installation_dirs())
+
+
+@functools.cache
+def _installation_dirs() -> tuple[Path, ...]:
+    """The standard library's and the installed distributions' folders."""
+    import site
+    import sysconfig
+
+    paths = sysconfig.get_paths()
+    dirs = [paths[k] for k in ("stdlib", "platstdlib", "purelib", "platlib") if k in paths]
+    dirs += [*site.getsitepackages(), site.getusersitepackages()]
+    return tuple(Path(d).resolve() for d in dirs if d)
+
+
+@functools.cache
+def _platform_packages() -> frozenset[str]:
+    """The top-level packages of the stereo6d distribution (``stereo6d``, ``sim``, ...)."""
+    top = __name__.partition(".")[0]
+    try:
+        listed = (importlib.metadata.distribution(top).read_text("top_level.txt") or "").split()
+    except importlib.metadata.PackageNotFoundError:  # run from a source tree, not installed
+        listed = []
+    return frozenset({top, *listed})
 
 
 def call_factory(name: str, factory: Callable[..., Any], args: Sequence[Any], command_kind: Any, *, external: bool) -> Any:

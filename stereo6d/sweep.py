@@ -118,6 +118,13 @@ class SweepSettings:
         return cls(workers, backend, address or None, finished_only, batch_size)
 
 
+def machine_cpus() -> int:
+    """The CPUs this process may run on (its affinity where the platform has one, else the
+    machine's count; at least 1): ``stereo6d benchmark``'s default number of workers."""
+    affinity = getattr(os, "sched_getaffinity", None)
+    return max(1, len(affinity(0)) if affinity is not None else (os.cpu_count() or 1))
+
+
 def trial_seed_sequence(seed: int, index: int) -> np.random.SeedSequence:
     """Seed of trial ``index`` of a sweep seeded ``seed``: ``SeedSequence(seed).spawn(n)[index]``,
     computed directly so it needs neither n nor the other trials."""

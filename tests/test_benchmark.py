@@ -13,6 +13,9 @@ from stereo6d import benchmark, trial_suites
 from stereo6d.cli import main
 from test_trial_suites import suite_file  # noqa: F401 (the fixture of a small suite file)
 
+#: In this process: the default, a worker process per CPU, spawns interpreters (tested apart).
+SERIAL = ("--workers", "1")
+
 
 @pytest.fixture
 def laws(monkeypatch, tmp_path):
@@ -52,7 +55,7 @@ def laws(monkeypatch, tmp_path):
             def step(self, k, obs, joints, t, dt):
                 c = np.zeros(6)
                 return {"tuple": (c, k, {}), "array": c, "short": ControlOutput(c[:3], k, {}),
-                        "log": ControlOutput(c, k, None)}[self.how]
+                        "log": ControlOutput(c, k, None), "nan_cond": ControlOutput(c, k, {"cond": float("nan")})}[self.how]
 
         class TwoArguments(Law):
             def step(self, k, obs):
@@ -97,7 +100,7 @@ def test_failure_classes(laws, suite_file, tmp_path):
 
 
 def test_invalid_commands_of_the_method_under_test_are_said_aloud(laws, suite_file, tmp_path, capsys):
-    assert main(["benchmark", "--method", "bad_laws:huge", "--baselines", "6d", "--suites", str(suite_file), "--out",
+    assert main(["benchmark", *SERIAL, "--method", "bad_laws:huge", "--baselines", "6d", "--suites", str(suite_file), "--out",
                  str(tmp_path / "h"), "--no-progress"]) == 0
     err = capsys.readouterr().err
     assert "bad_laws:huge gave an invalid command (non-finite, or beyond stereo6d.runner.MAX_COMMAND) on 4 of 4 cases of small_v1" in err
@@ -119,9 +122,9 @@ def test_a_method_that_raises_fails_the_run_after_writing_its_error_rows(laws, s
 
 @pytest.mark.parametrize("how, found", [("tuple", "step returned a tuple"), ("array", "step returned a ndarray"),
                                         ("short", "a command of shape (3,)"), ("log", "a log of type NoneType"),
-                                        ("signature", "step(k, obs) cannot take them")])
+                                        ("nan_cond", "log['cond'] = nan"), ("signature", "step(k, obs) cannot take them")])
 def test_a_broken_step_contract_fails_benchmark_and_trials_run_alike(laws, suite_file, tmp_path, capsys, how, found):
-    args = ["benchmark", "--method", "bad_laws:broken", "--option", f"how={how!r}", "--baselines", "6d",
+    args = ["benchmark", *SERIAL, "--method", "bad_laws:broken", "--option", f"how={how!r}", "--baselines", "6d",
             "--suites", str(suite_file), "--no-progress"]
     assert main([*args, "--out", str(tmp_path / "b")]) == 2
     err = capsys.readouterr().err
@@ -142,7 +145,7 @@ def test_a_broken_step_contract_fails_benchmark_and_trials_run_alike(laws, suite
 
 def test_a_factory_that_raises_on_a_later_case_fails_the_run_like_on_the_first(laws, suite_file, tmp_path, capsys):
     out = tmp_path / "late"
-    assert main(["benchmark", "--method", "bad_laws:late", "--baselines", "6d", "--suites", str(suite_file), "--out", str(out),
+    assert main(["benchmark", *SERIAL, "--method", "bad_laws:late", "--baselines", "6d", "--suites", str(suite_file), "--out", str(out),
                  "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert "method 'bad_laws:late' on 1 of 4 cases of small_v1 (small_v1.g35_001) failed; the first: trial g35_001: " \
@@ -168,6 +171,10 @@ def test_benchmark_quick_on_the_example_plugin(monkeypatch, tmp_path):
     assert proc.returncode == 0, proc.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "completed" and summary["quick"] and list(summary["metrics"]["suites"]) == ["e2", "canonical"]
+    from stereo6d.sweep import machine_cpus
+
+    # the default: a worker process per CPU
+    assert json.loads((out / "config.resolved.json").read_text())["sweep"]["workers"] == machine_cpus()
     for name, s in summary["metrics"]["suites"].items():
         suite = trial_suites.load_suite(s["file"])
         groups = suite["groups"]
@@ -228,7 +235,7 @@ def test_benchmark_rendered_subset_runs_the_external_method_on_the_arm(monkeypat
 
     register_example(monkeypatch, tmp_path)
     out = tmp_path / "bench"
-    assert main(["benchmark", "--method", "points-dls", "--quick", "--rendered", "--baselines", "6d", "--suites", "canonical",
+    assert main(["benchmark", *SERIAL, "--method", "points-dls", "--quick", "--rendered", "--baselines", "6d", "--suites", "canonical",
                  "--set", "rendered.n_trials=1", "--out", str(out), "--no-progress"]) == 0
     r = json.loads((out / "summary.json").read_text())["metrics"]["rendered"]
     assert r["n_trials"] == 1 and list(r["methods"]) == ["points-dls", "6d"]
@@ -294,7 +301,7 @@ def test_a_rerun_after_a_code_edit_reruns_and_says_so(monkeypatch, tmp_path, cap
 
     monkeypatch.syspath_prepend(str(tmp_path))
     out = tmp_path / "out"
-    argv = ["benchmark", "--method", "scaled_law:make", "--baselines", "6d", "--suites", str(suite_file), "--out", str(out),
+    argv = ["benchmark", *SERIAL, "--method", "scaled_law:make", "--baselines", "6d", "--suites", str(suite_file), "--out", str(out),
             "--no-progress"]
 
     def bench(*extra, scale=None):
@@ -324,6 +331,83 @@ def test_a_rerun_after_a_code_edit_reruns_and_says_so(monkeypatch, tmp_path, cap
     assert "--fresh: 4 finished cases" in err and "not reused" not in err
 
 
+def test_an_edit_in_a_module_the_factory_imports_reruns_and_nothing_edited_reuses(monkeypatch, tmp_path, capsys, suite_file):
+    """The factory's module imports a package of the researcher's own whose module imports another
+    (relatively): an edit two imports away reruns every case and names the module; no edit reuses them."""
+    import sys
+
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(sys, "dont_write_bytecode", True)  # a same-size edit within a second: no stale .pyc
+    (tmp_path / "helped_law.py").write_text(SCALED.replace("SCALE = {scale}", "from law_parts.scale import SCALE"))
+    (tmp_path / "law_parts").mkdir()
+    (tmp_path / "law_parts" / "__init__.py").write_text("")
+    (tmp_path / "law_parts" / "scale.py").write_text("from .base import BASE\n\nSCALE = BASE\n")
+    out = tmp_path / "out"
+    argv = ["benchmark", *SERIAL, "--method", "helped_law:make", "--baselines", "6d", "--suites", str(suite_file), "--out",
+            str(out), "--no-progress"]
+
+    def bench(base=None):
+        if base is not None:
+            (tmp_path / "law_parts" / "base.py").write_text(f"BASE = {base}\n")
+        for name in ("helped_law", "law_parts", "law_parts.scale", "law_parts.base"):
+            sys.modules.pop(name, None)  # each command is a new process
+        assert main(argv) == 0
+        summary = json.loads((out / "summary.json").read_text())
+        records = {p.name: p.read_bytes() for p in (out / "trials").glob("*.json")}
+        return summary["metrics"]["suites"]["small_v1"]["methods"]["helped_law:make"], records, capsys.readouterr().err
+
+    first, records, _ = bench(base=1.0)
+    again, records_again, err = bench()
+    assert again == first and records_again == records and "not reused" not in err, err
+    slow, records_slow, err = bench(base=0.2)
+    assert "are not reused, they run again: method 'helped_law:make': source_sha256" in err and \
+           "modules edited law_parts.base" in err, err
+    assert records_slow.keys() == records.keys() and all(records_slow[k] != records[k] for k in records)
+    assert slow["median_time_to_converge_s"] > 3 * first["median_time_to_converge_s"]
+
+
+def test_fresh_forgets_the_finished_cases_only_after_everything_is_checked(suite_file, tmp_path, capsys):
+    out = tmp_path / "f"
+    argv = ["benchmark", *SERIAL, "--method", "6d", "--baselines", "pbvs", "--suites", str(suite_file), "--out", str(out),
+            "--no-progress"]
+    assert main(argv) == 0
+    capsys.readouterr()
+
+    def records():
+        return {p.name: p.read_bytes() for p in (out / "trials").glob("*.json")}
+
+    before = records()
+    assert len(before) == 4
+    for bad, said in ((["--option", "max_angular_speed=-1"], "max_angular_speed: expected a positive number"),
+                      (["--set", "sweep.batch_size=0"], "sweep.batch_size"),
+                      (["--set", "sweep.backend='ray'", "--set", "sweep.address='127.0.0.1:9'"], "sweep.")):
+        assert main([*argv, "--fresh", *bad]) == 2
+        err = capsys.readouterr().err
+        assert said in err and "forgotten" not in err, err
+        assert records() == before
+    assert main([*argv, "--fresh"]) == 0
+    assert "--fresh: 4 finished cases" in capsys.readouterr().err
+
+
+def test_workers_default_to_a_worker_per_cpu(monkeypatch, suite_file, tmp_path, capsys):
+    """Without --workers a worker per CPU of this machine."""
+    from stereo6d import experiment, sweep
+
+    ran = []
+
+    def run_experiment(config, out, progress):  # what the benchmark would run with, without running it
+        ran.append(config["sweep"]["workers"])
+        return {"status": "interrupted", "wall_time_s": 0.0}
+
+    monkeypatch.setattr(sweep, "machine_cpus", lambda: 5)
+    monkeypatch.setattr(experiment, "run_experiment", run_experiment)
+    argv = ["benchmark", "--method", "6d", "--baselines", "pbvs", "--suites", str(suite_file), "--out", str(tmp_path / "w")]
+    for extra in ([], ["--workers", "3"]):
+        assert main([*argv, *extra]) == 130
+    assert ran == [5, 3]
+    assert "benchmark: 5 worker processes (this machine's CPUs; --workers N to choose)" in capsys.readouterr().err
+
+
 def test_identity_of_an_entry_point_names_its_distribution(monkeypatch, tmp_path):
     from test_plugins import register_example
 
@@ -351,7 +435,7 @@ def test_path_metrics_over_the_trials_every_method_solved():
 
 def test_the_table_says_what_it_compares(laws, suite_file, tmp_path, capsys):
     out = tmp_path / "t"
-    assert main(["benchmark", "--method", "bad_laws:still", "--option", "damping=0.1", "--gain", "2", "--baselines", "6d", "pbvs",
+    assert main(["benchmark", *SERIAL, "--method", "bad_laws:still", "--option", "damping=0.1", "--gain", "2", "--baselines", "6d", "pbvs",
                  "--suites", str(suite_file), "--quick", "--out", str(out), "--no-progress"]) == 0
     md = (out / "benchmark.md").read_text()
     # a suite file runs every case, quick or not

@@ -4,6 +4,7 @@ points, through the trial runner, the study schema and the command line."""
 from __future__ import annotations
 
 import json
+import sys
 import textwrap
 from pathlib import Path
 
@@ -232,3 +233,33 @@ def test_an_option_without_a_value_names_the_option_flag(tmp_path, capsys):
         assert main([*argv, "--option", "rot_gain", "--out", str(tmp_path / "o")]) == 2
         err = capsys.readouterr().err
         assert "--option 'rot_gain': expected KEY=VALUE" in err and "--set" not in err, err
+
+
+def test_own_modules_follow_the_researchers_files_and_stop_at_installed_ones(monkeypatch, tmp_path):
+    """A factory's module, what it imports at the top and inside functions, through packages and
+    relative imports, transitively; not the standard library, installed distributions or stereo6d."""
+    files = {
+        "servo_law.py": "import json\nimport numpy as np\nimport stereo6d.se3\nfrom servo_parts import gains\n"
+                        "from servo_parts.filters import smooth\n\n"
+                        "def make_controller(trial_set, trial, plant, options):\n    import servo_lazy\n",
+        "servo_parts/__init__.py": "",
+        "servo_parts/gains.py": "from . import limits\nfrom .limits import *\n",
+        "servo_parts/limits.py": "from stereo6d.plants import CommandKind\nimport no_such_module_anywhere\n",
+        "servo_parts/filters.py": "def smooth(x):\n    return x\n",
+        "servo_lazy.py": "",
+        "unrelated.py": "",
+    }
+    for name, text in files.items():
+        (tmp_path / name).parent.mkdir(exist_ok=True)
+        (tmp_path / name).write_text(text)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    found = plugins.own_modules(["servo_law"])
+    assert sorted(found) == ["servo_law", "servo_lazy", "servo_parts", "servo_parts.filters", "servo_parts.gains",
+                             "servo_parts.limits"]
+    assert found["servo_parts.limits"] == tmp_path / "servo_parts" / "limits.py"
+    assert "servo_law" not in sys.modules  # found, not imported
+
+
+def test_built_in_methods_are_keyed_by_their_own_module_only():
+    # the platform's other modules are the platform (every method runs on it), not a method's identity
+    assert set(plugins.method_identity("6d", METHODS)["modules"]) == {"stereo6d.control.sixd"}

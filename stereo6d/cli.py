@@ -528,7 +528,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=_positive_int, metavar="N", help="worker processes (default: one per CPU of this "
                    "machine); on Ray (--set sweep.backend=ray) tasks in flight (default: one per CPU of the cluster)")
     p.add_argument("--fresh", action="store_true", help="rerun every case, even those finished in --out by the same "
-                                                       "method, code, gain and options (which are otherwise reused)")
+                                                       "method, code (its modules and the modules of your own they "
+                                                       "import), gain and options (which are otherwise reused)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--list", action="store_true", help="print the methods (built-in and installed entry points) and the "
                                                       "suites as JSON and exit")

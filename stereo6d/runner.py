@@ -88,11 +88,12 @@ class Controller(Protocol):
 
     The step contract (:data:`STEP_CONTRACT`), checked at every step before anything is applied:
     ``step`` takes ``(state, obs, joints, t, dt)`` and returns a :class:`ControlOutput` whose
-    ``command`` is 6 numbers and whose ``log`` is a mapping of numbers, booleans or arrays of them
-    with a finite, non-negative ``cond`` (or ``inf``) and a boolean ``saturated`` where given (the
-    log rules of :class:`ControlOutput`); else :class:`~stereo6d.errors.ContractError`. A command
-    with a non-finite entry or one beyond :data:`MAX_COMMAND` ends the run as
-    :attr:`Status.INVALID_COMMAND`, unapplied.
+    ``command`` is 6 numbers and whose ``log`` is a mapping of numbers, booleans or arrays of them,
+    its ``cond`` a condition number (neither NaN nor negative; ``inf`` for a singular matrix) and
+    its ``saturated`` a boolean where given (the log rules of :class:`ControlOutput`); else
+    :class:`~stereo6d.errors.ContractError` (checked at the end of the run for the values that are
+    not numbers). A command with a non-finite entry or one beyond :data:`MAX_COMMAND` ends the run
+    as :attr:`Status.INVALID_COMMAND`, unapplied.
     """
 
     command_kind: CommandKind

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
+import select
+import signal
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -595,7 +598,37 @@ def _fail(args: argparse.Namespace, message: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     """Run a command. Exit codes: 0 done, 2 refused input (any :class:`~stereo6d.errors.Stereo6dError`,
     its message on one line), 1 an unexpected error (one line; the traceback with ``--debug``), 130
-    interrupted; a study's own status decides the rest (``_study_exit_code``)."""
+    interrupted, 141 (128 + SIGPIPE, as a Unix tool killed by it) standard output closed by its reader
+    (``stereo6d benchmark --list | head``), quietly; a study's own status decides the rest
+    (``_study_exit_code``)."""
+    try:
+        try:
+            return _run_command(argv)
+        finally:
+            sys.stdout.flush()  # what is still buffered meets a closed pipe here, not at the interpreter's exit
+    except BrokenPipeError:  # standard output's (the flush, or _run_command's check)
+        # the interpreter flushes standard output again at exit: into nothing now
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + signal.SIGPIPE
+
+
+def _stdout_closed() -> bool:
+    """Whether standard output is a pipe (or socket) whose reader has gone: its end polls as an error
+    or hang-up. Tells a reader that stopped reading from a broken pipe of anything else (a worker's
+    connection), which stays an unexpected error."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # not a file (a test's capture): not a closed pipe
+        return False
+    if not hasattr(select, "poll"):  # Windows: no way to tell, taken for standard output's (the usual recipe)
+        return True
+    poller = select.poll()
+    poller.register(fd, select.POLLOUT)
+    return any(events & (select.POLLERR | select.POLLHUP) for _, events in poller.poll(0))
+
+
+def _run_command(argv: list[str] | None) -> int:
+    """Parse ``argv`` and run its command (:func:`main`)."""
     from stereo6d.errors import Stereo6dError
 
     args = build_parser().parse_args(argv)
@@ -609,6 +642,8 @@ def main(argv: list[str] | None = None) -> int:
         _fail(args, f"stereo6d {command}: interrupted")
         return 130
     except Exception as exc:
+        if isinstance(exc, BrokenPipeError) and _stdout_closed():
+            raise  # a reader that stopped reading, not an error: main's
         text = re.sub(r"\x1b\[[0-9;]*[A-Za-z]", "", str(exc)).strip().splitlines()  # Ray colours its messages
         first = text[0][:300] if text else ""
         _fail(args, f"stereo6d {command}: unexpected {type(exc).__name__}: {first}"

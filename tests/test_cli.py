@@ -1,8 +1,12 @@
-"""Tests of the study commands of the ``stereo6d`` CLI: run, sweep, figures, reproduce (E1, shrunk)."""
+"""Tests of the study commands of the ``stereo6d`` CLI: run, sweep, figures, reproduce (E1, shrunk);
+and of its exit on a closed standard output."""
 
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 
 import pytest
 
@@ -120,3 +124,34 @@ def test_every_command_says_what_it_does_with_an_example_that_parses(capsys):
         assert sub.epilog.startswith("example: stereo6d ") and example.split()[1:1 + len(name.split())] == name.split(), name
         if name != "trials":  # a group: its example is its subcommand's
             build_parser().parse_args(shlex.split(example)[1:])  # the example is a valid command line
+
+
+def _with_closed_stdout(args: list[str], buffered: bool) -> subprocess.CompletedProcess:
+    """Run ``args`` (a Python command line) with standard output a pipe whose reader is gone before
+    the first byte: every write to it fails (EPIPE), as after ``| head`` has read its lines."""
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"} | ({} if buffered else {"PYTHONUNBUFFERED": "1"})
+    try:
+        return subprocess.run([sys.executable, *args], stdout=write_end, stderr=subprocess.PIPE, text=True, env=env, timeout=120)
+    finally:
+        os.close(write_end)
+
+
+# unbuffered: a print within the command fails; buffered: the flush of what was printed (the help:
+# argparse's, which drops a failed write of its own when unbuffered)
+@pytest.mark.parametrize("command, buffered", [(["benchmark", "--list"], False), (["benchmark", "--list"], True),
+                                               (["--help"], True)], ids=["benchmark-list", "benchmark-list-buffered", "help-buffered"])
+def test_a_closed_stdout_ends_the_command_quietly(command, buffered):
+    done = _with_closed_stdout(["-m", "stereo6d.cli", *command], buffered)
+    assert (done.returncode, done.stderr) == (141, ""), done.stderr  # 128 + SIGPIPE, as `| head` leaves a Unix tool
+
+
+def test_a_broken_pipe_of_anything_else_stays_an_unexpected_error():
+    # standard output is open (read by this test): a BrokenPipeError from the command's work is an error
+    code = ("import sys, stereo6d.cli as cli\n"
+            "def work(args):\n    raise BrokenPipeError(32, 'Broken pipe')\n"
+            "cli._cmd_bench = work\nsys.exit(cli.main(['bench']))\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 1
+    assert "stereo6d bench: unexpected BrokenPipeError: [Errno 32] Broken pipe" in done.stderr

@@ -45,6 +45,7 @@ from stereo6d.trials import (
     EXTRA_COLUMNS,
     METHODS,
     build_controller,
+    check_options,
     is_batched,
     make_plant,
     method_failures,
@@ -527,9 +528,13 @@ def rendered_table(r: Mapping[str, Any], highlight: str | None = None) -> str:
 
 # ------------------------------------------------------------------------------------------ study
 def validate_config(config: Mapping) -> None:
-    """Checks across sections before anything runs: every suite file loads, and every method builds
-    its controller on the first case of every suite (a factory that refuses a suite's setup, or
-    raises, is reported here by name instead of as a table of errors)."""
+    """Checks across sections before anything runs: a built-in method is given only options it takes
+    (:func:`stereo6d.trials.check_options`), every suite file loads, and every method builds its
+    controller on the first case of every suite (a factory that refuses a suite's setup, or raises,
+    is reported here by name instead of as a table of errors)."""
+    for section, table in (("methods", config["methods"]), ("rendered.methods", config["rendered"]["methods"])):
+        for mname, entry in table.items():
+            check_options(entry["method"], {k: f"{section}.{mname}.options.{k}" for k in entry.get("options", {})})
     for name, s in config["suites"].items():
         try:
             suite = load_suite(s["file"])

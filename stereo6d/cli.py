@@ -260,9 +260,12 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _method_options(texts: list[str]) -> dict:
-    """``--option KEY=VALUE`` arguments as a method's options (VALUE read as TOML, bare words as strings)."""
+def _method_options(texts: list[str], method: str, flags: dict | None = None) -> dict:
+    """``--option KEY=VALUE`` arguments (VALUE read as TOML, bare words as strings) and the options
+    given by flags of their own (``flags``: option name -> value, ``--NAME``) as ``method``'s
+    options; one that a built-in method does not take is refused (:func:`stereo6d.trials.check_options`)."""
     from stereo6d.experiment import parse_assignment
+    from stereo6d.trials import check_options
 
     options: dict = {}
     for text in texts:
@@ -271,15 +274,16 @@ def _method_options(texts: list[str]) -> dict:
         from stereo6d.errors import ConfigError
 
         raise ConfigError("--option gain: the gain is not a method option but controller.gain: set it with --gain")
-    return options
+    check_options(method, {**{k: f"--option {k}" for k in options}, **{k: f"--{k}" for k in flags or {}}})
+    return {**options, **(flags or {})}
 
 
 def _cmd_trials_run(args: argparse.Namespace) -> int:
     from stereo6d.errors import ConfigError
     from stereo6d.trials import load_trial_set, run_trials, trial_set_to_dict, with_controller
 
-    options = {**_method_options(args.option),
-               **{k: v for k, v in (("interaction", args.interaction), ("depth", args.depth)) if v is not None}}
+    options = _method_options(args.option, args.method, {k: v for k, v in (("interaction", args.interaction),
+                                                                            ("depth", args.depth)) if v is not None})
     if (args.trials is None) == (args.suite is None) or (args.suite is None) != (args.case is None):
         raise ConfigError("expected either --trials FILE or --suite SUITE --case ID")
     method = args.method
@@ -327,7 +331,7 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
         print("stereo6d benchmark: expected --method NAME (or --list, --write-suites)", file=sys.stderr)
         return 2
     # a refusal or a method that failed on some cases: main prints it (the traceback with --debug), exit 2
-    config = benchmark_config(args.method, gain=args.gain, options=_method_options(args.option) if args.option else None,
+    config = benchmark_config(args.method, gain=args.gain, options=_method_options(args.option, args.method) if args.option else None,
                               baselines=args.baselines, suites=args.suites, rendered=args.rendered, quick=args.quick, overrides=[parse_assignment(s) for s in args.set])
     sweep = config["sweep"]
     if args.workers is not None:

@@ -124,10 +124,12 @@ def cmd_teach(args: argparse.Namespace) -> int:
 
 def _method_options(args: argparse.Namespace) -> dict:
     from stereo6d.experiment import parse_assignment
+    from stereo6d.trials import check_options
 
     options: dict = {}
     for text in args.option:
-        options.update(parse_assignment(text))
+        options.update(parse_assignment(text, "--option"))
+    check_options(args.method, {k: f"--option {k}" for k in options})  # --max-speed: for the methods that take it
     if args.max_speed:
         speeds = _floats(args.max_speed, (1, 2), "--max-speed")
         options["max_linear_speed"] = speeds[0]

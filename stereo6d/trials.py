@@ -39,7 +39,9 @@ features; a controller may read ground truth from it only where the method's def
 e.g. TRUE depths: ``plant.depths()`` of the eye-in-hand plant). ``options`` are the method options as strings or numbers (from the file's
 ``controller`` section, overridden on the command line); a factory raises
 :class:`~stereo6d.errors.ConfigError` for an option it does not know the value of. The controller's
-``command_kind`` must match the plant's. Options of the baselines:
+``command_kind`` must match the plant's. Options of the baselines (:data:`METHOD_OPTIONS`; one
+given on the command line or in a benchmark's ``[methods]`` that a built-in method does not take is
+refused, :func:`check_options`):
 
 * ``ibvs``: ``interaction`` (current|desired|mean, default current), ``depth``
   (true|constant|desired|estimated, default true), ``solver`` (pseudo_inverse|damped_least_squares),
@@ -88,6 +90,21 @@ METHODS: dict[str, str] = {
     "pbvs": "stereo6d.trials:make_pbvs",
     "6d": "stereo6d.control.sixd:make_controller",
     "6d-smc": "stereo6d.control.sixd:make_smc_controller",
+}
+
+_IBVS_OPTIONS = ("interaction", "depth", "solver", "damping", "depth_constant_m")
+_SIXD_OPTIONS = ("rho", "max_linear_speed", "max_angular_speed")
+#: The options each built-in method's factory reads (module docstring): :func:`check_options`
+#: refuses any other given for it.
+METHOD_OPTIONS: dict[str, tuple[str, ...]] = {
+    "ibvs": _IBVS_OPTIONS,
+    "ibvs-est": _IBVS_OPTIONS,
+    "ibvs-mean": _IBVS_OPTIONS,
+    "ibvs-partitioned": (*_IBVS_OPTIONS, "pair"),
+    "2.5d": (),
+    "pbvs": (),
+    "6d": _SIXD_OPTIONS,
+    "6d-smc": (*_SIXD_OPTIONS, "smc_kappa", "smc_gamma", "smc_gamma_rot", "smc_lambda"),
 }
 
 #: The per-trial CSV columns (a contract: these names, in this order; extra columns follow).
@@ -385,6 +402,34 @@ def make_pbvs(trial_set: TrialSet, trial: Trial, plant: Plant, options: Mapping[
         trial_set.nominal_rig, trial_set.T_b_cl_nominal, trial_set.points, desired.views[0].uv, desired.views[1].uv,
         gain=trial_set.controller.gain,
     )
+
+
+def check_options(method: str, given: Mapping[str, str]) -> None:
+    """Refuse an option that a built-in method does not take, before any work (its factory would
+    ignore it: a trial file's ``controller`` section may hold the options of other methods too).
+    An external method's options are its factory's to judge: any are passed on.
+
+    Parameters
+    ----------
+    method : str
+        A method name (:mod:`stereo6d.plugins`).
+    given : mapping of str to str
+        The options given for ``method``: option name -> where it was given, for the message
+        (``{"rh": "--option rh"}``).
+
+    Raises
+    ------
+    ConfigError
+        ``method`` is built in and an option is not one of its :data:`METHOD_OPTIONS`; the message
+        names the option, the method, the nearest option names and those the method takes.
+    """
+    known = METHOD_OPTIONS.get(method)
+    if known is None:
+        return
+    for key, where in given.items():
+        if key not in known:
+            takes = f"its options: {', '.join(known)}" if known else "it takes no options"
+            raise ConfigError(f"{where}: method {method!r} has no option {key!r}{plugins.did_you_mean(key, known)}; {takes}")
 
 
 def build_controller(method: str, trial_set: TrialSet, trial: Trial, plant: Plant, options: Mapping[str, Any]) -> Controller:

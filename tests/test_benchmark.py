@@ -215,6 +215,33 @@ def test_benchmark_command_refuses_bad_methods_cleanly(laws, tmp_path, capsys, s
         assert not out.exists()
 
 
+def test_an_option_a_builtin_method_does_not_take_is_refused_before_any_work(laws, tmp_path, capsys, suite_file):
+    from stereo6d.errors import ConfigError
+    from stereo6d.experiment import validate
+
+    out = tmp_path / "o"
+    for argv, message in (
+        (["--method", "6d", "--option", "bogus=1"],
+         "--option bogus: method '6d' has no option 'bogus'; its options: rho, max_linear_speed, max_angular_speed"),
+        (["--method", "6d-smc", "--option", "smc_kapa=2"], "--option smc_kapa: method '6d-smc' has no option 'smc_kapa' "
+                                                           "(did you mean 'smc_kappa' or 'smc_gamma'?); its options: rho,"),
+        (["--method", "pbvs", "--option", "rho=100"], "--option rho: method 'pbvs' has no option 'rho'; it takes no options"),
+    ):
+        assert main(["benchmark", *SERIAL, *argv, "--suites", str(suite_file), "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"stereo6d benchmark: {message}") and len(err.splitlines()) == 1, err
+        assert not out.exists()
+    # an external factory judges its own options: any are passed on
+    assert main(["benchmark", *SERIAL, "--method", "bad_laws:still", "--option", "bogus=1", "--baselines", "6d", "--suites",
+                 str(suite_file), "--out", str(out), "--no-progress"]) == 0
+    # a benchmark config of one's own (stereo6d run): the [methods] entries' options, by their keys
+    config = benchmark.benchmark_config("6d", suites=[str(suite_file)])
+    config["methods"]["ibvs"]["options"] = {"dampin": 0.1}
+    with pytest.raises(ConfigError, match=r"^methods\.ibvs\.options\.dampin: method 'ibvs' has no option 'dampin' "
+                                          r"\(did you mean 'damping'\?\)"):
+        validate(config)
+
+
 def test_list_shows_builtin_and_installed_methods_and_the_suites(monkeypatch, tmp_path, capsys):
     from test_plugins import register_example
 
@@ -379,6 +406,7 @@ def test_fresh_forgets_the_finished_cases_only_after_everything_is_checked(suite
     before = records()
     assert len(before) == 4
     for bad, said in ((["--option", "max_angular_speed=-1"], "max_angular_speed: expected a positive number"),
+                      (["--option", "max_angular_sped=1"], "method '6d' has no option 'max_angular_sped'"),
                       (["--set", "sweep.batch_size=0"], "sweep.batch_size"),
                       (["--set", "sweep.backend='ray'", "--set", "sweep.address='127.0.0.1:9'"], "sweep.")):
         assert main([*argv, "--fresh", *bad]) == 2

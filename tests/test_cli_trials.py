@@ -95,3 +95,26 @@ def test_gain_sets_the_trial_files_controller_gain(tmp_path, capsys):
     assert main(["trials", "run", "--method", "pbvs", "--trials", str(tmp_path / "t.json"), "--gain", "0.5", "--out",
                  str(tmp_path / "o"), "--no-traces"]) == 0
     assert json.loads((tmp_path / "o" / "trial_set.json").read_text())["controller"]["gain"] == 0.5
+
+
+def test_an_option_a_builtin_method_does_not_take_is_refused_before_any_work(tmp_path, capsys):
+    trials = tmp_path / "t.json"
+    save_trial_set(trials, corke_ibvs_example())
+    out = tmp_path / "o"
+    for argv, message in (
+        (["--method", "ibvs", "--trials", str(trials), "--option", "dampnig=0.1"],
+         "--option dampnig: method 'ibvs' has no option 'dampnig' (did you mean 'damping'?); "
+         "its options: interaction, depth, solver, damping, depth_constant_m"),
+        (["--method", "pbvs", "--trials", str(trials), "--depth", "constant"],
+         "--depth: method 'pbvs' has no option 'depth'; it takes no options"),
+        (["--method", "6d", "--suite", "e2", "--case", "mc0000", "--option", "bogus=1"],
+         "--option bogus: method '6d' has no option 'bogus'; its options: rho, max_linear_speed, max_angular_speed"),
+    ):
+        assert main(["trials", "run", *argv, "--out", str(out)]) == 2
+        assert capsys.readouterr().err == f"stereo6d trials run: {message}\n"
+        assert not out.exists()
+    # a trial file's controller section may hold other methods' options: not the command line's, not refused
+    d = json.loads(trials.read_text())
+    d["controller"]["interaction"] = "mean"
+    trials.write_text(json.dumps(d))
+    assert main(["trials", "run", "--method", "pbvs", "--trials", str(trials), "--out", str(out), "--no-traces"]) == 0

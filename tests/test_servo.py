@@ -165,7 +165,7 @@ def test_the_watchdog_holds_when_the_cameras_stall_then_stops(tmp_path, franky_a
     assert summary["rest_speed_rad_s"] < REST_SPEED_RAD_S
 
 
-def test_an_unreachable_arm_or_unknown_driver_writes_nothing(tmp_path, capsys):
+def test_an_unreachable_arm_unknown_driver_or_unknown_option_writes_nothing(tmp_path, capsys):
     pytest.importorskip("franky", reason="franky is not installed (pip install -e \".[franka]\")")
     rig = tmp_path / "rig.json"
     rig.write_text(json.dumps({"left": CAM.to_dict(), "right": CAM.to_dict(), "T_b_cl": np.eye(4).tolist(),
@@ -175,10 +175,14 @@ def test_an_unreachable_arm_or_unknown_driver_writes_nothing(tmp_path, capsys):
     goal.write_text(json.dumps({"format": "stereo6d-goal-1", "marker": str(SPEC), "rig": "rig.json", "frames": 3, "uv_left": uv,
                                 "uv_right": [[u - 90.0, v] for u, v in uv], "uv_std_px": np.zeros((2, 4, 2)).tolist(),
                                 "W_s": [0.0] * 6, "W_s_std": [0.0] * 6, "image_size": [480, 360]}))
-    for robot, message in (("franka:127.254.254.254", "could not connect"), ("ur5:10.0.0.1", "unknown driver 'ur5'")):
+    # a misspelt speed bound of a built-in method is refused, not ignored, before the arm is reached
+    for robot, option, message in (("franka:127.254.254.254", [], "could not connect"), ("ur5:10.0.0.1", [], "unknown driver 'ur5'"),
+                                   ("franka:127.254.254.254", ["--option", "max_linear_sped=0.05"],
+                                    "--option max_linear_sped: method '6d' has no option 'max_linear_sped' (did you mean "
+                                    "'max_linear_speed' or 'max_angular_speed'?)")):
         out = tmp_path / "session"
         code = main(["servo", "--rig", str(rig), "--left", "hil", "--right", "hil", "--marker", str(SPEC), "--goal", str(goal),
-                     "--robot", robot, "--out", str(out), "--record", str(tmp_path / "r.rrd")])
+                     "--robot", robot, "--out", str(out), "--record", str(tmp_path / "r.rrd"), *option])
         err = capsys.readouterr().err.strip()
         assert code == 2 and message in err and len(err.splitlines()) == 1, err
         assert sorted(p.name for p in tmp_path.iterdir()) == ["goal.json", "rig.json"]

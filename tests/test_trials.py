@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import csv
 import json
+import re
+from collections.abc import Mapping
 
 import numpy as np
 import pytest
 
 from stereo6d.errors import ConfigError
 from stereo6d.trials import (
-    CSV_COLUMNS, corke_ibvs_example, generate_trials, load_trial_set, parse_trial_set, run_trials, save_trial_set,
+    CSV_COLUMNS, METHOD_OPTIONS, METHODS, check_options, corke_ibvs_example, generate_trials, load_trial_set, parse_trial_set, run_trials, save_trial_set,
     trial_set_to_dict, with_controller,
 )
 from test_ibvs import stereo_set
@@ -109,3 +111,57 @@ def test_noisy_trial_replays_exactly():
     ts = parse_trial_set(d)
     a, b = run_trial(ts, 0, "ibvs"), run_trial(ts, 0, "ibvs")
     np.testing.assert_array_equal(a.T_true, b.T_true)
+
+
+# ------------------------------------------------------------------------------- method options
+class _ReadKeys(Mapping):
+    """Empty options that record every key a factory looks up (``get``, ``in``, ``[]``)."""
+
+    def __init__(self):
+        self.read: set[str] = set()
+
+    def __getitem__(self, key):
+        self.read.add(key)
+        raise KeyError(key)
+
+    def __contains__(self, key):
+        self.read.add(key)
+        return False
+
+    def __iter__(self):
+        return iter(())
+
+    def __len__(self):
+        return 0
+
+
+def _build(method, options):
+    from stereo6d.trials import build_controller, make_plant
+
+    ts = parse_trial_set(stereo_set())
+    return build_controller(method, ts, ts.trials[0], make_plant(ts, ts.trials[0]), options)
+
+
+@pytest.mark.parametrize("method", sorted(METHODS))
+def test_method_options_are_the_options_each_factory_reads(method):
+    read = _ReadKeys()
+    _build(method, read)
+    if method in ("ibvs-est", "ibvs-mean"):  # a preset reads its fixed key, then hands a copy on to make_ibvs
+        assert read.read < set(METHOD_OPTIONS[method]), read.read
+    else:
+        assert read.read == set(METHOD_OPTIONS[method])
+    for key in METHOD_OPTIONS[method]:  # each one is read: a bad value is refused by name
+        with pytest.raises(ConfigError, match=re.escape(f"method {method!r}: {key}: ")):
+            _build(method, {key: -1})
+
+
+def test_check_options_refuses_what_a_builtin_method_does_not_take_and_leaves_external_ones_alone():
+    with pytest.raises(ConfigError) as exc:
+        check_options("6d", {"rho": "--option rho", "rh": "--option rh"})
+    assert str(exc.value) == ("--option rh: method '6d' has no option 'rh' (did you mean 'rho'?); "
+                              "its options: rho, max_linear_speed, max_angular_speed")
+    with pytest.raises(ConfigError, match="^--depth: method 'pbvs' has no option 'depth'; it takes no options$"):
+        check_options("pbvs", {"depth": "--depth"})
+    check_options("ibvs-partitioned", {"pair": "--option pair", "damping": "--option damping"})
+    check_options("my_servo:make_controller", {"anything": "--option anything"})  # its factory's to judge
+    check_options("points-dls", {"anything": "--option anything"})

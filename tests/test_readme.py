@@ -53,3 +53,21 @@ def test_results_section_is_what_the_saved_quick_results_regenerate():
     assert section.strip() == expected.strip()
     for link in re.findall(r"\]\((docs/results/[^)]+)\)", section):
         assert (ROOT / link).is_file(), link
+
+
+def test_the_command_line_tables_benchmark_row_names_every_option_of_its_help():
+    # the row a researcher reads first: every option `stereo6d benchmark --help` lists (those of every
+    # command aside), and its default folder and workers as the help states them
+    import argparse
+
+    from stereo6d.cli import build_parser
+
+    table = README[README.index("## Command line"):]
+    row = next(line for line in table.splitlines() if line.startswith("| `stereo6d benchmark "))
+    usage, what = row.split(" | ")[:2]
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)).choices["benchmark"]
+    options = [o for a in sub._actions for o in a.option_strings if o.startswith("--") and o not in ("--help", "--debug", "--no-progress")]
+    assert [o for o in options if o not in usage] == []
+    helps = {o: a.help for a in sub._actions for o in a.option_strings}
+    assert "results/benchmark_<method>" in helps["--out"] and "`results/benchmark_<NAME>`" in what
+    assert "one per CPU of this machine" in helps["--workers"] and "a worker process per CPU unless `--workers N`" in what

@@ -223,8 +223,8 @@ def test_an_option_a_builtin_method_does_not_take_is_refused_before_any_work(law
     for argv, message in (
         (["--method", "6d", "--option", "bogus=1"],
          "--option bogus: method '6d' has no option 'bogus'; its options: rho, max_linear_speed, max_angular_speed"),
-        (["--method", "6d-smc", "--option", "smc_kapa=2"], "--option smc_kapa: method '6d-smc' has no option 'smc_kapa' "
-                                                           "(did you mean 'smc_kappa' or 'smc_gamma'?); its options: rho,"),
+        (["--method", "6d-smc", "--option", "smc_kapa=2"], ("--option smc_kapa: method '6d-smc' has no option 'smc_kapa' "
+                                                            "(did you mean 'smc_kappa' or 'smc_gamma'?); its options: rho,")),
         (["--method", "pbvs", "--option", "rho=100"], "--option rho: method 'pbvs' has no option 'rho'; it takes no options"),
     ):
         assert main(["benchmark", *SERIAL, *argv, "--suites", str(suite_file), "--out", str(out)]) == 2

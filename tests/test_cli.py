@@ -133,7 +133,8 @@ def _with_closed_stdout(args: list[str], buffered: bool) -> subprocess.Completed
     os.close(read_end)
     env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"} | ({} if buffered else {"PYTHONUNBUFFERED": "1"})
     try:
-        return subprocess.run([sys.executable, *args], stdout=write_end, stderr=subprocess.PIPE, text=True, env=env, timeout=120)
+        return subprocess.run([sys.executable, *args], stdout=write_end, stderr=subprocess.PIPE, text=True, env=env, timeout=120,
+                              check=False)
     finally:
         os.close(write_end)
 
@@ -152,6 +153,6 @@ def test_a_broken_pipe_of_anything_else_stays_an_unexpected_error():
     code = ("import sys, stereo6d.cli as cli\n"
             "def work(args):\n    raise BrokenPipeError(32, 'Broken pipe')\n"
             "cli._cmd_bench = work\nsys.exit(cli.main(['bench']))\n")
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False)
     assert done.returncode == 1
     assert "stereo6d bench: unexpected BrokenPipeError: [Errno 32] Broken pipe" in done.stderr

@@ -103,8 +103,8 @@ def test_an_option_a_builtin_method_does_not_take_is_refused_before_any_work(tmp
     out = tmp_path / "o"
     for argv, message in (
         (["--method", "ibvs", "--trials", str(trials), "--option", "dampnig=0.1"],
-         "--option dampnig: method 'ibvs' has no option 'dampnig' (did you mean 'damping'?); "
-         "its options: interaction, depth, solver, damping, depth_constant_m"),
+         ("--option dampnig: method 'ibvs' has no option 'dampnig' (did you mean 'damping'?); "
+          "its options: interaction, depth, solver, damping, depth_constant_m")),
         (["--method", "pbvs", "--trials", str(trials), "--depth", "constant"],
          "--depth: method 'pbvs' has no option 'depth'; it takes no options"),
         (["--method", "6d", "--suite", "e2", "--case", "mc0000", "--option", "bogus=1"],

@@ -178,8 +178,8 @@ def test_an_unreachable_arm_unknown_driver_or_unknown_option_writes_nothing(tmp_
     # a misspelt speed bound of a built-in method is refused, not ignored, before the arm is reached
     for robot, option, message in (("franka:127.254.254.254", [], "could not connect"), ("ur5:10.0.0.1", [], "unknown driver 'ur5'"),
                                    ("franka:127.254.254.254", ["--option", "max_linear_sped=0.05"],
-                                    "--option max_linear_sped: method '6d' has no option 'max_linear_sped' (did you mean "
-                                    "'max_linear_speed' or 'max_angular_speed'?)")):
+                                    ("--option max_linear_sped: method '6d' has no option 'max_linear_sped' (did you mean "
+                                     "'max_linear_speed' or 'max_angular_speed'?)"))):
         out = tmp_path / "session"
         code = main(["servo", "--rig", str(rig), "--left", "hil", "--right", "hil", "--marker", str(SPEC), "--goal", str(goal),
                      "--robot", robot, "--out", str(out), "--record", str(tmp_path / "r.rrd"), *option])

@@ -371,7 +371,7 @@ def test_the_joint_limit_damper_slows_the_reference_towards_a_near_limit_and_sto
     (lo if toward > 0 else hi)[j] = Q0[j] - 0.01 * toward
     np.testing.assert_array_equal(reference((lo, hi, k))[0], free)
     with pytest.raises(ConfigError, match="joint_limit_influence_rad"):
-        SlidingModeGains(joint_limit_influence_rad=0.04)
+        SlidingModeGains(joint_limit_influence_rad=0.04, joint_limit_margin_rad=0.05)
 
 
 @pytest.mark.slow

@@ -130,7 +130,10 @@ class SlidingModeGains:
         at speed: the stop takes the wrist's momentum in one step and spins the light last joint
         past its speed limit. None (default): no damper.
     joint_limit_margin_rad : float >= 0, rad
-        The damper's security distance ``d_s``.
+        The damper's security distance ``d_s`` (default 0: the reference may reach a limit, at a
+        speed that falls to zero there). Measured on E2's rendered arm: with 0.05 rad, 7 of the 20
+        exact half turns stopped 1.3-12 mm and 1.6-3.8 deg short of goals whose wrist angle lies
+        within 0.05 rad of its limit; with 0 they converge.
     rig_rotation : RigRotation or str
         ``ASSUMED`` (default): ``J_img_hat`` from the rig orientation given to the controller;
         ``ESTIMATED``: from the rig orientation each frame's end-effector marker implies
@@ -162,7 +165,7 @@ class SlidingModeGains:
     rate_rig_scaled: bool = False
     joint_speed_fraction: float | None = None
     joint_limit_influence_rad: float | None = None
-    joint_limit_margin_rad: float = 0.05
+    joint_limit_margin_rad: float = 0.0
     rig_rotation: RigRotation = RigRotation.ASSUMED
     rig_tau_s: float = 0.1
     gamma_rows: np.ndarray = field(init=False, repr=False, compare=False)

@@ -412,6 +412,12 @@ def rendered_trial(config: Mapping, trial: Mapping, rng: np.random.Generator) ->
     return {"methods": rows, "plan_s": plan.duration, "duration_s": duration}
 
 
+#: A run is over a joint's speed limit when it exceeds it by more than this fraction: the velocity
+#: plant clips its joint targets to the limits, and its servo overshoots a clipped target by up to
+#: 0.06 % (measured on E2's rendered runs), which is not a run over its limit.
+SPEED_LIMIT_TOLERANCE = 0.01
+
+
 def _min_abs(values) -> float | None:
     """The least finite ``|value|`` of a trace column, None without one (a method that does not log it)."""
     if values is None:
@@ -479,7 +485,8 @@ def _rendered_metrics(records: list[dict], config: Mapping) -> dict:
     """``metrics.rendered``: per method the success rate with its Wilson 95 % interval, by rotation
     bin, under the fixed thresholds too, the failure classes on the arm, the worst error growth and
     the final errors, the largest joint speed over its limit (``max_joint_speed_ratio``) and the
-    number of runs above a limit (``n_over_speed_limit``), for the 6D laws the least
+    number of runs above a limit by more than :data:`SPEED_LIMIT_TOLERANCE` (``n_over_speed_limit``),
+    for the 6D laws the least
     ``|cos beta_s|`` of any run; the thresholds the study used."""
     from stereo6d.arm_failures import count_arm_failures
     from stereo6d.statistics import wilson_interval
@@ -512,7 +519,7 @@ def _rendered_metrics(records: list[dict], config: Mapping) -> dict:
                   "median_final_rotation_error_deg": float(np.median(dr)), "max_final_rotation_error_deg": float(np.max(dr)),
                   "statuses": statuses,
                   "max_joint_speed_ratio": float(max(row["max_joint_speed_ratio"] for row in rows)),
-                  "n_over_speed_limit": sum(row["max_joint_speed_ratio"] > 1.0 for row in rows)}
+                  "n_over_speed_limit": sum(row["max_joint_speed_ratio"] > 1.0 + SPEED_LIMIT_TOLERANCE for row in rows)}
         cos_beta = [row["min_abs_cos_beta_s"] for row in rows if row["min_abs_cos_beta_s"] is not None]
         if cos_beta:
             out[m]["min_abs_cos_beta_s"] = float(min(cos_beta))

@@ -307,7 +307,7 @@ def readme_tables(summary: dict) -> str:
             classes = [c for c in next(iter(rendered["methods"].values()))["failures"]
                        if any(r["failures"][c] for r in rendered["methods"].values())]
             lines += ["", "Failure classes on the arm (trials):", "", "| method | " + " | ".join(c.replace("_", " ") for c in classes)
-                      + " | largest error growth [mm] | fastest joint [x its limit] | runs over a speed limit | least abs(cos beta_s) |",
+                      + " | largest error growth [mm] | fastest joint [x its limit] | runs over a speed limit (by > 1 %) | least abs(cos beta_s) |",
                       "|---|" + "---|" * (len(classes) + 4)]
 
             def cell(r, key, fmt):

@@ -230,7 +230,7 @@ def test_rendered_metrics_count_the_runs_over_a_speed_limit_and_the_closest_appr
                 "max_joint_speed_ratio": speed, "min_abs_cos_beta_s": cos_beta}
 
     records = [{"trial": {"rotation_bin": "0-30"}, "result": {"duration_s": 3.0, "methods": {"6d": row(True, s, c), "pbvs": row(ok, s, None)}}}
-               for s, c, ok in ((0.4, 0.9, True), (1.3, 0.2, False), (0.99, 0.6, True))]
+               for s, c, ok in ((0.4, 0.9, True), (1.3, 0.2, False), (1.0006, 0.6, True))]
     m = _rendered_metrics(records, config)["methods"]
     assert m["6d"]["n_over_speed_limit"] == 1 and m["6d"]["max_joint_speed_ratio"] == 1.3
     assert m["6d"]["min_abs_cos_beta_s"] == 0.2 and "min_abs_cos_beta_s" not in m["pbvs"]

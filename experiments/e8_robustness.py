@@ -86,6 +86,8 @@ CONFIG_SCHEMA = {
     "scene": schema.obj({
         "baseline_m": schema.number(gt=0),
         "supersampling": schema.integer(ge=1, le=MAX_SUPERSAMPLING),
+        # render only the spheres' boxes of each region (sim.plant.VisionSettings.point_regions)
+        "point_regions": schema.boolean(default=False),
         "target_half_side_m": schema.number(gt=0),
         "control_period_s": schema.number(gt=0),
         "vision_period_s": schema.number(gt=0),

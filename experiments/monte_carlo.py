@@ -115,6 +115,8 @@ RENDERED = schema.obj(
         "max_error_growth_deg": schema.number(gt=0, default=25.0),
         "max_joint_speed_scale": schema.number(gt=0, default=1.2),
         "joint_speed_fraction": schema.number(gt=0, le=1, default=0.6),
+        # render only the spheres' boxes of each region (sim.plant.VisionSettings.point_regions)
+        "point_regions": schema.boolean(default=False),
         "theta_scale": schema.number(gt=0),
         "trials": schema.obj({}, extra=True, default={}),
         "methods": named_tables(METHOD_TABLE),
@@ -316,13 +318,16 @@ def rendered_trial(config: Mapping, trial: Mapping, rng: np.random.Generator) ->
     errors grow by ``rendered.max_error_growth_m`` or ``_deg``, so none wanders off, or a joint moves
     faster than ``rendered.max_joint_speed_scale`` times its velocity limit).
 
+    The images are whole regions of interest, or only the spheres' boxes in them with
+    ``rendered.point_regions`` (:class:`sim.plant.VisionSettings`).
+
     Returns ``{"methods": {name: row}, "plan_s", "duration_s"}``; a row has ``status``, ``message``,
     ``success`` (converged in the image, final feature error below ``rendered.success_feature_px``,
     and within :func:`rendered_thresholds`), ``success_fixed_thresholds`` (within
     ``rendered.success_position_m`` and ``rendered.success_rotation_deg``), the initial and final
     ground-truth errors, ``error_growth_m`` and ``error_growth_deg`` (final minus initial) and
     ``failure`` (:mod:`stereo6d.arm_failures`, None on success)."""
-    from sim.plant import reused_plant
+    from sim.plant import VisionSettings, reused_plant
     from stereo6d.arm_failures import ArmDiagnosisSettings, ArmRun, classify_arm_failure, lost_cause, min_singular_values
     from stereo6d.control.pbvs import PBVSStereo
     from stereo6d.control.sliding_mode import SlidingModeController, SlidingModeGains, from_trajectory
@@ -338,7 +343,8 @@ def rendered_trial(config: Mapping, trial: Mapping, rng: np.random.Generator) ->
     diagnosis = ArmDiagnosisSettings(image_threshold_px=float(r["success_feature_px"]))
 
     def scene(torque: bool):
-        plant = reused_plant(CommandKind.JOINT_TORQUE if torque else CommandKind.EE_TWIST, q0=q0)
+        plant = reused_plant(CommandKind.JOINT_TORQUE if torque else CommandKind.EE_TWIST, q0=q0,
+                             vision=VisionSettings(point_regions=bool(r["point_regions"])))
         return plant, plant.features_at(T_d)
 
     # the plan, once per trial: what the sliding-mode law tracks, and how long every method runs

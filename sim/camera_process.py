@@ -35,7 +35,7 @@ from stereo6d.detection import DetectorSettings, MarkerDetector
 from stereo6d.fiducial import FiducialDetector
 from stereo6d.plants import View
 
-from sim.render import Lighting, Roi, render_view, view_from_T_w_c
+from sim.render import Lighting, Roi, render_parts, render_view, view_from_T_w_c
 from sim.world import FiducialDesign, World, WorldSettings
 
 #: Seconds a camera process gets to stop by itself before it is killed.
@@ -64,7 +64,8 @@ def detect_in_regions(client, detector: MarkerDetector, camera: PinholeCamera, T
                       rois: list[tuple[Roi, list[str]]], lighting: Lighting,
                       view: list[float] | None = None, memo: dict | None = None,
                       supersampling: int = 1,
-                      before_render: Callable[[Roi, list[str]], None] | None = None) -> tuple[dict[str, View], Spans, float]:
+                      before_render: Callable[[Roi, list[str]], None] | None = None,
+                      parts: list[list[Roi] | None] | None = None) -> tuple[dict[str, View], Spans, float]:
     """Render the regions of one camera and detect the markers of each.
 
     Parameters
@@ -90,7 +91,11 @@ def detect_in_regions(client, detector: MarkerDetector, camera: PinholeCamera, T
     supersampling : int
         Samples per pixel side (:func:`sim.render.render_view`).
     before_render : callable, optional
-        ``before_render(roi, names)`` sets the scene up for each region before it is rendered.
+        ``before_render(roi, names)`` sets the scene up for each region (or part of one) before it is
+        rendered.
+    parts : list of (list of Roi or None), optional
+        Per region, the parts of it to render (:func:`sim.render.render_parts`; the rest is
+        background), or None for all of it (the default for every region).
 
     Returns
     -------
@@ -105,10 +110,14 @@ def detect_in_regions(client, detector: MarkerDetector, camera: PinholeCamera, T
     if view is None:
         view = view_from_T_w_c(T_b_c, check=False)
     found, intervals, detect_s, seen = {}, [], 0.0, {}
-    for roi, names in rois:
-        if before_render is not None:
-            before_render(roi, names)
-        image = render_view(client, camera, view, roi, lighting, intervals, supersampling)
+    for k, (roi, names) in enumerate(rois):
+        if parts is not None and parts[k] is not None:
+            setup = None if before_render is None else (lambda part, names=names: before_render(part, names))
+            image = render_parts(client, camera, view, roi, parts[k], lighting, intervals, supersampling, setup)
+        else:
+            if before_render is not None:
+                before_render(roi, names)
+            image = render_view(client, camera, view, roi, lighting, intervals, supersampling)
         t1 = time.perf_counter()
         key = (roi, tuple(names))
         previous = memo.get(key) if memo is not None else None
@@ -168,10 +177,11 @@ class CameraProcess:
         self.cpu_s = self._receive()
 
     def request(self, frame: tuple) -> None:
-        """Send ``(q, T_b_ee, T_b_target, T_b_c, rois, new_occluders)``: joint positions (n,) [rad],
-        the marker, target and camera poses (4, 4) in the base frame, the regions with their markers
-        (see :func:`detect_in_regions`), and the occluder boxes ``(T_b_box, half extents, rgba)``
-        added since the last frame (see :meth:`sim.world.World.add_box`)."""
+        """Send ``(q, T_b_ee, T_b_target, T_b_c, rois, parts, new_occluders)``: joint positions (n,)
+        [rad], the marker, target and camera poses (4, 4) in the base frame, the regions with their
+        markers and the parts of them to render or None (see :func:`detect_in_regions`), and the
+        occluder boxes ``(T_b_box, half extents, rgba)`` added since the last frame (see
+        :meth:`sim.world.World.add_box`)."""
         self.conn.send(frame)
 
     def reply(self) -> tuple[dict[str, View], Spans, float, float]:
@@ -240,13 +250,13 @@ def main(fd: int) -> None:
     conn.send(time.process_time())
 
     def frame(request):
-        q, T_b_ee, T_b_target, T_b_c, rois, new_occluders = request
+        q, T_b_ee, T_b_target, T_b_c, rois, parts, new_occluders = request
         world.place_arm(q)
         world.place_markers(T_b_ee, T_b_target)
         for box in new_occluders:
             world.add_box(*box)
         found = detect_in_regions(world.client, detector, camera, T_b_c, rois, lighting, memo=memo,
-                                  supersampling=supersampling)
+                                  supersampling=supersampling, parts=parts)
         return (*found, time.process_time())
 
     serve(conn, frame, world.close)

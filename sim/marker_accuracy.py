@@ -2,8 +2,9 @@
 projection over random marker poses, and the jitter of ``W_s`` over sub-millimetre poses around the
 home pose, for the sphere and the fiducial scenes.
 
-``python -m sim.marker_accuracy [--poses N] [--seed S]`` prints both as one JSON object (the figures
-README cites).
+``python -m sim.marker_accuracy [--poses N] [--seed S] [--point-regions]`` prints both as one JSON
+object (the figures README cites); ``--point-regions``: the spheres rendered in their boxes only
+(:class:`sim.plant.VisionSettings` ``point_regions``; sphere scenes only).
 """
 
 from __future__ import annotations
@@ -19,20 +20,21 @@ from stereo6d.visual_space import VisualSpace
 
 from sim.camera_process import detect_in_regions
 from sim.plant import PyBulletPlant, VisionSettings
-from sim.render import roi_around
+from sim.render import box_within, roi_around, sphere_image_bounds
 from sim.world import WorldSettings, fiducial_settings
 
 SCENES = ("spheres", "fiducial", "fiducial_ecc")
 
 
-def scene_plant(scene: str, supersampling: int) -> PyBulletPlant:
+def scene_plant(scene: str, supersampling: int, point_regions: bool = False) -> PyBulletPlant:
     """The default plant of ``scene`` (one of :data:`SCENES`: ``"fiducial_ecc"`` is ``"fiducial"``
     with its corners fitted whole, :func:`stereo6d.fiducial.refine_by_ecc`) rendering
     ``supersampling`` samples per pixel side (the spheres' centroids coverage-weighted when
-    supersampled)."""
+    supersampled), the spheres' boxes only with ``point_regions``."""
     world = WorldSettings() if scene == "spheres" else fiducial_settings(refinement="ecc" if scene == "fiducial_ecc" else "subpix")
     detector = DetectorSettings(centroid="coverage" if supersampling > 1 else "moments")
-    return PyBulletPlant(world=world, vision=VisionSettings(supersampling=supersampling, detector=detector))
+    return PyBulletPlant(world=world, vision=VisionSettings(supersampling=supersampling, detector=detector,
+                                                            point_regions=point_regions))
 
 
 def random_view_pose(plant: PyBulletPlant, rng: np.random.Generator, distance_m=(0.6, 1.2), tilt_deg: float = 45.0,
@@ -52,11 +54,12 @@ def random_view_pose(plant: PyBulletPlant, rng: np.random.Generator, distance_m=
     return plant.T_b_cl @ se3.make_T(R_cl_ee @ front, p_cl)
 
 
-def corner_errors(scene: str, n: int, supersampling: int, rng: np.random.Generator) -> dict[str, float]:
+def corner_errors(scene: str, n: int, supersampling: int, rng: np.random.Generator,
+                  point_regions: bool = False) -> dict[str, float]:
     """Distances [px] between the detected points and the analytic projections of the marker's
     points, left camera, over ``n`` random poses (:func:`random_view_pose`; the arm kept out of the
     way): ``rms_px``, ``max_px``, ``detected`` (poses with the marker found whole)."""
-    plant = scene_plant(scene, supersampling)
+    plant = scene_plant(scene, supersampling, point_regions)
     try:
         plant.world.place_arm(np.r_[np.pi, 0.0, 0.0, 0.0, 0.0, 0.0])  # turned away from the rig
         errors, detected = [], 0
@@ -81,21 +84,25 @@ def _detect_ee(plant: PyBulletPlant, k: int, T_b_ee: np.ndarray):
     cam = (plant.rig.left, plant.rig.right)[k]
     T_b_c = plant.T_b_cl if k == 0 else plant.T_b_cl @ plant.rig.T_cl_cr
     P_c = se3.transform_points(se3.inv(T_b_c) @ T_b_ee, plant.P_ee)
-    reach_px = cam.fx * plant.world.settings.ee_marker.reach_m / P_c[:, 2].min()
-    roi = roi_around(cam, cam.project(P_c), reach_px + plant.vision.roi_margin_px)
+    reach_m, margin = plant.world.settings.ee_marker.reach_m, plant.vision.roi_margin_px
+    roi = roi_around(cam, cam.project(P_c), cam.fx * reach_m / P_c[:, 2].min() + margin)
+    parts = None
+    if plant.vision.point_regions:  # as the plant renders them: the target is out of the way
+        parts = [[box for box in (box_within(b, margin, roi) for b in sphere_image_bounds(cam, P_c, reach_m).tolist())
+                  if box is not None]]
     found, _, _ = detect_in_regions(plant.world.client, plant.detector, cam, T_b_c, [(roi, ["ee"])],
-                                    plant.vision.lighting, supersampling=plant.vision.supersampling)
+                                    plant.vision.lighting, supersampling=plant.vision.supersampling, parts=parts)
     return found["ee"]
 
 
 def rest_jitter(scene: str, n: int, supersampling: int, rng: np.random.Generator, step_m: float = 5e-4,
-                step_rad: float = 1e-3) -> dict[str, list[float]]:
+                step_rad: float = 1e-3, point_regions: bool = False) -> dict[str, list[float]]:
     """Standard deviation over ``n`` frames of ``W_s`` measured minus ``W_s`` of the exact
     projections, the end-effector marker at the home pose moved by up to ``step_m`` [m] and
     ``step_rad`` [rad] (uniform) between frames: the detection noise a marker at rest shows once
     sensor-level motion breaks the renderer's determinism. Returns ``std`` (6,) [px, rad] and
     ``mean`` (6,) (the bias)."""
-    plant = scene_plant(scene, supersampling)
+    plant = scene_plant(scene, supersampling, point_regions)
     try:
         space = VisualSpace(plant.rig)
         T0, T_target = plant.true_pose(), plant.true_target_pose()
@@ -120,12 +127,17 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--frames", type=int, default=50, help="frames for the jitter at rest (default 50)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--scenes", nargs="+", choices=SCENES, default=list(SCENES), help="default: all")
+    p.add_argument("--point-regions", action="store_true", help="render only the spheres' boxes (sphere scenes)")
     args = p.parse_args(argv)
+    if args.point_regions and set(args.scenes) - {"spheres"}:
+        p.error("--point-regions: expected --scenes spheres (a fiducial is detected whole)")
     out = {}
     for scene in args.scenes:
         for s in (1, 4):
-            out[f"{scene}.supersampling_{s}.points"] = corner_errors(scene, args.poses, s, np.random.default_rng(args.seed))
-            out[f"{scene}.supersampling_{s}.W_s_jitter"] = rest_jitter(scene, args.frames, s, np.random.default_rng(args.seed))
+            out[f"{scene}.supersampling_{s}.points"] = corner_errors(scene, args.poses, s, np.random.default_rng(args.seed),
+                                                                     args.point_regions)
+            out[f"{scene}.supersampling_{s}.W_s_jitter"] = rest_jitter(scene, args.frames, s, np.random.default_rng(args.seed),
+                                                                       point_regions=args.point_regions)
     print(json.dumps(out, indent=2))
 
 

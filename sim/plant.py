@@ -59,10 +59,11 @@ from stereo6d.plants import CommandKind, JointState, Observation, View
 from stereo6d.stereo import StereoRig
 
 from sim.camera_process import CameraProcess, detect_in_regions, make_detector
-from sim.render import NEAR_M, Lighting, Roi, render_view, roi_around, view_from_T_w_c
+from sim.render import (NEAR_M, Lighting, Roi, box_within, render_parts, render_view, roi_around, sphere_image_bounds,
+                        view_from_T_w_c)
 from sim.rig_motion import RigSchedule
 from sim.target_motion import StaticTarget
-from sim.world import World, WorldSettings
+from sim.world import MarkerDesign, World, WorldSettings
 
 #: Fixed cost of one rendering call expressed in pixels of region (TinyRenderer with the low-poly arm:
 #: about 1 ms a call whatever its size, and ~60 ns a pixel in an empty region, several times more
@@ -109,6 +110,17 @@ class VisionSettings:
         with ``DetectorSettings(centroid="coverage")``). Measured on the default scene: the
         noise of ``z_s`` over sub-millimetre end-effector poses fell from 2.7 px (1, moments) to
         0.52 px (2, coverage); rendering a stereo pair costs about 2.7x as much at 2.
+    point_regions : bool
+        Sphere markers only: render of each region only a box around each sphere's image (its exact
+        bounds, :func:`sim.render.sphere_image_bounds`, grown by ``roi_margin_px``), the rest left
+        as background (:func:`sim.render.render_parts`). The detector reads only the spheres'
+        pixels and those within its coverage reach of them (:mod:`stereo6d.detection`), all inside
+        the boxes, so what changes is cost, and the renderer's rounding: a box's pixels are those of
+        the whole region but for about one pixel in a hundred boxes, one grey level off (off-centre
+        projections of other sizes round TinyRenderer's arithmetic differently). Measured over the
+        frames of an E2 trial (1 sample) and of E8 runs (2 x 2): the same detections bit for bit at
+        1 sample, within 2e-4 px at 2 x 2; rendering 1.7x and 3.5x cheaper. Off by default: the
+        studies' committed results were rendered whole.
     """
 
     use_roi: bool = True
@@ -118,6 +130,7 @@ class VisionSettings:
     detector: DetectorSettings = field(default_factory=DetectorSettings)
     lighting: Lighting = field(default_factory=Lighting)
     supersampling: int = 1
+    point_regions: bool = False
 
     def __post_init__(self) -> None:
         if not (isinstance(self.supersampling, int) and 1 <= self.supersampling <= MAX_SUPERSAMPLING):
@@ -283,6 +296,7 @@ class PyBulletPlant:
         self._points_h = {name: np.column_stack([P, np.ones(len(P))]) for name, P in (("ee", self.P_ee), ("target", self.P_target))}
         self.detector = make_detector(world, vision.detector)
         self._radius = {"ee": world.ee_marker.reach_m, "target": world.target_marker.reach_m}
+        self._spheres = isinstance(world.ee_marker, MarkerDesign)  # both markers are of one kind
         self._command_shape = (self.arm.n_joints,)
         self._step_plans: dict[float, tuple[int, int]] = {}  # dt -> (physics steps, substeps per call)
         self._camera_processes: list[CameraProcess] = []
@@ -324,6 +338,9 @@ class PyBulletPlant:
         """The state of a run at its start (:meth:`reset`; the parameters of the class)."""
         if command_kind not in (CommandKind.JOINT_TORQUE, CommandKind.JOINT_VELOCITY, CommandKind.EE_TWIST):
             raise ConfigError(f"PyBulletPlant: expected a joint_torque, joint_velocity or ee_twist command, got {command_kind.value}")
+        if self.vision.point_regions and not isinstance(self.world.settings.ee_marker, MarkerDesign):
+            raise ConfigError("VisionSettings.point_regions: expected sphere markers (a fiducial is detected whole), got "
+                              f"{type(self.world.settings.ee_marker).__name__}")
         self.command_kind = command_kind
         self._pair_schedule = rig if callable(rig) else None
         if self._pair_schedule is not None and self.vision.camera_processes:
@@ -435,8 +452,8 @@ class PyBulletPlant:
         prepared = self._prepare(full=False)
         if self._camera_processes:
             T_b_ee, T_b_target, q = self.true_pose(), self.true_target_pose(), self.joint_state().q
-            for p, T_b_c, rois in zip(self._camera_processes, self._camera_poses(), prepared):
-                p.request((q, T_b_ee, T_b_target, T_b_c, rois, self.world.occluder_boxes[p.occluders_sent:]))
+            for p, T_b_c, (rois, parts) in zip(self._camera_processes, self._camera_poses(), prepared):
+                p.request((q, T_b_ee, T_b_target, T_b_c, rois, parts, self.world.occluder_boxes[p.occluders_sent:]))
                 p.occluders_sent = len(self.world.occluder_boxes)
             replies = [p.reply() for p in self._camera_processes]
             for p, r in zip(self._camera_processes, replies):
@@ -445,10 +462,11 @@ class PyBulletPlant:
         else:
             views = self._rig_frames()[1]
             client, detector, lighting = self.world.client, self.detector, self.vision.lighting
-            cull = self._arm_culling()
+            cull = self._culling()
             replies = [detect_in_regions(client, detector, cam, None, rois, lighting, view, memo, self.vision.supersampling,
-                                         None if cull is None else functools.partial(cull, i))
-                       for i, (cam, view, rois, memo) in enumerate(zip(self._cameras(), views, prepared, self._detection_memos))]
+                                         None if cull is None else functools.partial(cull, i), parts)
+                       for i, (cam, view, (rois, parts), memo) in enumerate(zip(self._cameras(), views, prepared,
+                                                                                self._detection_memos))]
         intervals = [span for r in replies for span in r[1]]
         self.timing.frames += 1
         self.timing.render_s += union_length(intervals)
@@ -461,14 +479,20 @@ class PyBulletPlant:
     # ------------------------------------------------------------------ images
     def render_stereo(self, full: bool = False, supersampling: int | None = None) -> list[list[tuple[Roi, np.ndarray]]]:
         """The images ``observe()`` detects on: per camera a list of ``(roi, rgb)`` (one full image
-        when ``full`` or when regions of interest are off), rendered with ``supersampling`` samples
-        per pixel side (default: the vision settings'; 1 is much cheaper for pictures)."""
+        when ``full`` or when regions of interest are off; only the parts of each region that
+        ``vision.point_regions`` renders, the rest background), rendered with ``supersampling``
+        samples per pixel side (default: the vision settings'; 1 is much cheaper for pictures),
+        nothing left out."""
         samples = self.vision.supersampling if supersampling is None else supersampling
-        self.world.show_arm_links()
+        world, lighting = self.world, self.vision.lighting
+        world.show_arm_links()
+        for name in ("ee", "target"):
+            world.show_marker_points(name)
         out = []
-        for cam, view, rois in zip(self._cameras(), self._rig_frames()[1], self._prepare(full)):
-            out.append([(roi, render_view(self.world.client, cam, view, roi, self.vision.lighting, supersampling=samples))
-                        for roi, _ in rois])
+        for cam, view, (rois, parts) in zip(self._cameras(), self._rig_frames()[1], self._prepare(full)):
+            out.append([(roi, render_view(world.client, cam, view, roi, lighting, supersampling=samples) if parts is None
+                         else render_parts(world.client, cam, view, roi, parts[k], lighting, supersampling=samples))
+                        for k, (roi, _) in enumerate(rois)])
         return out
 
     def close(self) -> None:
@@ -509,10 +533,12 @@ class PyBulletPlant:
         return self._rig_cache[2]
 
     def _marker_projections(self, name: str, T_b_m: np.ndarray) -> list[tuple]:
-        """Per camera: exact ``(uv (N, 2), visible (N,), Z (N,), region)`` [px, -, m] of marker
+        """Per camera: exact ``(uv (N, 2), visible (N,), Z (N,), region, bounds)`` [px, -, m] of marker
         ``name`` at pose ``T_b_m`` (4, 4), ``region`` the :class:`Roi` to render it in (None when a
-        point is behind the camera or nothing is in the image). Kept while the marker and rig poses
-        are the same read-only arrays (a static target in a static rig) and the pair the same object."""
+        point is behind the camera or nothing is in the image), ``bounds`` the image bounds of its
+        spheres (N lists ``[u_lo, u_hi, v_lo, v_hi]`` [px], :func:`sim.render.sphere_image_bounds`;
+        None for a fiducial). Kept while the marker and rig poses are the same read-only arrays (a
+        static target in a static rig) and the pair the same object."""
         key = (self.T_b_cl, T_b_m, self.vision, self.rig)
         cached = self._projection_cache.get(name)
         if cached is not None and all(a is b for a, b in zip(cached[0], key)):
@@ -529,9 +555,10 @@ class PyBulletPlant:
             if z_min > 0:
                 radius_px = max(cam.fx, cam.fy) * self._radius[name] / z_min
                 region = roi_around(cam, uv, radius_px + self.vision.roi_margin_px)
-            out.append((uv, visible, Z, region))
+            bounds = sphere_image_bounds(cam, P, self._radius[name]).tolist() if self._spheres else None
+            out.append((uv, visible, Z, region, bounds))
         if not (self.T_b_cl.flags.writeable or T_b_m.flags.writeable):
-            for uv, visible, Z, _ in out:
+            for uv, visible, *_ in out:
                 # shared by the observations made from them
                 uv.flags.writeable = visible.flags.writeable = False
             self._projection_cache[name] = (key, out)
@@ -542,49 +569,77 @@ class PyBulletPlant:
         ee, target = self._marker_projections("ee", T_b_ee), self._marker_projections("target", T_b_target)
         return [{"ee": e, "target": t} for e, t in zip(ee, target)]
 
-    def _prepare(self, full: bool) -> list[list[tuple[Roi, list[str]]]]:
-        """Place the arm and the markers for rendering; per camera the regions to render and the
-        markers to look for in each."""
+    def _prepare(self, full: bool) -> list[tuple[list[tuple[Roi, list[str]]], list[list[Roi]] | None]]:
+        """Place the arm and the markers for rendering; per camera the regions to render with the
+        markers to look for in each, and the parts of each region to render (None: all of them;
+        see :func:`sim.camera_process.detect_in_regions`)."""
         T_b_ee, T_b_target = self.true_pose(), self.true_target_pose()
         self.world.place_arm(self.joint_state().q)
         self.world.place_markers(T_b_ee, T_b_target)
         cams = self._projections(T_b_ee, T_b_target)
         self._prepared_projections = cams
-        return [self._rois(cam, proj, full) for cam, proj in zip(self._cameras(), cams)]
+        out = []
+        for cam, proj in zip(self._cameras(), cams):
+            rois = self._rois(cam, proj, full)
+            out.append((rois, self._parts(rois, proj) if self.vision.point_regions and not full and self.vision.use_roi else None))
+        return out
 
-    def _arm_culling(self) -> Callable[[int, Roi, list[str]], None] | None:
+    def _culling(self) -> Callable[[int, Roi, list[str]], None] | None:
         """For the frame :meth:`_prepare` placed: ``cull(camera, roi, names)`` draws, for the rendering
         of region ``roi`` of camera ``camera`` (0 left, 1 right) where markers ``names`` are looked
-        for, only the arm's links that can change what is detected there; None when culling is off.
+        for, only the arm's links and the markers' spheres that can change what is detected there;
+        None when culling is off (``vision.cull_arm_links``).
 
-        A link is left out when its bounding box (:meth:`sim.world.World.arm_link_boxes`) lies wholly
-        in front of the camera and projects outside the region (grown by 2 px), where it draws no
-        pixel, or lies wholly farther from the camera than every point of those markers (their
-        points' depths plus their reach), where it hides none of their pixels: only pixels that are
-        no marker's change (arm grey to background white; neither is a marker colour)."""
-        if not (self.vision.cull_arm_links and self.world.settings.low_poly_visuals):
+        A sphere is left out when its image (:func:`sim.render.sphere_image_bounds`) lies outside
+        the region grown by 2 px, where it draws no pixel. So is a link (with
+        ``WorldSettings.low_poly_visuals`` only) whose bounding box
+        (:meth:`sim.world.World.arm_link_boxes`) lies wholly in front of the camera and projects
+        outside the region (grown by 2 px), or lies wholly farther from the camera than every point
+        of those markers (their points' depths plus their reach), where it hides none of their
+        pixels: only pixels that are no marker's change (arm grey to background white; neither is a
+        marker colour)."""
+        if not self.vision.cull_arm_links:
             return None
-        boxes = self.world.arm_link_boxes()
-        # the 8 corners of every box, homogeneous (L * 8, 4), in both cameras (L, 8, 6)
-        corners = boxes[:, [[0, 0, 0], [0, 0, 1], [0, 1, 0], [0, 1, 1], [1, 0, 0], [1, 0, 1], [1, 1, 0], [1, 1, 1]], [0, 1, 2]]
-        P_h = np.concatenate([corners.reshape(-1, 3), np.ones((corners.shape[0] * 8, 1))], axis=1)
-        P_c = (P_h @ self._rig_frames()[0].T).reshape(len(boxes), 8, 6)
+        links = self.world.settings.low_poly_visuals
+        if links:
+            boxes = self.world.arm_link_boxes()
+            # the 8 corners of every box, homogeneous (L * 8, 4), in both cameras (L, 8, 6)
+            corners = boxes[:, [[0, 0, 0], [0, 0, 1], [0, 1, 0], [0, 1, 1], [1, 0, 0], [1, 0, 1], [1, 1, 0], [1, 1, 1]], [0, 1, 2]]
+            P_h = np.concatenate([corners.reshape(-1, 3), np.ones((corners.shape[0] * 8, 1))], axis=1)
+            P_c = (P_h @ self._rig_frames()[0].T).reshape(len(boxes), 8, 6)
         per_camera = []
         for i, cam in enumerate(self._cameras()):
+            projections = self._prepared_projections[i]
+            spheres = {name: p[4] for name, p in projections.items() if p[4] is not None}
+            if not links:
+                per_camera.append((None, spheres))
+                continue
             P = P_c[:, :, 3 * i:3 * i + 3]
             Z = P[:, :, 2]
             in_front = Z.min(axis=1) > NEAR_M
             Zs = np.where(in_front[:, None], Z, 1.0)
             u, v = cam.fx * P[:, :, 0] / Zs + cam.cx, cam.fy * P[:, :, 1] / Zs + cam.cy
-            far = {name: float(p[2].max()) + self._radius[name] for name, p in self._prepared_projections[i].items()}
-            per_camera.append((Z.min(axis=1), in_front, u.min(axis=1), u.max(axis=1), v.min(axis=1), v.max(axis=1), far))
+            far = {name: float(p[2].max()) + self._radius[name] for name, p in projections.items()}
+            per_camera.append(((Z.min(axis=1), in_front, u.min(axis=1), u.max(axis=1), v.min(axis=1), v.max(axis=1), far),
+                               spheres))
+        # the spheres' depths plus their reach, per camera and marker
+        sphere_far = [{name: (p[2] + self._radius[name]).tolist() for name, p in projections.items()}
+                      for projections in self._prepared_projections]
+        per_sphere = self.vision.point_regions
 
         def cull(camera: int, roi: Roi, names: list[str]) -> None:
-            z_near, in_front, u_lo, u_hi, v_lo, v_hi, far = per_camera[camera]
-            outside = in_front & ((u_hi < roi.u0 - 2) | (u_lo > roi.u0 + roi.width + 1)
-                                  | (v_hi < roi.v0 - 2) | (v_lo > roi.v0 + roi.height + 1))
-            behind = z_near > max(far[n] for n in names)
-            self.world.show_arm_links((~(outside | behind)).tolist())
+            arm, spheres = per_camera[camera]
+            u0, v0, u1, v1 = roi.u0 - 2, roi.v0 - 2, roi.u0 + roi.width + 1, roi.v0 + roi.height + 1
+            far_shown = -np.inf
+            for name, bounds in spheres.items():
+                shown = [not (u_hi < u0 or u_lo > u1 or v_hi < v0 or v_lo > v1) for u_lo, u_hi, v_lo, v_hi in bounds]
+                self.world.show_marker_points(name, shown)
+                far_shown = max([far_shown] + [z for z, s in zip(sphere_far[camera][name], shown) if s])
+            if arm is not None:
+                z_near, in_front, u_lo, u_hi, v_lo, v_hi, far = arm
+                outside = in_front & ((u_hi < u0) | (u_lo > u1) | (v_hi < v0) | (v_lo > v1))
+                behind = z_near > (far_shown if per_sphere else max(far[n] for n in names))
+                self.world.show_arm_links((~(outside | behind)).tolist())
 
         return cull
 
@@ -598,6 +653,14 @@ class PyBulletPlant:
             if u.area - a.area - b.area < ROI_CALL_COST_PX:
                 rois = [(u, na + nb)]
         return rois
+
+    def _parts(self, rois: list[tuple[Roi, list[str]]], projections: dict[str, tuple]) -> list[list[Roi]]:
+        """``vision.point_regions``: per region, a box around the image of every sphere of either
+        marker that reaches into it (its bounds grown by ``vision.roi_margin_px``, clipped to the
+        region): every pixel a colour is seen in, whichever markers the region looks for."""
+        bounds = [b for p in projections.values() for b in p[4]]
+        margin = self.vision.roi_margin_px
+        return [[box for box in (box_within(b, margin, roi) for b in bounds) if box is not None] for roi, _ in rois]
 
 # ------------------------------------------------------------------------------- plants kept
 #: Plants kept by :func:`reused_plant` in this process, by their world and vision settings (oldest

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -147,6 +148,47 @@ def roi_around(camera: PinholeCamera, uv: np.ndarray, margin_px: float) -> Roi |
     return Roi(u0, v0, u1 - u0, v1 - v0)
 
 
+def sphere_image_bounds(camera: PinholeCamera, P_c: np.ndarray, radius_m: float) -> np.ndarray:
+    """Exact bounds (N, 4) ``(u_lo, u_hi, v_lo, v_hi)`` [px] of the images of spheres of radius
+    ``radius_m`` [m] centred at ``P_c`` (N, 3) [m, camera frame]: the image columns of the two planes
+    through the optical centre, parallel to the camera's y axis, tangent to a sphere,
+    ``u = fx tan(atan2(X, Z) -+ asin(r / hypot(X, Z))) + cx`` (rows likewise with ``Y``, ``fy``,
+    ``cy``). A sphere wholly before the near clipping plane (``Z + r <= NEAR_M``) draws nothing
+    (``inf, -inf``); one that reaches it (``Z - r <= NEAR_M``) is bounded by nothing
+    (``-inf, inf``).
+
+    TinyRenderer draws a sphere as a polyhedron inscribed in it, so its samples lie within these
+    bounds (tested)."""
+    P_c = np.asarray(P_c, float)
+    A, Z = P_c[:, :2], P_c[:, 2:3]
+    reach = np.arcsin(np.minimum(radius_m / np.hypot(A, Z), 1.0))
+    centre = np.arctan2(A, Z)
+    f, c = np.array([camera.fx, camera.fy]), np.array([camera.cx, camera.cy])
+    lo, hi = f * np.tan(centre - reach) + c, f * np.tan(centre + reach) + c
+    unbounded = (Z[:, 0] - radius_m <= NEAR_M)[:, None] | (np.abs(centre) + reach >= 0.5 * np.pi)
+    lo, hi = np.where(unbounded, -np.inf, lo), np.where(unbounded, np.inf, hi)
+    hidden = (Z[:, 0] + radius_m <= NEAR_M)[:, None]
+    lo, hi = np.where(hidden, np.inf, lo), np.where(hidden, -np.inf, hi)
+    return np.column_stack([lo[:, 0], hi[:, 0], lo[:, 1], hi[:, 1]])
+
+
+def box_within(bounds: list[float], margin_px: float, region: Roi) -> Roi | None:
+    """The integer region holding the pixels of bounds ``(u_lo, u_hi, v_lo, v_hi)`` [px] (infinite
+    ones included) grown by ``margin_px`` [px], clipped to ``region``; None when they do not meet."""
+    u_lo, u_hi, v_lo, v_hi = bounds
+    if not (u_lo <= u_hi and v_lo <= v_hi):
+        return None  # no image
+    u_end, v_end = region.u0 + region.width, region.v0 + region.height
+    # clamped first: the infinite bounds of a sphere at the near plane
+    u0 = max(math.floor(max(u_lo - margin_px, region.u0 - 1.0)), region.u0)
+    v0 = max(math.floor(max(v_lo - margin_px, region.v0 - 1.0)), region.v0)
+    u1 = min(math.ceil(min(u_hi + margin_px, u_end)) + 1, u_end)
+    v1 = min(math.ceil(min(v_hi + margin_px, v_end)) + 1, v_end)
+    if u1 <= u0 or v1 <= v0:
+        return None
+    return Roi(u0, v0, u1 - u0, v1 - v0)
+
+
 def roi_camera(camera: PinholeCamera, roi: Roi) -> PinholeCamera:
     """The camera whose image is the region ``roi`` of ``camera``'s: principal point shifted by
     ``(-u0, -v0)``, size ``roi.width x roi.height``."""
@@ -239,3 +281,24 @@ def render_view(client, camera: PinholeCamera, view: list[float], roi: Roi | Non
     if spans is not None:
         spans.append((t0, time.perf_counter()))
     return rgb
+
+
+#: TinyRenderer's background (its cleared colour buffer), RGB.
+BACKGROUND_RGB = (255, 255, 255)
+
+
+def render_parts(client, camera: PinholeCamera, view: list[float], roi: Roi, parts: list[Roi], lighting: Lighting,
+                 spans: list[tuple[float, float]] | None = None, supersampling: int = 1,
+                 before_render: Callable[[Roi], None] | None = None) -> np.ndarray:
+    """The image (h, w, 3) uint8 RGB of region ``roi`` of which only ``parts`` (regions within it) are
+    rendered (:func:`render_view`, one call each; overlapping parts are drawn twice, the later
+    over the earlier), every other pixel :data:`BACKGROUND_RGB`. ``before_render(part)`` sets the
+    scene up for each part before it is rendered; ``spans`` and ``supersampling`` as for
+    :func:`render_view`."""
+    image = np.full((roi.height, roi.width, 3), BACKGROUND_RGB, np.uint8)
+    for part in parts:
+        if before_render is not None:
+            before_render(part)
+        u, v = part.u0 - roi.u0, part.v0 - roi.v0
+        image[v:v + part.height, u:u + part.width] = render_view(client, camera, view, part, lighting, spans, supersampling)
+    return image

@@ -78,7 +78,8 @@ def tracking_plant(scene: dict, target_motion, rig_motion=None, rig=None, *, reu
     """The torque-controlled arm before the default rig (``scene.baseline_m``) and the target board
     (a marker of half side ``scene.target_half_side_m``; spheres or fiducials per ``scene.marker``)
     moving along ``target_motion``; images with ``scene.supersampling`` samples per pixel side
-    (coverage-weighted centroids when > 1); the rig moved along ``rig_motion`` (a
+    (coverage-weighted centroids when > 1), only the spheres' boxes of each region rendered with
+    ``scene.point_regions`` (:class:`sim.plant.VisionSettings`); the rig moved along ``rig_motion`` (a
     :class:`sim.rig_motion.RigSchedule`) when given; ``rig`` the pair instead of the default one (a
     :class:`~stereo6d.stereo.StereoRig`, or a :class:`sim.rig_motion.PairSchedule` whose cameras
     change); ``reused``: the process's plant of this scene, reset (:func:`sim.plant.reused_plant`:
@@ -87,7 +88,8 @@ def tracking_plant(scene: dict, target_motion, rig_motion=None, rig=None, *, reu
         rig = default_rig(baseline_m=float(scene.get("baseline_m", 0.12)))
     samples = int(scene.get("supersampling", 1))
     # anti-aliased images (several samples per pixel) carry the sub-pixel position in their edges' grey levels
-    vision = VisionSettings(supersampling=samples, detector=DetectorSettings(centroid="coverage" if samples > 1 else "moments"))
+    vision = VisionSettings(supersampling=samples, detector=DetectorSettings(centroid="coverage" if samples > 1 else "moments"),
+                            point_regions=bool(scene.get("point_regions", False)))
     half_side = float(scene.get("target_half_side_m", MarkerDesign.half_side_m))
     world = scene_settings(str(scene.get("marker", "spheres")), half_side)
     make = reused_plant if reused else PyBulletPlant

@@ -60,6 +60,8 @@ TRACKING_SECTIONS = {
             "target_half_side_m": schema.number(gt=0, default=0.04),
             # the markers rendered: colour spheres or printed fiducials (sim.world.scene_settings)
             "marker": schema.string(choices=MARKERS, default="spheres"),
+            # render only the spheres' boxes of each region (sim.plant.VisionSettings.point_regions)
+            "point_regions": schema.boolean(default=False),
             "only": schema.list_of(schema.string(), default=[]),
         },
         checks=(schema.ordered("control_period_s", "vision_period_s"), schema.ordered("t_motion_s", "duration_s", strict=True)),

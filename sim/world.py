@@ -38,6 +38,12 @@ stepped world is a multibody integrated at every step (each marker about 2.8 us,
 the same trajectories; tested). Posing the copy by its joint positions renders the simulated arm
 pixel for pixel (tested).
 
+Drawing order: TinyRenderer draws the bodies in the order they were made and tests each sample's
+depth before shading it, so the markers are made before the arm: the arm's samples behind a marker's
+board are then rejected unshaded instead of shaded and overwritten (measured over the frames of an
+E2 trial and of E8 runs: 8-12 % less rendering time). The nearest surface wins in either order, so
+the images are the same (tested).
+
 Substeps: ``n`` steps of ``physics_dt`` can be one ``stepSimulation`` call of ``n`` internal
 substeps (``numSubSteps``; :meth:`World.set_substeps`, :meth:`World.step`), about 5 us a step
 cheaper with velocity motors. Commands are held over the substeps (torques; velocity targets with
@@ -384,17 +390,23 @@ class World:
         self.arm = Arm(self.physics, low_poly_visuals=settings.low_poly_visuals,
                        joint_damping=settings.joint_damping, shapes=False)
         c = self.client
-        self.scene_arm = Arm(c, low_poly_visuals=settings.low_poly_visuals)
+        # the markers first: see the module docstring (drawing order)
         self.ee_body = create_marker_body(c, settings.ee_marker)
         self.target_body = create_marker_body(c, settings.target_marker)
+        self.scene_arm = Arm(c, low_poly_visuals=settings.low_poly_visuals)
         self.occluders: list[int] = []
         self.occluder_boxes: list[tuple] = []
         self._substeps = 1
         self._substeps_of: dict[int, int] = {}
         self._placed: dict[int, np.ndarray] = {}  # marker body -> the read-only pose it was last placed at
-        # the scene arm's visual shapes: (link, colour), and whether each is drawn (show_arm_links)
-        self._arm_visuals = [(v[1], list(v[7])) for v in c.getVisualShapeData(self.scene_arm.body)]
-        self._arm_shown = [True] * len(self._arm_visuals)
+        # the shapes that can be left out of a rendering: (body, link, colour) of the scene arm's visual
+        # shapes (show_arm_links) and of each sphere marker's spheres (show_marker_points), and
+        # whether each is drawn
+        self._visuals = {"arm": [(self.scene_arm.body, v[1], list(v[7])) for v in c.getVisualShapeData(self.scene_arm.body)]}
+        for name, body, design in (("ee", self.ee_body, settings.ee_marker), ("target", self.target_body, settings.target_marker)):
+            self._visuals[name] = (sorted((body, v[1], list(v[7])) for v in c.getVisualShapeData(body) if v[1] >= 0)
+                                   if isinstance(design, MarkerDesign) else [])
+        self._shown = {group: [True] * len(shapes) for group, shapes in self._visuals.items()}
         self._step = self.physics.stepSimulation
         self._closed = False
 
@@ -434,19 +446,28 @@ class World:
         links that have a visual shape, in the order of :meth:`show_arm_links`, at the pose of the
         last :meth:`place_arm` (each box holds its link's collision mesh, which is also its visual
         one with ``low_poly_visuals``, else a box around the collision shape only)."""
-        aabb, body = self.client.getAABB, self.scene_arm.body
-        return np.array([aabb(body, link) for link, _ in self._arm_visuals])
+        aabb = self.client.getAABB
+        return np.array([aabb(body, link) for body, link, _ in self._visuals["arm"]])
 
     def show_arm_links(self, shown: list[bool] | None = None) -> None:
         """Draw the scene arm's links where ``shown`` (L,) is True (default all) and leave the others
         out of the rendered images (TinyRenderer skips a shape of zero opacity); only the changes
         are sent."""
-        shown = [True] * len(self._arm_shown) if shown is None else shown
-        for k, (want, now) in enumerate(zip(shown, self._arm_shown)):
-            if want != now:
-                link, rgba = self._arm_visuals[k]
-                self.client.changeVisualShape(self.scene_arm.body, link, rgbaColor=rgba if want else [*rgba[:3], 0.0])
-                self._arm_shown[k] = want
+        self._show("arm", shown)
+
+    def show_marker_points(self, name: str, shown: list[bool] | None = None) -> None:
+        """Draw the spheres of marker ``name`` (``"ee"`` or ``"target"``) where ``shown`` (N,), in
+        point order, is True (default all) and leave the others out, as :meth:`show_arm_links`; a
+        fiducial marker has no spheres (its ``shown`` is empty)."""
+        self._show(name, shown)
+
+    def _show(self, group: str, shown: list[bool] | None) -> None:
+        now = self._shown[group]
+        for k, want in enumerate([True] * len(now) if shown is None else shown):
+            if want != now[k]:
+                body, link, rgba = self._visuals[group][k]
+                self.client.changeVisualShape(body, link, rgbaColor=rgba if want else [*rgba[:3], 0.0])
+                now[k] = want
 
     def T_b_ee(self) -> np.ndarray:
         """Pose (4, 4) of the end-effector marker frame (origin at the marker centre)."""

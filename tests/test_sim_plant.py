@@ -453,7 +453,7 @@ def test_culling_the_arm_links_keeps_every_detection(supersampling):
             for p in (culled, whole):
                 p.reset(q0=q)
             a, b = culled.observe(), whole.observe()
-            hidden += culled.world._arm_shown.count(False)
+            hidden += culled.world._shown["arm"].count(False)
             # the target, static and in view, loses points only behind the arm
             target_occluded += sum(v.visible.sum() < 4 for v in b.target_views)
             for got, want in zip(a.views + a.target_views, b.views + b.target_views):
@@ -462,7 +462,52 @@ def test_culling_the_arm_links_keeps_every_detection(supersampling):
                     assert got.uv.tobytes() == want.uv.tobytes()
                 else:
                     np.testing.assert_allclose(got.uv, want.uv, atol=0.01)
-        assert hidden > 0 and target_occluded > 0 and not whole.world._arm_shown.count(False)
+        assert hidden > 0 and target_occluded > 0 and not whole.world._shown["arm"].count(False)
     finally:
         culled.close()
         whole.close()
+
+
+@pytest.mark.parametrize("supersampling", [1, 2])
+def test_point_regions_keep_the_detections_and_render_a_fraction_of_the_pixels(supersampling):
+    """Over arm poses about home, some with the links across the markers' lines of sight: rendering
+    only the boxes around the spheres gives the detections of whole regions (same visibility; the
+    centroids within the renderer's rounding: a coloured edge pixel more or less moves a binary
+    centroid by a few hundredths of a pixel, a grey level a coverage centroid by ~1e-4 px; with
+    2 x 2 samples a link behind a sphere, left out of its box, changes the grey its edge pixels mix
+    with, as culling does: measured up to 0.0095 px over 100 poses), on a third of the pixels or
+    fewer, with the spheres outside each box left out of it."""
+    from sim.plant import Q_HOME
+    from stereo6d.detection import DetectorSettings
+
+    rng = np.random.default_rng(5)
+    vision = dict(supersampling=supersampling, detector=DetectorSettings(centroid="coverage" if supersampling > 1 else "moments"))
+    points, whole = (PyBulletPlant(vision=VisionSettings(point_regions=c, **vision)) for c in (True, False))
+    tol = 0.05 if supersampling == 1 else 0.02
+    try:
+        sphere_hidden = rendered = regions = 0
+        for _ in range(30):
+            q = Q_HOME + rng.uniform(-0.5, 0.5, 6)
+            for p in (points, whole):
+                p.reset(q0=q)
+            a, b = points.observe(), whole.observe()
+            sphere_hidden += points.world._shown["ee"].count(False) + points.world._shown["target"].count(False)
+            for got, want in zip(a.views + a.target_views, b.views + b.target_views):
+                np.testing.assert_array_equal(got.visible, want.visible)
+                np.testing.assert_allclose(got.uv, want.uv, atol=tol)
+            for rois, parts in points._prepare(False):
+                regions += sum(roi.area for roi, _ in rois)
+                rendered += sum(part.area for region_parts in parts for part in region_parts)
+        assert sphere_hidden > 0 and rendered < regions / 3
+        image = points.render_stereo()[0][0][1]
+        assert np.mean(image.min(axis=2) == 255) > 0.5  # the background between the boxes
+    finally:
+        points.close()
+        whole.close()
+
+
+def test_point_regions_need_sphere_markers():
+    from sim.world import fiducial_settings
+
+    with pytest.raises(ConfigError, match="point_regions"):
+        PyBulletPlant(world=fiducial_settings(), vision=VisionSettings(point_regions=True))

@@ -1,6 +1,8 @@
 """Tests of sim.render: the OpenCV <-> PyBullet camera conversions, pixel-exact regions of interest,
-rendered marker centroids against the analytic projection of the marker centres, and supersampling."""
+rendered marker centroids against the analytic projection of the marker centres, supersampling, the
+spheres' image bounds and regions rendered in parts."""
 
+import cv2
 import numpy as np
 import pybullet
 import pytest
@@ -10,12 +12,17 @@ from sim.render import (
     OFFSET_U,
     OFFSET_V,
     K_from_projection,
+    Lighting,
     Roi,
     T_w_c_from_view,
+    box_within,
     projection_from_K,
+    render_parts,
     render_rgb,
+    render_view,
     roi_around,
     roi_camera,
+    sphere_image_bounds,
     supersampled_camera,
     view_from_T_w_c,
 )
@@ -202,3 +209,70 @@ def test_supersampling_with_coverage_centroids_cuts_the_detection_noise(world):
     assert spread["coverage"] < 0.6 * spread["moments"]
     for e in errors.values():
         assert np.abs(np.array(e).mean(axis=0)).max() < 0.35
+
+
+def test_sphere_image_bounds_hold_the_rendered_spheres_and_their_sampled_silhouettes(world):
+    """Oracle: the projections (cam.project) of dense points on each sphere reach the bounds from
+    inside to within 0.02 px; every sample TinyRenderer draws of a sphere lies within them."""
+    rng = np.random.default_rng(3)
+    r = world.settings.ee_marker.sphere_radius_m
+    directions = rng.normal(size=(20000, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    detector = MarkerDetector({"ee": EE_COLOURS_RGB})
+    for _ in range(6):
+        T_w_c = se3.look_at(rng.uniform(-0.4, 0.4, 3) + [1.0, 0.0, 0.4], [0.0, 0.0, 0.3])
+        z = rng.uniform(0.5, 1.0)
+        T_c_m = se3.make_T(se3.exp_so3(rng.uniform(-0.6, 0.6, 3)) @ np.diag([1.0, -1.0, -1.0]),
+                           [rng.uniform(-0.25, 0.25) * z, rng.uniform(-0.15, 0.15) * z, z])
+        set_body_pose(world.client, world.ee_body, T_w_c @ T_c_m)
+        P_c = se3.transform_points(T_c_m, world.settings.ee_marker.P_marker)
+        bounds = sphere_image_bounds(CAM, P_c, r)
+        for P, (u_lo, u_hi, v_lo, v_hi) in zip(P_c, bounds):
+            uv = CAM.project(P + r * directions)
+            np.testing.assert_allclose([uv[:, 0].min(), uv[:, 0].max(), uv[:, 1].min(), uv[:, 1].max()],
+                                       [u_lo, u_hi, v_lo, v_hi], atol=0.02)
+        image = render_rgb(world.client, CAM, T_w_c, supersampling=4)
+        labels = detector._colour_labels.take(cv2.cvtColor(image, cv2.COLOR_RGB2RGBA).view("<i4")[:, :, 0])
+        for k, (u_lo, u_hi, v_lo, v_hi) in enumerate(bounds):
+            v, u = np.nonzero(labels == k + 1)
+            assert len(u) > 50
+            # a pixel is coloured when a sample in it is: its centre lies within half a pixel of the bounds
+            assert u.min() >= u_lo - 0.5 and u.max() <= u_hi + 0.5 and v.min() >= v_lo - 0.5 and v.max() <= v_hi + 0.5
+
+
+def test_sphere_image_bounds_at_the_near_plane_and_boxes_within_a_region():
+    from sim.render import NEAR_M
+
+    b = sphere_image_bounds(CAM, np.array([[0.0, 0.0, NEAR_M - 0.02], [0.0, 0.0, NEAR_M + 0.005], [0.0, 0.0, 1.0]]), 0.01)
+    assert b[0].tolist() == [np.inf, -np.inf, np.inf, -np.inf]  # wholly before the near plane: no image
+    assert b[1].tolist() == [-np.inf, np.inf, -np.inf, np.inf]  # cut by it: anywhere
+    np.testing.assert_allclose(b[2], [319.5 - 8.0004, 319.5 + 8.0004, 239.5 - 8.0004, 239.5 + 8.0004], atol=1e-4)
+    region = Roi(300, 200, 50, 60)
+    assert box_within(b[0].tolist(), 4.0, region) is None
+    assert box_within(b[1].tolist(), 4.0, region) == region
+    assert box_within(b[2].tolist(), 4.0, region) == Roi(307, 227, 26, 26)
+    assert box_within([400.0, 410.0, 210.0, 220.0], 4.0, region) is None
+    assert box_within([345.2, 360.0, 190.0, 205.0], 4.0, region) == Roi(341, 200, 9, 10)
+
+
+def test_rendered_parts_are_the_regions_pixels_inside_and_background_outside(world):
+    """Parts of a region rendered on their own: the background everywhere else, and inside them
+    the pixels of the whole region's rendering but for the renderer's rounding (off-centre
+    projections of other sizes: a pixel in a thousand, a few grey levels off)."""
+    T_w_c = se3.look_at([1.0, 0.1, 0.4], [0.0, 0.0, 0.3])
+    set_body_pose(world.client, world.ee_body, se3.make_T(se3.exp_so3([0.0, np.pi / 2, 0.0]), [0.0, 0.0, 0.3]))
+    view = view_from_T_w_c(T_w_c)
+    region = Roi(250, 150, 140, 170)
+    parts = [Roi(260, 160, 30, 25), Roi(300, 200, 41, 40), Roi(330, 230, 20, 30)]
+    for s in (1, 2):
+        whole = render_view(world.client, CAM, view, region, Lighting(), supersampling=s)
+        seen = []
+        image = render_parts(world.client, CAM, view, region, parts, Lighting(), supersampling=s, before_render=seen.append)
+        assert seen == parts and image.shape == whole.shape
+        inside = np.zeros(whole.shape[:2], bool)
+        for p in parts:
+            inside[p.v0 - region.v0:p.v0 - region.v0 + p.height, p.u0 - region.u0:p.u0 - region.u0 + p.width] = True
+        assert np.all(image[~inside] == 255)
+        differ = np.any(image != whole, axis=2) & inside
+        assert differ.sum() <= 0.001 * inside.sum() + 1, differ.sum()
+        assert np.any(whole[inside].min(axis=1) < 200), "the marker should be in the parts"

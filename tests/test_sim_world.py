@@ -106,3 +106,73 @@ def test_markers_are_placed_and_a_read_only_pose_is_not_placed_twice(worlds):
     world.place_markers(T2, np.array(T1))  # another array: placed
     np.testing.assert_allclose(world.client.getBasePositionAndOrientation(world.target_body)[0], T1[:3, 3])
     np.testing.assert_allclose(world.client.getBasePositionAndOrientation(world.ee_body)[0], T2[:3, 3])
+
+
+def test_the_markers_drawn_before_the_arm_give_the_images_of_the_arm_drawn_first():
+    """The scene's markers are made before its arm (module docstring: drawing order). Oracle: the same
+    scene made arm first, in a client of its own; over arm poses about home, with the links across
+    the markers' lines of sight, and both sample counts, every region's bytes are the same."""
+    from pybullet_utils.bullet_client import BulletClient
+    import pybullet
+
+    from sim.plant import default_rig, default_T_b_cl, default_T_b_target
+    from sim.render import Lighting, render_view, roi_around, view_from_T_w_c
+    from sim.robot import Arm
+    from sim.world import create_marker_body, set_body_pose
+
+    world = World()
+    other = BulletClient(connection_mode=pybullet.DIRECT)
+    try:
+        assert world.ee_body < world.target_body < world.scene_arm.body
+        arm = Arm(other, low_poly_visuals=True)
+        ee, target = create_marker_body(other, world.settings.ee_marker), create_marker_body(other, world.settings.target_marker)
+        assert arm.body < ee < target
+        cam = default_rig().left
+        view = view_from_T_w_c(default_T_b_cl())
+        rng = np.random.default_rng(2)
+        compared = 0
+        for _ in range(12):
+            q = Q_HOME + rng.uniform(-0.5, 0.5, 6)
+            world.arm.reset(q)
+            T_b_ee = world.T_b_ee()
+            world.place_arm(q)
+            world.place_markers(T_b_ee, default_T_b_target())
+            arm.reset(q)
+            set_body_pose(other, ee, T_b_ee)
+            set_body_pose(other, target, default_T_b_target())
+            uv = cam.project(se3.transform_points(se3.inv(default_T_b_cl()) @ T_b_ee, world.settings.ee_marker.P_marker))
+            roi = roi_around(cam, uv, 14.0)
+            for s in (1, 2):
+                a, b = (render_view(c, cam, view, roi, Lighting(), supersampling=s) for c in (world.client, other))
+                assert a.tobytes() == b.tobytes()
+                compared += 1
+        assert compared == 24
+    finally:
+        world.close()
+        other.disconnect()
+
+
+def test_marker_points_are_left_out_and_drawn_again(worlds):
+    from sim.plant import default_rig, default_T_b_cl, default_T_b_target
+    from sim.render import Lighting, render_view, view_from_T_w_c
+
+    world = worlds[0]
+    world.arm.reset(Q_HOME)
+    world.place_arm(Q_HOME)
+    world.place_markers(world.T_b_ee(), default_T_b_target())
+    cam, view = default_rig().left, view_from_T_w_c(default_T_b_cl())
+
+    def saturated() -> int:
+        image = render_view(world.client, cam, view, None, Lighting()).astype(int)
+        return int(np.sum(image.max(axis=2) - image.min(axis=2) > 100))
+
+    both = saturated()
+    world.show_marker_points("target", [False] * 4)
+    ee = saturated()
+    world.show_marker_points("ee", [False, True, False, True])
+    two = saturated()
+    world.show_marker_points("ee", [False] * 4)
+    assert saturated() == 0 and 0.3 * both < ee < 0.7 * both and 0.3 * ee < two < 0.7 * ee
+    world.show_marker_points("ee")
+    world.show_marker_points("target")
+    assert saturated() == both

@@ -10,7 +10,9 @@ what a study pays), running the code of a source tree (``PYTHONPATH``; default t
   the wall time of an interpreter that imports the stack, runs the trial and exits, one worker.
 * ``rendered_runs_per_hour_2_workers``: E8's quick runs (``--quick``) through the sweep engine with
   two local workers, per wall hour of the sweep;
-* ``sweep_speedup_2_workers``: the wall time of the same sweep with one worker over that with two.
+* ``sweep_speedup_2_workers``: the wall time of the same sweep with one worker over that with two;
+* ``rendered_trial_realtime_factor_point_regions``, ``rendered_runs_per_hour_2_workers_point_regions``:
+  the first two with only the spheres' boxes of each region rendered (:data:`VARIANTS`).
 
 The record (``docs/results/full/bench_rendered``)::
 
@@ -19,11 +21,15 @@ The record (``docs/results/full/bench_rendered``)::
 
 times the figures of the code in ``--baseline-src`` (another state of this repository, e.g. ``git
 archive <commit> | tar -x -C /tmp/main_before``) and of this tree alternately, ``--rounds`` times,
-so that both see the same machine load, then measures in this tree the resident memory of one
-worker over ``--memory-runs`` consecutive rendered runs (E2's rendered trials shortened to
-``--memory-duration`` s a run, in one process). Writes ``summary.json`` (``metrics``: ``rounds``,
-per code ``median`` of each figure and of the trial's parts, ``ratio`` new over baseline,
-``memory``) and ``provenance.json``.
+so that all see the same machine load: this tree as the studies configure it (``new``) and
+rendering only the spheres' boxes of each region (``new_point_regions``: ``rendered.point_regions``
+and ``scene.point_regions`` set, :data:`VARIANTS`). Then it measures in this tree the resident
+memory of one worker over ``--memory-runs`` consecutive rendered runs (E2's rendered trials
+shortened to ``--memory-duration`` s a run, in one process), both ways. Writes ``summary.json``
+(``metrics``: ``rounds``, per code ``median`` of each figure and of the trial's parts, ``ratio``
+of each variant over the baseline, ``same_results`` (``new`` against the baseline),
+``results_against_baseline`` (:func:`result_differences`), ``memory``, ``memory_point_regions``)
+and ``provenance.json``.
 """
 
 from __future__ import annotations
@@ -44,6 +50,11 @@ from stereo6d.results import provenance, write_json
 #: This source tree.
 SOURCE = Path(__file__).resolve().parents[1]
 
+#: The codes the record times: this tree as configured, and this tree rendering only the spheres'
+#: boxes (:class:`sim.plant.VisionSettings` ``point_regions``, off in the studies' configs): name ->
+#: (E2 overrides, E8 overrides).
+VARIANTS = {"new": ((), ()), "new_point_regions": (("rendered.point_regions=true",), ("scene.point_regions=true",))}
+
 # Run by a fresh interpreter on the code of PYTHONPATH: the first E2 rendered trial at the study seed,
 # ``repeats`` times (the first with every fixed cost, the later ones what a worker pays per trial once
 # warm); drawing the trial (the study's work, not the worker's) is timed apart.
@@ -53,9 +64,9 @@ t0 = time.perf_counter()
 import numpy as np
 from experiments import config_path
 from experiments.monte_carlo import rendered_trial, rendered_trials
-from stereo6d.experiment import load_config
-config = load_config(config_path("e2_monte_carlo"))
-repeats = json.loads(sys.stdin.read())
+from stereo6d.experiment import load_config, parse_assignment
+repeats, overrides = json.loads(sys.stdin.read())
+config = load_config(config_path("e2_monte_carlo"), overrides=[parse_assignment(o) for o in overrides])
 t1 = time.perf_counter()
 trial = rendered_trials(config, np.random.default_rng(config["experiment"]["seed"]))[0]
 t_draw = time.perf_counter() - t1
@@ -78,10 +89,10 @@ import json, resource, sys, tempfile, time
 import numpy as np
 from experiments import config_path
 from experiments.e8_robustness import trials
-from stereo6d.experiment import ResultsDir, load_config
+from stereo6d.experiment import ResultsDir, load_config, parse_assignment
 from stereo6d.sweep import SweepSettings, run_sweep
-workers, n_runs = json.loads(sys.stdin.read())
-config = load_config(config_path("e8_robustness"), quick=True)
+workers, n_runs, overrides = json.loads(sys.stdin.read())
+config = load_config(config_path("e8_robustness"), quick=True, overrides=[parse_assignment(o) for o in overrides])
 planned = trials(config, np.random.default_rng(config["experiment"]["seed"]))
 planned = planned if n_runs is None else planned[:n_runs]
 with tempfile.TemporaryDirectory() as tmp:
@@ -109,15 +120,16 @@ def _child(code: str, stdin: object, src: Path) -> tuple[dict, float]:
     return json.loads(done.stdout.strip().splitlines()[-1]), wall
 
 
-def rendered_trial_timing(src: Path = SOURCE, repeats: int = 1) -> dict:
+def rendered_trial_timing(src: Path = SOURCE, repeats: int = 1, overrides: tuple[str, ...] = ()) -> dict:
     """The first trial of E2's rendered subset (:func:`experiments.monte_carlo.rendered_trials` at the
-    study seed) in a fresh interpreter on ``src``, ``repeats`` times in a row: ``wall_s`` the
+    study seed) in a fresh interpreter on ``src`` (E2's config with ``overrides``, ``KEY=VALUE``),
+    ``repeats`` times in a row: ``wall_s`` the
     interpreter's whole wall time [s], ``imports_s``, ``draw_s``, ``trials_s`` (each trial's),
     ``sim_s`` the simulated time of one trial, ``realtime_factor`` ``sim_s`` over the wall time of the
     first trial with every fixed cost (``wall_s`` less the draw and the later trials),
     ``warm_realtime_factor`` (the later trials'), ``cpu_s`` (the interpreter's, less disturbed by other
     jobs than the wall time), ``peak_rss_mb`` and ``rows`` (the trial's results)."""
-    reply, wall = _child(_TRIAL, int(repeats), src)
+    reply, wall = _child(_TRIAL, [int(repeats), list(overrides)], src)
     first = wall - reply["draw_s"] - sum(reply["trials_s"][1:])
     out = {**reply, "wall_s": wall, "realtime_factor": reply["sim_s"] / first}
     if repeats > 1:
@@ -125,12 +137,13 @@ def rendered_trial_timing(src: Path = SOURCE, repeats: int = 1) -> dict:
     return out
 
 
-def e8_quick_sweep(workers: int, src: Path = SOURCE, n_runs: int | None = None) -> dict:
+def e8_quick_sweep(workers: int, src: Path = SOURCE, n_runs: int | None = None, overrides: tuple[str, ...] = ()) -> dict:
     """E8's quick runs (the first ``n_runs``, default all) through the sweep engine with ``workers``
-    local workers, in a fresh interpreter on ``src``: ``runs``, ``wall_s`` of the sweep, ``sim_s``,
+    local workers, in a fresh interpreter on ``src`` (E8's quick config with ``overrides``,
+    ``KEY=VALUE``): ``runs``, ``wall_s`` of the sweep, ``sim_s``,
     ``worker_peak_rss_mb`` (the largest worker's), ``cpu_s`` (the workers'), ``results`` by run id and
     ``runs_per_hour``."""
-    reply, _ = _child(_SWEEP, [int(workers), n_runs], src)
+    reply, _ = _child(_SWEEP, [int(workers), n_runs, list(overrides)], src)
     return {**reply, "runs_per_hour": 3600.0 * reply["runs"] / reply["wall_s"]}
 
 
@@ -140,9 +153,9 @@ def rendered_trial_realtime_factor() -> float:
     return rendered_trial_timing()["realtime_factor"]
 
 
-@functools.lru_cache(maxsize=2)
-def _e8_quick_sweep(workers: int) -> dict:
-    return e8_quick_sweep(workers)
+@functools.lru_cache(maxsize=4)
+def _e8_quick_sweep(workers: int, overrides: tuple[str, ...] = ()) -> dict:
+    return e8_quick_sweep(workers, overrides=overrides)
 
 
 def rendered_runs_per_hour_2_workers() -> float:
@@ -157,6 +170,18 @@ def sweep_speedup_2_workers() -> float:
     return _e8_quick_sweep(1)["wall_s"] / _e8_quick_sweep(2)["wall_s"]
 
 
+def rendered_trial_realtime_factor_point_regions() -> float:
+    """:func:`rendered_trial_realtime_factor` with only the spheres' boxes of each region rendered
+    (``rendered.point_regions``, :data:`VARIANTS`). Key ``rendered_trial_realtime_factor_point_regions``."""
+    return rendered_trial_timing(overrides=VARIANTS["new_point_regions"][0])["realtime_factor"]
+
+
+def rendered_runs_per_hour_2_workers_point_regions() -> float:
+    """:func:`rendered_runs_per_hour_2_workers` with only the spheres' boxes of each region rendered
+    (``scene.point_regions``, :data:`VARIANTS`). Key ``rendered_runs_per_hour_2_workers_point_regions``."""
+    return _e8_quick_sweep(2, VARIANTS["new_point_regions"][1])["runs_per_hour"]
+
+
 # One interpreter, ``n_runs`` consecutive rendered runs on its reused plant: E2's rendered trials
 # shortened to ``duration_s`` each, every method a run, trial after trial; the resident set after each.
 _MEMORY = """
@@ -165,8 +190,8 @@ import numpy as np
 from experiments import config_path
 from experiments.monte_carlo import rendered_trial, rendered_trials
 from stereo6d.experiment import load_config, parse_assignment
-n_runs, duration_s = json.loads(sys.stdin.read())
-overrides = [f"rendered.duration_s={duration_s}", f"rendered.n_trials={max(1, -(-n_runs // 4))}"]
+n_runs, duration_s, extra = json.loads(sys.stdin.read())
+overrides = [f"rendered.duration_s={duration_s}", f"rendered.n_trials={max(1, -(-n_runs // 4))}", *extra]
 config = load_config(config_path("e2_monte_carlo"), overrides=[parse_assignment(o) for o in overrides])
 page_mb = os.sysconf("SC_PAGE_SIZE") / 2**20
 rss = []
@@ -180,30 +205,46 @@ print(json.dumps(rss))
 """
 
 
-def memory_over_runs(n_runs: int, duration_s: float, src: Path = SOURCE) -> dict:
+def memory_over_runs(n_runs: int, duration_s: float, src: Path = SOURCE, overrides: tuple[str, ...] = ()) -> dict:
     """Resident memory of one fresh interpreter on ``src`` over ``n_runs`` consecutive rendered runs
-    on its reused plant: E2's rendered trials (every method a run) shortened to ``duration_s`` [s]
-    each, trial after trial. Returns ``runs``, ``duration_s``, ``rss_mb`` after each run [MB]
+    on its reused plant: E2's rendered trials (every method a run; E2's config with ``overrides``)
+    shortened to ``duration_s`` [s] each, trial after trial. Returns ``runs``, ``duration_s``, ``rss_mb`` after each run [MB]
     (``/proc/self/statm``), its first and last values and ``growth_mb_per_100_runs`` (least-squares
     slope over the second half)."""
     import numpy as np
 
-    rss, _ = _child(_MEMORY, [int(n_runs), float(duration_s)], src)
+    rss, _ = _child(_MEMORY, [int(n_runs), float(duration_s), list(overrides)], src)
     half = np.arange(len(rss) // 2, len(rss))
     slope = float(np.polyfit(half, np.array(rss)[half], 1)[0]) if len(half) > 1 else 0.0
     return {"runs": len(rss), "duration_s": duration_s, "rss_mb": rss, "rss_first_mb": rss[0], "rss_last_mb": rss[-1],
             "growth_mb_per_100_runs": 100.0 * slope}
 
 
+def result_differences(rows: dict, baseline_rows: dict, e8: dict, baseline_e8: dict) -> dict:
+    """How the results of one code differ from the baseline's: the E2 trial's rows (``rows``, by
+    method) and E8's quick runs (``e8``, by run id): whether they are equal, the runs whose success
+    flag differs, and the largest differences of their final (E2) and peak and final (E8) errors."""
+    def largest(a: dict, b: dict, keys: tuple[str, ...]) -> dict:
+        return {k: max((abs(float(a[i][k]) - float(b[i][k])) for i in a), default=0.0) for k in keys}
+
+    return {"rendered_trial_equal": rows == baseline_rows, "e8_quick_equal": e8 == baseline_e8,
+            "rendered_trial_success_differs": sorted(m for m in rows if rows[m]["success"] != baseline_rows[m]["success"]),
+            "e8_quick_success_differs": sorted(i for i in e8 if e8[i]["success"] != baseline_e8[i]["success"]),
+            "rendered_trial_largest": largest(rows, baseline_rows, ("final_position_error_m", "final_rotation_error_deg")),
+            "e8_quick_largest": largest(e8, baseline_e8, ("peak_error_mm", "peak_error_deg", "final_error_mm", "final_error_deg"))}
+
+
 def record(baseline: Path | None, rounds: int, memory_runs: int, memory_duration_s: float, n_runs: int | None) -> dict:
     """The metrics of ``summary.json`` (module docstring)."""
-    codes = {"new": SOURCE} if baseline is None else {"baseline": baseline, "new": SOURCE}
+    codes = {name: (SOURCE, *o) for name, o in VARIANTS.items()}
+    if baseline is not None:
+        codes = {"baseline": (baseline, (), ()), **codes}
     per_round = []
     for _ in range(rounds):
         figures = {}
-        for name, src in codes.items():
-            trial = rendered_trial_timing(src, repeats=2)
-            one, two = e8_quick_sweep(1, src, n_runs), e8_quick_sweep(2, src, n_runs)
+        for name, (src, e2_overrides, e8_overrides) in codes.items():
+            trial = rendered_trial_timing(src, repeats=2, overrides=e2_overrides)
+            one, two = e8_quick_sweep(1, src, n_runs, e8_overrides), e8_quick_sweep(2, src, n_runs, e8_overrides)
             figures[name] = {
                 "rendered_trial_realtime_factor": trial["realtime_factor"],
                 "rendered_trial_warm_realtime_factor": trial["warm_realtime_factor"],
@@ -227,11 +268,16 @@ def record(baseline: Path | None, rounds: int, memory_runs: int, memory_duration
     metrics: dict = {"rounds": [{name: {k: v for k, v in r[name].items() if k != "e8_results"} for name in codes}
                                 for r in per_round], "median": median}
     if baseline is not None:
-        metrics["ratio"] = {k: median["new"][k] / median["baseline"][k] for k in keys if median["baseline"][k]}
+        metrics["ratio"] = {name: {k: median[name][k] / median["baseline"][k] for k in keys if median["baseline"][k]}
+                            for name in VARIANTS}
         last = per_round[-1]
         metrics["same_results"] = {"rendered_trial": last["new"]["rendered_trial_rows"] == last["baseline"]["rendered_trial_rows"],
                                    "e8_quick": last["new"]["e8_results"] == last["baseline"]["e8_results"]}
+        metrics["results_against_baseline"] = {
+            name: result_differences(last[name]["rendered_trial_rows"], last["baseline"]["rendered_trial_rows"],
+                                     last[name]["e8_results"], last["baseline"]["e8_results"]) for name in VARIANTS}
     metrics["memory"] = memory_over_runs(memory_runs, memory_duration_s)
+    metrics["memory_point_regions"] = memory_over_runs(memory_runs, memory_duration_s, overrides=VARIANTS["new_point_regions"][0])
     return metrics
 
 

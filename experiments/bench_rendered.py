@@ -5,8 +5,9 @@ Every figure is timed in a fresh interpreter (the start-up, the imports and the 
 what a study pays), running the code of a source tree (``PYTHONPATH``; default this one):
 
 * ``rendered_trial_realtime_factor``: simulated seconds per wall second of one whole trial of E2's
-  rendered subset (every method of ``[rendered.methods]``, ``rendered.duration_s`` each; the first
-  trial of :func:`experiments.monte_carlo.rendered_trials` at the study seed), fixed costs included:
+  rendered subset (every method of ``[rendered.methods]``, each run as long as the trial's plan and
+  settling, at least ``rendered.duration_s``, the time its results count; the first trial of
+  :func:`experiments.monte_carlo.rendered_trials` at the study seed), fixed costs included:
   the wall time of an interpreter that imports the stack, runs the trial and exits, one worker.
 * ``rendered_runs_per_hour_2_workers``: E8's quick runs (``--quick``) through the sweep engine with
   two local workers, per wall hour of the sweep;
@@ -25,7 +26,7 @@ so that all see the same machine load: this tree as the studies configure it (``
 rendering only the spheres' boxes of each region (``new_point_regions``: ``rendered.point_regions``
 and ``scene.point_regions`` set, :data:`VARIANTS`). Then it measures in this tree the resident
 memory of one worker over ``--memory-runs`` consecutive rendered runs (E2's rendered trials
-shortened to ``--memory-duration`` s a run, in one process), both ways. Writes ``summary.json``
+shortened to ``--memory-duration`` s a run at least, in one process), both ways. Writes ``summary.json``
 (``metrics``: ``rounds``, per code ``median`` of each figure and of the trial's parts, ``ratio``
 of each variant over the baseline, ``same_results`` (``new`` against the baseline),
 ``results_against_baseline`` (:func:`result_differences`), ``memory``, ``memory_point_regions``)
@@ -57,14 +58,23 @@ VARIANTS = {"new": ((), ()), "new_point_regions": (("rendered.point_regions=true
 
 # Run by a fresh interpreter on the code of PYTHONPATH: the first E2 rendered trial at the study seed,
 # ``repeats`` times (the first with every fixed cost, the later ones what a worker pays per trial once
-# warm); drawing the trial (the study's work, not the worker's) is timed apart.
+# warm); drawing the trial (the study's work, not the worker's) is timed apart. The simulated time is
+# counted from the runs' results (a run lasts the plan plus its settling time, at least
+# ``rendered.duration_s``, unless it is stopped).
 _TRIAL = """
 import json, resource, sys, time
 t0 = time.perf_counter()
 import numpy as np
 from experiments import config_path
+import experiments.monte_carlo as monte_carlo
 from experiments.monte_carlo import rendered_trial, rendered_trials
 from stereo6d.experiment import load_config, parse_assignment
+simulated = []
+def counted_run(plant, controller, settings, **kw):
+    result = run_loop(plant, controller, settings, **kw)
+    simulated.append(result.steps * settings.control_period)
+    return result
+run_loop, monte_carlo.run_loop = monte_carlo.run_loop, counted_run
 repeats, overrides = json.loads(sys.stdin.read())
 config = load_config(config_path("e2_monte_carlo"), overrides=[parse_assignment(o) for o in overrides])
 t1 = time.perf_counter()
@@ -78,7 +88,7 @@ for _ in range(repeats):
 r = config["rendered"]
 usage = resource.getrusage(resource.RUSAGE_SELF)
 print(json.dumps({"imports_s": t1 - t0, "draw_s": t_draw, "trials_s": trials_s, "cpu_s": usage.ru_utime + usage.ru_stime,
-                  "sim_s": len(r["methods"]) * float(r["duration_s"]),
+                  "sim_s": sum(simulated) / repeats,
                   "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
                   "rows": rows}))
 """
@@ -183,12 +193,20 @@ def rendered_runs_per_hour_2_workers_point_regions() -> float:
 
 
 # One interpreter, ``n_runs`` consecutive rendered runs on its reused plant: E2's rendered trials
-# shortened to ``duration_s`` each, every method a run, trial after trial; the resident set after each.
+# shortened to ``duration_s`` each at least, every method a run, trial after trial; the resident set and the
+# simulated time after each.
 _MEMORY = """
 import json, os, sys
 import numpy as np
 from experiments import config_path
+import experiments.monte_carlo as monte_carlo
 from experiments.monte_carlo import rendered_trial, rendered_trials
+simulated = []
+def counted_run(plant, controller, settings, **kw):
+    result = run_loop(plant, controller, settings, **kw)
+    simulated.append(result.steps * settings.control_period)
+    return result
+run_loop, monte_carlo.run_loop = monte_carlo.run_loop, counted_run
 from stereo6d.experiment import load_config, parse_assignment
 n_runs, duration_s, extra = json.loads(sys.stdin.read())
 overrides = [f"rendered.duration_s={duration_s}", f"rendered.n_trials={max(1, -(-n_runs // 4))}", *extra]
@@ -201,22 +219,23 @@ for trial in rendered_trials(config, np.random.default_rng(config["experiment"][
             rendered_trial({**config, "rendered": {**config["rendered"], "methods": {name: m}}}, trial, np.random.default_rng(0))
             with open("/proc/self/statm") as f:
                 rss.append(int(f.read().split()[1]) * page_mb)
-print(json.dumps(rss))
+print(json.dumps([rss, simulated]))
 """
 
 
 def memory_over_runs(n_runs: int, duration_s: float, src: Path = SOURCE, overrides: tuple[str, ...] = ()) -> dict:
     """Resident memory of one fresh interpreter on ``src`` over ``n_runs`` consecutive rendered runs
     on its reused plant: E2's rendered trials (every method a run; E2's config with ``overrides``)
-    shortened to ``duration_s`` [s] each, trial after trial. Returns ``runs``, ``duration_s``, ``rss_mb`` after each run [MB]
-    (``/proc/self/statm``), its first and last values and ``growth_mb_per_100_runs`` (least-squares
-    slope over the second half)."""
+    shortened to ``duration_s`` [s] each at least (a run lasts its trial's plan and settling), trial
+    after trial. Returns ``runs``, ``duration_s``, ``sim_s_per_run`` (the mean simulated time of a run
+    [s]), ``rss_mb`` after each run [MB] (``/proc/self/statm``), its first and last values and
+    ``growth_mb_per_100_runs`` (least-squares slope over the second half)."""
     import numpy as np
 
-    rss, _ = _child(_MEMORY, [int(n_runs), float(duration_s), list(overrides)], src)
+    (rss, simulated), _ = _child(_MEMORY, [int(n_runs), float(duration_s), list(overrides)], src)
     half = np.arange(len(rss) // 2, len(rss))
     slope = float(np.polyfit(half, np.array(rss)[half], 1)[0]) if len(half) > 1 else 0.0
-    return {"runs": len(rss), "duration_s": duration_s, "rss_mb": rss, "rss_first_mb": rss[0], "rss_last_mb": rss[-1],
+    return {"runs": len(rss), "duration_s": duration_s, "sim_s_per_run": float(np.mean(simulated)), "rss_mb": rss, "rss_first_mb": rss[0], "rss_last_mb": rss[-1],
             "growth_mb_per_100_runs": 100.0 * slope}
 
 
@@ -247,6 +266,7 @@ def record(baseline: Path | None, rounds: int, memory_runs: int, memory_duration
             one, two = e8_quick_sweep(1, src, n_runs, e8_overrides), e8_quick_sweep(2, src, n_runs, e8_overrides)
             figures[name] = {
                 "rendered_trial_realtime_factor": trial["realtime_factor"],
+                "rendered_trial_sim_s": trial["sim_s"],
                 "rendered_trial_warm_realtime_factor": trial["warm_realtime_factor"],
                 "rendered_trial_wall_s": trial["wall_s"] - sum(trial["trials_s"][1:]),
                 "rendered_trial_imports_s": trial["imports_s"],
@@ -289,7 +309,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rounds", type=int, default=2, help="alternations of the two codes (default 2)")
     p.add_argument("--e8-runs", type=int, help="the first N of E8's quick runs (default all)")
     p.add_argument("--memory-runs", type=int, default=200, help="consecutive runs of the memory figure (default 200)")
-    p.add_argument("--memory-duration", type=float, default=0.5, help="simulated seconds of each of them (default 0.5)")
+    p.add_argument("--memory-duration", type=float, default=0.5,
+                   help="rendered.duration_s of each of them (default 0.5; a run lasts its plan and settling at least)")
     args = p.parse_args(argv)
     if args.rounds < 1 or args.memory_runs < 2 or not args.memory_duration > 0 or (args.e8_runs is not None and args.e8_runs < 1):
         p.error("--rounds must be >= 1, --memory-runs >= 2, --memory-duration > 0 and --e8-runs >= 1")

@@ -407,6 +407,7 @@ class World:
             self._visuals[name] = (sorted((body, v[1], list(v[7])) for v in c.getVisualShapeData(body) if v[1] >= 0)
                                    if isinstance(design, MarkerDesign) else [])
         self._shown = {group: [True] * len(shapes) for group, shapes in self._visuals.items()}
+        self._change_visual = c.changeVisualShape  # made once: the client makes the call anew at each attribute look-up
         self._step = self.physics.stepSimulation
         self._closed = False
 
@@ -466,7 +467,7 @@ class World:
         for k, want in enumerate([True] * len(now) if shown is None else shown):
             if want != now[k]:
                 body, link, rgba = self._visuals[group][k]
-                self.client.changeVisualShape(body, link, rgbaColor=rgba if want else [*rgba[:3], 0.0])
+                self._change_visual(body, link, rgbaColor=rgba if want else [*rgba[:3], 0.0])
                 now[k] = want
 
     def T_b_ee(self) -> np.ndarray:

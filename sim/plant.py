@@ -14,7 +14,10 @@ plant protocol (:class:`stereo6d.plants.Plant`).
   markers' current projections (grown by the sphere's image radius and a margin), through
   off-centre projections whose pixels are exactly those of the full camera (tested), and the
   detected centroids are offset back to full-image pixels. This changes cost, not pixels: the
-  scene holds no other marker colour, and a region grows to hold each whole sphere.
+  scene holds no other marker colour, and a region grows to hold each whole sphere. Each region is
+  rendered without the arm's links and the spheres that cannot change its detections
+  (``_culling``); with ``vision.point_regions`` only boxes around the spheres are
+  (:class:`VisionSettings`).
 * Kept from frame to frame (exactly what computing them again gives): what depends only on poses
   that are the same read-only arrays as before (a static rig: ``RigSchedule`` at rest; a static
   target: ``StaticTarget``), i.e. the view matrices and the target's projections and regions, and
@@ -117,10 +120,12 @@ class VisionSettings:
         pixels and those within its coverage reach of them (:mod:`stereo6d.detection`), all inside
         the boxes, so what changes is cost, and the renderer's rounding: a box's pixels are those of
         the whole region but for about one pixel in a hundred boxes, one grey level off (off-centre
-        projections of other sizes round TinyRenderer's arithmetic differently). Measured over the
-        frames of an E2 trial (1 sample) and of E8 runs (2 x 2): the same detections bit for bit at
-        1 sample, within 2e-4 px at 2 x 2; rendering 1.7x and 3.5x cheaper. Off by default: the
-        studies' committed results were rendered whole.
+        projections of other sizes round TinyRenderer's arithmetic differently), and a link behind
+        a box's spheres (their own depths, not the whole marker's) is left out of it. Measured over
+        the frames of an E2 trial (1 sample) and of E8 runs (2 x 2): at 1 sample 3,518 of 3,520 views
+        detected bit for bit (the others within 0.04 px: one edge pixel), at 2 x 2 1,116 of 1,320
+        (the others within 4e-4 px); ``observe()`` 1.6x and 3.5x cheaper (CPU, alternated frame by
+        frame). Off by default: the studies' committed results were rendered whole.
     """
 
     use_roi: bool = True

@@ -28,6 +28,17 @@ area: with ``supersampling = s`` a region is rendered at ``s x s`` samples per p
 :func:`supersampled_camera`) and each block averaged (``cv2.INTER_AREA``), giving the camera's own
 pixels with anti-aliased edges whose grey levels carry the sub-pixel position (detect them with
 ``DetectorSettings(centroid="coverage")``). The cost grows with the samples.
+
+Cost of a call, measured (CPU per call on the plant's scene, configurations alternated in one
+process): about 7 us, plus 13 ns per sample of the region (its buffers cleared, flipped and
+copied), plus 0.12 us per triangle of every shape drawn, wherever it falls (its vertices are
+transformed: the low-poly arm's 2,400 triangles cost 0.3 ms a call), plus 100-230 ns per sample
+that a drawn triangle covers (rasterised and shaded; more for small triangles). So it is mostly
+pixels: over the frames of an E2 trial (one sample) a region cost 1.6 ms, of which the buffers
+0.1 ms, the markers 0.9 ms (their boards, a quad behind the spheres, fill most of a region) and the
+arm's links left in it 0.6 ms; over E8 runs (2 x 2 samples, a 16 cm target) 9.0 ms: 0.9, 5.3, 2.9.
+Hence :func:`render_parts` (only boxes around the spheres, what the detector reads) and leaving out
+of each region the shapes that cannot reach it (:meth:`sim.plant.PyBulletPlant.observe`).
 """
 
 from __future__ import annotations

@@ -87,15 +87,22 @@ def _rendered(rows: list[dict], rendered: dict, out_dir: Path) -> list[Path]:
 
     by = {(r["id"], r["method"]): r for r in rows}
     ids = sorted({r["id"] for r in rows})
-    if not all((i, m) in by for i in ids for m in ("6d", "pbvs")):
-        return written
+    # each 6D law against PBVS; the file name of the velocity-level law's figure is kept
+    for method, name in (("6d", "rendered_6d_vs_pbvs"), ("6d-smc", "rendered_6d_smc_vs_pbvs")):
+        if all((i, m) in by for i in ids for m in (method, "pbvs")):
+            written += _versus_pbvs(plt, by, ids, method, rendered["thresholds"], out_dir / name)
+    return written
+
+
+def _versus_pbvs(plt, by: dict, ids: list[str], method: str, th: dict, path: Path) -> list[Path]:
+    """``method`` against PBVS trial by trial: final position and rotation errors on log scales,
+    the success thresholds drawn, each trial coloured by its start rotation."""
     fig, axes = plt.subplots(1, 2, figsize=(9.0, 4.2), layout="constrained")
-    th = rendered["thresholds"]
     for ax, key, scale, limit, unit in ((axes[0], "final_position_error_m", 1e3, 1e3 * th["position_m"], "mm"),
                                         (axes[1], "final_rotation_error_deg", 1.0, th["rotation_deg"], "deg")):
-        a = np.array([scale * by[i, "6d"][key] for i in ids])
+        a = np.array([scale * by[i, method][key] for i in ids])
         b = np.array([scale * by[i, "pbvs"][key] for i in ids])
-        angle = np.array([by[i, "6d"]["angle_deg"] for i in ids])
+        angle = np.array([by[i, method]["angle_deg"] for i in ids])
         floor = 1e-3 * limit
         sc = ax.scatter(np.maximum(a, floor), np.maximum(b, floor), c=angle, cmap="viridis", vmin=0, vmax=180, s=14)
         lo, hi = floor, max(np.nanmax(a), np.nanmax(b), limit) * 2
@@ -104,13 +111,13 @@ def _rendered(rows: list[dict], rendered: dict, out_dir: Path) -> list[Path]:
         ax.axhline(limit, color="r", lw=0.8, ls="--")
         ax.set_xscale("log")
         ax.set_yscale("log")
-        ax.set_xlabel(f"6d: final error [{unit}]")
+        ax.set_xlabel(f"{method}: final error [{unit}]")
         ax.set_ylabel(f"pbvs: final error [{unit}]")
-        n_6d_only = int(np.sum((a < limit) & (b >= limit)))
+        n_only = int(np.sum((a < limit) & (b >= limit)))
         n_pbvs_only = int(np.sum((b < limit) & (a >= limit)))
-        ax.set_title(f"{key.split('_')[1]}: below threshold 6d only {n_6d_only}, pbvs only {n_pbvs_only}", fontsize=9)
+        ax.set_title(f"{key.split('_')[1]}: below threshold {method} only {n_only}, pbvs only {n_pbvs_only}", fontsize=9)
     fig.colorbar(sc, ax=axes, label="start rotation [deg]")
-    written += save(fig, out_dir / "rendered_6d_vs_pbvs")
+    written = save(fig, path)
     plt.close(fig)
     return written
 

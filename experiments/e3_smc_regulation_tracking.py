@@ -30,6 +30,9 @@ Metrics (``summary.json`` → ``metrics``)
                                          pose, nominal rig) against ``W_sd``: control accuracy
                                          without detection noise
 ``regulation.final_position_error_mm``, ``final_rotation_error_deg``  ground truth (marker pose)
+``regulation.steady_position_error_mm``, ``steady_rotation_error_deg``  their means over the last
+                                         ``steady_window_s`` (on rendered features the final value
+                                         is one sample of the detection noise's motion)
 ``regulation.convergence_rate_per_s``    slope of ``-log |position error|`` fitted while it falls from
                                          30 % of its start to ``rate_floor_px`` (1/s); ``..._rot_per_s``
                                          for the angles, down to ``rate_floor_deg``

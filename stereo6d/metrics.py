@@ -138,7 +138,7 @@ def convergence_rate(t: np.ndarray, e: np.ndarray, floor: float) -> float:
 def regulation_metrics(result: RunResult, steady_window_s: float, floor_px: float, floor_deg: float) -> dict[str, float]:
     """Initial, final and steady (mean over the last ``steady_window_s`` [s]) errors of a regulation
     run, measured and true (:func:`visual_error_norms`), the steady mean offsets, the ground-truth
-    final errors, the convergence rates down to ``floor_px`` and ``floor_deg``
+    final and steady errors, the convergence rates down to ``floor_px`` and ``floor_deg``
     (:func:`convergence_rate`) and the fraction of steps with a joint at its torque limit."""
     t, e_px, e_deg = visual_error_norms(result.trace)
     _, true_px, true_deg = visual_error_norms(result.trace, true=True)
@@ -159,6 +159,8 @@ def regulation_metrics(result: RunResult, steady_window_s: float, floor_px: floa
         "steady_orientation_error_deg": float(np.nanmean(e_deg[steady])),
         "final_position_error_mm": 1e3 * result.final("position_error_m"),
         "final_rotation_error_deg": result.final("rotation_error_deg"),
+        "steady_position_error_mm": 1e3 * float(np.nanmean(result.trace["position_error_m"][steady])),
+        "steady_rotation_error_deg": float(np.nanmean(result.trace["rotation_error_deg"][steady])),
         "convergence_rate_per_s": convergence_rate(t, e_px, floor_px),
         "convergence_rate_rot_per_s": convergence_rate(t, e_deg, floor_deg),
         "saturated_fraction": float(np.mean(result.trace["saturated"])),

@@ -53,7 +53,8 @@ def make_detector(settings: WorldSettings, detector: DetectorSettings) -> Marker
     (:class:`~stereo6d.fiducial.FiducialDetector`, by id)."""
     ee, target = settings.ee_marker, settings.target_marker
     if isinstance(ee, FiducialDesign):
-        return FiducialDetector(ee.dictionary, {"ee": ee.marker_id, "target": target.marker_id}, refinement=ee.refinement)
+        return FiducialDetector(ee.dictionary, {"ee": ee.marker_id, "target": target.marker_id}, refinement=ee.refinement,
+                                layout=ee.layout)
     return MarkerDetector(marker_colours(settings), detector)
 
 

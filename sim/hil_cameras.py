@@ -93,7 +93,7 @@ class ArmCameras:
         if flange_link not in links:
             raise ConfigError(f"hil cameras: expected a link named {flange_link!r} in the URDF, found {sorted(links)}")
         self.flange = links[flange_link]
-        self.marker = create_fiducial_body(c, FiducialDesign(spec.dictionary, spec.marker_id, spec.side_m, frame="aruco"))
+        self.marker = create_fiducial_body(c, FiducialDesign(spec.dictionary, spec.marker_id, spec.side_m, frame="aruco", layout=spec.layout))
 
     def T_b_marker(self, q: np.ndarray) -> np.ndarray:
         """The marker's pose (4, 4) in the base at joint positions ``q`` (n,) [rad] (PyBullet's forward

@@ -20,17 +20,21 @@ from stereo6d.visual_space import VisualSpace
 from sim.camera_process import detect_in_regions
 from sim.plant import PyBulletPlant, VisionSettings
 from sim.render import roi_around
-from sim.world import WorldSettings, fiducial_settings
+from sim.world import FIDUCIAL_MARKERS, WorldSettings, fiducial_settings
 
-SCENES = ("spheres", "fiducial", "fiducial_ecc")
+SCENES = ("spheres", *FIDUCIAL_MARKERS)
 
 
 def scene_plant(scene: str, supersampling: int) -> PyBulletPlant:
     """The default plant of ``scene`` (one of :data:`SCENES`: ``"fiducial_ecc"`` is ``"fiducial"``
-    with its corners fitted whole, :func:`stereo6d.fiducial.refine_by_ecc`) rendering
-    ``supersampling`` samples per pixel side (the spheres' centroids coverage-weighted when
-    supersampled)."""
-    world = WorldSettings() if scene == "spheres" else fiducial_settings(refinement="ecc" if scene == "fiducial_ecc" else "subpix")
+    with its corners fitted whole, :func:`stereo6d.fiducial.refine_by_ecc`; ``"fiducial_discs"`` the
+    disc boards, :mod:`stereo6d.disc_marker`) rendering ``supersampling`` samples per pixel side
+    (the spheres' centroids coverage-weighted when supersampled)."""
+    if scene == "spheres":
+        world = WorldSettings()
+    else:
+        refinement, layout = FIDUCIAL_MARKERS[scene]
+        world = fiducial_settings(refinement=refinement, layout=layout)
     detector = DetectorSettings(centroid="coverage" if supersampling > 1 else "moments")
     return PyBulletPlant(world=world, vision=VisionSettings(supersampling=supersampling, detector=detector))
 

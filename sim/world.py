@@ -15,11 +15,14 @@ clipped bounding box and culls no back faces; a body without a visual shape is d
 collision shape). The background is white, hence unsaturated.
 
 Fiducial design (:class:`FiducialDesign`): a printed ArUco / AprilTag marker, a textured square
-(TinyRenderer samples the texture of a two-triangle mesh with texture coordinates) of the marker
+(TinyRenderer samples the texture of a two-triangle mesh with texture coordinates, the nearest
+texel: 64 texels per cell by default, finer than the 4 x 4 samples per pixel at 1 m) of the marker
 with a white margin of ``margin_cells`` cells, detected with :class:`stereo6d.fiducial.FiducialDetector`
 (its corners refined by ``refinement``: the scene ``"fiducial"`` takes OpenCV's sub-pixel corners,
-``"fiducial_ecc"`` the same printed markers fitted whole, :func:`stereo6d.fiducial.refine_by_ecc`).
-Its corners in OpenCV's order are the marker's points. With ``frame = "visual"`` the frame carrying
+``"fiducial_ecc"`` the same printed markers fitted whole, :func:`stereo6d.fiducial.refine_by_ecc`,
+``"fiducial_contour"`` and ``"fiducial_apriltag"`` OpenCV's other refinements), its corners in
+OpenCV's order the marker's points; or (``layout = "discs"``, the scene ``"fiducial_discs"``) the
+disc board of :mod:`stereo6d.disc_marker`, its discs' centres the points. With ``frame = "visual"`` the frame carrying
 it is the visual frame its corners define (method.md §2: its z into the printed face, which looks
 along -z), as for the spheres; :func:`fiducial_settings` puts such a marker on the flange (the frame
 turned by pi about y, so the face looks away from the flange like the spheres) and an
@@ -68,7 +71,8 @@ from stereo6d import se3
 from stereo6d.checks import as_array, as_transform
 from stereo6d.detection import EE_COLOURS_RGB, TARGET_COLOURS_RGB, check_palette
 from stereo6d.errors import ConfigError
-from stereo6d.fiducial import DICTIONARIES, REFINEMENTS, FiducialSpec, fiducial_points, marker_image
+from stereo6d.disc_marker import ARUCO_SIDE, BOARD_HALF_EXTENT
+from stereo6d.fiducial import DICTIONARIES, REFINEMENTS, FiducialSpec, disc_board_image, fiducial_points, marker_image
 
 from sim.robot import Arm
 
@@ -141,9 +145,13 @@ class FiducialDesign:
         The carrying frame: the corners' visual frame (the face looks along -z) or OpenCV's marker
         frame (the face looks along +z).
     texture_px_per_cell : int
-        Texture resolution.
+        Texture resolution (per cell of the ArUco marker).
     refinement : str
         How its detected corners are refined (:data:`stereo6d.fiducial.REFINEMENTS`).
+    layout : {"square", "discs"}
+        The ArUco marker whose corners are the points, or the disc board whose discs' centres are
+        (:mod:`stereo6d.disc_marker`; ``side_m`` between the centres, the board's margin instead of
+        ``margin_cells``).
     """
 
     dictionary: str = "DICT_4X4_50"
@@ -151,11 +159,12 @@ class FiducialDesign:
     side_m: float = 0.08
     margin_cells: int = 1
     frame: str = "visual"
-    texture_px_per_cell: int = 32
+    texture_px_per_cell: int = 64
     refinement: str = "subpix"
+    layout: str = "square"
 
     def __post_init__(self) -> None:
-        FiducialSpec(self.dictionary, self.marker_id, self.side_m)
+        FiducialSpec(self.dictionary, self.marker_id, self.side_m, self.layout)
         if self.refinement not in REFINEMENTS:
             raise ConfigError(f"FiducialDesign.refinement: expected one of {list(REFINEMENTS)}, got {self.refinement!r}")
         if self.frame not in FIDUCIAL_FRAMES:
@@ -179,13 +188,22 @@ class FiducialDesign:
         return fiducial_points(self.side_m) @ self.R_frame_aruco.T
 
     @property
+    def half_extent_m(self) -> float:
+        """Half the side [m] of the printed image (:meth:`texture`)."""
+        if self.layout == "discs":
+            return BOARD_HALF_EXTENT * self.side_m
+        return 0.5 * self.side_m * (self.cells + 2 * self.margin_cells) / self.cells
+
+    @property
     def reach_m(self) -> float:
-        """How far [m] the marker's image extends beyond its corners (the white margin)."""
-        return self.margin_cells * self.side_m / self.cells
+        """How far [m] the marker's image extends beyond its points (the white margin)."""
+        return self.half_extent_m - 0.5 * self.side_m
 
     def texture(self) -> np.ndarray:
-        """The printed image (n, n) uint8: the marker and its white margin."""
+        """The printed image (n, n) uint8: the marker and its white margin, or the disc board."""
         k = self.texture_px_per_cell
+        if self.layout == "discs":
+            return disc_board_image(self.dictionary, self.marker_id, k * self.cells / ARUCO_SIDE)
         image = marker_image(self.dictionary, self.marker_id, k * self.cells)
         m = k * self.margin_cells
         return cv2.copyMakeBorder(image, m, m, m, m, cv2.BORDER_CONSTANT, value=255)
@@ -221,7 +239,7 @@ def create_fiducial_body(client, design: FiducialDesign) -> int:
         texture = client.loadTexture(path)
     finally:
         os.unlink(path)
-    H = 0.5 * design.side_m * (design.cells + 2 * design.margin_cells) / design.cells
+    H = design.half_extent_m
     corners_aruco = np.array([[-H, -H, 0.0], [H, -H, 0.0], [H, H, 0.0], [-H, H, 0.0]])
     # TinyRenderer's texture rows run bottom-up: texture (s, t) = ((x + H), (y + H)) / 2H in the
     # marker frame puts the image's top-left corner at (-H, H) (tested against the analytic projection)
@@ -235,31 +253,38 @@ def create_fiducial_body(client, design: FiducialDesign) -> int:
 
 
 def fiducial_settings(ee: FiducialDesign | None = None, target: FiducialDesign | None = None, refinement: str = "subpix",
-                      **kw) -> WorldSettings:
+                      layout: str = "square", **kw) -> WorldSettings:
     """The fiducial scene (module docstring): ``ee`` on the flange (default ``DICT_4X4_50`` id 7,
     8 cm, ``frame = "visual"``), ``target`` on the target (default id 11, 8 cm, ``frame = "aruco"``),
-    the default markers' corners refined by ``refinement``, the end-effector marker frame 35 mm off
-    the flange turned by pi about y; ``kw``: the other :class:`WorldSettings` fields."""
-    ee = ee or FiducialDesign(marker_id=7, frame="visual", refinement=refinement)
-    target = target or FiducialDesign(marker_id=11, frame="aruco", refinement=refinement)
+    the default markers printed as ``layout`` with their corners refined by ``refinement``, the
+    end-effector marker frame 35 mm off the flange turned by pi about y; ``kw``: the other
+    :class:`WorldSettings` fields."""
+    ee = ee or FiducialDesign(marker_id=7, frame="visual", refinement=refinement, layout=layout)
+    target = target or FiducialDesign(marker_id=11, frame="aruco", refinement=refinement, layout=layout)
     T_flange_ee = kw.pop("T_flange_ee", se3.make_T(R_ARUCO_VISUAL, [0.0, 0.0, 0.035]))
     return WorldSettings(ee_marker=ee, target_marker=target, T_flange_ee=T_flange_ee, **kw)
 
 
-#: The scenes' marker kinds (the config key ``scene.marker``; :func:`scene_settings`).
-MARKERS = ("spheres", "fiducial", "fiducial_ecc")
+#: The scenes' marker kinds (the config key ``scene.marker``; :func:`scene_settings`): the spheres,
+#: and printed fiducials by ``(refinement, layout)`` (:class:`FiducialDesign`).
+FIDUCIAL_MARKERS = {"fiducial": ("subpix", "square"), "fiducial_ecc": ("ecc", "square"), "fiducial_contour": ("contour", "square"),
+                    "fiducial_apriltag": ("apriltag", "square"), "fiducial_discs": ("subpix", "discs")}
+MARKERS = ("spheres", *FIDUCIAL_MARKERS)
 
 
 def scene_settings(marker: str = "spheres", target_half_side_m: float = 0.04) -> WorldSettings:
     """The studies' world with ``marker`` (one of :data:`MARKERS`) markers: the colour spheres, or the
-    fiducials of :func:`fiducial_settings` (``"fiducial_ecc"``: their corners fitted whole); the target's square of half side ``target_half_side_m``
-    [m] (the spheres' centres, or half the fiducial's side); the end-effector's the default."""
+    fiducials of :func:`fiducial_settings` (``"fiducial_ecc"``: their corners fitted whole;
+    ``"fiducial_discs"``: disc boards, :mod:`stereo6d.disc_marker`); the target's square of half side
+    ``target_half_side_m`` [m] (the spheres' centres, or half the fiducial's side); the
+    end-effector's the default."""
     if marker == "spheres":
         return WorldSettings(target_marker=MarkerDesign(TARGET_COLOURS_RGB, half_side_m=target_half_side_m))
-    if marker in ("fiducial", "fiducial_ecc"):
-        refinement = "ecc" if marker == "fiducial_ecc" else "subpix"
+    if marker in FIDUCIAL_MARKERS:
+        refinement, layout = FIDUCIAL_MARKERS[marker]
         return fiducial_settings(target=FiducialDesign(marker_id=11, side_m=2.0 * target_half_side_m, frame="aruco",
-                                                       refinement=refinement), refinement=refinement)
+                                                       refinement=refinement, layout=layout),
+                                 refinement=refinement, layout=layout)
     raise ConfigError(f"scene.marker: expected one of {list(MARKERS)}, got {marker!r}")
 
 
@@ -343,9 +368,10 @@ class WorldSettings:
         if isinstance(ee, FiducialDesign) and (ee.dictionary != target.dictionary or ee.marker_id == target.marker_id):
             raise ConfigError(f"WorldSettings: expected fiducials of one dictionary with different ids, got "
                               f"{ee.dictionary}:{ee.marker_id} and {target.dictionary}:{target.marker_id}")
-        if isinstance(ee, FiducialDesign) and ee.refinement != target.refinement:  # one detector finds both
-            raise ConfigError(f"WorldSettings: expected fiducials of one corner refinement, got {ee.refinement!r} and "
-                              f"{target.refinement!r}")
+        if isinstance(ee, FiducialDesign) and (ee.refinement, ee.layout) != (target.refinement, target.layout):
+            # one detector finds both
+            raise ConfigError(f"WorldSettings: expected fiducials of one corner refinement and layout, got "
+                              f"{ee.refinement!r}, {ee.layout!r} and {target.refinement!r}, {target.layout!r}")
 
 
 class World:

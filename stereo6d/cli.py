@@ -434,7 +434,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--left", required=True, help="left images: a folder (file names in natural order), a video file, or "
                    "device:<index> (opened at the rig file's image size)")
     p.add_argument("--right", required=True, help="right images, paired with the left ones by index")
-    p.add_argument("--marker", required=True, metavar="SPEC", help="aruco:<DICTIONARY>:<id>:<side_m>, e.g. aruco:DICT_4X4_50:7:0.08")
+    p.add_argument("--marker", required=True, metavar="SPEC", help="aruco:<DICTIONARY>:<id>:<side_m> (an ArUco marker, "
+                   "side_m its black square's side) or discs:<DICTIONARY>:<id>:<side_m> (a disc board, side_m between its discs' centres; "
+                   "stereo6d.fiducial.disc_board_image), e.g. discs:DICT_4X4_50:7:0.08")
     p.add_argument("--out", metavar="CSV", help="CSV file, each row written as measured (default: standard output); columns "
                    "frame, visible, x_s, y_s, z_s, alpha_s, beta_s, gamma_s, cos_beta_s")
     p.add_argument("--record", metavar="FILE.rrd", help="also write a rerun recording (needs the [viz] extra): both images, "

@@ -51,6 +51,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from stereo6d.disc_marker import board_image, disc_centres
 from stereo6d.errors import ConfigError, ShapeError
 from stereo6d.plants import View
 
@@ -74,7 +75,11 @@ ECC_MAX_SHIFT_PX = 1.5
 CORNER_MIN_ACCURACY_PX = 1e-3
 CORNER_MAX_ITERATIONS = 100
 
-_SPEC = re.compile(r"^aruco:([A-Za-z0-9_]+):([0-9]+):(.+)$")
+#: What is printed (:class:`FiducialSpec`): ``"square"``, the ArUco marker whose corners are the
+#: points; ``"discs"``, the disc board of :mod:`stereo6d.disc_marker` whose discs' centres are.
+LAYOUTS = {"aruco": "square", "discs": "discs"}
+
+_SPEC = re.compile(r"^(aruco|discs):([A-Za-z0-9_]+):([0-9]+):(.+)$")
 
 
 def dictionary_size(name: str) -> int:
@@ -96,7 +101,7 @@ def fiducial_points(side_m: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class FiducialSpec:
-    """One printed marker: dictionary, id and side length.
+    """One printed marker: dictionary, id, side length and layout.
 
     Attributes
     ----------
@@ -105,22 +110,30 @@ class FiducialSpec:
     marker_id : int
         In ``[0, dictionary_size(dictionary))``.
     side_m : float, m
-        Side of the black square (the corners' square).
+        Side of the points' square: the black square (``"square"``) or the discs' centres
+        (``"discs"``).
+    layout : {"square", "discs"}
+        A value of :data:`LAYOUTS`.
     """
 
     dictionary: str
     marker_id: int
     side_m: float
+    layout: str = "square"
 
     def __post_init__(self) -> None:
         n = dictionary_size(self.dictionary)
         if not (isinstance(self.marker_id, int) and 0 <= self.marker_id < n):
             raise ConfigError(f"marker id: expected an integer in [0, {n}) for {self.dictionary}, got {self.marker_id!r}")
         fiducial_points(self.side_m)
+        if self.layout not in LAYOUTS.values():
+            raise ConfigError(f"marker layout: expected one of {list(LAYOUTS.values())}, got {self.layout!r}")
 
     @classmethod
     def parse(cls, text: str) -> "FiducialSpec":
-        """A spec from ``aruco:<DICTIONARY>:<id>:<side_m>``, e.g. ``aruco:DICT_4X4_50:7:0.08``.
+        """A spec from ``aruco:<DICTIONARY>:<id>:<side_m>`` (the ArUco marker, ``side_m`` its black
+        square's side), e.g. ``aruco:DICT_4X4_50:7:0.08``, or ``discs:<DICTIONARY>:<id>:<side_m>``
+        (the disc board, ``side_m`` between the discs' centres), e.g. ``discs:DICT_4X4_50:7:0.08``.
 
         Raises
         ------
@@ -130,21 +143,24 @@ class FiducialSpec:
         """
         m = _SPEC.match(str(text).strip())
         if m is None:
-            raise ConfigError(f"--marker: expected aruco:<DICTIONARY>:<id>:<side_m> (e.g. aruco:DICT_4X4_50:7:0.08), got {text!r}")
-        dictionary, marker_id, side = m.groups()
+            raise ConfigError("--marker: expected aruco:<DICTIONARY>:<id>:<side_m> or discs:<DICTIONARY>:<id>:<side_m> "
+                              f"(e.g. aruco:DICT_4X4_50:7:0.08), got {text!r}")
+        kind, dictionary, marker_id, side = m.groups()
         try:
             side_m = float(side)
         except ValueError:
             raise ConfigError(f"--marker: expected a side length in metres after the id, got {side!r}") from None
-        return cls(dictionary, int(marker_id), side_m)
+        return cls(dictionary, int(marker_id), side_m, LAYOUTS[kind])
 
     @property
     def P_marker(self) -> np.ndarray:
-        """Corners (4, 3) [m] in the marker frame (:func:`fiducial_points`)."""
+        """The points (4, 3) [m] in the marker frame (:func:`fiducial_points`: the square's corners or
+        the discs' centres)."""
         return fiducial_points(self.side_m)
 
     def __str__(self) -> str:
-        return f"aruco:{self.dictionary}:{self.marker_id}:{self.side_m:g}"
+        kind = next(k for k, v in LAYOUTS.items() if v == self.layout)
+        return f"{kind}:{self.dictionary}:{self.marker_id}:{self.side_m:g}"
 
 
 class FiducialDetector:
@@ -159,17 +175,23 @@ class FiducialDetector:
     markers : mapping name -> int
         The ids looked for, by name (e.g. ``{"ee": 7, "target": 11}``).
     refinement : {"subpix", "contour", "apriltag", "none", "ecc"}
+        Of the ArUco marker's corners (with ``layout = "discs"``, the seed of the discs' windows).
+    layout : {"square", "discs"}
+        What is printed (:data:`LAYOUTS`): the points are the ArUco marker's corners, or the
+        centres of the discs of its board (:func:`stereo6d.disc_marker.disc_centres`).
     border_margin_px : float, px
         Least distance of every corner from the image border (module docstring).
     max_edge_offset_px : float, px
         Largest distance of a side's step from the line through its corners (module docstring).
     """
 
-    def __init__(self, dictionary: str, markers: Mapping[str, int], *, refinement: str = "subpix",
+    def __init__(self, dictionary: str, markers: Mapping[str, int], *, refinement: str = "subpix", layout: str = "square",
                  border_margin_px: float = 2.0, max_edge_offset_px: float = 1.5):
         n = dictionary_size(dictionary)
         if refinement not in REFINEMENTS:
             raise ConfigError(f"corner refinement: expected one of {list(REFINEMENTS)}, got {refinement!r}")
+        if layout not in LAYOUTS.values():
+            raise ConfigError(f"marker layout: expected one of {list(LAYOUTS.values())}, got {layout!r}")
         ids = list(markers.values())
         bad = [i for i in ids if not (isinstance(i, (int, np.integer)) and 0 <= i < n)]
         if bad or len(set(ids)) != len(ids):
@@ -189,6 +211,7 @@ class FiducialDetector:
         params.cornerRefinementMaxIterations = CORNER_MAX_ITERATIONS
         self._detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(DICTIONARIES[dictionary]), params)
         self.refinement = refinement
+        self.layout = layout
         self._templates = {name: marker_template(dictionary, i) for name, i in self.ids.items()} if refinement == "ecc" else {}
 
     def detect(self, image: np.ndarray, offset_uv: tuple[int, int] = (0, 0),
@@ -207,7 +230,7 @@ class FiducialDetector:
         Returns
         -------
         dict name -> View
-            ``uv`` (4, 2) [px] the corners in OpenCV's order in full-image pixels, NaN where not
+            ``uv`` (4, 2) [px] the points (corners or discs' centres) in OpenCV's order in full-image pixels, NaN where not
             visible; ``visible`` (4,) bool, all or none (module docstring).
         """
         grey = _grey(image)
@@ -227,13 +250,16 @@ class FiducialDetector:
             uv = hits[0] if len(hits) == 1 else None
             if uv is not None and not (np.all(uv >= m) and np.all(uv[:, 0] <= w - 1 - m) and np.all(uv[:, 1] <= h - 1 - m)):
                 uv = None
-            if uv is not None and not np.all(np.abs(edge_offsets(grey, uv, self._cells)) <= self.max_edge_offset_px):
+            # a disc board's points are its discs', with tests of their own (stereo6d.disc_marker)
+            if uv is not None and self.layout == "square" and not np.all(np.abs(edge_offsets(grey, uv, self._cells)) <= self.max_edge_offset_px):
                 uv = None
+            if uv is not None and self.refinement == "ecc":
+                uv = refine_by_ecc(grey, uv, self._templates[name])
+            if uv is not None and self.layout == "discs":
+                uv = disc_centres(grey, uv, self._cells)
             if uv is None:
                 out[name] = View(np.full((4, 2), np.nan), np.zeros(4, bool))
                 continue
-            if self.refinement == "ecc":
-                uv = refine_by_ecc(grey, uv, self._templates[name])
             out[name] = View(uv + np.asarray(offset_uv, float), np.ones(4, bool))
         return out
 
@@ -326,3 +352,12 @@ def marker_image(dictionary: str, marker_id: int, side_px: int, border_bits: int
     spec = FiducialSpec(dictionary, int(marker_id), 1.0)
     d = cv2.aruco.getPredefinedDictionary(DICTIONARIES[spec.dictionary])
     return cv2.aruco.generateImageMarker(d, spec.marker_id, int(side_px), borderBits=int(border_bits))
+
+
+def disc_board_image(dictionary: str, marker_id: int, side_px: float) -> np.ndarray:
+    """The printable disc board (n, n) uint8 of marker ``marker_id`` of ``dictionary`` with its discs'
+    centres ``side_px`` [px] apart (:func:`stereo6d.disc_marker.board_image`; ``n`` is 1.5 times
+    ``side_px``): print it whole, and measure the distance between two neighbouring discs' centres."""
+    spec = FiducialSpec(dictionary, int(marker_id), 1.0)
+    cells = int(cv2.aruco.getPredefinedDictionary(DICTIONARIES[dictionary]).markerSize) + 2
+    return board_image(marker_image(dictionary, spec.marker_id, cells), side_px)  # one pixel per cell, resized

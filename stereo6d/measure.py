@@ -4,7 +4,8 @@ Per frame pair: the marker (:class:`stereo6d.fiducial.FiducialDetector`, by id) 
 its corners undistorted with the nominal lens distortion (``cv2.undistortPoints``,
 :meth:`stereo6d.rig_file.CalibratedRig.undistort`); ``W_s`` of the four corners with the nominal rig
 (:class:`stereo6d.visual_space.VisualSpace`, the virtual frame at the left camera, ``rho = f/B``).
-With the whole-marker fit (``refinement="ecc"``) a distorted image is undistorted first
+With the whole-marker fit (``refinement="ecc"``) or a disc board (``layout="discs"``, whose discs'
+windows and perspective offsets come from a homography) a distorted image is undistorted first
 (``cv2.remap``) and the marker detected in the pinhole image, since a homography holds there only:
 on the distorted test images of tests/test_measure.py (k1 = -0.3 at 640x480, f = 800 px) the mean
 ``z_s`` error was 0.056 px this way, 0.93 px fitted in the measured images and 1.16 px with the
@@ -92,9 +93,10 @@ class StereoMeasurer:
         self.calibration = calibration
         self.spec = spec
         self.space = VisualSpace(calibration.rig)
-        self.detector = FiducialDetector(spec.dictionary, {"marker": spec.marker_id}, refinement=refinement)
-        # the whole-marker fit in the pinhole images (module docstring)
-        self._maps = [calibration.undistortion_maps(k) if refinement == "ecc" else None for k in (0, 1)]
+        self.detector = FiducialDetector(spec.dictionary, {"marker": spec.marker_id}, refinement=refinement, layout=spec.layout)
+        # the whole-marker fit and the discs' windows in the pinhole images (module docstring)
+        fitted = refinement == "ecc" or spec.layout == "discs"
+        self._maps = [calibration.undistortion_maps(k) if fitted else None for k in (0, 1)]
 
     def measure_pair(self, frame: int, left: np.ndarray, right: np.ndarray, names: tuple[str, str] = ("left", "right")
                      ) -> FrameMeasurement:

@@ -36,7 +36,9 @@ def _source_args(p: argparse.ArgumentParser, hil: bool) -> None:
     extra = "; 'hil': rendered from the arm's measured joints (the simulator's hardware-in-the-loop cameras)" if hil else ""
     p.add_argument("--left", required=True, help=f"left images: a folder, a video file or device:<index>{extra}")
     p.add_argument("--right", required=True, help=f"right images, paired with the left ones{extra}")
-    p.add_argument("--marker", required=True, metavar="SPEC", help="aruco:<DICTIONARY>:<id>:<side_m>, e.g. aruco:DICT_4X4_50:7:0.08")
+    p.add_argument("--marker", required=True, metavar="SPEC", help="aruco:<DICTIONARY>:<id>:<side_m> (an ArUco marker, "
+                   "side_m its black square's side) or discs:<DICTIONARY>:<id>:<side_m> (a disc board, side_m between its discs' centres; "
+                   "stereo6d.fiducial.disc_board_image), e.g. discs:DICT_4X4_50:7:0.08")
 
 
 def add_teach_arguments(p: argparse.ArgumentParser) -> None:

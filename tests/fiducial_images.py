@@ -1,5 +1,6 @@
-"""Synthetic camera images of a printed fiducial (an exact plane-to-image homography, supersampled
-and area-averaged like a sensor), for the fiducial and ``stereo6d measure`` tests."""
+"""Synthetic camera images of a printed fiducial, the ArUco marker or the disc board (an exact
+plane-to-image homography, supersampled and area-averaged like a sensor), for the fiducial and
+``stereo6d measure`` tests."""
 
 from __future__ import annotations
 
@@ -8,16 +9,23 @@ import numpy as np
 
 from stereo6d import se3
 from stereo6d.camera import PinholeCamera
-from stereo6d.fiducial import FiducialSpec, marker_image
+from stereo6d.disc_marker import BOARD_HALF_EXTENT
+from stereo6d.fiducial import FiducialSpec, disc_board_image, marker_image
 
-MARKER_PX = 240  # resolution of the printed marker image
+MARKER_PX = 240  # resolution of the printed marker image (the black square; the disc board's side)
 
 
-def _plane_to_pixels(camera: PinholeCamera, T_c_m: np.ndarray, spec: FiducialSpec, s: int) -> np.ndarray:
-    """Homography (3, 3) from marker-image pixels (centres at integers; the square spans
-    [-0.5, MARKER_PX - 0.5]) to the pixels of ``camera`` supersampled ``s`` times."""
-    h = 0.5 * spec.side_m
-    k = spec.side_m / MARKER_PX
+def printed_image(spec: FiducialSpec) -> tuple[np.ndarray, float]:
+    """The printed image (n, n) uint8 of ``spec`` and the half side [m] it spans on the plane."""
+    if spec.layout == "discs":
+        return disc_board_image(spec.dictionary, spec.marker_id, MARKER_PX), BOARD_HALF_EXTENT * spec.side_m
+    return marker_image(spec.dictionary, spec.marker_id, MARKER_PX), 0.5 * spec.side_m
+
+
+def _plane_to_pixels(camera: PinholeCamera, T_c_m: np.ndarray, image: np.ndarray, h: float, s: int) -> np.ndarray:
+    """Homography (3, 3) from the pixels of the printed ``image`` (centres at integers; it spans
+    ``[-h, h]`` [m] of the marker plane) to the pixels of ``camera`` supersampled ``s`` times."""
+    k = 2.0 * h / image.shape[0]
     A = np.array([[k, 0.0, -h + 0.5 * k], [0.0, -k, h - 0.5 * k], [0.0, 0.0, 1.0]])  # marker px -> (X, Y, 1) [m]
     K = np.array([[camera.fx * s, 0.0, (camera.cx + 0.5) * s - 0.5], [0.0, camera.fy * s, (camera.cy + 0.5) * s - 0.5],
                   [0.0, 0.0, 1.0]])
@@ -29,8 +37,8 @@ def render_marker(camera: PinholeCamera, T_c_m: np.ndarray, spec: FiducialSpec, 
     """RGB image (H, W, 3) uint8 of the marker at ``T_c_m`` (4, 4) [m] on a plane of ``background``
     grey, through ``camera``, with lens distortion ``D`` (OpenCV's model) when given."""
     s = supersampling
-    marker = marker_image(spec.dictionary, spec.marker_id, MARKER_PX)
-    H = _plane_to_pixels(camera, T_c_m, spec, s)
+    marker, h = printed_image(spec)
+    H = _plane_to_pixels(camera, T_c_m, marker, h, s)
     size = (camera.width * s, camera.height * s)
     grey = cv2.warpPerspective(marker, H, size, flags=cv2.INTER_LINEAR, borderValue=background)
     grey = cv2.resize(grey, (camera.width, camera.height), interpolation=cv2.INTER_AREA)

@@ -35,13 +35,13 @@ def _poses(n, seed=0):
     return [random_marker_pose(rng, (0.6, 0.8), lateral=0.08) for _ in range(n)]
 
 
-def _write_pair(root, poses, D_left=None, suffix=".png", hide=()):
-    """Left and right image folders of the marker at ``poses`` (T_cl_m); frames in ``hide`` show no
-    marker in the right image."""
+def _write_pair(root, poses, D_left=None, suffix=".png", hide=(), spec=SPEC):
+    """Left and right image folders of the marker ``spec`` at ``poses`` (T_cl_m); frames in ``hide``
+    show no marker in the right image."""
     left, right = root / "left", root / "right"
     left.mkdir(parents=True), right.mkdir(parents=True)
     for k, T_cl_m in enumerate(poses):
-        imgs = [render_marker(RIG.left, T_cl_m, SPEC, D=D_left), render_marker(RIG.right, RIG.T_cr_cl @ T_cl_m, SPEC)]
+        imgs = [render_marker(RIG.left, T_cl_m, spec, D=D_left), render_marker(RIG.right, RIG.T_cr_cl @ T_cl_m, spec)]
         if k in hide:
             imgs[1][:] = 255
         for folder, img in zip((left, right), imgs):
@@ -49,8 +49,8 @@ def _write_pair(root, poses, D_left=None, suffix=".png", hide=()):
     return left, right
 
 
-def _exact_W(T_cl_m):
-    P_cl = se3.transform_points(T_cl_m, SPEC.P_marker)
+def _exact_W(T_cl_m, spec=SPEC):
+    P_cl = se3.transform_points(T_cl_m, spec.P_marker)
     return VisualSpace(RIG).pose(*RIG.project(P_cl))
 
 
@@ -114,6 +114,23 @@ def test_measure_with_the_whole_marker_fit(tmp_path, capsys, D_left):
     assert main(["measure", "--rig", str(tmp_path / "rig.yml"), "--left", str(left), "--right", str(right),
                  "--marker", str(SPEC), "--corners", "sharp"]) == 2
     assert "corner refinement: expected one of" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("D_left", [None, D_LEFT])
+def test_measure_a_disc_board(tmp_path, D_left):
+    """``--marker discs:...``: the discs' centres, found in the undistorted images; measured mean
+    |z_s| error 0.0053 px (the square marker's corners 0.85 px, fitted whole 0.019 px: above), and
+    with the left lens distorted 0.058 px (0.056 px fitted whole)."""
+    spec = FiducialSpec("DICT_4X4_50", 7, 0.08, "discs")
+    poses = _poses(6, seed=2)
+    left, right = _write_pair(tmp_path, poses, D_left=D_left, spec=spec)
+    write_opencv_rig(tmp_path / "rig.yml", RIG, D_left=D_left)
+    out = tmp_path / "w.csv"
+    assert main(["measure", "--rig", str(tmp_path / "rig.yml"), "--left", str(left), "--right", str(right),
+                 "--marker", str(spec), "--out", str(out)]) == 0
+    rows = _read_csv(out)[1]
+    dW = np.array([[r[c] for c in COLUMNS[2:8]] - _exact_W(T, spec) for r, T in zip(rows, poses)])
+    assert np.abs(dW[:, 2]).mean() < (0.02 if D_left is None else 0.15) and np.all(np.abs(dW[:, 3:]) < np.radians(0.1))
 
 
 def test_measure_video_files_and_a_json_rig(tmp_path):

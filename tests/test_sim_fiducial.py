@@ -17,19 +17,21 @@ from stereo6d.visual_space import VisualSpace, visual_orientation
 pytestmark = pytest.mark.sim
 
 
-def _plant(command_kind=CommandKind.JOINT_TORQUE, supersampling=1, refinement="subpix"):
+def _plant(command_kind=CommandKind.JOINT_TORQUE, supersampling=1, refinement="subpix", layout="square"):
     from sim.plant import PyBulletPlant, VisionSettings
     from sim.world import fiducial_settings
 
-    return PyBulletPlant(command_kind, world=fiducial_settings(refinement=refinement), vision=VisionSettings(supersampling=supersampling))
+    return PyBulletPlant(command_kind, world=fiducial_settings(refinement=refinement, layout=layout),
+                         vision=VisionSettings(supersampling=supersampling))
 
 
 # measured (python -m sim.marker_accuracy, 100 poses): RMS / max 0.46 / 1.34 px (subpix, 1 sample),
 # 0.22 / 0.40 (subpix, 4 x 4), 0.09 / 0.47 (ecc, 1), 0.03 / 0.09 (ecc, 4 x 4)
-@pytest.mark.parametrize("supersampling, refinement, tol_px", [(1, "subpix", 1.0), (2, "subpix", 0.5), (1, "ecc", 0.6),
-                                                               (4, "ecc", 0.15)])
-def test_detected_corners_match_the_projection_of_the_model(supersampling, refinement, tol_px):
-    with _plant(supersampling=supersampling, refinement=refinement) as plant:
+@pytest.mark.parametrize("supersampling, refinement, layout, tol_px", [
+    (1, "subpix", "square", 1.0), (2, "subpix", "square", 0.5), (1, "ecc", "square", 0.6), (4, "ecc", "square", 0.15),
+    (1, "subpix", "discs", 0.4), (4, "subpix", "discs", 0.05)])
+def test_detected_corners_match_the_projection_of_the_model(supersampling, refinement, layout, tol_px):
+    with _plant(supersampling=supersampling, refinement=refinement, layout=layout) as plant:
         obs, exact = plant.observe(), plant.features_at(plant.true_pose())
         for views, exact_views in ((obs.views, exact.views), (obs.target_views, exact.target_views)):
             for v, e in zip(views, exact_views):
@@ -44,8 +46,9 @@ def test_the_end_effector_frame_is_the_corners_visual_frame():
     assert np.allclose(visual_orientation(target.P_marker), se3.exp_so3([0.0, np.pi, 0.0]), atol=1e-12)
 
 
-def test_a_marker_with_a_corner_covered_is_not_visible():
-    with _plant() as plant:
+@pytest.mark.parametrize("layout", ["square", "discs"])
+def test_a_marker_with_a_corner_covered_is_not_visible(layout):
+    with _plant(layout=layout) as plant:
         T = plant.true_pose()
         corner_b = se3.transform_points(T, plant.P_ee[2:3])[0]
         toward_rig = plant.T_b_cl[:3, 3] - corner_b
@@ -102,8 +105,16 @@ def test_scene_settings_choose_the_marker():
     assert np.allclose(np.abs(fiducial.target_marker.P_marker), np.abs(spheres.target_marker.P_marker))
     with pytest.raises(ConfigError, match="scene.marker: expected one of"):
         scene_settings("checkerboard")
-    with pytest.raises(ConfigError, match="expected fiducials of one corner refinement, got 'ecc' and 'subpix'"):
+    discs = scene_settings("fiducial_discs", 0.08)
+    assert discs.ee_marker.layout == discs.target_marker.layout == "discs" and fiducial.ee_marker.layout == "square"
+    assert np.allclose(discs.ee_marker.P_marker, spheres.ee_marker.P_marker) and discs.target_marker.side_m == 0.16
+    # the board's margin reaches past the discs' windows
+    assert discs.ee_marker.reach_m == pytest.approx(0.02) and fiducial.ee_marker.reach_m == pytest.approx(0.08 / 6)
+    with pytest.raises(ConfigError, match="expected fiducials of one corner refinement and layout, got 'ecc', 'square' and "
+                                          "'subpix', 'square'"):
         fiducial_settings(ee=FiducialDesign(marker_id=7, refinement="ecc"))
+    with pytest.raises(ConfigError, match="layout"):
+        FiducialDesign(layout="dots")
     with pytest.raises(ConfigError, match="FiducialDesign.refinement: expected one of"):
         FiducialDesign(refinement="sharp")
 

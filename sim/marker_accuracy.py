@@ -2,8 +2,10 @@
 projection over random marker poses, and the jitter of ``W_s`` over sub-millimetre poses around the
 home pose, for the sphere and the fiducial scenes.
 
-``python -m sim.marker_accuracy [--poses N] [--seed S]`` prints both as one JSON object (the figures
-README cites).
+``python -m sim.marker_accuracy [--poses N] [--seed S] [--turns DEG ...]`` prints both as one JSON
+object (the figures README cites); ``--turns`` adds the jitter with the marker turned about its
+normal by each angle (at the home pose a marker's sides run along the image axes, where straight
+sides sampled by the pixel grid move in whole steps: :mod:`stereo6d.disc_marker`).
 """
 
 from __future__ import annotations
@@ -93,16 +95,17 @@ def _detect_ee(plant: PyBulletPlant, k: int, T_b_ee: np.ndarray):
 
 
 def rest_jitter(scene: str, n: int, supersampling: int, rng: np.random.Generator, step_m: float = 5e-4,
-                step_rad: float = 1e-3) -> dict[str, list[float]]:
+                step_rad: float = 1e-3, turn_rad: float = 0.0) -> dict[str, list[float]]:
     """Standard deviation over ``n`` frames of ``W_s`` measured minus ``W_s`` of the exact
-    projections, the end-effector marker at the home pose moved by up to ``step_m`` [m] and
-    ``step_rad`` [rad] (uniform) between frames: the detection noise a marker at rest shows once
-    sensor-level motion breaks the renderer's determinism. Returns ``std`` (6,) [px, rad] and
-    ``mean`` (6,) (the bias)."""
+    projections, the end-effector marker at the home pose (turned by ``turn_rad`` [rad] about its
+    normal, the z axis of its frame) moved by up to ``step_m`` [m] and ``step_rad`` [rad] (uniform)
+    between frames: the detection noise a marker at rest shows once sensor-level motion breaks the
+    renderer's determinism. Returns ``std`` (6,) [px, rad] and ``mean`` (6,) (the bias)."""
     plant = scene_plant(scene, supersampling)
     try:
         space = VisualSpace(plant.rig)
         T0, T_target = plant.true_pose(), plant.true_target_pose()
+        T0 = se3.make_T(T0[:3, :3] @ se3.exp_so3([0.0, 0.0, turn_rad]), T0[:3, 3])
         plant.world.place_arm(plant.joint_state().q)
         dW = []
         for _ in range(n):
@@ -124,12 +127,17 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--frames", type=int, default=50, help="frames for the jitter at rest (default 50)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--scenes", nargs="+", choices=SCENES, default=list(SCENES), help="default: all")
+    p.add_argument("--turns", nargs="+", type=float, default=[], metavar="DEG",
+                   help="also the jitter with the marker turned about its normal by these angles [deg]")
     args = p.parse_args(argv)
     out = {}
     for scene in args.scenes:
         for s in (1, 4):
             out[f"{scene}.supersampling_{s}.points"] = corner_errors(scene, args.poses, s, np.random.default_rng(args.seed))
             out[f"{scene}.supersampling_{s}.W_s_jitter"] = rest_jitter(scene, args.frames, s, np.random.default_rng(args.seed))
+            for deg in args.turns:
+                out[f"{scene}.supersampling_{s}.W_s_jitter_turned_{deg:g}_deg"] = rest_jitter(
+                    scene, args.frames, s, np.random.default_rng(args.seed), turn_rad=np.radians(deg))
     print(json.dumps(out, indent=2))
 
 

@@ -181,14 +181,14 @@ def _centres(grey: np.ndarray, H: np.ndarray, levels: tuple[float, float], check
         area = w.sum()
         p = np.stack([u.ravel(), v.ravel()], axis=1)
         centroid = w.ravel() @ p / area
+        expected_area, disc_centroid, expected_cov = _polygon_moments(_map(H, c + DISC_RADIUS * _OUTLINE))
         if check_shape:
-            expected_area, _, expected_cov = _polygon_moments(_map(H, c + DISC_RADIUS * _OUTLINE))
             q = p - centroid
             cov = (w.ravel()[:, None] * q).T @ q / area
             if not (abs(area / expected_area - 1.0) <= MAX_AREA_ERROR
                     and np.linalg.norm(cov - expected_cov) <= MAX_SHAPE_ERROR * np.trace(expected_cov)):
                 return None
-        out[i] = centroid - perspective_offset(H, c, DISC_RADIUS)
+        out[i] = centroid - (disc_centroid - _map(H, c[None])[0])  # the perspective offset (perspective_offset)
     return out
 
 
@@ -201,7 +201,7 @@ def _polygon_moments(p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
     (Green's theorem over its edges, about its first vertex)."""
     o = p[0]
     x, y = (p - o).T
-    xn, yn = np.roll(x, -1), np.roll(y, -1)
+    xn, yn = np.concatenate([x[1:], x[:1]]), np.concatenate([y[1:], y[:1]])
     cross = x * yn - xn * y
     area = 0.5 * cross.sum()
     mean = np.array([((x + xn) * cross).sum(), ((y + yn) * cross).sum()]) / (6.0 * area)

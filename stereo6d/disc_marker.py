@@ -38,9 +38,10 @@ whole: its window inside the image; the disc's middle and its ring at the print'
 (those of the ArUco marker's black border and white margin, within :data:`MAX_LEVEL_ERROR` of
 their difference, which is at least :data:`MIN_CONTRAST`); its weighted area and second moments
 within :data:`MAX_AREA_ERROR` and :data:`MAX_SHAPE_ERROR` of the mapped disc's, under the
-homography of the four centres; and its centre within :data:`MAX_SHIFT` (of the side) of where the
-ArUco marker puts it. An occluder over a disc changes its levels, area or shape; over the ArUco
-marker, the marker is not found or puts the discs elsewhere. Otherwise None: never a guess.
+homography of the four centres; and its centre within :data:`MAX_SHIFT` (of the side: inside the
+window the ArUco marker puts it in) of where the ArUco marker puts it. An occluder over a disc
+changes its levels, area or shape; over the ArUco marker, the marker is not found or puts the discs
+elsewhere. Otherwise None: never a guess.
 
 Reference: Heikkila, *Geometric camera calibration using circular control points*, IEEE TPAMI 22
 (2000) (the perspective offset of a circle's image centre); Mallon & Whelan, *Which pattern?
@@ -77,7 +78,10 @@ MIN_CONTRAST = 30.0
 MAX_LEVEL_ERROR = 0.25
 MAX_AREA_ERROR = 0.15
 MAX_SHAPE_ERROR = 0.15
-MAX_SHIFT = 0.05
+# a disc further than this from where the ArUco marker puts it is no longer inside its first window;
+# the corners of the ArUco marker, 6 px a cell at 1 m, can be a pixel off, which its homography
+# nearly doubles at the discs (measured: 2.7 px at 1.1 m, 36 deg of tilt, a side of 50 px)
+MAX_SHIFT = WINDOW_RADIUS - DISC_RADIUS
 
 #: Passes of :func:`disc_centres`: the windows of the ArUco marker's homography, then of the discs'.
 PASSES = 3

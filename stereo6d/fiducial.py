@@ -9,6 +9,12 @@ built from them (a/b vectors of method.md §2) is that frame turned by pi about 
 (``e1 = -x``, ``e3 = -z``: into the printed face), which ``visual_orientation(P_marker)`` gives, so
 the library's marker-relative quantities (``R_ee_marker``) need no special case.
 
+What is printed (:data:`LAYOUTS`, :attr:`FiducialSpec.layout`): the square marker, whose corners are
+the points, or the disc board of :mod:`stereo6d.disc_marker` (``"discs"``), whose four discs'
+centres are, the ArUco marker between them naming it and placing its discs. Either way the model is
+:func:`fiducial_points` of the points' side; the board's discs are several times less noisy than
+the square's corners where the marker's sides run along the pixel grid (:mod:`stereo6d.disc_marker`).
+
 Correspondence is by id: a marker is looked for by its dictionary and id, never by position.
 Corners are refined to sub-pixel (``refinement``: ``"subpix"``, OpenCV's ``cornerSubPix`` on the
 detected corners; ``"contour"``, line fits to the border; ``"apriltag"``, the AprilTag quad fit;
@@ -24,7 +30,8 @@ corners are kept.
 
 Visibility policy: a marker is reported (all four corners visible, with pixels) only when it is
 detected exactly once, every corner lies at least ``border_margin_px`` inside the image, and its
-four sides are where the corners say (:func:`edge_offsets`); otherwise all four corners are
+four sides are where the corners say (:func:`edge_offsets`; a disc board instead passes the tests of
+:func:`stereo6d.disc_marker.disc_centres`, every disc whole); otherwise all four corners are
 reported not visible with NaN pixels. ArUco finds a marker from a closed four-sided contour whose
 bits decode to the id (with error correction), so a marker cut by the image edge is not found, but
 an occluder over a corner can extend the contour: the quad then snaps to the occluder's corner and

@@ -155,10 +155,11 @@ def test_a_disc_not_whole_is_not_visible():
     centre = np.round(uv.mean(axis=0)).astype(int)
     covered[centre[1] - 8:centre[1] + 9, centre[0] - 8:centre[0] + 9] = 255
     assert not _detect(covered).visible.any()
-    # corners that put the discs elsewhere than they are (another board's ArUco marker)
+    # ArUco corners a few pixels off still find the discs (the windows follow the discs); ones that put
+    # the discs outside their first windows (here by 6 px, the windows' margin 5 px) do not
     grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
     aruco = FiducialDetector(SPEC.dictionary, {"m": 7}).detect(grey)["m"].uv
-    assert disc_centres(grey, aruco, 6) is not None
+    assert np.abs(disc_centres(grey, aruco + [3.0, -2.0], 6) - disc_centres(grey, aruco, 6)).max() < 0.01
     assert disc_centres(grey, aruco + [6.0, 0.0], 6) is None
 
 

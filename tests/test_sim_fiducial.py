@@ -137,3 +137,12 @@ def test_studies_run_with_the_fiducial(tmp_path):
         obs = plant.observe()
         assert obs.all_visible and all(v.all_visible for v in obs.target_views)
         assert plant.world.settings.target_marker.side_m == 0.16
+
+
+def test_marker_accuracy_jitter_of_a_turned_marker():
+    from sim.marker_accuracy import rest_jitter
+
+    r = rest_jitter("fiducial_discs", 6, 1, np.random.default_rng(0), turn_rad=np.radians(30.0))
+    assert len(r["std"]) == len(r["mean"]) == 6 and np.all(np.isfinite(r["std"])) and np.all(np.isfinite(r["mean"]))
+    # one sample per pixel: the discs' z_s jitter is 1.7-2.6 px at every turn (python -m sim.marker_accuracy --turns)
+    assert 0.0 < r["std"][2] < 6.0

@@ -26,7 +26,8 @@ def _plant(command_kind=CommandKind.JOINT_TORQUE, supersampling=1, refinement="s
 
 
 # measured (python -m sim.marker_accuracy, 100 poses): RMS / max 0.46 / 1.34 px (subpix, 1 sample),
-# 0.22 / 0.40 (subpix, 4 x 4), 0.09 / 0.47 (ecc, 1), 0.03 / 0.09 (ecc, 4 x 4)
+# 0.22 / 0.40 (subpix, 4 x 4), 0.09 / 0.47 (ecc, 1), 0.03 / 0.09 (ecc, 4 x 4), 0.075 / 0.21 (discs, 1),
+# 0.008 / 0.03 (discs, 4 x 4)
 @pytest.mark.parametrize("supersampling, refinement, layout, tol_px", [
     (1, "subpix", "square", 1.0), (2, "subpix", "square", 0.5), (1, "ecc", "square", 0.6), (4, "ecc", "square", 0.15),
     (1, "subpix", "discs", 0.4), (4, "subpix", "discs", 0.05)])

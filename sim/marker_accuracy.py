@@ -2,9 +2,12 @@
 projection over random marker poses, and the jitter of ``W_s`` over sub-millimetre poses around the
 home pose, for the sphere and the fiducial scenes.
 
-``python -m sim.marker_accuracy [--poses N] [--seed S] [--point-regions]`` prints both as one JSON
-object (the figures README cites); ``--point-regions``: the spheres rendered in their boxes only
-(:class:`sim.plant.VisionSettings` ``point_regions``; sphere scenes only).
+``python -m sim.marker_accuracy [--poses N] [--seed S] [--turns DEG ...] [--point-regions]`` prints
+both as one JSON object (the figures README cites); ``--turns`` adds the jitter with the marker
+turned about its normal by each angle (at the home pose a marker's sides run along the image axes,
+where straight sides sampled by the pixel grid move in whole steps: :mod:`stereo6d.disc_marker`);
+``--point-regions``: the spheres rendered in their boxes only (:class:`sim.plant.VisionSettings`
+``point_regions``; sphere scenes only).
 """
 
 from __future__ import annotations
@@ -21,17 +24,22 @@ from stereo6d.visual_space import VisualSpace
 from sim.camera_process import detect_in_regions
 from sim.plant import PyBulletPlant, VisionSettings
 from sim.render import box_within, roi_around, sphere_image_bounds
-from sim.world import WorldSettings, fiducial_settings
+from sim.world import FIDUCIAL_MARKERS, WorldSettings, fiducial_settings
 
-SCENES = ("spheres", "fiducial", "fiducial_ecc")
+SCENES = ("spheres", *FIDUCIAL_MARKERS)
 
 
 def scene_plant(scene: str, supersampling: int, point_regions: bool = False) -> PyBulletPlant:
     """The default plant of ``scene`` (one of :data:`SCENES`: ``"fiducial_ecc"`` is ``"fiducial"``
-    with its corners fitted whole, :func:`stereo6d.fiducial.refine_by_ecc`) rendering
-    ``supersampling`` samples per pixel side (the spheres' centroids coverage-weighted when
-    supersampled), the spheres' boxes only with ``point_regions``."""
-    world = WorldSettings() if scene == "spheres" else fiducial_settings(refinement="ecc" if scene == "fiducial_ecc" else "subpix")
+    with its corners fitted whole, :func:`stereo6d.fiducial.refine_by_ecc`; ``"fiducial_discs"`` the
+    disc boards, :mod:`stereo6d.disc_marker`) rendering ``supersampling`` samples per pixel side
+    (the spheres' centroids coverage-weighted when supersampled), the spheres' boxes only with
+    ``point_regions``."""
+    if scene == "spheres":
+        world = WorldSettings()
+    else:
+        refinement, layout = FIDUCIAL_MARKERS[scene]
+        world = fiducial_settings(refinement=refinement, layout=layout)
     detector = DetectorSettings(centroid="coverage" if supersampling > 1 else "moments")
     return PyBulletPlant(world=world, vision=VisionSettings(supersampling=supersampling, detector=detector,
                                                             point_regions=point_regions))
@@ -96,16 +104,17 @@ def _detect_ee(plant: PyBulletPlant, k: int, T_b_ee: np.ndarray):
 
 
 def rest_jitter(scene: str, n: int, supersampling: int, rng: np.random.Generator, step_m: float = 5e-4,
-                step_rad: float = 1e-3, point_regions: bool = False) -> dict[str, list[float]]:
+                step_rad: float = 1e-3, turn_rad: float = 0.0, point_regions: bool = False) -> dict[str, list[float]]:
     """Standard deviation over ``n`` frames of ``W_s`` measured minus ``W_s`` of the exact
-    projections, the end-effector marker at the home pose moved by up to ``step_m`` [m] and
-    ``step_rad`` [rad] (uniform) between frames: the detection noise a marker at rest shows once
-    sensor-level motion breaks the renderer's determinism. Returns ``std`` (6,) [px, rad] and
-    ``mean`` (6,) (the bias)."""
+    projections, the end-effector marker at the home pose (turned by ``turn_rad`` [rad] about its
+    normal, the z axis of its frame) moved by up to ``step_m`` [m] and ``step_rad`` [rad] (uniform)
+    between frames: the detection noise a marker at rest shows once sensor-level motion breaks the
+    renderer's determinism. Returns ``std`` (6,) [px, rad] and ``mean`` (6,) (the bias)."""
     plant = scene_plant(scene, supersampling, point_regions)
     try:
         space = VisualSpace(plant.rig)
         T0, T_target = plant.true_pose(), plant.true_target_pose()
+        T0 = se3.make_T(T0[:3, :3] @ se3.exp_so3([0.0, 0.0, turn_rad]), T0[:3, 3])
         plant.world.place_arm(plant.joint_state().q)
         dW = []
         for _ in range(n):
@@ -128,6 +137,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--scenes", nargs="+", choices=SCENES, default=list(SCENES), help="default: all")
     p.add_argument("--point-regions", action="store_true", help="render only the spheres' boxes (sphere scenes)")
+    p.add_argument("--turns", nargs="+", type=float, default=[], metavar="DEG",
+                   help="also the jitter with the marker turned about its normal by these angles [deg]")
     args = p.parse_args(argv)
     if args.point_regions and set(args.scenes) - {"spheres"}:
         p.error("--point-regions: expected --scenes spheres (a fiducial is detected whole)")
@@ -138,6 +149,10 @@ def main(argv: list[str] | None = None) -> None:
                                                                      args.point_regions)
             out[f"{scene}.supersampling_{s}.W_s_jitter"] = rest_jitter(scene, args.frames, s, np.random.default_rng(args.seed),
                                                                        point_regions=args.point_regions)
+            for deg in args.turns:
+                out[f"{scene}.supersampling_{s}.W_s_jitter_turned_{deg:g}_deg"] = rest_jitter(
+                    scene, args.frames, s, np.random.default_rng(args.seed), turn_rad=np.radians(deg),
+                    point_regions=args.point_regions)
     print(json.dumps(out, indent=2))
 
 

@@ -56,6 +56,16 @@ SOURCE = Path(__file__).resolve().parents[1]
 #: (E2 overrides, E8 overrides).
 VARIANTS = {"new": ((), ()), "new_point_regions": (("rendered.point_regions=true",), ("scene.point_regions=true",))}
 
+# Both scripts below count the simulated time of every run through E2's run loop (``simulated``).
+_COUNT_SIMULATED = """
+simulated = []
+def counted_run(plant, controller, settings, **kw):
+    result = run_loop(plant, controller, settings, **kw)
+    simulated.append(result.steps * settings.control_period)
+    return result
+run_loop, monte_carlo.run_loop = monte_carlo.run_loop, counted_run
+"""
+
 # Run by a fresh interpreter on the code of PYTHONPATH: the first E2 rendered trial at the study seed,
 # ``repeats`` times (the first with every fixed cost, the later ones what a worker pays per trial once
 # warm); drawing the trial (the study's work, not the worker's) is timed apart. The simulated time is
@@ -69,13 +79,7 @@ from experiments import config_path
 import experiments.monte_carlo as monte_carlo
 from experiments.monte_carlo import rendered_trial, rendered_trials
 from stereo6d.experiment import load_config, parse_assignment
-simulated = []
-def counted_run(plant, controller, settings, **kw):
-    result = run_loop(plant, controller, settings, **kw)
-    simulated.append(result.steps * settings.control_period)
-    return result
-run_loop, monte_carlo.run_loop = monte_carlo.run_loop, counted_run
-repeats, overrides = json.loads(sys.stdin.read())
+""" + _COUNT_SIMULATED + """repeats, overrides = json.loads(sys.stdin.read())
 config = load_config(config_path("e2_monte_carlo"), overrides=[parse_assignment(o) for o in overrides])
 t1 = time.perf_counter()
 trial = rendered_trials(config, np.random.default_rng(config["experiment"]["seed"]))[0]
@@ -201,13 +205,7 @@ import numpy as np
 from experiments import config_path
 import experiments.monte_carlo as monte_carlo
 from experiments.monte_carlo import rendered_trial, rendered_trials
-simulated = []
-def counted_run(plant, controller, settings, **kw):
-    result = run_loop(plant, controller, settings, **kw)
-    simulated.append(result.steps * settings.control_period)
-    return result
-run_loop, monte_carlo.run_loop = monte_carlo.run_loop, counted_run
-from stereo6d.experiment import load_config, parse_assignment
+""" + _COUNT_SIMULATED + """from stereo6d.experiment import load_config, parse_assignment
 n_runs, duration_s, extra = json.loads(sys.stdin.read())
 overrides = [f"rendered.duration_s={duration_s}", f"rendered.n_trials={max(1, -(-n_runs // 4))}", *extra]
 config = load_config(config_path("e2_monte_carlo"), overrides=[parse_assignment(o) for o in overrides])

@@ -305,12 +305,19 @@ def test_anti_windup_freezes_the_integrators_on_a_clipped_step():
         assert np.all(np.abs(tau) <= params.tau_max)
 
 
-def test_the_joint_reference_is_kept_within_its_speed_limit_direction_kept():
+def _a_step_towards_the_goal():
+    """``(theta_hat0, q_dot, inputs, state)`` of one torque-law step at Q0, moving, towards Q_GOAL's
+    visual pose, with a surface already integrating."""
     theta_hat0 = ARM.theta.copy()
     W0, W_goal = visual_pose(ARM.marker_pose(Q0)), visual_pose(ARM.marker_pose(Q_GOAL))
     q_dot = np.full(6, 0.3)
     inputs = SmcInputs.checked(Q0, q_dot, W0, j_img(W0, R_V_B, RHO), W_goal, np.zeros(6), np.zeros(6))
     state = init_smc_state(theta_hat0)._replace(surface=SurfaceState(np.zeros(6), 0.1, np.full(6, 0.01)))
+    return theta_hat0, q_dot, inputs, state
+
+
+def test_the_joint_reference_is_kept_within_its_speed_limit_direction_kept():
+    theta_hat0, q_dot, inputs, state = _a_step_towards_the_goal()
     references = {}
     for fraction, aw in ((None, True), (1e-3, False), (1e-3, True)):
         params = make_smc_params(ARM, Q0, theta_hat0, SlidingModeGains(anti_windup=aw, joint_speed_fraction=fraction))
@@ -328,11 +335,7 @@ def test_the_joint_reference_is_kept_within_its_speed_limit_direction_kept():
 
 
 def test_the_joint_limit_damper_slows_the_reference_towards_a_near_limit_and_stops_it_inside_the_margin():
-    theta_hat0 = ARM.theta.copy()
-    W0, W_goal = visual_pose(ARM.marker_pose(Q0)), visual_pose(ARM.marker_pose(Q_GOAL))
-    q_dot = np.full(6, 0.3)
-    inputs = SmcInputs.checked(Q0, q_dot, W0, j_img(W0, R_V_B, RHO), W_goal, np.zeros(6), np.zeros(6))
-    state = init_smc_state(theta_hat0)._replace(surface=SurfaceState(np.zeros(6), 0.1, np.full(6, 0.01)))
+    theta_hat0, q_dot, inputs, state = _a_step_towards_the_goal()
     gains = SlidingModeGains(anti_windup=True, joint_limit_influence_rad=0.5, joint_limit_margin_rad=0.05)
     params = make_smc_params(ARM, Q0, theta_hat0, gains)
     q_lo, q_hi, k = params.limit_damper

@@ -673,9 +673,10 @@ def test_a_marker_layout_other_than_the_marker_frame_is_carried_into_J_R_and_the
         assert _steady_error_px(untold) > 0.5
 
 
-def test_estimated_rig_rotation_low_pass_and_errors():
-    from stereo6d.control.sliding_mode import RigRotation, SlidingModeController
-    from stereo6d.plants import CommandKind, Observation
+def _torque_arm_seen():
+    """``(plant, space, obs, W, R_true)``: the torque-driven pinocchio arm, its visual space, its
+    first observation and visual pose, and the true rotation ``R_V_b`` of the rig."""
+    from stereo6d.plants import CommandKind
     from stereo6d.visual_space import VisualSpace
 
     plant = PinocchioStereoArm(CommandKind.JOINT_TORQUE)
@@ -683,6 +684,14 @@ def test_estimated_rig_rotation_low_pass_and_errors():
     obs = plant.observe()
     W = space.pose(*(view.uv for view in obs.views))
     R_true = space.frame.R_V_cl @ plant.T_b_cl[:3, :3].T
+    return plant, space, obs, W, R_true
+
+
+def test_estimated_rig_rotation_low_pass_and_errors():
+    from stereo6d.control.sliding_mode import RigRotation, SlidingModeController
+    from stereo6d.plants import Observation
+
+    plant, space, obs, W, R_true = _torque_arm_seen()
     controller = SlidingModeController(ARM, space, np.eye(3), W, gains=SlidingModeGains(rig_rotation="estimated", rig_tau_s=0.1))
     first = controller.frame(obs, Q0)
     np.testing.assert_allclose(first.R_V_b, R_true, atol=1e-9)  # no previous frame: this frame's estimate
@@ -796,14 +805,9 @@ def test_the_scaled_observer_still_removes_the_residual_of_a_wrong_rig_rotation(
 
 def test_the_scaled_loop_gain_is_the_inverse_of_the_rig_error_the_marker_implies():
     from stereo6d.control.sliding_mode import SlidingModeController
-    from stereo6d.plants import CommandKind
-    from stereo6d.visual_space import VisualSpace, image_jacobian
+    from stereo6d.visual_space import image_jacobian
 
-    plant = PinocchioStereoArm(CommandKind.JOINT_TORQUE)
-    space = VisualSpace(plant.rig)
-    obs = plant.observe()
-    W = space.pose(*(view.uv for view in obs.views))
-    R_true = space.frame.R_V_cl @ plant.T_b_cl[:3, :3].T
+    plant, space, obs, W, R_true = _torque_arm_seen()
     for gains, scaled in ((SCALED, True), (PLAIN, False), ({**SCALED, "rig_rotation": "estimated"}, False)):
         controller = SlidingModeController(ARM, space, R_RIG_ERROR @ plant.T_b_cl[:3, :3], W, gains=SlidingModeGains(**gains))
         frame = controller.frame(obs, Q0)

@@ -481,3 +481,18 @@ def test_the_table_says_what_it_compares(laws, suite_file, tmp_path, capsys):
         assert all(len(r[k].partition(".")[2]) <= 4 for k in r if k.startswith("success") and r[k]), r
     for r in csv.DictReader((out / "trials_small_v1_6d.csv").open()):  # no float noise in the per-trial rows
         assert float(r["time_to_converge_s"]) > 0 and len(r["time_to_converge_s"].partition(".")[2]) <= 2, r
+
+
+def test_the_rendered_subset_runs_as_e2_runs_it():
+    """``--rendered`` runs E2's rendered trials with E2's settings (gains, damper, rendering,
+    runaway rules, thresholds): only the trial count, the draw's overrides and the methods are the
+    benchmark's own."""
+    from experiments import config_path
+    from experiments.monte_carlo import _rendered_section
+    from stereo6d.experiment import load_config
+
+    config = benchmark.benchmark_config("6d", suites=["canonical"])
+    mine = _rendered_section(benchmark._e2_config(config, benchmark.rendered_methods(config)))
+    e2 = load_config(config_path("e2_monte_carlo"))["rendered"]
+    differ = {k: (mine[k], e2[k]) for k in e2 if k not in ("n_trials", "trials", "methods") and mine[k] != e2[k]}
+    assert differ == {}

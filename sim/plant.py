@@ -100,6 +100,13 @@ class VisionSettings:
     cull_arm_links : bool
         Leave out of each region's rendering the arm's links that cannot change its detections
         (:meth:`PyBulletPlant.observe`; with ``WorldSettings.low_poly_visuals`` only).
+    cull_boards : bool
+        With ``cull_arm_links`` and one sample per pixel: leave a sphere marker's board out of a
+        camera's renderings when it can hide no sphere of either marker (the camera and every other
+        sphere on the spheres' side of its plane). Only board pixels change then (board grey to what
+        lies behind it, never a marker colour), so the detections stay bit for bit (tested); with
+        more samples the board's grey enters the spheres' anti-aliased edges, and it is kept.
+        Measured on an E2 trial (point regions): about a tenth of its CPU.
     camera_processes : bool
         Render and detect each camera in a process of its own (see the module docstring); read once,
         when the plant is made. Measured on 2 cores shared with other jobs (load average 0.6-1.3),
@@ -131,6 +138,7 @@ class VisionSettings:
     use_roi: bool = True
     roi_margin_px: float = 4.0
     cull_arm_links: bool = True
+    cull_boards: bool = True
     camera_processes: bool = False
     detector: DetectorSettings = field(default_factory=DetectorSettings)
     lighting: Lighting = field(default_factory=Lighting)
@@ -493,6 +501,7 @@ class PyBulletPlant:
         world.show_arm_links()
         for name in ("ee", "target"):
             world.show_marker_points(name)
+            world.show_marker_board(name)
         out = []
         for cam, view, (rois, parts) in zip(self._cameras(), self._rig_frames()[1], self._prepare(full)):
             out.append([(roi, render_view(world.client, cam, view, roi, lighting, supersampling=samples) if parts is None
@@ -582,7 +591,7 @@ class PyBulletPlant:
         self.world.place_arm(self.joint_state().q)
         self.world.place_markers(T_b_ee, T_b_target)
         cams = self._projections(T_b_ee, T_b_target)
-        self._prepared_projections = cams
+        self._prepared_projections, self._prepared_poses = cams, {"ee": T_b_ee, "target": T_b_target}
         out = []
         for cam, proj in zip(self._cameras(), cams):
             rois = self._rois(cam, proj, full)
@@ -602,9 +611,11 @@ class PyBulletPlant:
         outside the region (grown by 2 px), or lies wholly farther from the camera than every point
         of those markers (their points' depths plus their reach), where it hides none of their
         pixels: only pixels that are no marker's change (arm grey to background white; neither is a
-        marker colour)."""
+        marker colour). A marker's board is left out as ``vision.cull_boards`` says
+        (:meth:`_free_boards`)."""
         if not self.vision.cull_arm_links:
             return None
+        free_boards = self._free_boards()
         links = self.world.settings.low_poly_visuals
         if links:
             boxes = self.world.arm_link_boxes()
@@ -633,6 +644,8 @@ class PyBulletPlant:
         per_sphere = self.vision.point_regions
 
         def cull(camera: int, roi: Roi, names: list[str]) -> None:
+            for name, free in free_boards[camera].items():
+                self.world.show_marker_board(name, not free)
             arm, spheres = per_camera[camera]
             u0, v0, u1, v1 = roi.u0 - 2, roi.v0 - 2, roi.u0 + roi.width + 1, roi.v0 + roi.height + 1
             far_shown = -np.inf
@@ -647,6 +660,29 @@ class PyBulletPlant:
                 self.world.show_arm_links((~(outside | behind)).tolist())
 
         return cull
+
+    def _free_boards(self) -> list[dict[str, bool]]:
+        """Per camera, per sphere marker with a board: whether the board, in the frame :meth:`_prepare`
+        placed, can hide no sphere of either marker: the camera centre on the spheres' side of the
+        board's plane (``z = -r - gap`` of the marker frame; its own spheres lie on that side) and
+        every sphere of the other marker wholly on it. Then no line of sight to a sphere crosses the
+        plane. All False unless ``vision.cull_boards`` at one sample per pixel."""
+        designs = {"ee": self.world.settings.ee_marker, "target": self.world.settings.target_marker}
+        boards = [n for n, d in designs.items() if isinstance(d, MarkerDesign) and d.board_gap_m > 0]
+        if not (self.vision.cull_boards and self.vision.supersampling == 1):
+            return [dict.fromkeys(boards, False)] * 2
+        poses = self._prepared_poses
+        centres = [T_b_c[:3, 3] for T_b_c in self._camera_poses()]
+        out: list[dict[str, bool]] = [{}, {}]
+        for name in boards:
+            d, T = designs[name], poses[name]
+            normal = T[:3, 2]
+            offset = float(normal @ T[:3, 3]) - d.sphere_radius_m - d.board_gap_m  # the plane: normal . x = offset
+            other = "target" if name == "ee" else "ee"
+            spheres_clear = bool(np.all((self._points_h[other] @ poses[other][:3].T) @ normal - offset > self._radius[other]))
+            for i, c in enumerate(centres):
+                out[i][name] = spheres_clear and float(normal @ c) > offset
+        return out
 
     def _rois(self, camera: PinholeCamera, projections: dict[str, tuple], full: bool) -> list[tuple[Roi, list[str]]]:
         if full or not self.vision.use_roi:

@@ -426,12 +426,15 @@ class World:
         self._substeps_of: dict[int, int] = {}
         self._placed: dict[int, np.ndarray] = {}  # marker body -> the read-only pose it was last placed at
         # the shapes that can be left out of a rendering: (body, link, colour) of the scene arm's visual
-        # shapes (show_arm_links) and of each sphere marker's spheres (show_marker_points), and
-        # whether each is drawn
+        # shapes (show_arm_links), of each sphere marker's spheres (show_marker_points) and board
+        # (show_marker_board), and whether each is drawn
         self._visuals = {"arm": [(self.scene_arm.body, v[1], list(v[7])) for v in c.getVisualShapeData(self.scene_arm.body)]}
         for name, body, design in (("ee", self.ee_body, settings.ee_marker), ("target", self.target_body, settings.target_marker)):
             self._visuals[name] = (sorted((body, v[1], list(v[7])) for v in c.getVisualShapeData(body) if v[1] >= 0)
                                    if isinstance(design, MarkerDesign) else [])
+            # a sphere marker's board: its base's visual shape (show_marker_board)
+            self._visuals[f"{name}_board"] = [(body, v[1], list(v[7])) for v in c.getVisualShapeData(body)
+                                              if v[1] == -1 and isinstance(design, MarkerDesign)]
         self._shown = {group: [True] * len(shapes) for group, shapes in self._visuals.items()}
         self._change_visual = c.changeVisualShape  # made once: the client makes the call anew at each attribute look-up
         self._step = self.physics.stepSimulation
@@ -487,6 +490,11 @@ class World:
         point order, is True (default all) and leave the others out, as :meth:`show_arm_links`; a
         fiducial marker has no spheres (its ``shown`` is empty)."""
         self._show(name, shown)
+
+    def show_marker_board(self, name: str, shown: bool = True) -> None:
+        """Draw the board of sphere marker ``name`` (``"ee"`` or ``"target"``) or leave it out, as
+        :meth:`show_arm_links` (a marker without a board, or a fiducial, has none to show)."""
+        self._show(f"{name}_board", [shown] * len(self._shown[f"{name}_board"]))
 
     def _show(self, group: str, shown: list[bool] | None) -> None:
         now = self._shown[group]

@@ -468,6 +468,48 @@ def test_culling_the_arm_links_keeps_every_detection(supersampling):
         whole.close()
 
 
+@pytest.mark.parametrize("point_regions", [False, True])
+def test_leaving_out_the_boards_that_hide_no_sphere_keeps_every_detection(point_regions):
+    """One sample per pixel, arm poses about home, half of them with the wrist turned so that a
+    camera sees the end-effector marker's back: with the boards left out where they can hide no
+    sphere, the detections are those with every board drawn, bit for bit; boards were left out, and
+    a board seen from behind was kept (it hides the spheres there)."""
+    from sim.plant import Q_HOME
+
+    rng = np.random.default_rng(7)
+    free, kept = (PyBulletPlant(vision=VisionSettings(cull_boards=c, point_regions=point_regions)) for c in (True, False))
+    left_out = seen_from_behind = 0
+    try:
+        for k in range(24):
+            q = Q_HOME + rng.uniform(-0.5, 0.5, 6)
+            q[4] += 2.2 * (k % 2)
+            for p in (free, kept):
+                p.reset(q0=q)
+            a, b = free.observe(), kept.observe()
+            boards = free._free_boards()
+            left_out += sum(f for cam in boards for f in cam.values())
+            T_ee_b = np.linalg.inv(free.true_pose())
+            seen_from_behind += sum((T_ee_b @ np.append(T_b_c[:3, 3], 1.0))[2] < 0 and not boards[i]["ee"]
+                                    for i, T_b_c in enumerate(free._camera_poses()))
+            assert not any(f for cam in kept._free_boards() for f in cam.values())
+            for got, want in zip(a.views + a.target_views, b.views + b.target_views):
+                assert got.visible.tobytes() == want.visible.tobytes() and got.uv.tobytes() == want.uv.tobytes()
+        assert left_out > 0 and seen_from_behind > 0
+    finally:
+        free.close()
+        kept.close()
+
+
+def test_boards_are_kept_with_more_samples_per_pixel():
+    """With 2 x 2 samples a board's grey mixes into the spheres' edge pixels: it is never left out."""
+    plant = PyBulletPlant(vision=VisionSettings(supersampling=2))
+    try:
+        plant.observe()
+        assert plant._free_boards() == [{"ee": False, "target": False}] * 2
+    finally:
+        plant.close()
+
+
 @pytest.mark.parametrize("supersampling", [1, 2])
 def test_point_regions_keep_the_detections_and_render_a_fraction_of_the_pixels(supersampling):
     """Over arm poses about home, some with the links across the markers' lines of sight: rendering

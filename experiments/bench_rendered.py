@@ -13,7 +13,10 @@ what a study pays), running the code of a source tree (``PYTHONPATH``; default t
   two local workers, per wall hour of the sweep;
 * ``sweep_speedup_2_workers``: the wall time of the same sweep with one worker over that with two;
 * ``rendered_trial_realtime_factor_point_regions``, ``rendered_runs_per_hour_2_workers_point_regions``:
-  the first two with only the spheres' boxes of each region rendered (:data:`VARIANTS`).
+  the first two with only the spheres' boxes of each region rendered (``point_regions`` set; the
+  studies' configs set it too, so these equal the first two);
+* ``rendered_trial_realtime_factor_whole_regions``, ``rendered_runs_per_hour_2_workers_whole_regions``:
+  the first two with whole regions rendered (``point_regions`` off, :data:`VARIANTS`).
 
 The record (``docs/results/full/bench_rendered``)::
 
@@ -22,14 +25,16 @@ The record (``docs/results/full/bench_rendered``)::
 
 times the figures of the code in ``--baseline-src`` (another state of this repository, e.g. ``git
 archive <commit> | tar -x -C /tmp/main_before``) and of this tree alternately, ``--rounds`` times,
-so that all see the same machine load: this tree as the studies configure it (``new``) and
-rendering only the spheres' boxes of each region (``new_point_regions``: ``rendered.point_regions``
-and ``scene.point_regions`` set, :data:`VARIANTS`). Then it measures in this tree the resident
+so that all see the same machine load: this tree as the studies configure it (``new``: only the
+spheres' boxes of each region rendered; records before the studies set ``point_regions`` called
+that ``new_point_regions``) and rendering whole regions (``new_whole_regions``:
+``rendered.point_regions`` and ``scene.point_regions`` off, :data:`VARIANTS`). Then it measures in this tree the resident
 memory of one worker over ``--memory-runs`` consecutive rendered runs (E2's rendered trials
 shortened to ``--memory-duration`` s a run at least, in one process), both ways. Writes ``summary.json``
 (``metrics``: ``rounds``, per code ``median`` of each figure and of the trial's parts, ``ratio``
 of each variant over the baseline, ``same_results`` (``new`` against the baseline),
-``results_against_baseline`` (:func:`result_differences`), ``memory``, ``memory_point_regions``)
+``results_against_baseline`` (:func:`result_differences`), ``memory`` (as the studies configure it;
+``memory_point_regions`` the same measurement, the name of earlier records), ``memory_whole_regions``)
 and ``provenance.json``.
 """
 
@@ -51,10 +56,12 @@ from stereo6d.results import provenance, write_json
 #: This source tree.
 SOURCE = Path(__file__).resolve().parents[1]
 
-#: The codes the record times: this tree as configured, and this tree rendering only the spheres'
-#: boxes (:class:`sim.plant.VisionSettings` ``point_regions``, off in the studies' configs): name ->
-#: (E2 overrides, E8 overrides).
-VARIANTS = {"new": ((), ()), "new_point_regions": (("rendered.point_regions=true",), ("scene.point_regions=true",))}
+#: The codes the record times: this tree as the studies configure it (only the spheres' boxes of each
+#: region rendered, :class:`sim.plant.VisionSettings` ``point_regions``), and this tree rendering whole
+#: regions: name -> (E2 overrides, E8 overrides).
+VARIANTS = {"new": ((), ()), "new_whole_regions": (("rendered.point_regions=false",), ("scene.point_regions=false",))}
+#: ``point_regions`` set in E2's and E8's configs (the ``*_point_regions`` keys).
+POINT_REGIONS = (("rendered.point_regions=true",), ("scene.point_regions=true",))
 
 # Both scripts below count the simulated time of every run through E2's run loop (``simulated``).
 _COUNT_SIMULATED = """
@@ -187,13 +194,25 @@ def sweep_speedup_2_workers() -> float:
 def rendered_trial_realtime_factor_point_regions() -> float:
     """:func:`rendered_trial_realtime_factor` with only the spheres' boxes of each region rendered
     (``rendered.point_regions``, :data:`VARIANTS`). Key ``rendered_trial_realtime_factor_point_regions``."""
-    return rendered_trial_timing(overrides=VARIANTS["new_point_regions"][0])["realtime_factor"]
+    return rendered_trial_timing(overrides=POINT_REGIONS[0])["realtime_factor"]
 
 
 def rendered_runs_per_hour_2_workers_point_regions() -> float:
     """:func:`rendered_runs_per_hour_2_workers` with only the spheres' boxes of each region rendered
     (``scene.point_regions``, :data:`VARIANTS`). Key ``rendered_runs_per_hour_2_workers_point_regions``."""
-    return _e8_quick_sweep(2, VARIANTS["new_point_regions"][1])["runs_per_hour"]
+    return _e8_quick_sweep(2, POINT_REGIONS[1])["runs_per_hour"]
+
+
+def rendered_trial_realtime_factor_whole_regions() -> float:
+    """:func:`rendered_trial_realtime_factor` with whole regions rendered (``rendered.point_regions``
+    off, :data:`VARIANTS`). Key ``rendered_trial_realtime_factor_whole_regions``."""
+    return rendered_trial_timing(overrides=VARIANTS["new_whole_regions"][0])["realtime_factor"]
+
+
+def rendered_runs_per_hour_2_workers_whole_regions() -> float:
+    """:func:`rendered_runs_per_hour_2_workers` with whole regions rendered (``scene.point_regions``
+    off, :data:`VARIANTS`). Key ``rendered_runs_per_hour_2_workers_whole_regions``."""
+    return _e8_quick_sweep(2, VARIANTS["new_whole_regions"][1])["runs_per_hour"]
 
 
 # One interpreter, ``n_runs`` consecutive rendered runs on its reused plant: E2's rendered trials
@@ -295,7 +314,8 @@ def record(baseline: Path | None, rounds: int, memory_runs: int, memory_duration
             name: result_differences(last[name]["rendered_trial_rows"], last["baseline"]["rendered_trial_rows"],
                                      last[name]["e8_results"], last["baseline"]["e8_results"]) for name in VARIANTS}
     metrics["memory"] = memory_over_runs(memory_runs, memory_duration_s)
-    metrics["memory_point_regions"] = memory_over_runs(memory_runs, memory_duration_s, overrides=VARIANTS["new_point_regions"][0])
+    metrics["memory_point_regions"] = metrics["memory"]  # the studies render point regions
+    metrics["memory_whole_regions"] = memory_over_runs(memory_runs, memory_duration_s, overrides=VARIANTS["new_whole_regions"][0])
     return metrics
 
 

@@ -3,7 +3,13 @@ network protocol; ``franky-sim -s mujoco`` serves the same protocol on a loopbac
 
 * Connection: ``franky.Robot(address, realtime_config=...)``: ``Enforce`` on a real-time kernel
   (``/sys/kernel/realtime`` exists), ``Ignore`` otherwise (libfranka refuses a non-real-time
-  kernel unless told to ignore it; the 1 kHz loop then runs at ordinary priority).
+  kernel unless told to ignore it; the 1 kHz loop then runs at ordinary priority). libfranka raises
+  the thread that connects to ``SCHED_FIFO`` 99 whenever it is allowed to (as root), under
+  ``Ignore`` too, and every thread and process that thread starts later inherits it (franky's
+  control thread, the frame reader, a camera renderer): under ``Ignore`` the connecting thread's
+  scheduling is put back as it was: a busy renderer or test process at that priority starves every
+  ordinary process of its core (measured: with two servo runs on 2 cores, franky-sim's state stamp
+  stood still for over :data:`STATE_TIMEOUT_S` in 9 of 11 runs).
 * Command: an asynchronous ``franky.JointVelocityMotion(dq, Duration(deadline))``, which takes over
   the running one; franky holds ``dq`` for ``deadline`` after reaching it, then ends the motion and
   the arm stops, so a loop that stops commanding stops the arm (measured against franky-sim: a 0.2
@@ -11,8 +17,11 @@ network protocol; ``franky-sim -s mujoco`` serves the same protocol on a loopbac
 * Stop: zero joint velocity commanded for the whole wait (franky ramps down jerk-limited), and the
   joint state polled until at rest. A robot in a reflex error has already braked: the stop then
   only waits.
-* State: ``Robot.state`` (``q``, ``dq`` and the robot's time stamp); a stamp that stops advancing
-  for :data:`STATE_TIMEOUT_S` raises (a lost connection is not reported at once).
+* State: ``Robot.state`` (``q``, ``dq`` and the robot's time stamp: libfranka's count of the
+  robot's 1 kHz state messages, which advances at rest too); a stamp that stops advancing for
+  :data:`STATE_TIMEOUT_S` raises (a lost connection is not reported at once). The time is taken
+  before the state is read, so a reader that was itself held up after the read (descheduled,
+  waiting for the interpreter lock) does not count its own delay as the robot's.
 * Model: the URDF the robot reports (``Robot.model_urdf``), flange ``link8``; the joint position
   limits from it, the speed limits from ``Robot.joint_velocity_limit``.
 
@@ -59,10 +68,13 @@ class FrankaDriver:
     T_flange_marker : (4, 4)
     urdf : str, optional
         A URDF file to use instead of the one the robot reports.
+    clock : callable
+        Seconds [s] of a monotonic clock, for the stale-state rule.
     """
 
-    def __init__(self, robot, franky, address: str, T_flange_marker: np.ndarray, urdf: str | None = None):
-        self.robot, self._franky = robot, franky
+    def __init__(self, robot, franky, address: str, T_flange_marker: np.ndarray, urdf: str | None = None,
+                 clock=time.monotonic):
+        self.robot, self._franky, self._clock = robot, franky, clock
         self.name = f"franka:{address}"
         text = Path(urdf).read_text() if urdf else self._call("reading the robot model", lambda: robot.model_urdf)
         # pinocchio reads a file: the robot's URDF goes through a temporary one
@@ -76,7 +88,7 @@ class FrankaDriver:
         v_max = np.asarray(self._call("reading the velocity limits", lambda: robot.joint_velocity_limit.get()), float)
         self.limits = JointLimits(self.arm.q_lower, self.arm.q_upper, v_max)
         self.n_joints = self.arm.n_joints
-        self._robot_ms, self._fresh_at = None, time.monotonic()
+        self._robot_ms, self._fresh_at = None, clock()
 
     def _call(self, what: str, fn):
         try:
@@ -85,8 +97,9 @@ class FrankaDriver:
             raise RobotError(f"{self.name}: {what} failed: {_one_line(exc)}") from None
 
     def joint_state(self) -> JointState:
+        now = self._clock()
         s = self._call("reading the robot state", lambda: self.robot.state)
-        now, robot_ms = time.monotonic(), s.time.to_msec()
+        robot_ms = s.time.to_msec()
         if robot_ms != self._robot_ms:
             self._robot_ms, self._fresh_at = robot_ms, now
         elif now - self._fresh_at > STATE_TIMEOUT_S:
@@ -127,9 +140,14 @@ def connect(address: str, T_flange_marker: np.ndarray, urdf: str | None = None) 
         import franky
     except ImportError:
         raise sdk_missing("franka", "franky-control", "franka") from None
-    realtime = franky.RealtimeConfig.Enforce if Path("/sys/kernel/realtime").exists() else franky.RealtimeConfig.Ignore
+    enforce = Path("/sys/kernel/realtime").exists()
+    realtime = franky.RealtimeConfig.Enforce if enforce else franky.RealtimeConfig.Ignore
+    scheduling = os.sched_getscheduler(0), os.sched_getparam(0)
     try:
         robot = franky.Robot(address, realtime_config=realtime)
     except franky.Exception as exc:
         raise RobotError(f"franka:{address}: could not connect: {_one_line(exc)}") from None
+    finally:
+        if not enforce:  # module docstring: libfranka raised this thread whether told to or not
+            os.sched_setscheduler(0, *scheduling)
     return FrankaDriver(robot, franky, address, T_flange_marker, urdf)

@@ -3,7 +3,7 @@ joint state, so that ``stereo6d servo`` runs unchanged against an arm simulator 
 images (franky-sim): the images, the detection and the robot protocol are real, the photons are not.
 
 Each frame pair: the driver's ``joint_state()`` is read, the arm of ``urdf`` (by default the FR3 of
-franky-sim's assets, with its meshes) is posed at ``q``, the fiducial is placed on the flange at
+franky-sim's assets: :func:`light_fr3`) is posed at ``q``, the fiducial is placed on the flange at
 ``T_flange_marker`` (a textured square, :func:`sim.world.create_fiducial_body`), and both cameras of
 the rig file are rendered (TinyRenderer) at ``T_b_cl`` and ``T_b_cl T_cl_cr``. The arm occludes the
 marker as it would; the frame is as old as the joint state it was rendered from. The marker's pose
@@ -15,15 +15,26 @@ the renderer in a process of its own (:class:`RenderProcess`, started as :mod:`s
 starts its processes): PyBullet's renderer holds the interpreter lock for the whole frame (~90 ms
 for the FR3 at 480 x 360), which in the servo's process stalled its control loop (measured: period
 jitter p50 17 ms, 285 of 900 ticks skipped at 30 Hz).
+
+The renderer is the simulated camera, but it runs on the machine's shared cores at ordinary
+priority: every frame's CPU time is frame age when the cores are busy. franky-sim's visual meshes
+of links 0-7 cost most of it (TinyRenderer scans every triangle), so :func:`light_fr3` draws those
+links with their collision meshes and keeps the visual ones of the hand and fingers next to the
+marker (measured, one 480 x 360 pair: 134 ms CPU with all visual meshes, 40 ms so; the servo
+scene's final error over 3 runs each at a load average of 7: 0.7-1.5 mm, 0.7-1.0 deg so, 1.1-1.3
+deg with the hand's and fingers' collision meshes too).
 """
 
 from __future__ import annotations
 
+import re
 import signal
 import sys
+import tempfile
 import time
 import traceback
 from multiprocessing.connection import Connection
+from pathlib import Path
 
 import numpy as np
 import pybullet
@@ -55,6 +66,14 @@ def fr3_urdf() -> str:
     return package_file("franky_sim", "assets/fr3.urdf", "hil cameras", 'the franky-sim package (pip install -e ".[franka]")')
 
 
+def light_fr3(path: str) -> str:
+    """The text of franky-sim's FR3 URDF at ``path`` with links 0-7 drawn with their collision
+    meshes, the hand and fingers with their visual ones (module docstring), every mesh path made
+    absolute (the text is loaded from another folder)."""
+    text = re.sub(r'filename="meshes/(link[0-7])_vis\.dae"', r'filename="meshes/\1_coll.stl"', Path(path).read_text())
+    return text.replace('filename="meshes/', f'filename="{Path(path).parent / "meshes"}/')
+
+
 class ArmCameras:
     """The rendered rig (module docstring).
 
@@ -68,7 +87,7 @@ class ArmCameras:
     T_flange_marker : (4, 4)
         OpenCV's marker frame (face along +z) in the flange frame.
     urdf : str, optional
-        The arm's URDF with its meshes (default :func:`fr3_urdf`).
+        The arm's URDF with its meshes (default: :func:`fr3_urdf` drawn as :func:`light_fr3`).
     flange_link : str
     supersampling : int
         Samples per pixel side (:mod:`sim.render`).
@@ -82,10 +101,12 @@ class ArmCameras:
         self.supersampling, self.lighting = supersampling, lighting
         rig = calibration.rig
         self.T_b_cams = (calibration.T_b_cl, calibration.T_b_cl @ rig.T_cl_cr)
-        path = urdf or fr3_urdf()
-        with _quiet_stdout():  # PyBullet prints its command line and a warning per massless link
+        with _quiet_stdout(), tempfile.TemporaryDirectory() as folder:  # PyBullet prints its command line and a warning per massless link
             self.client = BulletClient(connection_mode=pybullet.DIRECT)
-            self.body = self.client.loadURDF(path, useFixedBase=True)
+            if urdf is None:
+                urdf = str(Path(folder) / "fr3_light.urdf")
+                Path(urdf).write_text(light_fr3(fr3_urdf()))
+            self.body = self.client.loadURDF(urdf, useFixedBase=True)
         c = self.client
         joints = [c.getJointInfo(self.body, j) for j in range(c.getNumJoints(self.body))]
         self.joints = [j[0] for j in joints if j[2] == pybullet.JOINT_REVOLUTE]

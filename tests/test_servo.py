@@ -31,7 +31,7 @@ from stereo6d.robots.driver import REST_SPEED_RAD_S
 pytestmark = pytest.mark.sim
 
 # what the end-to-end run must reach, against the ground truth (franky's joints through the arm
-# model); measured 0.76-1.09 mm and 0.69-0.93 deg over three runs
+# model); measured 0.66-1.61 mm and 0.62-0.99 deg over six runs at a load average of 7-8
 POSITION_TOLERANCE_M = 0.003
 ROTATION_TOLERANCE_DEG = 1.5
 

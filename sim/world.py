@@ -316,8 +316,10 @@ def create_marker_body(client, design: MarkerDesign | FiducialDesign) -> int:
 
 def set_body_pose(client, body: int, T_w_body: np.ndarray) -> None:
     """Teleport a body's base frame to ``T_w_body`` (4, 4)."""
-    # pinocchio's quaternion (x, y, z, w coefficients) costs ~1 us against scipy's ~30 us
-    client.resetBasePositionAndOrientation(body, T_w_body[:3, 3].tolist(), pin.Quaternion(T_w_body[:3, :3]).coeffs().tolist())
+    # pinocchio's position and quaternion (x, y, z, w) in one call, ~3 us against scipy's ~30 us; not
+    # pin.Quaternion(R): eigenpy 3.13 keeps the copy it makes of a C-ordered R, 72 bytes a call
+    xyz_quat = pin.SE3ToXYZQUAT(pin.SE3(T_w_body)).tolist()
+    client.resetBasePositionAndOrientation(body, xyz_quat[:3], xyz_quat[3:])
 
 
 @contextmanager

@@ -108,6 +108,53 @@ def test_markers_are_placed_and_a_read_only_pose_is_not_placed_twice(worlds):
     np.testing.assert_allclose(world.client.getBasePositionAndOrientation(world.ee_body)[0], T2[:3, 3])
 
 
+def _heap_in_use() -> int | None:
+    """Bytes glibc's malloc has handed out and not had back (``mallinfo2().uordblks``; None
+    without glibc 2.33 or later)."""
+    import ctypes
+
+    try:
+        mallinfo2 = ctypes.CDLL("libc.so.6").mallinfo2
+    except (OSError, AttributeError):
+        return None
+
+    class Mallinfo2(ctypes.Structure):
+        _fields_ = [(name, ctypes.c_size_t) for name in
+                    ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+    mallinfo2.restype = Mallinfo2
+    return mallinfo2().uordblks
+
+
+def test_a_body_is_posed_without_keeping_memory(worlds):
+    """set_body_pose places a body at the pose (its quaternion against scipy's) and keeps nothing
+    on the native heap: 20,000 placements (several hundred runs' worth of marker moves) leave the
+    bytes in use where they were; pinocchio's quaternion from a C-ordered rotation matrix kept
+    72 bytes a call (1.6 MB here)."""
+    from scipy.spatial.transform import Rotation
+
+    from sim.world import set_body_pose
+
+    world, _ = worlds
+    body = world.ee_body
+    T = se3.make_T(se3.exp_so3([0.4, -0.7, 1.9]), [0.3, -0.2, 0.5])
+    set_body_pose(world.client, body, T)
+    p, quat = world.client.getBasePositionAndOrientation(body)
+    np.testing.assert_allclose(p, T[:3, 3], atol=1e-12)
+    q_ref = Rotation.from_matrix(T[:3, :3]).as_quat()
+    np.testing.assert_allclose(np.sign(q_ref @ quat) * np.array(quat), q_ref, atol=1e-12)
+    if _heap_in_use() is None:
+        pytest.skip("mallinfo2 needs glibc 2.33 or later")
+    poses = [se3.make_T(se3.exp_so3([0.01 * k, 0.3, -0.2]), [0.3, -0.2, 0.5]) for k in range(100)]
+    for T in poses:  # whatever the first calls set up once
+        set_body_pose(world.client, body, T)
+    before = _heap_in_use()
+    for _ in range(200):
+        for T in poses:
+            set_body_pose(world.client, body, T)
+    assert _heap_in_use() - before < 64 * 1024
+
+
 def test_the_markers_drawn_before_the_arm_give_the_images_of_the_arm_drawn_first():
     """The scene's markers are made before its arm (module docstring: drawing order). Oracle: the same
     scene made arm first, in a client of its own; over arm poses about home, with the links across

@@ -269,10 +269,13 @@ def _colour_labels(hue_lut: bytes, min_saturation: int, min_value: int) -> np.nd
     """(2^24,) uint8, read-only: the label of every 8-bit colour ``R + 2^8 G + 2^16 B`` (16 MB), so
     that a pixel is classified by one look-up instead of a conversion to HSV: the label
     :func:`_hue_lut` (``hue_lut``, its 256 bytes) gives its hue code, 0 for the background of
-    :func:`_hue_codes`. Kept for the process (about 0.02-0.6 s to build, by the machine's load and
-    whether the memory is new): every detector of one palette and thresholds shares it."""
-    lut = np.concatenate([np.frombuffer(hue_lut, np.uint8), np.zeros(256, np.uint8)])
-    labels = lut.take(_hue_codes(min_saturation, min_value))
+    :func:`_hue_codes`. Kept for the process: every detector of one palette and thresholds shares
+    it. Built by OpenCV's 8-bit look-up on the hue byte, the background then cleared (about 0.1 s;
+    numpy's ``take`` widened the 2^24 indices to 64 bits first: 0.4-0.6 s)."""
+    codes = _hue_codes(min_saturation, min_value).reshape(4096, 4096)  # a 2-D image for cv2.LUT
+    labels = cv2.LUT((codes & 0xFF).astype(np.uint8), np.frombuffer(hue_lut, np.uint8))
+    labels[codes >= 256] = 0
+    labels = labels.ravel()
     labels.flags.writeable = False
     return labels
 

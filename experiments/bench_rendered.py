@@ -104,7 +104,8 @@ print(json.dumps({"imports_s": t1 - t0, "draw_s": t_draw, "trials_s": trials_s, 
                   "rows": rows}))
 """
 
-# E8's quick runs through the sweep engine with ``workers`` local workers, into a temporary folder.
+# E8's quick runs (or the full map's) through the sweep engine with ``workers`` local workers, into a
+# temporary folder.
 _SWEEP = """
 import json, resource, sys, tempfile, time
 import numpy as np
@@ -112,8 +113,8 @@ from experiments import config_path
 from experiments.e8_robustness import trials
 from stereo6d.experiment import ResultsDir, load_config, parse_assignment
 from stereo6d.sweep import SweepSettings, run_sweep
-workers, n_runs, overrides = json.loads(sys.stdin.read())
-config = load_config(config_path("e8_robustness"), quick=True, overrides=[parse_assignment(o) for o in overrides])
+workers, n_runs, overrides, quick = json.loads(sys.stdin.read())
+config = load_config(config_path("e8_robustness"), quick=quick, overrides=[parse_assignment(o) for o in overrides])
 planned = trials(config, np.random.default_rng(config["experiment"]["seed"]))
 planned = planned if n_runs is None else planned[:n_runs]
 with tempfile.TemporaryDirectory() as tmp:
@@ -158,13 +159,14 @@ def rendered_trial_timing(src: Path = SOURCE, repeats: int = 1, overrides: tuple
     return out
 
 
-def e8_quick_sweep(workers: int, src: Path = SOURCE, n_runs: int | None = None, overrides: tuple[str, ...] = ()) -> dict:
-    """E8's quick runs (the first ``n_runs``, default all) through the sweep engine with ``workers``
-    local workers, in a fresh interpreter on ``src`` (E8's quick config with ``overrides``,
-    ``KEY=VALUE``): ``runs``, ``wall_s`` of the sweep, ``sim_s``,
+def e8_quick_sweep(workers: int, src: Path = SOURCE, n_runs: int | None = None, overrides: tuple[str, ...] = (),
+                   quick: bool = True) -> dict:
+    """E8's quick runs (the first ``n_runs``, default all; with ``quick`` False the full map's)
+    through the sweep engine with ``workers`` local workers, in a fresh interpreter on ``src`` (E8's
+    config with ``overrides``, ``KEY=VALUE``): ``runs``, ``wall_s`` of the sweep, ``sim_s``,
     ``worker_peak_rss_mb`` (the largest worker's), ``cpu_s`` (the workers'), ``results`` by run id and
     ``runs_per_hour``."""
-    reply, _ = _child(_SWEEP, [int(workers), n_runs, list(overrides)], src)
+    reply, _ = _child(_SWEEP, [int(workers), n_runs, list(overrides), bool(quick)], src)
     return {**reply, "runs_per_hour": 3600.0 * reply["runs"] / reply["wall_s"]}
 
 
@@ -189,6 +191,20 @@ def sweep_speedup_2_workers() -> float:
     """Wall-time speed-up of E8's quick runs through the sweep engine from 1 to 2 local workers
     (:func:`e8_quick_sweep`): rendered tasks. Key ``sweep_speedup_2_workers``."""
     return _e8_quick_sweep(1)["wall_s"] / _e8_quick_sweep(2)["wall_s"]
+
+
+#: Runs of E8's full map timed by ``sweep_speedup_2_workers_e8_map``: enough that a worker's start
+#: (interpreter, imports, plant: about 1.5 s) and the split of unequal runs weigh little.
+MAP_RUNS = 24
+
+
+def sweep_speedup_2_workers_e8_map() -> float:
+    """Wall-time speed-up of the first :data:`MAP_RUNS` runs of E8's full map through the sweep
+    engine from 1 to 2 local workers (:func:`e8_quick_sweep` with ``quick`` False). E8's 6 quick runs
+    last 2.5-3.7 s each with point regions, so there a worker's start and the 3-3 split bound the
+    speed-up of ``sweep_speedup_2_workers``. Key ``sweep_speedup_2_workers_e8_map``."""
+    one, two = (e8_quick_sweep(w, n_runs=MAP_RUNS, quick=False) for w in (1, 2))
+    return one["wall_s"] / two["wall_s"]
 
 
 def rendered_trial_realtime_factor_point_regions() -> float:

@@ -41,6 +41,7 @@ BENCHMARKS: dict[str, str] = {
     "rendered_loop_realtime_factor": "sim.plant:bench_rendered_loop_realtime_factor",
     "rendered_loop_realtime_factor_camera_processes": "sim.plant:bench_rendered_loop_realtime_factor_camera_processes",
     "sweep_speedup_2_workers": "experiments.bench_rendered:sweep_speedup_2_workers",
+    "sweep_speedup_2_workers_e8_map": "experiments.bench_rendered:sweep_speedup_2_workers_e8_map",
     "sweep_speedup_2_workers_ideal": "experiments.e1_pi_rotation:bench_sweep_speedup",
     "rendered_trial_realtime_factor": "experiments.bench_rendered:rendered_trial_realtime_factor",
     "rendered_runs_per_hour_2_workers": "experiments.bench_rendered:rendered_runs_per_hour_2_workers",

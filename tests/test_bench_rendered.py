@@ -30,3 +30,14 @@ def test_memory_is_sampled_after_every_run_of_one_process():
     m = bench_rendered.memory_over_runs(5, 0.02)
     assert m["runs"] == len(m["rss_mb"]) == 5 and all(x > 50 for x in m["rss_mb"])
     assert m["rss_first_mb"] == m["rss_mb"][0] and m["rss_last_mb"] == m["rss_mb"][-1]
+
+
+def test_every_bench_key_names_a_function():
+    """``stereo6d bench KEY`` resolves every key, the rendered ones included, to a function."""
+    from stereo6d.bench import BENCHMARKS
+    from stereo6d.experiment import resolve
+
+    for key, entry in BENCHMARKS.items():
+        assert callable(resolve(entry, key)), key
+    assert {"sweep_speedup_2_workers_e8_map", "rendered_trial_realtime_factor_whole_regions",
+            "rendered_runs_per_hour_2_workers_whole_regions"} <= set(BENCHMARKS)

@@ -106,7 +106,7 @@ class VisionSettings:
         sphere on the spheres' side of its plane). Only board pixels change then (board grey to what
         lies behind it, never a marker colour), so the detections stay bit for bit (tested); with
         more samples the board's grey enters the spheres' anti-aliased edges, and it is kept.
-        Measured on an E2 trial (point regions): about a tenth of its CPU.
+        Measured over 3 E2 trials (point regions): 13 % of their CPU.
     camera_processes : bool
         Render and detect each camera in a process of its own (see the module docstring); read once,
         when the plant is made. Measured on 2 cores shared with other jobs (load average 0.6-1.3),
@@ -132,7 +132,8 @@ class VisionSettings:
         the frames of an E2 trial (1 sample) and of E8 runs (2 x 2): at 1 sample 3,518 of 3,520 views
         detected bit for bit (the others within 0.04 px: one edge pixel), at 2 x 2 1,116 of 1,320
         (the others within 4e-4 px); ``observe()`` 1.6x and 3.5x cheaper (CPU, alternated frame by
-        frame). Off by default: the studies' committed results were rendered whole.
+        frame). Off by default; E2 and E8 set it (E3-E6 compare markers, fiducials included, and render
+        whole regions).
     """
 
     use_roi: bool = True

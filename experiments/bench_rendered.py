@@ -159,7 +159,7 @@ def rendered_trial_timing(src: Path = SOURCE, repeats: int = 1, overrides: tuple
     return out
 
 
-def e8_quick_sweep(workers: int, src: Path = SOURCE, n_runs: int | None = None, overrides: tuple[str, ...] = (),
+def e8_sweep(workers: int, src: Path = SOURCE, n_runs: int | None = None, overrides: tuple[str, ...] = (),
                    quick: bool = True) -> dict:
     """E8's quick runs (the first ``n_runs``, default all; with ``quick`` False the full map's)
     through the sweep engine with ``workers`` local workers, in a fresh interpreter on ``src`` (E8's
@@ -178,18 +178,18 @@ def rendered_trial_realtime_factor() -> float:
 
 @functools.lru_cache(maxsize=4)
 def _e8_quick_sweep(workers: int, overrides: tuple[str, ...] = ()) -> dict:
-    return e8_quick_sweep(workers, overrides=overrides)
+    return e8_sweep(workers, overrides=overrides)
 
 
 def rendered_runs_per_hour_2_workers() -> float:
     """E8's quick runs per wall hour through the sweep engine with 2 local workers
-    (:func:`e8_quick_sweep`). Key ``rendered_runs_per_hour_2_workers``."""
+    (:func:`e8_sweep`). Key ``rendered_runs_per_hour_2_workers``."""
     return _e8_quick_sweep(2)["runs_per_hour"]
 
 
 def sweep_speedup_2_workers() -> float:
     """Wall-time speed-up of E8's quick runs through the sweep engine from 1 to 2 local workers
-    (:func:`e8_quick_sweep`): rendered tasks. Key ``sweep_speedup_2_workers``."""
+    (:func:`e8_sweep`): rendered tasks. Key ``sweep_speedup_2_workers``."""
     return _e8_quick_sweep(1)["wall_s"] / _e8_quick_sweep(2)["wall_s"]
 
 
@@ -200,10 +200,10 @@ MAP_RUNS = 24
 
 def sweep_speedup_2_workers_e8_map() -> float:
     """Wall-time speed-up of the first :data:`MAP_RUNS` runs of E8's full map through the sweep
-    engine from 1 to 2 local workers (:func:`e8_quick_sweep` with ``quick`` False). E8's 6 quick runs
+    engine from 1 to 2 local workers (:func:`e8_sweep` with ``quick`` False). E8's 6 quick runs
     last 2.5-3.7 s each with point regions, so there a worker's start and the 3-3 split bound the
     speed-up of ``sweep_speedup_2_workers``. Key ``sweep_speedup_2_workers_e8_map``."""
-    one, two = (e8_quick_sweep(w, n_runs=MAP_RUNS, quick=False) for w in (1, 2))
+    one, two = (e8_sweep(w, n_runs=MAP_RUNS, quick=False) for w in (1, 2))
     return one["wall_s"] / two["wall_s"]
 
 
@@ -296,7 +296,7 @@ def record(baseline: Path | None, rounds: int, memory_runs: int, memory_duration
         figures = {}
         for name, (src, e2_overrides, e8_overrides) in codes.items():
             trial = rendered_trial_timing(src, repeats=2, overrides=e2_overrides)
-            one, two = e8_quick_sweep(1, src, n_runs, e8_overrides), e8_quick_sweep(2, src, n_runs, e8_overrides)
+            one, two = e8_sweep(1, src, n_runs, e8_overrides), e8_sweep(2, src, n_runs, e8_overrides)
             figures[name] = {
                 "rendered_trial_realtime_factor": trial["realtime_factor"],
                 "rendered_trial_sim_s": trial["sim_s"],

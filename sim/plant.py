@@ -311,6 +311,9 @@ class PyBulletPlant:
         self.detector = make_detector(world, vision.detector)
         self._radius = {"ee": world.ee_marker.reach_m, "target": world.target_marker.reach_m}
         self._spheres = isinstance(world.ee_marker, MarkerDesign)  # both markers are of one kind
+        # the sphere markers with a board: name -> its plane's offset below the marker frame [m]
+        self._board_depth = {name: d.sphere_radius_m + d.board_gap_m for name, d in (("ee", world.ee_marker), ("target", world.target_marker))
+                             if isinstance(d, MarkerDesign) and d.board_gap_m > 0}
         self._command_shape = (self.arm.n_joints,)
         self._step_plans: dict[float, tuple[int, int]] = {}  # dt -> (physics steps, substeps per call)
         self._camera_processes: list[CameraProcess] = []
@@ -668,17 +671,15 @@ class PyBulletPlant:
         board's plane (``z = -r - gap`` of the marker frame; its own spheres lie on that side) and
         every sphere of the other marker wholly on it. Then no line of sight to a sphere crosses the
         plane. All False unless ``vision.cull_boards`` at one sample per pixel."""
-        designs = {"ee": self.world.settings.ee_marker, "target": self.world.settings.target_marker}
-        boards = [n for n, d in designs.items() if isinstance(d, MarkerDesign) and d.board_gap_m > 0]
         if not (self.vision.cull_boards and self.vision.supersampling == 1):
-            return [dict.fromkeys(boards, False)] * 2
+            return [dict.fromkeys(self._board_depth, False) for _ in range(2)]
         poses = self._prepared_poses
         centres = [T_b_c[:3, 3] for T_b_c in self._camera_poses()]
         out: list[dict[str, bool]] = [{}, {}]
-        for name in boards:
-            d, T = designs[name], poses[name]
+        for name, depth in self._board_depth.items():
+            T = poses[name]
             normal = T[:3, 2]
-            offset = float(normal @ T[:3, 3]) - d.sphere_radius_m - d.board_gap_m  # the plane: normal . x = offset
+            offset = float(normal @ T[:3, 3]) - depth  # the plane: normal . x = offset
             other = "target" if name == "ee" else "ee"
             spheres_clear = bool(np.all((self._points_h[other] @ poses[other][:3].T) @ normal - offset > self._radius[other]))
             for i, c in enumerate(centres):

@@ -16,7 +16,11 @@ what a study pays), running the code of a source tree (``PYTHONPATH``; default t
   the first two with only the spheres' boxes of each region rendered (``point_regions`` set; the
   studies' configs set it too, so these equal the first two);
 * ``rendered_trial_realtime_factor_whole_regions``, ``rendered_runs_per_hour_2_workers_whole_regions``:
-  the first two with whole regions rendered (``point_regions`` off, :data:`VARIANTS`).
+  the first two with whole regions rendered (``point_regions`` off, :data:`VARIANTS`);
+* ``sweep_speedup_2_workers_e8_map``: ``sweep_speedup_2_workers`` on the first :data:`MAP_RUNS` runs
+  of E8's full map;
+* ``rendered_worker_imports_s``, ``e8_worker_imports_s``: what importing every module a worker of
+  E2's rendered trials, or of E8's runs, loads costs a fresh interpreter (:func:`worker_imports`).
 
 The record (``docs/results/full/bench_rendered``)::
 
@@ -34,8 +38,11 @@ shortened to ``--memory-duration`` s a run at least, in one process), both ways.
 (``metrics``: ``rounds``, per code ``median`` of each figure and of the trial's parts, ``ratio``
 of each variant over the baseline, ``same_results`` (``new`` against the baseline),
 ``results_against_baseline`` (:func:`result_differences`), ``memory`` (as the studies configure it;
-``memory_point_regions`` the same measurement, the name of earlier records), ``memory_whole_regions``)
-and ``provenance.json``.
+``memory_point_regions`` the same measurement, the name of earlier records), ``memory_whole_regions``,
+``e8_map`` (``sweep_speedup_2_workers_e8_map`` on ``--map-runs`` runs, this tree only)) and
+``provenance.json``. Each code's figures include ``rendered_worker_imports_s`` and its parts by
+package (``rendered_worker_imports_<package>_s``, ``e8_worker_imports_<package>_s``,
+:func:`worker_imports`).
 """
 
 from __future__ import annotations
@@ -101,7 +108,30 @@ usage = resource.getrusage(resource.RUSAGE_SELF)
 print(json.dumps({"imports_s": t1 - t0, "draw_s": t_draw, "trials_s": trials_s, "cpu_s": usage.ru_utime + usage.ru_stime,
                   "sim_s": sum(simulated) / repeats,
                   "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-                  "rows": rows}))
+                  "rows": rows, "modules": list(sys.modules)}))
+"""
+
+# Run by a fresh interpreter on the code of PYTHONPATH: import ``modules`` in their order (the order
+# in which a worker first imported them, parents first), each timed; a module's time holds the
+# modules it imports that are not loaded yet, so a package's figure includes what importing it
+# drags in (scipy's includes the numpy submodules it loads).
+_IMPORTS = """
+import importlib, json, sys, time
+modules = json.loads(sys.stdin.read())
+seconds, skipped = {}, []
+t0 = time.perf_counter()
+for name in modules:
+    if name in sys.modules or name == "__main__":
+        continue
+    t = time.perf_counter()
+    try:
+        importlib.import_module(name)
+    except Exception:
+        skipped.append(name)
+    top = name.split(".")[0]
+    seconds[top] = seconds.get(top, 0.0) + time.perf_counter() - t
+print(json.dumps({"total_s": time.perf_counter() - t0, "seconds": seconds, "skipped": skipped,
+                  "dont_write_bytecode": bool(sys.flags.dont_write_bytecode)}))
 """
 
 # E8's quick runs (or the full map's) through the sweep engine with ``workers`` local workers, into a
@@ -124,7 +154,7 @@ with tempfile.TemporaryDirectory() as tmp:
 usage = resource.getrusage(resource.RUSAGE_SELF if workers == 1 else resource.RUSAGE_CHILDREN)
 print(json.dumps({"runs": len(records), "wall_s": wall, "sim_s": sum(r["result"]["t_end_s"] for r in records),
                   "worker_peak_rss_mb": usage.ru_maxrss / 1024.0, "cpu_s": usage.ru_utime + usage.ru_stime,
-                  "results": {r["id"]: r["result"] for r in records}}))
+                  "results": {r["id"]: r["result"] for r in records}, "modules": list(sys.modules)}))
 """
 
 
@@ -150,7 +180,8 @@ def rendered_trial_timing(src: Path = SOURCE, repeats: int = 1, overrides: tuple
     ``sim_s`` the simulated time of one trial, ``realtime_factor`` ``sim_s`` over the wall time of the
     first trial with every fixed cost (``wall_s`` less the draw and the later trials),
     ``warm_realtime_factor`` (the later trials'), ``cpu_s`` (the interpreter's, less disturbed by other
-    jobs than the wall time), ``peak_rss_mb`` and ``rows`` (the trial's results)."""
+    jobs than the wall time), ``peak_rss_mb``, ``rows`` (the trial's results) and ``modules`` (every
+    module the interpreter had loaded at the end, in the order it loaded them)."""
     reply, wall = _child(_TRIAL, [int(repeats), list(overrides)], src)
     first = wall - reply["draw_s"] - sum(reply["trials_s"][1:])
     out = {**reply, "wall_s": wall, "realtime_factor": reply["sim_s"] / first}
@@ -159,15 +190,50 @@ def rendered_trial_timing(src: Path = SOURCE, repeats: int = 1, overrides: tuple
     return out
 
 
+#: The packages :func:`worker_imports` names apart; the others are summed as ``other``.
+IMPORT_PACKAGES = ("numpy", "pinocchio", "coal", "cv2", "pybullet", "scipy", "filterpy", "stereo6d", "sim", "experiments")
+
+
+def worker_imports(modules: list[str], src: Path = SOURCE) -> dict:
+    """What importing ``modules`` (every module a worker had loaded after its work, in the order it
+    loaded them: ``rendered_trial_timing()["modules"]``) costs a fresh interpreter on ``src``:
+    ``total_s`` [s] (the interpreter's own start-up excluded), ``by_package`` [s] (each of
+    :data:`IMPORT_PACKAGES` with what its import drags in, the rest as ``other``), ``modules`` (how
+    many), ``skipped`` (names that would not import on their own) and ``dont_write_bytecode``
+    (whether the environment keeps Python from caching compiled sources, so this package's modules
+    are compiled by every interpreter)."""
+    reply, _ = _child(_IMPORTS, list(modules), src)
+    by_package = {p: reply["seconds"].get(p, 0.0) for p in IMPORT_PACKAGES}
+    by_package["other"] = sum(v for k, v in reply["seconds"].items() if k not in IMPORT_PACKAGES)
+    return {"total_s": reply["total_s"], "by_package": by_package, "modules": len(modules),
+            "skipped": reply["skipped"], "dont_write_bytecode": reply["dont_write_bytecode"]}
+
+
 def e8_sweep(workers: int, src: Path = SOURCE, n_runs: int | None = None, overrides: tuple[str, ...] = (),
                    quick: bool = True) -> dict:
     """E8's quick runs (the first ``n_runs``, default all; with ``quick`` False the full map's)
     through the sweep engine with ``workers`` local workers, in a fresh interpreter on ``src`` (E8's
     config with ``overrides``, ``KEY=VALUE``): ``runs``, ``wall_s`` of the sweep, ``sim_s``,
-    ``worker_peak_rss_mb`` (the largest worker's), ``cpu_s`` (the workers'), ``results`` by run id and
-    ``runs_per_hour``."""
+    ``worker_peak_rss_mb`` (the largest worker's), ``cpu_s`` (the workers'), ``results`` by run id,
+    ``runs_per_hour`` and ``modules`` (the modules the interpreter had loaded at the end, in the
+    order it loaded them: with one worker, which runs in that interpreter, every module the runs
+    need and the sweep engine's)."""
     reply, _ = _child(_SWEEP, [int(workers), n_runs, list(overrides), bool(quick)], src)
     return {**reply, "runs_per_hour": 3600.0 * reply["runs"] / reply["wall_s"]}
+
+
+def rendered_worker_imports_s() -> float:
+    """What a rendered worker's imports cost [s]: every module one whole E2 rendered trial (every
+    method) leaves loaded, imported by a fresh interpreter (:func:`worker_imports`). Key
+    ``rendered_worker_imports_s``."""
+    return worker_imports(rendered_trial_timing()["modules"])["total_s"]
+
+
+def e8_worker_imports_s() -> float:
+    """What an E8 worker's imports cost [s]: every module E8's quick runs through a one-worker sweep
+    (in one interpreter) leave loaded, imported by a fresh interpreter (:func:`worker_imports`). Key
+    ``e8_worker_imports_s``."""
+    return worker_imports(_e8_quick_sweep(1)["modules"])["total_s"]
 
 
 def rendered_trial_realtime_factor() -> float:
@@ -198,13 +264,23 @@ def sweep_speedup_2_workers() -> float:
 MAP_RUNS = 24
 
 
+def e8_map_speedup(n_runs: int = MAP_RUNS) -> dict:
+    """The first ``n_runs`` runs of E8's full map through the sweep engine with 1 and then 2 local
+    workers (:func:`e8_sweep` with ``quick`` False): ``runs``, ``wall_s_1_worker``,
+    ``wall_s_2_workers`` [s], ``sweep_speedup_2_workers_e8_map`` (their ratio),
+    ``runs_per_hour_2_workers`` and ``results_equal_across_workers``."""
+    one, two = (e8_sweep(w, n_runs=n_runs, quick=False) for w in (1, 2))
+    return {"runs": two["runs"], "wall_s_1_worker": one["wall_s"], "wall_s_2_workers": two["wall_s"],
+            "sweep_speedup_2_workers_e8_map": one["wall_s"] / two["wall_s"], "runs_per_hour_2_workers": two["runs_per_hour"],
+            "results_equal_across_workers": one["results"] == two["results"]}
+
+
 def sweep_speedup_2_workers_e8_map() -> float:
-    """Wall-time speed-up of the first :data:`MAP_RUNS` runs of E8's full map through the sweep
-    engine from 1 to 2 local workers (:func:`e8_sweep` with ``quick`` False). E8's 6 quick runs
-    last 2.5-3.7 s each with point regions, so there a worker's start and the 3-3 split bound the
-    speed-up of ``sweep_speedup_2_workers``. Key ``sweep_speedup_2_workers_e8_map``."""
-    one, two = (e8_sweep(w, n_runs=MAP_RUNS, quick=False) for w in (1, 2))
-    return one["wall_s"] / two["wall_s"]
+    """Wall-time speed-up of the first :data:`MAP_RUNS` runs of E8's full map from 1 to 2 local
+    workers (:func:`e8_map_speedup`). E8's 6 quick runs last 2.5-3.7 s each with point regions, so
+    there a worker's start and the 3-3 split bound the speed-up of ``sweep_speedup_2_workers``. Key
+    ``sweep_speedup_2_workers_e8_map``."""
+    return e8_map_speedup()["sweep_speedup_2_workers_e8_map"]
 
 
 def rendered_trial_realtime_factor_point_regions() -> float:
@@ -252,7 +328,7 @@ for trial in rendered_trials(config, np.random.default_rng(config["experiment"][
             rendered_trial({**config, "rendered": {**config["rendered"], "methods": {name: m}}}, trial, np.random.default_rng(0))
             with open("/proc/self/statm") as f:
                 rss.append(int(f.read().split()[1]) * page_mb)
-print(json.dumps([rss, simulated]))
+print(json.dumps([rss, simulated, list(sys.modules)]))
 """
 
 
@@ -261,15 +337,16 @@ def memory_over_runs(n_runs: int, duration_s: float, src: Path = SOURCE, overrid
     on its reused plant: E2's rendered trials (every method a run; E2's config with ``overrides``)
     shortened to ``duration_s`` [s] each at least (a run lasts its trial's plan and settling), trial
     after trial. Returns ``runs``, ``duration_s``, ``sim_s_per_run`` (the mean simulated time of a run
-    [s]), ``rss_mb`` after each run [MB] (``/proc/self/statm``), its first and last values and
-    ``growth_mb_per_100_runs`` (least-squares slope over the second half)."""
+    [s]), ``rss_mb`` after each run [MB] (``/proc/self/statm``), its first and last values,
+    ``growth_mb_per_100_runs`` (least-squares slope over the second half) and ``modules`` (those
+    loaded at the end)."""
     import numpy as np
 
-    (rss, simulated), _ = _child(_MEMORY, [int(n_runs), float(duration_s), list(overrides)], src)
+    (rss, simulated, modules), _ = _child(_MEMORY, [int(n_runs), float(duration_s), list(overrides)], src)
     half = np.arange(len(rss) // 2, len(rss))
     slope = float(np.polyfit(half, np.array(rss)[half], 1)[0]) if len(half) > 1 else 0.0
     return {"runs": len(rss), "duration_s": duration_s, "sim_s_per_run": float(np.mean(simulated)), "rss_mb": rss, "rss_first_mb": rss[0], "rss_last_mb": rss[-1],
-            "growth_mb_per_100_runs": 100.0 * slope}
+            "growth_mb_per_100_runs": 100.0 * slope, "modules": modules}
 
 
 def result_differences(rows: dict, baseline_rows: dict, e8: dict, baseline_e8: dict) -> dict:
@@ -286,7 +363,8 @@ def result_differences(rows: dict, baseline_rows: dict, e8: dict, baseline_e8: d
             "e8_quick_largest": largest(e8, baseline_e8, ("peak_error_mm", "peak_error_deg", "final_error_mm", "final_error_deg"))}
 
 
-def record(baseline: Path | None, rounds: int, memory_runs: int, memory_duration_s: float, n_runs: int | None) -> dict:
+def record(baseline: Path | None, rounds: int, memory_runs: int, memory_duration_s: float, n_runs: int | None,
+           map_runs: int = MAP_RUNS) -> dict:
     """The metrics of ``summary.json`` (module docstring)."""
     codes = {name: (SOURCE, *o) for name, o in VARIANTS.items()}
     if baseline is not None:
@@ -297,7 +375,12 @@ def record(baseline: Path | None, rounds: int, memory_runs: int, memory_duration
         for name, (src, e2_overrides, e8_overrides) in codes.items():
             trial = rendered_trial_timing(src, repeats=2, overrides=e2_overrides)
             one, two = e8_sweep(1, src, n_runs, e8_overrides), e8_sweep(2, src, n_runs, e8_overrides)
+            imports, e8_imports = worker_imports(trial["modules"], src), worker_imports(one["modules"], src)
             figures[name] = {
+                "rendered_worker_imports_s": imports["total_s"],
+                **{f"rendered_worker_imports_{p}_s": v for p, v in imports["by_package"].items()},
+                "e8_worker_imports_s": e8_imports["total_s"],
+                **{f"e8_worker_imports_{p}_s": v for p, v in e8_imports["by_package"].items()},
                 "rendered_trial_realtime_factor": trial["realtime_factor"],
                 "rendered_trial_sim_s": trial["sim_s"],
                 "rendered_trial_warm_realtime_factor": trial["warm_realtime_factor"],
@@ -329,9 +412,14 @@ def record(baseline: Path | None, rounds: int, memory_runs: int, memory_duration
         metrics["results_against_baseline"] = {
             name: result_differences(last[name]["rendered_trial_rows"], last["baseline"]["rendered_trial_rows"],
                                      last[name]["e8_results"], last["baseline"]["e8_results"]) for name in VARIANTS}
-    metrics["memory"] = memory_over_runs(memory_runs, memory_duration_s)
+    def memory(overrides: tuple[str, ...] = ()) -> dict:
+        return {k: v for k, v in memory_over_runs(memory_runs, memory_duration_s, overrides=overrides).items() if k != "modules"}
+
+    metrics["memory"] = memory()
     metrics["memory_point_regions"] = metrics["memory"]  # the studies render point regions
-    metrics["memory_whole_regions"] = memory_over_runs(memory_runs, memory_duration_s, overrides=VARIANTS["new_whole_regions"][0])
+    metrics["memory_whole_regions"] = memory(VARIANTS["new_whole_regions"][0])
+    if map_runs:
+        metrics["e8_map"] = e8_map_speedup(map_runs)
     return metrics
 
 
@@ -342,18 +430,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--baseline-label", help="what the baseline tree is (e.g. its commit), kept in provenance.json")
     p.add_argument("--rounds", type=int, default=2, help="alternations of the two codes (default 2)")
     p.add_argument("--e8-runs", type=int, help="the first N of E8's quick runs (default all)")
+    p.add_argument("--map-runs", type=int, default=MAP_RUNS,
+                   help=f"runs of E8's full map for sweep_speedup_2_workers_e8_map, this tree only (default {MAP_RUNS}; 0: none)")
     p.add_argument("--memory-runs", type=int, default=200, help="consecutive runs of the memory figure (default 200)")
     p.add_argument("--memory-duration", type=float, default=0.5,
                    help="rendered.duration_s of each of them (default 0.5; a run lasts its plan and settling at least)")
     args = p.parse_args(argv)
-    if args.rounds < 1 or args.memory_runs < 2 or not args.memory_duration > 0 or (args.e8_runs is not None and args.e8_runs < 1):
-        p.error("--rounds must be >= 1, --memory-runs >= 2, --memory-duration > 0 and --e8-runs >= 1")
+    if (args.rounds < 1 or args.memory_runs < 2 or not args.memory_duration > 0 or args.map_runs < 0
+            or (args.e8_runs is not None and args.e8_runs < 1)):
+        p.error("--rounds must be >= 1, --memory-runs >= 2, --memory-duration > 0, --map-runs >= 0 and --e8-runs >= 1")
     if args.baseline_src is not None and not (args.baseline_src / "experiments" / "monte_carlo.py").is_file():
         p.error(f"--baseline-src: expected a source tree of this repository, got {args.baseline_src}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    metrics = record(args.baseline_src, args.rounds, args.memory_runs, args.memory_duration, args.e8_runs)
+    metrics = record(args.baseline_src, args.rounds, args.memory_runs, args.memory_duration, args.e8_runs, args.map_runs)
     info = provenance()
     info["baseline_src"] = None if args.baseline_src is None else str(args.baseline_src)
     info["baseline_label"] = args.baseline_label

@@ -49,6 +49,8 @@ BENCHMARKS: dict[str, str] = {
     "rendered_runs_per_hour_2_workers_point_regions": "experiments.bench_rendered:rendered_runs_per_hour_2_workers_point_regions",
     "rendered_trial_realtime_factor_whole_regions": "experiments.bench_rendered:rendered_trial_realtime_factor_whole_regions",
     "rendered_runs_per_hour_2_workers_whole_regions": "experiments.bench_rendered:rendered_runs_per_hour_2_workers_whole_regions",
+    "rendered_worker_imports_s": "experiments.bench_rendered:rendered_worker_imports_s",
+    "e8_worker_imports_s": "experiments.bench_rendered:e8_worker_imports_s",
     "mc_6d_trial_step_us": "stereo6d.bench:mc_6d_trial_step_us",
     "mc_ibvs_trial_step_us": "stereo6d.bench:mc_ibvs_trial_step_us",
     "e2_full_s": "experiments.monte_carlo:bench_full_s",

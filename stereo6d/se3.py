@@ -1,8 +1,9 @@
 """Rigid-body transforms: construction, inverse, exponential/logarithm, pose errors, interpolation.
 
-Rotations conversions (Euler angles, quaternions, random rotations) go through
+Quaternion conversions and the rotation of ZYX Euler angles go through
 ``scipy.spatial.transform.Rotation``, imported by the functions that use it (``scipy.spatial`` costs
-an importing process about 0.15 s). The exponential and logarithm maps on the closed-loop hot path
+an importing process about 0.1-0.15 s); the angles of a rotation are a closed form, tested against
+scipy. The exponential and logarithm maps on the closed-loop hot path
 use pinocchio's ``exp3/log3/exp6/log6``: the same maps as scipy's ``from_rotvec/as_rotvec`` (the
 tests check it) at about 1 us a call instead of 30 us.
 
@@ -20,6 +21,9 @@ import pinocchio as pin
 from stereo6d.checks import as_array
 from stereo6d.conventions import HALF_TURN_AXIS_SIDE, HALF_TURN_TIE_RAD
 from stereo6d.linalg import transform
+
+#: Below this ``cos beta`` the ZYX split between alpha and gamma is fixed by ``gamma = 0``.
+GIMBAL_COS_EPS = 1e-12
 
 
 def make_T(R_a_b: np.ndarray, p_a_b: np.ndarray) -> np.ndarray:
@@ -220,22 +224,54 @@ def interpolate(T_a_b: np.ndarray, fraction: float) -> np.ndarray:
 
 
 def euler_zyx(R: np.ndarray) -> np.ndarray:
-    """Roll-pitch-yaw ``(alpha, beta, gamma)`` (3,) [rad] of ``R = Rz(gamma) Ry(beta) Rx(alpha)``.
+    """Roll-pitch-yaw ``(alpha, beta, gamma)`` [rad] of ``R = Rz(gamma) Ry(beta) Rx(alpha)`` (method.md §2).
 
-    At ``beta = +-pi/2`` the split between alpha and gamma is not unique (scipy warns about gimbal
-    lock and sets one of them to zero).
+    ``beta = atan2(-R20, hypot(R00, R10))`` in [-pi/2, pi/2], ``alpha = atan2(R21, R22)``,
+    ``gamma = atan2(R10, R00)`` (``hypot`` as the square root of the sum of squares). At the
+    singularity (``cos beta < GIMBAL_COS_EPS``) only ``alpha -+ gamma`` is defined: ``gamma = 0`` and
+    ``alpha = atan2(sin(beta) R01, R11)``, so the angles still reproduce ``R``. Closed form, tested
+    against scipy's ``Rotation.as_euler("ZYX")``.
+
+    Parameters
+    ----------
+    R : (..., 3, 3) rotation matrices.
+
+    Returns
+    -------
+    (..., 3) rad.
     """
-    from scipy.spatial.transform import Rotation
+    R = np.asarray(R, dtype=float)
+    return np.stack(euler_zyx_from_entries(R[..., 0, 0], R[..., 0, 1], R[..., 1, 0], R[..., 1, 1], R[..., 2, 0],
+                                           R[..., 2, 1], R[..., 2, 2]), axis=-1)
 
-    gamma, beta, alpha = Rotation.from_matrix(R).as_euler("ZYX")
-    return np.array([alpha, beta, gamma])
+
+def euler_zyx_from_entries(r00, r01, r10, r11, r20, r21, r22):
+    """:func:`euler_zyx` from the seven entries of ``R`` it reads (floats for one matrix, arrays of
+    one shape for a stack: one code path), for callers that hold the entries apart. Returns
+    ``(alpha, beta, gamma)`` [rad]."""
+    cb = np.sqrt(r00 * r00 + r10 * r10)
+    beta = np.arctan2(-r20, cb)
+    alpha = np.arctan2(r21, r22)
+    gamma = np.arctan2(r10, r00)
+    lock = cb < GIMBAL_COS_EPS
+    if np.any(lock):
+        # R = Rz(g) Ry(+-pi/2) Rx(a) depends only on a -+ g; with g = 0: R01 = sin(b) sin(a), R11 = cos(a)
+        alpha = np.where(lock, np.arctan2(np.copysign(1.0, -r20) * r01, r11), alpha)
+        gamma = np.where(lock, 0.0, gamma)
+    return alpha, beta, gamma
 
 
 def from_euler_zyx(alpha_beta_gamma: np.ndarray) -> np.ndarray:
-    """Rotation matrix (3, 3) ``Rz(gamma) Ry(beta) Rx(alpha)`` from ``(alpha, beta, gamma)`` [rad]."""
+    """Rotation matrix (3, 3) ``Rz(gamma) Ry(beta) Rx(alpha)`` from ``(alpha, beta, gamma)`` (3,) [rad].
+
+    Through scipy's ``Rotation.from_euler("ZYX")``. pinocchio's ``rpy.rpyToMatrix``, which the
+    per-step trajectories use, agrees with it to the last bits only, and rendered runs follow those
+    bits (E5's quick runs visibly: their rig estimate starts from this matrix), so the studies'
+    committed results keep this one.
+    """
     from scipy.spatial.transform import Rotation
 
-    a, b, g = alpha_beta_gamma
+    a, b, g = as_array(alpha_beta_gamma, "alpha_beta_gamma", (3,))
     return Rotation.from_euler("ZYX", [g, b, a]).as_matrix()
 
 

@@ -47,6 +47,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from stereo6d import se3
+from stereo6d.se3 import GIMBAL_COS_EPS, euler_zyx, euler_zyx_from_entries
 from stereo6d.camera import MIN_DEPTH
 from stereo6d.checks import as_array, as_transform
 from stereo6d.conventions import angle_error
@@ -59,8 +60,6 @@ from stereo6d.stereo import MIN_DISPARITY_PX, StereoRig, triangulate_dlt_points
 MARKER_COPLANAR_TOL = 1e-3
 MARKER_DEGENERATE_TOL = 1e-6
 
-#: Below this ``cos beta`` the ZYX split between alpha and gamma is fixed by ``gamma = 0``.
-GIMBAL_COS_EPS = 1e-12
 
 
 # --------------------------------------------------------------------------------- the frame
@@ -97,40 +96,6 @@ def default_rho(rig: StereoRig) -> float:
 
 
 # ----------------------------------------------------------------------------- orientation
-def euler_zyx(R: np.ndarray) -> np.ndarray:
-    """Roll-pitch-yaw ``(alpha, beta, gamma)`` [rad] of ``R = Rz(gamma) Ry(beta) Rx(alpha)`` (method.md §2).
-
-    ``beta = atan2(-R20, hypot(R00, R10))`` in [-pi/2, pi/2], ``alpha = atan2(R21, R22)``,
-    ``gamma = atan2(R10, R00)`` (``hypot`` as the square root of the sum of squares). At the singularity (``cos beta < GIMBAL_COS_EPS``) only ``alpha -+ gamma``
-    is defined: ``gamma = 0`` and ``alpha = atan2(sin(beta) R01, R11)``, so the angles still reproduce
-    ``R``. A fast replacement of :func:`stereo6d.se3.euler_zyx` (same convention, tested against scipy).
-
-    Parameters
-    ----------
-    R : (..., 3, 3) rotation matrices.
-
-    Returns
-    -------
-    (..., 3) rad.
-    """
-    R = np.asarray(R, dtype=float)
-    return np.stack(_euler_zyx_of(R[..., 0, 0], R[..., 0, 1], R[..., 1, 0], R[..., 1, 1], R[..., 2, 0], R[..., 2, 1], R[..., 2, 2]), axis=-1)
-
-
-def _euler_zyx_of(r00, r01, r10, r11, r20, r21, r22):
-    # euler_zyx of the entries it reads (numpy scalars for one matrix, arrays for a stack: one code path)
-    cb = np.sqrt(r00 * r00 + r10 * r10)
-    beta = np.arctan2(-r20, cb)
-    alpha = np.arctan2(r21, r22)
-    gamma = np.arctan2(r10, r00)
-    lock = cb < GIMBAL_COS_EPS
-    if np.any(lock):
-        # R = Rz(g) Ry(+-pi/2) Rx(a) depends only on a -+ g; with g = 0: R01 = sin(b) sin(a), R11 = cos(a)
-        alpha = np.where(lock, np.arctan2(np.copysign(1.0, -r20) * r01, r11), alpha)
-        gamma = np.where(lock, 0.0, gamma)
-    return alpha, beta, gamma
-
-
 def euler_rate_matrix(theta: np.ndarray) -> np.ndarray:
     """``T(theta)`` (..., 3, 3) with ``omega = T(theta) theta_dot`` for ZYX angles ``theta = (alpha, beta, gamma)``
     [rad], ``omega`` the angular velocity in the frame in which ``R`` is expressed (method.md §2)::
@@ -608,7 +573,7 @@ def _pose_of(X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         R_s[..., i, 0], R_s[..., i, 1], R_s[..., i, 2] = e1[i], e2[i], e3[i]
     W_s = np.empty(X.shape[:-2] + (6,))
     W_s[..., :3] = _centroid(X)
-    W_s[..., 3], W_s[..., 4], W_s[..., 5] = _euler_zyx_of(e1[0], e2[0], e1[1], e2[1], e1[2], e2[2], e3[2])
+    W_s[..., 3], W_s[..., 4], W_s[..., 5] = euler_zyx_from_entries(e1[0], e2[0], e1[1], e2[1], e1[2], e2[2], e3[2])
     return W_s, R_s, ok
 
 

@@ -10,7 +10,7 @@ import pytest
 from experiments import bench_rendered
 
 
-@pytest.mark.parametrize("args", [["--rounds", "0"], ["--memory-runs", "1"], ["--memory-duration", "0"], ["--e8-runs", "0"],
+@pytest.mark.parametrize("args", [["--rounds", "0"], ["--memory-runs", "1"], ["--memory-duration", "0"], ["--e8-runs", "0"], ["--map-runs", "-1"],
                                   ["--baseline-src", "/nonexistent"]])
 def test_bad_arguments_are_refused_and_nothing_is_written(tmp_path, capsys, args):
     with pytest.raises(SystemExit) as exc:
@@ -25,11 +25,32 @@ def test_a_failing_child_is_a_clear_error(tmp_path):
         bench_rendered._child("import experiments.nonexistent_module", None, Path(tmp_path))
 
 
+@pytest.fixture(scope="module")
+def five_runs():
+    """Five consecutive rendered runs of one fresh interpreter: E2's first rendered trial, cut short."""
+    return bench_rendered.memory_over_runs(5, 0.02)
+
+
 @pytest.mark.sim
-def test_memory_is_sampled_after_every_run_of_one_process():
-    m = bench_rendered.memory_over_runs(5, 0.02)
+def test_memory_is_sampled_after_every_run_of_one_process(five_runs):
+    m = five_runs
     assert m["runs"] == len(m["rss_mb"]) == 5 and all(x > 50 for x in m["rss_mb"])
     assert m["rss_first_mb"] == m["rss_mb"][0] and m["rss_last_mb"] == m["rss_mb"][-1]
+
+
+@pytest.mark.sim
+def test_rendered_runs_without_a_target_filter_leave_filterpy_and_scipy_stats_unloaded(five_runs):
+    # filterpy's kalman module imports scipy.stats (0.5-0.9 s a process): only a filter may pay it
+    assert "stereo6d.control.sliding_mode" in five_runs["modules"]  # the runs did run the arm's law
+    assert not [m for m in five_runs["modules"] if m.split(".")[0] == "filterpy" or m.startswith("scipy.stats")]
+
+
+def test_worker_imports_times_each_package_and_names_what_does_not_import():
+    got = bench_rendered.worker_imports(["json", "numpy", "numpy.linalg", "stereo6d.no_such_module"])
+    assert got["modules"] == 4 and got["skipped"] == ["stereo6d.no_such_module"]
+    assert got["by_package"]["numpy"] > 0 and got["by_package"]["cv2"] == 0.0
+    assert got["total_s"] >= sum(got["by_package"].values()) - 1e-9
+    assert isinstance(got["dont_write_bytecode"], bool)
 
 
 def test_every_bench_key_names_a_function():
@@ -40,4 +61,4 @@ def test_every_bench_key_names_a_function():
     for key, entry in BENCHMARKS.items():
         assert callable(resolve(entry, key)), key
     assert {"sweep_speedup_2_workers_e8_map", "rendered_trial_realtime_factor_whole_regions",
-            "rendered_runs_per_hour_2_workers_whole_regions"} <= set(BENCHMARKS)
+            "rendered_runs_per_hour_2_workers_whole_regions", "rendered_worker_imports_s", "e8_worker_imports_s"} <= set(BENCHMARKS)

@@ -8,6 +8,7 @@ from scipy.spatial.transform import Rotation
 
 from stereo6d import se3
 from stereo6d.conventions import R_GL_CV, T_GL_CV, wrap_angle
+from stereo6d.errors import ShapeError
 
 vec3 = st.lists(st.floats(-3.0, 3.0), min_size=3, max_size=3).map(np.array)
 
@@ -70,7 +71,14 @@ def test_euler_zyx_matches_scipy_and_round_trips():
         a, b, g = abg
         Rz, Ry, Rx = (Rotation.from_euler(ax, x).as_matrix() for ax, x in (("z", g), ("y", b), ("x", a)))
         assert np.allclose(R, Rz @ Ry @ Rx, atol=1e-12)
-        assert np.allclose(se3.euler_zyx(R), abg, atol=1e-9)
+        np.testing.assert_allclose(se3.euler_zyx(R), abg, rtol=0, atol=1e-12)
+        gamma, beta, alpha = Rotation.from_matrix(R).as_euler("ZYX")
+        np.testing.assert_allclose(se3.euler_zyx(R), [alpha, beta, gamma], rtol=0, atol=1e-12)
+
+
+def test_from_euler_zyx_names_a_malformed_input():
+    with pytest.raises(ShapeError, match="alpha_beta_gamma"):
+        se3.from_euler_zyx([0.1, 0.2])
 
 
 def test_quaternion_order_is_xyzw():

@@ -111,16 +111,17 @@ print(json.dumps({"imports_s": t1 - t0, "draw_s": t_draw, "trials_s": trials_s, 
                   "rows": rows, "modules": list(sys.modules)}))
 """
 
-# Run by a fresh interpreter on the code of PYTHONPATH: import ``modules`` in their order (the order
-# in which a worker first imported them, parents first), each timed; a module's time holds the
-# modules it imports that are not loaded yet, so a package's figure includes what importing it
-# drags in (scipy's includes the numpy submodules it loads).
+# Run by a fresh interpreter on the code of PYTHONPATH: import ``modules``, each timed, the other
+# packages' first and this repository's (``OWN_PACKAGES``) last, each group in the order a worker first
+# imported them (parents first). A module's time holds the modules it imports that are not loaded
+# yet, so another package's figure includes what importing it drags in (scipy's includes the numpy
+# submodules it loads), and this repository's figure is its own modules alone.
 _IMPORTS = """
 import importlib, json, sys, time
-modules = json.loads(sys.stdin.read())
+modules, own = json.loads(sys.stdin.read())
 seconds, skipped = {}, []
 t0 = time.perf_counter()
-for name in modules:
+for name in sorted(modules, key=lambda m: m.split(".")[0] in own):  # stable: the order kept in each group
     if name in sys.modules or name == "__main__":
         continue
     t = time.perf_counter()
@@ -190,19 +191,22 @@ def rendered_trial_timing(src: Path = SOURCE, repeats: int = 1, overrides: tuple
     return out
 
 
+#: This repository's packages, imported last by :func:`worker_imports`.
+OWN_PACKAGES = ("stereo6d", "sim", "experiments")
 #: The packages :func:`worker_imports` names apart; the others are summed as ``other``.
-IMPORT_PACKAGES = ("numpy", "pinocchio", "coal", "cv2", "pybullet", "scipy", "filterpy", "stereo6d", "sim", "experiments")
+IMPORT_PACKAGES = ("numpy", "pinocchio", "coal", "cv2", "pybullet", "scipy", "filterpy", *OWN_PACKAGES)
 
 
 def worker_imports(modules: list[str], src: Path = SOURCE) -> dict:
     """What importing ``modules`` (every module a worker had loaded after its work, in the order it
     loaded them: ``rendered_trial_timing()["modules"]``) costs a fresh interpreter on ``src``:
     ``total_s`` [s] (the interpreter's own start-up excluded), ``by_package`` [s] (each of
-    :data:`IMPORT_PACKAGES` with what its import drags in, the rest as ``other``), ``modules`` (how
+    :data:`IMPORT_PACKAGES` with what its import drags in, the rest as ``other``; other packages are
+    imported before :data:`OWN_PACKAGES`, whose figures are their own modules'), ``modules`` (how
     many), ``skipped`` (names that would not import on their own) and ``dont_write_bytecode``
     (whether the environment keeps Python from caching compiled sources, so this package's modules
     are compiled by every interpreter)."""
-    reply, _ = _child(_IMPORTS, list(modules), src)
+    reply, _ = _child(_IMPORTS, [list(modules), list(OWN_PACKAGES)], src)
     by_package = {p: reply["seconds"].get(p, 0.0) for p in IMPORT_PACKAGES}
     by_package["other"] = sum(v for k, v in reply["seconds"].items() if k not in IMPORT_PACKAGES)
     return {"total_s": reply["total_s"], "by_package": by_package, "modules": len(modules),

@@ -160,7 +160,9 @@ def test_servo_converges_on_a_kinematic_arm(tmp_path):
     FAIL_AFTER[0] = None
     rig, goal, T_b_cl, T_b_goal, arm = _scene(tmp_path)
     record = tmp_path / "servo.rrd"
-    assert _run(tmp_path, rig, goal, T_b_cl, "--duration", "20", "--record", str(record)) == 0
+    # the first drawn frame may take over the default 1 s hold timeout on a loaded machine (it did
+    # at load 8); this test is about convergence, not about the cameras' start-up
+    assert _run(tmp_path, rig, goal, T_b_cl, "--duration", "20", "--record", str(record), "--hold-timeout", "5") == 0
     summary = json.loads((tmp_path / "session" / "summary.json").read_text())
     assert summary["status"] == "converged" and summary["rest_speed_rad_s"] == 0.0
     assert record.stat().st_size > 100_000 and not list(tmp_path.glob(".servo.rrd.*"))  # the images of every frame

@@ -39,10 +39,13 @@ shortened to ``--memory-duration`` s a run at least, in one process), both ways.
 of each variant over the baseline, ``same_results`` (``new`` against the baseline),
 ``results_against_baseline`` (:func:`result_differences`), ``memory`` (as the studies configure it;
 ``memory_point_regions`` the same measurement, the name of earlier records), ``memory_whole_regions``,
-``e8_map`` (``sweep_speedup_2_workers_e8_map`` on ``--map-runs`` runs, this tree only)) and
-``provenance.json``. Each code's figures include ``rendered_worker_imports_s`` and its parts by
-package (``rendered_worker_imports_<package>_s``, ``e8_worker_imports_<package>_s``,
-:func:`worker_imports`).
+``e8_map`` (``sweep_speedup_2_workers_e8_map`` on ``--map-runs`` runs of this tree, once a round:
+medians and ``rounds``)) and ``provenance.json``. Each code's figures include
+``rendered_worker_imports_s`` and ``e8_worker_imports_s``, their parts by package
+(``rendered_worker_imports_<package>_s`` and ``e8_worker_imports_<package>_s``, ``<package>`` each of
+:data:`IMPORT_PACKAGES` or ``other``; :func:`worker_imports`), ``worker_imports_skipped`` and
+``dont_write_bytecode``; this tree's (``new``) also the same imports from a :func:`compiled_copy`
+(``*_compiled_s``, this repository's part ``*_own_compiled_s`` against ``*_own_s``).
 """
 
 from __future__ import annotations
@@ -112,10 +115,11 @@ print(json.dumps({"imports_s": t1 - t0, "draw_s": t_draw, "trials_s": trials_s, 
 """
 
 # Run by a fresh interpreter on the code of PYTHONPATH: import ``modules``, each timed, the other
-# packages' first and this repository's (``OWN_PACKAGES``) last, each group in the order a worker first
-# imported them (parents first). A module's time holds the modules it imports that are not loaded
-# yet, so another package's figure includes what importing it drags in (scipy's includes the numpy
-# submodules it loads), and this repository's figure is its own modules alone.
+# packages' first and this repository's (``OWN_PACKAGES``) last, each group in the order a worker
+# first imported them (parents first). A module's time holds the modules it loads that nothing
+# before it in that order had loaded (the first loader pays: scipy's figure includes the numpy
+# submodules it loads), so this repository's figure is its own modules' unless one of the others
+# failed to import on its own (``skipped``) and was loaded by one of them.
 _IMPORTS = """
 import importlib, json, sys, time
 modules, own = json.loads(sys.stdin.read())
@@ -200,17 +204,31 @@ IMPORT_PACKAGES = ("numpy", "pinocchio", "coal", "cv2", "pybullet", "scipy", "fi
 def worker_imports(modules: list[str], src: Path = SOURCE) -> dict:
     """What importing ``modules`` (every module a worker had loaded after its work, in the order it
     loaded them: ``rendered_trial_timing()["modules"]``) costs a fresh interpreter on ``src``:
-    ``total_s`` [s] (the interpreter's own start-up excluded), ``by_package`` [s] (each of
-    :data:`IMPORT_PACKAGES` with what its import drags in, the rest as ``other``; other packages are
-    imported before :data:`OWN_PACKAGES`, whose figures are their own modules'), ``modules`` (how
-    many), ``skipped`` (names that would not import on their own) and ``dont_write_bytecode``
-    (whether the environment keeps Python from caching compiled sources, so this package's modules
-    are compiled by every interpreter)."""
+    ``total_s`` [s] (the interpreter's own start-up and the replay's own ``json`` excluded),
+    ``by_package`` [s] (each of :data:`IMPORT_PACKAGES`, the rest as ``other``; the first loader
+    pays, the other packages imported before :data:`OWN_PACKAGES`), ``modules`` (how many),
+    ``skipped`` (names that would not import on their own) and ``dont_write_bytecode`` (whether the
+    environment keeps Python from writing compiled sources: then every interpreter compiles this
+    repository's modules, unless their ``.pyc`` files exist, see :func:`compiled_copy`)."""
     reply, _ = _child(_IMPORTS, [list(modules), list(OWN_PACKAGES)], src)
     by_package = {p: reply["seconds"].get(p, 0.0) for p in IMPORT_PACKAGES}
     by_package["other"] = sum(v for k, v in reply["seconds"].items() if k not in IMPORT_PACKAGES)
     return {"total_s": reply["total_s"], "by_package": by_package, "modules": len(modules),
             "skipped": reply["skipped"], "dont_write_bytecode": reply["dont_write_bytecode"]}
+
+
+def compiled_copy(src: Path, dest: Path) -> Path:
+    """A copy of the source tree ``src``'s :data:`OWN_PACKAGES` in the folder ``dest``, every module
+    compiled to ``.pyc`` (what an interpreter reads instead of compiling the sources, even where the
+    environment keeps it from writing them). Returns ``dest``."""
+    import compileall
+    import shutil
+
+    for package in OWN_PACKAGES:
+        shutil.copytree(src / package, dest / package, ignore=shutil.ignore_patterns("__pycache__"))
+    if not compileall.compile_dir(str(dest), quiet=1):
+        raise SystemExit(f"bench_rendered: compiling the copy of {src} failed")
+    return dest
 
 
 def e8_sweep(workers: int, src: Path = SOURCE, n_runs: int | None = None, overrides: tuple[str, ...] = (),
@@ -228,8 +246,8 @@ def e8_sweep(workers: int, src: Path = SOURCE, n_runs: int | None = None, overri
 
 def rendered_worker_imports_s() -> float:
     """What a rendered worker's imports cost [s]: every module one whole E2 rendered trial (every
-    method) leaves loaded, imported by a fresh interpreter (:func:`worker_imports`). Key
-    ``rendered_worker_imports_s``."""
+    method) leaves loaded, imported by a fresh interpreter (:func:`worker_imports`); the trial is run
+    to learn those modules. Key ``rendered_worker_imports_s``."""
     return worker_imports(rendered_trial_timing()["modules"])["total_s"]
 
 
@@ -367,44 +385,68 @@ def result_differences(rows: dict, baseline_rows: dict, e8: dict, baseline_e8: d
             "e8_quick_largest": largest(e8, baseline_e8, ("peak_error_mm", "peak_error_deg", "final_error_mm", "final_error_deg"))}
 
 
+def _round_figures(src: Path, e2_overrides: tuple[str, ...], e8_overrides: tuple[str, ...], n_runs: int | None,
+                   compiled: Path | None) -> dict:
+    """One round's figures of one code (:func:`record`); with ``compiled`` (a :func:`compiled_copy`
+    of ``src``) also its workers' imports from compiled modules, alternately with the sources."""
+    trial = rendered_trial_timing(src, repeats=2, overrides=e2_overrides)
+    one, two = e8_sweep(1, src, n_runs, e8_overrides), e8_sweep(2, src, n_runs, e8_overrides)
+    imports, e8_imports = worker_imports(trial["modules"], src), worker_imports(one["modules"], src)
+    figures = {
+        "rendered_worker_imports_s": imports["total_s"],
+        **{f"rendered_worker_imports_{p}_s": v for p, v in imports["by_package"].items()},
+        "e8_worker_imports_s": e8_imports["total_s"],
+        **{f"e8_worker_imports_{p}_s": v for p, v in e8_imports["by_package"].items()},
+        "worker_imports_skipped": sorted({*imports["skipped"], *e8_imports["skipped"]}),
+        "dont_write_bytecode": imports["dont_write_bytecode"],
+        "rendered_trial_realtime_factor": trial["realtime_factor"],
+        "rendered_trial_sim_s": trial["sim_s"],
+        "rendered_trial_warm_realtime_factor": trial["warm_realtime_factor"],
+        "rendered_trial_wall_s": trial["wall_s"] - sum(trial["trials_s"][1:]),
+        "rendered_trial_imports_s": trial["imports_s"],
+        "rendered_trial_peak_rss_mb": trial["peak_rss_mb"],
+        "rendered_trial_cpu_s": trial["cpu_s"],
+        "e8_quick_cpu_s_1_worker": one["cpu_s"],
+        "rendered_runs_per_hour_2_workers": two["runs_per_hour"],
+        "rendered_runs_per_hour_1_worker": one["runs_per_hour"],
+        "sweep_speedup_2_workers": one["wall_s"] / two["wall_s"],
+        "e8_quick_runs": two["runs"], "e8_quick_sim_s": two["sim_s"],
+        "e8_worker_peak_rss_mb": two["worker_peak_rss_mb"],
+        "rendered_trial_rows": trial["rows"],
+        "e8_results_equal_across_workers": one["results"] == two["results"],
+        "e8_results": two["results"],
+    }
+    if compiled is not None:
+        for key, modules in (("rendered_worker_imports", trial["modules"]), ("e8_worker_imports", one["modules"])):
+            got = worker_imports(modules, compiled)
+            figures[f"{key}_compiled_s"] = got["total_s"]
+            figures[f"{key}_own_compiled_s"] = sum(got["by_package"][p] for p in OWN_PACKAGES)
+            figures[f"{key}_own_s"] = sum(figures[f"{key}_{p}_s"] for p in OWN_PACKAGES)
+    return figures
+
+
 def record(baseline: Path | None, rounds: int, memory_runs: int, memory_duration_s: float, n_runs: int | None,
            map_runs: int = MAP_RUNS) -> dict:
     """The metrics of ``summary.json`` (module docstring)."""
     codes = {name: (SOURCE, *o) for name, o in VARIANTS.items()}
     if baseline is not None:
         codes = {"baseline": (baseline, (), ()), **codes}
-    per_round = []
-    for _ in range(rounds):
-        figures = {}
-        for name, (src, e2_overrides, e8_overrides) in codes.items():
-            trial = rendered_trial_timing(src, repeats=2, overrides=e2_overrides)
-            one, two = e8_sweep(1, src, n_runs, e8_overrides), e8_sweep(2, src, n_runs, e8_overrides)
-            imports, e8_imports = worker_imports(trial["modules"], src), worker_imports(one["modules"], src)
-            figures[name] = {
-                "rendered_worker_imports_s": imports["total_s"],
-                **{f"rendered_worker_imports_{p}_s": v for p, v in imports["by_package"].items()},
-                "e8_worker_imports_s": e8_imports["total_s"],
-                **{f"e8_worker_imports_{p}_s": v for p, v in e8_imports["by_package"].items()},
-                "rendered_trial_realtime_factor": trial["realtime_factor"],
-                "rendered_trial_sim_s": trial["sim_s"],
-                "rendered_trial_warm_realtime_factor": trial["warm_realtime_factor"],
-                "rendered_trial_wall_s": trial["wall_s"] - sum(trial["trials_s"][1:]),
-                "rendered_trial_imports_s": trial["imports_s"],
-                "rendered_trial_peak_rss_mb": trial["peak_rss_mb"],
-                "rendered_trial_cpu_s": trial["cpu_s"],
-                "e8_quick_cpu_s_1_worker": one["cpu_s"],
-                "rendered_runs_per_hour_2_workers": two["runs_per_hour"],
-                "rendered_runs_per_hour_1_worker": one["runs_per_hour"],
-                "sweep_speedup_2_workers": one["wall_s"] / two["wall_s"],
-                "e8_quick_runs": two["runs"], "e8_quick_sim_s": two["sim_s"],
-                "e8_worker_peak_rss_mb": two["worker_peak_rss_mb"],
-                "rendered_trial_rows": trial["rows"],
-                "e8_results_equal_across_workers": one["results"] == two["results"],
-                "e8_results": two["results"],
-            }
-        per_round.append(figures)
-    keys = [k for k, v in per_round[0]["new"].items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
-    median = {name: {k: statistics.median(r[name][k] for r in per_round) for k in keys} for name in codes}
+    per_round, maps = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        compiled = compiled_copy(SOURCE, Path(tmp))
+        for _ in range(rounds):
+            figures = {}
+            for name, (src, e2_overrides, e8_overrides) in codes.items():
+                figures[name] = _round_figures(src, e2_overrides, e8_overrides, n_runs, compiled if name == "new" else None)
+            per_round.append(figures)
+            if map_runs:
+                maps.append(e8_map_speedup(map_runs))
+
+    def numeric(name: str) -> list[str]:
+        return [k for k, v in per_round[0][name].items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
+
+    keys = numeric("baseline" if baseline is not None else "new")
+    median = {name: {k: statistics.median(r[name][k] for r in per_round) for k in numeric(name)} for name in codes}
     metrics: dict = {"rounds": [{name: {k: v for k, v in r[name].items() if k != "e8_results"} for name in codes}
                                 for r in per_round], "median": median}
     if baseline is not None:
@@ -416,14 +458,16 @@ def record(baseline: Path | None, rounds: int, memory_runs: int, memory_duration
         metrics["results_against_baseline"] = {
             name: result_differences(last[name]["rendered_trial_rows"], last["baseline"]["rendered_trial_rows"],
                                      last[name]["e8_results"], last["baseline"]["e8_results"]) for name in VARIANTS}
+
     def memory(overrides: tuple[str, ...] = ()) -> dict:
         return {k: v for k, v in memory_over_runs(memory_runs, memory_duration_s, overrides=overrides).items() if k != "modules"}
 
     metrics["memory"] = memory()
     metrics["memory_point_regions"] = metrics["memory"]  # the studies render point regions
     metrics["memory_whole_regions"] = memory(VARIANTS["new_whole_regions"][0])
-    if map_runs:
-        metrics["e8_map"] = e8_map_speedup(map_runs)
+    if maps:
+        metrics["e8_map"] = {**{k: statistics.median(m[k] for m in maps) for k in maps[0] if not isinstance(maps[0][k], bool)},
+                             "results_equal_across_workers": all(m["results_equal_across_workers"] for m in maps), "rounds": maps}
     return metrics
 
 
@@ -435,7 +479,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rounds", type=int, default=2, help="alternations of the two codes (default 2)")
     p.add_argument("--e8-runs", type=int, help="the first N of E8's quick runs (default all)")
     p.add_argument("--map-runs", type=int, default=MAP_RUNS,
-                   help=f"runs of E8's full map for sweep_speedup_2_workers_e8_map, this tree only (default {MAP_RUNS}; 0: none)")
+                   help=f"runs of E8's full map for sweep_speedup_2_workers_e8_map, this tree, each round (default {MAP_RUNS}; 0: none)")
     p.add_argument("--memory-runs", type=int, default=200, help="consecutive runs of the memory figure (default 200)")
     p.add_argument("--memory-duration", type=float, default=0.5,
                    help="rendered.duration_s of each of them (default 0.5; a run lasts its plan and settling at least)")

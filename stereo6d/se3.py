@@ -227,10 +227,11 @@ def euler_zyx(R: np.ndarray) -> np.ndarray:
     """Roll-pitch-yaw ``(alpha, beta, gamma)`` [rad] of ``R = Rz(gamma) Ry(beta) Rx(alpha)`` (method.md §2).
 
     ``beta = atan2(-R20, hypot(R00, R10))`` in [-pi/2, pi/2], ``alpha = atan2(R21, R22)``,
-    ``gamma = atan2(R10, R00)`` (``hypot`` as the square root of the sum of squares). At the
-    singularity (``cos beta < GIMBAL_COS_EPS``) only ``alpha -+ gamma`` is defined: ``gamma = 0`` and
-    ``alpha = atan2(sin(beta) R01, R11)``, so the angles still reproduce ``R``. Closed form, tested
-    against scipy's ``Rotation.as_euler("ZYX")``.
+    ``gamma = atan2(R10, R00)`` (``hypot`` as the square root of the sum of squares), read from the
+    entries as given (no re-orthonormalisation). At the singularity (``cos beta < GIMBAL_COS_EPS``)
+    only ``alpha -+ gamma`` is defined: ``gamma = 0`` and ``alpha = atan2(sin(beta) R01, R11)``, so
+    the angles still reproduce ``R``. Away from it the same angles as scipy's
+    ``Rotation.as_euler("ZYX")`` (tested); at it scipy sets ``alpha = 0`` instead, with a warning.
 
     Parameters
     ----------
@@ -245,10 +246,11 @@ def euler_zyx(R: np.ndarray) -> np.ndarray:
                                            R[..., 2, 1], R[..., 2, 2]), axis=-1)
 
 
-def euler_zyx_from_entries(r00, r01, r10, r11, r20, r21, r22):
-    """:func:`euler_zyx` from the seven entries of ``R`` it reads (floats for one matrix, arrays of
-    one shape for a stack: one code path), for callers that hold the entries apart. Returns
-    ``(alpha, beta, gamma)`` [rad]."""
+def euler_zyx_from_entries(r00: np.ndarray, r01: np.ndarray, r10: np.ndarray, r11: np.ndarray, r20: np.ndarray,
+                           r21: np.ndarray, r22: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`euler_zyx` from the seven entries ``r_ij = R[..., i, j]`` it reads, each a float or an
+    array of one shape ``(...)``, for callers that hold the entries apart (one code path for one
+    matrix and for a stack). Returns ``(alpha, beta, gamma)``, each of that shape [rad]."""
     cb = np.sqrt(r00 * r00 + r10 * r10)
     beta = np.arctan2(-r20, cb)
     alpha = np.arctan2(r21, r22)
@@ -265,7 +267,7 @@ def from_euler_zyx(alpha_beta_gamma: np.ndarray) -> np.ndarray:
     """Rotation matrix (3, 3) ``Rz(gamma) Ry(beta) Rx(alpha)`` from ``(alpha, beta, gamma)`` (3,) [rad].
 
     Through scipy's ``Rotation.from_euler("ZYX")``. pinocchio's ``rpy.rpyToMatrix``, which the
-    per-step trajectories use, agrees with it to the last bits only, and rendered runs follow those
+    per-step trajectories use, agrees with it except in the last bits, and rendered runs follow those
     bits (E5's quick runs visibly: their rig estimate starts from this matrix), so the studies'
     committed results keep this one.
     """

@@ -47,19 +47,18 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from stereo6d import se3
-from stereo6d.se3 import GIMBAL_COS_EPS, euler_zyx, euler_zyx_from_entries
 from stereo6d.camera import MIN_DEPTH
 from stereo6d.checks import as_array, as_transform
 from stereo6d.conventions import angle_error
 from stereo6d.errors import DegenerateGeometryError, ShapeError
 from stereo6d.features import point_interaction_matrix
 from stereo6d.linalg import transform
+from stereo6d.se3 import GIMBAL_COS_EPS, euler_zyx, euler_zyx_from_entries
 from stereo6d.stereo import MIN_DISPARITY_PX, StereoRig, triangulate_dlt_points
 
 #: Relative tolerances of the marker-geometry checks (fractions of the marker's diameter).
 MARKER_COPLANAR_TOL = 1e-3
 MARKER_DEGENERATE_TOL = 1e-6
-
 
 
 # --------------------------------------------------------------------------------- the frame

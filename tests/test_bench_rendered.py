@@ -41,8 +41,17 @@ def test_memory_is_sampled_after_every_run_of_one_process(five_runs):
 @pytest.mark.sim
 def test_rendered_runs_without_a_target_filter_leave_filterpy_and_scipy_stats_unloaded(five_runs):
     # filterpy's kalman module imports scipy.stats (0.5-0.9 s a process): only a filter may pay it
-    assert "stereo6d.control.sliding_mode" in five_runs["modules"]  # the runs did run the arm's law
+    # the five runs are E2's first rendered methods, 6d-smc (the torque law on the arm) first
+    assert "sim.plant" in five_runs["modules"]
     assert not [m for m in five_runs["modules"] if m.split(".")[0] == "filterpy" or m.startswith("scipy.stats")]
+
+
+def test_a_compiled_copy_is_imported_from_its_compiled_modules(tmp_path):
+    copy = bench_rendered.compiled_copy(bench_rendered.SOURCE, tmp_path / "tree")
+    assert sorted(p.name for p in copy.iterdir()) == sorted(bench_rendered.OWN_PACKAGES)
+    assert list((copy / "stereo6d" / "__pycache__").glob("se3.*.pyc"))
+    got = bench_rendered.worker_imports(["stereo6d", "stereo6d.se3"], copy)
+    assert got["skipped"] == [] and got["by_package"]["stereo6d"] > 0
 
 
 def test_worker_imports_times_each_package_and_names_what_does_not_import():

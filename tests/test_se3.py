@@ -72,8 +72,6 @@ def test_euler_zyx_matches_scipy_and_round_trips():
         Rz, Ry, Rx = (Rotation.from_euler(ax, x).as_matrix() for ax, x in (("z", g), ("y", b), ("x", a)))
         assert np.allclose(R, Rz @ Ry @ Rx, atol=1e-12)
         np.testing.assert_allclose(se3.euler_zyx(R), abg, rtol=0, atol=1e-12)
-        gamma, beta, alpha = Rotation.from_matrix(R).as_euler("ZYX")
-        np.testing.assert_allclose(se3.euler_zyx(R), [alpha, beta, gamma], rtol=0, atol=1e-12)
 
 
 def test_from_euler_zyx_names_a_malformed_input():

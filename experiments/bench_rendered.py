@@ -20,7 +20,12 @@ what a study pays), running the code of a source tree (``PYTHONPATH``; default t
 * ``sweep_speedup_2_workers_e8_map``: ``sweep_speedup_2_workers`` on the first :data:`MAP_RUNS` runs
   of E8's full map;
 * ``rendered_worker_imports_s``, ``e8_worker_imports_s``: what importing every module a worker of
-  E2's rendered trials, or of E8's runs, loads costs a fresh interpreter (:func:`worker_imports`).
+  E2's rendered trials, or of E8's runs, loads costs a fresh interpreter (:func:`worker_imports`);
+* ``rendered_sweep_worker_imports_s``, ``e8_sweep_worker_imports_s``: what such a worker imports
+  itself as the sweep engine starts it here (forked from the study's process on Linux, it inherits
+  the study's modules: :func:`sweep_worker_imports`);
+* ``cpu_speedup_2_processes``: the machine's own bound on a 2-worker speed-up
+  (:func:`cpu_speedup_2_processes`).
 
 The record (``docs/results/full/bench_rendered``)::
 
@@ -44,8 +49,12 @@ medians and ``rounds``)) and ``provenance.json``. Each code's figures include
 ``rendered_worker_imports_s`` and ``e8_worker_imports_s``, their parts by package
 (``rendered_worker_imports_<package>_s`` and ``e8_worker_imports_<package>_s``, ``<package>`` each of
 :data:`IMPORT_PACKAGES` or ``other``; :func:`worker_imports`), ``worker_imports_skipped`` and
-``dont_write_bytecode``; this tree's (``new``) also the same imports from a :func:`compiled_copy`
-(``*_compiled_s``, this repository's part ``*_own_compiled_s`` against ``*_own_s``).
+``dont_write_bytecode``, ``e8_run_slowdown_2_workers`` (the runs' summed time with two workers over
+with one) and ``sweep_overhead_2_workers_s`` (the 2-worker sweep's wall time less half its runs'
+summed time); this tree's (``new``) also the same imports from a :func:`compiled_copy`
+(``*_compiled_s``, this repository's part ``*_own_compiled_s`` against ``*_own_s``), what its sweep
+workers import themselves (``rendered_sweep_worker_imports_s``, ``e8_sweep_worker_imports_s``, their
+parts, ``sweep_start_method``) and ``cpu_speedup_2_processes``.
 """
 
 from __future__ import annotations
@@ -101,6 +110,7 @@ config = load_config(config_path("e2_monte_carlo"), overrides=[parse_assignment(
 t1 = time.perf_counter()
 trial = rendered_trials(config, np.random.default_rng(config["experiment"]["seed"]))[0]
 t_draw = time.perf_counter() - t1
+parent_modules = list(sys.modules)  # what E2's process has loaded when it starts its rendered sweep
 trials_s = []
 for _ in range(repeats):
     ta = time.perf_counter()
@@ -111,33 +121,57 @@ usage = resource.getrusage(resource.RUSAGE_SELF)
 print(json.dumps({"imports_s": t1 - t0, "draw_s": t_draw, "trials_s": trials_s, "cpu_s": usage.ru_utime + usage.ru_stime,
                   "sim_s": sum(simulated) / repeats,
                   "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-                  "rows": rows, "modules": list(sys.modules)}))
+                  "rows": rows, "modules": list(sys.modules), "parent_modules": parent_modules}))
 """
 
-# Run by a fresh interpreter on the code of PYTHONPATH: import ``modules``, each timed, the other
-# packages' first and this repository's (``OWN_PACKAGES``) last, each group in the order a worker
-# first imported them (parents first). A module's time holds the modules it loads that nothing
-# before it in that order had loaded (the first loader pays: scipy's figure includes the numpy
-# submodules it loads), so this repository's figure is its own modules' unless one of the others
-# failed to import on its own (``skipped``) and was loaded by one of them.
-_IMPORTS = """
+# Defines ``replay(modules, own)``: import ``modules``, each timed, the other packages' first and this
+# repository's (``OWN_PACKAGES``) last, each group in the order a worker first imported them (parents
+# first). A module's time holds the modules it loads that nothing before it in that order had loaded
+# (the first loader pays: scipy's figure includes the numpy submodules it loads), so this
+# repository's figure is its own modules' unless one of the others failed to import on its own
+# (``skipped``) and was loaded by one of them.
+_REPLAY = """
 import importlib, json, sys, time
-modules, own = json.loads(sys.stdin.read())
-seconds, skipped = {}, []
-t0 = time.perf_counter()
-for name in sorted(modules, key=lambda m: m.split(".")[0] in own):  # stable: the order kept in each group
-    if name in sys.modules or name == "__main__":
-        continue
-    t = time.perf_counter()
-    try:
-        importlib.import_module(name)
-    except Exception:
-        skipped.append(name)
-    top = name.split(".")[0]
-    seconds[top] = seconds.get(top, 0.0) + time.perf_counter() - t
-print(json.dumps({"total_s": time.perf_counter() - t0, "seconds": seconds, "skipped": skipped,
-                  "dont_write_bytecode": bool(sys.flags.dont_write_bytecode)}))
+def replay(modules, own):
+    seconds, skipped = {}, []
+    t0 = time.perf_counter()
+    for name in sorted(modules, key=lambda m: m.split(".")[0] in own):  # stable: the order kept in each group
+        if name in sys.modules or name == "__main__":
+            continue
+        t = time.perf_counter()
+        try:
+            importlib.import_module(name)
+        except Exception:
+            skipped.append(name)
+        top = name.split(".")[0]
+        seconds[top] = seconds.get(top, 0.0) + time.perf_counter() - t
+    return {"total_s": time.perf_counter() - t0, "seconds": seconds, "skipped": skipped,
+            "dont_write_bytecode": bool(sys.flags.dont_write_bytecode)}
 """
+
+# Run by a fresh interpreter on the code of PYTHONPATH: ``replay`` a worker's modules.
+_IMPORTS = _REPLAY + """
+modules, own = json.loads(sys.stdin.read())
+print(json.dumps(replay(modules, own)))
+"""
+
+# Run by a fresh interpreter on the code of PYTHONPATH: import the modules a study process has loaded
+# when it starts its sweep's workers (``parent``), start one worker as the sweep engine does, and
+# ``replay`` in it the modules a worker loads: what that worker imports itself (nothing it inherits).
+_STARTED_IMPORTS = _REPLAY + """
+parent, modules, own = json.loads(sys.stdin.read())
+import stereo6d.sweep as sweep
+method = sweep.worker_start_method()
+if method == "fork":
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+    replay(parent, own)
+    with ProcessPoolExecutor(1, mp_context=get_context(method), initializer=sweep.start_worker) as pool:
+        print(json.dumps({**pool.submit(replay, modules, own).result(), "start_method": method}))
+else:  # a spawned worker is a fresh interpreter: worker_imports is its figure
+    print(json.dumps({"start_method": method}))
+"""
+
 
 # E8's quick runs (or the full map's) through the sweep engine with ``workers`` local workers, into a
 # temporary folder.
@@ -152,6 +186,7 @@ workers, n_runs, overrides, quick = json.loads(sys.stdin.read())
 config = load_config(config_path("e8_robustness"), quick=quick, overrides=[parse_assignment(o) for o in overrides])
 planned = trials(config, np.random.default_rng(config["experiment"]["seed"]))
 planned = planned if n_runs is None else planned[:n_runs]
+parent_modules = list(sys.modules)
 with tempfile.TemporaryDirectory() as tmp:
     t0 = time.perf_counter()
     records = run_sweep(config, ResultsDir(tmp), trials=planned, settings=SweepSettings(workers=workers))
@@ -159,7 +194,8 @@ with tempfile.TemporaryDirectory() as tmp:
 usage = resource.getrusage(resource.RUSAGE_SELF if workers == 1 else resource.RUSAGE_CHILDREN)
 print(json.dumps({"runs": len(records), "wall_s": wall, "sim_s": sum(r["result"]["t_end_s"] for r in records),
                   "worker_peak_rss_mb": usage.ru_maxrss / 1024.0, "cpu_s": usage.ru_utime + usage.ru_stime,
-                  "results": {r["id"]: r["result"] for r in records}, "modules": list(sys.modules)}))
+                  "results": {r["id"]: r["result"] for r in records}, "modules": list(sys.modules),
+                  "parent_modules": parent_modules, "trials_wall_s": sum(r["wall_time_s"] for r in records)}))
 """
 
 
@@ -217,6 +253,23 @@ def worker_imports(modules: list[str], src: Path = SOURCE) -> dict:
             "skipped": reply["skipped"], "dont_write_bytecode": reply["dont_write_bytecode"]}
 
 
+def sweep_worker_imports(parent_modules: list[str], modules: list[str], src: Path = SOURCE) -> dict:
+    """What a worker the sweep engine starts imports itself (:func:`stereo6d.sweep.worker_start_method`):
+    a fresh interpreter on ``src`` imports ``parent_modules`` (what a study process has loaded when it
+    starts its sweep), starts one worker as the engine does and replays ``modules`` in it (every
+    module a worker had loaded after its work). Returns what :func:`worker_imports` does, of that
+    worker's own imports (a forked worker inherits the rest), and ``start_method``; a spawned worker
+    is a fresh interpreter, its figure :func:`worker_imports`'s."""
+    reply, _ = _child(_STARTED_IMPORTS, [list(parent_modules), list(modules), list(OWN_PACKAGES)], src)
+    if reply["start_method"] != "fork":
+        return {**worker_imports(modules, src), "start_method": reply["start_method"]}
+    by_package = {p: reply["seconds"].get(p, 0.0) for p in IMPORT_PACKAGES}
+    by_package["other"] = sum(v for k, v in reply["seconds"].items() if k not in IMPORT_PACKAGES)
+    return {"total_s": reply["total_s"], "by_package": by_package, "modules": len(modules),
+            "skipped": reply["skipped"], "dont_write_bytecode": reply["dont_write_bytecode"],
+            "start_method": reply["start_method"]}
+
+
 def compiled_copy(src: Path, dest: Path) -> Path:
     """A copy of the source tree ``src``'s :data:`OWN_PACKAGES` in the folder ``dest``, every module
     compiled to ``.pyc`` (what an interpreter reads instead of compiling the sources, even where the
@@ -258,6 +311,21 @@ def e8_worker_imports_s() -> float:
     return worker_imports(_e8_quick_sweep(1)["modules"])["total_s"]
 
 
+def rendered_sweep_worker_imports_s() -> float:
+    """What a sweep worker of E2's rendered trials imports itself [s] (:func:`sweep_worker_imports`):
+    E2's process has imported the study, the trial leaves the rest. Key ``rendered_sweep_worker_imports_s``."""
+    trial = rendered_trial_timing()
+    return sweep_worker_imports(trial["parent_modules"], trial["modules"])["total_s"]
+
+
+def e8_sweep_worker_imports_s() -> float:
+    """What a sweep worker of E8's runs imports itself [s] (:func:`sweep_worker_imports`): E8's process
+    has imported the study, a one-worker sweep of its quick runs leaves the rest. Key
+    ``e8_sweep_worker_imports_s``."""
+    one = _e8_quick_sweep(1)
+    return sweep_worker_imports(one["parent_modules"], one["modules"])["total_s"]
+
+
 def rendered_trial_realtime_factor() -> float:
     """Simulated seconds per wall second of one whole E2 rendered trial, fixed costs included, one
     worker (:func:`rendered_trial_timing`). Key ``rendered_trial_realtime_factor``."""
@@ -279,6 +347,36 @@ def sweep_speedup_2_workers() -> float:
     """Wall-time speed-up of E8's quick runs through the sweep engine from 1 to 2 local workers
     (:func:`e8_sweep`): rendered tasks. Key ``sweep_speedup_2_workers``."""
     return _e8_quick_sweep(1)["wall_s"] / _e8_quick_sweep(2)["wall_s"]
+
+
+# Run by a fresh interpreter: ``units`` of pure-Python arithmetic (about 0.5 s each), timed.
+_CPU = """
+import json, sys, time
+units = json.loads(sys.stdin.read())
+t0 = time.perf_counter()
+x = 0
+for i in range(units * 5_000_000):
+    x += i * i
+print(json.dumps(time.perf_counter() - t0))
+"""
+
+
+def cpu_speedup_2_processes(repeats: int = 3) -> float:
+    """The machine's own bound on a 2-worker speed-up: the wall time of one interpreter doing two
+    units of pure-Python arithmetic over that of two interpreters doing one unit each at once (no
+    memory traffic, nothing shared), the medians of ``repeats`` alternations (the speed of this
+    machine's cores drifts within seconds). 2 on two free, equal cores; less where the cores are
+    shared with other work or run at unequal speeds. Key ``cpu_speedup_2_processes``."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    alone, pair = [], []
+    with ThreadPoolExecutor(2) as pool:
+        for _ in range(repeats):
+            alone.append(_child(_CPU, 2, SOURCE)[1])
+            t0 = time.perf_counter()
+            list(pool.map(lambda _: _child(_CPU, 1, SOURCE), range(2)))
+            pair.append(time.perf_counter() - t0)
+    return statistics.median(alone) / statistics.median(pair)
 
 
 #: Runs of E8's full map timed by ``sweep_speedup_2_workers_e8_map``: enough that a worker's start
@@ -388,9 +486,11 @@ def result_differences(rows: dict, baseline_rows: dict, e8: dict, baseline_e8: d
 def _round_figures(src: Path, e2_overrides: tuple[str, ...], e8_overrides: tuple[str, ...], n_runs: int | None,
                    compiled: Path | None) -> dict:
     """One round's figures of one code (:func:`record`); with ``compiled`` (a :func:`compiled_copy`
-    of ``src``) also its workers' imports from compiled modules, alternately with the sources."""
+    of ``src``, this tree) also its workers' imports from compiled modules, alternately with the
+    sources, what its sweep workers import themselves and the machine's bound beside its sweeps."""
     trial = rendered_trial_timing(src, repeats=2, overrides=e2_overrides)
     one, two = e8_sweep(1, src, n_runs, e8_overrides), e8_sweep(2, src, n_runs, e8_overrides)
+    ceiling = cpu_speedup_2_processes() if compiled is not None else None
     imports, e8_imports = worker_imports(trial["modules"], src), worker_imports(one["modules"], src)
     figures = {
         "rendered_worker_imports_s": imports["total_s"],
@@ -410,6 +510,10 @@ def _round_figures(src: Path, e2_overrides: tuple[str, ...], e8_overrides: tuple
         "rendered_runs_per_hour_2_workers": two["runs_per_hour"],
         "rendered_runs_per_hour_1_worker": one["runs_per_hour"],
         "sweep_speedup_2_workers": one["wall_s"] / two["wall_s"],
+        # each run's own time with two at once over with one, and the sweep's time beyond its
+        # busier half: the machine's part of a speed-up below 2 and the engine's
+        "e8_run_slowdown_2_workers": two["trials_wall_s"] / one["trials_wall_s"],
+        "sweep_overhead_2_workers_s": two["wall_s"] - two["trials_wall_s"] / 2,
         "e8_quick_runs": two["runs"], "e8_quick_sim_s": two["sim_s"],
         "e8_worker_peak_rss_mb": two["worker_peak_rss_mb"],
         "rendered_trial_rows": trial["rows"],
@@ -417,6 +521,12 @@ def _round_figures(src: Path, e2_overrides: tuple[str, ...], e8_overrides: tuple
         "e8_results": two["results"],
     }
     if compiled is not None:
+        figures["cpu_speedup_2_processes"] = ceiling
+        for key, runs in (("rendered", trial), ("e8", one)):
+            got = sweep_worker_imports(runs["parent_modules"], runs["modules"], src)
+            figures[f"{key}_sweep_worker_imports_s"] = got["total_s"]
+            figures.update({f"{key}_sweep_worker_imports_{p}_s": v for p, v in got["by_package"].items()})
+            figures["sweep_start_method"] = got["start_method"]
         for key, modules in (("rendered_worker_imports", trial["modules"]), ("e8_worker_imports", one["modules"])):
             got = worker_imports(modules, compiled)
             figures[f"{key}_compiled_s"] = got["total_s"]

@@ -41,10 +41,20 @@ import math
 from collections.abc import Mapping
 
 import numpy as np
+# the rendered runs' Euler angles (stereo6d.se3 imports scipy.spatial when first used, for the
+# processes that never need it): imported with the study, so that its rendered sweep's forked
+# workers inherit it (stereo6d.sweep.worker_start_method)
+import scipy.spatial.transform  # noqa: F401
 
+from sim.plant import Q_HOME, VisionSettings, default_rig, default_T_b_cl, reused_plant
+from sim.world import WorldSettings
 from stereo6d import schema, se3
+from stereo6d.arm_failures import (ArmDiagnosisSettings, ArmRun, classify_arm_failure, count_arm_failures, lost_cause,
+                                   min_singular_values)
 from stereo6d.canonical import CANONICAL_TASKS, CanonicalTasks, canonical_trials, path_metrics
 from stereo6d.checks import as_array
+from stereo6d.control.pbvs import PBVSStereo
+from stereo6d.control.sliding_mode import SlidingModeController, SlidingModeGains, from_trajectory
 from stereo6d.diagnosis import DiagnosisSettings, classify_failure, count_failures
 from stereo6d.draws import (
     CALIBRATION_DRAW,
@@ -56,10 +66,16 @@ from stereo6d.draws import (
     draw_trials,
     stereo_trial_set,
 )
+from stereo6d.dynamics import default_xarm6_urdf, load_arm
 from stereo6d.errors import ConfigError, DegenerateGeometryError
 from stereo6d.experiment import SWEEP, Progress, ResultsDir, named_tables
+from stereo6d.planning import MotionLimits, plan_to_goal
+from stereo6d.plants import CommandKind
+from stereo6d.resolution import pose_resolution, resolution_thresholds
+from stereo6d.runner import LoopSettings
 from stereo6d.runner import run as run_loop
 from stereo6d.scene import SCENE, eye_to_hand_scene
+from stereo6d.statistics import wilson_interval
 from stereo6d.sweep import run_sweep
 from stereo6d.trials import (
     CSV_COLUMNS,
@@ -74,7 +90,7 @@ from stereo6d.trials import (
     with_controller,
 )
 from stereo6d.visibility import facing_angles_deg
-from stereo6d.visual_space import conditioning_numbers, sample_marker_poses_in_view
+from stereo6d.visual_space import VisualSpace, conditioning_numbers, sample_marker_poses_in_view
 
 AXES = ("x", "y", "z")
 
@@ -250,10 +266,6 @@ def mc_batch(config: Mapping, trials: list[Mapping], rngs: list[np.random.Genera
 def rendered_scene() -> dict:
     """The arm's scene: the simulator's default rig and left-camera pose, the world's end-effector
     marker, the reference goal the home marker pose, and the arm model (inverse kinematics)."""
-    from sim.plant import Q_HOME, default_rig, default_T_b_cl
-    from sim.world import WorldSettings
-    from stereo6d.dynamics import default_xarm6_urdf, load_arm
-
     world = WorldSettings()
     arm = load_arm(default_xarm6_urdf(), world.T_flange_ee)
     return {"rig": default_rig(), "T_b_cl": default_T_b_cl(), "P_ee": world.ee_marker.P_marker,
@@ -298,8 +310,6 @@ def rendered_thresholds(config: Mapping) -> tuple[float, float]:
     marker's resolution: ``rendered.resolution_k`` standard deviations of the pose that
     ``rendered.pixel_sigma_px`` of pixel noise leaves at the scene's reference goal
     (:func:`stereo6d.resolution.pose_resolution`), at least 1 mm and 0.5 deg."""
-    from stereo6d.resolution import pose_resolution, resolution_thresholds
-
     r, sc = _rendered_section(config), rendered_scene()
     resolution = pose_resolution(sc["rig"], sc["T_b_cl"], sc["P_ee"], sc["T_b_goal"], float(r["pixel_sigma_px"]))
     return resolution_thresholds(resolution, k=float(r["resolution_k"]))
@@ -331,15 +341,6 @@ def rendered_trial(config: Mapping, trial: Mapping, rng: np.random.Generator) ->
     ``rendered.success_position_m`` and ``rendered.success_rotation_deg``), the initial and final
     ground-truth errors, ``error_growth_m`` and ``error_growth_deg`` (final minus initial) and
     ``failure`` (:mod:`stereo6d.arm_failures`, None on success)."""
-    from sim.plant import VisionSettings, reused_plant
-    from stereo6d.arm_failures import ArmDiagnosisSettings, ArmRun, classify_arm_failure, lost_cause, min_singular_values
-    from stereo6d.control.pbvs import PBVSStereo
-    from stereo6d.control.sliding_mode import SlidingModeController, SlidingModeGains, from_trajectory
-    from stereo6d.planning import MotionLimits, plan_to_goal
-    from stereo6d.plants import CommandKind
-    from stereo6d.runner import LoopSettings
-    from stereo6d.visual_space import VisualSpace
-
     r = _rendered_section(config)
     dt = float(r["control_period_s"])
     T_d, q0 = np.array(trial["T_b_ee_desired"]), np.array(trial["q_initial"])
@@ -494,9 +495,6 @@ def _rendered_metrics(records: list[dict], config: Mapping) -> dict:
     number of runs above a limit by more than :data:`SPEED_LIMIT_TOLERANCE` (``n_over_speed_limit``),
     for the 6D laws the least
     ``|cos beta_s|`` of any run; the thresholds the study used."""
-    from stereo6d.arm_failures import count_arm_failures
-    from stereo6d.statistics import wilson_interval
-
     if not records:
         return {"n_trials": 0, "methods": {}}
     position_threshold, rotation_threshold = rendered_thresholds(config)
@@ -736,8 +734,6 @@ def _final_errors(run: tuple[np.ndarray, str], T_desired: np.ndarray) -> dict:
 def _metric_goal_controller(ts, P_model: np.ndarray, T_cl_ee_desired: np.ndarray):
     """PBVS with the goal given metrically: the desired pixels are those its model ``P_model`` would
     have at ``T_cl_ee_desired`` through its nominal rig."""
-    from stereo6d.control.pbvs import PBVSStereo
-
     uv_l, uv_r = ts.nominal_rig.project(se3.transform_points(T_cl_ee_desired, P_model))
     return PBVSStereo(ts.nominal_rig, ts.T_b_cl_nominal, P_model, uv_l, uv_r, gain=ts.controller.gain)
 
@@ -784,8 +780,6 @@ def paths_study(config: Mapping, out: ResultsDir, trials: list[dict]) -> dict:
     its last pose), ``<id>.<cal>.n_common`` (samples while both run). Returns ``metrics.paths``: ``trials`` (per trial), ``summary`` (the extremes over
     trials) and ``finding`` (a paragraph of the measured numbers).
     """
-    from stereo6d.control.pbvs import PBVSStereo
-
     p, sc = config["paths"], scene(config)
     c_ee = sc["P_ee"].mean(axis=0)
     arrays: dict[str, np.ndarray] = {}

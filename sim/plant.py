@@ -710,6 +710,9 @@ class PyBulletPlant:
 #: first); at most :data:`REUSED_PLANTS` (about 100 MB each, mostly the scene's meshes).
 _REUSED: dict[bytes, PyBulletPlant] = {}
 REUSED_PLANTS = 2
+if hasattr(os, "register_at_fork"):
+    # a forked sweep worker builds its own plants: the parent's PyBullet clients are copies it must not drive
+    os.register_at_fork(after_in_child=_REUSED.clear)
 
 
 def reused_plant(command_kind: CommandKind = CommandKind.JOINT_TORQUE, rig: StereoRig | None = None, *,

@@ -453,6 +453,9 @@ class Progress:
         """A bar over ``total`` items, ``initial`` of them already done (a resumed run)."""
         from tqdm import tqdm
 
+        # no monitor thread (it only hurries bars that stall): a sweep forks its workers only from a
+        # process that runs a single thread (stereo6d.sweep.worker_start_method)
+        tqdm.monitor_interval = 0
         return tqdm(total=total, desc=desc, initial=initial, disable=not self.enabled, leave=False, dynamic_ncols=True)
 
     @staticmethod

@@ -38,6 +38,12 @@ With ``batch_task``, the unfinished trials are cut into chunks of ``batch_size``
 one worker process or Ray task runs a chunk: a cluster runs a 100,000-trial Monte Carlo as 1,000
 tasks of 100 trials stepped together (:mod:`stereo6d.batch`). Each trial still gets its own
 generator and its own record, so the results and the resumption are those of ``task``.
+
+Local workers (:func:`worker_start_method`) are forked from the sweep's process on Linux when it
+runs a single thread: they start with every module it has imported (the task's module is imported
+before any work), so a task whose module imports what it needs at its top makes workers that import
+nothing again. Elsewhere, or beside another thread, each worker is a fresh interpreter (``spawn``)
+that imports what its tasks need. Either way a worker runs one BLAS thread and the same results.
 """
 
 from __future__ import annotations
@@ -47,6 +53,7 @@ import json
 import os
 import re
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -268,11 +275,28 @@ def _remove_partial_writes(folder: Path) -> None:
         tmp.unlink(missing_ok=True)
 
 
-def _ignore_sigint() -> None:
-    # Ctrl-C reaches the whole process group: the parent handles it and stops the workers
+def worker_start_method() -> str:
+    """How :func:`run_sweep` starts its local workers: ``"fork"`` on Linux while this process runs
+    a single Python thread (a worker then starts with every module this process has imported, in
+    milliseconds), else ``"spawn"`` (a fresh interpreter per worker: forking beside another thread
+    can copy a lock that thread holds, and macOS's system libraries do not survive a fork)."""
+    return "fork" if sys.platform.startswith("linux") and threading.active_count() == 1 else "spawn"
+
+
+def start_worker() -> None:
+    """Initialiser of every local worker process (:func:`run_sweep`): it ignores SIGINT (the
+    parent handles Ctrl-C and stops its workers), ends on SIGTERM and runs one BLAS thread."""
     import signal
 
+    from threadpoolctl import threadpool_limits
+
+    # Ctrl-C reaches the whole process group: the parent handles it and stops the workers
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # a forked worker inherits the parent's handler, which turns SIGTERM into KeyboardInterrupt: the
+    # pool would report it as the task's error and keep the worker alive, where terminate() must end it
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    # a forked worker's BLAS was loaded by the parent, before WORKER_ENV could say one thread
+    threadpool_limits(1)
 
 
 @contextmanager
@@ -295,9 +319,9 @@ def _run_local(jobs: list[tuple], workers: int, on_done: Callable[[int, dict], N
         for job in jobs:
             on_done(job[-1], _execute(job))
         return
-    # the pool spawns its children lazily, so the environment must hold for the pool's whole life
+    # the pool starts its children lazily, so the environment must hold for the pool's whole life
     with _worker_environment():
-        pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_ignore_sigint)
+        pool = ProcessPoolExecutor(workers, mp_context=get_context(worker_start_method()), initializer=start_worker)
         try:
             pending = {pool.submit(_execute, job): job[-1] for job in jobs}
             while pending:

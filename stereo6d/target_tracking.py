@@ -31,8 +31,13 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
+# the filter's libraries (stereo6d.estimation imports them when a filter is first made, so that a
+# process that never filters does not pay for scipy.stats): a process that tracks pays them once
+# here, and the sweep workers it forks inherit them (stereo6d.sweep.worker_start_method)
+import filterpy.kalman  # noqa: F401
 import numpy as np
 import pinocchio as pin
+import scipy.stats  # noqa: F401
 
 from stereo6d import se3
 from stereo6d.checks import as_array, as_transform

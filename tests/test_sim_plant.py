@@ -130,15 +130,38 @@ def test_rendered_loop_timing_puts_the_time_where_it_is_spent(monkeypatch):
     assert r["render_s"] <= r["render_calls_s"] and r["physics_s"] < r["wall_s"] - in_controller - in_runner
 
 
-def test_a_rendered_workers_imports_leave_out_scipy_stats_filterpy_and_scipy_spatial():
-    # what a sweep worker of the rendered studies imports; these cost it ~0.5 s and serve no run of its
+def test_a_rendered_workers_imports_leave_out_the_filter_and_e8s_module_imports_it_for_its_workers():
+    # what a spawned worker of E2's rendered trials imports: scipy.stats and filterpy cost it
+    # ~0.5 s and serve no run of its. E8's modules import the filter, so that its process
+    # pays once and the workers it forks inherit it (stereo6d.sweep.worker_start_method)
     import subprocess
     import sys
 
-    code = ("import sys, experiments.monte_carlo, experiments.e8_robustness, sim.plant, sim.scene, "
-            "stereo6d.control.sliding_mode, stereo6d.control.pbvs, stereo6d.sweep;"
-            "sys.exit(sum(m in sys.modules for m in ('scipy.stats', 'filterpy', 'scipy.spatial')))")
-    assert subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0
+    heavy = "('scipy.stats', 'filterpy')"
+    e2 = ("import sys, experiments.monte_carlo, sim.plant, sim.scene, stereo6d.control.sliding_mode, "
+          f"stereo6d.control.pbvs, stereo6d.sweep; sys.exit(sum(m in sys.modules for m in {heavy}))")
+    e8 = "import sys, experiments.e8_robustness; sys.exit(('filterpy.kalman' in sys.modules) + ('scipy.stats' in sys.modules))"
+    assert subprocess.run([sys.executable, "-c", e2], capture_output=True).returncode == 0
+    assert subprocess.run([sys.executable, "-c", e8], capture_output=True).returncode == 2
+
+
+def test_a_forked_process_builds_its_own_plants():
+    import os
+
+    import sim.plant
+    from sim.plant import release_plants, reused_plant
+
+    release_plants()
+    try:
+        reused_plant()
+        assert len(sim.plant._REUSED) == 1
+        pid = os.fork()
+        if pid == 0:  # the child: the parent's plant is not one of its own
+            os._exit(len(sim.plant._REUSED))
+        _, status = os.waitpid(pid, 0)
+        assert os.waitstatus_to_exitcode(status) == 0 and len(sim.plant._REUSED) == 1
+    finally:
+        release_plants()
 
 
 def test_dls_solve_matches_the_normal_equations():

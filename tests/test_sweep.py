@@ -106,6 +106,49 @@ def test_two_processes_give_the_results_of_one(tmp_path):
     assert len({tuple(r["result"]["draws"]) for r in serial}) == 6  # every trial has its own stream
 
 
+#: Set by a test in its own process: a forked worker sees it, a spawned one imports this module afresh.
+INHERITED: dict[str, str] = {}
+
+
+def origin_task(config, trial, rng):
+    """What the worker running it inherited: :data:`INHERITED`, and its BLAS threads."""
+    from threadpoolctl import threadpool_info
+
+    return {**square_task(config, trial, rng), "inherited": INHERITED.get("mark"),
+            "blas_threads": sorted({p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"})}
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="workers fork on Linux only")
+def test_workers_fork_from_a_single_threaded_process_and_spawn_beside_a_thread(tmp_path):
+    import threading
+
+    from stereo6d.sweep import worker_start_method
+
+    config = load_config(_write_config(tmp_path, n=4))
+    INHERITED["mark"] = "set in the parent"
+    try:
+        assert worker_start_method() == "fork"
+        forked = run_sweep(config, ResultsDir(tmp_path / "fork"), task="test_sweep:origin_task",
+                           settings=SweepSettings(workers=2))
+        stop = threading.Event()
+        beside = threading.Thread(target=stop.wait)
+        beside.start()
+        try:
+            assert worker_start_method() == "spawn"
+            spawned = run_sweep(config, ResultsDir(tmp_path / "spawn"), task="test_sweep:origin_task",
+                                settings=SweepSettings(workers=2))
+        finally:
+            stop.set()
+            beside.join()
+    finally:
+        INHERITED.clear()
+    assert [r["result"]["inherited"] for r in forked] == ["set in the parent"] * 4
+    assert [r["result"]["inherited"] for r in spawned] == [None] * 4
+    assert all(r["result"]["blas_threads"] == [1] for r in forked + spawned)  # one BLAS thread per worker
+    strip = [[(r["id"], {k: v for k, v in r["result"].items() if k != "inherited"}) for r in rs] for rs in (forked, spawned)]
+    assert strip[0] == strip[1]
+
+
 def _stopped_at_t03(tmp_path: Path):
     """A sweep of 5 trials whose task failed on t03: (config, results folder, execution log)."""
     log = tmp_path / "log.txt"

@@ -301,7 +301,8 @@ def start_worker() -> None:
 
 @contextmanager
 def _worker_environment() -> Iterator[None]:
-    # spawned children inherit the parent's environment at start, before they import numpy
+    # children inherit the environment when they start: a spawned one before it imports numpy (a
+    # forked one has the parent's BLAS already, which start_worker limits), and both hand it on
     saved = {k: os.environ.get(k) for k in WORKER_ENV}
     os.environ.update(WORKER_ENV)
     try:

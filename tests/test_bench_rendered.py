@@ -3,6 +3,7 @@ measurement: docs/results/full/bench_rendered)."""
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import pytest
@@ -62,6 +63,19 @@ def test_worker_imports_times_each_package_and_names_what_does_not_import():
     assert isinstance(got["dont_write_bytecode"], bool)
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="sweep workers fork on Linux only")
+def test_a_forked_sweep_worker_imports_only_what_its_parent_had_not():
+    got = bench_rendered.sweep_worker_imports(["numpy", "numpy.linalg"], ["numpy", "numpy.linalg", "json", "pybullet"])
+    assert got["start_method"] == "fork" and got["skipped"] == []
+    assert got["by_package"]["numpy"] == 0.0 and got["by_package"]["pybullet"] > 0  # inherited, imported
+    fresh = bench_rendered.worker_imports(["numpy", "numpy.linalg", "json", "pybullet"])
+    assert fresh["by_package"]["numpy"] > 0
+
+
+def test_the_machines_2_process_bound_is_a_ratio_of_two_timings():
+    assert 0.0 < bench_rendered.cpu_speedup_2_processes(repeats=1) < float("inf")
+
+
 def test_every_bench_key_names_a_function():
     """``stereo6d bench KEY`` resolves every key, the rendered ones included, to a function."""
     from stereo6d.bench import BENCHMARKS
@@ -70,4 +84,5 @@ def test_every_bench_key_names_a_function():
     for key, entry in BENCHMARKS.items():
         assert callable(resolve(entry, key)), key
     assert {"sweep_speedup_2_workers_e8_map", "rendered_trial_realtime_factor_whole_regions",
-            "rendered_runs_per_hour_2_workers_whole_regions", "rendered_worker_imports_s", "e8_worker_imports_s"} <= set(BENCHMARKS)
+            "rendered_runs_per_hour_2_workers_whole_regions", "rendered_worker_imports_s", "e8_worker_imports_s",
+            "rendered_sweep_worker_imports_s", "e8_sweep_worker_imports_s", "cpu_speedup_2_processes"} <= set(BENCHMARKS)

@@ -159,14 +159,14 @@ print(json.dumps(replay(modules, own)))
 # when it starts its sweep's workers (``parent``), start one worker as the sweep engine does, and
 # ``replay`` in it the modules a worker loads: what that worker imports itself (nothing it inherits).
 _STARTED_IMPORTS = _REPLAY + """
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
 parent, modules, own = json.loads(sys.stdin.read())
+replay(parent, own)
 import stereo6d.sweep as sweep
-method = sweep.worker_start_method()
+method = sweep.worker_start_method()  # decided after the study's imports, as the engine does
 if method == "fork":
-    from concurrent.futures import ProcessPoolExecutor
-    from multiprocessing import get_context
-    replay(parent, own)
-    with ProcessPoolExecutor(1, mp_context=get_context(method), initializer=sweep.start_worker) as pool:
+    with sweep._worker_environment(), ProcessPoolExecutor(1, mp_context=get_context(method), initializer=sweep.start_worker) as pool:
         print(json.dumps({**pool.submit(replay, modules, own).result(), "start_method": method}))
 else:  # a spawned worker is a fresh interpreter: worker_imports is its figure
     print(json.dumps({"start_method": method}))
@@ -349,15 +349,16 @@ def sweep_speedup_2_workers() -> float:
     return _e8_quick_sweep(1)["wall_s"] / _e8_quick_sweep(2)["wall_s"]
 
 
-# Run by a fresh interpreter: ``units`` of pure-Python arithmetic (about 0.5 s each), timed.
+# Run by a fresh interpreter: ``units`` of pure-Python arithmetic (about 0.5 s each); prints when it
+# started and ended them on the system's monotonic clock (one clock for every process).
 _CPU = """
 import json, sys, time
 units = json.loads(sys.stdin.read())
-t0 = time.perf_counter()
+t0 = time.monotonic()
 x = 0
 for i in range(units * 5_000_000):
     x += i * i
-print(json.dumps(time.perf_counter() - t0))
+print(json.dumps([t0, time.monotonic()]))
 """
 
 
@@ -372,10 +373,11 @@ def cpu_speedup_2_processes(repeats: int = 3) -> float:
     alone, pair = [], []
     with ThreadPoolExecutor(2) as pool:
         for _ in range(repeats):
-            alone.append(_child(_CPU, 2, SOURCE)[1])
-            t0 = time.perf_counter()
-            list(pool.map(lambda _: _child(_CPU, 1, SOURCE), range(2)))
-            pair.append(time.perf_counter() - t0)
+            (start, end), _ = _child(_CPU, 2, SOURCE)
+            alone.append(end - start)
+            # the arithmetic only, not the interpreters' start: from the first start to the last end
+            stamps = [reply for reply, _ in pool.map(lambda _: _child(_CPU, 1, SOURCE), range(2))]
+            pair.append(max(e for _, e in stamps) - min(s for s, _ in stamps))
     return statistics.median(alone) / statistics.median(pair)
 
 
@@ -510,8 +512,9 @@ def _round_figures(src: Path, e2_overrides: tuple[str, ...], e8_overrides: tuple
         "rendered_runs_per_hour_2_workers": two["runs_per_hour"],
         "rendered_runs_per_hour_1_worker": one["runs_per_hour"],
         "sweep_speedup_2_workers": one["wall_s"] / two["wall_s"],
-        # each run's own time with two at once over with one, and the sweep's time beyond its
-        # busier half: the machine's part of a speed-up below 2 and the engine's
+        # each run's own time with two at once over with one, and the sweep's time beyond an even
+        # split of its runs' summed time (the workers' start and an uneven split): the machine's
+        # part of a speed-up below 2 and the engine's
         "e8_run_slowdown_2_workers": two["trials_wall_s"] / one["trials_wall_s"],
         "sweep_overhead_2_workers_s": two["wall_s"] - two["trials_wall_s"] / 2,
         "e8_quick_runs": two["runs"], "e8_quick_sim_s": two["sim_s"],

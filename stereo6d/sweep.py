@@ -63,7 +63,9 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from stereo6d import results, schema
 from stereo6d.errors import ConfigError
@@ -74,8 +76,8 @@ from stereo6d.experiment import Progress, ResultsDir, config_hash, interrupts_as
 EXECUTION_KEYS = ("sweep.workers", "sweep.backend", "sweep.address", "sweep.finished_only", "sweep.batch_task",
                   "sweep.batch_size")
 
-#: Environment of every worker: one BLAS/OpenMP thread each, or N workers oversubscribe N cores.
-WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+#: Environment of every worker: one BLAS/OpenMP/OpenCV thread each, or N workers oversubscribe N cores.
+WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENCV_FOR_THREADS_NUM": "1"}
 
 _ID = re.compile(r"^[A-Za-z0-9_.+-]+$")
 
@@ -288,8 +290,6 @@ def start_worker() -> None:
     parent handles Ctrl-C and stops its workers), ends on SIGTERM and runs one BLAS thread."""
     import signal
 
-    from threadpoolctl import threadpool_limits
-
     # Ctrl-C reaches the whole process group: the parent handles it and stops the workers
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     # a forked worker inherits the parent's handler, which turns SIGTERM into KeyboardInterrupt: the
@@ -305,9 +305,15 @@ def _worker_environment() -> Iterator[None]:
     # forked one has the parent's BLAS already, which start_worker limits), and both hand it on
     saved = {k: os.environ.get(k) for k in WORKER_ENV}
     os.environ.update(WORKER_ENV)
+    # one OpenCV thread while the workers start: OpenCV's own pool has no fork handlers, so a
+    # forked worker must not inherit the records of pool threads that do not exist in it (setting
+    # one thread joins them), and each worker then runs one
+    opencv_threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
     try:
         yield
     finally:
+        cv2.setNumThreads(opencv_threads)
         for k, v in saved.items():
             if v is None:
                 os.environ.pop(k, None)
@@ -320,7 +326,8 @@ def _run_local(jobs: list[tuple], workers: int, on_done: Callable[[int, dict], N
         for job in jobs:
             on_done(job[-1], _execute(job))
         return
-    # the pool starts its children lazily, so the environment must hold for the pool's whole life
+    # spawned children start at the submits that need them (forked ones all at the first), so the
+    # environment must hold for the pool's whole life
     with _worker_environment():
         pool = ProcessPoolExecutor(workers, mp_context=get_context(worker_start_method()), initializer=start_worker)
         try:

@@ -72,8 +72,19 @@ def test_a_forked_sweep_worker_imports_only_what_its_parent_had_not():
     assert fresh["by_package"]["numpy"] > 0
 
 
-def test_the_machines_2_process_bound_is_a_ratio_of_two_timings():
-    assert 0.0 < bench_rendered.cpu_speedup_2_processes(repeats=1) < float("inf")
+def test_the_machines_2_process_bound_times_the_arithmetic_only(monkeypatch):
+    # one interpreter doing 2 units in 4 s; two doing 1 unit each, one from t=10 to 13, the other
+    # from t=11 to 14: 4 s over 4 s, whatever the interpreters' start costs (99 s wall time each here)
+    pair = iter([[10.0, 13.0], [11.0, 14.0]])
+
+    def child(code, units, src):
+        assert code == bench_rendered._CPU
+        return ([0.0, 4.0] if units == 2 else next(pair)), 99.0
+
+    monkeypatch.setattr(bench_rendered, "_child", child)
+    assert bench_rendered.cpu_speedup_2_processes(repeats=1) == 1.0
+    monkeypatch.undo()
+    assert 0.0 < bench_rendered.cpu_speedup_2_processes(repeats=1) < float("inf")  # the real children run
 
 
 def test_every_bench_key_names_a_function():

@@ -118,34 +118,50 @@ def origin_task(config, trial, rng):
             "blas_threads": sorted({p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"})}
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="workers fork on Linux only")
-def test_workers_fork_from_a_single_threaded_process_and_spawn_beside_a_thread(tmp_path):
+def start_methods(folder: str) -> dict:
+    """A 2-worker sweep of :func:`origin_task` forked from this process (its BLAS at two threads, which
+    the workers must lower) and one beside a running thread; run in a fresh interpreter, where no
+    other test's thread can be left."""
     import threading
+
+    from threadpoolctl import threadpool_limits
 
     from stereo6d.sweep import worker_start_method
 
-    config = load_config(_write_config(tmp_path, n=4))
+    config = load_config(_write_config(Path(folder), n=4))
     INHERITED["mark"] = "set in the parent"
+    methods, records = [], []
+    with threadpool_limits(2):
+        methods.append(worker_start_method())
+        records.append(run_sweep(config, ResultsDir(Path(folder) / "fork"), task="test_sweep:origin_task",
+                                 settings=SweepSettings(workers=2)))
+    stop = threading.Event()
+    beside = threading.Thread(target=stop.wait)
+    beside.start()
     try:
-        assert worker_start_method() == "fork"
-        forked = run_sweep(config, ResultsDir(tmp_path / "fork"), task="test_sweep:origin_task",
-                           settings=SweepSettings(workers=2))
-        stop = threading.Event()
-        beside = threading.Thread(target=stop.wait)
-        beside.start()
-        try:
-            assert worker_start_method() == "spawn"
-            spawned = run_sweep(config, ResultsDir(tmp_path / "spawn"), task="test_sweep:origin_task",
-                                settings=SweepSettings(workers=2))
-        finally:
-            stop.set()
-            beside.join()
+        methods.append(worker_start_method())
+        records.append(run_sweep(config, ResultsDir(Path(folder) / "spawn"), task="test_sweep:origin_task",
+                                 settings=SweepSettings(workers=2)))
     finally:
-        INHERITED.clear()
-    assert [r["result"]["inherited"] for r in forked] == ["set in the parent"] * 4
-    assert [r["result"]["inherited"] for r in spawned] == [None] * 4
-    assert all(r["result"]["blas_threads"] == [1] for r in forked + spawned)  # one BLAS thread per worker
-    strip = [[(r["id"], {k: v for k, v in r["result"].items() if k != "inherited"}) for r in rs] for rs in (forked, spawned)]
+        stop.set()
+        beside.join()
+    return {"methods": methods, "results": [[(r["id"], r["result"]) for r in rs] for rs in records]}
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="workers fork on Linux only")
+def test_workers_fork_from_a_single_threaded_process_and_spawn_beside_a_thread(tmp_path):
+    code = f"import json, test_sweep; print(json.dumps(test_sweep.start_methods({str(tmp_path)!r})))"
+    done = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).parent, capture_output=True, text=True,
+                          env={**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")])},
+                          timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    got = json.loads(done.stdout.strip().splitlines()[-1])
+    assert got["methods"] == ["fork", "spawn"]
+    forked, spawned = got["results"]
+    assert [r["inherited"] for _, r in forked] == ["set in the parent"] * 4
+    assert [r["inherited"] for _, r in spawned] == [None] * 4
+    assert all(r["blas_threads"] == [1] for _, r in forked + spawned)  # one BLAS thread per worker
+    strip = [[(i, {k: v for k, v in r.items() if k != "inherited"}) for i, r in rs] for rs in (forked, spawned)]
     assert strip[0] == strip[1]
 
 

@@ -247,6 +247,11 @@ def worker_imports(modules: list[str], src: Path = SOURCE) -> dict:
     environment keeps Python from writing compiled sources: then every interpreter compiles this
     repository's modules, unless their ``.pyc`` files exist, see :func:`compiled_copy`)."""
     reply, _ = _child(_IMPORTS, [list(modules), list(OWN_PACKAGES)], src)
+    return _replayed(reply, modules)
+
+
+def _replayed(reply: dict, modules: list[str]) -> dict:
+    # a replay's reply (_REPLAY) as worker_imports returns it
     by_package = {p: reply["seconds"].get(p, 0.0) for p in IMPORT_PACKAGES}
     by_package["other"] = sum(v for k, v in reply["seconds"].items() if k not in IMPORT_PACKAGES)
     return {"total_s": reply["total_s"], "by_package": by_package, "modules": len(modules),
@@ -263,11 +268,7 @@ def sweep_worker_imports(parent_modules: list[str], modules: list[str], src: Pat
     reply, _ = _child(_STARTED_IMPORTS, [list(parent_modules), list(modules), list(OWN_PACKAGES)], src)
     if reply["start_method"] != "fork":
         return {**worker_imports(modules, src), "start_method": reply["start_method"]}
-    by_package = {p: reply["seconds"].get(p, 0.0) for p in IMPORT_PACKAGES}
-    by_package["other"] = sum(v for k, v in reply["seconds"].items() if k not in IMPORT_PACKAGES)
-    return {"total_s": reply["total_s"], "by_package": by_package, "modules": len(modules),
-            "skipped": reply["skipped"], "dont_write_bytecode": reply["dont_write_bytecode"],
-            "start_method": reply["start_method"]}
+    return {**_replayed(reply, modules), "start_method": reply["start_method"]}
 
 
 def compiled_copy(src: Path, dest: Path) -> Path:
